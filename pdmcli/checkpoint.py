@@ -1,0 +1,156 @@
+"""Checkpoints that carry everything needed to resume, and load without executing code.
+
+A checkpoint is one file ``<dir>/step-XXXXXXXX.pt`` written atomically with ``torch.save`` of plain containers
+(dicts, lists, tensors, numbers, strings) and read with ``torch.load(weights_only=True)``, which refuses any
+pickled object that isn't one of those, so a malicious file cannot run code. It holds:
+
+    step, model, optimizer, scheduler, ema (optional), rng (python/numpy/torch/cuda), config, config_hash,
+    arch (the architecture config; a mismatch on load lists the differing keys), extra (stage-specific state,
+    e.g. the data sampler's position)
+
+Only the newest ``keep_last`` files are kept. :func:`load_latest` falls back to the previous checkpoint when the
+newest one is corrupt or truncated, and says so. Final weights can be exported as safetensors.
+"""
+
+from __future__ import annotations
+
+import random
+import re
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from .atomic import atomic_open
+from .errors import CheckpointError
+
+_NAME = re.compile(r"^step-(\d{8,})\.pt$")
+
+
+def checkpoint_path(directory: str | Path, step: int) -> Path:
+    return Path(directory) / f"step-{int(step):08d}.pt"
+
+
+def list_checkpoints(directory: str | Path) -> list[Path]:
+    """Checkpoint files in ``directory``, oldest first."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+# ------------------------------------------------------------------------------------------------ RNG states
+def capture_rng() -> dict[str, Any]:
+    """The state of every global RNG, as weights_only-safe containers."""
+    version, state, gauss = random.getstate()
+    np_state = np.random.get_state()
+    out: dict[str, Any] = {
+        "python": {"version": version, "state": torch.tensor(state, dtype=torch.int64), "gauss": gauss},
+        "numpy": {"kind": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def restore_rng(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng`."""
+    py = state["python"]
+    random.setstate((py["version"], tuple(int(v) for v in py["state"].tolist()), py["gauss"]))
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ------------------------------------------------------------------------------------------------ save / load
+def save_checkpoint(directory: str | Path, step: int, state: Mapping[str, Any], *, keep_last: int = 3) -> Path:
+    """Write ``state`` (plus ``step``) atomically as ``step-XXXXXXXX.pt`` and prune to ``keep_last`` files."""
+    path = checkpoint_path(directory, step)
+    payload = dict(state)
+    payload["step"] = int(step)
+    payload["format"] = "pdm-checkpoint-1"
+    with atomic_open(path, "wb") as fh:
+        torch.save(payload, fh)
+    if keep_last > 0:
+        for old in list_checkpoints(directory)[:-keep_last]:
+            old.unlink(missing_ok=True)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load one checkpoint safely (``weights_only=True``). CheckpointError on a missing, corrupt or unsafe file."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {p} not found; pass an existing file or train first (pdm train)")
+    try:
+        data = torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as err:  # unpickling errors, zip errors, truncation
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if "weights_only" in str(err) or "Unsupported global" in str(err) or "GLOBAL" in str(err):
+            raise CheckpointError(f"checkpoint {p} contains pickled code or objects, which pdm refuses to load "
+                                  "(only plain tensors and containers are allowed); use a checkpoint written by "
+                                  "pdm") from None
+        raise CheckpointError(f"checkpoint {p} is corrupt or truncated ({type(err).__name__}: {msg[:120]}); "
+                              "delete it to fall back to an older one") from None
+    if not isinstance(data, dict) or data.get("format") != "pdm-checkpoint-1":
+        raise CheckpointError(f"checkpoint {p} is not a pdm checkpoint; pass a file written by pdm train")
+    return data
+
+
+def load_latest(directory: str | Path, *, warn: Callable[[str], None] | None = None,
+                map_location: str | torch.device = "cpu") -> tuple[dict[str, Any], Path] | None:
+    """The newest loadable checkpoint in ``directory`` (None when there is none). A corrupt newest file is
+    skipped with a warning naming it and the one used instead."""
+    files = list_checkpoints(directory)
+    for i, path in enumerate(reversed(files)):
+        try:
+            return load_checkpoint(path, map_location), path
+        except CheckpointError as err:
+            older = files[-i - 2] if len(files) > i + 1 else None
+            if warn:
+                warn(f"{err}; " + (f"falling back to {older.name}" if older else "no older checkpoint left"))
+    return None
+
+
+def check_architecture(saved: Mapping[str, Any], requested: Mapping[str, Any], source: str = "checkpoint") -> None:
+    """Raise a CheckpointError listing the keys where two architecture configs differ."""
+    keys = sorted(set(saved) | set(requested))
+    diffs = [f"{k}: {saved.get(k)!r} in {source} vs {requested.get(k)!r} requested" for k in keys
+             if saved.get(k) != requested.get(k)]
+    if diffs:
+        more = f" (+{len(diffs) - 4} more)" if len(diffs) > 4 else ""
+        raise CheckpointError(f"{source} was trained with another architecture: {'; '.join(diffs[:4])}{more}; "
+                              "use the matching --config or another checkpoint")
+
+
+def export_safetensors(state_dict: Mapping[str, torch.Tensor], path: str | Path,
+                       metadata: Mapping[str, str] | None = None) -> None:
+    """Write model weights as safetensors (atomically)."""
+    from safetensors.torch import save
+
+    tensors = {k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+    data = save(tensors, metadata=dict(metadata or {}))
+    with atomic_open(path, "wb") as fh:
+        fh.write(data)
+
+
+def load_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Read weights and metadata from a safetensors file."""
+    from safetensors import safe_open
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"weights file {p} not found; pass an existing .safetensors file")
+    try:
+        with safe_open(str(p), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            return {k: fh.get_tensor(k) for k in fh.keys()}, meta
+    except Exception as err:
+        raise CheckpointError(f"weights file {p} is not valid safetensors ({type(err).__name__}); "
+                              "pass a file written by pdm") from None

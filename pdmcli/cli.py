@@ -1,0 +1,149 @@
+"""The ``pdm`` command line: a Typer app whose sub-commands are the discovered stages.
+
+Built-in commands: ``pdm stages`` (every stage and the distribution it came from) and ``pdm status --run DIR``
+(the run's manifest). Everything else comes from the entry-point group ``pdmcli.stages``.
+
+Errors: a :class:`~pdmcli.errors.UserError` prints one line and exits with code 2 (``--debug`` shows the
+traceback); usage errors exit 2 as usual; ``--quiet``/``--verbose``/``--debug`` are accepted anywhere.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+from typing import Annotated, Optional
+
+import click
+import typer
+from rich.table import Table
+
+from . import __version__
+from .console import UI
+from .errors import UserError
+from .stage import discover_stages, get_ui as _ui
+
+_GLOBAL_FLAGS = {"--debug": "debug", "--quiet": "quiet", "-q": "quiet", "--verbose": "verbose", "-v": "verbose"}
+
+
+
+
+def build_app() -> tuple[typer.Typer, list[str], list]:
+    """The Typer app with every discovered stage. Returns (app, conflicts, broken)."""
+    app = typer.Typer(name="pdm", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                      help="Point Diffusion Mamba: one photo of an object in, a 3D point cloud out.\n\n"
+                           "Pipeline: synth -> preprocess -> train (+ --prior) -> sample -> eval -> visualize; "
+                           "or `pdm demo` for all of it on synthetic data. Global flags: --quiet, --verbose, "
+                           "--debug (show tracebacks).",
+                      context_settings={"help_option_names": ["-h", "--help"]})
+    stages, broken, conflicts = discover_stages()
+
+    @app.callback()
+    def _root(version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+              quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors.")] = False,
+              verbose: Annotated[bool, typer.Option("--verbose", "-v", help="More detail.")] = False,
+              debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False) -> None:
+        if version:
+            typer.echo(f"pdm {__version__}")
+            raise typer.Exit(0)
+
+    @app.command("stages", help="List every stage with the distribution it came from.\n\nExample: pdm stages")
+    def _stages(ctx: typer.Context) -> None:
+        ui = _ui(ctx)
+        table = Table(title="pdm stages")
+        for col in ("command", "distribution", "entry point", "reads", "writes", "summary"):
+            table.add_column(col)
+        for d in sorted(stages, key=lambda d: d.stage.name):
+            s = d.stage
+            table.add_row(s.name, d.distribution, d.entry_point, ", ".join(s.reads) or "-",
+                          ", ".join(s.writes) or "-", s.help)
+        ui.console.print(table)
+        for b in broken:
+            ui.warn(f"stage '{b.name}' from distribution '{b.distribution}' failed to load: {b.error}")
+
+    @app.command("status", help="Show a run directory's stages (status, config hash, times, outputs).\n\n"
+                                "Example: pdm status --run runs/demo")
+    def _status(ctx: typer.Context,
+                run: Annotated[Path, typer.Option("--run", "-r", help="Run directory.")]) -> None:
+        from .rundir import RunDir
+
+        ui = _ui(ctx)
+        rd = RunDir(run)
+        if not rd.path.is_dir():
+            raise UserError(f"run directory {run} does not exist; pass the --run of an earlier pdm command")
+        man = rd.manifest()
+        table = Table(title=f"run {rd.path}")
+        for col in ("stage key", "status", "config hash", "started", "ended", "seconds", "outputs"):
+            table.add_column(col)
+        colors = {"done": "green", "running": "cyan", "failed": "red", "interrupted": "yellow"}
+        for key, e in man["stages"].items():
+            st = e.get("status", "?")
+            outs = e.get("outputs") or {}
+            table.add_row(key, f"[{colors.get(st, 'white')}]{st}[/]", str(e.get("hash", "")),
+                          str(e.get("started") or ""), str(e.get("ended") or ""), str(e.get("seconds", "")),
+                          ", ".join(f"{k}={v}" for k, v in list(outs.items())[:3]) if isinstance(outs, dict) else "")
+        ui.console.print(table)
+        if not man["stages"]:
+            ui.info("no stage has run in this directory yet")
+
+    builtin = {"stages", "status"}
+    for d in stages:
+        s = d.stage
+        if s.name in builtin:
+            conflicts.append(f"stage '{s.name}' from distribution '{d.distribution}' shadows a built-in command")
+            continue
+        app.command(s.name, help=f"{s.help}\n\nExample: {s.example}",
+                    no_args_is_help=getattr(s, "no_args_is_help", True))(s.cli)
+    return app, conflicts, broken
+
+
+def _split_global_flags(argv: list[str]) -> tuple[list[str], dict[str, bool]]:
+    flags = {"debug": False, "quiet": False, "verbose": False}
+    rest: list[str] = []
+    for i, arg in enumerate(argv):
+        if arg == "--":
+            rest += argv[i:]
+            break
+        if arg in _GLOBAL_FLAGS:
+            flags[_GLOBAL_FLAGS[arg]] = True
+        else:
+            rest.append(arg)
+    return rest, flags
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    """Entry point of the ``pdm`` console script; returns the exit code (and exits with it)."""
+    code = run_cli(sys.argv[1:] if argv is None else argv)
+    sys.exit(code)
+
+
+def run_cli(argv: list[str]) -> int:
+    args, flags = _split_global_flags(list(argv))
+    ui = UI(quiet=flags["quiet"], verbose=flags["verbose"])
+    try:
+        app, conflicts, broken = build_app()
+        for b in broken:
+            if args[:1] != ["stages"]:
+                ui.warn(f"stage '{b.name}' from distribution '{b.distribution}' failed to load: {b.error}")
+        if conflicts:
+            raise UserError(conflicts[0])
+        cmd = typer.main.get_command(app)
+        cmd.main(args=args, prog_name="pdm", obj=ui, standalone_mode=False)
+        return 0
+    except UserError as err:
+        if flags["debug"]:
+            traceback.print_exc()
+        ui.err_console.print("[red]error:[/red] ", end="")
+        ui.err_console.print(str(err), markup=False, highlight=False, soft_wrap=True)
+        return err.exit_code
+    except click.exceptions.Exit as err:
+        return err.exit_code
+    except click.ClickException as err:
+        err.show()
+        return err.exit_code
+    except click.exceptions.Abort:
+        ui.err_console.print("aborted")
+        return 1
+    except KeyboardInterrupt:
+        ui.err_console.print("[yellow]interrupted[/yellow]: rerun the same command to resume")
+        return 130

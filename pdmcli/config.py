@@ -1,0 +1,98 @@
+"""The root configuration and how a run's config is resolved.
+
+Resolution order (later wins): the dataclass defaults (= ``configs/default.yaml``), the run directory's
+``config.yaml`` when it exists (so later stages inherit what earlier ones used), each ``--config FILE`` in
+order, then each ``--set section.key=value``. The result is validated into :class:`Config`.
+
+Config files can be named by path or by the name of a file in ``configs/`` (``--config tiny``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from .configtools import deep_merge, from_dict, load_yaml, parse_override, stable_hash, to_dict
+from .data.config import DataConfig
+from .diffusion.config import DiffusionConfig, SampleConfig
+from .errors import ConfigError
+from .eval.config import EvalConfig, VizConfig
+from .models.config import ModelConfig
+from .train.config import TrainConfig
+
+#: Where the YAML presets live: the repository's top-level ``configs/``.
+CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+@dataclass
+class Config:
+    """Everything a run needs. Sections are owned by their packages (``pdmcli/<pkg>/config.py``)."""
+
+    seed: int = 42
+    device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    sample: SampleConfig = field(default_factory=SampleConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
+
+
+def find_config_file(name: str | Path) -> Path:
+    """A path, or the name of a preset in ``configs/`` (with or without ``.yaml``)."""
+    p = Path(name)
+    if p.is_file():
+        return p
+    for cand in (CONFIGS_DIR / f"{name}", CONFIGS_DIR / f"{name}.yaml"):
+        if cand.is_file():
+            return cand
+    presets = sorted(f.stem for f in CONFIGS_DIR.glob("*.yaml")) if CONFIGS_DIR.is_dir() else []
+    raise ConfigError(f"config file {name} not found; pass a YAML path or one of the presets: "
+                      f"{', '.join(presets) or '(none installed)'}")
+
+
+def resolve_config(files: Sequence[str | Path] = (), overrides: Sequence[str] = (),
+                   base: dict | None = None) -> Config:
+    """Defaults <- ``base`` (a run's saved config) <- files <- ``--set`` overrides, validated."""
+    merged = to_dict(Config())
+    if base:
+        merged = deep_merge(merged, base)
+    for f in files:
+        merged = deep_merge(merged, load_yaml(str(find_config_file(f))))
+    for text in overrides:
+        merged = deep_merge(merged, parse_override(text))
+    return from_dict(Config, merged)
+
+
+def section_hash(cfg: Config, sections: Iterable[str], extra: dict | None = None) -> str:
+    """Hash of the named top-level sections (and ``extra`` stage parameters): a stage reruns only when
+    these change."""
+    d = to_dict(cfg)
+    picked = {s: d[s] for s in sorted(set(sections))}
+    if extra:
+        picked["_params"] = extra
+    return stable_hash(picked)
+
+
+def diff_keys(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested dicts."""
+    out: list[str] = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        path = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += diff_keys(a, b, path)
+        elif a != b:
+            out.append(path)
+    return out
+
+
+def dump_config(cfg: Config, header: str = "") -> str:
+    """YAML text of a config, with an optional comment header."""
+    import yaml
+
+    body = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None, width=110)
+    head = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) if header else ""
+    return head + body

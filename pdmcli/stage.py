@@ -1,0 +1,119 @@
+"""The stage protocol and plug-in discovery.
+
+A stage is a small object — not a base class with behaviour — that the CLI turns into a sub-command:
+
+    name             the command name (``pdm <name>``)
+    help             one-line summary
+    example          an example command line, shown in ``--help``
+    config_sections  the config sections whose values enter the stage's hash (a change reruns it)
+    reads / writes   run-directory paths it reads and writes (documentation; ``pdm stages`` shows them)
+    cli              a function with Typer-annotated parameters; it parses options and calls
+                     :func:`pdmcli.runner.execute` (or does its one-shot job, e.g. ``pdm reconstruct``)
+    run(ctx)         the work, given a :class:`pdmcli.runner.StageContext`; returns a dict of outputs
+
+Stages are found through the entry-point group ``pdmcli.stages``; the built-in ones are declared in this
+project's ``pyproject.toml`` exactly like a third-party package would declare its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Optional, Protocol, Sequence, runtime_checkable
+
+import typer
+
+if TYPE_CHECKING:
+    from .runner import StageContext
+
+ENTRY_POINT_GROUP = "pdmcli.stages"
+
+
+@runtime_checkable
+class Stage(Protocol):
+    name: str
+    help: str
+    example: str
+    config_sections: Sequence[str]
+    reads: Sequence[str]
+    writes: Sequence[str]
+
+    @property
+    def cli(self) -> Callable[..., None]: ...
+
+    def run(self, ctx: "StageContext") -> dict[str, Any]: ...
+
+
+@dataclass
+class DiscoveredStage:
+    stage: Any
+    distribution: str
+    entry_point: str
+
+
+@dataclass
+class BrokenStage:
+    name: str
+    distribution: str
+    error: str
+
+
+def discover_stages(group: str = ENTRY_POINT_GROUP) -> tuple[list[DiscoveredStage], list[BrokenStage], list[str]]:
+    """Load every stage in the entry-point group.
+
+    Returns (stages, broken, conflicts): a stage whose import fails is reported in ``broken`` (the rest still
+    load); two stages with the same name produce a conflict message naming both distributions.
+    """
+    from importlib.metadata import entry_points
+
+    found: list[DiscoveredStage] = []
+    broken: list[BrokenStage] = []
+    seen: dict[str, DiscoveredStage] = {}
+    conflicts: list[str] = []
+    eps = sorted(entry_points(group=group), key=lambda e: (e.name, e.value))
+    done_values: set[tuple[str, str]] = set()
+    for ep in eps:
+        dist = ep.dist.name if getattr(ep, "dist", None) is not None else "?"
+        if (ep.value, dist) in done_values:  # the same dist seen twice on sys.path (editable + source)
+            continue
+        done_values.add((ep.value, dist))
+        try:
+            obj = ep.load()
+        except Exception as err:  # a broken plug-in must not break the CLI
+            broken.append(BrokenStage(ep.name, dist, f"{type(err).__name__}: {err}"))
+            continue
+        if not isinstance(obj, Stage):
+            broken.append(BrokenStage(ep.name, dist, f"{ep.value} does not provide the Stage protocol "
+                                      "(name, help, example, config_sections, reads, writes, cli, run)"))
+            continue
+        if obj.name in seen:
+            other = seen[obj.name]
+            if other.entry_point == ep.value:
+                continue
+            conflicts.append(f"two stages are named '{obj.name}': {other.entry_point} from distribution "
+                             f"'{other.distribution}' and {ep.value} from distribution '{dist}'; uninstall one")
+            continue
+        d = DiscoveredStage(obj, dist, ep.value)
+        seen[obj.name] = d
+        found.append(d)
+    return found, broken, conflicts
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Shared CLI option types, so every stage spells them the same way.
+RunOption = Annotated[Path, typer.Option("--run", "-r", help="Run directory (created if missing).")]
+ConfigOption = Annotated[Optional[list[str]], typer.Option(
+    "--config", "-c", help="YAML config file or preset name in configs/ (repeatable; later files win).")]
+SetOption = Annotated[Optional[list[str]], typer.Option(
+    "--set", "-s", help="Override one config value, e.g. --set train.lr=3e-4 (repeatable).")]
+ForceOption = Annotated[bool, typer.Option(
+    "--force", help="Start this stage afresh even if it finished or ran with another config.")]
+SplitOption = Annotated[str, typer.Option("--split", help="Training fraction: 10pct, 50pct, 100pct or any Npct.")]
+
+
+def get_ui(ctx: typer.Context):
+    """The UI (verbosity, consoles) the CLI attached to the Typer context; a default one outside the CLI."""
+    from .console import UI
+
+    obj = ctx.find_root().obj if ctx is not None else None
+    return obj if isinstance(obj, UI) else UI()
