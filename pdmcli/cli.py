@@ -14,8 +14,12 @@ import traceback
 from pathlib import Path
 from typing import Annotated, Optional
 
-import click
 import typer
+
+try:  # recent Typer versions vendor click as typer._click; older ones use the click package
+    from typer import _click as click  # type: ignore[attr-defined]
+except ImportError:  # pragma: no cover
+    import click
 from rich.table import Table
 
 from . import __version__
@@ -38,13 +42,17 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
                       context_settings={"help_option_names": ["-h", "--help"]})
     stages, broken, conflicts = discover_stages()
 
-    @app.callback()
-    def _root(version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+    @app.callback(invoke_without_command=True)
+    def _root(ctx: typer.Context,
+              version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
               quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors.")] = False,
               verbose: Annotated[bool, typer.Option("--verbose", "-v", help="More detail.")] = False,
               debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks of errors.")] = False) -> None:
         if version:
             typer.echo(f"pdm {__version__}")
+            raise typer.Exit(0)
+        if ctx.invoked_subcommand is None:
+            typer.echo(ctx.get_help())
             raise typer.Exit(0)
 
     @app.command("stages", help="List every stage with the distribution it came from.\n\nExample: pdm stages")
@@ -61,7 +69,7 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
         for b in broken:
             ui.warn(f"stage '{b.name}' from distribution '{b.distribution}' failed to load: {b.error}")
 
-    @app.command("status", help="Show a run directory's stages (status, config hash, times, outputs).\n\n"
+    @app.command("status", no_args_is_help=True, help="Show a run directory's stages (status, config hash, times, outputs).\n\n"
                                 "Example: pdm status --run runs/demo")
     def _status(ctx: typer.Context,
                 run: Annotated[Path, typer.Option("--run", "-r", help="Run directory.")]) -> None:
@@ -136,12 +144,15 @@ def run_cli(argv: list[str]) -> int:
         ui.err_console.print("[red]error:[/red] ", end="")
         ui.err_console.print(str(err), markup=False, highlight=False, soft_wrap=True)
         return err.exit_code
-    except click.exceptions.Exit as err:
+    except typer.Exit as err:
         return err.exit_code
+    except click.exceptions.NoArgsIsHelpError as err:
+        err.show(file=sys.stdout)
+        return 0
     except click.ClickException as err:
         err.show()
         return err.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         ui.err_console.print("aborted")
         return 1
     except KeyboardInterrupt:

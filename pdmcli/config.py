@@ -93,6 +93,11 @@ def dump_config(cfg: Config, header: str = "") -> str:
     """YAML text of a config, with an optional comment header."""
     import yaml
 
-    body = yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None, width=110)
+    class _Dumper(yaml.SafeDumper):
+        pass
+
+    # Lists inline ([3, 7, 11]), mappings as blocks: readable and diff-friendly.
+    _Dumper.add_representer(list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
+    body = yaml.dump(to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=110)
     head = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) if header else ""
     return head + body

@@ -28,9 +28,9 @@ from .errors import ConfigError
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
 
-def _suggest(key: str, valid: list[str]) -> str:
+def _suggest(key: str, valid: list[str], path: str = "") -> str:
     close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
-    return f"; did you mean '{close[0]}'?" if close else ""
+    return f"; did you mean '{_join(path, close[0])}'?" if close else ""
 
 
 def _join(path: str, key: str) -> str:
@@ -118,7 +118,7 @@ def from_dict(cls: type, data: dict, path: str = "") -> Any:
     for key in data:
         if key not in fields:
             valid = sorted(fields)
-            raise ConfigError(f"config key '{_join(path, str(key))}' is unknown{_suggest(str(key), valid)} "
+            raise ConfigError(f"config key '{_join(path, str(key))}' is unknown{_suggest(str(key), valid, path)} "
                               f"(valid keys under '{path or '<top>'}': {', '.join(valid)})")
     kwargs = {name: _coerce(data[name], hints[name], _join(path, name)) for name in fields if name in data}
     try:

@@ -40,7 +40,7 @@ def test_unknown_key_names_dotted_path_and_suggestion():
     with pytest.raises(ConfigError) as err:
         from_dict(Outer, {"train": {"lrr": 0.1}})
     msg = str(err.value)
-    assert "'train.lrr'" in msg and "did you mean 'train.lr'" in msg.replace("'lr'", "'train.lr'") or "'lr'" in msg
+    assert "'train.lrr' is unknown; did you mean 'train.lr'?" in msg
     assert "\n" not in msg
 
 

@@ -1,0 +1,34 @@
+# Two commands do all the set-up on a fresh clone:  `make demo`  and  `make test`.
+# Both create .venv on first use. On the build machines `pip install torch==2.13.0` takes a local CPU wheel;
+# elsewhere set TORCH_SPEC (e.g. TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cpu").
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TORCH_SPEC ?= torch==2.13.0
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test bench clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/pip install -q $(TORCH_SPEC)
+	$(BIN)/pip install -q -e ".[dev,open3d]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/pdm demo --out runs/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python bench/ops.py
+	$(BIN)/python bench/data.py
+	$(BIN)/python bench/model.py
+	$(BIN)/python bench/train.py
+	$(BIN)/python bench/sampling.py
+
+clean-venv:
+	rm -rf $(VENV)
