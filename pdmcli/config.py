@@ -101,3 +101,18 @@ def dump_config(cfg: Config, header: str = "") -> str:
     body = yaml.dump(to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=110)
     head = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) if header else ""
     return head + body
+
+
+DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config default\n"
+                  "The resolved defaults: the reference implementation's settings (PDM-B, DDPM 1000 steps, AdamW "
+                  "1e-3).\nEvery other preset overrides some of these; tests check that this file equals the code's "
+                  "defaults.\nRegenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'")
+
+
+def write_default_yaml(path: Path | None = None) -> Path:
+    """Write ``configs/default.yaml`` from the dataclass defaults."""
+    from .atomic import write_text
+
+    target = path or CONFIGS_DIR / "default.yaml"
+    write_text(target, dump_config(Config(), header=DEFAULT_HEADER))
+    return target

@@ -1,0 +1,113 @@
+# pdm train --run runs/shapenet-chair --split 10pct --config default
+# The resolved defaults: the reference implementation's settings (PDM-B, DDPM 1000 steps, AdamW 1e-3).
+# Every other preset overrides some of these; tests check that this file equals the code's defaults.
+# Regenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'
+seed: 42
+device: auto
+data:
+  dataset: r2n2
+  root: ''
+  categories: []
+  image_size: 224
+  num_points: 4096
+  views: first
+  gt_source: pc15k
+  split_file: ''
+  train_fraction: 0.8
+  norm_stats: split
+  exclude_occluded: false
+  exclude_truncated: false
+  on_error: skip
+  workers: 1
+  val_fraction: 0.0
+  mesh_views: 4
+  seed: 0
+model:
+  preset: B
+  dim: 384
+  depth: 12
+  num_groups: 128
+  group_size: 32
+  num_points: 4096
+  token_order: fps
+  lga: true
+  lga_k: 8
+  mixer: mamba
+  directions: 2
+  reverse: sequence
+  d_state: 16
+  d_conv: 4
+  expand: 2
+  scan_impl: auto
+  hfinet: true
+  hfinet_layers: []
+  conditioning: image
+  encoder: cnn
+  encoder_name: vit_small_patch16_224_msn
+  encoder_weights: ''
+  encoder_channels: 64
+  use_mask: false
+  use_distance_transform: false
+  splat_radius_ndc: 0.0075
+  num_categories: 0
+diffusion:
+  num_train_steps: 1000
+  beta_start: 1.0e-05
+  beta_end: 0.008
+  schedule: linear
+  variance: fixed_small
+  clip_sample: 0.0
+train:
+  lr: 0.001
+  betas: [0.95, 0.999]
+  weight_decay: 0.05
+  warmup_steps: 2000
+  min_lr_ratio: 0.0
+  grad_clip: 5.0
+  batch_size: 16
+  grad_accum: 1
+  steps: 0
+  steps_per_percent: 1000
+  precision: auto
+  ema_decay: 0.0
+  val_fraction: 0.05
+  val_every: 500
+  val_batches: 8
+  log_every: 10
+  checkpoint_every: 1000
+  keep_last: 3
+  num_workers: 0
+sample:
+  sampler: ddpm
+  steps: 0
+  eta: 0.0
+  timestep_spacing: trailing
+  batch_size: 8
+  seed: 42
+  limit: 0
+  dws: true
+  dws_schedule: reference
+  dws_milestones: [936, 872, 128, 64, 32]
+  dws_window: 16
+  dws_every: 32
+  dws_delta: 1.0
+eval:
+  threshold: 0.01
+  center: true
+  cd_scale: 1000.0
+  backend: auto
+  min_points: 1
+  baseline: true
+  baseline_max_shapes: 32
+  baseline_points: 1024
+viz:
+  n_objects: 8
+  azimuths: [30.0, 120.0, 210.0]
+  elevation: 20.0
+  image_size: 192
+  point_radius: 1
+  projection: orthographic
+  gif_frames: 36
+  gif_fps: 12
+  gif_elevation: 20.0
+  turntables: 4

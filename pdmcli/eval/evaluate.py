@@ -1,0 +1,277 @@
+"""Scoring whole sets of clouds: a run's samples against its ground truth, or any two folders.
+
+* :func:`evaluate_samples` scores ``RUN/<split>/samples/<uid>.ply`` (listed in ``samples/index.json``) against
+  ``RUN/data/objects/<uid>.npz`` ``points``. It is resumable: each object's score is appended to
+  ``eval/scores.jsonl`` as soon as it is computed, keyed by the metric settings and the sample file's size
+  and mtime, so a killed eval continues where it stopped and a resampled object is rescored.
+* :func:`evaluate_folders` scores two folders of ``.ply/.npy/.xyz/.npz`` clouds matched by file stem; the
+  files present on one side only are listed, unreadable or unscorable clouds become failed rows.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from ..atomic import append_jsonl, read_jsonl
+from ..configtools import stable_hash
+from ..errors import DataError, UserError
+from .config import EvalConfig
+from .metrics import ObjectScore, score_object
+
+#: Cloud file types accepted by ``--pred/--gt`` (those :func:`pdmcli.geometry.pointcloud.read_cloud` reads).
+CLOUD_SUFFIXES = (".ply", ".npy", ".xyz", ".npz")
+
+Progress = Callable[[ObjectScore], None]
+
+
+def metric_key(cfg: EvalConfig) -> str:
+    """Hash of the settings that change a score (the NN backend does not)."""
+    return stable_hash({"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
+                        "min_points": cfg.min_points})
+
+
+def split_fraction(split: str) -> float:
+    """``"10pct"`` -> 0.1. A UserError for anything else."""
+    s = split.strip().lower()
+    if s.endswith("pct"):
+        try:
+            v = float(s[:-3])
+        except ValueError:
+            v = -1.0
+        if 0 < v <= 100:
+            return v / 100.0
+    raise UserError(f"--split {split!r} is not a training fraction; use 10pct, 50pct, 100pct or any Npct")
+
+
+# ------------------------------------------------------------------------------------------ reading inputs
+def read_cloud_safe(path: Path) -> tuple[np.ndarray | None, str | None]:
+    """(points (N,3), None), or (None, reason) for a missing, unreadable, empty or NaN cloud (the reader's
+    one-line message, which names the file); never raises on a bad file."""
+    from ..geometry.pointcloud import read_cloud
+
+    try:
+        return np.asarray(read_cloud(path)), None
+    except (UserError, ValueError, OSError, KeyError, EOFError) as err:
+        return None, " ".join(str(err).split())[:240]
+
+
+def load_json(path: Path, what: str, fix: str) -> Any:
+    if not path.is_file():
+        raise DataError(f"{what} {path} not found; {fix}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise DataError(f"{what} {path} is not valid JSON; {fix}") from None
+
+
+def sample_entries(index: Any) -> list[dict]:
+    """The per-object entries of a ``samples/index.json`` (a list, or a mapping with ``objects``/``samples``)."""
+    if isinstance(index, list):
+        entries = index
+    elif isinstance(index, Mapping):
+        entries = index.get("objects", index.get("samples", []))
+    else:
+        entries = []
+    return [e for e in entries if isinstance(e, Mapping) and "uid" in e]
+
+
+def load_gt(data_dir: Path, entry: Mapping) -> tuple[np.ndarray | None, str | None]:
+    """Ground-truth points of one data-index entry from its npz, or (None, reason)."""
+    path = data_dir / str(entry.get("file", f"objects/{entry['uid']}.npz"))
+    if not path.is_file():
+        return None, f"ground truth {path.name} missing"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return np.asarray(z["points"]), None
+    except (OSError, ValueError, KeyError, EOFError) as err:
+        return None, f"ground truth {path.name} unreadable: {' '.join(str(err).split())[:160]}"
+
+
+def _signature(path: Path) -> list[int] | None:
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+# ------------------------------------------------------------------------------------------ run samples
+@dataclass
+class ScoreCache:
+    """Append-only per-object score cache (``eval/scores.jsonl``); the last record of a (kind, uid) wins."""
+
+    path: Path
+    key: str
+    records: dict[tuple[str, str], dict] = field(default_factory=dict)
+
+    @staticmethod
+    def open(path: Path, key: str) -> "ScoreCache":
+        cache = ScoreCache(path, key)
+        for rec in read_jsonl(path):
+            if rec.get("key") == key and "uid" in rec:
+                cache.records[(str(rec.get("kind", "model")), str(rec["uid"]))] = rec
+        return cache
+
+    def get(self, kind: str, uid: str, signature: Any) -> ObjectScore | None:
+        rec = self.records.get((kind, uid))
+        if rec is None or rec.get("signature") != signature:
+            return None
+        return ObjectScore.from_record(rec)
+
+    def put(self, kind: str, row: ObjectScore, signature: Any) -> None:
+        rec = {"key": self.key, "kind": kind, "signature": signature, **row.to_record()}
+        append_jsonl(self.path, rec)
+        self.records[(kind, row.uid)] = rec
+
+
+@dataclass
+class SplitEval:
+    """Result of :func:`evaluate_samples`. rows: model scores; baseline_rows: the mean-shape baseline's
+    (empty when disabled); sample_index: the parsed ``samples/index.json``; n_cached: rows reused."""
+
+    rows: list[ObjectScore]
+    baseline_rows: list[ObjectScore]
+    sample_index: Any
+    n_cached: int
+    medoids: dict[str, str]
+
+
+def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Progress | None = None) -> SplitEval:
+    """Score every sample of ``RUN/<split>/samples`` against ``RUN/data`` (resumable, see module doc)."""
+    run_dir = Path(run_dir)
+    samples_dir = run_dir / split / "samples"
+    data_dir = run_dir / "data"
+    sample_index = load_json(samples_dir / "index.json", "sample index",
+                             f"run `pdm sample --run {run_dir} --split {split}` first")
+    data_index = load_json(data_dir / "index.json", "data index", f"run `pdm preprocess --run {run_dir}` first")
+    data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
+    entries = sample_entries(sample_index)
+    if not entries:
+        raise DataError(f"sample index {samples_dir / 'index.json'} lists no samples; rerun `pdm sample --run "
+                        f"{run_dir} --split {split}`")
+    cache = ScoreCache.open(run_dir / split / "eval" / "scores.jsonl", metric_key(cfg))
+    kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
+              min_points=cfg.min_points)
+
+    medoids = None
+    if cfg.baseline:
+        medoids = _baseline_medoids(data_dir, data_index, split, cfg)
+
+    rows: list[ObjectScore] = []
+    base_rows: list[ObjectScore] = []
+    n_cached = 0
+    for entry in entries:
+        uid = str(entry["uid"])
+        data_entry = data_by_uid.get(uid)
+        category = str(entry.get("category", data_entry.get("category", "?") if data_entry else "?"))
+        sample_path = samples_dir / str(entry.get("file", f"{uid}.ply"))
+        sig = _signature(sample_path)
+        row = cache.get("model", uid, sig)
+        gt: np.ndarray | None = None
+        gt_problem = None
+        if row is None:
+            if data_entry is None:
+                gt_problem = f"uid {uid} not in {data_dir / 'index.json'}"
+            else:
+                gt, gt_problem = load_gt(data_dir, data_entry)
+            pred, problem = (None, f"sample {sample_path.name} missing") if sig is None else read_cloud_safe(sample_path)
+            row = score_object(uid, category, pred, gt, problem=problem or gt_problem, **kw)
+            cache.put("model", row, sig)
+        else:
+            n_cached += 1
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+        if medoids is not None:
+            med = medoids.get(category)
+            bsig = [med.uid] if med is not None else None
+            brow = cache.get("baseline", uid, bsig)
+            if brow is None:
+                if gt is None and gt_problem is None:
+                    gt, gt_problem = (load_gt(data_dir, data_entry) if data_entry is not None
+                                      else (None, f"uid {uid} not in the data index"))
+                problem = gt_problem or (None if med is not None else f"no training shapes of {category}")
+                brow = score_object(uid, category, med.points if med is not None else None, gt, problem=problem, **kw)
+                cache.put("baseline", brow, bsig)
+            base_rows.append(brow)
+    return SplitEval(rows, base_rows, sample_index, n_cached,
+                     {c: m.uid for c, m in (medoids or {}).items()})
+
+
+def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: EvalConfig):
+    from .baseline import category_medoids, training_candidates
+
+    def load_points(entry: Mapping) -> np.ndarray:
+        pts, problem = load_gt(data_dir, entry)
+        if pts is None:
+            raise DataError(f"{problem}; rerun `pdm preprocess` to rebuild {data_dir}")
+        return pts
+
+    cands = training_candidates(data_index, load_points, fraction=split_fraction(split),
+                                max_shapes=cfg.baseline_max_shapes)
+    return category_medoids(cands, max_shapes=cfg.baseline_max_shapes, n_points=cfg.baseline_points,
+                            center=cfg.center, backend=cfg.backend)
+
+
+# ------------------------------------------------------------------------------------------ two folders
+@dataclass
+class FolderEval:
+    """Result of :func:`evaluate_folders`: rows for the matched stems; stems found on one side only."""
+
+    rows: list[ObjectScore]
+    only_pred: list[str]
+    only_gt: list[str]
+
+
+def _cloud_files(folder: Path, what: str) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise UserError(f"--{what} {folder} is not a directory; pass a folder of {'/'.join(CLOUD_SUFFIXES)} files")
+    out: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.is_file() and p.suffix.lower() in CLOUD_SUFFIXES:
+            if p.stem in out:
+                raise UserError(f"--{what} {folder} holds two clouds named {p.stem} ({out[p.stem].name}, {p.name}); "
+                                "keep one per name")
+            out[p.stem] = p
+    return out
+
+
+def evaluate_folders(pred_dir: Path, gt_dir: Path, cfg: EvalConfig, *,
+                     progress: Progress | None = None) -> FolderEval:
+    """Score ``pred_dir/<name>.*`` against ``gt_dir/<name>.*`` for every name present in both (the suffixes
+    may differ). Folders carry no categories: every row gets category ``"all"``."""
+    preds = _cloud_files(Path(pred_dir), "pred")
+    gts = _cloud_files(Path(gt_dir), "gt")
+    common = sorted(set(preds) & set(gts))
+    if not common:
+        raise UserError(f"--pred {pred_dir} and --gt {gt_dir} share no file names; name each prediction like "
+                        "its ground truth (e.g. chair_001.ply and chair_001.npy)")
+    kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
+              min_points=cfg.min_points)
+    rows = []
+    for stem in common:
+        pred, p1 = read_cloud_safe(preds[stem])
+        gt, p2 = read_cloud_safe(gts[stem])
+        row = score_object(stem, "all", pred, gt, problem=(f"prediction: {p1}" if p1 else None)
+                           or (f"ground truth: {p2}" if p2 else None), **kw)
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    return FolderEval(rows, sorted(set(preds) - set(gts)), sorted(set(gts) - set(preds)))
+
+
+def iter_splits(run_dir: Path) -> Iterable[str]:
+    """Splits of a run that have samples (``RUN/<split>/samples/index.json``), sorted by fraction."""
+    found = []
+    for p in Path(run_dir).glob("*/samples/index.json"):
+        name = p.parent.parent.name
+        try:
+            found.append((split_fraction(name), name))
+        except UserError:
+            continue
+    return [name for _, name in sorted(found)]

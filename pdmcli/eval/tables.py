@@ -1,0 +1,249 @@
+"""Eval outputs: ``metrics.json``, ``per_object.csv``, ``table.md`` and the printed tables.
+
+Two table layouts:
+
+* the paper's Table 1 (:func:`paper_table`): one row per method/run (plus the "mean shape" baseline),
+  column groups category x split, each with ``CD↓`` and ``F1↑``, and a final ``mean`` group (the unweighted
+  mean of the category means). ``pdm eval --split all`` and ``--compare RUN_A RUN_B`` print this one
+  side by side;
+* the per-split detail (:func:`category_table_md`): one row per category (objects scored and failed, CD,
+  F1, precision, recall, and the baseline's CD/F1), then a ``mean`` row (class mean) and an ``all objects``
+  row (object-weighted mean).
+
+CD is printed with 2 decimals, F1 with 3, as in the paper; a value that could not be computed is ``–``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+from .metrics import ObjectScore, summarize, summary_to_record
+
+DASH = "–"
+#: the row name of the baseline in every table.
+BASELINE_NAME = "mean shape (train medoid)"
+
+
+def fmt_cd(x: Any) -> str:
+    return f"{x:.2f}" if isinstance(x, (int, float)) and math.isfinite(x) else DASH
+
+
+def fmt_f1(x: Any) -> str:
+    return f"{x:.3f}" if isinstance(x, (int, float)) and math.isfinite(x) else DASH
+
+
+def split_label(split: str) -> str:
+    """``"10pct"`` -> ``"10%"`` (the paper's column label); other names unchanged."""
+    return split[:-3] + "%" if split.endswith("pct") else split
+
+
+# ------------------------------------------------------------------------------------------ files
+PER_OBJECT_COLUMNS = ("uid", "category", "cd", "f1", "precision", "recall", "n_pred", "n_gt", "status",
+                      "baseline_cd", "baseline_f1")
+
+
+def per_object_csv(rows: Sequence[ObjectScore], baseline_rows: Sequence[ObjectScore] = ()) -> str:
+    """CSV text, one line per object (failed ones included, with empty scores and the reason in ``status``)."""
+    base = {r.uid: r for r in baseline_rows}
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(PER_OBJECT_COLUMNS)
+
+    def num(x: float, digits: int) -> str:
+        return f"{x:.{digits}f}" if math.isfinite(x) else ""
+
+    for r in rows:
+        b = base.get(r.uid)
+        w.writerow([r.uid, r.category, num(r.cd, 6), num(r.f1, 6), num(r.precision, 6), num(r.recall, 6),
+                    r.n_pred, r.n_gt, r.status, num(b.cd, 6) if b else "", num(b.f1, 6) if b else ""])
+    return buf.getvalue()
+
+
+def metrics_record(rows: Sequence[ObjectScore], *, split: str, settings: Mapping[str, Any],
+                   baseline_rows: Sequence[ObjectScore] = (), medoids: Mapping[str, str] | None = None,
+                   extra: Mapping[str, Any] | None = None) -> dict:
+    """The content of ``metrics.json``: settings, counts, per-category and mean scores, the failed objects,
+    the baseline's scores (or None) and any ``extra`` sections (e.g. ``efficiency``)."""
+    summary = summarize(rows)
+    rec: dict[str, Any] = {"split": split, "settings": dict(settings), "n_objects": len(rows),
+                           "n_scored": summary.overall.n, "n_failed": summary.overall.n_failed,
+                           **summary_to_record(summary),
+                           "failed": [{"uid": r.uid, "category": r.category, "status": r.status}
+                                      for r in rows if not r.ok]}
+    if baseline_rows:
+        rec["baseline"] = {"name": BASELINE_NAME, "medoids": dict(medoids or {}),
+                           **summary_to_record(summarize(baseline_rows))}
+    else:
+        rec["baseline"] = None
+    rec.update(extra or {})
+    return rec
+
+
+# ------------------------------------------------------------------------------------------ paper layout
+@dataclass
+class PaperTable:
+    """The Table 1 layout as data. columns: (category, split) pairs, then ``("mean", split)`` per split;
+    rows: (name, cells) with cells[(category, split)] = (cd, f1)."""
+
+    columns: list[tuple[str, str]]
+    rows: list[tuple[str, dict[tuple[str, str], tuple[float, float]]]]
+
+
+def _cells(section: Mapping[str, Any], split: str) -> dict[tuple[str, str], tuple[float, float]]:
+    def val(g: Mapping | None, key: str) -> float:
+        v = None if g is None else g.get(key)
+        return float(v) if v is not None else math.nan
+
+    out = {(c, split): (val(g, "cd"), val(g, "f1")) for c, g in section.get("per_category", {}).items()}
+    out[("mean", split)] = (val(section.get("class_mean"), "cd"), val(section.get("class_mean"), "f1"))
+    return out
+
+
+def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
+                baseline_from: int | None = 0) -> PaperTable:
+    """Build the Table 1 layout.
+
+    runs: [(row name, {split: metrics.json dict})]. baseline_from: index of the run whose ``baseline``
+    sections give the "mean shape" row (None: no baseline row). Categories are sorted; splits keep the
+    order of first appearance.
+    """
+    splits: list[str] = []
+    cats: set[str] = set()
+    rows = []
+    for name, by_split in runs:
+        cells: dict[tuple[str, str], tuple[float, float]] = {}
+        for split, metrics in by_split.items():
+            if split not in splits:
+                splits.append(split)
+            cats |= set(metrics.get("per_category", {}))
+            cells.update(_cells(metrics, split))
+        rows.append((name, cells))
+    if baseline_from is not None and runs:
+        cells = {}
+        for split, metrics in runs[baseline_from][1].items():
+            if metrics.get("baseline"):
+                cells.update(_cells(metrics["baseline"], split))
+        if cells:
+            rows.append((BASELINE_NAME, cells))
+    columns = [(c, s) for c in sorted(cats) for s in splits] + [("mean", s) for s in splits]
+    return PaperTable(columns, rows)
+
+
+def paper_table_md(table: PaperTable) -> str:
+    """Markdown: a header row ``method | chair 10% CD↓ | chair 10% F1↑ | ...``."""
+    head = ["method"] + [f"{c} {split_label(s)} {m}" for c, s in table.columns for m in ("CD↓", "F1↑")]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
+    for name, cells in table.rows:
+        vals = []
+        for col in table.columns:
+            cd, f1 = cells.get(col, (math.nan, math.nan))
+            vals += [fmt_cd(cd), fmt_f1(f1)]
+        lines.append("| " + " | ".join([_md_escape(name)] + vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
+    """A rich Table of the same layout (column headers on two lines: category+split, metric)."""
+    from rich.table import Table
+
+    t = Table(title=title, show_lines=False, header_style="bold")
+    t.add_column("method", no_wrap=True)
+    for c, s in table.columns:
+        t.add_column(f"{c} {split_label(s)}\nCD↓", justify="right")
+        t.add_column(f"{c} {split_label(s)}\nF1↑", justify="right")
+    for name, cells in table.rows:
+        vals = []
+        for col in table.columns:
+            cd, f1 = cells.get(col, (math.nan, math.nan))
+            vals += [fmt_cd(cd), fmt_f1(f1)]
+        t.add_row(name, *vals, style="dim" if name == BASELINE_NAME else None)
+    return t
+
+
+# ------------------------------------------------------------------------------------------ per-split detail
+def category_table_md(metrics: Mapping[str, Any]) -> str:
+    """Markdown of one split's metrics.json: a row per category, the mean row and the all-objects row."""
+    base = metrics.get("baseline") or {}
+    head = ["category", "scored", "failed", "CD↓", "F1↑", "precision", "recall"]
+    if base:
+        head += ["baseline CD↓", "baseline F1↑"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
+
+    def line(label: str, g: Mapping | None, b: Mapping | None) -> str:
+        g = g or {}
+        vals = [str(g.get("n", 0)), str(g.get("n_failed", 0)), fmt_cd(_f(g.get("cd"))), fmt_f1(_f(g.get("f1"))),
+                fmt_f1(_f(g.get("precision"))), fmt_f1(_f(g.get("recall")))]
+        if base:
+            b = b or {}
+            vals += [fmt_cd(_f(b.get("cd"))), fmt_f1(_f(b.get("f1")))]
+        return "| " + " | ".join([_md_escape(label)] + vals) + " |"
+
+    for cat, g in metrics.get("per_category", {}).items():
+        lines.append(line(cat, g, base.get("per_category", {}).get(cat)))
+    lines.append(line("**mean** (of categories)", metrics.get("class_mean"), base.get("class_mean")))
+    lines.append(line("all objects", metrics.get("mean"), base.get("mean")))
+    return "\n".join(lines) + "\n"
+
+
+def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") -> str:
+    """The whole ``table.md`` of one split: settings line, the paper layout, the detail, failures, efficiency."""
+    split = str(metrics.get("split", "?"))
+    st = metrics.get("settings", {})
+    parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}\n",
+             f"CD x{st.get('cd_scale', 1000):g} (squared distances, mean per direction, summed); F1 with squared "
+             f"NN distance < {st.get('threshold', 0.01):g}; clouds mean-centred: {st.get('center', True)}. "
+             f"{metrics.get('n_scored', 0)} of {metrics.get('n_objects', 0)} objects scored.\n",
+             paper_table_md(paper_table([(run_name, {split: metrics})])), "## Per category\n",
+             category_table_md(metrics)]
+    base = metrics.get("baseline")
+    if base:
+        meds = ", ".join(f"{_md_escape(c)}: `{_md_escape(u)}`" for c, u in base.get("medoids", {}).items())
+        parts.append(f"Baseline *{BASELINE_NAME}*: per category, the training shape with the smallest summed CD "
+                     f"to the other training shapes, predicted for every test object ({meds}).\n")
+    failed = metrics.get("failed", [])
+    if failed:
+        parts.append(f"## Failed objects ({len(failed)})\n")
+        parts += [f"- `{_md_escape(f['uid'])}` ({_md_escape(f['category'])}): {_md_escape(f['status'])}"
+                  for f in failed[:50]]
+        parts.append("" if len(failed) <= 50 else f"- ... and {len(failed) - 50} more (see per_object.csv)")
+        parts.append("")
+    eff = metrics.get("efficiency")
+    if eff:
+        from .efficiency import efficiency_table_md
+
+        parts += ["## Efficiency\n", efficiency_table_md(eff)]
+    return "\n".join(parts)
+
+
+def category_table_rich(metrics: Mapping[str, Any], title: str = ""):
+    from rich.table import Table
+
+    base = metrics.get("baseline") or {}
+    t = Table(title=title or f"split {metrics.get('split', '?')}", header_style="bold")
+    for col in ["category", "scored", "failed", "CD↓", "F1↑"] + (["baseline CD↓", "baseline F1↑"] if base else []):
+        t.add_column(col, justify="left" if col == "category" else "right")
+
+    def add(label: str, g: Mapping | None, b: Mapping | None, **kw: Any) -> None:
+        g = g or {}
+        vals = [str(g.get("n", 0)), str(g.get("n_failed", 0)), fmt_cd(_f(g.get("cd"))), fmt_f1(_f(g.get("f1")))]
+        if base:
+            vals += [fmt_cd(_f((b or {}).get("cd"))), fmt_f1(_f((b or {}).get("f1")))]
+        t.add_row(label, *vals, **kw)
+
+    for cat, g in metrics.get("per_category", {}).items():
+        add(cat, g, base.get("per_category", {}).get(cat))
+    add("mean", metrics.get("class_mean"), base.get("class_mean"), style="bold")
+    return t
+
+
+def _f(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) else math.nan
+
+
+def _md_escape(text: Any) -> str:
+    """Keep user text (uids, categories, reasons) from breaking a Markdown table."""
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")

@@ -1,0 +1,104 @@
+"""``RUN/viz/index.html``: one static page linking every picture, with the eval tables.
+
+All text that reaches the page (titles, captions, uids, categories, paths) goes through ``html.escape``;
+links are relative to the page and percent-encoded, so the folder can be moved or served as is.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+from urllib.parse import quote
+
+_STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 1400px; }
+h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.9em; }
+th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
+th:first-child, td:first-child { text-align: left; }
+tr.mean td { font-weight: bold; } tr.baseline td { color: #777; }
+figure { display: inline-block; margin: 0.5em; vertical-align: top; }
+figcaption { font-size: 0.85em; color: #555; }
+img { max-width: 100%; border: 1px solid #eee; }
+"""
+
+
+@dataclass
+class Figure:
+    """An image on the page: ``path`` relative to the page's folder, a caption."""
+
+    path: str
+    caption: str = ""
+
+
+@dataclass
+class Section:
+    """A titled block: optional metrics (a metrics.json dict, rendered as a table), then figures."""
+
+    title: str
+    figures: list[Figure] = field(default_factory=list)
+    metrics: Mapping[str, Any] | None = None
+    note: str = ""
+
+
+def _num(v: Any, digits: int) -> str:
+    return f"{v:.{digits}f}" if isinstance(v, (int, float)) and math.isfinite(v) else "–"
+
+
+def metrics_table_html(metrics: Mapping[str, Any]) -> str:
+    """Per-category table of a split's metrics.json (CD↓, F1↑, and the mean-shape baseline's)."""
+    e = html.escape
+    base = metrics.get("baseline") or {}
+    head = ["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else [])
+    out = ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
+
+    def row(label: str, g: Mapping | None, b: Mapping | None, cls: str = "") -> str:
+        g = g or {}
+        cells = [e(label), e(str(g.get("n", 0))), e(str(g.get("n_failed", 0))), _num(g.get("cd"), 2),
+                 _num(g.get("f1"), 3)]
+        if base:
+            cells += [_num((b or {}).get("cd"), 2), _num((b or {}).get("f1"), 3)]
+        attr = f' class="{cls}"' if cls else ""
+        return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
+
+    for cat, g in metrics.get("per_category", {}).items():
+        out.append(row(str(cat), g, base.get("per_category", {}).get(cat)))
+    out.append(row("mean (of categories)", metrics.get("class_mean"), base.get("class_mean"), "mean"))
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def render_report(title: str, sections: Sequence[Section]) -> str:
+    """The page's HTML text."""
+    e = html.escape
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{e(title)}</title>",
+             f"<style>{_STYLE}</style></head><body>", f"<h1>{e(title)}</h1>"]
+    for sec in sections:
+        parts.append(f"<h2>{e(sec.title)}</h2>")
+        if sec.note:
+            parts.append(f"<p>{e(sec.note)}</p>")
+        if sec.metrics:
+            parts.append(metrics_table_html(sec.metrics))
+        for fig in sec.figures:
+            href = quote(fig.path)
+            parts.append(f'<figure><a href="{e(href)}"><img src="{e(href)}" alt="{e(fig.caption or fig.path)}">'
+                         f"</a><figcaption>{e(fig.caption)}</figcaption></figure>")
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def write_report(path: str | Path, title: str, sections: Sequence[Section]) -> Path:
+    """Write the page atomically. Figures must exist relative to the page's folder (ValueError otherwise,
+    so a broken link is caught when it is made)."""
+    from ..atomic import write_text
+
+    path = Path(path)
+    for sec in sections:
+        for fig in sec.figures:
+            if not (path.parent / fig.path).is_file():
+                raise ValueError(f"report figure {fig.path} does not exist under {path.parent}")
+    write_text(path, render_report(title, sections))
+    return path

@@ -1,0 +1,231 @@
+"""``pdm eval``: CD / F1 of a run's samples (Table 1 layout), the efficiency report (Table 3), comparisons.
+
+Three forms:
+
+* ``pdm eval --run RUN [--split 10pct|all]`` -> ``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``
+  (and, for several splits, the side-by-side ``RUN/eval/summary.{md,json}``). Resumable: scores are cached
+  per object in ``RUN/<split>/eval/scores.jsonl``; a rerun after resampling rescores what changed.
+* ``pdm eval --pred DIR --gt DIR [--json OUT]``: any two folders of clouds matched by file name.
+* ``pdm eval --compare RUN_A RUN_B [...] [--split S|all] [--json OUT]``: one table of evaluated runs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from pdmcli.stage import ConfigOption, ForceOption, SetOption, get_ui
+
+
+def _eval_config(config: list[str] | None, set_: list[str] | None, run: Path | None):
+    from pdmcli.config import resolve_config
+    from pdmcli.rundir import RunDir
+
+    saved = RunDir(run).saved_config() if run is not None and (Path(run) / "config.yaml").is_file() else None
+    return resolve_config(list(config or ()), list(set_ or ()), base=saved).eval
+
+
+class EvalStage:
+    name = "eval"
+    help = "Score samples against the ground truth: CD (x1000) and F1 per category, efficiency report."
+    example = "pdm eval --run runs/demo --split 10pct"
+    config_sections = ("eval",)
+    reads = ("data/", "<split>/samples/", "<split>/recon/")
+    writes = ("<split>/eval/", "eval/")
+
+    @property
+    def cli(self):
+        def command(ctx: typer.Context,
+                    run: Annotated[Optional[Path], typer.Option("--run", "-r", help="Run directory.")] = None,
+                    split: Annotated[str, typer.Option(
+                        "--split", help="Training fraction (10pct, 50pct, ...) or 'all' (every split with samples).")] = "all",
+                    pred: Annotated[Optional[Path], typer.Option(help="Folder of predicted clouds (with --gt).")] = None,
+                    gt: Annotated[Optional[Path], typer.Option(help="Folder of ground-truth clouds (with --pred).")] = None,
+                    json_out: Annotated[Optional[Path], typer.Option(
+                        "--json", help="Also write the scores (--pred/--gt) or the table (--compare) here.")] = None,
+                    compare: Annotated[bool, typer.Option(
+                        "--compare", help="Compare the evaluated runs given as arguments in one table.")] = False,
+                    runs: Annotated[Optional[list[Path]], typer.Argument(
+                        help="Run directories to compare (with --compare).", show_default=False)] = None,
+                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
+            ui = get_ui(ctx)
+            from pdmcli.errors import UserError
+
+            if compare:
+                if not runs or len(runs) < 1 or pred or gt:
+                    raise UserError("pdm eval --compare needs run directories, e.g. pdm eval --compare runs/a runs/b")
+                return _compare(runs, split, json_out, ui)
+            if runs:
+                raise UserError(f"unexpected argument {runs[0]}; use --run RUN, or --compare RUN_A RUN_B")
+            if pred is not None or gt is not None:
+                if pred is None or gt is None:
+                    raise UserError("pdm eval --pred needs --gt too (two folders of clouds matched by file name)")
+                return _folders(pred, gt, json_out, _eval_config(config, set_, None), ui)
+            if run is None:
+                raise UserError("pdm eval needs --run RUN (or --pred DIR --gt DIR, or --compare RUN_A RUN_B)")
+            _run_splits(self, run, split, config, set_, force, ui)
+
+        return command
+
+    def run(self, ctx) -> dict[str, Any]:
+        from pdmcli.atomic import write_json, write_text
+        from pdmcli.eval.efficiency import efficiency_report, efficiency_table_rich
+        from pdmcli.eval.evaluate import evaluate_samples
+        from pdmcli.eval.tables import category_table_rich, metrics_record, per_object_csv, split_table_md
+
+        split = ctx.params["split"]
+        cfg = ctx.config.eval
+        out = ctx.path(split, "eval")
+        n_total = _count_samples(ctx.path(split, "samples", "index.json"))
+        with ctx.ui.progress(f"eval {split}", total=n_total) as bar:
+            res = evaluate_samples(ctx.run.path, split, cfg,
+                                   progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
+        if res.n_cached:
+            ctx.ui.info(f"eval {split}: {res.n_cached} of {len(res.rows)} objects taken from the score cache")
+        dws = bool(res.sample_index.get("dws")) if isinstance(res.sample_index, dict) else False
+        params, prior_params = _parameter_counts(ctx, split, dws)
+        eff = efficiency_report(res.sample_index, params, prior_params).to_record()
+        settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
+                    "min_points": cfg.min_points, "backend": cfg.backend}
+        metrics = metrics_record(res.rows, split=split, settings=settings, baseline_rows=res.baseline_rows,
+                                 medoids=res.medoids, extra={"efficiency": eff})
+        write_text(out / "per_object.csv", per_object_csv(res.rows, res.baseline_rows))
+        write_json(out / "metrics.json", metrics)
+        write_text(out / "table.md", split_table_md(metrics, run_name=ctx.run.path.name))
+        ctx.ui.print(category_table_rich(metrics, title=f"{ctx.run.path.name} {split}: CD↓ (x1000) / F1↑"))
+        ctx.ui.print(efficiency_table_rich(eff))
+        for f in metrics["failed"][:10]:
+            ctx.ui.warn(f"{f['uid']}: {f['status']}")
+        if len(metrics["failed"]) > 10:
+            ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out / 'per_object.csv'}")
+        mean = metrics["class_mean"]
+        return {"metrics": str(out / "metrics.json"), "cd": mean["cd"], "f1": mean["f1"],
+                "n_failed": metrics["n_failed"]}
+
+
+def _count_samples(index_path: Path) -> int | None:
+    import json
+
+    from pdmcli.eval.evaluate import sample_entries
+
+    try:
+        return len(sample_entries(json.loads(index_path.read_text(encoding="utf-8"))))
+    except (OSError, ValueError):
+        return None
+
+
+def _parameter_counts(ctx, split: str, dws: bool):
+    """Parameter counts of the split's trained reconstruction model (and of the prior when the samples used
+    DWS), from their checkpoints; None with a warning where a checkpoint cannot be loaded."""
+    from pdmcli.errors import UserError
+    from pdmcli.eval.efficiency import ParameterCounts
+    from pdmcli.models.pdm import count_parameters
+    from pdmcli.train.loading import load_trained
+
+    out = []
+    for folder in [ctx.path(split, "recon")] + ([ctx.path("prior")] if dws else []):
+        try:
+            model = load_trained(folder, "cpu").model
+        except UserError as err:
+            ctx.ui.warn(f"parameter count unavailable: {err}")
+            out.append(None)
+            continue
+        total = count_parameters(model)
+        out.append(ParameterCounts(total, total - count_parameters(model, include_encoder=False)))
+    return out[0], (out[1] if dws else None)
+
+
+def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui) -> None:
+    from pdmcli.atomic import write_json, write_text
+    from pdmcli.errors import UserError
+    from pdmcli.eval.evaluate import iter_splits, load_json, split_fraction
+    from pdmcli.eval.fingerprint import INPUTS, files_fingerprint, only_inputs_changed
+    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
+    from pdmcli.runner import execute
+
+    run = Path(run)
+    if split == "all":
+        splits = list(iter_splits(run))
+        if not splits:
+            raise UserError(f"run {run} has no samples (no <split>/samples/index.json); run `pdm sample --run "
+                            f"{run} --split 10pct` first")
+    else:
+        split_fraction(split)
+        splits = [split]
+    for s in splits:
+        key = f"eval:{s}"
+        params = {"split": s, INPUTS: files_fingerprint([run / s / "samples" / "index.json",
+                                                         run / "data" / "index.json"])}
+        redo = force or only_inputs_changed(run, key, params, config or (), set_ or (), stage.config_sections)
+        if redo and not force:
+            ui.info(f"eval {s}: the samples changed since the last eval; rescoring what changed")
+        execute(stage, run=run, config_files=config, overrides=set_, force=redo, key=key, params=params, ui=ui,
+                clean=[f"{s}/eval"] if force else [])
+    if len(splits) > 1:
+        by_split = {s: load_json(run / s / "eval" / "metrics.json", "metrics", f"rerun pdm eval --run {run}")
+                    for s in splits}
+        table = paper_table([(run.name, by_split)])
+        ui.print(paper_table_rich(table, title=f"{run.name}: CD↓ (x1000) / F1↑, all splits"))
+        write_text(run / "eval" / "summary.md", f"# {run.name}: all splits\n\n" + paper_table_md(table))
+        write_json(run / "eval" / "summary.json", {"runs": [run.name], "splits": splits,
+                                                   "metrics": {s: {k: m[k] for k in ("per_category", "class_mean",
+                                                                                     "mean", "baseline")}
+                                                               for s, m in by_split.items()}})
+
+
+def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
+    from pdmcli.atomic import write_json
+    from pdmcli.errors import UserError
+    from pdmcli.eval.evaluate import iter_splits, load_json
+    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
+
+    entries = []
+    names = []
+    for run in runs:
+        run = Path(run)
+        splits = [s for s in iter_splits(run) if (run / s / "eval" / "metrics.json").is_file()] \
+            if split == "all" else [split]
+        if not splits:
+            raise UserError(f"run {run} has no evaluated split; run `pdm eval --run {run}` first")
+        by_split = {s: load_json(run / s / "eval" / "metrics.json", "metrics",
+                                 f"run `pdm eval --run {run} --split {s}` first") for s in splits}
+        name = run.name if run.name not in names else str(run)
+        names.append(name)
+        entries.append((name, by_split))
+    table = paper_table(entries)
+    ui.print(paper_table_rich(table, title="CD↓ (x1000) / F1↑"))
+    if json_out is not None:
+        write_json(json_out, {"runs": [str(r) for r in runs], "table_md": paper_table_md(table),
+                              "metrics": {n: {s: {k: m.get(k) for k in ("per_category", "class_mean", "mean",
+                                                                        "baseline", "efficiency")}
+                                              for s, m in bs.items()} for n, bs in entries}})
+        ui.info(f"wrote {json_out}")
+
+
+def _folders(pred: Path, gt: Path, json_out: Path | None, cfg, ui) -> None:
+    from pdmcli.atomic import write_json
+    from pdmcli.eval.evaluate import evaluate_folders
+    from pdmcli.eval.tables import metrics_record, category_table_rich
+
+    with ui.progress("eval", total=None) as bar:
+        res = evaluate_folders(pred, gt, cfg, progress=lambda row: bar.advance(1))
+    for name in res.only_pred:
+        ui.warn(f"{name}: in --pred {pred} but not in --gt {gt}; not scored")
+    for name in res.only_gt:
+        ui.warn(f"{name}: in --gt {gt} but not in --pred {pred}; not scored")
+    settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
+                "min_points": cfg.min_points, "backend": cfg.backend}
+    rec = metrics_record(res.rows, split="folders", settings=settings)
+    for f in rec["failed"]:
+        ui.warn(f"{f['uid']}: {f['status']}")
+    ui.print(category_table_rich(rec, title=f"{pred} vs {gt}: CD↓ (x1000) / F1↑"))
+    if json_out is not None:
+        write_json(json_out, {"pred": str(pred), "gt": str(gt), **rec,
+                              "objects": [r.to_record() for r in res.rows],
+                              "only_pred": res.only_pred, "only_gt": res.only_gt})
+        ui.info(f"wrote {json_out}")
+
+
+STAGE = EvalStage()

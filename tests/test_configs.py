@@ -1,0 +1,45 @@
+"""The YAML presets in configs/: each starts with the command that uses it, validates, and default.yaml is
+exactly the dataclass defaults (so the file and the code can't drift apart)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pdmcli.config import CONFIGS_DIR, Config, find_config_file, resolve_config
+from pdmcli.configtools import to_dict
+from pdmcli.errors import ConfigError
+
+PRESETS = sorted(CONFIGS_DIR.glob("*.yaml"))
+
+
+def test_presets_exist():
+    names = {p.stem for p in PRESETS}
+    assert {"default", "tiny"} <= names
+
+
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.stem)
+def test_preset_header_shows_a_command_and_validates(path: Path):
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("# ") and ("pdm " in first or "python -m pdmcli" in first), first
+    resolve_config([path])
+
+
+def test_default_yaml_equals_dataclass_defaults():
+    data = yaml.safe_load((CONFIGS_DIR / "default.yaml").read_text())
+    assert data == to_dict(Config()), "regenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'"
+
+
+def test_preset_by_name_and_unknown_preset():
+    assert find_config_file("tiny") == CONFIGS_DIR / "tiny.yaml"
+    with pytest.raises(ConfigError, match="presets: .*tiny"):
+        find_config_file("no-such-preset")
+
+
+def test_layering_run_config_then_file_then_set(tmp_path):
+    extra = tmp_path / "x.yaml"
+    extra.write_text("train:\n  lr: 0.5\n  batch_size: 3\n")
+    cfg = resolve_config([extra], ["train.lr=0.25"], base={"train": {"batch_size": 7, "grad_clip": 1.0}})
+    assert cfg.train.lr == 0.25 and cfg.train.batch_size == 3 and cfg.train.grad_clip == 1.0
