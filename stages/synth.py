@@ -1,0 +1,75 @@
+"""``pdm synth OUT``: write a synthetic dataset in the real ShapeNet-R2N2 or Pix3D on-disk format.
+
+A one-shot stage outside any run directory (like ``pdm reconstruct``): OUT becomes a dataset root that
+``pdm preprocess`` reads exactly like a downloaded R2N2 or Pix3D. It is deterministic for a seed, runs
+``--workers`` processes and resumes an interrupted run (objects already written are skipped); rerunning
+with other parameters into the same OUT is refused. All the work is :func:`pdmcli.data.synth.synthesize`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pdmcli.stage import get_ui
+
+DEFAULT_CATEGORIES = "chair,table,sofa,airplane,car"
+
+
+class SynthStage:
+    name = "synth"
+    help = "Generate a synthetic dataset in the ShapeNet-R2N2 or Pix3D layout (no download needed)."
+    example = "pdm synth data/synth-r2n2 --format r2n2 --categories chair,airplane,car --per-category 50 --seed 0"
+    config_sections: tuple[str, ...] = ()
+    reads: tuple[str, ...] = ()
+    writes = ("OUT/ShapeNetRendering/, OUT/ShapeNetCore.v1/, OUT/ShapeNetCore.v2.PC15k/, OUT/splits/ (r2n2)",
+              "OUT/pix3d.json, OUT/img/, OUT/mask/, OUT/model/ (pix3d)")
+
+    @property
+    def cli(self):
+        def command(ctx: typer.Context,
+                    out: Annotated[Path, typer.Argument(help="Dataset root to write (created if missing).")],
+                    fmt: Annotated[str, typer.Option("--format", "-f", help="r2n2 or pix3d.")] = "r2n2",
+                    categories: Annotated[str, typer.Option(
+                        "--categories", help="Comma-separated: chair, table, sofa, airplane, car.")] = DEFAULT_CATEGORIES,
+                    per_category: Annotated[int, typer.Option(
+                        "--per-category", "-n", help="R2N2 objects or Pix3D photos per category.")] = 20,
+                    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same bytes).")] = 0,
+                    views: Annotated[int, typer.Option("--views", help="R2N2 renders per object (1-24).")] = 24,
+                    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1) -> None:
+            ui = get_ui(ctx)
+            self._synthesize({"out": str(out), "format": fmt, "categories": categories.split(","),
+                              "per_category": per_category, "seed": seed, "views": views, "workers": workers}, ui)
+
+        return command
+
+    def run(self, ctx) -> dict[str, Any]:
+        """Run from a :class:`pdmcli.runner.StageContext` whose ``params`` hold the options of :attr:`cli`
+        (``out`` relative to the run directory unless absolute) — e.g. for ``pdm demo``."""
+        params = dict(ctx.params)
+        params["out"] = str(ctx.path(params["out"])) if not Path(params["out"]).is_absolute() else params["out"]
+        return self._synthesize(params, ctx.ui)
+
+    @staticmethod
+    def _synthesize(params: dict[str, Any], ui) -> dict[str, Any]:
+        from pdmcli.data.synth import synthesize
+
+        unit = "objects" if params["format"] == "r2n2" else "models"
+        with ui.progress(f"synth {params['format']} ({unit})", None) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.set_completed(done)
+
+            report = synthesize(params["out"], fmt=params["format"], categories=params["categories"],
+                                per_category=int(params["per_category"]), seed=int(params["seed"]),
+                                views=int(params.get("views", 24)), workers=int(params.get("workers", 1)),
+                                progress=progress)
+        ui.info(f"{report.fmt}: {report.objects} {'objects' if report.fmt == 'r2n2' else 'photos'} in "
+                f"{report.out_dir} ({report.written} {unit} written, {report.skipped} already there, "
+                f"{report.seconds:.1f} s); index {report.index}")
+        return {"out": str(report.out_dir), "objects": report.objects, "written": report.written,
+                "skipped": report.skipped, "index": str(report.index)}
+
+
+STAGE = SynthStage()
