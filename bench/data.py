@@ -86,6 +86,27 @@ def bench_synth(fmt: str, per_category: int, workers: int, views: int = 24) -> d
     return {"objects": float(report.objects), "seconds": seconds, "objects_per_s": report.objects / seconds}
 
 
+def bench_preprocess(fmt: str, per_category: int, workers_list=(1, 2), views: str = "all") -> dict[int, dict[str, float]]:
+    """``pdm preprocess`` samples/s (R2N2: every view of each object; Pix3D: one sample per photo) for each worker
+    count, on a synthetic dataset generated once beforehand (its generation is not timed)."""
+    from pdmcli.data.config import DataConfig
+    from pdmcli.data.preprocess import preprocess
+    from pdmcli.data.synth import synthesize
+
+    categories = ("chair", "airplane", "car") if fmt == "r2n2" else ("chair", "sofa", "table")
+    out: dict[int, dict[str, float]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "src"
+        synthesize(root, fmt=fmt, categories=categories, per_category=per_category, seed=0, views=24, workers=2)
+        for workers in workers_list:
+            t = time.perf_counter()
+            rep = preprocess(fmt, root, Path(tmp) / f"data{workers}", cfg=DataConfig(views=views, workers=workers))
+            seconds = time.perf_counter() - t
+            out[workers] = {"samples": float(rep.total), "seconds": seconds, "samples_per_s": rep.total / seconds,
+                            "objects": float(sum(n for c in rep.objects.values() for n in c.values()))}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer objects")
@@ -103,6 +124,13 @@ def main() -> None:
             base = base or s["objects_per_s"]
             print(f"synth {fmt} workers={workers}: {s['objects_per_s']:.2f} {unit}/s "
                   f"({int(s['objects'])} in {s['seconds']:.1f} s; x{s['objects_per_s'] / base:.2f} vs workers=1)")
+    for fmt, per_cat in (("r2n2", n), ("pix3d", 2 * n)):
+        res = bench_preprocess(fmt, per_cat)
+        base = res[1]["samples_per_s"]
+        for workers, r in res.items():
+            print(f"preprocess {fmt} workers={workers}: {r['samples_per_s']:.1f} samples/s ({int(r['samples'])} "
+                  f"samples of {int(r['objects'])} ids in {r['seconds']:.2f} s; x{r['samples_per_s'] / base:.2f} "
+                  "vs workers=1)")
 
 
 if __name__ == "__main__":

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
-from .configtools import deep_merge, from_dict, load_yaml, parse_override, stable_hash, to_dict
+from .configtools import deep_merge, from_dict, load_yaml, parse_override, to_dict
 from .data.config import DataConfig
 from .diffusion.config import DiffusionConfig, SampleConfig
 from .errors import ConfigError
@@ -64,16 +64,6 @@ def resolve_config(files: Sequence[str | Path] = (), overrides: Sequence[str] = 
     for text in overrides:
         merged = deep_merge(merged, parse_override(text))
     return from_dict(Config, merged)
-
-
-def section_hash(cfg: Config, sections: Iterable[str], extra: dict | None = None) -> str:
-    """Hash of the named top-level sections (and ``extra`` stage parameters): a stage reruns only when
-    these change."""
-    d = to_dict(cfg)
-    picked = {s: d[s] for s in sorted(set(sections))}
-    if extra:
-        picked["_params"] = extra
-    return stable_hash(picked)
 
 
 def diff_keys(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import Config, diff_keys, dump_config, resolve_config, section_hash
-from .configtools import to_dict
+from .config import Config, diff_keys, dump_config, resolve_config
+from .configtools import stable_hash, to_dict
 from .console import UI
 from .errors import ConfigError, RunDirError
 from .rundir import RunDir, now_iso
@@ -76,8 +76,10 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     saved = rd.saved_config() if (rd.path / "config.yaml").is_file() else None
     cfg = resolve_config(list(config_files or ()), list(overrides or ()), base=saved)
     sections = list(stage.config_sections)
-    digest = section_hash(cfg, sections, params)
-    seen = {s: to_dict(getattr(cfg, s)) for s in sections}
+    # Operational knobs (worker counts, error policy) don't change a stage's results: a stage lists them in
+    # ``hash_exclude`` (dotted keys) so changing them doesn't block a resume.
+    seen = _drop_keys({s: to_dict(getattr(cfg, s)) for s in sections}, getattr(stage, "hash_exclude", ()))
+    digest = stable_hash({**seen, "_params": params} if params else seen)
     if dist_rank() != 0:
         ctx = StageContext(rd, cfg, key, params, ui, force)
         return StageResult(key, False, stage.run(ctx) or {})
@@ -125,6 +127,23 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         rd.update_stage(key, status="done", ended=now_iso(), seconds=round(time.time() - t0, 3),
                         outputs=_jsonable(outputs))
         return StageResult(key, False, outputs)
+
+
+def _drop_keys(tree: dict, dotted: Sequence[str]) -> dict:
+    """A copy of ``tree`` without the given dotted keys (e.g. ``data.workers``)."""
+    import copy
+
+    out = copy.deepcopy(tree)
+    for key in dotted:
+        *parents, last = key.split(".")
+        node = out
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+            if node is None:
+                break
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
 
 
 def _jsonable(obj: Any) -> Any:

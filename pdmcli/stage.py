@@ -7,6 +7,7 @@ A stage is a small object — not a base class with behaviour — that the CLI t
     example          an example command line, shown in ``--help``
     config_sections  the config sections whose values enter the stage's hash (a change reruns it)
     reads / writes   run-directory paths it reads and writes (documentation; ``pdm stages`` shows them)
+    hash_exclude     (optional) dotted config keys left out of the hash: how, not what (e.g. data.workers)
     cli              a function with Typer-annotated parameters; it parses options and calls
                      :func:`pdmcli.runner.execute` (or does its one-shot job, e.g. ``pdm reconstruct``)
     run(ctx)         the work, given a :class:`pdmcli.runner.StageContext`; returns a dict of outputs

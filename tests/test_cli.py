@@ -27,7 +27,8 @@ PLUGIN = textwrap.dedent('''
         name = "hello"
         help = "Say hello into the run directory."
         example = "pdm hello --run runs/x --who world"
-        config_sections = ("seed",)
+        config_sections = ("seed", "train")
+        hash_exclude = ("train.num_workers",)
         reads = ()
         writes = ("hello/",)
 
@@ -120,6 +121,15 @@ def test_changed_config_is_refused_then_force_restarts(plugin_path, tmp_path, ca
     assert run_cli(["hello", "--run", str(run), "--set", "seed=7", "--force"]) == 0
     assert (run / "hello" / "greeting.txt").read_text() == "hello world seed=7"
     assert (run / "hello" / "count").read_text() == "1"  # --force cleaned the stage's outputs first
+
+
+def test_hash_exclude_keys_do_not_block_a_skip(plugin_path, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert run_cli(["hello", "--run", str(run)]) == 0
+    assert run_cli(["hello", "--run", str(run), "--set", "train.num_workers=3"]) == 0
+    assert "skip" in capsys.readouterr().out
+    assert run_cli(["hello", "--run", str(run), "--set", "train.lr=0.5"]) == 2
+    assert "changed: train.lr" in capsys.readouterr().err
 
 
 def test_failed_stage_resumes_with_the_same_command(plugin_path, tmp_path, capsys, monkeypatch):

@@ -1,0 +1,80 @@
+"""Configuration of dataset preprocessing (the ``data:`` section of a run's config)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..errors import ConfigError
+
+DATASETS = ("r2n2", "pix3d", "meshes")
+VIEWS = ("first", "all")
+GT_SOURCES = ("pc15k", "mesh")
+ON_ERROR = ("skip", "fail")
+NORM_STATS = ("split", "train")
+
+
+@dataclass
+class DataConfig:
+    """What ``pdm preprocess`` reads and how it turns it into ``RUN/data/``.
+
+    dataset: which on-disk layout ``root`` holds (r2n2 | pix3d | meshes).
+    root: the dataset folder ("" = not set; the CLI's ``--root`` fills it).
+    categories: category names (r2n2 also accepts synset ids); empty = every category found.
+    image_size: side of the stored square images.
+    num_points: ground-truth points per object.
+    views: r2n2 / meshes: "first" = view 00 only (the reference), "all" = every view (one sample each).
+    gt_source: r2n2 ground truth: "pc15k" (ShapeNetCore.v2.PC15k clouds, the reference) or "mesh" (sampled
+        from ShapeNetCore meshes with trimesh).
+    split_file: r2n2 split JSON (``{"train": {synset: {id: ...}}, "test": {...}}``); "" = ROOT/R2N2_split.json
+        when present, else the 80/20 rule per category in sorted id order.
+    train_fraction: share of each category that is training data when no split file is given (0.8).
+    norm_stats: r2n2 split-wide normalisation: "split" = each split normalised by its own mean / std (the
+        reference), "train" = every split uses the training split's statistics.
+    exclude_occluded / exclude_truncated: pix3d: drop entries flagged occluded / truncated (after the split).
+    on_error: "skip" a bad entry and record why, or "fail" on the first one.
+    workers: processes for preprocessing (results do not depend on it).
+    val_fraction: share of each category's training objects (the last ones in the fixed order) served as the
+        "val" split by PointCloudDataset; 0 = no validation split.
+    mesh_views: meshes: camera views rendered per mesh when views="all" (one when views="first").
+    seed: seed of point sampling and of the meshes dataset's random cameras.
+    """
+
+    dataset: str = "r2n2"
+    root: str = ""
+    categories: list[str] = field(default_factory=list)
+    image_size: int = 224
+    num_points: int = 4096
+    views: str = "first"
+    gt_source: str = "pc15k"
+    split_file: str = ""
+    train_fraction: float = 0.8
+    norm_stats: str = "split"
+    exclude_occluded: bool = False
+    exclude_truncated: bool = False
+    on_error: str = "skip"
+    workers: int = 1
+    val_fraction: float = 0.0
+    mesh_views: int = 4
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ConfigError (one line naming the key) for a value outside its allowed set."""
+        for key, allowed in (("dataset", DATASETS), ("views", VIEWS), ("gt_source", GT_SOURCES),
+                             ("on_error", ON_ERROR), ("norm_stats", NORM_STATS)):
+            value = getattr(self, key)
+            if value not in allowed:
+                raise ConfigError(f"data.{key}: {value!r} is not one of {', '.join(allowed)}")
+        if not 8 <= self.image_size <= 4096:
+            raise ConfigError(f"data.image_size: {self.image_size} is outside 8..4096")
+        if self.num_points < 1:
+            raise ConfigError(f"data.num_points: {self.num_points} must be >= 1")
+        if not 0.0 < self.train_fraction < 1.0:
+            raise ConfigError(f"data.train_fraction: {self.train_fraction} must be in (0, 1)")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"data.val_fraction: {self.val_fraction} must be in [0, 1)")
+        if self.workers < 1:
+            raise ConfigError(f"data.workers: {self.workers} must be >= 1")
+        if self.mesh_views < 1:
+            raise ConfigError(f"data.mesh_views: {self.mesh_views} must be >= 1")
+        if not all(isinstance(c, str) and c for c in self.categories):
+            raise ConfigError(f"data.categories: {self.categories!r} must be a list of non-empty names")
