@@ -111,3 +111,11 @@ viz:
   gif_fps: 12
   gif_elevation: 20.0
   turntables: 4
+demo:
+  categories: [chair, airplane, car]
+  per_category: 30
+  views: 1
+  splits: [10pct, 100pct]
+  recon_steps: 300
+  prior_steps: 300
+  minutes: 10.0

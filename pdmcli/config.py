@@ -26,6 +26,29 @@ CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
 @dataclass
+class DemoConfig:
+    """What ``pdm demo`` builds; read by the demo only. ``minutes`` is the budget the steps were sized for:
+    ``pdm demo --minutes M`` scales the training steps by M / minutes."""
+
+    categories: list[str] = field(default_factory=lambda: ["chair", "airplane", "car"])
+    per_category: int = 30
+    views: int = 1
+    splits: list[str] = field(default_factory=lambda: ["10pct", "100pct"])
+    recon_steps: int = 300
+    prior_steps: int = 300
+    minutes: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("per_category", "views", "recon_steps", "prior_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"demo.{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.views <= 24:
+            raise ValueError(f"demo.views must be in 1..24 (R2N2 renders 24 views), got {self.views}")
+        if self.minutes <= 0:
+            raise ValueError(f"demo.minutes must be > 0, got {self.minutes}")
+
+
+@dataclass
 class Config:
     """Everything a run needs. Sections are owned by their packages (``pdmcli/<pkg>/config.py``)."""
 
@@ -38,6 +61,7 @@ class Config:
     sample: SampleConfig = field(default_factory=SampleConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     viz: VizConfig = field(default_factory=VizConfig)
+    demo: DemoConfig = field(default_factory=DemoConfig)
 
 
 def find_config_file(name: str | Path) -> Path:

@@ -1,0 +1,95 @@
+"""Training throughput (optimiser steps per second) of the tiny and the default (PDM-B) model.
+
+B = 16, N = 4096, image-conditioned (CNN encoder), AdamW + grad clip, fp32 on CPU / bf16 autocast on CUDA.
+Random clouds, images and R2N2 cameras (throughput does not depend on the data). The default model runs only
+``--default-steps`` steps on CPU. Prints it/s and the ratio tiny / default measured in this process.
+
+    python bench/train.py [--steps 5] [--default-steps 2] [--device auto]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def presets():
+    from pdmcli.models.config import ModelConfig
+
+    return {
+        "tiny": ModelConfig(preset="custom", dim=32, depth=2, num_points=4096, num_groups=16, group_size=16,
+                            encoder_channels=8, lga_k=4),
+        "default": ModelConfig(),
+    }
+
+
+def bench(cfg, steps: int, device, batch: int = 16) -> float:
+    import torch
+
+    from pdmcli.diffusion.schedulers import DDPMScheduler
+    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
+    from pdmcli.models.pdm import build_model
+    from pdmcli.train.optim import build_optimizer, clip_grad_norm
+    from pdmcli.train.trainer import DenoisingObjective, resolve_precision
+
+    torch.manual_seed(0)
+    model = build_model(cfg).to(device)
+    obj = DenoisingObjective(model, DDPMScheduler(), "image", False)
+    opt = build_optimizer(model, 1e-3, (0.95, 0.999), 0.05)
+    amp = resolve_precision("auto", device)
+    cam = camera_from_r2n2(30.0, 25.0, 0.8)
+    cam = Camera(cam.R.expand(batch, 3, 3), cam.T.expand(batch, 3), cam.K.expand(batch, 3, 3), cam.image_size)
+    b = {"image": torch.rand(batch, 3, 224, 224), "mask": torch.ones(batch, 1, 224, 224), "camera": cam}
+    b = {k: v.to(device) for k, v in b.items()}
+    x0 = (0.3 * torch.randn(batch, cfg.num_points, 3)).to(device)
+
+    def step():
+        t = torch.randint(0, 1000, (batch,), device=device)
+        noise = torch.randn_like(x0)
+        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
+            loss = obj(x0, t, noise, b)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip_grad_norm(model.parameters(), 5.0)
+        opt.step()
+
+    step()                                   # warm-up (allocations, lazy init)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    import torch
+
+    from _machine import describe
+    from pdmcli.runner import resolve_device
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--default-steps", type=int, default=2)
+    ap.add_argument("--device", default="auto")
+    args = ap.parse_args()
+    device = resolve_device(args.device)
+    print(describe())
+    rates = {}
+    for name, cfg in presets().items():
+        n = args.steps if (name == "tiny" or device.type == "cuda") else args.default_steps
+        rates[name] = bench(cfg, n, device)
+        params = sum(p.numel() for p in __import__("pdmcli.models.pdm", fromlist=["x"]).build_model(cfg).parameters())
+        print(f"{name:8s} dim {cfg.dim:4d} depth {cfg.depth:2d} params {params / 1e6:6.2f} M  B=16 N={cfg.num_points}: "
+              f"{rates[name]:.3f} it/s ({1 / rates[name]:.2f} s/step, {n} timed steps)")
+    print(f"ratio tiny/default: {rates['tiny'] / rates['default']:.1f}x")
+
+
+if __name__ == "__main__":
+    main()

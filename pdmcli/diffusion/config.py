@@ -1,0 +1,100 @@
+"""Config sections of the diffusion process (``diffusion:``) and of sampling (``sample:``).
+
+Plain dataclasses with typed fields and defaults; range checks raise ``ValueError`` in ``__post_init__``.
+No torch import here (configs are loaded before anything heavy).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+#: The reference code's DWS milestones (training timesteps at which a fusion window starts).
+REFERENCE_MILESTONES = [936, 872, 128, 64, 32]
+
+
+@dataclass
+class DiffusionConfig:
+    """The forward process, shared by training and sampling (reference: DDPM, 1000 linear steps 1e-5..8e-3).
+
+    clip_sample: clip x̂_0 to ±clip_sample in each sampler step; 0 disables (the reference does not clip).
+    variance: the DDPM posterior variance, ``fixed_small`` (β̃, the reference) or ``fixed_large`` (β).
+    """
+
+    num_train_steps: int = 1000
+    beta_start: float = 1e-5
+    beta_end: float = 8e-3
+    schedule: Literal["linear", "scaled_linear", "cosine"] = "linear"
+    variance: Literal["fixed_small", "fixed_large"] = "fixed_small"
+    clip_sample: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.num_train_steps < 2:
+            raise ValueError(f"diffusion.num_train_steps must be >= 2, got {self.num_train_steps}")
+        if not 0 < self.beta_start <= self.beta_end < 1:
+            raise ValueError(f"diffusion: need 0 < beta_start <= beta_end < 1, got {self.beta_start}, "
+                             f"{self.beta_end}")
+        if self.schedule not in ("linear", "scaled_linear", "cosine"):
+            raise ValueError(f"diffusion.schedule must be linear, scaled_linear or cosine, got {self.schedule!r}")
+        if self.variance not in ("fixed_small", "fixed_large"):
+            raise ValueError(f"diffusion.variance must be fixed_small or fixed_large, got {self.variance!r}")
+        if self.clip_sample < 0:
+            raise ValueError(f"diffusion.clip_sample must be >= 0 (0 = off), got {self.clip_sample}")
+
+
+@dataclass
+class SampleConfig:
+    """How ``pdm sample`` / ``pdm reconstruct`` draw point clouds.
+
+    steps: number of sampler steps; 0 means the full grid (num_train_steps) for ddpm and 50 for ddim.
+    timestep_spacing: how a reduced grid is laid over the training steps (see schedulers.make_timesteps).
+    dws_schedule: ``reference`` (fusion windows of ``dws_window`` steps starting at ``dws_milestones``) or
+    ``paper`` (the prior runs along the whole trajectory, fused every ``dws_every`` steps); milestones, window
+    and period are in *training* timesteps and are mapped onto the sampler's grid (diffusion/dws.py).
+    seed: the base seed; each object's seed is derived from (seed, uid), so batching does not change results.
+    limit: sample only the first ``limit`` test objects (0 = all).
+    """
+
+    sampler: Literal["ddpm", "ddim"] = "ddpm"
+    steps: int = 0
+    eta: float = 0.0
+    timestep_spacing: Literal["trailing", "leading", "linspace"] = "trailing"
+    batch_size: int = 8
+    seed: int = 42
+    limit: int = 0
+    dws: bool = True
+    dws_schedule: Literal["reference", "paper"] = "reference"
+    dws_milestones: list[int] = field(default_factory=lambda: list(REFERENCE_MILESTONES))
+    dws_window: int = 16
+    dws_every: int = 32
+    dws_delta: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.sampler not in ("ddpm", "ddim"):
+            raise ValueError(f"sample.sampler must be ddpm or ddim, got {self.sampler!r}")
+        if self.steps < 0:
+            raise ValueError(f"sample.steps must be >= 0 (0 = the sampler's default), got {self.steps}")
+        if self.eta < 0:
+            raise ValueError(f"sample.eta must be >= 0, got {self.eta}")
+        if self.timestep_spacing not in ("trailing", "leading", "linspace"):
+            raise ValueError(f"sample.timestep_spacing must be trailing, leading or linspace, "
+                             f"got {self.timestep_spacing!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"sample.batch_size must be >= 1, got {self.batch_size}")
+        if self.limit < 0:
+            raise ValueError(f"sample.limit must be >= 0 (0 = all), got {self.limit}")
+        if self.dws_schedule not in ("reference", "paper"):
+            raise ValueError(f"sample.dws_schedule must be reference or paper, got {self.dws_schedule!r}")
+        if any(m < 0 for m in self.dws_milestones):
+            raise ValueError(f"sample.dws_milestones must be >= 0, got {self.dws_milestones}")
+        if self.dws_window < 1 or self.dws_every < 1:
+            raise ValueError(f"sample.dws_window and dws_every must be >= 1, got {self.dws_window}, "
+                             f"{self.dws_every}")
+        if self.dws_delta < 0:
+            raise ValueError(f"sample.dws_delta must be >= 0, got {self.dws_delta}")
+
+    def resolved_steps(self, num_train_steps: int) -> int:
+        """The number of sampler steps ``steps`` stands for (0 -> the sampler's default)."""
+        if self.steps:
+            return min(self.steps, num_train_steps)
+        return num_train_steps if self.sampler == "ddpm" else min(50, num_train_steps)

@@ -1,0 +1,140 @@
+"""The sampling loop: the one place where a denoiser and a scheduler meet.
+
+``sample`` runs the reverse process of ``scheduler`` (whose grid was chosen with ``set_timesteps``) with the
+ε-predicting ``model``, optionally fusing a generative ``prior`` into the trajectory with DWS
+(:mod:`pdmcli.diffusion.dws`). Image features are computed once, before the loop, with
+``model.encode_image``; the steps reuse them.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import torch
+
+from .dws import DWS, dws_fuse
+from .schedulers import GeneratorLike, randn
+
+ProgressFn = Callable[[int, int], None]
+
+
+class SampleResult(NamedTuple):
+    """points: (B, N, 3) samples in the units of the training clouds. nfe: network evaluations per sample
+    (reconstruction-model steps + prior steps)."""
+
+    points: torch.Tensor
+    nfe: int
+
+
+def _model_device(model: torch.nn.Module) -> torch.device:
+    p = next(iter(model.parameters()), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
+    """Fill ``cond.features`` with ``model.encode_image(cond.images)`` if it is missing (once per image)."""
+    if cond is None or getattr(cond, "features", None) is not None or getattr(cond, "images", None) is None:
+        return cond
+    with torch.no_grad():
+        features = model.encode_image(cond.images)
+    return cond._replace(features=features)
+
+
+@torch.no_grad()
+def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
+           prior_cond: Any = None, dws: DWS | None = None, generator: GeneratorLike = None,
+           batch_size: int | None = None, x_T: torch.Tensor | None = None,
+           progress: ProgressFn | None = None) -> SampleResult:
+    """Draw ``B`` point clouds of ``num_points`` points.
+
+    model: ε-predictor ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``.
+    scheduler: a DDPM/DDIM scheduler; its current grid (``set_timesteps``) is used.
+    cond: the model's ``Condition`` (batch B) or None (an unconditional model; then give ``batch_size`` or a
+    list of generators). prior, prior_cond: the generative prior and its condition (None for a truly
+    unconditional prior); used only with ``dws``. generator: one generator or one per sample (then each
+    sample's result does not depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from
+    ``generator`` when None. progress: called as ``progress(done_steps, total_steps)`` after each grid step.
+    """
+    if (prior is None) != (dws is None):
+        raise ValueError("sample: DWS needs both a prior model and a DWS plan (or neither)")
+    device = _model_device(model)
+    B = _batch_size(cond, generator, batch_size, x_T)
+    if x_T is None:
+        x = randn((B, num_points, 3), generator, device=device)
+    else:
+        if x_T.shape != (B, num_points, 3):
+            raise ValueError(f"sample: x_T must be ({B}, {num_points}, 3), got {tuple(x_T.shape)}")
+        x = x_T.to(device=device, dtype=torch.float32)
+
+    cond = prepare_condition(model, cond)
+    if prior is not None:
+        prior_cond = prepare_condition(prior, prior_cond)
+    timesteps = scheduler.timesteps
+    n = len(timesteps)
+    windows = dws.windows(timesteps, scheduler.num_train_steps) if dws is not None else []
+    starts = {w.start: w.length for w in windows}
+
+    def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
+        tt = torch.full((B,), t, dtype=torch.long, device=device)
+        return net(xt, tt, c).float()
+
+    modes = [(m, m.training) for m in (model, prior) if m is not None]
+    for m, _ in modes:
+        m.eval()
+    nfe = 0
+    try:
+        i = 0
+        while i < n:
+            if i in starts:
+                # Both branches start from the same x_t, so their points correspond by index at the fusion.
+                x_r, x_g = x, x.clone()
+                for j in range(i, i + starts[i]):
+                    t = int(timesteps[j])
+                    x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
+                    x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
+                    nfe += 2
+                    if progress is not None:
+                        progress(j + 1, n)
+                x = dws_fuse(x_g, x_r, dws.delta)
+                i += starts[i]
+            else:
+                t = int(timesteps[i])
+                x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
+                nfe += 1
+                i += 1
+                if progress is not None:
+                    progress(i, n)
+    finally:
+        for m, was_training in modes:
+            m.train(was_training)
+    return SampleResult(x, nfe)
+
+
+def _batch_size(cond: Any, generator: GeneratorLike, batch_size: int | None, x_T: torch.Tensor | None) -> int:
+    if batch_size is not None:
+        return int(batch_size)
+    if x_T is not None:
+        return int(x_T.shape[0])
+    for name in ("images", "category"):
+        v = getattr(cond, name, None) if cond is not None else None
+        if v is not None:
+            return int(v.shape[0])
+    if generator is not None and not isinstance(generator, torch.Generator):
+        return len(generator)
+    raise ValueError("sample: cannot infer the batch size; pass batch_size, x_T or a list of generators")
+
+
+def scheduler_for(diffusion: Any, sample_cfg: Any):
+    """The sampler ``sample_cfg`` asks for (``sampler``, ``steps``, ``eta``, ``timestep_spacing``) over the
+    forward process ``diffusion`` (a :class:`~pdmcli.diffusion.config.DiffusionConfig`), grid already set."""
+    from .schedulers import DDIMScheduler, DDPMScheduler
+
+    common = dict(num_train_steps=diffusion.num_train_steps, beta_start=diffusion.beta_start,
+                  beta_end=diffusion.beta_end, schedule=diffusion.schedule,
+                  timestep_spacing=sample_cfg.timestep_spacing, clip_sample=diffusion.clip_sample)
+    if sample_cfg.sampler == "ddim":
+        sched = DDIMScheduler(**common, eta=sample_cfg.eta)
+    else:
+        sched = DDPMScheduler(**common, variance=diffusion.variance)
+    sched.set_timesteps(sample_cfg.resolved_steps(diffusion.num_train_steps))
+    return sched

@@ -1,0 +1,277 @@
+"""Noise schedulers for ε-prediction diffusion: DDPM (ancestral) and DDIM (deterministic at η = 0).
+
+Diffusers-style plain classes (not ``nn.Module``): they hold the β schedule as float64 CPU tensors and are
+cheap to build. Conventions:
+
+* Training timesteps are ``0 .. T-1`` (``T = num_train_steps``); ``alphas_cumprod[t] = ᾱ_t = prod_{s<=t}
+  (1 - β_s)``. The forward process is ``x_t = sqrt(ᾱ_t) x_0 + sqrt(1 - ᾱ_t) ε`` (:meth:`add_noise`).
+* :meth:`set_timesteps` picks the sampler's grid, a descending ``LongTensor`` ``timesteps``; one
+  :meth:`step` maps ``x_t`` at ``timesteps[i]`` to ``x`` at ``timesteps[i + 1]`` (the "previous" timestep;
+  after the last grid point the previous ᾱ is 1, i.e. the clean sample).
+* ``t`` passed to :meth:`step` is an ``int`` or a ``(B,)`` tensor of grid timesteps; coefficients are gathered
+  per element, so a batch may mix timesteps.
+* Noise is drawn by :func:`randn`, which accepts one ``torch.Generator`` or a list with one generator per batch
+  row, so that a sample's trajectory does not depend on which other samples share its batch.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import torch
+
+GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
+
+SCHEDULES = ("linear", "scaled_linear", "cosine")
+SPACINGS = ("trailing", "leading", "linspace")
+VARIANCES = ("fixed_small", "fixed_large")
+
+
+def randn(shape: Sequence[int], generator: GeneratorLike = None, *, device: torch.device | str | None = None,
+          dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Standard normal noise of ``shape``.
+
+    ``generator`` may be ``None`` (the global RNG), one generator, or a list of ``shape[0]`` generators (row
+    ``b`` drawn from ``generator[b]``). Noise is drawn on the generator's device (CPU generators are the norm)
+    and then moved to ``device``, so a seed gives the same numbers on CPU and CUDA.
+    """
+    shape = tuple(int(s) for s in shape)
+    if generator is None or isinstance(generator, torch.Generator):
+        gen_device = generator.device if generator is not None else device
+        return torch.randn(shape, generator=generator, device=gen_device, dtype=dtype).to(device)
+    gens = list(generator)
+    if len(gens) != shape[0]:
+        raise ValueError(f"randn: got {len(gens)} generators for a batch of {shape[0]}")
+    rows = [torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in gens]
+    return torch.stack(rows).to(device)
+
+
+def make_betas(num_train_steps: int, beta_start: float, beta_end: float, schedule: str) -> torch.Tensor:
+    """β_t, t = 0..T-1, float64 (T,).
+
+    ``linear``: evenly spaced in [beta_start, beta_end] (the reference). ``scaled_linear``: evenly spaced in
+    √β, then squared. ``cosine``: Nichol & Dhariwal's ᾱ(t) = cos²((t/T + s)/(1 + s)·π/2), s = 0.008, with β
+    clipped to 0.999 (beta_start/beta_end unused).
+    """
+    T = int(num_train_steps)
+    if schedule == "linear":
+        return torch.linspace(beta_start, beta_end, T, dtype=torch.float64)
+    if schedule == "scaled_linear":
+        return torch.linspace(beta_start ** 0.5, beta_end ** 0.5, T, dtype=torch.float64) ** 2
+    if schedule == "cosine":
+        s = 0.008
+        steps = torch.arange(T + 1, dtype=torch.float64) / T
+        f = torch.cos((steps + s) / (1 + s) * math.pi / 2) ** 2
+        abar = f / f[0]
+        return (1 - abar[1:] / abar[:-1]).clamp(max=0.999)
+    raise ValueError(f"unknown beta schedule {schedule!r}; expected one of {SCHEDULES}")
+
+
+def make_timesteps(num_train_steps: int, num_steps: int, spacing: str) -> torch.Tensor:
+    """A descending grid of ``num_steps`` distinct training timesteps (LongTensor).
+
+    ``trailing`` (default): ``round(T - k·T/n) - 1`` for k = 0..n-1, so the grid always starts at T-1 (the
+    step the Gaussian prior x_T belongs to) and ends near ``T/n - 1``. ``leading``: ``k·(T // n)`` reversed
+    (diffusers' DDIM default; starts below T-1 for small n). ``linspace``: ``round(linspace(T-1, 0, n))``.
+    With ``n == T`` all three give ``T-1, ..., 0``.
+    """
+    T, n = int(num_train_steps), int(num_steps)
+    if not 1 <= n <= T:
+        raise ValueError(f"num_steps must be in [1, {T}], got {n}")
+    if spacing == "trailing":
+        ts = torch.round(torch.arange(T, 0, -T / n, dtype=torch.float64)[:n]).long() - 1
+    elif spacing == "leading":
+        ts = (torch.arange(n, dtype=torch.long) * (T // n)).flip(0)
+    elif spacing == "linspace":
+        ts = torch.round(torch.linspace(T - 1, 0, n, dtype=torch.float64)).long()
+    else:
+        raise ValueError(f"unknown timestep spacing {spacing!r}; expected one of {SPACINGS}")
+    return ts
+
+
+class _Scheduler:
+    """Shared β schedule, forward process and grid bookkeeping of :class:`DDPMScheduler` and
+    :class:`DDIMScheduler`."""
+
+    _extra_keys: tuple[str, ...] = ()
+
+    def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
+                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0):
+        if num_train_steps < 1:
+            raise ValueError(f"num_train_steps must be >= 1, got {num_train_steps}")
+        if schedule != "cosine" and not 0 < beta_start <= beta_end < 1:
+            raise ValueError(f"need 0 < beta_start <= beta_end < 1, got {beta_start}, {beta_end}")
+        if timestep_spacing not in SPACINGS:
+            raise ValueError(f"unknown timestep spacing {timestep_spacing!r}; expected one of {SPACINGS}")
+        if clip_sample < 0:
+            raise ValueError(f"clip_sample must be >= 0 (0 = no clipping), got {clip_sample}")
+        self.num_train_steps = int(num_train_steps)
+        self.beta_start = float(beta_start)
+        self.beta_end = float(beta_end)
+        self.schedule = schedule
+        self.timestep_spacing = timestep_spacing
+        self.clip_sample = float(clip_sample)
+        self.betas = make_betas(self.num_train_steps, beta_start, beta_end, schedule)       # (T,) float64
+        self.alphas = 1.0 - self.betas
+        self.alphas_cumprod = torch.cumprod(self.alphas, dim=0)                              # ᾱ_t, (T,)
+        self.set_timesteps(self.num_train_steps)
+
+    # ------------------------------------------------------------------ config round trip
+    def to_config(self) -> dict[str, Any]:
+        """Constructor arguments as a plain dict (``type(self).from_config(d)`` rebuilds an equal scheduler)."""
+        keys = ("num_train_steps", "beta_start", "beta_end", "schedule", "timestep_spacing", "clip_sample")
+        return {"type": type(self).__name__, **{k: getattr(self, k) for k in keys + self._extra_keys}}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> "_Scheduler":
+        config = dict(config)
+        kind = config.pop("type", cls.__name__)
+        if kind != cls.__name__:
+            raise ValueError(f"{cls.__name__}.from_config got a config of type {kind!r}")
+        return cls(**config)
+
+    # ------------------------------------------------------------------ forward process
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``x_t = sqrt(ᾱ_t) x0 + sqrt(1 - ᾱ_t) noise``. x0, noise: (B, ...); t: (B,) int64 in [0, T)."""
+        if x0.shape != noise.shape:
+            raise ValueError(f"add_noise: x0 {tuple(x0.shape)} and noise {tuple(noise.shape)} differ")
+        abar = self._gather(self.alphas_cumprod, t, x0)
+        return abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+
+    # ------------------------------------------------------------------ grid
+    def set_timesteps(self, num_steps: int) -> None:
+        """Choose the sampling grid: ``self.timesteps`` (n,) descending int64, ``self.num_inference_steps``."""
+        self.timesteps = make_timesteps(self.num_train_steps, num_steps, self.timestep_spacing)
+        self.num_inference_steps = int(num_steps)
+        # prev[t] = the grid timestep after t (-1 after the last one); -2 marks "t is not on the grid".
+        prev = torch.full((self.num_train_steps,), -2, dtype=torch.long)
+        prev[self.timesteps] = torch.cat([self.timesteps[1:], torch.tensor([-1])])
+        self._prev = prev
+
+    def previous_timestep(self, t: int | torch.Tensor) -> torch.Tensor:
+        """The grid timestep following ``t`` (-1 after the last one). t: int or (B,) -> LongTensor like t."""
+        t = torch.as_tensor(t, dtype=torch.long).cpu()
+        if ((t < 0) | (t >= self.num_train_steps)).any() or (self._prev[t] == -2).any():
+            raise ValueError(f"timestep(s) {t.tolist()} are not on the sampling grid; call set_timesteps first")
+        return self._prev[t]
+
+    def _alpha_pair(self, t: int | torch.Tensor, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(ᾱ_t, ᾱ_prev) broadcastable against ``like`` (B, ...), ᾱ_prev = 1 after the last grid step."""
+        t = torch.as_tensor(t, dtype=torch.long).cpu()
+        prev = self.previous_timestep(t)
+        abar_prev_all = torch.cat([self.alphas_cumprod, torch.ones(1, dtype=torch.float64)])  # index -1 -> 1
+        abar_t = self._gather(self.alphas_cumprod, t, like)
+        abar_prev = self._gather(abar_prev_all, prev, like)
+        return abar_t, abar_prev
+
+    @staticmethod
+    def _gather(table: torch.Tensor, t: int | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """table[t] computed in float64, cast to like's dtype/device and shaped (B, 1, ..., 1) (or scalar)."""
+        t = torch.as_tensor(t, dtype=torch.long).cpu()
+        vals = table[t]
+        if vals.ndim == 1:
+            if vals.shape[0] != like.shape[0]:
+                raise ValueError(f"t has {vals.shape[0]} entries for a batch of {like.shape[0]}")
+            vals = vals.reshape(-1, *([1] * (like.ndim - 1)))
+        return vals.to(device=like.device, dtype=like.dtype)
+
+    def predict_x0(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
+        """``x̂_0 = (x_t - sqrt(1 - ᾱ_t) ε) / sqrt(ᾱ_t)``, clipped to ±clip_sample when clip_sample > 0."""
+        abar_t = self._gather(self.alphas_cumprod, t, x_t)
+        x0 = (x_t - (1 - abar_t).sqrt() * eps) / abar_t.sqrt()
+        if self.clip_sample > 0:
+            x0 = x0.clamp(-self.clip_sample, self.clip_sample)
+        return x0
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.to_config().items() if k != "type")
+        return f"{type(self).__name__}({args})"
+
+
+class DDPMScheduler(_Scheduler):
+    """Ancestral DDPM sampling (Ho et al. 2020) with ε-prediction.
+
+    For a grid step t -> s (s = previous timestep; s = t - 1 with the full grid), with β'_t = 1 - ᾱ_t / ᾱ_s:
+    posterior mean ``μ = sqrt(ᾱ_s) β'_t / (1 - ᾱ_t) · x̂_0 + sqrt(1 - β'_t) (1 - ᾱ_s) / (1 - ᾱ_t) · x_t`` and
+    variance ``fixed_small``: β̃ = (1 - ᾱ_s) / (1 - ᾱ_t) · β'_t (the reference's) or ``fixed_large``: β'_t. No
+    noise is added on the final step.
+    """
+
+    _extra_keys = ("variance",)
+
+    def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
+                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
+                 variance: str = "fixed_small"):
+        if variance not in VARIANCES:
+            raise ValueError(f"unknown variance type {variance!r}; expected one of {VARIANCES}")
+        self.variance = variance
+        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample)
+
+    def posterior(self, x0: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean (B, ...) and variance (broadcastable) of q(x_s | x_t, x_0) for the grid step t -> s."""
+        abar_t, abar_s = self._alpha_pair(t, x_t)
+        beta = 1 - abar_t / abar_s
+        mean = (abar_s.sqrt() * beta / (1 - abar_t)) * x0 + ((1 - beta).sqrt() * (1 - abar_s) / (1 - abar_t)) * x_t
+        var = beta if self.variance == "fixed_large" else (1 - abar_s) / (1 - abar_t) * beta
+        return mean, var.clamp(min=1e-20)
+
+    def step(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor,
+             generator: GeneratorLike = None) -> torch.Tensor:
+        """One ancestral step: x_t (B, ...) at grid timestep t -> x_s. eps: (B, ...) predicted noise."""
+        x0 = self.predict_x0(eps, t, x_t)
+        mean, var = self.posterior(x0, t, x_t)
+        prev = self.previous_timestep(t)
+        if bool((prev < 0).all()):
+            return mean
+        noise = randn(x_t.shape, generator, device=x_t.device, dtype=x_t.dtype)
+        last = (prev < 0).to(x_t.dtype).to(x_t.device)
+        if last.ndim == 1:
+            last = last.reshape(-1, *([1] * (x_t.ndim - 1)))
+        return mean + (1 - last) * var.sqrt() * noise
+
+
+class DDIMScheduler(_Scheduler):
+    """DDIM (Song et al. 2021) with ε-prediction and stochasticity η.
+
+    For a grid step t -> s: ``σ = η sqrt((1 - ᾱ_s) / (1 - ᾱ_t)) sqrt(1 - ᾱ_t / ᾱ_s)`` and
+    ``x_s = sqrt(ᾱ_s) x̂_0 + sqrt(1 - ᾱ_s - σ²) ε + σ z``. η = 0 is deterministic (a given x_T gives one
+    result); η = 1 on the full grid is exactly DDPM with ``fixed_small`` variance.
+    """
+
+    _extra_keys = ("eta",)
+
+    def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
+                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
+                 eta: float = 0.0):
+        if eta < 0:
+            raise ValueError(f"eta must be >= 0, got {eta}")
+        self.eta = float(eta)
+        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample)
+
+    def step(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor,
+             generator: GeneratorLike = None) -> torch.Tensor:
+        """One DDIM step: x_t (B, ...) at grid timestep t -> x_s. eps: (B, ...) predicted noise."""
+        abar_t, abar_s = self._alpha_pair(t, x_t)
+        x0 = self.predict_x0(eps, t, x_t)
+        if self.clip_sample > 0:
+            # Re-derive ε from the clipped x̂_0 so the direction term stays consistent with it.
+            eps = (x_t - abar_t.sqrt() * x0) / (1 - abar_t).sqrt()
+        sigma = self.eta * ((1 - abar_s) / (1 - abar_t) * (1 - abar_t / abar_s)).clamp(min=0).sqrt()
+        x_s = abar_s.sqrt() * x0 + (1 - abar_s - sigma ** 2).clamp(min=0).sqrt() * eps
+        if self.eta > 0:
+            x_s = x_s + sigma * randn(x_t.shape, generator, device=x_t.device, dtype=x_t.dtype)
+        return x_s
+
+
+SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler}
+
+
+def scheduler_from_config(config: dict[str, Any]) -> _Scheduler:
+    """Rebuild a scheduler from :meth:`to_config` output (dispatching on its ``type``)."""
+    kind = config.get("type")
+    for cls in SCHEDULERS.values():
+        if cls.__name__ == kind:
+            return cls.from_config(config)
+    raise ValueError(f"unknown scheduler type {kind!r}")

@@ -1,0 +1,105 @@
+"""Conditioning: the :class:`Condition` a caller passes to the model, and the per-point input built from it.
+
+Per-point input X_f (B, N, 3 + F) = [xyz, projected image channels], the image channels being, in order:
+ImageNet-normalised RGB (3), encoder features (C, none for ``encoder: none``), the mask (1, ``use_mask``) and
+the mask's distance transform (1, ``use_distance_transform``: Euclidean distance in pixels from each pixel to
+the nearest foreground pixel, divided by max(H, W); 0 on the object). They are stacked into one image and
+projected with :func:`pdmcli.geometry.projection.project_features` (PC^2's visible-point rule: hidden,
+off-image and behind-camera points get zeros). The prior (``conditioning: none``) uses xyz only.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from pdmcli.geometry.cameras import Camera
+from pdmcli.geometry.projection import project_features
+
+from .config import ModelConfig
+from .encoders import imagenet_normalize
+
+
+class Condition(NamedTuple):
+    """What the denoiser is conditioned on.
+
+    images: (B, 3, H, W) in [0, 1]. features: (B, C, H, W) from ``PDM.encode_image`` or None (then the model
+    encodes ``images`` itself). camera: B cameras of the (H, W) image. mask: (B, 1, H, W) in {0, 1} or None.
+    category: (B,) int64 or None. The prior needs only ``category`` (or no Condition at all).
+    """
+
+    images: torch.Tensor | None = None
+    features: torch.Tensor | None = None
+    camera: Camera | None = None
+    mask: torch.Tensor | None = None
+    category: torch.Tensor | None = None
+
+
+def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:
+    """Number of projected image channels F (0 for the prior)."""
+    if cfg.conditioning == "none":
+        return 0
+    return 3 + encoder_channels + int(cfg.use_mask) + int(cfg.use_distance_transform)
+
+
+def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor | None) -> torch.Tensor:
+    """The (B, F, H, W) stack of image channels described in the module docstring."""
+    if cond.images is None or cond.camera is None:
+        raise ValueError("conditioning: an image-conditioned model needs Condition.images and Condition.camera")
+    images = cond.images
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"conditioning: images must be (B, 3, H, W), got {tuple(images.shape)}")
+    size = tuple(images.shape[-2:])
+    channels = [imagenet_normalize(images)]
+    if features is not None:
+        if features.shape[0] != images.shape[0] or tuple(features.shape[-2:]) != size:
+            raise ValueError(f"conditioning: features must be (B, C, {size[0]}, {size[1]}), got "
+                             f"{tuple(features.shape)}")
+        channels.append(features.to(images.dtype))
+    if cfg.use_mask or cfg.use_distance_transform:
+        if cond.mask is None or cond.mask.shape != (images.shape[0], 1, *size):
+            raise ValueError(f"conditioning: use_mask/use_distance_transform need Condition.mask "
+                             f"(B, 1, {size[0]}, {size[1]}), got {None if cond.mask is None else tuple(cond.mask.shape)}")
+        mask = cond.mask.to(images.dtype)
+        if cfg.use_mask:
+            channels.append(mask)
+        if cfg.use_distance_transform:
+            channels.append(distance_transform(mask[:, 0] > 0.5)[:, None] / max(size))
+    return torch.cat(channels, dim=1)
+
+
+def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | None,
+                 camera: Camera | None) -> torch.Tensor:
+    """points (B, N, 3), the conditioning image (B, F, H, W) | None -> X_f (B, N, 3 + F)."""
+    if image is None:
+        return points
+    if camera is None or tuple(camera.image_size) != tuple(image.shape[-2:]):
+        raise ValueError(f"conditioning: camera image_size {None if camera is None else camera.image_size} "
+                         f"must match the image {tuple(image.shape[-2:])}")
+    projected = project_features(points, camera.to(points.device, points.dtype), image.to(points.dtype),
+                                 radius_ndc=cfg.splat_radius_ndc).features
+    return torch.cat([points, projected], dim=-1)
+
+
+def distance_transform(foreground: torch.Tensor) -> torch.Tensor:
+    """Exact Euclidean distance (pixels) from every pixel to the nearest foreground pixel.
+
+    foreground: (B, H, W) bool -> (B, H, W) float32; 0 on the foreground; an image without foreground gets
+    H + W everywhere. Separable: nearest foreground along each row (two running scans), then the exact
+    minimum over rows, min_k (g(k, j)^2 + (i - k)^2).
+    """
+    if foreground.ndim != 3:
+        raise ValueError(f"distance_transform: foreground must be (B, H, W), got {tuple(foreground.shape)}")
+    batch, H, W = foreground.shape
+    far = float(H + W)
+    cols = torch.arange(W, device=foreground.device, dtype=torch.float32).expand(batch, H, W)
+    left = torch.where(foreground, cols, torch.full_like(cols, -far)).cummax(dim=-1).values
+    right = torch.where(foreground, cols, torch.full_like(cols, 2 * far)).flip(-1).cummin(dim=-1).values.flip(-1)
+    row_dist = torch.minimum(cols - left, right - cols).clamp_max(far)            # (B, H, W)
+    rows = torch.arange(H, device=foreground.device, dtype=torch.float32)
+    offsets = (rows[:, None] - rows[None, :]).square()                           # (H_i, H_k)
+    out = torch.empty(batch, H, W, device=foreground.device)
+    for b in range(batch):  # (H, H, W) per image keeps the memory at H^2 W
+        out[b] = (row_dist[b].square()[None] + offsets[:, :, None]).amin(dim=1)
+    return out.sqrt().clamp_max(far)

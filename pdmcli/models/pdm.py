@@ -1,0 +1,118 @@
+"""PDM, the Point Diffusion Mamba denoiser: one class, every variant a switch of :class:`ModelConfig`.
+
+forward(x_t (B, N, 3), t (B,), cond) -> eps (B, N, 3):
+
+1. time embedding (sinusoidal + MLP), plus a learned category embedding when ``num_categories > 0``;
+2. per-point input X_f = [xyz, projected image channels] (:mod:`pdmcli.models.conditioning`; xyz only for
+   the prior, ``conditioning: none``, which never looks at an image);
+3. tokeniser: FPS centres, KNN patches, mini-PointNet tokens + centre-position embedding;
+4. ``depth`` blocks: LGA (residual) then adaLN-gated DDSM; the token-neighbour indices for LGA (KNN over the
+   centres) are computed once per call and used by every block;
+5. HFINet over the selected blocks' outputs (or the plain token decoder with ``hfinet: false``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from pdmcli.ops import knn
+
+from .blocks import PDMBlock, TimestepEmbedder
+from .conditioning import Condition, conditioning_image, image_channels, point_inputs
+from .config import ModelConfig
+from .encoders import build_encoder
+from .hfinet import HFINet, TokenDecoder
+from .tokenizer import PointTokenizer
+
+
+class PDM(nn.Module):
+    """The denoiser. ``encoder`` is the image encoder (a frozen one is excluded from training by
+    ``requires_grad=False``); ``blocks`` the PDM blocks; ``decoder`` HFINet or TokenDecoder."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = build_encoder(cfg)
+        self.image_channels = image_channels(cfg, self.encoder.out_channels)
+        self.time_embed = TimestepEmbedder(cfg.dim)
+        self.category_embed = nn.Embedding(cfg.num_categories, cfg.dim) if cfg.num_categories > 0 else None
+        if self.category_embed is not None:
+            nn.init.normal_(self.category_embed.weight, std=0.02)
+        self.tokenizer = PointTokenizer(self.image_channels, cfg.dim, num_groups=cfg.num_groups,
+                                        group_size=cfg.group_size, token_order=cfg.token_order)
+        self.blocks = nn.ModuleList(PDMBlock(cfg) for _ in range(cfg.depth))
+        self.hfinet_layers = cfg.resolved_hfinet_layers() if cfg.hfinet else [cfg.depth - 1]
+        if cfg.hfinet:
+            self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), 3 + self.image_channels)
+        else:
+            self.decoder = TokenDecoder(cfg.dim)
+
+    @property
+    def conditional(self) -> bool:
+        return self.cfg.conditioning == "image"
+
+    def encode_image(self, images: torch.Tensor) -> torch.Tensor | None:
+        """images (B, 3, H, W) in [0, 1] -> encoder features (B, C, H, W), or None without an encoder (or for
+        the prior). A frozen encoder runs under no_grad: call this once per image, not per denoising step."""
+        if not self.conditional:
+            return None
+        if self.encoder.frozen:
+            with torch.no_grad():
+                return self.encoder(images)
+        return self.encoder(images)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition | None = None) -> torch.Tensor:
+        """x_t (B, N, 3) noisy points, t (B,) int64 timesteps, cond -> predicted noise eps (B, N, 3).
+
+        For an image-conditioned model ``cond`` needs images and camera (and mask when the config uses it);
+        ``cond.features`` from :meth:`encode_image` is used when given, else the images are encoded here.
+        The prior ignores everything in ``cond`` but ``category``.
+        """
+        if x_t.ndim != 3 or x_t.shape[-1] != 3:
+            raise ValueError(f"PDM: x_t must be (B, N, 3), got {tuple(x_t.shape)}")
+        batch = x_t.shape[0]
+        if t.shape != (batch,):
+            raise ValueError(f"PDM: t must be (B,) = ({batch},), got {tuple(t.shape)}")
+        temb = self.time_embed(t.to(x_t.device))
+        if self.category_embed is not None:
+            if cond is None or cond.category is None:
+                raise ValueError("PDM: num_categories > 0 needs Condition.category (B,)")
+            temb = temb + self.category_embed(cond.category.to(x_t.device))
+
+        if self.conditional:
+            if cond is None or cond.images is None or cond.camera is None:
+                raise ValueError("PDM: an image-conditioned model needs a Condition with images and camera")
+            features = cond.features
+            if features is None and self.encoder.out_channels > 0:
+                features = self.encode_image(cond.images)
+            x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features), cond.camera)
+        else:
+            x_f = x_t
+
+        tok = self.tokenizer(x_t, x_f[..., 3:] if self.image_channels else None)
+        h = tok.tokens + tok.pos
+        neighbour_idx = None
+        if self.cfg.lga:
+            neighbour_idx = knn(tok.centers, tok.centers, min(self.cfg.lga_k, tok.centers.shape[1])).idx
+        levels = []
+        for i, block in enumerate(self.blocks):
+            h = block(h, temb, neighbour_idx)
+            if i in self.hfinet_layers:
+                levels.append(h)
+        if self.cfg.hfinet:
+            return self.decoder(levels, tok.centers, x_t, x_f)
+        return self.decoder(levels[-1], tok.centers, x_t)
+
+
+def build_model(cfg: ModelConfig) -> PDM:
+    """The PDM of ``cfg``."""
+    return PDM(cfg)
+
+
+def count_parameters(model: nn.Module, include_encoder: bool = True) -> int:
+    """Number of parameters (trainable and frozen); without the image encoder's when include_encoder=False."""
+    total = sum(p.numel() for p in model.parameters())
+    if not include_encoder and hasattr(model, "encoder"):
+        total -= sum(p.numel() for p in model.encoder.parameters())
+    return total

@@ -1,0 +1,90 @@
+"""Point tokeniser (paper §3.2): FPS centres, KNN patches, a mini-PointNet per patch, a centre-position MLP.
+
+points X_t (B, N, 3) with per-point features (B, N, F) -> centres C (B, S, 3) = FPS(X_t), patches = the
+``group_size`` nearest points of each centre, each patch embedded from [xyz - centre, features] by Point-BERT's
+mini-PointNet (shared conv1d 1x1 + BN + ReLU, max-pool, the pooled vector concatenated back to every point,
+a second shared MLP, max-pool) -> tokens F (B, S, dim), plus MLP(C) as the position embedding. The token
+order is FPS's or a space-filling curve over the centres (:mod:`pdmcli.models.curves`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, NamedTuple
+
+import torch
+import torch.nn as nn
+
+from pdmcli.ops import farthest_point_sample, gather_points, knn
+
+from .curves import curve_order
+
+
+class Tokens(NamedTuple):
+    """Result of :class:`PointTokenizer`.
+
+    tokens: (B, S, dim) patch embeddings (without the position embedding).
+    pos: (B, S, dim) centre-position embeddings.
+    centers: (B, S, 3) patch centres, in token order.
+    patch_idx: (B, S, k) indices of each patch's points into the N axis.
+    """
+
+    tokens: torch.Tensor
+    pos: torch.Tensor
+    centers: torch.Tensor
+    patch_idx: torch.Tensor
+
+
+class MiniPointNet(nn.Module):
+    """Point-BERT's patch encoder: (B, S, k, C_in) -> (B, S, dim)."""
+
+    def __init__(self, in_channels: int, dim: int) -> None:
+        super().__init__()
+        self.first = nn.Sequential(nn.Conv1d(in_channels, 128, 1), nn.BatchNorm1d(128), nn.ReLU(inplace=True),
+                                   nn.Conv1d(128, 256, 1))
+        self.second = nn.Sequential(nn.Conv1d(512, 512, 1), nn.BatchNorm1d(512), nn.ReLU(inplace=True),
+                                    nn.Conv1d(512, dim, 1))
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        batch, groups, k, channels = patches.shape
+        x = patches.reshape(batch * groups, k, channels).transpose(1, 2)     # (BS, C, k)
+        x = self.first(x)                                                    # (BS, 256, k)
+        pooled = x.amax(dim=2, keepdim=True)
+        x = self.second(torch.cat([pooled.expand(-1, -1, k), x], dim=1))    # (BS, dim, k)
+        return x.amax(dim=2).reshape(batch, groups, -1)
+
+
+class PointTokenizer(nn.Module):
+    """points (B, N, 3), features (B, N, F) | None -> :class:`Tokens`.
+
+    feature_channels: F (0 for xyz only); num_groups: S; group_size: k; token_order: "fps" | "hilbert" |
+    "zorder".
+    """
+
+    def __init__(self, feature_channels: int, dim: int, *, num_groups: int, group_size: int,
+                 token_order: Literal["fps", "hilbert", "zorder"] = "fps") -> None:
+        super().__init__()
+        if token_order not in ("fps", "hilbert", "zorder"):
+            raise ValueError(f"PointTokenizer: token_order must be fps, hilbert or zorder, got {token_order!r}")
+        self.feature_channels, self.num_groups, self.group_size = feature_channels, num_groups, group_size
+        self.token_order = token_order
+        self.patch_embed = MiniPointNet(3 + feature_channels, dim)
+        self.pos_embed = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, dim))
+
+    def forward(self, points: torch.Tensor, features: torch.Tensor | None) -> Tokens:
+        batch, num_points, _ = points.shape
+        if num_points < max(self.num_groups, self.group_size):
+            raise ValueError(f"PointTokenizer: {num_points} points cannot make {self.num_groups} groups of "
+                             f"{self.group_size}")
+        if (features is None) != (self.feature_channels == 0) or (
+                features is not None and features.shape != (batch, num_points, self.feature_channels)):
+            raise ValueError(f"PointTokenizer: features must be (B, N, {self.feature_channels}), got "
+                             f"{None if features is None else tuple(features.shape)}")
+        center_idx = farthest_point_sample(points, self.num_groups)          # (B, S), FPS order
+        centers = gather_points(points, center_idx)
+        if self.token_order != "fps":
+            order = curve_order(centers.detach(), self.token_order)
+            centers = gather_points(centers, order)
+        patch_idx = knn(centers, points, self.group_size).idx                # (B, S, k)
+        rel_xyz = gather_points(points, patch_idx) - centers[:, :, None]
+        patches = rel_xyz if features is None else torch.cat([rel_xyz, gather_points(features, patch_idx)], -1)
+        return Tokens(self.patch_embed(patches), self.pos_embed(centers), centers, patch_idx)

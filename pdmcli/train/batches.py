@@ -1,0 +1,87 @@
+"""From a collated data batch to the network's inputs: the condition, and the (t, ε, x_0) of the objective.
+
+The training noise of a sample is a pure function of ``(seed, step, position in the global batch)``: one
+process and K data-parallel processes draw the same numbers, and a resumed run draws what the uninterrupted
+run would have drawn, without any RNG state to carry.
+
+Point clouds are used as stored: the preprocessed clouds are already normalised (split-wide mean and std for
+R2N2, per shape for Pix3D, DESIGN §2), and the reference does not re-centre each object before noising, which
+would also break the camera that maps the normalised cloud onto the image.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import torch
+
+from ..diffusion.seeding import derive_seed
+
+
+class NoisedBatch(NamedTuple):
+    """x0: (B, N, 3) clean clouds; t: (B,) int64 timesteps; noise: (B, N, 3) ε."""
+
+    x0: torch.Tensor
+    t: torch.Tensor
+    noise: torch.Tensor
+
+
+def draw_training_noise(points: torch.Tensor, positions: Sequence[int], step: int, seed: int,
+                        num_train_steps: int, num_points: int, *, stream: str = "train") -> NoisedBatch:
+    """Per-sample t ~ U{0..T-1}, ε ~ N(0, I), and a random subset of ``num_points`` of each cloud's points
+    (all of them, in stored order, when the cloud has exactly ``num_points``).
+
+    points: (B, P, 3) on any device; positions: (B,) each sample's key within its batch. All drawn on CPU from
+    a generator seeded by (stream, seed, step, position), then moved to ``points.device``.
+    """
+    B, P, _ = points.shape
+    if len(positions) != B:
+        raise ValueError(f"draw_training_noise: {len(positions)} positions for a batch of {B}")
+    if num_points > P:
+        raise ValueError(f"the model wants {num_points} points but the clouds have only {P}")
+    ts, eps, idx = [], [], []
+    for pos in positions:
+        g = torch.Generator().manual_seed(derive_seed(stream, seed, step, int(pos)))
+        ts.append(torch.randint(0, num_train_steps, (1,), generator=g))
+        if num_points < P:
+            idx.append(torch.randperm(P, generator=g)[:num_points])
+        eps.append(torch.randn(num_points, 3, generator=g))
+    dev = points.device
+    if idx:
+        gather = torch.stack(idx).to(dev)
+        x0 = torch.gather(points, 1, gather[..., None].expand(-1, -1, 3))
+    else:
+        x0 = points
+    return NoisedBatch(x0.float(), torch.cat(ts).to(dev), torch.stack(eps).to(dev))
+
+
+def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    """Move a collated batch's tensors (and its Camera) to ``device``."""
+    out: dict[str, Any] = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v.to(device, non_blocking=True)
+        elif hasattr(v, "to") and k == "camera":
+            out[k] = v.to(device)
+        else:
+            out[k] = v
+    return out
+
+
+def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_category: bool,
+                         features: torch.Tensor | None = None) -> Any:
+    """The model's ``Condition`` for a collated batch (already on the model's device).
+
+    conditioning ``image``: images (B,3,H,W), features (from ``model.encode_image``, or None to be filled),
+    camera, mask (B,1,H,W), category (B,) when ``use_category``. ``none`` (the prior): None, or a Condition with
+    only ``category`` when ``use_category``.
+    """
+    category = batch.get("category") if use_category else None
+    if conditioning == "none" and category is None:
+        return None
+    from ..models.conditioning import Condition
+
+    if conditioning == "none":
+        return Condition(images=None, features=None, camera=None, mask=None, category=category)
+    return Condition(images=batch["image"], features=features, camera=batch["camera"], mask=batch.get("mask"),
+                     category=category)

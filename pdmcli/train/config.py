@@ -1,0 +1,78 @@
+"""The ``train:`` config section. Defaults are the reference hyper-parameters (DESIGN §4).
+
+No torch import here. The random seed is the run's top-level ``seed`` (42 by default).
+
+Steps: ``steps: 0`` (the default) means ``steps_per_percent x`` the split's percentage, i.e. 10k / 50k / 100k
+steps for 10pct / 50pct / 100pct as in the reference (1pct -> 1k); the prior, trained on all training shapes by
+default, gets the 100pct figure. Any ``steps > 0`` is used as is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation, schedule, precision, validation and checkpointing of ``pdm train``.
+
+    batch_size: the *global* batch (split over ranks under torchrun and over ``grad_accum`` micro-batches).
+    precision: ``auto`` = bf16 autocast on CUDA when supported (else fp16 with loss scaling), fp32 on CPU.
+    val_fraction: share of the training items held out for the validation loss (0 = none).
+    ema_decay: 0 disables the EMA of the weights; > 0 keeps one (sampling then uses it).
+    """
+
+    lr: float = 1e-3
+    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
+    weight_decay: float = 0.05
+    warmup_steps: int = 2000
+    min_lr_ratio: float = 0.0
+    grad_clip: float = 5.0
+    batch_size: int = 16
+    grad_accum: int = 1
+    steps: int = 0
+    steps_per_percent: int = 1000
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
+    ema_decay: float = 0.0
+    val_fraction: float = 0.05
+    val_every: int = 500
+    val_batches: int = 8
+    log_every: int = 10
+    checkpoint_every: int = 1000
+    keep_last: int = 3
+    num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0:
+            raise ValueError(f"train.lr must be > 0, got {self.lr}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"train.betas must be two numbers in [0, 1), got {self.betas}")
+        if self.weight_decay < 0:
+            raise ValueError(f"train.weight_decay must be >= 0, got {self.weight_decay}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"train.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        if self.grad_clip < 0:
+            raise ValueError(f"train.grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
+        for name in ("batch_size", "grad_accum", "steps_per_percent", "val_every", "val_batches", "log_every",
+                     "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "steps", "keep_last", "num_workers"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if self.batch_size % self.grad_accum:
+            raise ValueError(f"train.batch_size {self.batch_size} must be divisible by train.grad_accum "
+                             f"{self.grad_accum}")
+        if self.precision not in ("auto", "fp32", "bf16", "fp16"):
+            raise ValueError(f"train.precision must be auto, fp32, bf16 or fp16, got {self.precision!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"train.ema_decay must be in [0, 1) (0 = no EMA), got {self.ema_decay}")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"train.val_fraction must be in [0, 1), got {self.val_fraction}")
+
+    def resolved_steps(self, percent: float) -> int:
+        """Total optimiser steps for a split of ``percent`` % of the training set (see the module docstring)."""
+        if self.steps:
+            return self.steps
+        return max(1, round(self.steps_per_percent * percent))

@@ -1,0 +1,361 @@
+"""The training loop: ε-MSE on ``x_t = sqrt(ᾱ_t) x_0 + sqrt(1 - ᾱ_t) ε`` (paper §3.4, DESIGN §4).
+
+What a :class:`Trainer` owns, and why it resumes exactly
+---------------------------------------------------------
+* Data order: :class:`~pdmcli.train.sampler.ResumableBatchSampler` — batch ``k`` is a pure function of
+  ``(seed, k)``. Noise, timesteps and point subsets: :func:`~pdmcli.train.batches.draw_training_noise`, a pure
+  function of ``(seed, k, position)``. The DataLoader gets its own generator, so creating it draws nothing
+  from the global RNG.
+* Checkpoints (:mod:`pdmcli.checkpoint`) hold the model, AdamW, the LR schedule, the EMA, the fp16 loss
+  scaler, every global RNG state and the step. A killed run rerun with the same command loads the newest
+  loadable checkpoint, truncates ``metrics.jsonl`` back to it, and continues; on CPU the final weights equal
+  those of an uninterrupted run bit for bit.
+* SIGINT/SIGTERM: the current step finishes, a checkpoint is written, and ``KeyboardInterrupt`` is raised
+  (the runner records "interrupted"; the CLI says to rerun). A second signal stops at once.
+* Data parallel (:mod:`pdmcli.train.distributed`): the loss is computed inside one ``nn.Module``
+  (:class:`DenoisingObjective`) so DDP sees every parameter that takes a gradient (including a trainable
+  image encoder); ranks agree on stopping through the all-reduce of the step loss; only rank 0 writes.
+
+Outputs in ``out_dir``: ``checkpoints/step-XXXXXXXX.pt``, ``metrics.jsonl`` (one record per ``log_every``
+steps: step, loss, lr, it_s, grad_norm, and val_loss when evaluated), and ``model.safetensors`` at the end
+(the EMA weights when an EMA is kept).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+import torch
+from torch import nn
+
+from ..atomic import read_jsonl, write_text, append_jsonl
+from ..checkpoint import (capture_rng, check_architecture, export_safetensors, list_checkpoints, load_latest,
+                          restore_rng, save_checkpoint)
+from ..console import UI
+from ..diffusion.schedulers import DDPMScheduler
+from ..diffusion.seeding import derive_seed
+from .batches import batch_to, condition_from_batch, draw_training_noise
+from .config import TrainConfig
+from .distributed import DistInfo, all_reduce_sum, wrap
+from .ema import EMA
+from .optim import WarmupCosine, build_optimizer, clip_grad_norm
+from .sampler import ResumableBatchSampler
+
+
+class TrainResult(NamedTuple):
+    """step: steps done; loss / val_loss: the last logged values (None if never computed); checkpoint: the
+    newest checkpoint; weights: the exported safetensors (None until training finished)."""
+
+    step: int
+    total_steps: int
+    loss: float | None
+    val_loss: float | None
+    checkpoint: Path | None
+    weights: Path | None
+
+
+class DenoisingObjective(nn.Module):
+    """``mean((ε - model(x_t, t, cond))²)`` for one micro-batch, image features included (so DDP tracks the
+    encoder's parameters too)."""
+
+    def __init__(self, model: nn.Module, scheduler: DDPMScheduler, conditioning: str, use_category: bool):
+        super().__init__()
+        self.model = model
+        self.scheduler = scheduler
+        self.conditioning, self.use_category = conditioning, use_category
+
+    def forward(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+        features = self.model.encode_image(batch["image"]) if self.conditioning == "image" else None
+        cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category,
+                                    features=features)
+        x_t = self.scheduler.add_noise(x0, noise, t)
+        eps = self.model(x_t, t, cond)
+        return (eps.float() - noise).pow(2).mean()
+
+
+def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
+    """Autocast dtype for ``train.precision`` on ``device`` (None = fp32)."""
+    if device.type != "cuda":
+        return None
+    if name == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
+def split_validation(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """(train, val) item indices: a seeded random ``fraction`` of the n items is held out (at least one item
+    when fraction > 0 and n >= 2; never all of them)."""
+    if fraction <= 0 or n < 2:
+        return list(range(n)), []
+    n_val = min(n - 1, max(1, round(fraction * n)))
+    g = torch.Generator().manual_seed(derive_seed("val-split", seed))
+    val = sorted(torch.randperm(n, generator=g)[:n_val].tolist())
+    held = set(val)
+    return [i for i in range(n) if i not in held], val
+
+
+class Trainer:
+    """Train ``model`` on ``dataset`` for ``total_steps`` optimiser steps into ``out_dir``.
+
+    model: a PDM (``model(x_t, t, cond)``, ``encode_image``). dataset: map-style, items as in
+    :class:`pdmcli.data.dataset.PointCloudDataset`; collate: its collate function. conditioning: ``image`` or
+    ``none`` (the prior). num_points: points per cloud fed to the model. checkpoint_state: extra plain
+    values stored in every checkpoint (``config``, ``config_hash``, ``arch`` — the architecture dict that a
+    resume is checked against). val_dataset: a separate validation set (e.g. the data's object-level "val"
+    split); without one, ``cfg.val_fraction`` of the training items is held out (by item: with several views
+    per object, views of one object may fall on both sides).
+    """
+
+    def __init__(self, model: nn.Module, dataset: Any, collate: Callable, *, cfg: TrainConfig,
+                 scheduler: DDPMScheduler, total_steps: int, seed: int, out_dir: str | Path,
+                 conditioning: str, use_category: bool, num_points: int, dist: DistInfo | None = None,
+                 ui: UI | None = None, checkpoint_state: dict[str, Any] | None = None,
+                 val_dataset: Any = None):
+        self.cfg, self.scheduler = cfg, scheduler
+        self.total_steps, self.seed = int(total_steps), int(seed)
+        self.out_dir = Path(out_dir)
+        self.dist = dist or DistInfo()
+        self.device = self.dist.device
+        self.ui = ui or UI()
+        self.model = model.to(self.device)
+        self.dataset, self.collate = dataset, collate
+        self.num_points = int(num_points)
+        self.conditioning, self.use_category = conditioning, use_category
+        self.checkpoint_state = dict(checkpoint_state or {})
+        self.objective = wrap(DenoisingObjective(self.model, scheduler, conditioning, use_category), self.dist)
+        self.optimizer = build_optimizer(self.model, cfg.lr, cfg.betas, cfg.weight_decay)
+        self.lr_schedule = WarmupCosine(self.optimizer, cfg.warmup_steps, self.total_steps, cfg.min_lr_ratio)
+        self.ema = EMA(self.model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+        self.amp_dtype = resolve_precision(cfg.precision, self.device)
+        self.scaler = torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
+        if val_dataset is not None and len(val_dataset) > 0:
+            self.val_dataset = val_dataset
+            self.train_idx, self.val_idx = list(range(len(dataset))), list(range(len(val_dataset)))
+        else:
+            self.val_dataset = dataset
+            self.train_idx, self.val_idx = split_validation(len(dataset), cfg.val_fraction, self.seed)
+        if not self.train_idx:
+            raise ValueError("the training set is empty")
+        self._stop_signal: int | None = None
+
+    # ------------------------------------------------------------------ paths
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.out_dir / "checkpoints"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.out_dir / "metrics.jsonl"
+
+    @property
+    def weights_path(self) -> Path:
+        return self.out_dir / "model.safetensors"
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self, step: int, sampler: ResumableBatchSampler) -> dict[str, Any]:
+        epoch, offset = sampler.position(step)
+        return {
+            **self.checkpoint_state,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "lr_schedule": self.lr_schedule.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            "scaler": self.scaler.state_dict() if self.scaler is not None else None,
+            "rng": capture_rng(),
+            "extra": {"epoch": epoch, "offset": offset, "total_steps": self.total_steps,
+                      "world_size": self.dist.world_size, "seed": self.seed},
+        }
+
+    def _resume(self) -> int:
+        """Load the newest loadable checkpoint (if any); return the step to continue from."""
+        found = load_latest(self.checkpoint_dir, warn=self.ui.warn, map_location=self.device)
+        if found is None:
+            return 0
+        state, path = found
+        if "arch" in self.checkpoint_state and "arch" in state:
+            check_architecture(state["arch"], self.checkpoint_state["arch"], source=str(path))
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.lr_schedule.load_state_dict(state["lr_schedule"])
+        if self.ema is not None and state.get("ema") is not None:
+            self.ema.load_state_dict(state["ema"])
+        if self.scaler is not None and state.get("scaler") is not None:
+            self.scaler.load_state_dict(state["scaler"])
+        restore_rng(state["rng"])
+        step = int(state["step"])
+        if self.dist.is_main:
+            # Drop the metrics the killed run logged after this checkpoint: they will be logged again.
+            kept = [r for r in read_jsonl(self.metrics_path) if int(r.get("step", 0)) <= step]
+            write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
+            self.ui.info(f"[cyan]resume[/cyan] from {path.name} (step {step}/{self.total_steps})")
+        return step
+
+    # ------------------------------------------------------------------ signals
+    @contextlib.contextmanager
+    def _signals(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum, frame):
+            if self._stop_signal is not None:     # second signal: stop now
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+            if self.dist.is_main:
+                self.ui.warn(f"{signal.Signals(signum).name} received: finishing this step, saving a checkpoint "
+                             "(press Ctrl-C again to stop at once)")
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    # ------------------------------------------------------------------ loop
+    def fit(self) -> TrainResult:
+        torch.manual_seed(self.seed)  # overwritten by a checkpoint's RNG state on resume
+        start = self._resume()
+        cfg = self.cfg
+        sampler = ResumableBatchSampler(self.train_idx, cfg.batch_size, self.seed, start_step=start,
+                                        rank=self.dist.rank, world_size=self.dist.world_size,
+                                        grad_accum=cfg.grad_accum)
+        last_ckpt = list_checkpoints(self.checkpoint_dir)[-1] if list_checkpoints(self.checkpoint_dir) else None
+        loss_val: float | None = None
+        val_loss: float | None = None
+        if start >= self.total_steps:
+            return self._finish(start, sampler, last_ckpt, loss_val, val_loss)
+
+        loader = torch.utils.data.DataLoader(
+            self.dataset, batch_sampler=(mb.items for mb in sampler), collate_fn=self.collate,
+            num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(self.seed),
+            persistent_workers=False, pin_memory=self.device.type == "cuda")
+        self.objective.train()
+        step = start
+        window: list[float] = []
+        t_log = time.perf_counter()
+        steps_since_log = 0
+        with self._signals(), self.ui.progress("train", total=self.total_steps) as bar:
+            bar.set_completed(start)
+            step_loss = 0.0
+            for mb, batch in zip(sampler, loader):
+                if mb.accum == 0:
+                    self.optimizer.zero_grad(set_to_none=True)
+                    step_loss = 0.0
+                batch = batch_to(batch, self.device)
+                nb = draw_training_noise(batch["points"], mb.positions, mb.step, self.seed,
+                                         self.scheduler.num_train_steps, self.num_points)
+                last_micro = mb.accum == cfg.grad_accum - 1
+                sync = contextlib.nullcontext() if last_micro or not self.dist.enabled else self.objective.no_sync()
+                with sync:
+                    with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                        enabled=self.amp_dtype is not None):
+                        loss = self.objective(nb.x0, nb.t, nb.noise, batch)
+                    scaled = loss / cfg.grad_accum
+                    (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
+                step_loss += float(loss.detach()) / cfg.grad_accum
+                if not last_micro:
+                    continue
+
+                if self.scaler is not None:
+                    self.scaler.unscale_(self.optimizer)
+                grad_norm = clip_grad_norm(self.model.parameters(), cfg.grad_clip)
+                lr = self.optimizer.param_groups[0]["lr"]
+                if self.scaler is not None:
+                    self.scaler.step(self.optimizer)
+                    self.scaler.update()
+                else:
+                    self.optimizer.step()
+                self.lr_schedule.step()
+                if self.ema is not None:
+                    self.ema.update(self.model)
+                step = mb.step + 1
+                steps_since_log += 1
+
+                # One all-reduce gives the global mean loss and whether any rank was signalled.
+                shared = torch.tensor([step_loss, 1.0 if self._stop_signal is not None else 0.0],
+                                      dtype=torch.float64, device=self.device)
+                shared = all_reduce_sum(shared, self.dist)
+                loss_val = float(shared[0]) / self.dist.world_size
+                stop = bool(shared[1] > 0)
+                window.append(loss_val)
+
+                record: dict[str, Any] | None = None
+                if step % cfg.log_every == 0 or step == self.total_steps or stop:
+                    now = time.perf_counter()
+                    record = {"step": step, "loss": sum(window) / len(window), "lr": lr,
+                              "it_s": steps_since_log / max(now - t_log, 1e-9), "grad_norm": grad_norm,
+                              "time": time.time()}
+                    window, t_log, steps_since_log = [], now, 0
+                if self.val_idx and (step % cfg.val_every == 0 or step == self.total_steps):
+                    val_loss = self.validate()
+                    record = record or {"step": step, "loss": loss_val, "lr": lr, "time": time.time()}
+                    record["val_loss"] = val_loss
+                if record is not None and self.dist.is_main:
+                    append_jsonl(self.metrics_path, record)
+                extra = {"loss": loss_val} if val_loss is None else {"loss": loss_val, "val": val_loss}
+                bar.advance(1, **extra)
+                if step % cfg.checkpoint_every == 0 or step == self.total_steps or stop:
+                    last_ckpt = self._save(step, sampler) or last_ckpt
+                if stop:
+                    if self.dist.is_main:
+                        self.ui.warn(f"interrupted at step {step}/{self.total_steps}; checkpoint "
+                                     f"{last_ckpt.name if last_ckpt else '-'} written; rerun the same command "
+                                     "to resume")
+                    raise KeyboardInterrupt
+                if step >= self.total_steps:
+                    break
+        return self._finish(step, sampler, last_ckpt, loss_val, val_loss)
+
+    def _save(self, step: int, sampler: ResumableBatchSampler) -> Path | None:
+        if not self.dist.is_main:
+            return None
+        return save_checkpoint(self.checkpoint_dir, step, self.state_dict(step, sampler),
+                               keep_last=self.cfg.keep_last)
+
+    def _finish(self, step: int, sampler: ResumableBatchSampler, last_ckpt: Path | None, loss: float | None,
+                val_loss: float | None) -> TrainResult:
+        weights = None
+        if self.dist.is_main:
+            if last_ckpt is None or not last_ckpt.name.endswith(f"{step:08d}.pt"):
+                last_ckpt = self._save(step, sampler)
+            sd = self.ema.shadow if self.ema is not None else self.model.state_dict()
+            meta = {"step": str(step), "ema": str(self.ema is not None)}
+            if "arch" in self.checkpoint_state:
+                meta["arch"] = json.dumps(self.checkpoint_state["arch"])
+            export_safetensors(sd, self.weights_path, metadata=meta)
+            weights = self.weights_path
+        return TrainResult(step, self.total_steps, loss, val_loss, last_ckpt, weights)
+
+    # ------------------------------------------------------------------ validation
+    @torch.no_grad()
+    def validate(self) -> float:
+        """Mean ε-MSE over the held-out items with fixed per-item (t, ε) (comparable across steps), at most
+        ``val_batches`` batches of the per-rank micro-batch size; EMA weights are not swapped in."""
+        module = self.objective.module if hasattr(self.objective, "module") else self.objective
+        was_training = module.training
+        module.eval()
+        bs = max(1, self.cfg.batch_size // (self.dist.world_size * self.cfg.grad_accum))
+        idx = self.val_idx[: bs * self.cfg.val_batches]
+        total, count = 0.0, 0
+        try:
+            for lo in range(0, len(idx), bs):
+                chunk = idx[lo:lo + bs]
+                batch = batch_to(self.collate([self.val_dataset[i] for i in chunk]), self.device)
+                nb = draw_training_noise(batch["points"], chunk, 0, self.seed, self.scheduler.num_train_steps,
+                                         self.num_points, stream="val")
+                with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                    enabled=self.amp_dtype is not None):
+                    loss = module(nb.x0, nb.t, nb.noise, batch)
+                total += float(loss) * len(chunk)
+                count += len(chunk)
+        finally:
+            module.train(was_training)
+        return total / max(count, 1)
+

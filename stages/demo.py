@@ -1,0 +1,124 @@
+"""``pdm demo``: the whole pipeline on built-in synthetic data, sized for a laptop CPU.
+
+synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + DWS) -> eval -> visualize.
+
+Each step is the same command a user would type (run in-process through :func:`pdmcli.cli.run_cli`), so the
+demo exercises exactly the user's code path, and rerunning it skips what is finished and resumes what was
+interrupted. ``--minutes`` scales the training steps from the preset's 10-minute budget (recorded in
+``OUT/demo.json`` so that a rerun with the same budget resumes instead of being refused).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from pdmcli.stage import get_ui
+
+class DemoStage:
+    name = "demo"
+    help = "Run the whole pipeline on built-in synthetic data and print the results table."
+    example = "pdm demo --out runs/demo   (about 10 minutes on 2 CPU cores; rerun resumes)"
+    config_sections: tuple[str, ...] = ()
+    reads: tuple[str, ...] = ()
+    writes = ("OUT/data/", "OUT/run/")
+    no_args_is_help = False
+
+    @property
+    def cli(self):
+        stage = self
+
+        def demo(ctx: typer.Context,
+                 out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the data and the run.")]
+                 = Path("runs/demo"),
+                 minutes: Annotated[float, typer.Option(
+                     "--minutes", "-m", help="Time budget; scales the training steps (preset: 10).")] = 10.0,
+                 preset: Annotated[str, typer.Option(
+                     "--preset", help="Config preset for the run (demo; tiny for a one-minute smoke run).")] = "demo",
+                 per_category: Annotated[Optional[int], typer.Option(
+                     "--per-category", help="Synthetic objects per category (preset default).")] = None) -> None:
+            stage.run_demo(out, minutes=minutes, preset=preset, per_category=per_category, ui=get_ui(ctx))
+
+        return demo
+
+    def run(self, ctx: Any) -> dict[str, Any]:
+        """The demo from a context whose params hold the CLI options (out, minutes, preset, per_category)."""
+        p = ctx.params
+        return self.run_demo(Path(p["out"]), minutes=float(p.get("minutes", 10.0)), preset=p.get("preset", "demo"),
+                             per_category=p.get("per_category"), ui=ctx.ui)
+
+    # ----------------------------------------------------------------------------------------------------------
+    def run_demo(self, out: Path, *, minutes: float, preset: str, per_category: int | None, ui: Any) -> dict:
+        from pdmcli.atomic import write_json
+        from pdmcli.cli import run_cli
+        from pdmcli.config import find_config_file, resolve_config
+        from pdmcli.errors import UserError
+
+        if minutes <= 0:
+            raise UserError(f"--minutes {minutes} must be > 0, e.g. --minutes 10")
+        preset_path = find_config_file(preset)
+        cfg = resolve_config([preset_path])
+        d = cfg.demo
+        n_obj = int(per_category or d.per_category)
+        scale = minutes / d.minutes
+        steps = {"recon": max(10, round(d.recon_steps * scale)), "prior": max(10, round(d.prior_steps * scale))}
+        splits, views = list(d.splits), d.views
+        categories = ",".join(d.categories)
+        out = Path(out)
+        data_dir, run_dir = out / "data", out / "run"
+        plan = {"preset": str(preset_path), "minutes": minutes, "per_category": n_obj, "views": views,
+                "steps": steps, "splits": splits, "categories": categories}
+        previous = out / "demo.json"
+        if previous.is_file():
+            old = json.loads(previous.read_text())
+            if old.get("plan") != plan:
+                raise UserError(f"{out} holds a demo made with other settings ({_plan_diff(old.get('plan', {}), plan)});"
+                                " rerun with the same options, or choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(previous, {"plan": plan})
+        t_start = time.time()
+        timings: dict[str, float] = {}
+
+        def step(label: str, argv: list[str]) -> None:
+            ui.info(f"\n[bold magenta]demo[/bold magenta] [{label}] pdm {' '.join(argv)}")
+            t0 = time.time()
+            code = run_cli(argv + (["--quiet"] if ui.quiet else []))
+            timings[label] = round(time.time() - t0, 1)
+            if code != 0:
+                raise UserError(f"demo step '{label}' failed (exit {code}); fix the message above and rerun "
+                                f"pdm demo --out {out} to resume")
+
+        common = ["--run", str(run_dir), "--config", str(preset_path)]
+        step("synth", ["synth", str(data_dir), "--format", "r2n2", "--categories", categories,
+                       "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed)])
+        step("preprocess", ["preprocess", *common, "--dataset", "r2n2", "--root", str(data_dir)])
+        for split in splits:
+            step(f"train {split}", ["train", *common, "--split", split,
+                                    "--set", f"train.steps={steps['recon']}"])
+        step("train prior", ["train", *common, "--prior", "--set", f"train.steps={steps['prior']}"])
+        for split in splits:
+            step(f"sample {split}", ["sample", *common, "--split", split])
+        step("eval", ["eval", "--run", str(run_dir), "--split", "all"])
+        step("visualize", ["visualize", "--run", str(run_dir), "--split", "all"])
+        total = round(time.time() - t_start, 1)
+        write_json(previous, {"plan": plan, "timings_s": timings, "total_s": total})
+        report = run_dir / "viz" / "index.html"
+        ui.info(f"\n[bold green]demo finished[/bold green] in {total:.0f} s "
+                f"({', '.join(f'{k} {v:.0f}s' for k, v in timings.items())})")
+        summary = run_dir / "eval" / "summary.md"
+        if summary.is_file():
+            ui.info(summary.read_text())
+        ui.info(f"report: {report.resolve()}")
+        return {"report": str(report), "seconds": total}
+
+
+def _plan_diff(old: dict, new: dict) -> str:
+    keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+    return ", ".join(f"{k}: {old.get(k)} -> {new.get(k)}" for k in keys) or "unknown"
+
+
+STAGE = DemoStage()

@@ -1,0 +1,165 @@
+"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the prior when
+``RUN/prior/`` holds a checkpoint and ``sample.dws`` is on).
+
+Outputs ``RUN/<split>/samples/<uid>.ply`` (normalised units, as the training clouds) and ``index.json``:
+``{"split", "sampler", "steps", "dws", "checkpoint", "prior_checkpoint", "objects": [{"uid", "category",
+"seed", "sampler", "steps", "nfe", "seconds", "file"}]}``. ``seconds`` is the wall time of the object's batch
+divided by the batch size. Each object's noise comes from its own generator seeded with (sample.seed, uid), so
+results do not depend on the batch size or on which objects were already done. Resumable: objects listed in
+index.json with their file present are skipped; index.json is rewritten atomically after every batch.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Annotated, Any, Optional
+
+import typer
+
+from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitOption, get_ui
+
+
+class SampleStage:
+    name = "sample"
+    help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
+    example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
+    config_sections = ("sample",)
+    reads = ("data/", "<split>/recon/", "prior/")
+    writes = ("<split>/samples/",)
+
+    @property
+    def cli(self):
+        stage = self
+
+        def sample(ctx: typer.Context, run: RunOption, split: SplitOption = "10pct",
+                   sampler: Annotated[Optional[str], typer.Option(
+                       "--sampler", help="ddpm (the reference, 1000 steps) or ddim.")] = None,
+                   steps: Annotated[Optional[int], typer.Option(
+                       "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
+                   dws: Annotated[Optional[bool], typer.Option(
+                       "--dws/--no-dws", help="Fuse the prior's trajectory (DWS) when RUN/prior exists.")] = None,
+                   limit: Annotated[Optional[int], typer.Option(
+                       "--limit", help="Only the first K test objects (0 = all).")] = None,
+                   config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
+            from pdmcli.data.splits import parse_fraction
+            from pdmcli.runner import execute
+
+            ui = get_ui(ctx)
+            parse_fraction(split)
+            overrides = list(set_ or [])
+            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit)):
+                if value is not None:
+                    overrides.append(f"sample.{key}={value}")
+            if dws is not None:
+                overrides.append(f"sample.dws={'true' if dws else 'false'}")
+            res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
+                          key=f"sample:{split}", params={"split": split}, ui=ui, clean=[f"{split}/samples"])
+            if not res.skipped and res.outputs:
+                o = res.outputs
+                ui.info(f"[green]sampled[/green] {o.get('objects')} objects ({o.get('new')} new, nfe "
+                        f"{o.get('nfe')}) -> {o.get('dir')}")
+
+        return sample
+
+    def run(self, ctx) -> dict[str, Any]:
+        import torch
+
+        from pdmcli.atomic import write_json
+        from pdmcli.configtools import to_dict
+        from pdmcli.data.dataset import PointCloudDataset, collate
+        from pdmcli.diffusion.dws import DWS
+        from pdmcli.diffusion.sampling import sample, scheduler_for
+        from pdmcli.diffusion.seeding import derive_seed, generator_for
+        from pdmcli.geometry.pointcloud import write_ply
+        from pdmcli.runner import resolve_device
+        from pdmcli.checkpoint import list_checkpoints
+        from pdmcli.train.batches import batch_to, condition_from_batch
+        from pdmcli.train.loading import load_trained
+
+        cfg = ctx.config
+        sc = cfg.sample
+        split = ctx.params["split"]
+        device = resolve_device(cfg.device)
+        recon = load_trained(ctx.path(split, "recon"), device, warn=ctx.ui.warn)
+        if recon.arch.conditioning != "image":
+            raise ValueError(f"{recon.path} is not an image-conditioned model")
+        prior = None
+        if sc.dws and list_checkpoints(ctx.path("prior", "checkpoints")):
+            prior = load_trained(ctx.path("prior"), device, warn=ctx.ui.warn)
+            if prior.arch.num_points != recon.arch.num_points:
+                ctx.ui.warn(f"prior has {prior.arch.num_points} points, recon {recon.arch.num_points}: DWS off")
+                prior = None
+        elif sc.dws:
+            ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
+        scheduler = scheduler_for(recon.diffusion, sc)
+        dws = DWS.from_config(sc) if prior is not None else None
+        steps = len(scheduler.timesteps)
+
+        dataset = PointCloudDataset(ctx.path("data"), "test")
+        todo_idx = list(range(len(dataset)))
+        if sc.limit:
+            todo_idx = todo_idx[: sc.limit]
+        out_dir = ctx.path(split, "samples")
+        index_path = out_dir / "index.json"
+        done: dict[str, dict] = {}
+        # Batch size and limit do not change an object's cloud; every other sample setting does.
+        settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit")}
+        settings["checkpoint"] = str(recon.path.name)
+        if index_path.is_file():
+            try:
+                old = json.loads(index_path.read_text(encoding="utf-8"))
+                if old.get("settings") == settings:
+                    for e in old.get("objects", []):
+                        if (out_dir / e["file"]).is_file():
+                            done[e["uid"]] = e
+            except (OSError, json.JSONDecodeError, KeyError, TypeError):
+                ctx.ui.warn(f"{index_path} is unreadable; sampling every object again")
+        uids = dataset.uids
+        todo = [i for i in todo_idx if uids[i] not in done]
+        header = {"settings": settings, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
+                  "dws_schedule": sc.dws_schedule if prior is not None else None,
+                  "checkpoint": str(recon.path.relative_to(ctx.run.path)),
+                  "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None}
+
+        def write_index() -> None:
+            order = {u: k for k, u in enumerate(uids)}
+            objs = sorted(done.values(), key=lambda e: order.get(e["uid"], len(order)))
+            write_json(index_path, {**header, "objects": objs})
+
+        use_cat = recon.arch.num_categories > 0
+        prior_use_cat = prior is not None and prior.arch.num_categories > 0
+        nfe = None
+        with ctx.ui.progress(f"sample {split}", total=len(todo_idx)) as bar:
+            bar.set_completed(len(todo_idx) - len(todo))
+            for lo in range(0, len(todo), sc.batch_size):
+                chunk = todo[lo:lo + sc.batch_size]
+                batch = batch_to(collate([dataset[i] for i in chunk]), device)
+                cond = condition_from_batch(batch, conditioning="image", use_category=use_cat)
+                pcond = (condition_from_batch(batch, conditioning="none", use_category=True)
+                         if prior_use_cat else None)
+                names = batch["uid"]
+                seeds = [derive_seed(sc.seed, u) for u in names]
+                gens = [generator_for(sc.seed, u) for u in names]
+                t0 = time.perf_counter()
+                res = sample(recon.model, scheduler, cond, recon.arch.num_points,
+                             prior=prior.model if prior is not None else None, prior_cond=pcond, dws=dws,
+                             generator=gens)
+                per = (time.perf_counter() - t0) / len(chunk)
+                nfe = res.nfe
+                for b, uid in enumerate(names):
+                    fname = f"{uid}.ply"
+                    write_ply(out_dir / fname, res.points[b].float().cpu())
+                    cat = int(batch["category"][b])
+                    done[uid] = {"uid": uid, "category": dataset.categories[cat], "seed": seeds[b],
+                                 "sampler": sc.sampler, "steps": steps, "nfe": res.nfe, "seconds": round(per, 4),
+                                 "file": fname}
+                write_index()
+                bar.advance(len(chunk))
+        if not todo:
+            write_index()
+        return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
+                "dws": prior is not None, "dir": str(out_dir.relative_to(ctx.run.path))}
+
+
+STAGE = SampleStage()

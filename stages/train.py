@@ -1,0 +1,136 @@
+"""``pdm train``: train the image-conditioned reconstruction model, or (``--prior``) the generative prior.
+
+Outputs: ``RUN/<split>/recon/`` or ``RUN/prior/`` with ``checkpoints/``, ``metrics.jsonl`` and
+``model.safetensors`` (see :mod:`pdmcli.train.trainer`). The prior trains on all training shapes unless
+``--split`` restricts it, with ``model.conditioning`` forced to ``none``. Steps default to 1000 x the split's
+percentage (10k / 50k / 100k for 10 / 50 / 100 %; the prior's default is the 100 % figure). Rerunning an
+interrupted ``pdm train`` with the same command resumes from its last checkpoint; under
+``torchrun --nproc_per_node=K -m pdmcli train ...`` it trains data-parallel with the same global batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, get_ui
+
+DEFAULT_RECON_SPLIT = "10pct"
+DEFAULT_PRIOR_SPLIT = "100pct"
+
+
+def output_dir(split: str, prior: bool) -> str:
+    """Run-directory-relative output folder of a training run."""
+    return "prior" if prior else f"{split}/recon"
+
+
+class TrainStage:
+    name = "train"
+    help = "Train the reconstruction model on a split (or --prior: the unconditional prior)."
+    example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior)"
+    config_sections = ("seed", "data", "model", "diffusion", "train")
+    reads = ("data/",)
+    writes = ("<split>/recon/", "prior/")
+
+    @property
+    def cli(self):
+        stage = self
+
+        def train(ctx: typer.Context, run: RunOption,
+                  split: Annotated[Optional[str], typer.Option(
+                      "--split", help="Training fraction, e.g. 10pct (recon default 10pct; the prior defaults "
+                                      "to all training shapes).")] = None,
+                  prior: Annotated[bool, typer.Option("--prior", help="Train the unconditional generative prior "
+                                                                      "(for DWS) instead.")] = False,
+                  config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
+            from pdmcli.data.splits import parse_fraction
+            from pdmcli.runner import execute
+
+            ui = get_ui(ctx)
+            split_name = split or (DEFAULT_PRIOR_SPLIT if prior else DEFAULT_RECON_SPLIT)
+            parse_fraction(split_name)                       # a bad --split is a UserError before any work
+            key = f"train:prior:{split_name}" if prior else f"train:{split_name}:recon"
+            res = execute(stage, run=run, config_files=config, overrides=set_, force=force, key=key,
+                          params={"split": split_name, "prior": prior}, ui=ui,
+                          clean=[output_dir(split_name, prior)])
+            if not res.skipped and res.outputs:
+                o = res.outputs
+                ui.info(f"[green]trained[/green] {key}: {o.get('step')} steps, loss {o.get('loss')}, "
+                        f"val {o.get('val_loss')} -> {o.get('weights')}")
+
+        return train
+
+    def run(self, ctx) -> dict[str, Any]:
+        import torch
+
+        from pdmcli.configtools import to_dict
+        from pdmcli.data.dataset import PointCloudDataset, collate
+        from pdmcli.data.splits import parse_fraction
+        from pdmcli.diffusion.schedulers import DDPMScheduler
+        from pdmcli.models.pdm import build_model
+        from pdmcli.runner import resolve_device
+        from pdmcli.train import distributed
+        from pdmcli.train.trainer import Trainer
+
+        cfg = ctx.config
+        split, prior = ctx.params["split"], bool(ctx.params["prior"])
+        model_cfg = dataclasses.replace(cfg.model, conditioning="none") if prior else cfg.model
+        info = distributed.init(resolve_device(cfg.device))
+        try:
+            data_dir = ctx.path("data")
+            dataset = PointCloudDataset(data_dir, "train", split)
+            val = PointCloudDataset(data_dir, "val") if float(dataset.index.get("val_fraction", 0) or 0) > 0 else None
+            total = cfg.train.resolved_steps(parse_fraction(split) * 100)
+            d = cfg.diffusion
+            scheduler = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule,
+                                      clip_sample=d.clip_sample, variance=d.variance)
+            torch.manual_seed(cfg.seed)                    # the same initial weights on every rank and rerun
+            model = build_model(model_cfg)
+            out = ctx.path(output_dir(split, prior))
+            state = {"kind": "prior" if prior else "recon", "split": split, "arch": to_dict(model_cfg),
+                     "diffusion": to_dict(cfg.diffusion), "config": to_dict(cfg),
+                     "categories": list(dataset.categories),
+                     "normalization": _normalization(dataset)}
+            trainer = Trainer(model, dataset, collate, cfg=cfg.train, scheduler=scheduler, total_steps=total,
+                              seed=cfg.seed, out_dir=out, conditioning=model_cfg.conditioning,
+                              use_category=model_cfg.num_categories > 0, num_points=model_cfg.num_points,
+                              dist=info, ui=ctx.ui, checkpoint_state=state, val_dataset=val)
+            if info.is_main:
+                ctx.ui.info(f"train {'prior' if prior else 'recon'} on {split}: {len(trainer.train_idx)} items "
+                            f"({len(trainer.val_idx)} for validation), {total} steps, batch "
+                            f"{cfg.train.batch_size}, device {info.device}, world {info.world_size}")
+            res = trainer.fit()
+        finally:
+            distributed.shutdown()
+        rel = lambda p: str(Path(p).relative_to(ctx.run.path)) if p else None  # noqa: E731
+        return {"step": res.step, "loss": _round(res.loss), "val_loss": _round(res.val_loss),
+                "checkpoint": rel(res.checkpoint), "weights": rel(res.weights)}
+
+
+def _normalization(dataset, max_files: int = 32) -> dict[str, Any] | None:
+    """The median (mean, scale) that maps the training clouds' normalised units back to the dataset's, read
+    from up to ``max_files`` preprocessed samples (R2N2: one split-wide value; Pix3D: per shape, so the median
+    is a typical one). Stored in checkpoints for ``pdm reconstruct``'s default camera."""
+    import numpy as np
+
+    means, scales = [], []
+    for row in dataset.rows[:max_files]:
+        try:
+            with np.load(dataset.data_dir / row["file"], allow_pickle=False) as z:
+                means.append(np.asarray(z["norm_mean"], dtype=np.float64))
+                scales.append(float(z["norm_scale"]))
+        except (OSError, KeyError, ValueError):
+            continue
+    if not scales:
+        return None
+    return {"mean": [float(v) for v in np.median(np.stack(means), axis=0)], "scale": float(np.median(scales))}
+
+
+def _round(x: float | None) -> float | None:
+    return None if x is None else round(float(x), 6)
+
+
+STAGE = TrainStage()

@@ -1,0 +1,133 @@
+"""DWS weights and fusion on hand-made tensors, the schedules on several grids, and DWS inside the loop."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from pdmcli.diffusion.config import SampleConfig
+from pdmcli.diffusion.dws import DWS, FusionWindow, dws_fuse, dws_weights, dws_weights_naive
+from pdmcli.diffusion.sampling import sample
+from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler
+
+
+def test_weights_hand_values():
+    x_r = torch.zeros(1, 3, 3)
+    x_g = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]]])
+    w = dws_weights(x_g, x_r, delta=1.0)
+    expect = torch.tensor([[0.5, 1 / (1 + math.exp(-1)), 1 / (1 + math.exp(-3))]])
+    torch.testing.assert_close(w, expect)
+    torch.testing.assert_close(dws_weights(x_g, x_r, delta=0.0), torch.full((1, 3), 0.5))
+
+
+def test_weights_match_naive_twin():
+    g = torch.Generator().manual_seed(0)
+    x_g, x_r = torch.randn(2, 7, 3, generator=g), torch.randn(2, 7, 3, generator=g)
+    for delta in (0.5, 1.0, 4.0):
+        torch.testing.assert_close(dws_weights(x_g, x_r, delta), dws_weights_naive(x_g, x_r, delta))
+
+
+def test_fuse_hand_values_and_invariants():
+    x_r = torch.tensor([[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]])
+    x_g = torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    out = dws_fuse(x_g, x_r, delta=1.0)
+    w = 1 / (1 + math.exp(-4.0))
+    torch.testing.assert_close(out, torch.tensor([[[0.0, 0.0, 0.0], [(1 - w) * 2.0, 0.0, 0.0]]]))
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(1, 50, 3, generator=g), torch.randn(1, 50, 3, generator=g)
+    torch.testing.assert_close(dws_fuse(a, a, 3.0), a)                 # agreeing branches are unchanged
+    f = dws_fuse(a, b, 1.0)
+    # The fused point lies on the segment, at least half-way towards the prior's point.
+    along = ((f - b) * (a - b)).sum(-1) / (a - b).pow(2).sum(-1)
+    assert bool((along >= 0.5 - 1e-6).all() and (along <= 1 + 1e-6).all())
+    with pytest.raises(ValueError):
+        dws_weights(a, b[:, :10], 1.0)
+
+
+def test_reference_windows_on_full_ddpm_grid():
+    s = DDPMScheduler()
+    s.set_timesteps(1000)
+    wins = DWS.reference().windows(s.timesteps, 1000)
+    assert wins == [FusionWindow(63, 16), FusionWindow(127, 16), FusionWindow(871, 16), FusionWindow(935, 16),
+                    FusionWindow(967, 16)]
+    assert [int(s.timesteps[w.start]) for w in wins] == [936, 872, 128, 64, 32]
+    assert DWS.reference().prior_steps(s.timesteps, 1000) == 80
+
+
+def test_paper_windows_cover_the_whole_grid():
+    s = DDPMScheduler()
+    s.set_timesteps(1000)
+    wins = DWS.paper().windows(s.timesteps, 1000)
+    assert wins[0] == FusionWindow(0, 32) and wins[-1] == FusionWindow(992, 8)
+    assert sum(w.length for w in wins) == 1000 and len(wins) == 32
+
+
+def test_windows_mapped_onto_ddim_grid():
+    s = DDIMScheduler()
+    s.set_timesteps(50)                    # trailing: 999, 979, ..., 19 (stride 20)
+    wins = DWS.reference().windows(s.timesteps, 1000)
+    # 16 training steps -> round(16 * 50 / 1000) = 1 grid step; each milestone starts at the first grid
+    # timestep <= it: 936 -> 919 (index 4), 872 -> 859 (7), 128 -> 119 (44), 64 -> 59 (47), 32 -> 19 (49).
+    assert wins == [FusionWindow(4, 1), FusionWindow(7, 1), FusionWindow(44, 1), FusionWindow(47, 1),
+                    FusionWindow(49, 1)]
+    # Overlapping windows are pushed back, windows past the grid are dropped.
+    custom = DWS("reference", (999, 990, 5), 100, 32, 1.0)
+    s.set_timesteps(10)                    # 999, 899, ..., 99 ; window = 1 grid step
+    assert custom.windows(s.timesteps, 1000) == [FusionWindow(0, 1), FusionWindow(1, 1)]
+    cfg = SampleConfig(dws_schedule="paper", dws_every=100, dws_delta=2.0)
+    d = DWS.from_config(cfg)
+    assert d.schedule == "paper" and d.delta == 2.0
+    assert d.windows(s.timesteps, 1000) == [FusionWindow(i, 1) for i in range(10)]
+
+
+class Const(torch.nn.Module):
+    """A stub ε-predictor that returns a constant (so the trajectory is computable by hand)."""
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+        self.calls = 0
+        self.param = torch.nn.Parameter(torch.zeros(()))
+
+    def encode_image(self, images):
+        return None
+
+    def forward(self, x, t, cond):
+        self.calls += 1
+        return torch.full_like(x, self.value)
+
+
+def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
+    s = DDIMScheduler(eta=0.0)
+    s.set_timesteps(20)
+    recon, prior = Const(0.1), Const(-0.3)
+    dws = DWS("reference", (700, 100), 100, 32, 1.0)     # window = 2 grid steps
+    xT = torch.randn(2, 16, 3, generator=torch.Generator().manual_seed(0))
+    res = sample(recon, s, None, 16, prior=prior, dws=dws, x_T=xT)
+    wins = dws.windows(s.timesteps, 1000)
+    assert [w.length for w in wins] == [2, 2]
+    assert res.nfe == 20 + 4 and recon.calls == 20 and prior.calls == 4
+    # Hand-rolled reference of the same schedule.
+    x = xT.clone()
+    starts = {w.start: w.length for w in wins}
+    i = 0
+    while i < 20:
+        if i in starts:
+            xr, xg = x.clone(), x.clone()
+            for j in range(i, i + starts[i]):
+                t = int(s.timesteps[j])
+                xr = s.step(torch.full_like(xr, 0.1), t, xr)
+                xg = s.step(torch.full_like(xg, -0.3), t, xg)
+            w = torch.sigmoid((xg - xr).pow(2).sum(-1, keepdim=True))
+            x = w * xg + (1 - w) * xr
+            i += starts[i]
+        else:
+            x = s.step(torch.full_like(x, 0.1), int(s.timesteps[i]), x)
+            i += 1
+    torch.testing.assert_close(res.points, x)
+    without = sample(recon, s, None, 16, x_T=xT)
+    assert without.nfe == 20 and not torch.allclose(without.points, res.points)
+    with pytest.raises(ValueError):
+        sample(recon, s, None, 16, prior=prior, x_T=xT)

@@ -1,0 +1,305 @@
+"""Trainer pieces (sampler, optimiser, schedule, EMA, noise) and the loop itself on a stub denoiser; the real
+``python -m pdmcli train`` (loss falls, SIGKILL + resume = bit-identical weights) at the end."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from pdmcli.atomic import read_jsonl
+from pdmcli.checkpoint import list_checkpoints, load_checkpoint
+from pdmcli.diffusion.schedulers import DDPMScheduler
+from pdmcli.train.batches import draw_training_noise
+from pdmcli.train.config import TrainConfig
+from pdmcli.train.ema import EMA
+from pdmcli.train.optim import WarmupCosine, build_optimizer, split_decay_parameters, warmup_cosine
+from pdmcli.train.sampler import ResumableBatchSampler
+from pdmcli.train.trainer import Trainer, split_validation
+
+
+# ----------------------------------------------------------------------------------------------- stubs
+class StubDenoiser(nn.Module):
+    """A per-point MLP with a time embedding and a pooled global feature: enough to learn a tiny set."""
+
+    def __init__(self, num_train_steps: int = 1000, width: int = 32, batchnorm: bool = False):
+        super().__init__()
+        self.t_embed = nn.Embedding(num_train_steps, 8)
+        self.inp = nn.Linear(3 + 8, width)
+        self.norm = nn.BatchNorm1d(width) if batchnorm else nn.LayerNorm(width)
+        self.out = nn.Linear(2 * width, 3)
+
+    def encode_image(self, images):
+        return None
+
+    def forward(self, x, t, cond):
+        B, N, _ = x.shape
+        h = self.inp(torch.cat([x, self.t_embed(t)[:, None].expand(B, N, 8)], -1))
+        h = self.norm(h.transpose(1, 2)).transpose(1, 2) if isinstance(self.norm, nn.BatchNorm1d) else self.norm(h)
+        h = torch.relu(h)
+        return self.out(torch.cat([h, h.mean(1, keepdim=True).expand_as(h)], -1))
+
+
+class CloudSet(torch.utils.data.Dataset):
+    """n tiny clouds (rings of different radii); ``fail_at`` raises / ``signal_at`` SIGINTs the process on the
+    k-th item read (simulating a crash / a Ctrl-C)."""
+
+    def __init__(self, n: int = 12, points: int = 64, fail_at: int = -1, signal_at: int = -1):
+        g = torch.Generator().manual_seed(0)
+        ang = torch.rand(n, points, generator=g) * 2 * math.pi
+        r = torch.linspace(0.5, 1.5, n)[:, None]
+        self.clouds = torch.stack([r * ang.cos(), r * ang.sin(), 0.1 * torch.randn(n, points, generator=g)], -1)
+        self.reads, self.fail_at, self.signal_at = 0, fail_at, signal_at
+
+    def __len__(self):
+        return len(self.clouds)
+
+    def __getitem__(self, i):
+        self.reads += 1
+        if self.reads == self.fail_at:
+            raise RuntimeError("simulated crash")
+        if self.reads == self.signal_at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return {"points": self.clouds[i], "category": torch.tensor(0), "uid": f"obj{i}"}
+
+
+def collate(items):
+    return {"points": torch.stack([it["points"] for it in items]),
+            "category": torch.stack([it["category"] for it in items]), "uid": [it["uid"] for it in items]}
+
+
+def make_trainer(out, dataset, total=12, **cfg):
+    base = dict(lr=1e-2, warmup_steps=3, batch_size=4, val_fraction=0.2, val_every=4, log_every=1,
+                checkpoint_every=4, keep_last=10)
+    base.update(cfg)
+    torch.manual_seed(0)
+    model = StubDenoiser()
+    return Trainer(model, dataset, collate, cfg=TrainConfig(**base), scheduler=DDPMScheduler(), total_steps=total,
+                   seed=7, out_dir=out, conditioning="none", use_category=False, num_points=48,
+                   checkpoint_state={"arch": {"kind": "stub"}})
+
+
+def weights(trainer):
+    return {k: v.clone() for k, v in trainer.model.state_dict().items()}
+
+
+# ----------------------------------------------------------------------------------------------- pieces
+def test_sampler_is_pure_function_of_step_and_splits_ranks():
+    idx = list(range(10, 17))                          # 7 items, batch 4: epochs wrap inside batches
+    s = ResumableBatchSampler(idx, 4, seed=3)
+    stream = [s.global_batch(k) for k in range(7)]     # 28 items = 4 epochs
+    flat = [i for b in stream for i in b]
+    for e in range(4):
+        assert sorted(flat[7 * e:7 * e + 7]) == idx    # each epoch is a permutation
+    assert flat[:7] != flat[7:14]
+    resumed = ResumableBatchSampler(idx, 4, seed=3, start_step=3)
+    it = iter(resumed)
+    assert next(it).items == stream[3]
+    # Two ranks with two accumulation steps each partition the same global batch, positions included.
+    parts = [ResumableBatchSampler(idx, 4, seed=3, rank=r, world_size=2, grad_accum=2) for r in (0, 1)]
+    mbs = [p.micro_batch(5, a) for p in parts for a in (0, 1)]
+    assert [i for m in mbs for i in m.items] == stream[5]
+    assert [p for m in mbs for p in m.positions] == [0, 1, 2, 3]
+    assert s.position(2) == (1, 1)
+    with pytest.raises(ValueError):
+        ResumableBatchSampler(idx, 4, seed=3, world_size=3)
+
+
+def test_training_noise_keyed_by_position():
+    pts = torch.randn(3, 20, 3)
+    a = draw_training_noise(pts, [0, 1, 2], step=5, seed=1, num_train_steps=1000, num_points=8)
+    b = draw_training_noise(pts[1:2], [1], step=5, seed=1, num_train_steps=1000, num_points=8)
+    torch.testing.assert_close(a.noise[1:2], b.noise, rtol=0, atol=0)
+    torch.testing.assert_close(a.x0[1:2], b.x0, rtol=0, atol=0)
+    assert a.t[1] == b.t[0]
+    # The subset is made of the cloud's own points, without repeats.
+    rows = {tuple(p.tolist()) for p in pts[1]}
+    assert all(tuple(p.tolist()) in rows for p in a.x0[1]) and len({tuple(p.tolist()) for p in a.x0[1]}) == 8
+    c = draw_training_noise(pts, [0, 1, 2], step=6, seed=1, num_train_steps=1000, num_points=8)
+    assert not torch.equal(a.noise, c.noise)
+
+
+def test_no_decay_groups():
+    m = StubDenoiser()
+    decay, no_decay = split_decay_parameters(m)
+    names = {id(p): n for n, p in m.named_parameters()}
+    assert sorted(names[id(p)] for p in decay) == ["inp.weight", "out.weight"]
+    assert "t_embed.weight" in {names[id(p)] for p in no_decay} and "norm.weight" in {names[id(p)] for p in no_decay}
+    opt = build_optimizer(m, 1e-3, (0.95, 0.999), 0.05)
+    assert [g["weight_decay"] for g in opt.param_groups] == [0.05, 0.0]
+    assert opt.param_groups[0]["betas"] == (0.95, 0.999)
+
+
+def test_warmup_cosine_values_and_state_round_trip():
+    assert warmup_cosine(0, 4, 20) == pytest.approx(0.25)
+    assert warmup_cosine(3, 4, 20) == pytest.approx(1.0)
+    assert warmup_cosine(12, 4, 20) == pytest.approx(0.5)          # half-way through the cosine
+    assert warmup_cosine(20, 4, 20, min_ratio=0.1) == pytest.approx(0.1)
+    p = nn.Parameter(torch.zeros(2))
+    opt = torch.optim.AdamW([p], lr=1.0)
+    sch = WarmupCosine(opt, 4, 20)
+    for _ in range(7):
+        opt.step()
+        sch.step()
+    opt2 = torch.optim.AdamW([p], lr=1.0)
+    sch2 = WarmupCosine(opt2, 4, 20)
+    sch2.load_state_dict(sch.state_dict())
+    assert opt2.param_groups[0]["lr"] == pytest.approx(warmup_cosine(7, 4, 20))
+    opt.step(), sch.step(), opt2.step(), sch2.step()
+    assert opt2.param_groups[0]["lr"] == opt.param_groups[0]["lr"]
+
+
+def test_ema_update_formula():
+    m = nn.Linear(2, 1, bias=False)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    ema = EMA(m, decay=0.9)
+    with torch.no_grad():
+        m.weight.fill_(3.0)
+    ema.update(m)                                     # d = min(0.9, 2/11)
+    d = 2 / 11
+    torch.testing.assert_close(ema.shadow["weight"], torch.full((1, 2), d * 1 + (1 - d) * 3))
+
+
+def test_split_validation():
+    train, val = split_validation(20, 0.1, seed=1)
+    assert len(val) == 2 and sorted(train + val) == list(range(20))
+    assert split_validation(20, 0.1, seed=1) == (train, val)
+    assert split_validation(1, 0.5, seed=1) == ([0], [])
+
+
+# ----------------------------------------------------------------------------------------------- loop
+def test_loss_falls_and_metrics_are_written(tmp_path):
+    tr = make_trainer(tmp_path, CloudSet(), total=120, checkpoint_every=1000, val_every=40)
+    res = tr.fit()
+    recs = read_jsonl(tmp_path / "metrics.jsonl")
+    assert [r["step"] for r in recs] == list(range(1, 121))
+    first = sum(r["loss"] for r in recs[:10]) / 10
+    last = sum(r["loss"] for r in recs[-10:]) / 10
+    assert last < 0.7 * first
+    vals = [r["val_loss"] for r in recs if "val_loss" in r]
+    assert len(vals) == 3 and max(vals) < 0.7 * first           # the held-out loss fell too
+    assert res.step == 120 and res.weights.is_file() and res.checkpoint.name == "step-00000120.pt"
+    assert {"step", "loss", "lr", "it_s", "grad_norm"} <= set(recs[0])
+    assert recs[0]["lr"] == pytest.approx(1e-2 / 3)                # warm-up
+
+
+def test_resume_after_crash_gives_identical_weights(tmp_path):
+    ref = make_trainer(tmp_path / "a", CloudSet(), total=12)
+    ref.fit()
+    want = weights(ref)
+    # Crash while reading the 27th item (during step 7; checkpoint 4 exists).
+    crashed = make_trainer(tmp_path / "b", CloudSet(fail_at=27), total=12)
+    with pytest.raises(RuntimeError):
+        crashed.fit()
+    assert [p.name for p in list_checkpoints(tmp_path / "b" / "checkpoints")] == ["step-00000004.pt"]
+    again = make_trainer(tmp_path / "b", CloudSet(), total=12)
+    again.fit()
+    for k, v in weights(again).items():
+        assert torch.equal(v, want[k]), k
+    assert [r["step"] for r in read_jsonl(tmp_path / "b" / "metrics.jsonl")] == list(range(1, 13))
+    assert read_jsonl(tmp_path / "b" / "metrics.jsonl")[-1]["loss"] == read_jsonl(
+        tmp_path / "a" / "metrics.jsonl")[-1]["loss"]
+
+
+def test_sigint_finishes_step_saves_and_resumes_identically(tmp_path):
+    ref = make_trainer(tmp_path / "a", CloudSet(), total=10, ema_decay=0.9, grad_accum=2)
+    ref.fit()
+    want = weights(ref)
+    tr = make_trainer(tmp_path / "b", CloudSet(signal_at=18), total=10, ema_decay=0.9, grad_accum=2)
+    with pytest.raises(KeyboardInterrupt):
+        tr.fit()
+    names = [p.name for p in list_checkpoints(tmp_path / "b" / "checkpoints")]
+    assert names[-1] == "step-00000005.pt"             # the step in flight was finished and saved
+    ck = load_checkpoint(tmp_path / "b" / "checkpoints" / names[-1])
+    assert ck["ema"] is not None and ck["extra"]["total_steps"] == 10
+    again = make_trainer(tmp_path / "b", CloudSet(), total=10, ema_decay=0.9, grad_accum=2)
+    res = again.fit()
+    for k, v in weights(again).items():
+        assert torch.equal(v, want[k]), k
+    for k, v in again.ema.shadow.items():
+        assert torch.equal(v, ref.ema.shadow[k]), k
+    assert res.step == 10
+
+
+def test_architecture_mismatch_is_refused(tmp_path):
+    from pdmcli.errors import CheckpointError
+
+    make_trainer(tmp_path, CloudSet(), total=4).fit()
+    torch.manual_seed(0)
+    other = Trainer(StubDenoiser(), CloudSet(), collate, cfg=TrainConfig(batch_size=4, log_every=1),
+                    scheduler=DDPMScheduler(), total_steps=8, seed=7, out_dir=tmp_path, conditioning="none",
+                    use_category=False, num_points=48, checkpoint_state={"arch": {"kind": "other"}})
+    with pytest.raises(CheckpointError):
+        other.fit()
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        TrainConfig(batch_size=6, grad_accum=4)
+    with pytest.raises(ValueError):
+        TrainConfig(betas=[0.9])
+    assert TrainConfig().resolved_steps(10) == 10_000 and TrainConfig().resolved_steps(100) == 100_000
+    assert TrainConfig(steps=7).resolved_steps(10) == 7
+
+
+# ----------------------------------------------------------------------------------------------- real CLI
+_LAUNCH = ("import sys, typer; from stages.train import STAGE\n"
+           "app = typer.Typer(); app.command('train')(STAGE.cli); app.command('x')(lambda: None)\n"
+           "app(sys.argv[1:])\n")
+
+
+def _train_cmd(run: Path, steps: int) -> list[str]:
+    """``python -m pdmcli train ...`` when the stage is registered; else the same Typer command, launched
+    directly (before the entry point exists)."""
+    from importlib.metadata import entry_points
+
+    from test_sample import TINY
+
+    args = ["train", "--run", str(run), "--split", "100pct", "--prior"]
+    for s in TINY + [f"train.steps={steps}", "train.checkpoint_every=3", "train.val_every=100"]:
+        args += ["--set", s]
+    if any(e.name == "train" for e in entry_points(group="pdmcli.stages")):
+        return [sys.executable, "-m", "pdmcli"] + args
+    return [sys.executable, "-c", _LAUNCH] + args
+
+
+def test_sigkill_then_rerun_gives_bit_identical_weights(tmp_path):
+    import shutil
+
+    from test_sample import build_trained_run
+
+    data = build_trained_run() / "data"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+    runs = {}
+    for name in ("whole", "killed"):
+        runs[name] = tmp_path / name
+        shutil.copytree(data, runs[name] / "data")
+    STEPS = 12
+    subprocess.run(_train_cmd(runs["whole"], STEPS), check=True, env=env, capture_output=True, timeout=300)
+    proc = subprocess.Popen(_train_cmd(runs["killed"], STEPS), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckdir = runs["killed"] / "prior" / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (ckdir / "step-00000006.pt").exists() and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    done_before = [p.name for p in list_checkpoints(ckdir)]
+    assert done_before and "step-00000012.pt" not in done_before, f"not killed mid-run: {done_before}"
+    r = subprocess.run(_train_cmd(runs["killed"], STEPS), env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a = load_checkpoint(runs["whole"] / "prior" / "checkpoints" / "step-00000012.pt")
+    b = load_checkpoint(ckdir / "step-00000012.pt")
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    steps = [rec["step"] for rec in read_jsonl(runs["killed"] / "prior" / "metrics.jsonl")]
+    assert steps == list(range(1, STEPS + 1))
