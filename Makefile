@@ -23,12 +23,13 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# Every bench script in quick mode (< 10 min on 2 shared CPU cores; full sizes: see docs/benchmarks.md).
+# One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
-	$(BIN)/python bench/ops.py
-	$(BIN)/python bench/data.py
-	$(BIN)/python bench/model.py
-	$(BIN)/python bench/train.py
-	$(BIN)/python bench/sampling.py
+	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
+	for script in ops data model flops train sampling bench_eval_viz; do \
+	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
+	done
 
 clean-venv:
 	rm -rf $(VENV)

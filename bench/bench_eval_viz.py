@@ -1,20 +1,24 @@
 """Speed of the eval metrics and the splatter, against their naive twins, measured in this process.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_eval_viz.py [--points 4096] [--repeat 3]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_eval_viz.py [--points 4096] [--repeat 3] [--quick]
 
 Prints the machine, then per-object scoring time of a 4096-vs-4096 pair (k-d tree and torch backends vs the
 brute-force numpy twin) and the time to splat one 4096-point cloud into a 192 px image (vectorised vs the
-per-point loop), with ratios.
+per-point loop), with ratios. Scoring and splatting are CPU code (``--device`` accepts cpu only);
+``--quick`` takes 1 repeat.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def best_of(fn, repeat: int) -> float:
@@ -27,19 +31,21 @@ def best_of(fn, repeat: int) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    from _machine import add_common_args, describe
+
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--points", type=int, default=4096)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
+    if args.device != "cpu":
+        raise SystemExit("bench/bench_eval_viz.py measures CPU code; use --device cpu")
+    if args.quick:
+        args.repeat = 1
 
-    import torch
-
-    from pdmcli.eval.efficiency import device_name
     from pdmcli.eval.metrics import score_clouds, score_clouds_naive
     from pdmcli.viz.splat import splat, splat_naive
 
-    print(f"machine: {device_name('cpu')}, python {platform.python_version()}, torch {torch.__version__}, "
-          f"torch threads {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', '-')}")
+    print(describe("cpu"))
     rng = np.random.default_rng(0)
     n = args.points
     pred, gt = rng.normal(size=(n, 3)) * 0.4, rng.normal(size=(n, 3)) * 0.4

@@ -1,37 +1,24 @@
 """Data pipeline speed: synthetic-dataset generation (and, later, preprocessing).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/data.py [--quick]
+    OMP_NUM_THREADS=1 .venv/bin/python bench/data.py [--quick] [--device cpu]
 
 Each measurement is one function returning a dict of figures; ``main`` prints them with the machine
 description. Ratios are against a baseline measured in the same process (workers=1, or the naive twin).
 Objects/s include the worker start-up (spawn imports torch in every worker), as a user would see them.
+The data pipeline runs on the CPU only; ``--device`` is accepted for a uniform interface (cuda is refused).
+``--quick`` (``make bench``): 2 objects per category instead of 4.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def machine_description() -> str:
-    import numpy
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            cpu = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return (f"{cpu}; {os.cpu_count()} cores; python {platform.python_version()}; torch {torch.__version__}; "
-            f"numpy {numpy.__version__}; device cpu; OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 
 def bench_render(repeats: int = 5) -> dict[str, float]:
@@ -108,11 +95,13 @@ def bench_preprocess(fmt: str, per_category: int, workers_list=(1, 2), views: st
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer objects")
-    args = parser.parse_args()
+    from _machine import add_common_args, describe
+
+    args = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args()
+    if args.device != "cpu":
+        raise SystemExit("bench/data.py measures the CPU data pipeline; use --device cpu")
     n = 2 if args.quick else 4
-    print(f"machine: {machine_description()}")
+    print(describe("cpu"))
     r = bench_render()
     print(f"render 137x137, {int(r['faces'])} faces: {r['render_ms_ss2']:.1f} ms (2x supersampling), "
           f"{r['render_ms_ss1']:.1f} ms (none); rasterize {r['rasterize_ms']:.1f} ms vs naive "

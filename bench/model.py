@@ -1,6 +1,6 @@
 """Speed of the PDM network's parts, with ratios against baselines measured in this process.
 
-    .venv/bin/python bench/model.py [--device cpu|cuda] [--repeat 3] [--batch B]
+    .venv/bin/python bench/model.py [--device cpu|cuda] [--quick] [--repeat 3] [--batch B]
 
 1. Selective scan, L=128, d_inner=768, d_state=16, B=16, forward+backward: the chunked parallel scan vs the
    sequential reference (target >= 5x), vs mambapy's pscan when importable (``PYTHONPATH`` to an unpacked
@@ -11,18 +11,19 @@
 4. PDM-S forward+backward at 4096 vs 16384 points, batch B/2 (target <= 4.5x).
 
 Every figure is the best of ``--repeat`` runs (fewer for the big models); timings on a shared machine are noisy.
+``--quick`` (what ``make bench`` runs): 1 repeat, B=1 for the full denoisers, PDM-S only in 2 and 4, the
+1024-token mixer figure skipped. FLOP counts and the fraction of the machine's matmul rate: bench/flops.py.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def best_of(fn, repeat: int, sync=lambda: None) -> float:
@@ -37,28 +38,17 @@ def best_of(fn, repeat: int, sync=lambda: None) -> float:
     return min(times)
 
 
-def machine(torch, device) -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    gpu = f", GPU {torch.cuda.get_device_name()}" if device == "cuda" else ""
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
-            f"device {device}{gpu}")
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--device", default="cpu")
+    from _machine import add_common_args, describe, resolve, sync as _sync
+
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--batch", type=int, default=None,
                     help="batch of the full-denoiser figures (default 16 on CUDA, 2 on CPU: B=16 of PDM-B takes "
                          "minutes per step on a 2-core CPU)")
     args = ap.parse_args()
+    if args.quick:
+        args.repeat = 1
 
     import torch
 
@@ -69,9 +59,12 @@ def main() -> None:
     from pdmcli.models.pdm import build_model
     from pdmcli.models.selective_scan import selective_scan_parallel, selective_scan_ref
 
-    dev = torch.device(args.device)
-    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
-    print(machine(torch, dev.type))
+    dev = resolve(args.device)
+
+    def sync():
+        _sync(dev)
+
+    print(describe(args.device))
     torch.manual_seed(0)
 
     # ------------------------------------------------------------------ 1. selective scan
@@ -130,12 +123,13 @@ def main() -> None:
         return lambda: model(x, t, cond).square().mean().backward()
 
     big_reps = 1 if dev.type == "cpu" else args.repeat
-    batch = args.batch or (16 if dev.type == "cuda" else 2)
+    batch = args.batch or (16 if dev.type == "cuda" else (1 if args.quick else 2))
+    presets = ("S",) if args.quick and dev.type == "cpu" else ("B", "S")
 
     # ------------------------------------------------------------------ 2. full denoiser
     print(f"[denoiser] forward+backward, B={batch}, N=4096, encoder cnn (best of {big_reps})")
     t_s4096 = None
-    for preset in ("B", "S"):
+    for preset in presets:
         model = build_model(ModelConfig(preset=preset)).to(dev).train()
         t_model = best_of(model_step(model, batch, 4096), big_reps, sync)
         print(f"  PDM-{preset}  {t_model:8.2f} s")
@@ -143,7 +137,7 @@ def main() -> None:
 
     # ------------------------------------------------------------------ 3. SSM vs attention, one block
     print("[mixer] one PDM-B block (dim 384, LGA on), forward+backward, B=4")
-    for tokens in (128, 1024):
+    for tokens in ((128,) if args.quick else (128, 1024)):
         times = {}
         for mixer in ("mamba", "attention"):
             cfg = ModelConfig(mixer=mixer, num_groups=tokens)

@@ -1,87 +1,142 @@
-"""Per-sample wall time and network evaluations (NFE) of the samplers, with and without DWS.
+"""The samplers' speed/quality curve: per-sample wall time, network evaluations (NFE) and the CD/F1 each
+sampler reaches on the same test objects, for ddpm-1000 and ddim-{25,50,100}, each without and with DWS.
 
-Configurations: ddpm-1000 and ddim-{25,50,100}, each plain and with DWS (reference schedule: milestones
-936/872/128/64/32, 16-step windows mapped onto the grid). Batch 1, one image-conditioned model and one prior
-of the same size. By default both are the *tiny* architecture (dim 32, depth 2) with random weights: wall
-time and NFE do not depend on the weights; ``--checkpoint RUN/10pct/recon`` and ``--prior RUN/prior`` time
-trained ones instead. The baseline of the printed ratios is ddpm-1000 without DWS, measured in this process.
+    .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
 
-    python bench/sampling.py [--points 1024] [--configs ddpm-1000,ddim-25,ddim-50,ddim-100] [--device auto]
+``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/prior``); without ``--run`` the script
+trains a demo-preset model and prior for a few steps in its own temporary run first (stated in the output).
+Each configuration is the real CLI (``pdm sample --limit K --set sample.batch_size=1`` then ``pdm eval``) in
+a scratch run that links the trained run's data, checkpoints and prior, so the wall time per sample is the
+sampling stage's own measurement (one whole sampling call per object at batch 1, prior steps included). The
+DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the first ``--ddpm-limit``
+(1000 NFE each); the last two columns compare every configuration on that common subset. Ratios are against
+ddpm-1000 without DWS, measured in this run.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
-import time
+import tempfile
 from pathlib import Path
+from typing import NamedTuple, Sequence
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+
+
+class SamplerRow(NamedTuple):
+    """One configuration of the curve; cd/f1 over ``n`` objects, cd_common/f1_common over the ddpm subset."""
+
+    name: str
+    nfe: float
+    seconds: float
+    n: int
+    cd: float
+    f1: float
+    cd_common: float
+    f1_common: float
+
+
+def _subset_means(per_object_csv: Path, uids: Sequence[str]) -> tuple[float, float]:
+    rows = {r["uid"]: r for r in csv.DictReader(per_object_csv.open(encoding="utf-8"))}
+    got = [rows[u] for u in uids if u in rows and rows[u]["status"] == "ok"]
+    if not got:
+        return float("nan"), float("nan")
+    return (sum(float(r["cd"]) for r in got) / len(got), sum(float(r["f1"]) for r in got) / len(got))
+
+
+def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = ("ddpm-1000", "ddim-25",
+                  "ddim-50", "ddim-100"), limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
+                  overrides: Sequence[str] = (), log: list | None = None) -> list[SamplerRow]:
+    """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
+
+    Scratch runs go under ``scratch/<config>[-dws]``; ``overrides`` are extra ``--set`` values."""
+    from _pipeline import link, pdm, read_json, set_args
+
+    run, scratch = Path(run).resolve(), Path(scratch)
+    has_prior = (run / "prior" / "checkpoints").is_dir()
+    rows: list[SamplerRow] = []
+    common_uids: list[str] | None = None
+    pending = []
+    for spec in configs:
+        kind, steps = spec.split("-")
+        for dws in ((False, True) if has_prior else (False,)):
+            name = f"{spec}{' + DWS' if dws else ''}"
+            d = scratch / f"{spec}{'-dws' if dws else ''}"
+            link(run / "data", d / "data")
+            link(run / split / "recon", d / split / "recon")
+            if dws:
+                link(run / "prior", d / "prior")
+            k = ddpm_limit if kind == "ddpm" else limit
+            cfg = ["--config", run / "config.yaml", *set_args([f"device={device}", "sample.batch_size=1",
+                                                               *overrides])]
+            pdm(["sample", "--run", d, "--split", split, "--sampler", kind, "--steps", steps,
+                 "--dws" if dws else "--no-dws", "--limit", k, *cfg], log=log)
+            pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
+            m = read_json(d / split / "eval" / "metrics.json")
+            if kind == "ddpm" and common_uids is None:
+                common_uids = [e["uid"] for e in read_json(d / split / "samples" / "index.json")["objects"]]
+            pending.append((name, d, m))
+    for name, d, m in pending:
+        eff = m["efficiency"]
+        cdc, f1c = _subset_means(d / split / "eval" / "per_object.csv", common_uids or [])
+        rows.append(SamplerRow(name, eff["nfe_per_sample"], eff["seconds_per_sample_median"], m["n_scored"],
+                               m["mean"]["cd"], m["mean"]["f1"], cdc, f1c))
+    return rows
+
+
+def format_rows(rows: Sequence[SamplerRow], n_common: int) -> str:
+    """A markdown table, speed-up against the first row (ddpm-1000 without DWS)."""
+    base = rows[0].seconds
+    out = [f"| sampler | NFE / sample | s / sample (median, batch 1) | speed-up vs {rows[0].name} | objects | CD↓ | "
+           f"F1↑ | CD↓ on the {n_common} common | F1↑ on the {n_common} common |",
+           "|:--|--:|--:|--:|--:|--:|--:|--:|--:|"]
+    for r in rows:
+        out.append(f"| {r.name} | {r.nfe:.0f} | {r.seconds:.3f} | {base / r.seconds:.1f}x | {r.n} | {r.cd:.2f} | "
+                   f"{r.f1:.3f} | {r.cd_common:.2f} | {r.f1_common:.3f} |")
+    return "\n".join(out)
 
 
 def main() -> None:
+    from _machine import add_common_args, describe, resolve
+
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
+    ap.add_argument("--split", default=None, help="the run's split to sample (default 10pct, or the one trained)")
+    ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100")
+    ap.add_argument("--limit", type=int, default=None, help="test objects of the DDIM configs (default all; quick 6)")
+    ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: on the shared 2-core machine 2 threads oversubscribe)")
+    args = ap.parse_args()
+
     import torch
 
-    from _machine import describe
-    from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
-    from pdmcli.diffusion.dws import DWS
-    from pdmcli.diffusion.sampling import sample, scheduler_for
-    from pdmcli.geometry.cameras import camera_from_r2n2
-    from pdmcli.models.conditioning import Condition
-    from pdmcli.models.config import ModelConfig
-    from pdmcli.models.pdm import build_model
-    from pdmcli.runner import resolve_device
+    torch.set_num_threads(args.threads)
+    resolve(args.device)
+    print(describe(args.device))
+    limit = args.limit if args.limit is not None else (6 if args.quick else 0)
+    ddpm_limit = args.ddpm_limit if args.ddpm_limit is not None else (1 if args.quick else 3)
+    with tempfile.TemporaryDirectory(prefix="pdm-bench-sampling-") as tmp:
+        log: list = []
+        if args.run is None:
+            from _pipeline import build_small_run
 
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--points", type=int, default=1024)
-    ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100")
-    ap.add_argument("--device", default="auto")
-    ap.add_argument("--checkpoint", default="")
-    ap.add_argument("--prior", default="")
-    args = ap.parse_args()
-    device = resolve_device(args.device)
-    print(describe())
-
-    diffusion = DiffusionConfig()
-    if args.checkpoint:
-        from pdmcli.train.loading import load_trained
-
-        rec = load_trained(args.checkpoint, device)
-        model, n_points, diffusion = rec.model, rec.arch.num_points, rec.diffusion
-        prior = load_trained(args.prior, device).model if args.prior else None
-        what = f"trained checkpoint {rec.path}"
-    else:
-        kw = dict(preset="custom", dim=32, depth=2, num_points=args.points, num_groups=16, group_size=16,
-                  encoder_channels=8, lga_k=4)
-        torch.manual_seed(0)
-        model = build_model(ModelConfig(**kw)).to(device)
-        prior = build_model(ModelConfig(**kw, conditioning="none")).to(device)
-        n_points = args.points
-        what = "tiny models (dim 32, depth 2, 16 groups of 16), random weights"
-    print(f"models: {what}; N = {n_points}, batch 1")
-    cam = camera_from_r2n2(30.0, 25.0, 0.8).to(device)
-    cond = Condition(images=torch.rand(1, 3, 224, 224, device=device), camera=cam)
-
-    rows = []
-    for spec in args.configs.split(","):
-        kind, steps = spec.split("-")
-        sched = scheduler_for(diffusion, SampleConfig(sampler=kind, steps=int(steps)))
-        for use_dws in (False, True):
-            if use_dws and prior is None:
-                continue
-            g = [torch.Generator().manual_seed(0)]
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            res = sample(model, sched, cond, n_points, prior=prior if use_dws else None,
-                         dws=DWS.reference() if use_dws else None, generator=g)
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            rows.append((f"{spec}{' +DWS' if use_dws else ''}", res.nfe, time.perf_counter() - t0))
-            print(f"{rows[-1][0]:16s} nfe {rows[-1][1]:5d}  {rows[-1][2]:8.2f} s/sample  "
-                  f"{rows[-1][2] / rows[-1][1] * 1000:6.1f} ms/nfe", flush=True)
-    base = rows[0][2]
-    print("speed-up vs " + rows[0][0] + ": " + ", ".join(f"{n} {base / s:.1f}x" for n, _, s in rows[1:]))
+            steps = 40 if args.quick else 300
+            run = build_small_run(Path(tmp) / "train", preset="demo", per_category=8 if args.quick else 30,
+                                  recon_steps=steps, prior_steps=steps, split="100pct", device=args.device, log=log)
+            split = "100pct"
+            print(f"model: demo preset trained here for {steps} steps (recon 100pct + prior) on "
+                  f"{8 if args.quick else 30} synthetic objects per category (chair/airplane/car): an undertrained "
+                  "model; the wall times do not depend on the weights, the CD/F1 do")
+        else:
+            run, split = args.run, args.split or "10pct"
+            print(f"model: {run}/{split}/recon, prior {run}/prior")
+        rows = speed_quality(run, split, Path(tmp) / "scratch", configs=args.configs.split(","), limit=limit,
+                             ddpm_limit=ddpm_limit, device=args.device, log=log)
+    print(format_rows(rows, ddpm_limit))
 
 
 if __name__ == "__main__":

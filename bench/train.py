@@ -4,7 +4,9 @@ B = 16, N = 4096, image-conditioned (CNN encoder), AdamW + grad clip, fp32 on CP
 Random clouds, images and R2N2 cameras (throughput does not depend on the data). The default model runs only
 ``--default-steps`` steps on CPU. Prints it/s and the ratio tiny / default measured in this process.
 
-    python bench/train.py [--steps 5] [--default-steps 2] [--device auto]
+    python bench/train.py [--steps 5] [--default-steps 2] [--device cpu|cuda] [--quick]
+
+``--quick`` (``make bench``): 3 timed tiny steps, 1 timed default step.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def presets():
@@ -71,21 +74,24 @@ def bench(cfg, steps: int, device, batch: int = 16) -> float:
 def main() -> None:
     import torch
 
-    from _machine import describe
-    from pdmcli.runner import resolve_device
+    from _machine import add_common_args, describe, resolve
 
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--default-steps", type=int, default=2)
-    ap.add_argument("--device", default="auto")
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--steps", type=int, default=None, help="timed steps of the tiny preset (default 5; quick 3)")
+    ap.add_argument("--default-steps", type=int, default=None,
+                    help="timed steps of the default preset on the CPU (default 2; quick 1)")
     args = ap.parse_args()
-    device = resolve_device(args.device)
-    print(describe())
+    args.steps = args.steps or (3 if args.quick else 5)
+    args.default_steps = args.default_steps or (1 if args.quick else 2)
+    device = resolve(args.device)
+    print(describe(args.device))
     rates = {}
     for name, cfg in presets().items():
         n = args.steps if (name == "tiny" or device.type == "cuda") else args.default_steps
         rates[name] = bench(cfg, n, device)
-        params = sum(p.numel() for p in __import__("pdmcli.models.pdm", fromlist=["x"]).build_model(cfg).parameters())
+        from pdmcli.models.pdm import build_model
+
+        params = sum(p.numel() for p in build_model(cfg).parameters())
         print(f"{name:8s} dim {cfg.dim:4d} depth {cfg.depth:2d} params {params / 1e6:6.2f} M  B=16 N={cfg.num_points}: "
               f"{rates[name]:.3f} it/s ({1 / rates[name]:.2f} s/step, {n} timed steps)")
     print(f"ratio tiny/default: {rates['tiny'] / rates['default']:.1f}x")

@@ -30,6 +30,7 @@ model:
   group_size: 32
   num_points: 4096
   token_order: fps
+  patch_channels: [128, 256, 512]
   lga: true
   lga_k: 8
   mixer: mamba
@@ -41,6 +42,8 @@ model:
   scan_impl: auto
   hfinet: true
   hfinet_layers: []
+  hfinet_fp_channels: [512, 256]
+  hfinet_head_channels: [256, 128]
   conditioning: image
   encoder: cnn
   encoder_name: vit_small_patch16_224_msn

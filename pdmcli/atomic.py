@@ -10,6 +10,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import IO, Any, Iterator
@@ -44,6 +45,22 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         if isinstance(err, OSError):
             raise _as_user_error(err, path) from err
         raise
+
+
+#: The name :func:`atomic_open` gives its temporary files: ``.<target name>.<8 random chars>.tmp``.
+_TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+
+
+def remove_orphans(directory: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files that writers killed inside :func:`atomic_open` left under ``directory``
+    (recursively); returns them. Only safe while no other process writes there (hold the run's lock)."""
+    root = Path(directory)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.rglob(".*.tmp") if _TEMP_NAME.match(p.name) and p.is_file()]
+    for p in found:
+        p.unlink(missing_ok=True)
+    return found
 
 
 def _as_user_error(err: OSError, path: Path) -> Exception:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import random
 import re
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -88,8 +89,15 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"checkpoint {p} not found; pass an existing file or train first (pdm train)")
+    bad = _failed_crc_record(p)
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {p} is corrupt (record {bad} fails its CRC check); delete it to fall "
+                              "back to an older one")
     try:
-        data = torch.load(p, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():
+            # A hand-made pickle (protocol > 2) makes torch warn before it refuses it; the refusal is the message.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            data = torch.load(p, map_location=map_location, weights_only=True)
     except Exception as err:  # unpickling errors, zip errors, truncation
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         if "weights_only" in str(err) or "Unsupported global" in str(err) or "GLOBAL" in str(err):
@@ -101,6 +109,19 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(data, dict) or data.get("format") != "pdm-checkpoint-1":
         raise CheckpointError(f"checkpoint {p} is not a pdm checkpoint; pass a file written by pdm train")
     return data
+
+
+def _failed_crc_record(path: Path) -> str | None:
+    """The first record of a zip checkpoint whose CRC-32 does not match, else None. torch.load does not check
+    the CRCs, so a checkpoint damaged inside its tensor data would load with wrong weights. A file that is not
+    a readable zip is left to torch.load to judge (and refuse)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return zf.testzip()
+    except Exception:  # not a zip, a damaged directory, truncation: torch.load reports it below
+        return None
 
 
 def load_latest(directory: str | Path, *, warn: Callable[[str], None] | None = None,

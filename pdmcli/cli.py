@@ -136,8 +136,13 @@ def run_cli(argv: list[str]) -> int:
         if conflicts:
             raise UserError(conflicts[0])
         cmd = typer.main.get_command(app)
-        cmd.main(args=args, prog_name="pdm", obj=ui, standalone_mode=False)
-        return 0
+        # Non-standalone Typer returns the exit code of a typer.Exit (and turns Ctrl-C into Exit(130)) instead
+        # of raising it; a command's own return value (None) means success.
+        code = cmd.main(args=args, prog_name="pdm", obj=ui, standalone_mode=False)
+        code = code if isinstance(code, int) and not isinstance(code, bool) else 0
+        if code == 130:
+            ui.err_console.print("[yellow]interrupted[/yellow]: rerun the same command to resume")
+        return code
     except UserError as err:
         if flags["debug"]:
             traceback.print_exc()

@@ -8,6 +8,8 @@
    * another hash (done or not)         -> refuse, listing the changed keys, unless ``--force``;
    * running/failed/interrupted, same   -> resume (the stage's ``run`` picks up its own partial state);
 3. hold the run directory's lock while the stage runs; record running/done/failed in the manifest.
+   A first attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
+   config.yaml and manifest.json are put back, so the corrected command needs no --force.
 
 Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other ranks just run.
 """
@@ -21,10 +23,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from .atomic import remove_orphans
 from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
-from .errors import ConfigError, RunDirError
+from .errors import ConfigError, RunDirError, UserError
 from .rundir import RunDir, now_iso
 
 
@@ -104,12 +107,19 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                 return StageResult(key, True, entry.get("outputs", {}))
             resumed = True
             ui.info(f"[cyan]resume[/cyan] {key}: continuing an earlier {entry.get('status', 'run')}")
+        if resumed:
+            # A killed attempt may have left atomic_open's temporary files (a checkpoint's can be GBs); the lock
+            # makes this the only writer, so they are orphans.
+            for rel in clean:
+                remove_orphans(rd.path / rel)
         if force and entry:
             for rel in clean:
                 target = (rd.path / rel).resolve()
                 if rd.path.resolve() in target.parents and target.exists():
                     shutil.rmtree(target) if target.is_dir() else target.unlink()
             ui.info(f"[yellow]fresh[/yellow] {key}: --force, starting afresh")
+        # A first attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping).
+        before = _Bookkeeping.capture(rd, clean) if entry is None else None
         rd.write_config(dump_config(cfg, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
         rd.update_stage(key, stage=stage.name, status="running", hash=digest, config=seen, params=params,
@@ -119,14 +129,71 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         try:
             outputs = stage.run(ctx) or {}
         except KeyboardInterrupt:
-            rd.update_stage(key, status="interrupted", ended=now_iso())
+            _record_failure(rd, key, status="interrupted", ended=now_iso())
             raise
         except BaseException as err:
-            rd.update_stage(key, status="failed", ended=now_iso(), error=f"{type(err).__name__}: {err}"[:500])
+            if not (isinstance(err, UserError) and before is not None and before.restore_if_untouched(rd, clean)):
+                _record_failure(rd, key, status="failed", ended=now_iso(), error=f"{type(err).__name__}: {err}"[:500])
             raise
         rd.update_stage(key, status="done", ended=now_iso(), seconds=round(time.time() - t0, 3),
                         outputs=_jsonable(outputs))
         return StageResult(key, False, outputs)
+
+
+def _record_failure(rd: RunDir, key: str, **fields: Any) -> None:
+    """Mark the entry failed/interrupted. When that write fails too (a full disk), the stage's own error is the
+    one worth reporting: the manifest keeps its valid "running" entry, which the next run resumes."""
+    try:
+        rd.update_stage(key, **fields)
+    except (UserError, OSError):
+        pass
+
+
+@dataclass
+class _Bookkeeping:
+    """The run directory's config.yaml / manifest.json bytes and the stage's output files before a first
+    attempt. A mistake in the input (a UserError) found before the stage wrote any output is then undone: a
+    "failed" entry with the mistaken config would otherwise make the corrected command need --force (which
+    deletes the outputs), and a mistaken --set would stay in config.yaml for the next command."""
+
+    config: bytes | None
+    manifest: bytes | None
+    outputs: dict[str, tuple[int, int]]
+
+    @staticmethod
+    def capture(rd: RunDir, clean: Sequence[str]) -> "_Bookkeeping":
+        read = lambda p: p.read_bytes() if p.is_file() else None  # noqa: E731
+        return _Bookkeeping(read(rd.config_path), read(rd.manifest_path), _output_files(rd, clean))
+
+    def restore_if_untouched(self, rd: RunDir, clean: Sequence[str]) -> bool:
+        """Put config.yaml and manifest.json back when no output changed; True when done."""
+        from .atomic import write_bytes
+
+        try:
+            if _output_files(rd, clean) != self.outputs:
+                return False
+            for path, data in ((rd.config_path, self.config), (rd.manifest_path, self.manifest)):
+                if data is None:
+                    path.unlink(missing_ok=True)
+                else:
+                    write_bytes(path, data)
+        except (UserError, OSError):
+            return False
+        return True
+
+
+def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]]:
+    """(size, mtime_ns) of every file under the stage's output paths (usually absent on a first attempt)."""
+    out: dict[str, tuple[int, int]] = {}
+    for rel in clean:
+        root = rd.path / rel
+        paths = [root] if root.is_file() else (p for p in root.rglob("*") if p.is_file()) if root.is_dir() else []
+        for p in paths:
+            st = p.stat()
+            out[str(p.relative_to(rd.path))] = (st.st_size, st.st_mtime_ns)
+        if root.is_dir():
+            out.setdefault(f"{rel}/", (0, 0))  # an empty output folder counts as written
+    return out
 
 
 def _drop_keys(tree: dict, dotted: Sequence[str]) -> dict:

@@ -109,9 +109,8 @@ class DemoStage:
         report = run_dir / "viz" / "index.html"
         ui.info(f"\n[bold green]demo finished[/bold green] in {total:.0f} s "
                 f"({', '.join(f'{k} {v:.0f}s' for k, v in timings.items())})")
-        summary = run_dir / "eval" / "summary.md"
-        if summary.is_file():
-            ui.info(summary.read_text())
+        # The eval step printed the table; point at the files that keep it.
+        ui.info(f"table: {(run_dir / 'eval' / 'summary.md').resolve()}")
         ui.info(f"report: {report.resolve()}")
         return {"report": str(report), "seconds": total}
 

@@ -127,6 +127,10 @@ class SampleStage:
             objs = sorted(done.values(), key=lambda e: order.get(e["uid"], len(order)))
             write_json(index_path, {**header, "objects": objs})
 
+        from pdmcli.eval.efficiency import device_name, track_peak_memory
+
+        # Efficiency report inputs (pdm eval): the batch the timings were taken at, the device, peak memory.
+        header.update(batch_size=sc.batch_size, device=device_name(device))
         use_cat = recon.arch.num_categories > 0
         prior_use_cat = prior is not None and prior.arch.num_categories > 0
         nfe = None
@@ -142,10 +146,14 @@ class SampleStage:
                 seeds = [derive_seed(sc.seed, u) for u in names]
                 gens = [generator_for(sc.seed, u) for u in names]
                 t0 = time.perf_counter()
-                res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                             prior=prior.model if prior is not None else None, prior_cond=pcond, dws=dws,
-                             generator=gens)
+                with track_peak_memory(device) as mem:
+                    res = sample(recon.model, scheduler, cond, recon.arch.num_points,
+                                 prior=prior.model if prior is not None else None, prior_cond=pcond, dws=dws,
+                                 generator=gens)
                 per = (time.perf_counter() - t0) / len(chunk)
+                if mem.bytes is not None:
+                    header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))
+                    header["memory_kind"] = mem.kind
                 nfe = res.nfe
                 for b, uid in enumerate(names):
                     fname = f"{uid}.ply"

@@ -194,3 +194,17 @@ def test_status_table(plugin_path, tmp_path, capsys):
     assert run_cli(["status", "--run", str(run)]) == 0
     out = capsys.readouterr().out
     assert "hello" in out and "done" in out
+
+
+def test_ctrl_c_in_a_stage_returns_130_and_marks_interrupted(plugin_path, tmp_path, capsys, monkeypatch):
+    """A KeyboardInterrupt inside a stage must reach the caller as exit 130 (pdm demo stops on it)."""
+    import hello_stage
+
+    def interrupted(self, ctx):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(hello_stage.Hello, "run", interrupted)
+    run = tmp_path / "run"
+    assert run_cli(["hello", "--run", str(run)]) == 130
+    assert "rerun the same command to resume" in capsys.readouterr().err
+    assert json.loads((run / "manifest.json").read_text())["stages"]["hello"]["status"] == "interrupted"

@@ -68,6 +68,9 @@ def test_sample_writes_valid_clouds_with_dws(trained_run):
                  if o["split"] == "test"]
     assert sorted(e["uid"] for e in idx["objects"]) == sorted(test_uids)
     assert idx["dws"] is True and res.outputs["dws"] is True
+    # efficiency-report inputs: the batch the timings belong to, the device and a real peak-memory figure
+    assert idx["batch_size"] >= 1 and idx["device"] and idx["memory_kind"]
+    assert 10 * 2**20 < idx["peak_memory_bytes"] < 64 * 2**30
     # ddim-10 on the trailing grid 999, 899, ..., 99: reference milestones 936 / 872 / 128 start windows of
     # max(1, round(16 * 10 / 1000)) = 1 step at grid indices 1, 2, 9; 64 and 32 lie below the grid.
     for e in idx["objects"]:

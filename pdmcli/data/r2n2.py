@@ -225,6 +225,11 @@ def _view_files(rdir: Path, source: str) -> list[str]:
         names = sorted(p.name for p in rdir.glob("[0-9][0-9].png"))
     if not names:
         raise DataError(f"{source}/rendering/: no views (renderings.txt empty and no NN.png files)")
+    for name in names:
+        # renderings.txt lists file names in this folder; a path ('../x.png', '/x.png') would leave the root.
+        if name in (".", "..") or Path(name).name != name or "\\" in name:
+            raise DataError(f"{source}/rendering/renderings.txt: {name[:80]!r} is not a file name in this folder "
+                            "(path leaves the dataset root); list the view files by name, e.g. 00.png")
     return names
 
 

@@ -147,20 +147,23 @@ def paper_table_md(table: PaperTable) -> str:
 
 
 def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
-    """A rich Table of the same layout (column headers on two lines: category+split, metric)."""
+    """A rich Table of the same numbers, transposed for a terminal: a row per (category, split), a CD and an
+    F1 column per method (the paper's wide layout is kept for table.md, where width is free)."""
     from rich.table import Table
 
     t = Table(title=title, show_lines=False, header_style="bold")
-    t.add_column("method", no_wrap=True)
-    for c, s in table.columns:
-        t.add_column(f"{c} {split_label(s)}\nCD↓", justify="right")
-        t.add_column(f"{c} {split_label(s)}\nF1↑", justify="right")
-    for name, cells in table.rows:
+    t.add_column("category", no_wrap=True)
+    t.add_column("split", no_wrap=True)
+    for name, _ in table.rows:
+        t.add_column(f"{name}\nCD↓", justify="right", style="dim" if name == BASELINE_NAME else None)
+        t.add_column(f"{name}\nF1↑", justify="right", style="dim" if name == BASELINE_NAME else None)
+    for col in table.columns:
+        c, s = col
         vals = []
-        for col in table.columns:
+        for _, cells in table.rows:
             cd, f1 = cells.get(col, (math.nan, math.nan))
             vals += [fmt_cd(cd), fmt_f1(f1)]
-        t.add_row(name, *vals, style="dim" if name == BASELINE_NAME else None)
+        t.add_row(c, split_label(s), *vals, end_section=c == "mean")
     return t
 
 

@@ -46,6 +46,8 @@ class ModelConfig:
     group_size: int = 32            # KNN points per patch
     num_points: int = 4096          # cloud size the model is trained and sampled with
     token_order: Literal["fps", "hilbert", "zorder"] = "fps"
+    # mini-PointNet patch encoder widths (Point-BERT's 128 -> 256, then 512 after the pooled concat)
+    patch_channels: list[int] = field(default_factory=lambda: [128, 256, 512])
     # --- LGA (K-Norm + K-Pool over neighbouring tokens)
     lga: bool = True
     lga_k: int = 8                  # n neighbouring tokens (including the token itself)
@@ -60,6 +62,8 @@ class ModelConfig:
     # --- HFINet decoder
     hfinet: bool = True
     hfinet_layers: list[int] = field(default_factory=list)  # empty: scaled reference choice (3, 7, 11 at 12)
+    hfinet_fp_channels: list[int] = field(default_factory=lambda: [512, 256])   # tau: feature propagation MLP
+    hfinet_head_channels: list[int] = field(default_factory=lambda: [256, 128])  # phi: the noise head
     # --- conditioning
     conditioning: Literal["image", "none"] = "image"       # "none": the unconditional prior (xyz only)
     encoder: Literal["none", "cnn", "timm", "efficientnet"] = "cnn"
@@ -115,6 +119,12 @@ class ModelConfig:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"model.{name}: {getattr(self, name)!r} is not one of {', '.join(allowed)}; "
                                   f"pick one of them")
+        for name, count in (("patch_channels", 3), ("hfinet_fp_channels", None), ("hfinet_head_channels", None)):
+            widths = getattr(self, name)
+            if (count is not None and len(widths) != count) or not widths or any(
+                    not isinstance(w, int) or isinstance(w, bool) or w <= 0 for w in widths):
+                need = f"{count} positive integers" if count else "a non-empty list of positive integers"
+                raise ConfigError(f"model.{name}: {widths!r} must be {need}; fix it in the config")
         if self.directions not in (1, 2):
             raise ConfigError(f"model.directions: {self.directions!r} must be 1 or 2; fix it in the config")
         if self.group_size > self.num_points or self.num_groups > self.num_points:

@@ -40,11 +40,14 @@ class PDM(nn.Module):
         if self.category_embed is not None:
             nn.init.normal_(self.category_embed.weight, std=0.02)
         self.tokenizer = PointTokenizer(self.image_channels, cfg.dim, num_groups=cfg.num_groups,
-                                        group_size=cfg.group_size, token_order=cfg.token_order)
+                                        group_size=cfg.group_size, token_order=cfg.token_order,
+                                        patch_channels=cfg.patch_channels)
         self.blocks = nn.ModuleList(PDMBlock(cfg) for _ in range(cfg.depth))
         self.hfinet_layers = cfg.resolved_hfinet_layers() if cfg.hfinet else [cfg.depth - 1]
         if cfg.hfinet:
-            self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), 3 + self.image_channels)
+            self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), 3 + self.image_channels,
+                                             fp_channels=cfg.hfinet_fp_channels,
+                                             head_channels=cfg.hfinet_head_channels)
         else:
             self.decoder = TokenDecoder(cfg.dim)
 

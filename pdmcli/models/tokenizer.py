@@ -9,7 +9,7 @@ order is FPS's or a space-filling curve over the centres (:mod:`pdmcli.models.cu
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, Sequence
 
 import torch
 import torch.nn as nn
@@ -35,19 +35,24 @@ class Tokens(NamedTuple):
 
 
 class MiniPointNet(nn.Module):
-    """Point-BERT's patch encoder: (B, S, k, C_in) -> (B, S, dim)."""
+    """Point-BERT's patch encoder: (B, S, k, C_in) -> (B, S, dim).
 
-    def __init__(self, in_channels: int, dim: int) -> None:
+    channels (c1, c2, c3): shared MLP C_in -> c1 -> c2, max-pool, concat with the per-point c2 features, then
+    2*c2 -> c3 -> dim, max-pool. Point-BERT uses (128, 256, 512).
+    """
+
+    def __init__(self, in_channels: int, dim: int, channels: Sequence[int] = (128, 256, 512)) -> None:
         super().__init__()
-        self.first = nn.Sequential(nn.Conv1d(in_channels, 128, 1), nn.BatchNorm1d(128), nn.ReLU(inplace=True),
-                                   nn.Conv1d(128, 256, 1))
-        self.second = nn.Sequential(nn.Conv1d(512, 512, 1), nn.BatchNorm1d(512), nn.ReLU(inplace=True),
-                                    nn.Conv1d(512, dim, 1))
+        c1, c2, c3 = (int(c) for c in channels)
+        self.first = nn.Sequential(nn.Conv1d(in_channels, c1, 1), nn.BatchNorm1d(c1), nn.ReLU(inplace=True),
+                                   nn.Conv1d(c1, c2, 1))
+        self.second = nn.Sequential(nn.Conv1d(2 * c2, c3, 1), nn.BatchNorm1d(c3), nn.ReLU(inplace=True),
+                                    nn.Conv1d(c3, dim, 1))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         batch, groups, k, channels = patches.shape
         x = patches.reshape(batch * groups, k, channels).transpose(1, 2)     # (BS, C, k)
-        x = self.first(x)                                                    # (BS, 256, k)
+        x = self.first(x)                                                    # (BS, c2, k)
         pooled = x.amax(dim=2, keepdim=True)
         x = self.second(torch.cat([pooled.expand(-1, -1, k), x], dim=1))    # (BS, dim, k)
         return x.amax(dim=2).reshape(batch, groups, -1)
@@ -61,13 +66,14 @@ class PointTokenizer(nn.Module):
     """
 
     def __init__(self, feature_channels: int, dim: int, *, num_groups: int, group_size: int,
-                 token_order: Literal["fps", "hilbert", "zorder"] = "fps") -> None:
+                 token_order: Literal["fps", "hilbert", "zorder"] = "fps",
+                 patch_channels: Sequence[int] = (128, 256, 512)) -> None:
         super().__init__()
         if token_order not in ("fps", "hilbert", "zorder"):
             raise ValueError(f"PointTokenizer: token_order must be fps, hilbert or zorder, got {token_order!r}")
         self.feature_channels, self.num_groups, self.group_size = feature_channels, num_groups, group_size
         self.token_order = token_order
-        self.patch_embed = MiniPointNet(3 + feature_channels, dim)
+        self.patch_embed = MiniPointNet(3 + feature_channels, dim, patch_channels)
         self.pos_embed = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, dim))
 
     def forward(self, points: torch.Tensor, features: torch.Tensor | None) -> Tokens:

@@ -25,12 +25,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import random
 import signal
 import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -220,7 +222,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> TrainResult:
-        torch.manual_seed(self.seed)  # overwritten by a checkpoint's RNG state on resume
+        # Every global RNG a component might draw from; overwritten by a checkpoint's RNG state on resume.
+        random.seed(self.seed)
+        np.random.seed(self.seed % 2**32)
+        torch.manual_seed(self.seed)
         start = self._resume()
         cfg = self.cfg
         sampler = ResumableBatchSampler(self.train_idx, cfg.batch_size, self.seed, start_step=start,

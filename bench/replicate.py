@@ -1,0 +1,377 @@
+"""A miniature replication of the paper's Tables 1, 4 (left) and 5 (right), plus the sampler speed/quality
+curve, driven through the real CLI.
+
+    .venv/bin/python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
+        [--quick] [--device cpu|cuda] [--dataset r2n2 --root DIR] [--preset NAME] [--recon-steps S]
+        [--prior-steps S] [--results docs/results.md]
+
+Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
+
+1. ``pdm synth`` (or the real ``--root``) and ``pdm preprocess`` into ``OUT/base``; ``pdm train --prior``
+   there: one preprocessed data folder and one prior that every variant links (symlinks ``data/``, ``prior/``).
+2. One run directory per job under ``OUT/runs/``: the full model at every split (the first split with every
+   seed), each ablation at ``ablation_split`` with the first seed; ``pdm train`` -> ``pdm sample`` (the preset's
+   sampler, DWS with the shared prior) -> ``pdm eval``. The full model at ``ablation_split`` is also sampled
+   directly (``--no-dws``) in a run that links its checkpoints (Table 5 right).
+3. Baselines, scored like ``pdm eval`` (same threshold, centring, CD scale) on the same test objects: the
+   per-category training medoid (``pdm eval``'s "mean shape (train medoid)") and nearest-training-shape
+   retrieval by image: the training object (of the split's training subset, any category) whose image is
+   closest in L2 in the encoder's feature space, or, for ``encoder: none``, in raw pixels + mask average-pooled
+   to 28x28 (stated in the output).
+4. The speed/quality curve (``bench/sampling.py``) on the full model at ``ablation_split``, first seed.
+
+Everything lands in ``OUT/results.json`` and ``OUT/results.md`` (and ``--results FILE`` when given). A rerun
+with the same ``--out`` skips what is finished (the stages' own resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple, Sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+
+FULL = "FULL"
+
+
+class Job(NamedTuple):
+    """One trained model: ``name`` (its run directory), the variant label, split, seed and --set overrides."""
+
+    name: str
+    variant: str
+    split: str
+    seed: int
+    overrides: tuple[str, ...]
+
+
+class Score(NamedTuple):
+    """Mean CD (x1000) and F1 of a method: over seeds when several, with ``spread`` = (max - min) / 2 of
+    the seed means (0 for one seed) and ``n_seeds``."""
+
+    cd: float
+    f1: float
+    cd_spread: float = 0.0
+    f1_spread: float = 0.0
+    n_seeds: int = 1
+
+
+# ---------------------------------------------------------------------------------------------- planning
+def plan_jobs(exp: Mapping[str, Any]) -> list[Job]:
+    """The training jobs of an experiment spec (see configs/experiments/mini-paper.yaml)."""
+    splits, seeds = list(exp["splits"]), [int(s) for s in exp["seeds"]]
+    if not splits or not seeds:
+        raise ValueError("the experiment needs at least one split and one seed")
+    ab_split = exp.get("ablation_split", splits[0])
+    jobs = []
+    for split in splits:
+        for seed in (seeds if split == splits[0] else seeds[:1]):
+            jobs.append(Job(f"full-{split}-s{seed}", FULL, split, seed, ()))
+    for label, overrides in (exp.get("ablations") or {}).items():
+        jobs.append(Job(f"{_slug(label)}-{ab_split}-s{seeds[0]}", label, ab_split, seeds[0], tuple(overrides)))
+    return jobs
+
+
+def _slug(label: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in label.lower()).strip("-").replace("--", "-")
+
+
+# ---------------------------------------------------------------------------------------------- table logic
+def aggregate(per_seed: Sequence[Mapping[str, float]]) -> Score:
+    """Mean over seeds of ``{"cd", "f1"}`` dicts, with the half-range of the seeds as the spread."""
+    if not per_seed:
+        raise ValueError("no scores to aggregate")
+    cds, f1s = [float(s["cd"]) for s in per_seed], [float(s["f1"]) for s in per_seed]
+    return Score(sum(cds) / len(cds), sum(f1s) / len(f1s), (max(cds) - min(cds)) / 2, (max(f1s) - min(f1s)) / 2,
+                 len(per_seed))
+
+
+def fmt_score(s: Score | None, what: str) -> str:
+    """``"82.41"`` / ``"0.419"``, with ``" ± spread"`` when the score comes from several seeds."""
+    if s is None:
+        return "–"
+    v, sp, digits = (s.cd, s.cd_spread, 2) if what == "cd" else (s.f1, s.f1_spread, 3)
+    if isinstance(v, float) and math.isnan(v):
+        return "–"
+    return f"{v:.{digits}f}" + (f" ± {sp:.{digits}f}" if s.n_seeds > 1 else "")
+
+
+def table1(methods: Mapping[str, Mapping[tuple[str, str], Score]], categories: Sequence[str],
+           splits: Sequence[str]) -> str:
+    """The paper's Table 1 layout: one row per method, per category x split columns of CD↓ and F1↑.
+    ``methods[name][(category, split)] -> Score``."""
+    head = ["method"] + [f"{c} {s.replace('pct', '%')} {m}" for c in categories for s in splits
+                         for m in ("CD↓", "F1↑")]
+    lines = ["| " + " | ".join(head) + " |", "|:--|" + "--:|" * (len(head) - 1)]
+    for name, cells in methods.items():
+        vals = [fmt_score(cells.get((c, s)), m) for c in categories for s in splits for m in ("cd", "f1")]
+        lines.append("| " + " | ".join([name, *vals]) + " |")
+    return "\n".join(lines)
+
+
+def two_column_table(rows: Mapping[str, Score | None], first: str) -> str:
+    """Tables 4 (left) and 5 (right): ``| <first> | F1↑ | CD↓ |`` (the paper's column order)."""
+    lines = [f"| {first} | F1↑ | CD↓ |", "|:--|--:|--:|"]
+    for name, s in rows.items():
+        lines.append(f"| {name} | {fmt_score(s, 'f1')} | {fmt_score(s, 'cd')} |")
+    return "\n".join(lines)
+
+
+def beyond_spread(a: Score, b: Score, what: str) -> bool:
+    """Whether the gap between ``a`` and ``b`` exceeds the seed spread of either (their larger one)."""
+    gap = abs(getattr(a, what) - getattr(b, what))
+    return gap > max(getattr(a, f"{what}_spread"), getattr(b, f"{what}_spread"))
+
+
+# ---------------------------------------------------------------------------------------------- baselines
+def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | None = None,
+                       pool: int = 28) -> tuple[dict[str, dict[str, float]], str]:
+    """Nearest-training-shape retrieval by image, scored on every test object.
+
+    Features: ``model.encode_image`` average-pooled to 7x7 when the model has an image encoder; otherwise
+    the raw image (3,224,224) and mask (1,224,224) average-pooled to ``pool`` x ``pool``. Candidates: the
+    training objects of ``split``'s subset, all categories. Returns ({category: {"cd", "f1", "n"}} plus
+    "mean", a description of the features)."""
+    import numpy as np
+    import torch
+
+    from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.eval.evaluate import split_fraction
+    from pdmcli.eval.metrics import score_clouds
+
+    train = PointCloudDataset(data_dir, "train", fraction=split_fraction(split))
+    test = PointCloudDataset(data_dir, "test")
+
+    def features(ds) -> torch.Tensor:
+        out = []
+        for i in range(len(ds)):
+            item = ds[i]
+            img = item["image"][None]
+            with torch.no_grad():
+                f = model.encode_image(img) if model is not None else None
+            if f is not None:
+                out.append(torch.nn.functional.adaptive_avg_pool2d(f.float(), 7).flatten())
+            else:
+                x = torch.cat([img, item["mask"][None]], dim=1)
+                out.append(torch.nn.functional.adaptive_avg_pool2d(x, pool).flatten())
+        return torch.stack(out)
+
+    use_encoder = model is not None and model.encode_image(train[0]["image"][None]) is not None
+    if not use_encoder:
+        model = None
+    what = ("encoder features (model.encode_image, pooled 7x7)" if use_encoder
+            else f"raw pixels + mask, average-pooled to {pool}x{pool}")
+    ftr, fte = features(train), features(test)
+    nearest = torch.cdist(fte, ftr).argmin(dim=1).tolist()
+    per_cat: dict[str, list[tuple[float, float]]] = {}
+    for i, j in enumerate(nearest):
+        gt, pred = test[i], train[j]
+        s = score_clouds(pred["points"].numpy().astype(np.float64), gt["points"].numpy().astype(np.float64),
+                         threshold=eval_cfg.threshold, center=eval_cfg.center, cd_scale=eval_cfg.cd_scale,
+                         backend=eval_cfg.backend)
+        per_cat.setdefault(test.categories[int(gt["category"])], []).append((s.cd, s.f1))
+    res = {c: {"cd": float(np.mean([v[0] for v in vs])), "f1": float(np.mean([v[1] for v in vs])), "n": len(vs)}
+           for c, vs in sorted(per_cat.items())}
+    allv = [v for vs in per_cat.values() for v in vs]
+    res["mean"] = {"cd": float(np.mean([v[0] for v in allv])), "f1": float(np.mean([v[1] for v in allv])),
+                   "n": len(allv)}
+    return res, what
+
+
+# ---------------------------------------------------------------------------------------------- the run
+def load_experiment(path: Path, quick: bool) -> dict:
+    import yaml
+
+    exp = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    if quick:
+        q = exp.get("quick", {})
+        exp["preset"] = q.get("preset", exp["preset"])
+        exp["synth"] = {**exp["synth"], "per_category": q.get("per_category", exp["synth"]["per_category"])}
+        exp["steps"] = {"recon": q.get("recon_steps", exp["steps"]["recon"]),
+                        "prior": q.get("prior_steps", exp["steps"]["prior"])}
+        exp["speed_quality"] = {**exp["speed_quality"], "limit": q.get("limit", 4),
+                                "ddpm_limit": q.get("ddpm_limit", 1)}
+    return exp
+
+
+def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None,
+                   log: list) -> dict:
+    from _pipeline import link, pdm, read_json, set_args
+    from pdmcli.config import resolve_config
+
+    out = Path(out).resolve()
+    base = out / "base"
+    preset = exp["preset"]
+    common_set = [f"device={device}", *exp.get("overrides", [])]
+    sample_set = list(exp.get("sample_overrides", []))
+
+    def cfg_args(extra: Sequence[str] = ()) -> list[str]:
+        return ["--config", preset, *set_args([*common_set, *extra])]
+
+    steps = exp["steps"]
+    t_start = time.time()
+    # 1. data + prior
+    # A real root: take the experiment's categories from it (synthetic data holds only those).
+    cats = ["--categories", ",".join(exp["synth"]["categories"])] if root is not None else []
+    if root is None:
+        sy = exp["synth"]
+        root = out / "synth"
+        pdm(["synth", root, "--format", "r2n2", "--categories", ",".join(sy["categories"]), "--per-category",
+             sy["per_category"], "--views", sy["views"], "--seed", sy["seed"]], log=log)
+        dataset = "r2n2"
+    pdm(["preprocess", "--run", base, "--dataset", dataset, "--root", root, *cats, *cfg_args()], log=log)
+    prior_steps = [f"train.steps={steps['prior']}"] if steps.get("prior") else []
+    pdm(["train", "--run", base, "--prior", *cfg_args(prior_steps)], log=log)
+    categories = read_json(base / "data" / "index.json")["categories"]
+
+    # 2. jobs
+    results: dict[str, Any] = {"jobs": {}, "categories": categories}
+    recon_steps = [f"train.steps={steps['recon']}"] if steps.get("recon") else []
+    jobs = plan_jobs(exp)
+    ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
+    for job in jobs:
+        d = out / "runs" / job.name
+        link(base / "data", d / "data")
+        link(base / "prior", d / "prior")
+        args = cfg_args([*recon_steps, f"seed={job.seed}", *job.overrides, *sample_set])
+        t0 = time.time()
+        pdm(["train", "--run", d, "--split", job.split, *args], log=log)
+        pdm(["sample", "--run", d, "--split", job.split, *args], log=log)
+        pdm(["eval", "--run", d, "--split", job.split, *args], log=log)
+        results["jobs"][job.name] = {**job._asdict(), "metrics": read_json(d / job.split / "eval" / "metrics.json"),
+                                     "seconds": round(time.time() - t0, 1)}
+        if job.variant == FULL and job.split == ab_split:      # Table 5 right: direct sampling
+            dd = out / "runs" / f"{job.name}-direct"
+            link(base / "data", dd / "data")
+            link(d / job.split / "recon", dd / job.split / "recon")
+            pdm(["sample", "--run", dd, "--split", job.split, "--no-dws", *args], log=log)
+            pdm(["eval", "--run", dd, "--split", job.split, *args], log=log)
+            results["jobs"][job.name]["metrics_direct"] = read_json(dd / job.split / "eval" / "metrics.json")
+        print(f"[replicate] {job.name} done in {time.time() - t0:.0f} s (total {time.time() - t_start:.0f} s)",
+              flush=True)
+
+    # 3. retrieval baseline per split (features of the first-seed full model's encoder, when it has one)
+    from pdmcli.train.loading import load_trained
+
+    ev = resolve_config([preset], common_set).eval
+    results["retrieval"] = {}
+    for split in exp["splits"]:
+        model = load_trained(out / "runs" / f"full-{split}-s{seeds[0]}" / split / "recon", "cpu").model.eval()
+        res, what = retrieval_baseline(base / "data", split, ev, model)
+        results["retrieval"][split] = res
+        results["retrieval_features"] = what
+
+    # 4. speed / quality
+    from sampling import speed_quality
+
+    sq = exp["speed_quality"]
+    rows = speed_quality(out / "runs" / f"full-{ab_split}-s{seeds[0]}", ab_split, out / "speed", configs=sq["configs"],
+                         limit=sq["limit"], ddpm_limit=sq["ddpm_limit"], device=device, log=log)
+    results["speed_quality"] = [r._asdict() for r in rows]
+    results["total_s"] = round(time.time() - t_start, 1)
+    results["data"] = read_json(base / "manifest.json")["stages"]["preprocess"]["outputs"].get("counts")
+    return results
+
+
+# ---------------------------------------------------------------------------------------------- report
+def _job_scores(results: Mapping, variant: str, split: str, key: str = "metrics") -> list[Mapping]:
+    return [j[key] for j in results["jobs"].values() if j["variant"] == variant and j["split"] == split and key in j]
+
+
+def _cat(m: Mapping, c: str) -> dict:
+    return m["per_category"][c] if c != "mean" else m["class_mean"]
+
+
+def report(results: Mapping, exp: Mapping, header: str) -> str:
+    """The markdown tables (Tables 1, 4 left, 5 right, speed/quality) from ``results``."""
+    from sampling import SamplerRow, format_rows
+
+    cats, splits = list(results["categories"]), list(exp["splits"])
+    ab_split = exp.get("ablation_split", splits[0])
+    cols = [*cats, "mean"]
+    methods: dict[str, dict] = {"mean shape (train medoid)": {}, "retrieval (nearest training image)": {},
+                                "PDM (mini)": {}}
+    for s in splits:
+        full = _job_scores(results, FULL, s)
+        for c in cols:
+            methods["PDM (mini)"][(c, s)] = aggregate([_cat(m, c) for m in full])
+            methods["mean shape (train medoid)"][(c, s)] = aggregate([_cat(full[0]["baseline"], c)])
+            methods["retrieval (nearest training image)"][(c, s)] = aggregate([results["retrieval"][s][c]])
+    full_ab = aggregate([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split)])
+    t4 = {label: aggregate([_cat(m, "mean") for m in _job_scores(results, label, ab_split)])
+          for label in (exp.get("ablations") or {})}
+    t4[FULL] = full_ab
+    direct = aggregate([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split, "metrics_direct")])
+    t5 = {"Direct Sampling": direct, "Our Sampling (DWS)": full_ab}
+    rows = [SamplerRow(**r) for r in results["speed_quality"]]
+    n_seeds = len(exp["seeds"])
+    lines = [header,
+             f"### Table 1 layout: CD↓ (x1000) / F1↑ per category and training fraction (class mean in 'mean'; "
+             f"PDM at {splits[0]}: mean ± half-range of {n_seeds} seeds)", "",
+             table1(methods, cols, splits), "",
+             f"### Table 4 (left) layout: architecture ablations at {ab_split}, class mean over {', '.join(cats)}"
+             f" (FULL: mean ± half-range of {n_seeds} seeds)", "", two_column_table(t4, "Method"), "",
+             f"### Table 5 (right) layout: sampling strategy, full model at {ab_split}", "",
+             two_column_table(t5, "Strategy"), "",
+             f"### Speed / quality: full model at {ab_split}, seed {exp['seeds'][0]}", "",
+             format_rows(rows, int(exp["speed_quality"]["ddpm_limit"])), "",
+             "Gaps vs FULL larger than FULL's seed spread (F1 / CD): " + ", ".join(
+                 f"{k} {'yes' if beyond_spread(v, full_ab, 'f1') else 'no'} / "
+                 f"{'yes' if beyond_spread(v, full_ab, 'cd') else 'no'}" for k, v in {**t4, **t5}.items()
+                 if k != FULL and k != "Our Sampling (DWS)"), ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    from _machine import add_common_args, describe, resolve
+
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--experiment", type=Path, default=Path("configs/experiments/mini-paper.yaml"))
+    ap.add_argument("--out", type=Path, default=Path("runs/mini-paper"))
+    ap.add_argument("--dataset", default="r2n2", help="with --root: r2n2 or pix3d")
+    ap.add_argument("--root", type=Path, default=None, help="a real dataset root (default: synthetic data)")
+    ap.add_argument("--preset", default=None, help="replace the experiment's pdm preset (e.g. default)")
+    ap.add_argument("--recon-steps", type=int, default=None, help="replace steps.recon (0: the preset's)")
+    ap.add_argument("--prior-steps", type=int, default=None, help="replace steps.prior (0: the preset's)")
+    ap.add_argument("--results", type=Path, default=None, help="also write the markdown tables here")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads on the CPU (default 1: 2 threads oversubscribe the shared 2-core machine)")
+    args = ap.parse_args()
+
+    import torch
+
+    from pdmcli.atomic import write_json, write_text
+
+    if args.device == "cpu":
+        torch.set_num_threads(args.threads)
+    resolve(args.device)
+    exp = load_experiment(args.experiment, args.quick)
+    if args.preset:
+        exp["preset"] = args.preset
+    if args.recon_steps is not None:
+        exp["steps"]["recon"] = args.recon_steps
+    if args.prior_steps is not None:
+        exp["steps"]["prior"] = args.prior_steps
+    machine = describe(args.device)
+    print(machine, flush=True)
+    log: list = []
+    results = run_experiment(exp, args.out, device=args.device, dataset=args.dataset, root=args.root, log=log)
+    results.update(machine=machine, experiment=exp, commands=log, argv=sys.argv)
+    write_json(Path(args.out) / "results.json", results)
+    header = (f"Command: `{' '.join(['python', *sys.argv])}`  \n{machine}  \nwall time {results['total_s']:.0f} s; "
+              f"preset {exp['preset']}, steps recon {exp['steps']['recon']} / prior {exp['steps']['prior']}, "
+              f"seeds {exp['seeds']}; test/train objects per category {results['data']}; retrieval features: "
+              f"{results['retrieval_features']}\n")
+    md = report(results, exp, header)
+    write_text(Path(args.out) / "results.md", md)
+    if args.results:
+        write_text(args.results, md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

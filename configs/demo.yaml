@@ -1,0 +1,43 @@
+# pdm demo --out runs/demo   (make demo runs exactly this; about 10 minutes on 2 CPU cores)
+# The demo preset: a 4-block, 64-wide PDM on 512 points, pixel + mask conditioning, DDIM-25 sampling with DWS.
+seed: 0
+device: cpu
+model:
+  preset: custom
+  dim: 64
+  depth: 4
+  num_groups: 32
+  group_size: 16
+  num_points: 512
+  lga_k: 4
+  patch_channels: [32, 64, 128]
+  hfinet_fp_channels: [128, 64]
+  hfinet_head_channels: [64, 64]
+  d_state: 8
+  encoder: none
+  use_mask: true
+train:
+  lr: 0.002
+  warmup_steps: 50
+  batch_size: 8
+  val_fraction: 0.1
+  val_every: 100
+  val_batches: 2
+  checkpoint_every: 100
+  log_every: 10
+sample:
+  sampler: ddim
+  steps: 25
+  batch_size: 16
+eval:
+  baseline_max_shapes: 16
+  baseline_points: 512
+viz:
+  n_objects: 6
+  turntables: 2
+demo:
+  per_category: 30
+  views: 1
+  recon_steps: 400
+  prior_steps: 400
+  minutes: 10.0

@@ -1,0 +1,611 @@
+"""Bad input through the real command line, one table: every refusal is one ``error:`` line matching its
+pattern, exit code 2, and leaves the run directory (and the output folder) byte for byte as it was.
+
+Each row names the command, the input it is given (prepared once per module in ``world``), the expected
+message and the directory that must not change. Rows run in-process through :func:`pdmcli.cli.run_cli` (the
+exact code the ``pdm`` script runs) unless marked ``subprocess``; those also prove the real exit status and
+that nothing but the one line reaches stderr (no Python warnings, no traceback).
+
+Below the table: inputs that must be *accepted* (a JPEG named .png, 16-bit, grayscale, CMYK, a stale lock,
+the default ``skip`` mode recording its reason), and dataset errors that only show while preprocessing runs
+(a NaN cloud, a mesh with no faces, ...): those stop with one line and exit 2, record the failure, keep the
+run resumable, and the corrected dataset then completes without --force.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import pickle
+import re
+import shutil
+import struct
+import subprocess
+import sys
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from pdmcli.cli import run_cli
+
+REPO = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "250", "PYTHONPATH": str(REPO)}
+#: Small, fast preprocessing for the dataset rows.
+PRE_SETS = ["--set", "data.num_points=64", "--set", "data.image_size=32"]
+
+
+# --------------------------------------------------------------------------------------------- helpers
+def snapshot(*dirs: Path) -> dict[str, bytes | None]:
+    """Every file under ``dirs`` with its bytes (None for a directory). ``.lock`` is left out: the lock file
+    is created on first use and names its holder while one runs (the stale-lock test checks it)."""
+    out: dict[str, bytes | None] = {}
+    for d in dirs:
+        if not d.exists():
+            out[f"{d}"] = b"<absent>"
+            continue
+        for p in sorted(d.rglob("*")):
+            if p.name == ".lock":
+                continue
+            out[str(p)] = p.read_bytes() if p.is_file() and not p.is_symlink() else None
+    return out
+
+
+def png_header_only(path: Path, width: int, height: int) -> None:
+    """A PNG whose header claims width x height (8-bit RGB) with a few bytes of pixel data: what a
+    decompression bomb looks like to a loader that trusts the header. Costs nothing to create."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+                     + chunk(b"IEND", b""))
+
+
+class Payload:
+    """Unpickling this creates ``marker``: the side effect a malicious checkpoint or YAML file would have."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.mkdir, (self.marker,))
+
+
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    return n
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    n = _one_thread()
+    yield
+    torch.set_num_threads(n)
+
+
+# --------------------------------------------------------------------------------------------- the inputs
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> SimpleNamespace:
+    """Everything the rows use, prepared before any row runs."""
+    from pdmcli.data.synth import synthesize
+    from test_sample import build_trained_run
+
+    n = _one_thread()
+    base = tmp_path_factory.mktemp("bad")
+    w = SimpleNamespace(base=base, marker=base / "PWNED")
+    # A trained run (tiny recon model + prior), copied so that this module owns its bytes.
+    src = build_trained_run()
+    torch.set_num_threads(n)
+    w.run = base / "trained" / "run"
+    shutil.copytree(src, w.run, ignore=shutil.ignore_patterns(".lock", "samples", "eval", "viz"))
+    w.out = base / "out"
+    w.out.mkdir()
+    ck = sorted((w.run / "100pct" / "recon" / "checkpoints").glob("step-*.pt"))
+
+    # Images.
+    d = base / "img"
+    d.mkdir()
+    render = sorted((src.parent / "r2n2").rglob("rendering/00.png"))[0]
+    Image.open(render).convert("RGBA").save(d / "render.png")  # RGBA: the alpha channel is the mask
+    rgb = (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8)
+    Image.fromarray(rgb).save(d / "rgb.png")
+    raw = (d / "render.png").read_bytes()
+    (d / "truncated.png").write_bytes(raw[: len(raw) // 2])
+    (d / "text.png").write_text("this is not an image\n")
+    Image.fromarray(rgb[:1, :1]).save(d / "1x1.png")
+    png_header_only(d / "bomb-20000.png", 20000, 20000)  # over Pillow's own hard limit
+    png_header_only(d / "bomb-9000.png", 9000, 9000)  # under Pillow's limit, over pdm's 64 Mpx guard
+    (d / "folder.png").mkdir()
+    Image.fromarray(rgb).save(d / "jpeg.png", format="JPEG")  # a JPEG with a .png name
+    Image.fromarray((np.arange(64 * 64).reshape(64, 64) * 16).astype(np.uint16)).save(d / "gray16.png")
+    Image.fromarray(rgb[..., 0]).save(d / "gray.png")
+    Image.fromarray(rgb).convert("CMYK").save(d / "cmyk.jpg")
+    Image.fromarray(np.zeros((64, 64), np.uint8)).save(d / "mask-empty.png")
+    Image.fromarray(np.full((32, 48), 255, np.uint8)).save(d / "mask-32x48.png")
+    (d / "camera.json").write_text('{"R": [[1, 0, 0]')
+    w.img = d
+
+    # Checkpoints.
+    c = base / "ckpt"
+    c.mkdir()
+    torch.save({"format": "pdm-checkpoint-1", "model": Payload(w.marker)}, c / "payload.pt")
+    (c / "payload.pkl").write_bytes(pickle.dumps({"model": Payload(w.marker)}, protocol=4))
+    (c / "truncated.pt").write_bytes(ck[-1].read_bytes()[: ck[-1].stat().st_size // 3])
+    state = torch.load(ck[-1], weights_only=True)
+    state["arch"]["dim"] = 48  # weights of a 32-wide model under a 48-wide architecture
+    torch.save(state, c / "misfit.pt")
+    w.ckpt = c
+    # A run whose checkpoints come from a 32-wide model (copied in, no manifest entry yet).
+    w.archrun = base / "archrun" / "run"
+    shutil.copytree(w.run, w.archrun, ignore=shutil.ignore_patterns("manifest.json", "prior"))
+
+    # Datasets: pix3d (4 photos of 3 chairs) mutated per row; an r2n2 root for the layout mix-up.
+    w.pix3d = base / "pix3d-clean"
+    synthesize(w.pix3d, "pix3d", categories=("chair",), per_category=4, seed=0)
+    w.r2n2 = base / "r2n2-clean"
+    synthesize(w.r2n2, "r2n2", categories=("chair",), per_category=3, seed=0, views=1)
+    w.datasets = base / "datasets"
+    w.datasets.mkdir()
+    w.fresh = base / "fresh"  # empty run directories, one per dataset/config row
+    w.fresh.mkdir()
+
+    # Configs.
+    y = base / "yaml"
+    y.mkdir()
+    (y / "unknown.yaml").write_text("train:\n  lrr: 0.1\n")
+    (y / "syntax.yaml").write_text("train: [1,\n")
+    (y / "python-tag.yaml").write_text(f"train: !!python/object/apply:os.mkdir ['{w.marker}']\n")
+    (y / "list.yaml").write_text("- train\n- model\n")
+    w.yaml = y
+
+    # Run directories.
+    w.afile = base / "a-file"
+    w.afile.write_text("not a directory\n")
+    w.badmanifest = base / "badmanifest"
+    w.badmanifest.mkdir()
+    (w.badmanifest / "manifest.json").write_text('{"stages": {"preprocess": ')
+    return w
+
+
+def pix3d_variant(w, name: str, mutate: Callable[[list, Path], None]) -> Path:
+    """A copy of the clean pix3d set with ``mutate(entries, root)`` applied to its pix3d.json."""
+    root = w.datasets / name
+    shutil.copytree(w.pix3d, root)
+    entries = json.loads((root / "pix3d.json").read_text())
+    mutate(entries, root)
+    (root / "pix3d.json").write_text(json.dumps(entries))
+    return root
+
+
+def fresh_run(w, name: str) -> Path:
+    run = w.fresh / name
+    run.mkdir()
+    return run
+
+
+def _set(key, value):
+    def mutate(entries, root):
+        entries[0][key] = value
+    return mutate
+
+
+def _drop(key):
+    def mutate(entries, root):
+        del entries[0][key]
+    return mutate
+
+
+def _symlink_out(entries, root):
+    outside = root.parent / "outside-model.obj"
+    shutil.copy(root / entries[0]["model"], outside)
+    (root / "model" / "link.obj").symlink_to(outside)
+    entries[0]["model"] = "model/link.obj"
+
+
+# --------------------------------------------------------------------------------------------- the table
+@dataclass
+class Case:
+    id: str
+    argv: Callable[[SimpleNamespace], list[str]]  # the command after ``pdm``
+    pattern: str  # the whole error line after "error: " must match
+    unchanged: Callable[[SimpleNamespace], list[Path]] = lambda w: [w.run, w.out]
+    subprocess: bool = False
+    setup: Callable[[SimpleNamespace], None] | None = None  # prepared right before the row (e.g. a lock)
+    check: Callable[[SimpleNamespace], None] | None = None  # extra assertion after the row
+
+
+def rec(image: str, *extra: str) -> Callable[[SimpleNamespace], list[str]]:
+    return lambda w: ["reconstruct", str(w.img / image), "--run", str(w.run), "--split", "100pct", "--steps", "2",
+                      "--out", str(w.out / "out.ply"), *extra]
+
+
+def rec_ckpt(name: str) -> Callable[[SimpleNamespace], list[str]]:
+    return lambda w: ["reconstruct", str(w.img / "render.png"), "--checkpoint", str(w.ckpt / name),
+                      "--out", str(w.out / "out.ply")]
+
+
+def no_side_effect(w) -> None:
+    assert not w.marker.exists(), "the payload ran"
+
+
+def pre_pix3d(name: str, mutate=None, mode: str = "fail"):
+    """``pdm preprocess --dataset pix3d`` on a mutated copy, into a fresh run directory."""
+    def argv(w):
+        root = pix3d_variant(w, name, mutate) if mutate else w.datasets / name
+        if name == "invalid-json":
+            (root / "pix3d.json").write_text('[{"img": "img/chair/0001.jpg", ')
+        return ["preprocess", "--run", str(fresh_run(w, name)), "--dataset", "pix3d", "--root", str(root),
+                "--set", f"data.on_error={mode}", *PRE_SETS]
+    return argv
+
+
+def fresh(name: str):
+    return lambda w: [w.fresh / name, w.datasets]
+
+
+def train_on_trained(*extra: str) -> Callable[[SimpleNamespace], list[str]]:
+    return lambda w: ["train", "--run", str(w.run), "--split", "100pct", *extra]
+
+
+REFUSED = [
+    # --- images (pdm reconstruct)
+    Case("image-truncated-png", rec("truncated.png"),
+         r"image \S+truncated\.png: truncated or corrupt pixel data \(.*\); re-export or re-download the file"),
+    Case("image-text-file", rec("text.png"),
+         r"image \S+text\.png: not an image file \(unrecognised content\); pass a PNG or JPEG"),
+    Case("image-1x1", rec("1x1.png"),
+         r"image \S+1x1\.png: 1x1 is too small \(each side must be >= 8 px\); pass the full-resolution image"),
+    Case("image-bomb-20000x20000", rec("bomb-20000.png"),
+         r"image \S+bomb-20000\.png: too many pixels \(over Pillow's hard limit\); downscale the image before use",
+         subprocess=True),
+    Case("image-bomb-9000x9000", rec("bomb-9000.png"),
+         r"image \S+bomb-9000\.png: 9000x9000 = 81000000 pixels exceeds the limit of 64000000 "
+         r"\(decompression-bomb guard\); downscale the image or raise max_pixels"),
+    Case("image-missing", rec("nope.png"), r"image \S+nope\.png: file not found; check the path"),
+    Case("image-is-a-folder", rec("folder.png"), r"image \S+folder\.png: not a regular file; pass an image file"),
+    # --- masks, boxes, cameras
+    Case("mask-empty", rec("rgb.png", "--mask", "MASK:mask-empty.png"),
+         r"mask \S+mask-empty\.png: empty \(no pixel >= 128\); use a mask that covers the object"),
+    Case("mask-wrong-size", rec("rgb.png", "--mask", "MASK:mask-32x48.png"),
+         r"mask \S+mask-32x48\.png: size 48x32 \(WxH\) does not match the image's 64x64; use the mask made for "
+         r"this image"),
+    Case("bbox-three-numbers", rec("rgb.png", "--bbox", "1,2,3"),
+         r"--bbox '1,2,3': expected four numbers x0,y0,x1,y1 in pixels, e\.g\. --bbox 10,20,200,220"),
+    Case("bbox-outside-image", rec("rgb.png", "--bbox", "100,100,200,200"),
+         r"--bbox '100,100,200,200': empty inside the 64x64 image; give x0 < x1 and y0 < y1 within the image"),
+    Case("camera-invalid-json", rec("render.png", "--camera", "IMG:camera.json"),
+         r"--camera \S+camera\.json: not valid JSON \(JSONDecodeError\); fix the file"),
+    # --- checkpoints
+    Case("checkpoint-pickle-payload-zip", rec_ckpt("payload.pt"),
+         r"checkpoint \S+payload\.pt contains pickled code or objects, which pdm refuses to load \(only plain "
+         r"tensors and containers are allowed\); use a checkpoint written by pdm", check=no_side_effect),
+    Case("checkpoint-pickle-payload-raw", rec_ckpt("payload.pkl"),
+         r"checkpoint \S+payload\.pkl contains pickled code or objects, .*", subprocess=True, check=no_side_effect),
+    Case("checkpoint-truncated", rec_ckpt("truncated.pt"),
+         r"checkpoint \S+truncated\.pt is corrupt or truncated \(.*\); delete it to fall back to an older one"),
+    Case("checkpoint-missing", rec_ckpt("nope.pt"),
+         r"checkpoint \S+nope\.pt not found; pass an existing file or train first \(pdm train\)"),
+    Case("checkpoint-weights-misfit-arch", rec_ckpt("misfit.pt"),
+         r"checkpoint \S+misfit\.pt does not fit its own architecture \(.*\); retrain or use another checkpoint"),
+    Case("checkpoint-other-architecture", lambda w: ["train", "--run", str(w.archrun), "--split", "100pct",
+                                                     "--set", "model.dim=48"],
+         r"\S+step-\d+\.pt was trained with another architecture: dim: 32 in \S+ vs 48 requested; use the "
+         r"matching --config or another checkpoint", unchanged=lambda w: [w.archrun]),
+    Case("reconstruct-run-without-model", lambda w: ["reconstruct", str(w.img / "render.png"), "--run",
+                                                      str(w.run), "--split", "10pct", "--out", str(w.out / "o.ply")],
+         r"no trained model in \S+/10pct/recon; run `pdm train --run \S+ --split 10pct` first or pass --checkpoint"),
+    # --- datasets (pdm preprocess --set data.on_error=fail): refused while indexing, before any write
+    Case("dataset-missing-root", lambda w: ["preprocess", "--run", str(fresh_run(w, "missing-root")), "--root",
+                                            str(w.base / "no-such-dataset"), *PRE_SETS],
+         r"dataset root \S+no-such-dataset: not found; pass --root pointing at the r2n2 folder",
+         unchanged=fresh("missing-root")),
+    Case("dataset-wrong-layout", lambda w: ["preprocess", "--run", str(fresh_run(w, "wrong-layout")),
+                                            "--dataset", "r2n2", "--root", str(w.pix3d), *PRE_SETS],
+         r"ShapeNetRendering/ not found under \S+; --dataset r2n2 expects ROOT/ShapeNetRendering/<synset>/<id>/"
+         r"rendering/", unchanged=lambda w: [w.fresh / "wrong-layout", w.pix3d]),
+    Case("dataset-pix3d-json-invalid", pre_pix3d("invalid-json", lambda e, r: None),
+         r"\S+pix3d\.json: not valid JSON \(.*\); restore the original pix3d\.json", unchanged=fresh("invalid-json")),
+    Case("dataset-pix3d-missing-field", pre_pix3d("missing-field", _drop("bbox")),
+         r"img/chair/0001\.jpg: entry lacks bbox \(data\.on_error=fail; set data\.on_error=skip to leave bad "
+         r"entries out\)", unchanged=fresh("missing-field")),
+    Case("dataset-pix3d-wrong-type", pre_pix3d("wrong-type", _set("bbox", "55,216,204,434")),
+         r"img/chair/0001\.jpg: bbox / img_size / rot_mat / trans_mat / focal_length are not finite numbers of "
+         r"the expected lengths \(4 / 2 / 9 / 3 / 1\) \(data\.on_error=fail; .*\)", unchanged=fresh("wrong-type")),
+    Case("dataset-pix3d-nan-focal", pre_pix3d("nan-focal", _set("focal_length", float("nan"))),
+         r"img/chair/0001\.jpg: bbox / img_size / rot_mat / trans_mat / focal_length are not finite .*",
+         unchanged=fresh("nan-focal")),
+    Case("dataset-pix3d-dotdot-path", pre_pix3d("dotdot", _set("img", "../../../etc/passwd")),
+         r"img '\.\./\.\./\.\./etc/passwd': path leaves the dataset root \(data\.on_error=fail; .*\)",
+         unchanged=fresh("dotdot")),
+    Case("dataset-pix3d-absolute-path", pre_pix3d("absolute", _set("model", "/etc/passwd")),
+         r"img/chair/0001\.jpg: model '/etc/passwd': path leaves the dataset root \(data\.on_error=fail; .*\)",
+         unchanged=fresh("absolute")),
+    Case("dataset-pix3d-symlink-out", pre_pix3d("symlink", _symlink_out),
+         r"img/chair/0001\.jpg: model 'model/link\.obj': path leaves the dataset root \(data\.on_error=fail; .*\)",
+         unchanged=fresh("symlink")),
+    Case("dataset-unknown-category", lambda w: ["preprocess", "--run", str(fresh_run(w, "category")),
+                                                "--dataset", "pix3d", "--root", str(w.pix3d), "--categories",
+                                                "sofa", *PRE_SETS],
+         r"categories \['sofa'\] not in \S+pix3d\.json \(found: \['chair'\]\); pass one of those to --categories",
+         unchanged=lambda w: [w.fresh / "category", w.pix3d]),
+    # --- config
+    Case("config-unknown-key", train_on_trained("--set", "train.lrr=0.1"),
+         r"config key 'train\.lrr' is unknown; did you mean 'train\.lr'\? \(valid keys under 'train': .*\)"),
+    Case("config-unknown-key-in-file", lambda w: ["train", "--run", str(w.run), "--config",
+                                                  str(w.yaml / "unknown.yaml")],
+         r"config key 'train\.lrr' is unknown; did you mean 'train\.lr'\? .*"),
+    Case("config-wrong-type", train_on_trained("--set", "train.steps=abc"),
+         r"config key 'train\.steps' must be an integer, got 'abc'"),
+    Case("config-float-for-int", train_on_trained("--set", "train.batch_size=2.5"),
+         r"config key 'train\.batch_size' must be an integer, got 2\.5"),
+    Case("config-negative-batch", train_on_trained("--set", "train.batch_size=-4"),
+         r"config section 'train': train\.batch_size must be >= 1, got -4"),
+    Case("config-negative-points", train_on_trained("--set", "model.num_points=-5"),
+         r"model\.num_points: -5 must be a positive integer; fix it in the config"),
+    Case("config-negative-image-size", lambda w: ["preprocess", "--run", str(fresh_run(w, "image-size")), "--root",
+                                                  str(w.r2n2), "--set", "data.image_size=-224"],
+         r"data\.image_size: -224 is outside 8\.\.4096", unchanged=lambda w: [w.fresh / "image-size"]),
+    Case("config-split-150pct", lambda w: ["train", "--run", str(w.run), "--split", "150pct"],
+         r"fraction '150pct': must be between 0pct \(exclusive\) and 100pct"),
+    Case("config-split-garbage", lambda w: ["sample", "--run", str(w.run), "--split", "half"],
+         r"fraction 'half': not understood; write it like '10pct', '50pct' or '100pct'"),
+    Case("config-set-without-equals", train_on_trained("--set", "train.lr"),
+         r"--set 'train\.lr' must look like section\.key=value, e\.g\. --set train\.lr=3e-4"),
+    Case("config-yaml-syntax", lambda w: ["train", "--run", str(w.run), "--config", str(w.yaml / "syntax.yaml")],
+         r"config file \S+syntax\.yaml is not valid YAML at line 2; fix the syntax"),
+    Case("config-yaml-python-tag", lambda w: ["train", "--run", str(w.run), "--config",
+                                              str(w.yaml / "python-tag.yaml")],
+         r"config file \S+python-tag\.yaml is not valid YAML at line 1; fix the syntax", check=no_side_effect),
+    Case("config-yaml-not-a-mapping", lambda w: ["train", "--run", str(w.run), "--config", str(w.yaml / "list.yaml")],
+         r"config file \S+list\.yaml must hold a mapping of sections \(data:, model:, \.\.\.\), got list"),
+    Case("config-file-missing", lambda w: ["train", "--run", str(w.run), "--config", "no-such-preset"],
+         r"config file no-such-preset not found; pass a YAML path or one of the presets: .*tiny.*"),
+    Case("config-changed-without-force", train_on_trained("--set", "train.lr=0.5"),
+         r"stage 'train:100pct:recon' in \S+ was run with another config \(changed: train\.lr\); rerun with "
+         r"--force to start it afresh, or use another --run"),
+    # --- run directories
+    Case("rundir-locked-by-live-process", train_on_trained(),
+         r"run directory \S+ is in use by pid \d+ \(pdm holder\); wait for it to finish or use another --run",
+         setup=lambda w: _hold_lock(w.run)),
+    Case("rundir-is-a-file", lambda w: ["train", "--run", str(w.afile), "--split", "100pct"],
+         r"--run \S+a-file is a file, not a directory; choose another --run", unchanged=lambda w: [w.afile]),
+    Case("rundir-corrupt-manifest", lambda w: ["preprocess", "--run", str(w.badmanifest), "--root", str(w.r2n2)],
+         r"\S+manifest\.json is not valid JSON; restore it or start another --run",
+         unchanged=lambda w: [w.badmanifest]),
+    Case("sample-without-trained-model", lambda w: ["sample", "--run", str(w.archrun), "--split", "10pct"],
+         r"checkpoint \S+/10pct/recon not found; pass an existing file or train first \(pdm train\)",
+         unchanged=lambda w: [w.archrun]),
+]
+
+_HOLDERS: list[subprocess.Popen] = []
+
+
+def _hold_lock(run: Path) -> None:
+    code = (f"from pdmcli.rundir import RunDir\nimport sys, time\nwith RunDir({str(run)!r}).lock('pdm holder'):\n"
+            "    print('locked', flush=True)\n    time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], env=ENV, stdout=subprocess.PIPE)
+    assert proc.stdout.readline().strip() == b"locked"
+    _HOLDERS.append(proc)
+
+
+def _resolve(argv: list[str], w) -> list[str]:
+    """``MASK:``/``IMG:`` placeholders -> files of the image folder."""
+    return [str(w.img / a.split(":", 1)[1]) if a.startswith(("MASK:", "IMG:")) else a for a in argv]
+
+
+def run_row(case: Case, w, capsys) -> tuple[int, str]:
+    argv = _resolve(case.argv(w), w)
+    if case.subprocess:
+        r = subprocess.run([sys.executable, "-m", "pdmcli", *argv], env=ENV, capture_output=True, text=True,
+                           timeout=120)
+        return r.returncode, r.stderr
+    capsys.readouterr()
+    code = run_cli(argv)
+    return code, capsys.readouterr().err
+
+
+def test_at_least_25_refusals():
+    assert len(REFUSED) >= 25 and len({c.id for c in REFUSED}) == len(REFUSED)
+
+
+@pytest.mark.parametrize("case", REFUSED, ids=[c.id for c in REFUSED])
+def test_refused_with_one_line_exit_2_and_nothing_changed(case: Case, world, capsys):
+    w = world
+    if case.setup:
+        case.setup(w)
+    try:
+        argv = case.argv  # build (and so prepare) the row's input before the snapshot
+        built = argv(w)
+        case = Case(case.id, lambda _w: built, case.pattern, case.unchanged, case.subprocess, None, case.check)
+        watched = case.unchanged(w)
+        before = snapshot(*watched)
+        code, err = run_row(case, w, capsys)
+        after = snapshot(*watched)
+    finally:
+        for proc in _HOLDERS:
+            proc.kill()
+            proc.wait()
+        _HOLDERS.clear()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2, f"exit {code}: {err}"
+    assert len(lines) == 1 and lines[0].startswith("error: "), f"not one error line:\n{err}"
+    assert re.fullmatch(case.pattern, lines[0][len("error: "):]), lines[0]
+    assert after == before, f"changed: {sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k))}"
+    if case.check:
+        case.check(w)
+
+
+def test_read_only_run_directory_is_refused(world, capsys, monkeypatch):
+    """Root ignores permission bits, so the kernel's answer for a read-only mount is simulated in-process
+    (the lock file is the first thing any stage opens for writing)."""
+    run = world.run
+    before = snapshot(run)
+    real_open = os.open
+
+    def read_only(path, flags, *args, **kwargs):
+        if str(path).startswith(str(run)) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(os, "open", read_only)
+    capsys.readouterr()
+    assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--force"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.fullmatch(r"error: run directory \S+ is not writable \(Read-only file system\); make it writable "
+                        r"or choose another --run", err), err
+    monkeypatch.undo()
+    assert snapshot(run) == before
+
+
+# --------------------------------------------------------------------------------------------- accepted
+@pytest.mark.parametrize("image,mode", [("jpeg.png", "RGB"), ("gray16.png", "I;16"), ("gray.png", "L"),
+                                        ("cmyk.jpg", "CMYK")])
+def test_accepted_image_kinds_reconstruct(world, capsys, image, mode):
+    """A JPEG named .png is accepted by content (pixels matter, extensions lie); 16-bit, grayscale and CMYK
+    are converted. Each gives a finite cloud and a preview whose left panel is the converted crop."""
+    from pdmcli.geometry.pointcloud import read_cloud
+
+    assert Image.open(world.img / image).mode == mode
+    out = world.out / "accepted" / f"{Path(image).stem}.ply"
+    before = snapshot(world.run)
+    assert run_cli(["reconstruct", str(world.img / image), "--run", str(world.run), "--split", "100pct",
+                    "--steps", "2", "--bbox", "0,0,64,64", "--out", str(out)]) == 0
+    pts = read_cloud(out)
+    assert pts.shape == (256, 3) and np.isfinite(pts).all()
+    preview = np.asarray(Image.open(out.with_suffix(".preview.png")))
+    assert preview.shape[0] == 224 and preview.shape[2] == 3 and preview[:, :224].std() > 0
+    if mode in ("L", "I;16"):  # gray in, gray crop out: the three channels agree
+        crop = preview[:, :224].astype(int)
+        assert (crop[..., 0] == crop[..., 1]).all() and (crop[..., 1] == crop[..., 2]).all()
+    assert snapshot(world.run) == before  # reconstruct writes only its --out files
+    capsys.readouterr()
+
+
+def test_stale_lock_is_taken_over_not_refused(world, capsys):
+    """A lock file naming a dead pid (the process was killed) does not block the next command: it is taken
+    over, with a warning naming the dead pid."""
+    run = world.fresh / "stale"
+    run.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (run / ".lock").write_text(json.dumps({"pid": dead.pid, "host": os.uname().nodename, "what": "pdm old"}))
+    capsys.readouterr()
+    assert run_cli(["preprocess", "--run", str(run), "--root", str(world.r2n2), *PRE_SETS]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"took over a stale lock left by pid {dead.pid} (pdm old)" in err
+    assert json.loads((run / "manifest.json").read_text())["stages"]["preprocess"]["status"] == "done"
+    assert (run / ".lock").stat().st_size == 0  # released
+
+
+@pytest.mark.parametrize("name,mutate,reason", [
+    ("skip-missing-field", _drop("mask"), "entry lacks mask"),
+    ("skip-dotdot", _set("mask", "../secret.png"), "mask '../secret.png': path leaves the dataset root"),
+    ("skip-bbox-outside", _set("bbox", [900, 900, 1000, 1000]), "lies entirely outside the"),
+], ids=["missing-field", "dotdot", "bbox-outside"])
+def test_skip_mode_records_the_reason_and_keeps_the_rest(world, capsys, name, mutate, reason):
+    """The default data.on_error=skip: the bad entry is left out with its reason in the datacard, the other
+    photos are preprocessed."""
+    root = pix3d_variant(world, name, mutate)
+    run = fresh_run(world, name)
+    assert run_cli(["preprocess", "--run", str(run), "--dataset", "pix3d", "--root", str(root), *PRE_SETS]) == 0
+    card = json.loads((run / "data" / "datacard.json").read_text())
+    assert [s["source"] for s in card["skipped"]] and reason in card["skipped"][0]["reason"]
+    assert len(card["skipped"]) == 1 and card["total_samples"] == 3  # 4 photos, one left out
+    assert reason in (run / "data" / "datacard.md").read_text()
+    capsys.readouterr()
+
+
+# --------------------------------------------------------------------------------------------- mid-run
+def _nan_cloud(root: Path) -> Callable[[], None]:
+    npy = sorted((root / "ShapeNetCore.v2.PC15k").rglob("*.npy"))[0]
+    good = npy.read_bytes()
+    c = np.load(npy)
+    c[5] = np.nan
+    np.save(npy, c)
+    return lambda: npy.write_bytes(good)
+
+
+def _inf_cloud(root: Path) -> Callable[[], None]:
+    npy = sorted((root / "ShapeNetCore.v2.PC15k").rglob("*.npy"))[0]
+    good = npy.read_bytes()
+    c = np.load(npy)
+    c[0, 1] = np.inf
+    np.save(npy, c)
+    return lambda: npy.write_bytes(good)
+
+
+def _empty_cloud(root: Path) -> Callable[[], None]:
+    npy = sorted((root / "ShapeNetCore.v2.PC15k").rglob("*.npy"))[0]
+    good = npy.read_bytes()
+    np.save(npy, np.zeros((0, 3), np.float32))
+    return lambda: npy.write_bytes(good)
+
+
+def _faceless_mesh(root: Path) -> Callable[[], None]:
+    obj = sorted((root / "model").rglob("model.obj"))[0]
+    good = obj.read_bytes()
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    return lambda: obj.write_bytes(good)
+
+
+def _bbox_outside(root: Path) -> Callable[[], None]:
+    good = (root / "pix3d.json").read_bytes()
+    entries = json.loads(good)
+    entries[0]["bbox"] = [900, 900, 1000, 1000]
+    (root / "pix3d.json").write_text(json.dumps(entries))
+    return lambda: (root / "pix3d.json").write_bytes(good)
+
+
+def _renderings_escape(root: Path) -> Callable[[], None]:
+    listing = sorted((root / "ShapeNetRendering").rglob("rendering"))[0] / "renderings.txt"
+    listing.write_text("../../../../../outside.png\n")
+    return lambda: listing.unlink()
+
+
+@pytest.mark.parametrize("name,dataset,damage,pattern", [
+    ("nan-cloud", "r2n2", _nan_cloud, r"ShapeNetCore\.v2\.PC15k/\S+\.npy: ground truth contains NaN or inf"),
+    ("inf-cloud", "r2n2", _inf_cloud, r"ShapeNetCore\.v2\.PC15k/\S+\.npy: ground truth contains NaN or inf"),
+    ("empty-cloud", "r2n2", _empty_cloud,
+     r"ShapeNetCore\.v2\.PC15k/\S+\.npy: ground truth has shape \(0, 3\), expected \(N, 3\) with N > 0"),
+    ("faceless-mesh", "pix3d", _faceless_mesh, r"mesh model/chair/\S+/model\.obj: has no faces"),
+    ("bbox-outside", "pix3d", _bbox_outside,
+     r"bbox \[900\.0, 900\.0, 1000\.0, 1000\.0\]: lies entirely outside the \d+x\d+ image"),
+    ("renderings-leave-root", "r2n2", _renderings_escape,
+     r"\S+renderings\.txt: '\.\./\.\./\.\./\.\./\.\./outside\.png' is not a file name in this folder \(path "
+     r"leaves the dataset root\); list the view files by name, e\.g\. 00\.png"),
+], ids=["nan-cloud", "inf-cloud", "empty-cloud", "faceless-mesh", "bbox-outside", "renderings-leave-root"])
+def test_dataset_errors_found_while_preprocessing(world, capsys, name, dataset, damage, pattern):
+    """Found only when the object is read (pass 2/4): one line, exit 2, the failure recorded, no index.json
+    (the data is not marked complete); with the dataset fixed the same command resumes, no --force needed.
+    In skip mode the same entry is left out with the reason in the datacard."""
+    root = world.datasets / f"mid-{name}"
+    shutil.copytree(world.r2n2 if dataset == "r2n2" else world.pix3d, root)
+    repair = damage(root)
+    run = fresh_run(world, f"mid-{name}")
+    argv = ["preprocess", "--run", str(run), "--dataset", dataset, "--root", str(root), *PRE_SETS]
+    capsys.readouterr()
+    assert run_cli(argv + ["--set", "data.on_error=fail"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(pattern, err) and "data.on_error=fail" in err, err
+    entry = json.loads((run / "manifest.json").read_text())["stages"]["preprocess"]
+    assert entry["status"] == "failed" and re.search(pattern, entry["error"])
+    assert not (run / "data" / "index.json").exists()
+
+    skip = fresh_run(world, f"mid-{name}-skip")
+    assert run_cli(["preprocess", "--run", str(skip), "--dataset", dataset, "--root", str(root), *PRE_SETS]) == 0
+    card = json.loads((skip / "data" / "datacard.json").read_text())
+    assert len(card["skipped"]) >= 1 and re.search(pattern, card["skipped"][0]["reason"])
+
+    repair()
+    assert run_cli(argv + ["--set", "data.on_error=fail"]) == 0  # same command, dataset fixed: resumes
+    out = " ".join(capsys.readouterr().out.split())
+    assert "resume preprocess" in out and "0 skipped" in out

@@ -1,0 +1,75 @@
+"""The miniature replication's table logic (bench/replicate.py) and the sampling bench's subset means:
+hand-computed values, no training."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import replicate  # noqa: E402
+from sampling import _subset_means  # noqa: E402
+
+
+def test_aggregate_mean_and_half_range():
+    s = replicate.aggregate([{"cd": 80.0, "f1": 0.40}, {"cd": 90.0, "f1": 0.46}])
+    assert s.cd == pytest.approx(85.0) and s.f1 == pytest.approx(0.43)
+    assert s.cd_spread == pytest.approx(5.0) and s.f1_spread == pytest.approx(0.03)
+    assert s.n_seeds == 2
+    one = replicate.aggregate([{"cd": 7.0, "f1": 0.5}])
+    assert (one.cd_spread, one.f1_spread, one.n_seeds) == (0.0, 0.0, 1)
+    with pytest.raises(ValueError):
+        replicate.aggregate([])
+
+
+def test_fmt_score_shows_spread_only_for_several_seeds():
+    assert replicate.fmt_score(replicate.Score(82.414, 0.4191), "cd") == "82.41"
+    assert replicate.fmt_score(replicate.Score(82.414, 0.4191), "f1") == "0.419"
+    assert replicate.fmt_score(replicate.Score(85.0, 0.43, 5.0, 0.03, 2), "cd") == "85.00 ± 5.00"
+    assert replicate.fmt_score(None, "cd") == "–"
+    assert replicate.fmt_score(replicate.Score(float("nan"), 0.1), "cd") == "–"
+
+
+def test_table1_layout_columns_in_category_split_metric_order():
+    cells = {("chair", "10pct"): replicate.Score(1.0, 0.1), ("chair", "100pct"): replicate.Score(2.0, 0.2),
+             ("car", "10pct"): replicate.Score(3.0, 0.3)}
+    md = replicate.table1({"m": cells}, ["chair", "car"], ["10pct", "100pct"]).splitlines()
+    assert md[0] == ("| method | chair 10% CD↓ | chair 10% F1↑ | chair 100% CD↓ | chair 100% F1↑ | car 10% CD↓ | "
+                     "car 10% F1↑ | car 100% CD↓ | car 100% F1↑ |")
+    assert md[2] == "| m | 1.00 | 0.100 | 2.00 | 0.200 | 3.00 | 0.300 | – | – |"
+    assert md[1].count("|") == md[0].count("|")
+
+
+def test_two_column_table_uses_paper_order_f1_then_cd():
+    md = replicate.two_column_table({"FULL": replicate.Score(79.28, 0.499)}, "Method").splitlines()
+    assert md[0] == "| Method | F1↑ | CD↓ |" and md[2] == "| FULL | 0.499 | 79.28 |"
+
+
+def test_beyond_spread():
+    full = replicate.Score(85.0, 0.43, 5.0, 0.03, 2)
+    assert not replicate.beyond_spread(replicate.Score(88.0, 0.45), full, "cd")      # 3 < 5
+    assert replicate.beyond_spread(replicate.Score(95.0, 0.45), full, "cd")          # 10 > 5
+    assert replicate.beyond_spread(replicate.Score(85.0, 0.50), full, "f1")          # 0.07 > 0.03
+
+
+def test_plan_jobs_full_at_every_split_seeds_at_first_and_ablations():
+    exp = {"splits": ["10pct", "100pct"], "seeds": [0, 1], "ablation_split": "10pct",
+           "ablations": {"w/o LGA": ["model.lga=false"]}}
+    jobs = replicate.plan_jobs(exp)
+    assert [(j.variant, j.split, j.seed) for j in jobs] == [
+        ("FULL", "10pct", 0), ("FULL", "10pct", 1), ("FULL", "100pct", 0), ("w/o LGA", "10pct", 0)]
+    assert jobs[-1].overrides == ("model.lga=false",) and jobs[-1].name == "w-o-lga-10pct-s0"
+    assert len({j.name for j in jobs}) == len(jobs)
+    with pytest.raises(ValueError):
+        replicate.plan_jobs({"splits": [], "seeds": [0]})
+
+
+def test_subset_means_skips_failed_and_missing(tmp_path):
+    f = tmp_path / "per_object.csv"
+    f.write_text("uid,category,cd,f1,status\na,chair,10,0.5,ok\nb,chair,30,0.1,ok\nc,car,99,0.9,failed\n")
+    assert _subset_means(f, ["a", "b", "c", "zz"]) == pytest.approx((20.0, 0.3))
+    cd, f1 = _subset_means(f, ["c"])
+    assert cd != cd and f1 != f1          # NaN when nothing scored

@@ -1,0 +1,56 @@
+"""`pdm demo` end to end on the tiny preset: every stage runs, the outputs exist and hold real numbers, and a
+rerun skips everything that finished."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from pdmcli.cli import run_cli
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert run_cli(["demo", "--preset", "tiny", "--out", str(out)]) == 0
+    return out
+
+
+def test_demo_runs_every_stage(demo_out):
+    run = demo_out / "run"
+    stages = json.loads((run / "manifest.json").read_text())["stages"]
+    expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:100pct", "sample:10pct",
+                "sample:100pct", "eval:10pct", "eval:100pct"}
+    assert expected <= set(stages) and all(stages[k]["status"] == "done" for k in expected)
+    for split in ("10pct", "100pct"):
+        metrics = json.loads((run / split / "eval" / "metrics.json").read_text())
+        idx = json.loads((run / split / "samples" / "index.json").read_text())
+        assert idx["dws"] is True  # the prior was trained, so sampling fused it in
+        n_test = sum(1 for o in json.loads((run / "data" / "index.json").read_text())["objects"]
+                     if o["split"] == "test")
+        assert len(idx["objects"]) == n_test
+        assert metrics["n_scored"] == n_test and metrics["n_failed"] == 0
+        m = metrics["mean"]
+        assert math.isfinite(m["cd"]) and m["cd"] > 0 and 0.0 <= m["f1"] <= 1.0
+        assert set(metrics["baseline"])  # the mean-shape row the demo table compares against
+        eff = metrics["efficiency"]
+        assert eff["nfe_per_sample"] > idx["steps"] and eff["batch_size"] >= 1  # DWS adds prior evaluations
+        assert eff["peak_memory_gb"] and eff["device"]
+    html = (run / "viz" / "index.html").read_text()
+    assert "grid.png" in html
+    plan = json.loads((demo_out / "demo.json").read_text())
+    assert plan["plan"]["categories"] == "chair,airplane,car" and plan["total_s"] > 0
+
+
+def test_demo_rerun_skips_finished_stages(demo_out, capsys):
+    capsys.readouterr()
+    assert run_cli(["demo", "--preset", "tiny", "--out", str(demo_out)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("skip") >= 6 and "fresh" not in out
+
+
+def test_demo_refuses_other_settings_in_the_same_folder(demo_out, capsys):
+    assert run_cli(["demo", "--preset", "tiny", "--out", str(demo_out), "--per-category", "3"]) == 2
+    assert "per_category: 6 -> 3" in capsys.readouterr().err
