@@ -20,6 +20,7 @@ Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
    to 28x28 (stated in the output).
 4. The speed/quality curve (``bench/sampling.py``) on the full model at ``ablation_split``, first seed.
 
+The preset is resolved once into ``OUT/preset.yaml`` and every command uses that copy.
 Everything lands in ``OUT/results.json`` and ``OUT/results.md`` (and ``--results FILE`` when given). A rerun
 with the same ``--out`` skips what is finished (the stages' own resume).
 """
@@ -203,9 +204,18 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     from _pipeline import link, pdm, read_json, set_args
     from pdmcli.config import resolve_config
 
+    from pdmcli.atomic import write_text
+    from pdmcli.config import dump_config, find_config_file
+
     out = Path(out).resolve()
     base = out / "base"
-    preset = exp["preset"]
+    # Freeze the preset: every run of the experiment uses this one resolved copy, so an edit of the preset
+    # file while the experiment runs (or between a run and its resume) cannot mix two architectures.
+    frozen = out / "preset.yaml"
+    if not frozen.is_file():
+        src = find_config_file(exp["preset"])
+        write_text(frozen, dump_config(resolve_config([src]), header=f"frozen copy of {src} (bench/replicate.py)"))
+    preset = str(frozen)
     common_set = [f"device={device}", *exp.get("overrides", [])]
     sample_set = list(exp.get("sample_overrides", []))
 

@@ -6,7 +6,7 @@ Random clouds, images and R2N2 cameras (throughput does not depend on the data).
 
     python bench/train.py [--steps 5] [--default-steps 2] [--device cpu|cuda] [--quick]
 
-``--quick`` (``make bench``): 3 timed tiny steps, 1 timed default step.
+``--quick`` (``make bench``): 3 timed tiny steps, 1 timed default step without a warm-up step on the CPU.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def presets():
     }
 
 
-def bench(cfg, steps: int, device, batch: int = 16) -> float:
+def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> float:
     import torch
 
     from pdmcli.diffusion.schedulers import DDPMScheduler
@@ -60,7 +60,8 @@ def bench(cfg, steps: int, device, batch: int = 16) -> float:
         clip_grad_norm(model.parameters(), 5.0)
         opt.step()
 
-    step()                                   # warm-up (allocations, lazy init)
+    if warmup:
+        step()                               # warm-up (allocations, lazy init)
     if device.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
@@ -88,12 +89,15 @@ def main() -> None:
     rates = {}
     for name, cfg in presets().items():
         n = args.steps if (name == "tiny" or device.type == "cuda") else args.default_steps
-        rates[name] = bench(cfg, n, device)
+        # Quick mode on the CPU: the default preset's single timed step is also its first (no warm-up step:
+        # one PDM-B step at B=16 takes minutes on 2 cores), so its it/s is a slight underestimate.
+        warm = not (args.quick and name == "default" and device.type == "cpu")
+        rates[name] = bench(cfg, n, device, warmup=warm)
         from pdmcli.models.pdm import build_model
 
         params = sum(p.numel() for p in build_model(cfg).parameters())
         print(f"{name:8s} dim {cfg.dim:4d} depth {cfg.depth:2d} params {params / 1e6:6.2f} M  B=16 N={cfg.num_points}: "
-              f"{rates[name]:.3f} it/s ({1 / rates[name]:.2f} s/step, {n} timed steps)")
+              f"{rates[name]:.3f} it/s ({1 / rates[name]:.2f} s/step, {n} timed steps{'' if warm else ', no warm-up'})")
     print(f"ratio tiny/default: {rates['tiny'] / rates['default']:.1f}x")
 
 

@@ -38,6 +38,6 @@ viz:
 demo:
   per_category: 30
   views: 1
-  recon_steps: 400
-  prior_steps: 400
+  recon_steps: 700
+  prior_steps: 500
   minutes: 10.0

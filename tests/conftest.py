@@ -6,6 +6,10 @@ import os
 import sys
 from pathlib import Path
 
+# Before anything imports torch: OpenMP threads that spin while waiting make parallel test processes on two
+# cores tens of times slower (see pdmcli.cli.configure_threads).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
