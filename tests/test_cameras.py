@@ -10,14 +10,12 @@ import torch
 from pdmcli.geometry.cameras import (Camera, camera_from_pix3d, camera_from_r2n2, pix3d_square_crop,
                                      r2n2_extrinsics_gl)
 
-VECTORS = Path("/work/shared/reference/r2n2_cameras.json")
-if not VECTORS.exists():  # a checkout may carry shared/ beside the repository
-    VECTORS = Path(__file__).resolve().parents[1] / "shared" / "reference" / "r2n2_cameras.json"
+# A copy of shared/reference/r2n2_cameras.json (the project's camera test vectors), kept with the tests so they
+# never depend on where the checkout sits.
+VECTORS = Path(__file__).resolve().parent / "data" / "r2n2_cameras.json"
 
 
 def _views():
-    if not VECTORS.exists():
-        pytest.skip(f"R2N2 camera test vectors not found at {VECTORS}")
     return json.loads(VECTORS.read_text())["views"]
 
 
