@@ -2,7 +2,7 @@
 curve, driven through the real CLI.
 
     .venv/bin/python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
-        [--quick] [--device cpu|cuda] [--dataset r2n2 --root DIR] [--preset NAME] [--recon-steps S]
+        [--quick] [--device cpu|cuda] [--dataset r2n2 --root DIR] [--categories a,b] [--preset NAME] [--recon-steps S]
         [--prior-steps S] [--results docs/results.md]
 
 Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
@@ -344,6 +344,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/mini-paper"))
     ap.add_argument("--dataset", default="r2n2", help="with --root: r2n2 or pix3d")
     ap.add_argument("--root", type=Path, default=None, help="a real dataset root (default: synthetic data)")
+    ap.add_argument("--categories", default=None,
+                    help="comma-separated categories replacing the experiment's (e.g. chair,sofa,table for Pix3D)")
     ap.add_argument("--preset", default=None, help="replace the experiment's pdm preset (e.g. default)")
     ap.add_argument("--recon-steps", type=int, default=None, help="replace steps.recon (0: the preset's)")
     ap.add_argument("--prior-steps", type=int, default=None, help="replace steps.prior (0: the preset's)")
@@ -362,6 +364,8 @@ def main() -> None:
     exp = load_experiment(args.experiment, args.quick)
     if args.preset:
         exp["preset"] = args.preset
+    if args.categories:
+        exp["synth"]["categories"] = [c.strip() for c in args.categories.split(",") if c.strip()]
     if args.recon_steps is not None:
         exp["steps"]["recon"] = args.recon_steps
     if args.prior_steps is not None:

@@ -5,6 +5,7 @@
 # Real data, GPU, full presets (the same file, unchanged):
 #   python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/paper \
 #     --dataset r2n2 --root ~/data/ShapeNet --device cuda --preset default --recon-steps 0 --prior-steps 0
+#   Pix3D: ... --dataset pix3d --root ~/data/pix3d --categories chair,sofa,table (Pix3D has no airplane/car).
 # (--recon-steps 0: the preset's own schedule, train.steps_per_percent per percent of data).
 
 # pdm config preset (or YAML path) every run starts from; --preset replaces it.
@@ -20,11 +21,11 @@ synth:
   views: 1
   seed: 0
 
-# Optimiser steps per run (sized so the whole experiment fits 30 min on the shared 2-core CPU); 0 = the
+# Optimiser steps per run (the whole experiment took 20 min at 400 on the shared 2-core CPU); 0 = the
 # preset's own schedule.
 steps:
-  recon: 150
-  prior: 150
+  recon: 400
+  prior: 400
 
 # The full model runs at every split; the first split also with every seed (seed spread).
 splits: [10pct, 100pct]
