@@ -32,6 +32,8 @@ class TrainStage:
     help = "Train the reconstruction model on a split (or --prior: the unconditional prior)."
     example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior)"
     config_sections = ("seed", "data", "model", "diffusion", "train")
+    # how, not what: worker counts and the preprocess error policy never change the trained weights
+    hash_exclude = ("data.workers", "data.on_error", "train.num_workers")
     reads = ("data/",)
     writes = ("<split>/recon/", "prior/")
 

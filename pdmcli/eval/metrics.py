@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable, NamedTuple, Sequence
+from typing import Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -36,6 +36,15 @@ class CloudScore(NamedTuple):
     precision: float
     recall: float
 
+
+
+def _json_record(obj: Any) -> dict:
+    """``asdict(obj)`` with non-finite metric values (cd, f1, precision, recall) as None: JSON has no NaN."""
+    rec = asdict(obj)
+    for key in ("cd", "f1", "precision", "recall"):
+        if not math.isfinite(rec[key]):
+            rec[key] = None
+    return rec
 
 @dataclass
 class ObjectScore:
@@ -57,11 +66,7 @@ class ObjectScore:
 
     def to_record(self) -> dict:
         """A JSON-able dict (NaN becomes None, since JSON has no NaN)."""
-        rec = asdict(self)
-        for key in ("cd", "f1", "precision", "recall"):
-            if not math.isfinite(rec[key]):
-                rec[key] = None
-        return rec
+        return _json_record(self)
 
     @staticmethod
     def from_record(rec: dict) -> "ObjectScore":
@@ -180,11 +185,8 @@ class GroupSummary:
     recall: float
 
     def to_record(self) -> dict:
-        rec = asdict(self)
-        for key in ("cd", "f1", "precision", "recall"):
-            if not math.isfinite(rec[key]):
-                rec[key] = None
-        return rec
+        """A JSON-able dict (NaN becomes None, since JSON has no NaN)."""
+        return _json_record(self)
 
 
 def summarize_group(rows: Sequence[ObjectScore]) -> GroupSummary:
