@@ -4,6 +4,7 @@
 # Regenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'
 seed: 42
 device: auto
+threads: 0
 data:
   dataset: r2n2
   root: ''
@@ -49,6 +50,7 @@ model:
   encoder_name: vit_small_patch16_224_msn
   encoder_weights: ''
   encoder_channels: 64
+  cnn_width: 32
   use_mask: false
   use_distance_transform: false
   splat_radius_ndc: 0.0075
@@ -119,6 +121,6 @@ demo:
   per_category: 30
   views: 1
   splits: [10pct, 100pct]
-  recon_steps: 300
+  recon_steps: [300]
   prior_steps: 300
   minutes: 10.0

@@ -1,7 +1,9 @@
 # pdm demo --out runs/demo   (make demo runs exactly this; about 10 minutes on 2 CPU cores)
-# The demo preset: a 4-block, 64-wide PDM on 512 points, pixel + mask conditioning, DDIM-50 (eta 1) sampling with DWS.
+# The demo preset: a 4-block, 64-wide PDM on 512 points, pixel + mask conditioning and a learned category
+# embedding, DDIM-50 (eta 1) sampling with DWS; most of the 10-minute budget goes to the 100pct model.
 seed: 0
 device: cpu
+threads: 1              # this small model: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine)
 model:
   preset: custom
   dim: 64
@@ -16,6 +18,7 @@ model:
   d_state: 8
   encoder: none
   use_mask: true
+  num_categories: 3     # recon and prior get a learned category embedding (CD 103 vs 140 at 1200 steps)
 train:
   lr: 0.002
   warmup_steps: 50
@@ -39,6 +42,6 @@ viz:
 demo:
   per_category: 30
   views: 1
-  recon_steps: 700
-  prior_steps: 500
+  recon_steps: [450, 2000]   # 10pct, 100pct
+  prior_steps: 400
   minutes: 10.0

@@ -36,6 +36,6 @@ viz:
   turntables: 1
 demo:
   per_category: 6
-  recon_steps: 30
+  recon_steps: [20, 30]     # 10pct, 100pct
   prior_steps: 30
   minutes: 1.0

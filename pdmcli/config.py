@@ -28,24 +28,33 @@ CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
 @dataclass
 class DemoConfig:
     """What ``pdm demo`` builds; read by the demo only. ``minutes`` is the budget the steps were sized for:
-    ``pdm demo --minutes M`` scales the training steps by M / minutes."""
+    ``pdm demo --minutes M`` scales the training steps by M / minutes. ``recon_steps``: the reconstruction
+    model's training steps, one value per entry of ``splits`` (or a single value for all of them)."""
 
     categories: list[str] = field(default_factory=lambda: ["chair", "airplane", "car"])
     per_category: int = 30
     views: int = 1
     splits: list[str] = field(default_factory=lambda: ["10pct", "100pct"])
-    recon_steps: int = 300
+    recon_steps: list[int] = field(default_factory=lambda: [300])
     prior_steps: int = 300
     minutes: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ("per_category", "views", "recon_steps", "prior_steps"):
+        for name in ("per_category", "views", "prior_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"demo.{name} must be >= 1, got {getattr(self, name)}")
+        if len(self.recon_steps) not in (1, len(self.splits)) or any(n < 1 for n in self.recon_steps):
+            raise ValueError(f"demo.recon_steps must be one positive number, or one per split ({self.splits}), "
+                             f"got {self.recon_steps}")
         if not 1 <= self.views <= 24:
             raise ValueError(f"demo.views must be in 1..24 (R2N2 renders 24 views), got {self.views}")
         if self.minutes <= 0:
             raise ValueError(f"demo.minutes must be > 0, got {self.minutes}")
+
+    def split_steps(self) -> dict[str, int]:
+        """{split: reconstruction training steps} before the --minutes scaling."""
+        steps = self.recon_steps * len(self.splits) if len(self.recon_steps) == 1 else self.recon_steps
+        return dict(zip(self.splits, steps))
 
 
 @dataclass
@@ -54,6 +63,10 @@ class Config:
 
     seed: int = 42
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
+    # torch CPU threads for a stage (0: torch's default, one per core). Small models run faster on one: the
+    # demo preset trains at 5.4 it/s with 1 thread vs 3.9 with 2 on a 2-core machine (bench figures in
+    # docs/benchmarks.md); not part of any stage's config hash.
+    threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -62,6 +75,10 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     viz: VizConfig = field(default_factory=VizConfig)
     demo: DemoConfig = field(default_factory=DemoConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.threads, int) or isinstance(self.threads, bool) or self.threads < 0:
+            raise ValueError(f"threads must be an integer >= 0 (0 = torch's default), got {self.threads!r}")
 
 
 def find_config_file(name: str | Path) -> Path:

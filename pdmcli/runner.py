@@ -78,6 +78,10 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     params = dict(params or {})
     saved = rd.saved_config() if (rd.path / "config.yaml").is_file() else None
     cfg = resolve_config(list(config_files or ()), list(overrides or ()), base=saved)
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
     sections = list(stage.config_sections)
     # Operational knobs (worker counts, error policy) don't change a stage's results: a stage lists them in
     # ``hash_exclude`` (dotted keys) so changing them doesn't block a resume.

@@ -4,7 +4,8 @@ synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + 
 
 Each step is the same command a user would type (run in-process through :func:`pdmcli.cli.run_cli`), so the
 demo exercises exactly the user's code path, and rerunning it skips what is finished and resumes what was
-interrupted. ``--minutes`` scales the training steps from the preset's 10-minute budget (recorded in
+interrupted. ``--minutes`` scales the training steps from the preset's budget (``demo.minutes``: 10 for the
+demo preset, 1 for tiny; the default is the preset's own; recorded in
 ``OUT/demo.json`` so that a rerun with the same budget resumes instead of being refused).
 """
 
@@ -35,8 +36,9 @@ class DemoStage:
         def demo(ctx: typer.Context,
                  out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the data and the run.")]
                  = Path("runs/demo"),
-                 minutes: Annotated[float, typer.Option(
-                     "--minutes", "-m", help="Time budget; scales the training steps (preset: 10).")] = 10.0,
+                 minutes: Annotated[Optional[float], typer.Option(
+                     "--minutes", "-m", help="Time budget; scales the training steps (default: the preset's, "
+                     "10 for demo).")] = None,
                  preset: Annotated[str, typer.Option(
                      "--preset", help="Config preset for the run (demo; tiny for a one-minute smoke run).")] = "demo",
                  per_category: Annotated[Optional[int], typer.Option(
@@ -48,24 +50,28 @@ class DemoStage:
     def run(self, ctx: Any) -> dict[str, Any]:
         """The demo from a context whose params hold the CLI options (out, minutes, preset, per_category)."""
         p = ctx.params
-        return self.run_demo(Path(p["out"]), minutes=float(p.get("minutes", 10.0)), preset=p.get("preset", "demo"),
+        minutes = p.get("minutes")
+        return self.run_demo(Path(p["out"]), minutes=None if minutes is None else float(minutes),
+                             preset=p.get("preset", "demo"),
                              per_category=p.get("per_category"), ui=ctx.ui)
 
     # ----------------------------------------------------------------------------------------------------------
-    def run_demo(self, out: Path, *, minutes: float, preset: str, per_category: int | None, ui: Any) -> dict:
+    def run_demo(self, out: Path, *, minutes: float | None, preset: str, per_category: int | None, ui: Any) -> dict:
         from pdmcli.atomic import write_json
         from pdmcli.cli import run_cli
         from pdmcli.config import find_config_file, resolve_config
         from pdmcli.errors import UserError
 
-        if minutes <= 0:
+        if minutes is not None and minutes <= 0:
             raise UserError(f"--minutes {minutes} must be > 0, e.g. --minutes 10")
         preset_path = find_config_file(preset)
         cfg = resolve_config([preset_path])
         d = cfg.demo
         n_obj = int(per_category or d.per_category)
+        minutes = d.minutes if minutes is None else minutes
         scale = minutes / d.minutes
-        steps = {"recon": max(10, round(d.recon_steps * scale)), "prior": max(10, round(d.prior_steps * scale))}
+        steps = {**{split: max(10, round(n * scale)) for split, n in d.split_steps().items()},
+                 "prior": max(10, round(d.prior_steps * scale))}
         splits, views = list(d.splits), d.views
         categories = ",".join(d.categories)
         out = Path(out)
@@ -98,7 +104,7 @@ class DemoStage:
         step("preprocess", ["preprocess", *common, "--dataset", "r2n2", "--root", str(data_dir)])
         for split in splits:
             step(f"train {split}", ["train", *common, "--split", split,
-                                    "--set", f"train.steps={steps['recon']}"])
+                                    "--set", f"train.steps={steps[split]}"])
         step("train prior", ["train", *common, "--prior", "--set", f"train.steps={steps['prior']}"])
         for split in splits:
             step(f"sample {split}", ["sample", *common, "--split", split])

@@ -90,7 +90,7 @@ class EvalStage:
         settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
                     "min_points": cfg.min_points, "backend": cfg.backend}
         metrics = metrics_record(res.rows, split=split, settings=settings, baseline_rows=res.baseline_rows,
-                                 medoids=res.medoids, extra={"efficiency": eff})
+                                 medoids=res.medoids, extra={"efficiency": eff}, chance_rows=res.chance_rows)
         write_text(out / "per_object.csv", per_object_csv(res.rows, res.baseline_rows))
         write_json(out / "metrics.json", metrics)
         write_text(out / "table.md", split_table_md(metrics, run_name=ctx.run.path.name))
@@ -170,8 +170,8 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui) -> 
         ui.print(paper_table_rich(table, title=f"{run.name}: CD↓ (x1000) / F1↑, all splits"))
         write_text(run / "eval" / "summary.md", f"# {run.name}: all splits\n\n" + paper_table_md(table))
         write_json(run / "eval" / "summary.json", {"runs": [run.name], "splits": splits,
-                                                   "metrics": {s: {k: m[k] for k in ("per_category", "class_mean",
-                                                                                     "mean", "baseline")}
+                                                   "metrics": {s: {k: m.get(k) for k in ("per_category", "class_mean",
+                                                                                         "mean", "baseline", "chance")}
                                                                for s, m in by_split.items()}})
 
 
@@ -199,7 +199,7 @@ def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
     if json_out is not None:
         write_json(json_out, {"runs": [str(r) for r in runs], "table_md": paper_table_md(table),
                               "metrics": {n: {s: {k: m.get(k) for k in ("per_category", "class_mean", "mean",
-                                                                        "baseline", "efficiency")}
+                                                                        "baseline", "chance", "efficiency")}
                                               for s, m in bs.items()} for n, bs in entries}})
         ui.info(f"wrote {json_out}")
 

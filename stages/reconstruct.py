@@ -16,7 +16,8 @@ Steps (each failure is one UserError line, exit 2, nothing written):
    that camera's object frame: its pose relative to the camera is what the model inferred, the absolute
    orientation is the canonical camera's;
 5. sampling with the checkpoint (``--run RUN`` uses ``RUN/<split>/recon`` and, with DWS on, ``RUN/prior``;
-   ``--checkpoint`` a checkpoint file or training folder), in the model's normalised units.
+   ``--checkpoint`` a checkpoint file or training folder), in the model's normalised units. A model trained
+   with a category embedding needs ``--category NAME`` (one of the categories stored in its checkpoint).
 
 Outputs: ``OUT.ply`` (default: ``<image stem>.ply`` beside the image) and ``OUT.preview.png``: the crop | the
 reconstruction from two views.
@@ -147,6 +148,26 @@ def write_preview(path: Path, crop_rgb, points) -> None:
     write_bytes(path, buf.getvalue())
 
 
+def category_index(name: str | None, recon: Any, prior: Any = None) -> int | None:
+    """Index of ``--category`` in the checkpoint's category list; UserError when a model that uses categories
+    gets none (or an unknown one). None when neither model uses categories (then --category is ignored)."""
+    uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
+    if not uses:
+        return None
+    known = list(uses[0].categories)
+    if name is None:
+        raise UserError(f"{uses[0].path} was trained with categories: pass --category, one of "
+                        f"{', '.join(known) or '(none recorded)'}")
+    if name not in known:
+        raise UserError(f"--category {name!r} is not one the model was trained on; choose one of "
+                        f"{', '.join(known)}")
+    for m in uses[1:]:
+        if list(m.categories) != known:
+            raise UserError(f"{m.path} and {uses[0].path} were trained on different category lists; "
+                            "retrain the prior on the same data or pass --no-dws")
+    return known.index(name)
+
+
 class ReconstructStage:
     name = "reconstruct"
     help = "Reconstruct one image: a .ply point cloud and a preview PNG."
@@ -173,12 +194,14 @@ class ReconstructStage:
                         steps: Annotated[Optional[int], typer.Option("--steps", help="Sampler steps.")] = None,
                         seed: Annotated[int, typer.Option("--seed", help="Noise seed.")] = 0,
                         dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Use RUN/prior (DWS).")] = True,
+                        category: Annotated[Optional[str], typer.Option(
+                            "--category", help="Object category (for a model trained with categories).")] = None,
                         set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Config override.")] = None
                         ) -> None:
             ui = get_ui(ctx)
             res = stage.reconstruct(image, run=run, split=split, checkpoint=checkpoint, mask=mask, bbox=bbox,
                                     out=out, camera=camera, sampler=sampler, steps=steps, seed=seed, dws=dws,
-                                    overrides=set_ or [], ui=ui)
+                                    category=category, overrides=set_ or [], ui=ui)
             ui.info(f"[green]reconstructed[/green] {image} -> {res['ply']} (preview {res['preview']}, nfe "
                     f"{res['nfe']}, {res['seconds']:.1f} s)")
 
@@ -190,8 +213,8 @@ class ReconstructStage:
     def reconstruct(self, image: Path, *, run: Path | None = None, split: str = "10pct",
                     checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                     out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
-                    steps: int | None = None, seed: int = 0, dws: bool = True, overrides: list[str] = (),
-                    ui=None) -> dict[str, Any]:
+                    steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
+                    overrides: list[str] = (), ui=None) -> dict[str, Any]:
         """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths and stats."""
         import torch
 
@@ -237,6 +260,7 @@ class ReconstructStage:
         prior = None
         if run is not None and dws and list_checkpoints(Path(run) / "prior" / "checkpoints"):
             prior = load_trained(Path(run) / "prior", device, warn=ui.warn)
+        cat_index = category_index(category, recon, prior)
         norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
         cam = cam.fold_normalization(norm["mean"], norm["scale"])
 
@@ -245,11 +269,12 @@ class ReconstructStage:
         images = torch.from_numpy(rgb.copy()).permute(2, 0, 1).float().div(255.0)[None].to(device)
         mask_t = torch.from_numpy(msk.astype("float32"))[None, None].to(device)
         cam = Camera(cam.R, cam.T, cam.K, cam.image_size).to(device)
-        category = torch.zeros(1, dtype=torch.long, device=device) if recon.arch.num_categories > 0 else None
-        cond = Condition(images=images, features=None, camera=cam, mask=mask_t, category=category)
+        cat_t = torch.tensor([cat_index if cat_index is not None else 0], dtype=torch.long, device=device)
+        cond = Condition(images=images, features=None, camera=cam, mask=mask_t,
+                         category=cat_t if recon.arch.num_categories > 0 else None)
         pcond = None
         if prior is not None and prior.arch.num_categories > 0:
-            pcond = Condition(category=torch.zeros(1, dtype=torch.long, device=device))
+            pcond = Condition(category=cat_t)
         scheduler = scheduler_for(recon.diffusion, cfg.sample)
         t0 = time.perf_counter()
         res = sample(recon.model, scheduler, cond, recon.arch.num_points,

@@ -72,6 +72,7 @@ class TrainStage:
         from pdmcli.data.dataset import PointCloudDataset, collate
         from pdmcli.data.splits import parse_fraction
         from pdmcli.diffusion.schedulers import DDPMScheduler
+        from pdmcli.errors import ConfigError
         from pdmcli.models.pdm import build_model
         from pdmcli.runner import resolve_device
         from pdmcli.train import distributed
@@ -85,6 +86,10 @@ class TrainStage:
             data_dir = ctx.path("data")
             dataset = PointCloudDataset(data_dir, "train", split)
             val = PointCloudDataset(data_dir, "val") if float(dataset.index.get("val_fraction", 0) or 0) > 0 else None
+            if 0 < model_cfg.num_categories < len(dataset.categories):
+                raise ConfigError(f"model.num_categories: {model_cfg.num_categories} but the data has "
+                                  f"{len(dataset.categories)} categories ({', '.join(dataset.categories)}); set "
+                                  f"model.num_categories={len(dataset.categories)} (or 0 for none)")
             total = cfg.train.resolved_steps(parse_fraction(split) * 100)
             d = cfg.diffusion
             scheduler = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule,

@@ -208,3 +208,30 @@ def test_ctrl_c_in_a_stage_returns_130_and_marks_interrupted(plugin_path, tmp_pa
     assert run_cli(["hello", "--run", str(run)]) == 130
     assert "rerun the same command to resume" in capsys.readouterr().err
     assert json.loads((run / "manifest.json").read_text())["stages"]["hello"]["status"] == "interrupted"
+
+
+def test_threads_config_sets_torch_threads_and_stays_out_of_the_hash(tmp_path):
+    import torch
+
+    from pdmcli.console import UI
+    from pdmcli.runner import execute
+
+    class Probe:
+        name = "probe"
+        config_sections = ("seed",)
+        seen: list[int] = []
+
+        def run(self, ctx):
+            self.seen.append(torch.get_num_threads())
+            return {}
+
+    before = torch.get_num_threads()
+    try:
+        stage = Probe()
+        execute(stage, run=tmp_path / "r", overrides=["threads=1"], key="probe", ui=UI(quiet=True))
+        assert stage.seen == [1]
+        # Another thread count is not another config: the finished stage is skipped, not refused.
+        res = execute(stage, run=tmp_path / "r", overrides=["threads=2"], key="probe", ui=UI(quiet=True))
+        assert stage.seen == [1] and res.skipped
+    finally:
+        torch.set_num_threads(before)

@@ -42,6 +42,15 @@ def test_demo_runs_every_stage(demo_out):
     assert "grid.png" in html
     plan = json.loads((demo_out / "demo.json").read_text())
     assert plan["plan"]["categories"] == "chair,airplane,car" and plan["total_s"] > 0
+    # The tiny preset's per-split budgets (demo.recon_steps: [20, 30], prior 30) are what was trained.
+    assert plan["plan"]["steps"] == {"10pct": 20, "100pct": 30, "prior": 30}
+    assert [stages[k]["outputs"]["step"] for k in ("train:10pct:recon", "train:100pct:recon",
+                                                   "train:prior:100pct")] == [20, 30, 30]
+    # The chance row: a random training shape of any category is far worse than one's own category's medoid.
+    for split in ("10pct", "100pct"):
+        metrics = json.loads((run / split / "eval" / "metrics.json").read_text())
+        assert metrics["chance"]["class_mean"]["cd"] > 1.5 * metrics["baseline"]["class_mean"]["cd"]
+    assert "chance (random train shape)" in (run / "eval" / "summary.md").read_text()
 
 
 def test_demo_rerun_skips_finished_stages(demo_out, capsys):

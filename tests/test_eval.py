@@ -126,6 +126,12 @@ def test_training_candidates_respect_fraction_and_views():
     got = training_candidates({"objects": objs}, lambda e: np.zeros((4, 3)), fraction=0.5, max_shapes=10)
     # first 5 train entries by order (c0..c4), views of one source once: c0, c2, c4
     assert [u for u, _ in got["chair"]] == ["c0", "c2", "c4"]
+    # Exactly the split's training subset: 10pct of 24 objects is ceil(2.4) = 3 objects, as the model trains on.
+    from pdmcli.data.dataset import select_rows
+    objs = [{"uid": f"o{i}", "category": "car", "split": "train", "order": i} for i in range(24)]
+    got = training_candidates({"objects": objs}, lambda e: np.zeros((4, 3)), fraction=0.1, max_shapes=10)
+    trained = [r["uid"] for r in select_rows({"objects": objs}, "train", 0.1, None)]
+    assert [u for u, _ in got["car"]] == trained == ["o0", "o1", "o2"]
 
 
 # ------------------------------------------------------------------------------------------ tables
@@ -289,6 +295,36 @@ def test_evaluate_samples_matches_direct_scores(tmp_path):
     assert set(res.medoids) == {"car", "chair"} and all("_train_" in u for u in res.medoids.values())
     assert len(res.baseline_rows) == 6
     assert np.mean([b.cd for b in res.baseline_rows]) > 3 * np.mean([r.cd for r in res.rows])
+
+
+def test_reference_rows_use_the_samples_point_count_and_chance_is_the_candidate_mean(tmp_path):
+    from pdmcli.eval.baseline import points_like
+    from pdmcli.eval.evaluate import evaluate_samples
+    from pdmcli.geometry.pointcloud import read_cloud, write_ply
+
+    run = make_run(tmp_path)
+    for ply in (run / "10pct" / "samples").glob("*.ply"):      # the model predicts a third of the points
+        pts = read_cloud(ply)
+        write_ply(ply, pts[: len(pts) // 3])
+    res = evaluate_samples(run, "10pct", EvalConfig(baseline_max_shapes=4, baseline_points=64))
+    n_model = {r.uid: r.n_pred for r in res.rows}
+    assert all(b.n_pred == n_model[b.uid] < b.n_gt for b in res.baseline_rows)
+    # Chance by brute force: every training shape of every category (the 10pct candidates: 1 per category,
+    # order 0), cut to the sample's size, scored against the ground truth, averaged.
+    pool = [np.load(run / "data" / "objects" / f"{c}_train_0.npz")["points"] for c in ("car", "chair")]
+    for row in res.chance_rows:
+        gt = np.load(run / "data" / "objects" / f"{row.uid}.npz")["points"]
+        want = np.mean([score_clouds_naive(points_like(p, n_model[row.uid]), gt).cd for p in pool])
+        assert row.cd == pytest.approx(want, rel=1e-6) and row.n_pred == n_model[row.uid]
+    # Knowing the category helps: the medoid of one's own category beats the cross-category mean.
+    assert np.mean([c.cd for c in res.chance_rows]) > np.mean([b.cd for b in res.baseline_rows])
+    # The chance row is cached like the others, and reaches metrics.json and the paper table.
+    again = evaluate_samples(run, "10pct", EvalConfig(baseline_max_shapes=4, baseline_points=64))
+    assert [c.cd for c in again.chance_rows] == [c.cd for c in res.chance_rows]
+    rec = metrics_record(res.rows, split="10pct", settings={}, baseline_rows=res.baseline_rows,
+                         chance_rows=res.chance_rows)
+    names = [name for name, _ in paper_table([("run", {"10pct": rec})]).rows]
+    assert names == ["run", "mean shape (train medoid)", "chance (random train shape)"]
 
 
 def test_evaluate_samples_resumes_and_rescores_changed_files(tmp_path):

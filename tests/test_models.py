@@ -120,6 +120,7 @@ VARIANTS = {
     "mask_dt": dict(use_mask=True, use_distance_transform=True), "categories": dict(num_categories=2),
     "prior": dict(conditioning="none"), "prior_categories": dict(conditioning="none", num_categories=2),
     "sequential_scan": dict(scan_impl="sequential"), "hfinet_layers": dict(hfinet_layers=[0, 2]),
+    "cnn_narrow": dict(cnn_width=4),
 }
 
 
@@ -131,6 +132,14 @@ def test_forward_shape_dtype_every_switch(name):
     eps = model(x, t, cond)
     assert eps.shape == (2, N_POINTS, 3) and eps.dtype == torch.float32
     assert torch.isfinite(eps).all()
+
+
+def test_cnn_width_sets_the_small_cnn_widths():
+    enc = build_model(tiny(cnn_width=4)).encoder
+    convs = [m for m in enc.net if isinstance(m, nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [4, 4, 8, 16, 8]      # w, w, 2w, 4w, then encoder_channels
+    with pytest.raises(ConfigError, match="cnn_width"):
+        tiny(cnn_width=0)
 
 
 def test_efficientnet_encoder_forward_and_frozen():
@@ -409,3 +418,28 @@ def test_efficientnet_taps():
     pytest.importorskip("efficientnet_lite_pytorch")
     enc = EfficientNetLiteEncoder()
     assert enc.out_channels == 40 + 112 + 320
+
+
+def test_sampling_computes_the_distance_transform_once(monkeypatch):
+    # The mask's distance transform is image-only: one computation per image, not one per denoising step,
+    # and the cloud is the same as when every step recomputes it.
+    import pdmcli.models.conditioning as conditioning
+    from pdmcli.diffusion.sampling import sample
+    from pdmcli.diffusion.schedulers import DDIMScheduler
+
+    torch.manual_seed(0)
+    model = activate(build_model(tiny(use_mask=True, use_distance_transform=True))).eval()
+    x, _, cond = batch()
+    calls = []
+    real = conditioning.distance_transform
+    monkeypatch.setattr(conditioning, "distance_transform", lambda fg: calls.append(1) or real(fg))
+    sched = DDIMScheduler()
+    sched.set_timesteps(4)
+    once = sample(model, sched, cond, N_POINTS, x_T=x).points
+    assert len(calls) == 1
+    with torch.no_grad():
+        xt = x.clone()
+        for t in sched.timesteps:
+            xt = sched.step(model(xt, torch.full((2,), int(t)), cond), int(t), xt)
+    assert len(calls) == 1 + 4
+    torch.testing.assert_close(once, xt)

@@ -125,3 +125,23 @@ def test_cli_exit_code_2(trained_run, tmp_path, pdm_exe):
         r = subprocess.run([sys.executable, "-c", code, "reconstruct", str(bad), "--run", str(trained_run)],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_category_comes_from_the_user_not_a_constant():
+    from types import SimpleNamespace as NS
+
+    from stages.reconstruct import category_index
+
+    def model(n, cats, path="ckpt.pt"):
+        return NS(arch=NS(num_categories=n), categories=cats, path=path)
+
+    plain = model(0, ["car", "chair"])
+    assert category_index(None, plain) is None and category_index("sofa", plain) is None   # no embedding
+    recon = model(2, ["car", "chair"])
+    assert category_index("chair", recon) == 1 and category_index("car", recon, model(2, ["car", "chair"])) == 0
+    assert category_index("chair", plain, model(2, ["car", "chair"], "prior.pt")) == 1      # only the prior uses it
+    for name, prior, match in ((None, None, "pass --category, one of car, chair"),
+                               ("plane", None, "not one the model was trained on"),
+                               ("car", model(2, ["chair", "car"]), "different category lists")):
+        with pytest.raises(UserError, match=match):
+            category_index(name, recon, prior)

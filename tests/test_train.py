@@ -127,6 +127,33 @@ def test_training_noise_keyed_by_position():
     assert not torch.equal(a.noise, c.noise)
 
 
+def test_fixed_timesteps_and_stratified_validation(tmp_path, monkeypatch):
+    pts = torch.randn(3, 20, 3)
+    a = draw_training_noise(pts, [0, 1, 2], step=5, seed=1, num_train_steps=1000, num_points=8)
+    b = draw_training_noise(pts, [0, 1, 2], step=5, seed=1, num_train_steps=1000, num_points=8,
+                            timesteps=[7, 500, 999])
+    assert b.t.tolist() == [7, 500, 999]
+    torch.testing.assert_close(a.noise, b.noise, rtol=0, atol=0)     # only t is replaced
+    with pytest.raises(ValueError, match="timesteps"):
+        draw_training_noise(pts, [0, 1, 2], step=5, seed=1, num_train_steps=1000, num_points=8,
+                            timesteps=[0, 1000, 3])
+    # validate() spreads t evenly over [0, T): one value in each of the len(val) equal bins.
+    seen: list[int] = []
+    real = draw_training_noise
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        seen.extend(out.t.tolist())
+        return out
+
+    import pdmcli.train.trainer as trainer_module
+    monkeypatch.setattr(trainer_module, "draw_training_noise", spy)
+    tr = make_trainer(tmp_path, CloudSet(n=40), val_fraction=0.25, val_batches=10)
+    tr.validate()
+    assert len(seen) == 10
+    assert sorted(t * 10 // 1000 for t in seen) == list(range(10))
+
+
 def test_no_decay_groups():
     m = StubDenoiser()
     decay, no_decay = split_decay_parameters(m)
@@ -174,6 +201,8 @@ def test_split_validation():
     assert len(val) == 2 and sorted(train + val) == list(range(20))
     assert split_validation(20, 0.1, seed=1) == (train, val)
     assert split_validation(1, 0.5, seed=1) == ([0], [])
+    assert split_validation(9, 0.1, seed=1) == (list(range(9)), [])      # 0.9 items: no validation at all
+    assert len(split_validation(65, 0.1, seed=1)[1]) == 6
 
 
 # ----------------------------------------------------------------------------------------------- loop

@@ -209,6 +209,20 @@ def test_report_escapes_text(tmp_path):
         write_report(tmp_path / "index.html", "t", [Section("s", [Figure("missing.png")])])
 
 
+def test_metrics_table_shows_model_mean_shape_and_chance_columns():
+    from pdmcli.viz.report import metrics_table_html
+
+    m = {"per_category": {"car": {"n": 2, "cd": 90.0, "f1": 0.25}}, "class_mean": {"n": 2, "cd": 90.0, "f1": 0.25},
+         "baseline": {"per_category": {"car": {"cd": 80.0, "f1": 0.3}}, "class_mean": {"cd": 80.0, "f1": 0.3}},
+         "chance": {"per_category": {"car": {"cd": 700.0, "f1": 0.1}}, "class_mean": {"cd": 700.0, "f1": 0.1}}}
+    text = metrics_table_html(m)
+    assert "mean shape CD↓" in text and "chance CD↓" in text
+    car = text.split("<td>car</td>")[1].split("</tr>")[0]
+    assert [c for c in car.replace("</td>", "").split("<td>") if c] == ["2", "0", "90.00", "0.250", "80.00",
+                                                                       "0.300", "700.00", "0.100"]
+    assert "chance" not in metrics_table_html({k: v for k, v in m.items() if k != "chance"})
+
+
 def test_training_curves_need_values():
     from pdmcli.viz.curves import training_curves_png
 

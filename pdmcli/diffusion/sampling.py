@@ -32,12 +32,21 @@ def _model_device(model: torch.nn.Module) -> torch.device:
 
 
 def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
-    """Fill ``cond.features`` with ``model.encode_image(cond.images)`` if it is missing (once per image)."""
-    if cond is None or getattr(cond, "features", None) is not None or getattr(cond, "images", None) is None:
+    """Compute what depends on the image only once per image, not once per denoising step: fill
+    ``cond.features`` with ``model.encode_image(cond.images)`` and, for a model with
+    ``use_distance_transform``, ``cond.distance`` from the mask, where missing."""
+    if cond is None or getattr(cond, "images", None) is None:
         return cond
-    with torch.no_grad():
-        features = model.encode_image(cond.images)
-    return cond._replace(features=features)
+    if getattr(cond, "features", None) is None:
+        with torch.no_grad():
+            cond = cond._replace(features=model.encode_image(cond.images))
+    cfg = getattr(model, "cfg", None)
+    if (getattr(cfg, "use_distance_transform", False) and getattr(cond, "distance", "n/a") is None
+            and cond.mask is not None):
+        from pdmcli.models.conditioning import mask_distance
+
+        cond = cond._replace(distance=mask_distance(cond.mask.float()))
+    return cond
 
 
 @torch.no_grad()

@@ -1,4 +1,5 @@
-"""The "mean shape" baseline: one fixed training shape per category, predicted for every test object.
+"""The reference rows of the results table: the "mean shape" baseline (one fixed training shape per category,
+predicted for every test object) and "chance" (a random training shape of any category).
 
 Point clouds are unordered, so an index-wise average of training clouds is meaningless. The baseline is the
 category's *medoid*: among (at most ``max_shapes``) training clouds of the category, the one whose summed
@@ -7,10 +8,18 @@ with a single answer per category, so a reconstruction model must beat it to sho
 than chance").
 
 Choice of the candidates: the first ``max_shapes`` training objects of the category in the dataset's fixed
-``order`` (so for a ``10pct`` run they come from the 10 % subset the model was trained on, since the subsets
-are prefixes of that order). Objects that share a ``source_id`` (several views of one shape) are counted once.
+``order``, taken from exactly the subset the split's model was trained on (the subsets are prefixes of that
+order). Objects that share a ``source_id`` (several views of one shape) are counted once.
 To keep the O(K^2) pairwise search cheap, each candidate is subsampled to ``n_points`` points (a fixed, seeded
-subset) while choosing; the chosen medoid is then scored with all its points.
+subset) while choosing.
+
+Both are scored with as many points as the model's sample of the same object (:func:`points_like`, a fixed
+seeded subset): a 4096-point medoid against a 512-point sample would win on density alone (a random 512-point
+subset of a ground-truth cloud is itself at CD ~24 from the full cloud).
+
+Chance (:func:`chance_score`): the expected score of predicting one training shape drawn uniformly from all
+categories' candidates, i.e. the mean of the scores of every candidate — what a model that learned nothing
+about the input or even the category would score.
 """
 
 from __future__ import annotations
@@ -19,7 +28,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from .metrics import score_clouds
+from .metrics import ObjectScore, score_clouds, score_object
 
 
 class Medoid(NamedTuple):
@@ -54,6 +63,27 @@ def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     return points[np.sort(rng.choice(points.shape[0], size=n, replace=False))]
 
 
+def points_like(points: np.ndarray, n: int | None, seed: int = 0) -> np.ndarray:
+    """``points`` (M, 3) cut to a fixed seeded subset of ``n`` points (all of them when n is None or >= M)."""
+    if n is None or n <= 0:
+        return points
+    return _subsample(points, int(n), np.random.default_rng(seed))
+
+
+def chance_score(uid: str, category: str, candidates: Sequence[np.ndarray], gt: np.ndarray | None,
+                 n_points: int | None, **score_kw) -> ObjectScore:
+    """Mean score over ``candidates`` (each (M_i, 3), cut to ``n_points``) as predictions for ``gt``; a failed
+    row when any candidate cannot be scored. score_kw: as :func:`pdmcli.eval.metrics.score_object`."""
+    rows = [score_object(uid, category, points_like(np.asarray(c), n_points), gt, **score_kw) for c in candidates]
+    if not rows:
+        return ObjectScore(uid=uid, category=category, status="no training shapes")
+    bad = next((r for r in rows if not r.ok), None)
+    if bad is not None:
+        return bad
+    mean = {k: float(np.mean([getattr(r, k) for r in rows])) for k in ("cd", "f1", "precision", "recall")}
+    return ObjectScore(uid=uid, category=category, n_pred=rows[0].n_pred, n_gt=rows[0].n_gt, **mean)
+
+
 def category_medoids(candidates: Mapping[str, Sequence[tuple[str, np.ndarray]]], *, max_shapes: int = 64,
                      n_points: int = 1024, center: bool = True, backend: str = "auto",
                      seed: int = 0) -> dict[str, Medoid]:
@@ -78,24 +108,25 @@ def training_candidates(index: Mapping, load_points, *, fraction: float = 1.0,
                         max_shapes: int = 64) -> dict[str, list[tuple[str, np.ndarray]]]:
     """The candidate training shapes of each category from a ``RUN/data/index.json`` mapping.
 
-    fraction: the training subset of the run (0.1 for ``10pct``): only the first ``floor(fraction * n)``
-    (at least 1) training entries of a category in ``order`` are candidates, so the baseline never sees a
-    shape the model was not trained on. load_points: ``entry -> (N,3) array`` (reads ``objects/<uid>.npz``);
+    fraction: the training subset of the run (0.1 for ``10pct``): exactly the objects the model of that split
+    trains on (:func:`pdmcli.data.dataset.select_rows`: the first ceil(fraction * n) objects of a category in
+    ``order``, the data's validation objects left out), so the baseline never sees a shape the model was not
+    trained on, nor misses one it was. load_points: ``entry -> (N,3) array`` (reads ``objects/<uid>.npz``);
     called only for the chosen candidates. Views of one shape (same ``source_id``) count once.
     """
+    from ..data.dataset import select_rows
+
     if not 0 < fraction <= 1:
         raise ValueError(f"fraction must be in (0, 1], got {fraction}")
-    per_cat: dict[str, list[tuple[str, np.ndarray]]] = {}
     by_cat: dict[str, list[Mapping]] = {}
-    for e in index.get("objects", []):
-        if e.get("split") == "train":
-            by_cat.setdefault(str(e["category"]), []).append(e)
+    for e in select_rows(dict(index), "train", fraction, None):
+        by_cat.setdefault(str(e["category"]), []).append(e)
+    per_cat: dict[str, list[tuple[str, np.ndarray]]] = {}
     seen: set[tuple[str, str]] = set()
     for cat, entries in sorted(by_cat.items()):
         entries.sort(key=lambda e: (int(e.get("order", 0)), str(e.get("uid"))))
-        allowed = entries[:max(1, int(fraction * len(entries)))]
         lst = per_cat.setdefault(cat, [])
-        for entry in allowed:
+        for entry in entries:
             if len(lst) >= max_shapes:
                 break
             key = (cat, str(entry.get("source_id", entry["uid"])))

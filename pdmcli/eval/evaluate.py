@@ -21,6 +21,7 @@ from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
 from ..errors import DataError, UserError
 from .config import EvalConfig
+from .baseline import chance_score, points_like
 from .metrics import ObjectScore, score_object
 
 #: Cloud file types accepted by ``--pred/--gt`` (those :func:`pdmcli.geometry.pointcloud.read_cloud` reads).
@@ -139,6 +140,7 @@ class SplitEval:
     sample_index: Any
     n_cached: int
     medoids: dict[str, str]
+    chance_rows: list[ObjectScore] = field(default_factory=list)
 
 
 def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Progress | None = None) -> SplitEval:
@@ -159,11 +161,15 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Pr
               min_points=cfg.min_points)
 
     medoids = None
+    chance_pool: list[tuple[str, np.ndarray]] = []
     if cfg.baseline:
-        medoids = _baseline_medoids(data_dir, data_index, split, cfg)
+        medoids, candidates = _baseline_medoids(data_dir, data_index, split, cfg)
+        chance_pool = [item for cat in sorted(candidates) for item in candidates[cat][:cfg.baseline_max_shapes]]
+    chance_ids = stable_hash([uid for uid, _ in chance_pool])
 
     rows: list[ObjectScore] = []
     base_rows: list[ObjectScore] = []
+    chance_rows: list[ObjectScore] = []
     n_cached = 0
     for entry in entries:
         uid = str(entry["uid"])
@@ -188,19 +194,30 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Pr
         if progress is not None:
             progress(row)
         if medoids is not None:
+            # The reference rows predict as many points as the model did for this object (see baseline.py).
+            n_pts = row.n_pred or None
             med = medoids.get(category)
-            bsig = [med.uid] if med is not None else None
+            bsig = [med.uid, n_pts] if med is not None else None
             brow = cache.get("baseline", uid, bsig)
-            if brow is None:
+            csig = [chance_ids, n_pts]
+            crow = cache.get("chance", uid, csig)
+            if brow is None or crow is None:
                 if gt is None and gt_problem is None:
                     gt, gt_problem = (load_gt(data_dir, data_entry) if data_entry is not None
                                       else (None, f"uid {uid} not in the data index"))
+            if brow is None:
                 problem = gt_problem or (None if med is not None else f"no training shapes of {category}")
-                brow = score_object(uid, category, med.points if med is not None else None, gt, problem=problem, **kw)
+                pred_b = points_like(med.points, n_pts) if med is not None else None
+                brow = score_object(uid, category, pred_b, gt, problem=problem, **kw)
                 cache.put("baseline", brow, bsig)
+            if crow is None:
+                crow = (score_object(uid, category, None, None, problem=gt_problem) if gt_problem else
+                        chance_score(uid, category, [p for _, p in chance_pool], gt, n_pts, **kw))
+                cache.put("chance", crow, csig)
             base_rows.append(brow)
+            chance_rows.append(crow)
     return SplitEval(rows, base_rows, sample_index, n_cached,
-                     {c: m.uid for c, m in (medoids or {}).items()})
+                     {c: m.uid for c, m in (medoids or {}).items()}, chance_rows)
 
 
 def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: EvalConfig):
@@ -214,8 +231,9 @@ def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: Eval
 
     cands = training_candidates(data_index, load_points, fraction=split_fraction(split),
                                 max_shapes=cfg.baseline_max_shapes)
-    return category_medoids(cands, max_shapes=cfg.baseline_max_shapes, n_points=cfg.baseline_points,
-                            center=cfg.center, backend=cfg.backend)
+    medoids = category_medoids(cands, max_shapes=cfg.baseline_max_shapes, n_points=cfg.baseline_points,
+                               center=cfg.center, backend=cfg.backend)
+    return medoids, cands
 
 
 # ------------------------------------------------------------------------------------------ two folders

@@ -26,6 +26,8 @@ from .metrics import ObjectScore, summarize, summary_to_record
 DASH = "–"
 #: the row name of the baseline in every table.
 BASELINE_NAME = "mean shape (train medoid)"
+#: the row name of the chance level (a random training shape of any category).
+CHANCE_NAME = "chance (random train shape)"
 
 
 def fmt_cd(x: Any) -> str:
@@ -65,9 +67,9 @@ def per_object_csv(rows: Sequence[ObjectScore], baseline_rows: Sequence[ObjectSc
 
 def metrics_record(rows: Sequence[ObjectScore], *, split: str, settings: Mapping[str, Any],
                    baseline_rows: Sequence[ObjectScore] = (), medoids: Mapping[str, str] | None = None,
-                   extra: Mapping[str, Any] | None = None) -> dict:
+                   extra: Mapping[str, Any] | None = None, chance_rows: Sequence[ObjectScore] = ()) -> dict:
     """The content of ``metrics.json``: settings, counts, per-category and mean scores, the failed objects,
-    the baseline's scores (or None) and any ``extra`` sections (e.g. ``efficiency``)."""
+    the baseline's and the chance level's scores (or None) and any ``extra`` sections (e.g. ``efficiency``)."""
     summary = summarize(rows)
     rec: dict[str, Any] = {"split": split, "settings": dict(settings), "n_objects": len(rows),
                            "n_scored": summary.overall.n, "n_failed": summary.overall.n_failed,
@@ -79,6 +81,8 @@ def metrics_record(rows: Sequence[ObjectScore], *, split: str, settings: Mapping
                            **summary_to_record(summarize(baseline_rows))}
     else:
         rec["baseline"] = None
+    rec["chance"] = ({"name": CHANCE_NAME, **summary_to_record(summarize(chance_rows))} if chance_rows
+                     else None)
     rec.update(extra or {})
     return rec
 
@@ -108,8 +112,8 @@ def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
     """Build the Table 1 layout.
 
     runs: [(row name, {split: metrics.json dict})]. baseline_from: index of the run whose ``baseline``
-    sections give the "mean shape" row (None: no baseline row). Categories are sorted; splits keep the
-    order of first appearance.
+    and ``chance`` sections give the "mean shape" and "chance" rows (None: no such rows). Categories are
+    sorted; splits keep the order of first appearance.
     """
     splits: list[str] = []
     cats: set[str] = set()
@@ -123,12 +127,13 @@ def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
             cells.update(_cells(metrics, split))
         rows.append((name, cells))
     if baseline_from is not None and runs:
-        cells = {}
-        for split, metrics in runs[baseline_from][1].items():
-            if metrics.get("baseline"):
-                cells.update(_cells(metrics["baseline"], split))
-        if cells:
-            rows.append((BASELINE_NAME, cells))
+        for key, name in (("baseline", BASELINE_NAME), ("chance", CHANCE_NAME)):
+            cells = {}
+            for split, metrics in runs[baseline_from][1].items():
+                if metrics.get(key):
+                    cells.update(_cells(metrics[key], split))
+            if cells:
+                rows.append((name, cells))
     columns = [(c, s) for c in sorted(cats) for s in splits] + [("mean", s) for s in splits]
     return PaperTable(columns, rows)
 
@@ -155,8 +160,9 @@ def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
     t.add_column("category", no_wrap=True)
     t.add_column("split", no_wrap=True)
     for name, _ in table.rows:
-        t.add_column(f"{name}\nCD↓", justify="right", style="dim" if name == BASELINE_NAME else None)
-        t.add_column(f"{name}\nF1↑", justify="right", style="dim" if name == BASELINE_NAME else None)
+        dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME) else None
+        t.add_column(f"{name}\nCD↓", justify="right", style=dim)
+        t.add_column(f"{name}\nF1↑", justify="right", style=dim)
     for col in table.columns:
         c, s = col
         vals = []
@@ -206,7 +212,9 @@ def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") ->
     if base:
         meds = ", ".join(f"{_md_escape(c)}: `{_md_escape(u)}`" for c, u in base.get("medoids", {}).items())
         parts.append(f"Baseline *{BASELINE_NAME}*: per category, the training shape with the smallest summed CD "
-                     f"to the other training shapes, predicted for every test object ({meds}).\n")
+                     f"to the other training shapes, predicted for every test object ({meds}). *{CHANCE_NAME}*: "
+                     "the mean score of every candidate training shape, of any category. Both are cut to the "
+                     "number of points of the model's sample.\n")
     failed = metrics.get("failed", [])
     if failed:
         parts.append(f"## Failed objects ({len(failed)})\n")

@@ -26,7 +26,9 @@ class Condition(NamedTuple):
 
     images: (B, 3, H, W) in [0, 1]. features: (B, C, H, W) from ``PDM.encode_image`` or None (then the model
     encodes ``images`` itself). camera: B cameras of the (H, W) image. mask: (B, 1, H, W) in {0, 1} or None.
-    category: (B,) int64 or None. The prior needs only ``category`` (or no Condition at all).
+    category: (B,) int64 or None. distance: (B, 1, H, W) the mask's normalised distance transform from
+    :func:`mask_distance`, or None (then it is computed from ``mask`` on every call; a sampler fills it once).
+    The prior needs only ``category`` (or no Condition at all).
     """
 
     images: torch.Tensor | None = None
@@ -34,6 +36,7 @@ class Condition(NamedTuple):
     camera: Camera | None = None
     mask: torch.Tensor | None = None
     category: torch.Tensor | None = None
+    distance: torch.Tensor | None = None
 
 
 def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:
@@ -65,8 +68,14 @@ def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor
         if cfg.use_mask:
             channels.append(mask)
         if cfg.use_distance_transform:
-            channels.append(distance_transform(mask[:, 0] > 0.5)[:, None] / max(size))
+            channels.append(cond.distance.to(images.dtype) if cond.distance is not None else mask_distance(mask))
     return torch.cat(channels, dim=1)
+
+
+def mask_distance(mask: torch.Tensor) -> torch.Tensor:
+    """The distance-transform channel: mask (B, 1, H, W) -> (B, 1, H, W), pixels to the nearest foreground
+    pixel divided by max(H, W)."""
+    return distance_transform(mask[:, 0] > 0.5)[:, None] / max(mask.shape[-2:])
 
 
 def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | None,

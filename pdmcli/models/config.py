@@ -70,6 +70,7 @@ class ModelConfig:
     encoder_name: str = "vit_small_patch16_224_msn"         # timm model name (encoder: timm)
     encoder_weights: str = ""                               # local weights file (timm; required there)
     encoder_channels: int = 64                              # output channels of the small CNN (encoder: cnn)
+    cnn_width: int = 32                                     # the small CNN's first width (then 2x, 4x)
     use_mask: bool = False
     use_distance_transform: bool = False
     splat_radius_ndc: float = 0.0075
@@ -108,7 +109,7 @@ class ModelConfig:
                 raise ConfigError(f"model.{name}: {value!r} must be a positive integer; fix it in the config")
 
         for name in ("dim", "depth", "num_groups", "group_size", "num_points", "lga_k", "d_state", "d_conv",
-                     "expand", "encoder_channels"):
+                     "expand", "encoder_channels", "cnn_width"):
             positive(name)
         choices = {
             "token_order": ("fps", "hilbert", "zorder"), "mixer": ("mamba", "attention"),

@@ -70,18 +70,20 @@ class NoImageEncoder(ImageEncoder):
 
 
 class SmallCNNEncoder(ImageEncoder):
-    """``encoder: cnn``: four 3x3 conv/BN/ReLU layers (strides 2, 1, 2, 2) and a 1x1 projection to
-    ``out_channels``; trainable."""
+    """``encoder: cnn``: four 3x3 conv/BN/ReLU layers (strides 2, 1, 2, 2; widths w, w, 2w, 4w) and a 1x1
+    projection to ``out_channels``; trainable. ``width`` w = 32 by default; the second layer (stride 1 at half
+    resolution) dominates the cost, which falls with w^2."""
 
-    def __init__(self, out_channels: int = 64) -> None:
+    def __init__(self, out_channels: int = 64, width: int = 32) -> None:
         super().__init__()
         self.out_channels = out_channels
+        w = int(width)
 
         def conv(c_in: int, c_out: int, stride: int) -> list[nn.Module]:
             return [nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
 
-        self.net = nn.Sequential(*conv(3, 32, 2), *conv(32, 32, 1), *conv(32, 64, 2), *conv(64, 128, 2),
-                                 nn.Conv2d(128, out_channels, 1))
+        self.net = nn.Sequential(*conv(3, w, 2), *conv(w, w, 1), *conv(w, 2 * w, 2), *conv(2 * w, 4 * w, 2),
+                                 nn.Conv2d(4 * w, out_channels, 1))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         self._check(images)
@@ -206,7 +208,7 @@ def build_encoder(cfg: ModelConfig) -> ImageEncoder:
     if cfg.conditioning == "none" or cfg.encoder == "none":
         return NoImageEncoder()
     if cfg.encoder == "cnn":
-        return SmallCNNEncoder(cfg.encoder_channels)
+        return SmallCNNEncoder(cfg.encoder_channels, cfg.cnn_width)
     if cfg.encoder == "timm":
         return TimmViTEncoder(cfg.encoder_name, cfg.encoder_weights)
     if cfg.encoder == "efficientnet":

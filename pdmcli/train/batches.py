@@ -27,22 +27,28 @@ class NoisedBatch(NamedTuple):
 
 
 def draw_training_noise(points: torch.Tensor, positions: Sequence[int], step: int, seed: int,
-                        num_train_steps: int, num_points: int, *, stream: str = "train") -> NoisedBatch:
+                        num_train_steps: int, num_points: int, *, stream: str = "train",
+                        timesteps: Sequence[int] | None = None) -> NoisedBatch:
     """Per-sample t ~ U{0..T-1}, ε ~ N(0, I), and a random subset of ``num_points`` of each cloud's points
     (all of them, in stored order, when the cloud has exactly ``num_points``).
 
-    points: (B, P, 3) on any device; positions: (B,) each sample's key within its batch. All drawn on CPU from
-    a generator seeded by (stream, seed, step, position), then moved to ``points.device``.
+    points: (B, P, 3) on any device; positions: (B,) each sample's key within its batch; timesteps: (B,)
+    fixed t values to use instead of drawing them (the validation loss uses evenly spread ones). All drawn on
+    CPU from a generator seeded by (stream, seed, step, position), then moved to ``points.device``.
     """
     B, P, _ = points.shape
     if len(positions) != B:
         raise ValueError(f"draw_training_noise: {len(positions)} positions for a batch of {B}")
+    if timesteps is not None and (len(timesteps) != B or not all(0 <= int(t) < num_train_steps for t in timesteps)):
+        raise ValueError(f"draw_training_noise: timesteps must be {B} values in [0, {num_train_steps}), "
+                         f"got {list(timesteps)}")
     if num_points > P:
         raise ValueError(f"the model wants {num_points} points but the clouds have only {P}")
     ts, eps, idx = [], [], []
     for pos in positions:
         g = torch.Generator().manual_seed(derive_seed(stream, seed, step, int(pos)))
-        ts.append(torch.randint(0, num_train_steps, (1,), generator=g))
+        t = torch.randint(0, num_train_steps, (1,), generator=g)
+        ts.append(t if timesteps is None else torch.tensor([int(timesteps[len(ts)])]))
         if num_points < P:
             idx.append(torch.randperm(P, generator=g)[:num_points])
         eps.append(torch.randn(num_points, 3, generator=g))

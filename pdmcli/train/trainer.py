@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import random
 import signal
 import threading
@@ -91,11 +92,12 @@ def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
 
 
 def split_validation(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """(train, val) item indices: a seeded random ``fraction`` of the n items is held out (at least one item
-    when fraction > 0 and n >= 2; never all of them)."""
-    if fraction <= 0 or n < 2:
+    """(train, val) item indices: a seeded random ``floor(fraction * n)`` of the n items is held out (never
+    all of them). A training set too small for one item at that fraction gets no validation: at the demo's
+    10pct (9 items, 3 per category) holding one out would take a category's object away from training."""
+    n_val = min(n - 1, int(math.floor(fraction * n + 1e-9))) if fraction > 0 else 0
+    if n_val <= 0:
         return list(range(n)), []
-    n_val = min(n - 1, max(1, round(fraction * n)))
     g = torch.Generator().manual_seed(derive_seed("val-split", seed))
     val = sorted(torch.randperm(n, generator=g)[:n_val].tolist())
     held = set(val)
@@ -342,19 +344,26 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> float:
         """Mean ε-MSE over the held-out items with fixed per-item (t, ε) (comparable across steps), at most
-        ``val_batches`` batches of the per-rank micro-batch size; EMA weights are not swapped in."""
+        ``val_batches`` batches of the per-rank micro-batch size; EMA weights are not swapped in.
+
+        The timesteps are spread evenly over [0, T) (stratified, in a fixed shuffled order over the items):
+        the ε-MSE ranges from ~1 at small t to ~0 at large t, so a handful of random draws made the validation
+        loss a biased, noisy number that could sit far from the training loss."""
         module = self.objective.module if hasattr(self.objective, "module") else self.objective
         was_training = module.training
         module.eval()
         bs = max(1, self.cfg.batch_size // (self.dist.world_size * self.cfg.grad_accum))
         idx = self.val_idx[: bs * self.cfg.val_batches]
+        T = self.scheduler.num_train_steps
+        order = torch.randperm(len(idx), generator=torch.Generator().manual_seed(derive_seed("val-t", self.seed)))
+        stratified = [int((int(k) + 0.5) * T / max(len(idx), 1)) for k in order]
         total, count = 0.0, 0
         try:
             for lo in range(0, len(idx), bs):
                 chunk = idx[lo:lo + bs]
                 batch = batch_to(self.collate([self.val_dataset[i] for i in chunk]), self.device)
-                nb = draw_training_noise(batch["points"], chunk, 0, self.seed, self.scheduler.num_train_steps,
-                                         self.num_points, stream="val")
+                nb = draw_training_noise(batch["points"], chunk, 0, self.seed, T, self.num_points, stream="val",
+                                         timesteps=stratified[lo:lo + bs])
                 with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
                                     enabled=self.amp_dtype is not None):
                     loss = module(nb.x0, nb.t, nb.noise, batch)

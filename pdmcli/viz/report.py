@@ -49,24 +49,29 @@ def _num(v: Any, digits: int) -> str:
 
 
 def metrics_table_html(metrics: Mapping[str, Any]) -> str:
-    """Per-category table of a split's metrics.json (CD↓, F1↑, and the mean-shape baseline's)."""
+    """Per-category table of a split's metrics.json (CD↓, F1↑, and those of the mean-shape baseline and of
+    chance, when present)."""
     e = html.escape
     base = metrics.get("baseline") or {}
-    head = ["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else [])
+    chance = metrics.get("chance") or {}
+    head = (["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else [])
+            + (["chance CD↓", "chance F1↑"] if chance else []))
     out = ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
 
-    def row(label: str, g: Mapping | None, b: Mapping | None, cls: str = "") -> str:
+    def row(label: str, g: Mapping | None, b: Mapping | None, c: Mapping | None, cls: str = "") -> str:
         g = g or {}
         cells = [e(label), e(str(g.get("n", 0))), e(str(g.get("n_failed", 0))), _num(g.get("cd"), 2),
                  _num(g.get("f1"), 3)]
-        if base:
-            cells += [_num((b or {}).get("cd"), 2), _num((b or {}).get("f1"), 3)]
+        for section, values in ((base, b), (chance, c)):
+            if section:
+                cells += [_num((values or {}).get("cd"), 2), _num((values or {}).get("f1"), 3)]
         attr = f' class="{cls}"' if cls else ""
         return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
 
     for cat, g in metrics.get("per_category", {}).items():
-        out.append(row(str(cat), g, base.get("per_category", {}).get(cat)))
-    out.append(row("mean (of categories)", metrics.get("class_mean"), base.get("class_mean"), "mean"))
+        out.append(row(str(cat), g, base.get("per_category", {}).get(cat), chance.get("per_category", {}).get(cat)))
+    out.append(row("mean (of categories)", metrics.get("class_mean"), base.get("class_mean"),
+                   chance.get("class_mean"), "mean"))
     out.append("</table>")
     return "\n".join(out)
 
