@@ -166,6 +166,12 @@ def _chunk_length(delta: torch.Tensor, A: torch.Tensor, limit: float) -> int:
     ``limit`` for every row and chunk: an upper bound of every |log-decay| inside a chunk."""
     length = delta.shape[-1]
     rate = A.detach().abs().amax(dim=1)                                               # (D,)
+    # The common case first, in one reduction and one sync: the whole sequence fits in one chunk.
+    whole = float((delta.detach().abs().sum(dim=-1) * rate).amax()) if delta.numel() else 0.0
+    if not math.isfinite(whole):
+        raise ValueError("scan_states: non-finite decay (delta * A); check the inputs for inf/nan")
+    if whole <= limit:
+        return length
     elapsed = F.pad(torch.cumsum(delta.detach().abs(), dim=-1) * rate[:, None], (1, 0))  # (B, D, L + 1)
     candidates = [length] + [1 << p for p in range(max(0, (length - 1).bit_length() - 1), -1, -1)
                              if (1 << p) < length]
