@@ -40,9 +40,8 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
     if getattr(cond, "features", None) is None:
         with torch.no_grad():
             cond = cond._replace(features=model.encode_image(cond.images))
-    cfg = getattr(model, "cfg", None)
-    if (getattr(cfg, "use_distance_transform", False) and getattr(cond, "distance", "n/a") is None
-            and cond.mask is not None):
+    if (getattr(getattr(model, "cfg", None), "use_distance_transform", False) and cond.mask is not None
+            and cond.distance is None):
         from pdmcli.models.conditioning import mask_distance
 
         cond = cond._replace(distance=mask_distance(cond.mask.float()))

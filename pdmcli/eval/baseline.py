@@ -71,10 +71,11 @@ def points_like(points: np.ndarray, n: int | None, seed: int = 0) -> np.ndarray:
 
 
 def chance_score(uid: str, category: str, candidates: Sequence[np.ndarray], gt: np.ndarray | None,
-                 n_points: int | None, **score_kw) -> ObjectScore:
-    """Mean score over ``candidates`` (each (M_i, 3), cut to ``n_points``) as predictions for ``gt``; a failed
-    row when any candidate cannot be scored. score_kw: as :func:`pdmcli.eval.metrics.score_object`."""
-    rows = [score_object(uid, category, points_like(np.asarray(c), n_points), gt, **score_kw) for c in candidates]
+                 **score_kw) -> ObjectScore:
+    """Mean score over ``candidates`` (each (M_i, 3), already cut with :func:`points_like`) as predictions for
+    ``gt``; a failed row when any candidate cannot be scored. score_kw: as
+    :func:`pdmcli.eval.metrics.score_object`."""
+    rows = [score_object(uid, category, c, gt, **score_kw) for c in candidates]
     if not rows:
         return ObjectScore(uid=uid, category=category, status="no training shapes")
     bad = next((r for r in rows if not r.ok), None)

@@ -164,8 +164,16 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Pr
     chance_pool: list[tuple[str, np.ndarray]] = []
     if cfg.baseline:
         medoids, candidates = _baseline_medoids(data_dir, data_index, split, cfg)
-        chance_pool = [item for cat in sorted(candidates) for item in candidates[cat][:cfg.baseline_max_shapes]]
+        chance_pool = [item for cat in sorted(candidates) for item in candidates[cat]]
     chance_ids = stable_hash([uid for uid, _ in chance_pool])
+    # The reference shapes cut to a point count, once per count (every object of a split usually shares one).
+    cut: dict[int | None, tuple[dict[str, np.ndarray], list[np.ndarray]]] = {}
+
+    def reference_shapes(n: int | None) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        if n not in cut:
+            cut[n] = ({c: points_like(m.points, n) for c, m in (medoids or {}).items()},
+                      [points_like(p, n) for _, p in chance_pool])
+        return cut[n]
 
     rows: list[ObjectScore] = []
     base_rows: list[ObjectScore] = []
@@ -207,12 +215,12 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Pr
                                       else (None, f"uid {uid} not in the data index"))
             if brow is None:
                 problem = gt_problem or (None if med is not None else f"no training shapes of {category}")
-                pred_b = points_like(med.points, n_pts) if med is not None else None
-                brow = score_object(uid, category, pred_b, gt, problem=problem, **kw)
+                brow = score_object(uid, category, reference_shapes(n_pts)[0].get(category), gt, problem=problem,
+                                    **kw)
                 cache.put("baseline", brow, bsig)
             if crow is None:
                 crow = (score_object(uid, category, None, None, problem=gt_problem) if gt_problem else
-                        chance_score(uid, category, [p for _, p in chance_pool], gt, n_pts, **kw))
+                        chance_score(uid, category, reference_shapes(n_pts)[1], gt, **kw))
                 cache.put("chance", crow, csig)
             base_rows.append(brow)
             chance_rows.append(crow)

@@ -47,7 +47,7 @@ def draw_training_noise(points: torch.Tensor, positions: Sequence[int], step: in
     ts, eps, idx = [], [], []
     for pos in positions:
         g = torch.Generator().manual_seed(derive_seed(stream, seed, step, int(pos)))
-        t = torch.randint(0, num_train_steps, (1,), generator=g)
+        t = torch.randint(0, num_train_steps, (1,), generator=g)   # drawn even when replaced: same ε either way
         ts.append(t if timesteps is None else torch.tensor([int(timesteps[len(ts)])]))
         if num_points < P:
             idx.append(torch.randperm(P, generator=g)[:num_points])
