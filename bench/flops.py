@@ -56,8 +56,12 @@ def step_flops(model, batch: int, points: int, device) -> tuple[int, int, float]
     x = (torch.randn(batch, points, 3, generator=g) * 0.3).to(device)
     t = torch.randint(0, 1000, (batch,), generator=g).to(device)
     cam = Camera.stack([camera_from_r2n2(30.0 * i, 20.0, 1.0, image_size=224) for i in range(batch)]).to(device)
+    # A preset with a category embedding (the demo's) needs a category per sample; its value does not change
+    # the cost.
+    category = (torch.arange(batch, device=device) % model.cfg.num_categories
+                if model.cfg.num_categories > 0 else None)
     cond = Condition(images=torch.rand(batch, 3, 224, 224, generator=g).to(device), camera=cam,
-                     mask=torch.ones(batch, 1, 224, 224, device=device))
+                     mask=torch.ones(batch, 1, 224, 224, device=device), category=category)
 
     def fwd():
         return model(x, t, cond).square().mean()

@@ -130,17 +130,19 @@ def beyond_spread(a: Score, b: Score, what: str) -> bool:
 
 # ---------------------------------------------------------------------------------------------- baselines
 def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | None = None,
-                       pool: int = 28) -> tuple[dict[str, dict[str, float]], str]:
+                       pool: int = 28, num_points: int | None = None) -> tuple[dict[str, dict[str, float]], str]:
     """Nearest-training-shape retrieval by image, scored on every test object.
 
     Features: ``model.encode_image`` average-pooled to 7x7 when the model has an image encoder; otherwise
     the raw image (3,224,224) and mask (1,224,224) average-pooled to ``pool`` x ``pool``. Candidates: the
     training objects of ``split``'s subset, all categories. Returns ({category: {"cd", "f1", "n"}} plus
-    "mean", a description of the features)."""
+    "mean", a description of the features). num_points: hand over that many of the retrieved shape's points
+    (a fixed seeded subset, as ``pdm eval`` does for its reference rows), not all of them."""
     import numpy as np
     import torch
 
     from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.eval.baseline import points_like
     from pdmcli.eval.evaluate import split_fraction
     from pdmcli.eval.metrics import score_clouds
 
@@ -171,7 +173,10 @@ def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | N
     per_cat: dict[str, list[tuple[float, float]]] = {}
     for i, j in enumerate(nearest):
         gt, pred = test[i], train[j]
-        s = score_clouds(pred["points"].numpy().astype(np.float64), gt["points"].numpy().astype(np.float64),
+        pred_pts = pred["points"].numpy().astype(np.float64)
+        if num_points is not None:
+            pred_pts = points_like(pred_pts, num_points)
+        s = score_clouds(pred_pts, gt["points"].numpy().astype(np.float64),
                          threshold=eval_cfg.threshold, center=eval_cfg.center, cd_scale=eval_cfg.cd_scale,
                          backend=eval_cfg.backend)
         per_cat.setdefault(test.categories[int(gt["category"])], []).append((s.cd, s.f1))

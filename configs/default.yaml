@@ -45,6 +45,8 @@ model:
   hfinet_layers: []
   hfinet_fp_channels: [512, 256]
   hfinet_head_channels: [256, 128]
+  hfinet_offsets: false
+  point_norm: batch
   conditioning: image
   encoder: cnn
   encoder_name: vit_small_patch16_224_msn
@@ -55,6 +57,8 @@ model:
   use_distance_transform: false
   splat_radius_ndc: 0.0075
   num_categories: 0
+  image_embedding: false
+  image_embedding_width: 32
 diffusion:
   num_train_steps: 1000
   beta_start: 1.0e-05
@@ -78,6 +82,9 @@ train:
   val_fraction: 0.05
   val_every: 500
   val_batches: 8
+  val_cd_every: 0
+  val_cd_objects: 6
+  val_cd_steps: 25
   log_every: 10
   checkpoint_every: 1000
   keep_last: 3

@@ -13,8 +13,8 @@ model:
   num_points: 512
   lga_k: 4
   patch_channels: [32, 64, 128]
-  hfinet_fp_channels: [128, 64]
-  hfinet_head_channels: [64, 64]
+  hfinet_fp_channels: [256, 256]    # wider where per-point detail is decoded: CD 86.4 vs 93.6 at 2000 steps, 1.2x cost
+  hfinet_head_channels: [256, 128]
   d_state: 8
   encoder: none
   use_mask: true
@@ -26,6 +26,7 @@ train:
   val_fraction: 0.1
   val_every: 100
   val_batches: 2
+  val_cd_every: 500       # sample the held-out objects and log their CD/F1 (the loss plateaus long before CD does)
   checkpoint_every: 100
   log_every: 10
 sample:

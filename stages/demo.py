@@ -2,6 +2,11 @@
 
 synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + DWS) -> eval -> visualize.
 
+By default the three trainings are replaced by the weights shipped with the package (:mod:`pdmcli.demo_weights`:
+trained by ``bench/demo_weights.py`` with these same commands on exactly this data, for longer than a demo
+can wait), so the demo shows in about a minute what the model does when trained; ``--train`` trains from
+scratch within ``--minutes`` instead. The results table's model row says which of the two ran.
+
 Each step is the same command a user would type (run in-process through :func:`pdmcli.cli.run_cli`), so the
 demo exercises exactly the user's code path, and rerunning it skips what is finished and resumes what was
 interrupted. ``--minutes`` scales the training steps from the preset's budget (``demo.minutes``: 10 for the
@@ -42,8 +47,12 @@ class DemoStage:
                  preset: Annotated[str, typer.Option(
                      "--preset", help="Config preset for the run (demo; tiny for a one-minute smoke run).")] = "demo",
                  per_category: Annotated[Optional[int], typer.Option(
-                     "--per-category", help="Synthetic objects per category (preset default).")] = None) -> None:
-            stage.run_demo(out, minutes=minutes, preset=preset, per_category=per_category, ui=get_ui(ctx))
+                     "--per-category", help="Synthetic objects per category (preset default).")] = None,
+                 train: Annotated[bool, typer.Option(
+                     "--train", help="Train the models from scratch (--minutes) instead of using the shipped "
+                                     "demo weights.")] = False) -> None:
+            stage.run_demo(out, minutes=minutes, preset=preset, per_category=per_category, train=train,
+                           ui=get_ui(ctx))
 
         return demo
 
@@ -52,11 +61,13 @@ class DemoStage:
         p = ctx.params
         minutes = p.get("minutes")
         return self.run_demo(Path(p["out"]), minutes=None if minutes is None else float(minutes),
-                             preset=p.get("preset", "demo"),
-                             per_category=p.get("per_category"), ui=ctx.ui)
+                             preset=p.get("preset", "demo"), per_category=p.get("per_category"),
+                             train=bool(p.get("train", False)), ui=ctx.ui)
 
     # ----------------------------------------------------------------------------------------------------------
-    def run_demo(self, out: Path, *, minutes: float | None, preset: str, per_category: int | None, ui: Any) -> dict:
+    def run_demo(self, out: Path, *, minutes: float | None, preset: str, per_category: int | None, ui: Any,
+                 train: bool = False) -> dict:
+        from pdmcli import demo_weights
         from pdmcli.atomic import write_json
         from pdmcli.cli import run_cli
         from pdmcli.config import find_config_file, resolve_config
@@ -76,8 +87,15 @@ class DemoStage:
         categories = ",".join(d.categories)
         out = Path(out)
         data_dir, run_dir = out / "data", out / "run"
-        plan = {"preset": str(preset_path), "minutes": minutes, "per_category": n_obj, "views": views,
-                "steps": steps, "splits": splits, "categories": categories}
+        data_plan = {"categories": list(d.categories), "per_category": n_obj, "views": views, "seed": cfg.seed}
+        shipped = not train and preset_path.stem == "demo" and demo_weights.available(data_plan)
+        if not train and not shipped:
+            ui.info("[yellow]no shipped weights for this preset/data[/yellow]: training from scratch "
+                    "(as with --train)")
+        plan = {"preset": str(preset_path), "per_category": n_obj, "views": views, "splits": splits,
+                "categories": categories, "weights": "shipped" if shipped else "trained"}
+        if not shipped:
+            plan.update(minutes=minutes, steps=steps)
         previous = out / "demo.json"
         if previous.is_file():
             old = json.loads(previous.read_text())
@@ -102,13 +120,25 @@ class DemoStage:
         step("synth", ["synth", str(data_dir), "--format", "r2n2", "--categories", categories,
                        "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed)])
         step("preprocess", ["preprocess", *common, "--dataset", "r2n2", "--root", str(data_dir)])
-        for split in splits:
-            step(f"train {split}", ["train", *common, "--split", split,
-                                    "--set", f"train.steps={steps[split]}"])
-        step("train prior", ["train", *common, "--prior", "--set", f"train.steps={steps['prior']}"])
+        if shipped:
+            c = demo_weights.card() or {}
+            t0 = time.time()
+            installed = demo_weights.install(run_dir)
+            timings["install weights"] = round(time.time() - t0, 1)
+            trained = ", ".join(f"{k} {v.get('step')} steps" for k, v in c.get("models", {}).items())
+            where = ", ".join(str(p.parent.parent.relative_to(out)) for p in installed.values())
+            ui.info(f"\n[bold magenta]demo[/bold magenta] [weights] the shipped demo weights ({trained}; see "
+                    f"pdmcli/assets/demo/MODEL_CARD.md) -> {where}")
+            label = f"PDM (shipped demo weights, {c.get('cpu_minutes', '?')} CPU-min)"
+        else:
+            for split in splits:
+                step(f"train {split}", ["train", *common, "--split", split,
+                                        "--set", f"train.steps={steps[split]}"])
+            step("train prior", ["train", *common, "--prior", "--set", f"train.steps={steps['prior']}"])
+            label = f"PDM (trained here, {minutes:g} min)"
         for split in splits:
             step(f"sample {split}", ["sample", *common, "--split", split])
-        step("eval", ["eval", "--run", str(run_dir), "--split", "all"])
+        step("eval", ["eval", "--run", str(run_dir), "--split", "all", "--label", label])
         step("visualize", ["visualize", "--run", str(run_dir), "--split", "all"])
         total = round(time.time() - t_start, 1)
         write_json(previous, {"plan": plan, "timings_s": timings, "total_s": total})

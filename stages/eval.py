@@ -49,6 +49,9 @@ class EvalStage:
                         "--compare", help="Compare the evaluated runs given as arguments in one table.")] = False,
                     runs: Annotated[Optional[list[Path]], typer.Argument(
                         help="Run directories to compare (with --compare).", show_default=False)] = None,
+                    label: Annotated[Optional[str], typer.Option(
+                        "--label", help="Name of the model's row in the all-splits table (default: the run "
+                                        "folder's name).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
             from pdmcli.errors import UserError
@@ -65,7 +68,7 @@ class EvalStage:
                 return _folders(pred, gt, json_out, _eval_config(config, set_, None), ui)
             if run is None:
                 raise UserError("pdm eval needs --run RUN (or --pred DIR --gt DIR, or --compare RUN_A RUN_B)")
-            _run_splits(self, run, split, config, set_, force, ui)
+            _run_splits(self, run, split, config, set_, force, ui, label=label)
 
         return command
 
@@ -137,7 +140,7 @@ def _parameter_counts(ctx, split: str, dws: bool):
     return out[0], (out[1] if dws else None)
 
 
-def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui) -> None:
+def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None) -> None:
     from pdmcli.atomic import write_json, write_text
     from pdmcli.errors import UserError
     from pdmcli.eval.evaluate import iter_splits, load_json, split_fraction
@@ -166,10 +169,11 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui) -> 
     if len(splits) > 1:
         by_split = {s: load_json(run / s / "eval" / "metrics.json", "metrics", f"rerun pdm eval --run {run}")
                     for s in splits}
-        table = paper_table([(run.name, by_split)])
-        ui.print(paper_table_rich(table, title=f"{run.name}: CD↓ (x1000) / F1↑, all splits"))
-        write_text(run / "eval" / "summary.md", f"# {run.name}: all splits\n\n" + paper_table_md(table))
-        write_json(run / "eval" / "summary.json", {"runs": [run.name], "splits": splits,
+        name = label or run.name
+        table = paper_table([(name, by_split)])
+        ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
+        write_text(run / "eval" / "summary.md", f"# {name}: all splits\n\n" + paper_table_md(table))
+        write_json(run / "eval" / "summary.json", {"runs": [name], "splits": splits,
                                                    "metrics": {s: {k: m.get(k) for k in ("per_category", "class_mean",
                                                                                          "mean", "baseline", "chance")}
                                                                for s, m in by_split.items()}})

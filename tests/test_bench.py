@@ -73,3 +73,54 @@ def test_subset_means_skips_failed_and_missing(tmp_path):
     assert _subset_means(f, ["a", "b", "c", "zz"]) == pytest.approx((20.0, 0.3))
     cd, f1 = _subset_means(f, ["c"])
     assert cd != cd and f1 != f1          # NaN when nothing scored
+
+
+# ----------------------------------------------------------------------------------------------- benches vs presets
+SHIPPED_PRESETS = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("preset", SHIPPED_PRESETS)
+def test_flops_bench_runs_every_shipped_preset(preset):
+    """bench/flops.py drives each preset's network with its own conditioning (a preset that gains a switch,
+    e.g. the demo's category embedding, must not break `make bench`); a backward costs more than a forward."""
+    import dataclasses
+
+    import torch
+
+    import flops
+    from pdmcli.config import resolve_config
+    from pdmcli.models.pdm import build_model
+
+    cfg = resolve_config([preset]).model
+    cfg = dataclasses.replace(cfg, num_points=min(cfg.num_points, 512))   # the default's PDM-B, cut for CPU time
+    torch.manual_seed(0)
+    f_fwd, f_step, seconds = flops.step_flops(build_model(cfg).train(), 1, cfg.num_points, torch.device("cpu"))
+    assert 0 < f_fwd and 2 * f_fwd <= f_step and seconds > 0
+
+
+def test_learning_ladder_quick(tmp_path):
+    """bench/learn.py --quick: the one-shape rung on the tiny preset writes its record; the floor is the
+    score of the ground truth's own subset, and the reported ratio is the last CD over it."""
+    import json
+
+    import learn
+
+    out = tmp_path / "rung.json"
+    assert learn.main(["--quick", "--rung", "one", "--cond", "none", "--data", str(tmp_path / "data"),
+                       "--json", str(out), "--png", str(tmp_path / "grid.png")]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["rung"] == "one" and rec["cond"] == "none" and len(rec["curve"]) == 4
+    assert [r["step"] for r in rec["curve"]] == [5, 10, 15, 20]
+    assert 0 < rec["floor_cd"] < rec["curve"][-1]["cd"]          # 20 steps cannot beat the ground truth
+    assert rec["ratio_to_floor"] == pytest.approx(rec["curve"][-1]["cd"] / rec["floor_cd"], rel=1e-2)
+    assert (tmp_path / "grid.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_cpu_seconds_by_step_sums_steps_over_rates():
+    """The learning curve's time axis: (steps since the last record) / it_s, summed; records without it_s
+    (a validation-only row) add nothing."""
+    import demo_weights
+
+    recs = [{"step": 10, "it_s": 5.0}, {"step": 20, "it_s": 2.0}, {"step": 20, "val_cd": 80.0},
+            {"step": 30, "it_s": 10.0}]
+    assert demo_weights.cpu_seconds_by_step(recs) == pytest.approx({10: 2.0, 20: 7.0, 30: 8.0})

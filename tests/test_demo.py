@@ -50,7 +50,10 @@ def test_demo_runs_every_stage(demo_out):
     for split in ("10pct", "100pct"):
         metrics = json.loads((run / split / "eval" / "metrics.json").read_text())
         assert metrics["chance"]["class_mean"]["cd"] > 1.5 * metrics["baseline"]["class_mean"]["cd"]
-    assert "chance (random train shape)" in (run / "eval" / "summary.md").read_text()
+    summary = (run / "eval" / "summary.md").read_text()
+    assert "chance (random train shape)" in summary
+    # No weights ship for the tiny preset: it trained, and the table's model row says so.
+    assert plan["plan"]["weights"] == "trained" and "| PDM (trained here, 1 min) |" in summary
 
 
 def test_demo_rerun_skips_finished_stages(demo_out, capsys):

@@ -332,3 +332,58 @@ def test_sigkill_then_rerun_gives_bit_identical_weights(tmp_path):
         assert torch.equal(v, b["model"][k]), k
     steps = [rec["step"] for rec in read_jsonl(runs["killed"] / "prior" / "metrics.jsonl")]
     assert steps == list(range(1, STEPS + 1))
+
+
+# ----------------------------------------------------------------------------------------------- validation CD
+def image_collate(items):
+    """The stub batch plus the keys an image-conditioned objective reads (the stub ignores them)."""
+    out = collate(items)
+    out["image"] = torch.zeros(len(items), 3, 4, 4)
+    out["camera"] = None
+    return out
+
+
+def make_image_trainer(out, total=8, **cfg):
+    base = dict(lr=1e-2, warmup_steps=2, batch_size=4, val_fraction=0.25, val_every=100, log_every=1,
+                checkpoint_every=100, val_cd_objects=2, val_cd_steps=5)
+    base.update(cfg)
+    torch.manual_seed(0)
+    return Trainer(StubDenoiser(), CloudSet(), image_collate, cfg=TrainConfig(**base), scheduler=DDPMScheduler(),
+                   total_steps=total, seed=7, out_dir=out, conditioning="image", use_category=False, num_points=48,
+                   checkpoint_state={"arch": {"kind": "stub"}})
+
+
+def test_validation_cd_is_logged_and_equals_a_direct_computation(tmp_path):
+    from pdmcli.diffusion.sampling import sample
+    from pdmcli.diffusion.schedulers import DDIMScheduler
+    from pdmcli.diffusion.seeding import derive_seed
+    from pdmcli.eval.metrics import score_clouds_naive
+    from pdmcli.models.conditioning import Condition
+
+    tr = make_image_trainer(tmp_path / "a", val_cd_every=4)
+    tr.fit()
+    recs = [r for r in read_jsonl(tmp_path / "a" / "metrics.jsonl") if "val_cd" in r]
+    assert [r["step"] for r in recs] == [4, 8]
+    # The step-8 value, recomputed by hand from the final weights: DDIM-5 with eta 1, generators seeded
+    # per held-out position, brute-force Chamfer against the full clouds.
+    sched = DDIMScheduler(eta=1.0)
+    sched.set_timesteps(5)
+    items = [tr.val_dataset[i] for i in tr.val_idx[:2]]
+    cond = Condition(images=torch.zeros(2, 3, 4, 4))
+    gens = [torch.Generator().manual_seed(derive_seed("val-cd", 7, k)) for k in range(2)]
+    pts = sample(tr.model, sched, cond, 48, generator=gens).points.numpy()
+    scores = [score_clouds_naive(p, it["points"].numpy()) for p, it in zip(pts, items)]
+    assert recs[-1]["val_cd"] == pytest.approx(sum(s.cd for s in scores) / 2, rel=1e-6)
+    assert recs[-1]["val_f1"] == pytest.approx(sum(s.f1 for s in scores) / 2, abs=1e-9)
+    # Sampling for it draws from its own generators only: the trained weights are those of a run without it.
+    plain = make_image_trainer(tmp_path / "b", val_cd_every=0)
+    plain.fit()
+    assert not any("val_cd" in r for r in read_jsonl(tmp_path / "b" / "metrics.jsonl"))
+    for k, v in weights(plain).items():
+        torch.testing.assert_close(tr.model.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_validation_cd_is_off_for_the_prior(tmp_path):
+    tr = make_trainer(tmp_path, CloudSet(), total=4, val_cd_every=2)
+    tr.fit()
+    assert not any("val_cd" in r for r in read_jsonl(tmp_path / "metrics.jsonl"))

@@ -230,6 +230,17 @@ def test_training_curves_need_values():
         training_curves_png([{"step": 1}])
     png = training_curves_png([{"step": s, "loss": 1.0 / (s + 1)} for s in range(10)])
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    # With validation CD/F1 records a third panel is drawn: the figure is wider at the same height.
+    import io
+
+    from PIL import Image
+
+    recs = [{"step": s, "loss": 1.0 / (s + 1)} for s in range(10)]
+    recs[4].update(val_cd=120.0, val_f1=0.2)
+    recs[9].update(val_cd=80.0, val_f1=0.3)
+    plain, with_cd = (Image.open(io.BytesIO(training_curves_png(r))) for r in (recs[:4], recs))
+    assert with_cd.size[1] == plain.size[1] and with_cd.size[0] > 1.2 * plain.size[0]
+    assert training_curves_png([{"step": 5, "val_cd": 90.0}])[:4] == b"\x89PNG"     # CD alone is enough
 
 
 def test_pick_objects_round_robin():

@@ -64,6 +64,9 @@ class ModelConfig:
     hfinet_layers: list[int] = field(default_factory=list)  # empty: scaled reference choice (3, 7, 11 at 12)
     hfinet_fp_channels: list[int] = field(default_factory=lambda: [512, 256])   # tau: feature propagation MLP
     hfinet_head_channels: list[int] = field(default_factory=lambda: [256, 128])  # phi: the noise head
+    hfinet_offsets: bool = False    # tau also sees each point's offsets to its 3 nearest centres (not in the paper)
+    # normalisation of the per-point layers (patch encoder, HFINet): batch (the reference) | group (per cloud)
+    point_norm: Literal["batch", "group"] = "batch"
     # --- conditioning
     conditioning: Literal["image", "none"] = "image"       # "none": the unconditional prior (xyz only)
     encoder: Literal["none", "cnn", "timm", "efficientnet"] = "cnn"
@@ -75,6 +78,8 @@ class ModelConfig:
     use_distance_transform: bool = False
     splat_radius_ndc: float = 0.0075
     num_categories: int = 0         # > 0: a learned category embedding added to the time embedding
+    image_embedding: bool = False   # a global image (+ mask) code added to the time embedding (not in the paper)
+    image_embedding_width: int = 32
 
     def __post_init__(self) -> None:
         if self.preset not in (*PRESETS, "custom"):
@@ -109,12 +114,13 @@ class ModelConfig:
                 raise ConfigError(f"model.{name}: {value!r} must be a positive integer; fix it in the config")
 
         for name in ("dim", "depth", "num_groups", "group_size", "num_points", "lga_k", "d_state", "d_conv",
-                     "expand", "encoder_channels", "cnn_width"):
+                     "expand", "encoder_channels", "cnn_width", "image_embedding_width"):
             positive(name)
         choices = {
             "token_order": ("fps", "hilbert", "zorder"), "mixer": ("mamba", "attention"),
             "reverse": ("sequence", "channel"), "scan_impl": ("auto", "parallel", "sequential", "fused"),
             "conditioning": ("image", "none"), "encoder": ("none", "cnn", "timm", "efficientnet"),
+            "point_norm": ("batch", "group"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -7,7 +7,9 @@ HFINet, with H_1..H_M the outputs of the selected blocks (B, S, d):
     H_l = tau(C, H', X_t, X_f)                               PointNet++ feature propagation: 3-NN inverse-
                                                              distance interpolation of H' from the centres C to
                                                              all N points, concatenated with the per-point input
-                                                             X_f, then a shared MLP (conv1d 1x1 + BN + ReLU)
+                                                             X_f, then a shared MLP (conv1d 1x1 + BN + ReLU);
+                                                             its first layer's H' part runs on the tokens before
+                                                             the interpolation (linear, so the same result)
     eps = phi(concat(H_l, H_g))                              conv1d/BN/ReLU head -> (B, N, 3)
 
 The first layer of phi acts on the concatenation; because H_g is the same for every point of a cloud, its
@@ -24,33 +26,82 @@ from collections.abc import Sequence
 import torch
 import torch.nn as nn
 
-from pdmcli.ops import three_nn_interpolate
+from pdmcli.ops import gather_points, knn, three_nn_interpolate
 
 
-def _shared_mlp(channels: Sequence[int]) -> nn.Sequential:
+def point_norm(channels: int, kind: str = "batch") -> nn.Module:
+    """The normalisation of the per-point layers, (B, C, N) -> (B, C, N): ``batch`` (BatchNorm1d, the
+    reference's) or ``group`` (GroupNorm with 8 groups, per sample).
+
+    BatchNorm trains on batch statistics of clouds at mixed timesteps and samples with running averages of
+    them, while every network call of a sampler sees one timestep: the two differ. GroupNorm normalises each
+    cloud by its own statistics, the same in training and sampling (PVD's PVCNN uses it for that reason)."""
+    if kind == "batch":
+        return nn.BatchNorm1d(channels)
+    if kind == "group":
+        return nn.GroupNorm(min(8, channels), channels)
+    raise ValueError(f"point_norm: kind must be 'batch' or 'group', got {kind!r}")
+
+
+def _shared_mlp(channels: Sequence[int], norm: str = "batch") -> nn.Sequential:
     layers: list[nn.Module] = []
     for c_in, c_out in zip(channels[:-1], channels[1:]):
-        layers += [nn.Conv1d(c_in, c_out, 1, bias=False), nn.BatchNorm1d(c_out), nn.ReLU(inplace=True)]
+        layers += [nn.Conv1d(c_in, c_out, 1, bias=False), point_norm(c_out, norm), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
+
+
+class OffsetUpsampling(nn.Module):
+    """Token features to points *with* each point's offsets to its k nearest centres (``hfinet_offsets``).
+
+    tokens (B, S, C_t), centers (B, S, 3), points (B, N, 3) -> (B, N, width):
+
+        z_ij = MLP(P h_j + R (x_i - c_j))     for the k nearest centres j of point i
+        out_i = sum_j w_ij z_ij               w: inverse squared distances, normalised (as three_nn_interpolate)
+
+    Plain inverse-distance interpolation gives every point near a centre almost the same feature, so the
+    per-point MLP has to rebuild "where am I relative to this patch's surface" from absolute xyz; here the
+    offset enters before a non-linearity, next to the token that describes the patch in its own frame.
+    P is applied per token (S rows), not per (point, neighbour) pair.
+    """
+
+    def __init__(self, token_channels: int, width: int, k: int = 3, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.k, self.eps = k, eps
+        self.token_proj = nn.Linear(token_channels, width)
+        self.offset_proj = nn.Linear(3, width, bias=False)
+        self.mlp = nn.Sequential(nn.GELU(), nn.Linear(width, width), nn.GELU())
+
+    def forward(self, tokens: torch.Tensor, centers: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        k = min(self.k, centers.shape[1])
+        nn_ = knn(points, centers, k)                                               # (B, N, k)
+        w = 1.0 / (nn_.dists + self.eps)
+        w = w / w.sum(dim=-1, keepdim=True)
+        offsets = points[:, :, None] - gather_points(centers, nn_.idx)              # (B, N, k, 3)
+        z = self.mlp(gather_points(self.token_proj(tokens), nn_.idx) + self.offset_proj(offsets))
+        return (w[..., None] * z).sum(dim=2)
 
 
 class HFINet(nn.Module):
     """levels [(B, S, d)] * M, centers (B, S, 3), points (B, N, 3), point_inputs (B, N, C_in) -> (B, N, 3).
 
     dim: d; num_levels: M; point_channels: C_in (xyz included); fp_channels: widths of tau's shared MLP;
-    head_channels: widths of phi's hidden layers.
+    head_channels: widths of phi's hidden layers. offsets: add :class:`OffsetUpsampling` (width
+    fp_channels[-1]) to tau's input. norm: :func:`point_norm`'s kind.
     """
 
     def __init__(self, dim: int, num_levels: int, point_channels: int, *,
-                 fp_channels: Sequence[int] = (512, 256), head_channels: Sequence[int] = (256, 128)) -> None:
+                 fp_channels: Sequence[int] = (512, 256), head_channels: Sequence[int] = (256, 128),
+                 offsets: bool = False, norm: str = "batch") -> None:
         super().__init__()
         fused = dim * num_levels
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(num_levels))
-        self.propagation = _shared_mlp([fused + point_channels, *fp_channels])
+        self.offset_upsampling = OffsetUpsampling(fused, fp_channels[-1]) if offsets else None
+        extra = fp_channels[-1] if offsets else 0
+        self.propagation = _shared_mlp([fused + point_channels + extra, *fp_channels], norm)
         self.head_local = nn.Conv1d(fp_channels[-1], head_channels[0], 1, bias=False)
         self.head_global = nn.Linear(2 * fused, head_channels[0], bias=False)
-        self.head = nn.Sequential(nn.BatchNorm1d(head_channels[0]), nn.ReLU(inplace=True),
-                                  _shared_mlp(head_channels), nn.Conv1d(head_channels[-1], 3, 1))
+        self.head = nn.Sequential(point_norm(head_channels[0], norm), nn.ReLU(inplace=True),
+                                  _shared_mlp(head_channels, norm), nn.Conv1d(head_channels[-1], 3, 1))
 
     def forward(self, levels: Sequence[torch.Tensor], centers: torch.Tensor, points: torch.Tensor,
                 point_inputs: torch.Tensor) -> torch.Tensor:
@@ -58,10 +109,28 @@ class HFINet(nn.Module):
             raise ValueError(f"HFINet: expected {len(self.norms)} levels, got {len(levels)}")
         fused = torch.cat([norm(h) for norm, h in zip(self.norms, levels)], dim=-1)        # (B, S, M d)
         global_ctx = torch.cat([fused.amax(dim=1), fused.mean(dim=1)], dim=-1)             # (B, 2 M d)
-        propagated = three_nn_interpolate(points, centers, fused)                          # (B, N, M d)
-        local = self.propagation(torch.cat([propagated, point_inputs], dim=-1).transpose(1, 2))  # (B, c, N)
+        per_point = [point_inputs]                                                         # (B, N, C_in)
+        if self.offset_upsampling is not None:
+            per_point.append(self.offset_upsampling(fused, centers, points))
+        local = self.propagation[1:](self._first_layer(fused, centers, points, torch.cat(per_point, dim=-1)))
         x = self.head_local(local) + self.head_global(global_ctx)[:, :, None]
         return self.head(x).transpose(1, 2)
+
+    def _first_layer(self, fused: torch.Tensor, centers: torch.Tensor, points: torch.Tensor,
+                     per_point: torch.Tensor) -> torch.Tensor:
+        """tau's first (bias-free) 1x1 conv over concat(interp(fused), per_point) -> (B, c, N), computed as
+        interp(W_f fused) + W_p per_point: interpolation is a convex combination, so the two are equal, and
+        W_f runs on the S tokens instead of the N points (S << N), when c < M d (PDM-B: c 512, M d 1152)."""
+        weight = self.propagation[0].weight[:, :, 0]                                       # (c, M d + C)
+        width = fused.shape[-1]
+        if weight.shape[0] >= width:
+            # Interpolating c >= M d channels costs more than it saves (demo preset, c 256 vs M d 192: 414
+            # vs 389 ms per training step, measured side by side): the plain order.
+            x = torch.cat([three_nn_interpolate(points, centers, fused), per_point], dim=-1).transpose(1, 2)
+            return self.propagation[0](x)
+        tokens = fused @ weight[:, :width].T                                               # (B, S, c)
+        out = three_nn_interpolate(points, centers, tokens) + per_point @ weight[:, width:].T
+        return out.transpose(1, 2)
 
 
 class TokenDecoder(nn.Module):

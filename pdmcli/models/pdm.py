@@ -23,6 +23,7 @@ from .conditioning import Condition, conditioning_image, image_channels, point_i
 from .config import ModelConfig
 from .encoders import build_encoder
 from .hfinet import HFINet, TokenDecoder
+from .image_embedding import GlobalImageEmbedding
 from .tokenizer import PointTokenizer
 
 
@@ -39,15 +40,18 @@ class PDM(nn.Module):
         self.category_embed = nn.Embedding(cfg.num_categories, cfg.dim) if cfg.num_categories > 0 else None
         if self.category_embed is not None:
             nn.init.normal_(self.category_embed.weight, std=0.02)
+        self.image_embed = (GlobalImageEmbedding(3 + int(cfg.use_mask), cfg.dim, cfg.image_embedding_width)
+                            if cfg.image_embedding and cfg.conditioning == "image" else None)
         self.tokenizer = PointTokenizer(self.image_channels, cfg.dim, num_groups=cfg.num_groups,
                                         group_size=cfg.group_size, token_order=cfg.token_order,
-                                        patch_channels=cfg.patch_channels)
+                                        patch_channels=cfg.patch_channels, norm=cfg.point_norm)
         self.blocks = nn.ModuleList(PDMBlock(cfg) for _ in range(cfg.depth))
         self.hfinet_layers = cfg.resolved_hfinet_layers() if cfg.hfinet else [cfg.depth - 1]
         if cfg.hfinet:
             self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), 3 + self.image_channels,
                                              fp_channels=cfg.hfinet_fp_channels,
-                                             head_channels=cfg.hfinet_head_channels)
+                                             head_channels=cfg.hfinet_head_channels,
+                                             offsets=cfg.hfinet_offsets, norm=cfg.point_norm)
         else:
             self.decoder = TokenDecoder(cfg.dim)
 
@@ -86,6 +90,8 @@ class PDM(nn.Module):
         if self.conditional:
             if cond is None or cond.images is None or cond.camera is None:
                 raise ValueError("PDM: an image-conditioned model needs a Condition with images and camera")
+            if self.image_embed is not None:
+                temb = temb + self.image_embed(cond.images, cond.mask if self.cfg.use_mask else None)
             features = cond.features
             if features is None and self.encoder.out_channels > 0:
                 features = self.encode_image(cond.images)

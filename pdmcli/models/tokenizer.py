@@ -38,15 +38,19 @@ class MiniPointNet(nn.Module):
     """Point-BERT's patch encoder: (B, S, k, C_in) -> (B, S, dim).
 
     channels (c1, c2, c3): shared MLP C_in -> c1 -> c2, max-pool, concat with the per-point c2 features, then
-    2*c2 -> c3 -> dim, max-pool. Point-BERT uses (128, 256, 512).
+    2*c2 -> c3 -> dim, max-pool. Point-BERT uses (128, 256, 512). norm: ``batch`` | ``group``
+    (:func:`pdmcli.models.hfinet.point_norm`; GroupNorm then normalises each patch by its own statistics).
     """
 
-    def __init__(self, in_channels: int, dim: int, channels: Sequence[int] = (128, 256, 512)) -> None:
+    def __init__(self, in_channels: int, dim: int, channels: Sequence[int] = (128, 256, 512),
+                 norm: str = "batch") -> None:
         super().__init__()
+        from .hfinet import point_norm
+
         c1, c2, c3 = (int(c) for c in channels)
-        self.first = nn.Sequential(nn.Conv1d(in_channels, c1, 1), nn.BatchNorm1d(c1), nn.ReLU(inplace=True),
+        self.first = nn.Sequential(nn.Conv1d(in_channels, c1, 1), point_norm(c1, norm), nn.ReLU(inplace=True),
                                    nn.Conv1d(c1, c2, 1))
-        self.second = nn.Sequential(nn.Conv1d(2 * c2, c3, 1), nn.BatchNorm1d(c3), nn.ReLU(inplace=True),
+        self.second = nn.Sequential(nn.Conv1d(2 * c2, c3, 1), point_norm(c3, norm), nn.ReLU(inplace=True),
                                     nn.Conv1d(c3, dim, 1))
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
@@ -67,13 +71,13 @@ class PointTokenizer(nn.Module):
 
     def __init__(self, feature_channels: int, dim: int, *, num_groups: int, group_size: int,
                  token_order: Literal["fps", "hilbert", "zorder"] = "fps",
-                 patch_channels: Sequence[int] = (128, 256, 512)) -> None:
+                 patch_channels: Sequence[int] = (128, 256, 512), norm: str = "batch") -> None:
         super().__init__()
         if token_order not in ("fps", "hilbert", "zorder"):
             raise ValueError(f"PointTokenizer: token_order must be fps, hilbert or zorder, got {token_order!r}")
         self.feature_channels, self.num_groups, self.group_size = feature_channels, num_groups, group_size
         self.token_order = token_order
-        self.patch_embed = MiniPointNet(3 + feature_channels, dim, patch_channels)
+        self.patch_embed = MiniPointNet(3 + feature_channels, dim, patch_channels, norm)
         self.pos_embed = nn.Sequential(nn.Linear(3, 128), nn.GELU(), nn.Linear(128, dim))
 
     def forward(self, points: torch.Tensor, features: torch.Tensor | None) -> Tokens:

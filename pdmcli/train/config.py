@@ -20,6 +20,10 @@ class TrainConfig:
     batch_size: the *global* batch (split over ranks under torchrun and over ``grad_accum`` micro-batches).
     precision: ``auto`` = bf16 autocast on CUDA when supported (else fp16 with loss scaling), fp32 on CPU.
     val_fraction: share of the training items held out for the validation loss (0 = none).
+    val_cd_every: every this many steps (and at the end), sample up to ``val_cd_objects`` held-out objects with
+    DDIM-``val_cd_steps`` (eta 1) and log their mean CD/F1 (``val_cd``, ``val_f1``) next to the loss; 0 = off.
+    The ε-loss plateaus long before the clouds stop improving; this curve shows when a model is done. Only the
+    image-conditioned model has it (the prior's samples have no target to compare with).
     ema_decay: 0 disables the EMA of the weights; > 0 keeps one (sampling then uses it).
     """
 
@@ -38,6 +42,9 @@ class TrainConfig:
     val_fraction: float = 0.05
     val_every: int = 500
     val_batches: int = 8
+    val_cd_every: int = 0
+    val_cd_objects: int = 6
+    val_cd_steps: int = 25
     log_every: int = 10
     checkpoint_every: int = 1000
     keep_last: int = 3
@@ -55,10 +62,10 @@ class TrainConfig:
         if self.grad_clip < 0:
             raise ValueError(f"train.grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
         for name in ("batch_size", "grad_accum", "steps_per_percent", "val_every", "val_batches", "log_every",
-                     "checkpoint_every"):
+                     "checkpoint_every", "val_cd_objects", "val_cd_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "steps", "keep_last", "num_workers"):
+        for name in ("warmup_steps", "steps", "keep_last", "num_workers", "val_cd_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size % self.grad_accum:

@@ -304,6 +304,9 @@ class Trainer:
                     val_loss = self.validate()
                     record = record or {"step": step, "loss": loss_val, "lr": lr, "time": time.time()}
                     record["val_loss"] = val_loss
+                if self._val_cd_due(step):
+                    record = record or {"step": step, "loss": loss_val, "lr": lr, "time": time.time()}
+                    record.update(self.validate_cd())
                 if record is not None and self.dist.is_main:
                     append_jsonl(self.metrics_path, record)
                 extra = {"loss": loss_val} if val_loss is None else {"loss": loss_val, "val": val_loss}
@@ -341,6 +344,33 @@ class Trainer:
         return TrainResult(step, self.total_steps, loss, val_loss, last_ckpt, weights)
 
     # ------------------------------------------------------------------ validation
+    def _val_cd_due(self, step: int) -> bool:
+        every = self.cfg.val_cd_every
+        return (every > 0 and bool(self.val_idx) and self.conditioning == "image" and self.dist.is_main
+                and (step % every == 0 or step == self.total_steps))
+
+    @torch.no_grad()
+    def validate_cd(self) -> dict[str, float]:
+        """Mean CD (x1000) / F1 of DDIM-``val_cd_steps`` (eta 1) samples of the first ``val_cd_objects``
+        held-out objects against their full ground truth, as ``pdm eval`` scores them; the trajectory of each
+        object is seeded from (seed, its position), so the numbers are comparable across steps and runs.
+
+        Sampling draws only from its own generators: the global RNG (and so a resumed run) is untouched."""
+        from ..diffusion.sampling import sample
+        from ..diffusion.schedulers import DDIMScheduler
+        from ..eval.metrics import score_clouds
+
+        sched = DDIMScheduler(**{k: v for k, v in self.scheduler.to_config().items()
+                                 if k not in ("type", "variance")}, eta=1.0)
+        sched.set_timesteps(min(self.cfg.val_cd_steps, sched.num_train_steps))
+        idx = self.val_idx[: self.cfg.val_cd_objects]
+        batch = batch_to(self.collate([self.val_dataset[i] for i in idx]), self.device)
+        cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category)
+        gens = [torch.Generator().manual_seed(derive_seed("val-cd", self.seed, k)) for k in range(len(idx))]
+        points = sample(self.model, sched, cond, self.num_points, generator=gens).points.float().cpu().numpy()
+        scores = [score_clouds(p, gt) for p, gt in zip(points, batch["points"].float().cpu().numpy())]
+        return {"val_cd": float(np.mean([s.cd for s in scores])), "val_f1": float(np.mean([s.f1 for s in scores]))}
+
     @torch.no_grad()
     def validate(self) -> float:
         """Mean ε-MSE over the held-out items with fixed per-item (t, ε) (comparable across steps), at most

@@ -52,18 +52,36 @@ def _smooth(y: np.ndarray, frac: float = 0.05) -> np.ndarray:
 
 
 def training_curves_png(records: Sequence[Mapping], *, title: str = "training") -> bytes:
-    """PNG bytes of three panels: training loss (raw and smoothed) with validation loss, and learning rate.
+    """PNG bytes of the panels: training loss (raw and smoothed) with validation loss, the validation CD / F1
+    of sampled held-out objects (when the records have ``val_cd``), and the learning rate.
 
-    records: rows of a ``metrics.jsonl`` (``step`` and any of ``loss``, ``val_loss``, ``lr``). Raises
-    ValueError when there is nothing to plot.
+    records: rows of a ``metrics.jsonl`` (``step`` and any of ``loss``, ``val_loss``, ``val_cd``, ``val_f1``,
+    ``lr``). Raises ValueError when there is nothing to plot.
     """
     sx, loss = _series(records, "loss")
     vx, val = _series(records, "val_loss")
     lx, lr = _series(records, "lr")
-    if not (loss.size or val.size or lr.size):
-        raise ValueError("training_curves_png: no loss, val_loss or lr values in the records")
-    fig = _figure(9.0, 3.2)
-    ax_loss, ax_lr = fig.subplots(1, 2, width_ratios=[2, 1])
+    cx, cd = _series(records, "val_cd")
+    fx, f1 = _series(records, "val_f1")
+    if not (loss.size or val.size or lr.size or cd.size):
+        raise ValueError("training_curves_png: no loss, val_loss, val_cd or lr values in the records")
+    if cd.size:
+        fig = _figure(12.0, 3.2)
+        ax_loss, ax_cd, ax_lr = fig.subplots(1, 3, width_ratios=[2, 1.5, 1])
+        ax_cd.plot(cx, cd, "o-", color="#1f5eb4", ms=3.5, lw=1.4, label="val CD x1000")
+        ax_cd.set_xlabel("step")
+        ax_cd.set_ylabel("CD x1000 (lower is better)")
+        ax_cd.set_title("validation samples")
+        ax_cd.grid(alpha=0.3)
+        if f1.size:
+            ax_f1 = ax_cd.twinx()
+            ax_f1.plot(fx, f1, "s--", color="#d66014", ms=3, lw=1.2, label="val F1")
+            ax_f1.set_ylabel("F1 (higher is better)")
+            ax_f1.legend(fontsize=8, loc="upper right")
+        ax_cd.legend(fontsize=8, loc="upper left")
+    else:
+        fig = _figure(9.0, 3.2)
+        ax_loss, ax_lr = fig.subplots(1, 2, width_ratios=[2, 1])
     if loss.size:
         ax_loss.plot(sx, loss, color="#9db7d9", lw=0.8, label="train loss")
         ax_loss.plot(sx, _smooth(loss), color="#1f5eb4", lw=1.6, label="train loss (smoothed)")
@@ -76,7 +94,8 @@ def training_curves_png(records: Sequence[Mapping], *, title: str = "training") 
     ax_loss.set_ylabel("MSE (noise prediction)")
     ax_loss.set_title(f"{title}: loss")
     ax_loss.grid(alpha=0.3)
-    ax_loss.legend(fontsize=8)
+    if loss.size or val.size:
+        ax_loss.legend(fontsize=8)
     if lr.size:
         ax_lr.plot(lx, lr, color="#333333", lw=1.4)
         ax_lr.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))

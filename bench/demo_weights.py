@@ -1,0 +1,260 @@
+"""Train the weights that ``pdm demo`` ships, with the project's own commands, and write their model card.
+
+    python bench/demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
+    python bench/demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, 10pct + prior in another
+
+Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
+
+1. ``pdm synth`` + ``pdm preprocess``: exactly the demo's data (configs/demo.yaml's categories, objects per
+   category, views and seed), so the demo's test objects are the ones the card scores;
+2. ``pdm train`` for each split of the demo and ``pdm train --prior``, with ``--steps`` of this script
+   (checkpoints kept every ``--checkpoint-every`` steps, for the learning curve);
+3. the learning curve: for the kept 100pct checkpoints nearest to ``--curve-minutes`` CPU-minutes of training,
+   ``pdm sample`` + ``pdm eval`` of the demo's test objects (the same sampler as the demo);
+4. export: each final model as weights-only ``pdmcli/assets/demo/<name>.pt`` (no optimiser state; read with
+   ``torch.load(weights_only=True)``), ``card.json`` with what the test checks (the scores per split) and
+   ``MODEL_CARD.md`` (command, config hash, data seed, code version, learning curve).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+
+from _pipeline import link, pdm, read_json  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+ASSETS = ROOT / "pdmcli" / "assets" / "demo"
+
+
+def train_commands(run: Path, steps: dict[str, int], checkpoint_every: int) -> dict[str, list[str]]:
+    """{name: pdm argv} of the trainings (names: the splits and "prior")."""
+    common = ["--run", str(run), "--config", "demo", "--set", f"train.checkpoint_every={checkpoint_every}",
+              "--set", "train.keep_last=0"]
+    out = {}
+    for name, n in steps.items():
+        split = ["--prior"] if name == "prior" else ["--split", name]
+        out[name] = ["train", *common, *split, "--set", f"train.steps={n}"]
+    return out
+
+
+def run_trainings(commands: dict[str, list[str]], jobs: int, run: Path) -> None:
+    """Run the trainings; with jobs == 2 the longest runs alone in ``run`` and the rest one after another
+    beside it in their own run directory (a run directory is locked by the stage using it; the data is
+    linked into it)."""
+    if jobs == 1:
+        for argv in commands.values():
+            pdm(argv, quiet=False)
+        return
+    names = list(commands)
+    first = next(n for n in names if commands[n][commands[n].index("--run") + 1] == str(run))
+    rest = [n for n in names if n != first]
+    for n in rest:
+        link(run / "data", Path(commands[n][commands[n].index("--run") + 1]) / "data")
+    exe = [sys.executable, "-m", "pdmcli"]
+    procs = [subprocess.Popen(exe + commands[first] + ["--quiet"])]
+    chain = " && ".join(" ".join([*exe, *commands[n], "--quiet"]) for n in rest)
+    procs.append(subprocess.Popen(chain, shell=True))
+    codes = [p.wait() for p in procs]
+    if any(codes):
+        raise SystemExit(f"a training failed (exit codes {codes}); rerun to resume")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("runs/demo-weights"))
+    ap.add_argument("--steps-10pct", type=int, default=3000)
+    ap.add_argument("--steps-100pct", type=int, default=10000)
+    ap.add_argument("--steps-prior", type=int, default=3000)
+    ap.add_argument("--checkpoint-every", type=int, default=500)
+    ap.add_argument("--jobs", type=int, choices=(1, 2), default=1)
+    ap.add_argument("--train-only", action="store_true")
+    ap.add_argument("--export-only", action="store_true", help="skip data and training (already done)")
+    ap.add_argument("--curve-minutes", default="5,10,20,40", help="CPU-minutes of the learning curve's points")
+    args = ap.parse_args(argv)
+
+    from pdmcli.config import resolve_config
+
+    cfg = resolve_config(["demo"])
+    out = args.out.resolve()
+    data, run = out / "data", out / "run"
+    steps = {"10pct": args.steps_10pct, "100pct": args.steps_100pct, "prior": args.steps_prior}
+    commands = train_commands(run, steps, args.checkpoint_every)
+    if args.jobs == 2:
+        side = out / "run-b"
+        for name in [n for n in commands if n != max(commands, key=lambda n: steps[n])]:
+            commands[name] = [str(side) if a == str(run) else a for a in commands[name]]
+    if not args.export_only:
+        train_all(args, cfg, data, run, commands)
+    runs = {name: Path(cmd[cmd.index("--run") + 1]) for name, cmd in commands.items()}
+    curve = learning_curve(out, runs["100pct"], [float(m) for m in args.curve_minutes.split(",")])
+    export(out, runs, commands, steps, curve)
+    return 0
+
+
+def train_all(args, cfg, data: Path, run: Path, commands: dict[str, list[str]]) -> None:
+    """Steps 1-2: the demo's data, then the trainings (resumable)."""
+    d = cfg.demo
+    t0 = time.time()
+    pdm(["synth", data, "--format", "r2n2", "--categories", ",".join(d.categories), "--per-category",
+         d.per_category, "--views", d.views, "--seed", cfg.seed])
+    pdm(["preprocess", "--run", run, "--config", "demo", "--dataset", "r2n2", "--root", data])
+    run_trainings(commands, args.jobs, run)
+    print(f"trainings done in {time.time() - t0:.0f} s")
+    if args.train_only:
+        raise SystemExit(0)
+
+
+# ---------------------------------------------------------------------------------------------- the curve
+def cpu_seconds_by_step(metrics: list[dict]) -> dict[int, float]:
+    """Training seconds (one thread on one core) elapsed at each logged step: the sum over the log records of
+    (steps since the previous record) / it_s, so a crash and resume adds no idle time."""
+    out, total, prev = {}, 0.0, 0
+    for r in metrics:
+        if "it_s" in r and r.get("it_s"):
+            total += (int(r["step"]) - prev) / float(r["it_s"])
+            prev = int(r["step"])
+            out[prev] = total
+    return out
+
+
+def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
+    """Test-set CD/F1 of the 100pct model's kept checkpoints nearest to each of ``minutes`` CPU-minutes (and
+    of the last one), direct DDIM sampling as the demo's sampler, with the mean-shape, retrieval and chance
+    rows on the same objects."""
+    from pdmcli import demo_weights
+    from pdmcli.atomic import read_jsonl
+    from pdmcli.checkpoint import list_checkpoints
+    from replicate import retrieval_baseline
+
+    recon = run / "100pct" / "recon"
+    seconds = cpu_seconds_by_step(read_jsonl(recon / "metrics.jsonl"))
+    ckpts = {int(p.stem.split("-")[1]): p for p in list_checkpoints(recon / "checkpoints")}
+    logged = sorted(s for s in ckpts if s in seconds)
+    picks = []
+    for m in minutes:
+        step = min(logged, key=lambda s: abs(seconds[s] - 60 * m))
+        if step not in picks:
+            picks.append(step)
+    if logged[-1] not in picks:
+        picks.append(logged[-1])
+    rows = []
+    for step in picks:
+        r = out / "curve" / f"step-{step:08d}"
+        dest = r / "100pct" / "recon" / "checkpoints" / ckpts[step].name
+        if not dest.is_file():
+            # the weights-only copy (the same file format the demo ships), readable by today's code
+            demo_weights.export(ckpts[step], dest, {"curve_point_of": str(ckpts[step])})
+        link(run / "data", r / "data")
+        pdm(["sample", "--run", r, "--config", "demo", "--split", "100pct", "--no-dws"])
+        pdm(["eval", "--run", r, "--split", "100pct"])
+        m = read_json(r / "100pct" / "eval" / "metrics.json")
+        rows.append({"step": step, "cpu_minutes": round(seconds[step] / 60, 1),
+                     "cd": m["class_mean"]["cd"], "f1": m["class_mean"]["f1"],
+                     "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]})
+        print(f"curve: step {step} ({seconds[step] / 60:.1f} CPU-min) CD {m['class_mean']['cd']:.2f} "
+              f"F1 {m['class_mean']['f1']:.3f}")
+    from pdmcli.config import resolve_config
+
+    retrieval, _ = retrieval_baseline(run / "data", "100pct", resolve_config(["demo"]).eval,
+                                      num_points=resolve_config(["demo"]).model.num_points)
+    for row in rows:
+        row["retrieval"] = {"cd": retrieval["mean"]["cd"], "f1": retrieval["mean"]["f1"]}
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- export
+def git_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "pdmcli", "stages", "configs"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev + ("+uncommitted changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], steps: dict[str, int],
+           curve: list[dict]) -> None:
+    """Weights-only checkpoints + card.json into the package's assets, then ``pdm demo`` with them (its
+    scores go into the card), then MODEL_CARD.md."""
+    from pdmcli import demo_weights
+    from pdmcli.atomic import read_jsonl, write_json, write_text
+    from pdmcli.checkpoint import list_checkpoints
+    from pdmcli.config import resolve_config
+
+    cfg = resolve_config(["demo"])
+    manifest = read_json(runs["100pct"] / "manifest.json")
+    models, cpu = {}, 0.0
+    for name in demo_weights.MODELS:
+        folder = runs[name] / ("prior" if name == "prior" else f"{name}/recon")
+        last = list_checkpoints(folder / "checkpoints")[-1]
+        seconds = cpu_seconds_by_step(read_jsonl(folder / "metrics.jsonl"))
+        cpu += max(seconds.values()) if seconds else 0.0
+        command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
+        origin = {"command": command, "trained_by": "bench/demo_weights.py",
+                  "code_version": git_version()}
+        demo_weights.export(last, ASSETS / f"{name}.pt", origin)
+        models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
+                        "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
+    config_hash = {k: v.get("hash") for k, v in manifest.get("stages", {}).items() if isinstance(v, dict)}
+    if runs["10pct"] != runs["100pct"]:
+        side = read_json(runs["10pct"] / "manifest.json").get("stages", {})
+        config_hash.update({k: v.get("hash") for k, v in side.items() if isinstance(v, dict)})
+    d = cfg.demo
+    card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
+                     "seed": cfg.seed},
+            "models": models, "cpu_minutes": round(cpu / 60), "code_version": git_version(),
+            "config": "configs/demo.yaml", "run_manifest": config_hash, "curve": curve}
+    write_json(ASSETS / "card.json", card)
+    check = out / "demo-check"
+    if check.exists():
+        import shutil
+
+        shutil.rmtree(check)
+    pdm(["demo", "--out", check])
+    summary = read_json(check / "run" / "eval" / "summary.json")
+    card["scores"] = {s: {"class_mean": m["class_mean"], "per_category": m["per_category"],
+                          "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]}
+                      for s, m in summary["metrics"].items()}
+    write_json(ASSETS / "card.json", card)
+    write_text(ASSETS / "MODEL_CARD.md", model_card_md(card, (check / "run" / "eval" / "summary.md").read_text()))
+    print(f"exported to {ASSETS}; {card['cpu_minutes']} CPU-minutes of training")
+
+
+def model_card_md(card: dict, summary_md: str) -> str:
+    lines = ["# The demo weights", "",
+             "Trained by `python bench/demo_weights.py --jobs 2` with the project's own commands on exactly the data "
+             "`pdm demo` makes; `pdm demo` uses them unless `--train` is given.", "",
+             f"- code version: `{card['code_version']}`; config: `{card['config']}` (the demo preset)",
+             f"- data: `pdm synth --format r2n2 --categories {','.join(card['data']['categories'])} --per-category "
+             f"{card['data']['per_category']} --views {card['data']['views']} --seed {card['data']['seed']}`, "
+             "then `pdm preprocess --config demo`",
+             f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
+    for name, m in card["models"].items():
+        lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min: `{m['command']}`")
+    hashes = card.get("run_manifest", {})
+    if hashes:
+        lines.append("- config hashes (RUN/manifest.json): " + ", ".join(f"`{k}` {v}" for k, v in hashes.items()))
+    lines += ["", "## What `pdm demo` scores with them (test objects, CD x1000 / F1)", "", summary_md, "",
+              "## Learning curve of the 100pct model (test objects, direct DDIM-50 sampling, class means)", "",
+              "| step | CPU-min | CD↓ | F1↑ | mean shape CD / F1 | retrieval CD / F1 | chance CD / F1 |",
+              "|--:|--:|--:|--:|--:|--:|--:|"]
+    for r in card["curve"]:
+        lines.append(f"| {r['step']} | {r['cpu_minutes']} | {r['cd']:.2f} | {r['f1']:.3f} | "
+                     f"{r['mean_shape']['cd']:.2f} / {r['mean_shape']['f1']:.3f} | "
+                     f"{r['retrieval']['cd']:.2f} / {r['retrieval']['f1']:.3f} | "
+                     f"{r['chance']['cd']:.2f} / {r['chance']['f1']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

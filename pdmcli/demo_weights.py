@@ -1,0 +1,116 @@
+"""The weights ``pdm demo`` ships: trained once by ``bench/demo_weights.py`` (the project's own ``pdm``
+commands on exactly the demo's synthetic data) and stored as package data under ``pdmcli/assets/demo/``:
+
+    card.json        what they are: the data plan they were trained on, the command, config hash, code
+                     version, and the scores ``pdm demo`` reproduces with them (the test suite checks them)
+    MODEL_CARD.md    the same for people, with the learning curve
+    <name>.pt        one weights-only checkpoint per model (``10pct``, ``100pct``, ``prior``): the
+                     ``pdm train`` checkpoint without optimiser, schedule, RNG state or full run config (the
+                     architecture and diffusion settings it needs stay), loadable with
+                     ``torch.load(weights_only=True)`` like any pdm checkpoint
+
+:func:`install` puts them where ``pdm train`` would have left its checkpoints (``RUN/<split>/recon/checkpoints/``,
+``RUN/prior/checkpoints/``), so ``pdm sample`` and ``pdm reconstruct`` use them unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+CARD = "card.json"
+MODELS = ("10pct", "100pct", "prior")
+
+
+def _asset(name: str):
+    return resources.files("pdmcli.assets").joinpath("demo", name)
+
+
+def card() -> dict[str, Any] | None:
+    """The shipped card.json, or None when this installation carries no demo weights."""
+    f = _asset(CARD)
+    if not f.is_file():
+        return None
+    return json.loads(f.read_text(encoding="utf-8"))
+
+
+def available(plan: dict[str, Any]) -> bool:
+    """True when weights are shipped and were trained on exactly the data ``plan`` describes (categories,
+    objects per category, views, seed): other data would put training objects among the test objects."""
+    c = card()
+    if c is None or not all(_asset(f"{m}.pt").is_file() for m in MODELS):
+        return False
+    trained = c.get("data", {})
+    return all(trained.get(k) == plan.get(k) for k in ("categories", "per_category", "views", "seed"))
+
+
+def destination(run_dir: Path, name: str, step: int) -> Path:
+    """Where ``pdm train`` keeps model ``name``'s checkpoint of ``step`` in ``run_dir``."""
+    from .checkpoint import checkpoint_path
+
+    folder = run_dir / ("prior" if name == "prior" else f"{name}/recon") / "checkpoints"
+    return checkpoint_path(folder, step)
+
+
+def install(run_dir: Path) -> dict[str, Path]:
+    """Copy the shipped checkpoints into ``run_dir`` (atomically; an identical file already there is kept).
+    Returns {model name: installed path}."""
+    from .atomic import atomic_open
+
+    c = card() or {}
+    out = {}
+    for name in MODELS:
+        step = int(c.get("models", {}).get(name, {}).get("step", 0))
+        dest = destination(Path(run_dir), name, step)
+        src = _asset(f"{name}.pt")
+        data = src.read_bytes()
+        if not (dest.is_file() and dest.read_bytes() == data):
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_open(dest, "wb") as fh:
+                fh.write(data)
+        out[name] = dest
+    return out
+
+
+def current_arch(arch: dict[str, Any]) -> dict[str, Any]:
+    """``arch`` with the keys of model switches this code no longer has dropped, provided they were off
+    (0 / False) in it; a switch that was on would change the network, so that raises ValueError."""
+    import dataclasses
+
+    from .models.config import ModelConfig
+
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    gone = {k: v for k, v in arch.items() if k not in known}
+    if any(bool(v) for v in gone.values()):
+        raise ValueError(f"the checkpoint uses model switches this code does not have: {gone}")
+    return {k: v for k, v in arch.items() if k in known}
+
+
+def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
+    """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/demo_weights.py``): the model (its
+    EMA weights when it kept one), architecture, diffusion, categories and normalisation, plus ``origin``."""
+    import torch
+
+    from .atomic import atomic_open
+    from .checkpoint import load_checkpoint
+
+    state = load_checkpoint(checkpoint)
+    keep = ("format", "step", "kind", "split", "diffusion", "categories", "normalization")
+    payload = {k: state[k] for k in keep if k in state}
+    payload["arch"] = current_arch(state["arch"])
+    payload["model"] = state["ema"]["shadow"] if state.get("ema") else state["model"]
+    payload["ema"] = None
+    payload["origin"] = dict(origin)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(dest, "wb") as fh:
+        torch.save(payload, fh)
+    return dest
+
+
+def copy_card(src_dir: Path, dest_dir: Path) -> None:
+    """Copy card.json and MODEL_CARD.md (used by the export script)."""
+    for name in (CARD, "MODEL_CARD.md"):
+        shutil.copyfile(src_dir / name, dest_dir / name)

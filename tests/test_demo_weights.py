@@ -1,0 +1,102 @@
+"""The weights ``pdm demo`` ships (pdmcli/assets/demo): they load with today's code, reproduce the scores their
+card states on the demo's test objects, and reconstruct a demo render as an object of the right category;
+plus the export/install machinery on a freshly trained tiny model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pdmcli import demo_weights
+from pdmcli.cli import run_cli
+from pdmcli.train.loading import load_trained
+
+CARD = demo_weights.card()
+needs_card = pytest.mark.skipif(CARD is None, reason="this checkout ships no demo weights")
+
+
+def test_current_arch_drops_only_switches_that_were_off():
+    arch = {"dim": 64, "retired_switch": 0, "retired_flag": False}
+    assert demo_weights.current_arch(arch) == {"dim": 64}
+    with pytest.raises(ValueError, match="retired"):
+        demo_weights.current_arch({"dim": 64, "retired_switch": 16})
+
+
+def test_export_then_install_gives_the_trained_model(tmp_path):
+    data, run = tmp_path / "synth", tmp_path / "run"
+    assert run_cli(["synth", str(data), "--format", "r2n2", "--categories", "chair,car", "--per-category", "4",
+                    "--views", "1", "--seed", "0", "--quiet"]) == 0
+    assert run_cli(["preprocess", "--run", str(run), "--config", "tiny", "--dataset", "r2n2", "--root", str(data),
+                    "--quiet"]) == 0
+    assert run_cli(["train", "--run", str(run), "--split", "100pct", "--set", "train.steps=4", "--quiet"]) == 0
+    ckpt = sorted((run / "100pct" / "recon" / "checkpoints").glob("step-*.pt"))[-1]
+    dest = demo_weights.export(ckpt, tmp_path / "assets" / "100pct.pt", {"trained_by": "test"})
+    raw = torch.load(dest, weights_only=True)
+    assert "optimizer" not in raw and "rng" not in raw and raw["origin"] == {"trained_by": "test"}
+    a, b = load_trained(ckpt), load_trained(dest)
+    assert a.step == b.step == 4 and a.categories == b.categories
+    for (k, v), (k2, v2) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
+    # Installed where pdm train keeps its checkpoints, so pdm sample finds it.
+    assert demo_weights.destination(run, "prior", 7) == run / "prior" / "checkpoints" / "step-00000007.pt"
+    assert demo_weights.destination(run, "10pct", 7) == run / "10pct" / "recon" / "checkpoints" / "step-00000007.pt"
+
+
+@needs_card
+def test_available_only_for_the_data_it_was_trained_on():
+    plan = dict(CARD["data"])
+    assert demo_weights.available(plan)
+    assert not demo_weights.available({**plan, "per_category": plan["per_category"] + 1})
+    assert not demo_weights.available({**plan, "seed": plan["seed"] + 1})
+
+
+@pytest.fixture(scope="module")
+def shipped_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo-shipped")
+    assert run_cli(["demo", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+@needs_card
+def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
+    plan = json.loads((shipped_demo / "demo.json").read_text())["plan"]
+    assert plan["weights"] == "shipped" and "steps" not in plan
+    stages = json.loads((shipped_demo / "run" / "manifest.json").read_text())["stages"]
+    assert not any(k.startswith("train:") for k in stages)          # nothing was trained
+    summary = json.loads((shipped_demo / "run" / "eval" / "summary.json").read_text())
+    for split, want in CARD["scores"].items():
+        got = summary["metrics"][split]["class_mean"]
+        assert got["cd"] == pytest.approx(want["class_mean"]["cd"], rel=0.05), split
+        assert got["f1"] == pytest.approx(want["class_mean"]["f1"], rel=0.05), split
+    assert "| PDM (shipped demo weights" in (shipped_demo / "run" / "eval" / "summary.md").read_text()
+
+
+@needs_card
+def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo, tmp_path):
+    """Every test chair's, airplane's and car's render, reconstructed by the shipped 100pct model, is closer
+    (CD) to its own ground truth than to any test object of another category."""
+    from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.eval.metrics import score_clouds
+    from pdmcli.geometry.pointcloud import read_cloud
+    from stages.reconstruct import STAGE
+
+    run = shipped_demo / "run"
+    test = PointCloudDataset(run / "data", "test")
+    gts = {r["uid"]: (r["category"], test[i]["points"].numpy()) for i, r in enumerate(test.rows)}
+    renders = {}
+    for r in test.rows:                                               # the first test object of each category
+        if r["category"] not in {gts[u][0] for u in renders}:
+            _, synset, obj, view = r["source_id"].split("/")
+            renders[r["uid"]] = shipped_demo / "data" / "ShapeNetRendering" / synset / obj / "rendering" / f"{view}.png"
+    assert len(renders) == 3 and all(p.is_file() for p in renders.values())
+    for uid, path in renders.items():
+        category, gt = gts[uid]
+        res = STAGE.reconstruct(path, run=run, split="100pct", category=category, out=tmp_path / f"{uid}.ply")
+        pred = read_cloud(res["ply"])
+        own = score_clouds(pred, gt).cd
+        others = [score_clouds(pred, g).cd for u, (c, g) in gts.items() if c != category]
+        assert own < min(others), (category, own, min(others))
+        assert np.isfinite(pred).all()
