@@ -127,8 +127,8 @@ def cpu_seconds_by_step(metrics: list[dict]) -> dict[int, float]:
 
 def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
     """Test-set CD/F1 of the 100pct model's kept checkpoints nearest to each of ``minutes`` CPU-minutes (and
-    of the last one), direct DDIM sampling as the demo's sampler, with the mean-shape, retrieval and chance
-    rows on the same objects."""
+    of the last one), with the demo preset's sampler but without DWS (the model alone), and the mean-shape,
+    retrieval and chance rows on the same objects."""
     from pdmcli import demo_weights
     from pdmcli.atomic import read_jsonl
     from pdmcli.checkpoint import list_checkpoints
@@ -213,7 +213,8 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
                      "seed": cfg.seed},
             "models": models, "cpu_minutes": round(cpu / 60), "code_version": git_version(),
-            "config": "configs/demo.yaml", "run_manifest": config_hash, "curve": curve}
+            "config": "configs/demo.yaml", "run_manifest": config_hash, "curve": curve,
+            "sampler": f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"}
     write_json(ASSETS / "card.json", card)
     check = out / "demo-check"
     if check.exists():
@@ -245,7 +246,8 @@ def model_card_md(card: dict, summary_md: str) -> str:
     if hashes:
         lines.append("- config hashes (RUN/manifest.json): " + ", ".join(f"`{k}` {v}" for k, v in hashes.items()))
     lines += ["", "## What `pdm demo` scores with them (test objects, CD x1000 / F1)", "", summary_md, "",
-              "## Learning curve of the 100pct model (test objects, direct DDIM-50 sampling, class means)", "",
+              f"## Learning curve of the 100pct model (test objects, {card['sampler']} without DWS, class means)",
+              "",
               "| step | CPU-min | CD↓ | F1↑ | mean shape CD / F1 | retrieval CD / F1 | chance CD / F1 |",
               "|--:|--:|--:|--:|--:|--:|--:|"]
     for r in card["curve"]:

@@ -1,6 +1,8 @@
-# pdm demo --out runs/demo   (make demo runs exactly this; about 10 minutes on 2 CPU cores)
+# pdm demo --out runs/demo   (make demo runs exactly this: the shipped demo weights, about 1-2 minutes)
+# pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on 2 CPU cores)
 # The demo preset: a 4-block, 64-wide PDM on 512 points, pixel + mask conditioning and a learned category
-# embedding, DDIM-50 (eta 1) sampling with DWS; most of the 10-minute budget goes to the 100pct model.
+# embedding, a wide HFINet, DDIM-100 (eta 1) sampling with DWS. The shipped weights (pdmcli/assets/demo/) were
+# trained with this preset by bench/demo_weights.py; --train spends most of its budget on the 100pct model.
 seed: 0
 device: cpu
 threads: 1              # this small model: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine)
@@ -31,7 +33,7 @@ train:
   log_every: 10
 sample:
   sampler: ddim
-  steps: 50
+  steps: 100          # shipped weights, DWS, 100pct: CD 71.4 at 50 steps, 65.0 at 100, 64.3 at 200
   eta: 1.0            # stochastic DDIM: CD 164 vs 225 for deterministic DDIM-25 on the demo model
   batch_size: 16
 eval:

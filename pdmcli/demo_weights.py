@@ -75,17 +75,23 @@ def install(run_dir: Path) -> dict[str, Path]:
     return out
 
 
-def current_arch(arch: dict[str, Any]) -> dict[str, Any]:
-    """``arch`` with the keys of model switches this code no longer has dropped, provided they were off
-    (0 / False) in it; a switch that was on would change the network, so that raises ValueError."""
+#: Model switches tried and removed since the shipped weights' training began: {switch: its settings}. A
+#: checkpoint that has the switch off builds the same network without these keys.
+RETIRED_SWITCHES: dict[str, tuple[str, ...]] = {"point_knn": ("point_knn_channels",)}
+
+
+def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RETIRED_SWITCHES) -> dict[str, Any]:
+    """``arch`` without the keys of ``retired`` switches that are off (0 / False) in it. A retired switch that
+    is on, or any other key this code does not know, would change the network: ValueError."""
     import dataclasses
 
     from .models.config import ModelConfig
 
     known = {f.name for f in dataclasses.fields(ModelConfig)}
-    gone = {k: v for k, v in arch.items() if k not in known}
-    if any(bool(v) for v in gone.values()):
-        raise ValueError(f"the checkpoint uses model switches this code does not have: {gone}")
+    drop = {k for switch, settings in retired.items() if not arch.get(switch) for k in (switch, *settings)}
+    unknown = {k: v for k, v in arch.items() if k not in known and k not in drop}
+    if unknown:
+        raise ValueError(f"the checkpoint uses model switches this code does not have: {unknown}")
     return {k: v for k, v in arch.items() if k in known}
 
 

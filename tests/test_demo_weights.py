@@ -18,11 +18,13 @@ CARD = demo_weights.card()
 needs_card = pytest.mark.skipif(CARD is None, reason="this checkout ships no demo weights")
 
 
-def test_current_arch_drops_only_switches_that_were_off():
-    arch = {"dim": 64, "retired_switch": 0, "retired_flag": False}
-    assert demo_weights.current_arch(arch) == {"dim": 64}
-    with pytest.raises(ValueError, match="retired"):
-        demo_weights.current_arch({"dim": 64, "retired_switch": 16})
+def test_current_arch_drops_only_retired_switches_that_were_off():
+    retired = {"old_switch": ("old_width",)}
+    assert demo_weights.current_arch({"dim": 64, "old_switch": 0, "old_width": 16}, retired) == {"dim": 64}
+    with pytest.raises(ValueError, match="old_switch"):
+        demo_weights.current_arch({"dim": 64, "old_switch": 8, "old_width": 16}, retired)
+    with pytest.raises(ValueError, match="never_known"):
+        demo_weights.current_arch({"dim": 64, "never_known": 0}, retired)
 
 
 def test_export_then_install_gives_the_trained_model(tmp_path):
