@@ -5,7 +5,7 @@
 # trained with this preset by bench/demo_weights.py; --train spends most of its budget on the 100pct model.
 seed: 0
 device: cpu
-threads: 1              # this small model: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine)
+threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
 model:
   preset: custom
   dim: 64
@@ -45,6 +45,6 @@ viz:
 demo:
   per_category: 30
   views: 1
-  recon_steps: [450, 2000]   # 10pct, 100pct
-  prior_steps: 400
+  recon_steps: [300, 1300]   # 10pct, 100pct (pdm demo --train; 3.6 it/s with one thread)
+  prior_steps: 270
   minutes: 10.0
