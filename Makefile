@@ -27,7 +27,7 @@ test: $(STAMP)
 # One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
 	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
-	for script in ops data model flops train sampling bench_eval_viz; do \
+	for script in ops data model flops train sampling bench_eval_viz learn; do \
 	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
 	done
 
