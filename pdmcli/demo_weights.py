@@ -16,7 +16,6 @@ commands on exactly the demo's synthetic data) and stored as package data under 
 from __future__ import annotations
 
 import json
-import shutil
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -114,9 +113,3 @@ def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     with atomic_open(dest, "wb") as fh:
         torch.save(payload, fh)
     return dest
-
-
-def copy_card(src_dir: Path, dest_dir: Path) -> None:
-    """Copy card.json and MODEL_CARD.md (used by the export script)."""
-    for name in (CARD, "MODEL_CARD.md"):
-        shutil.copyfile(src_dir / name, dest_dir / name)

@@ -79,6 +79,7 @@ class DemoStage:
         cfg = resolve_config([preset_path])
         d = cfg.demo
         n_obj = int(per_category or d.per_category)
+        minutes_given = minutes is not None
         minutes = d.minutes if minutes is None else minutes
         scale = minutes / d.minutes
         steps = {**{split: max(10, round(n * scale)) for split, n in d.split_steps().items()},
@@ -92,6 +93,8 @@ class DemoStage:
         if not train and not shipped:
             ui.info("[yellow]no shipped weights for this preset/data[/yellow]: training from scratch "
                     "(as with --train)")
+        if shipped and minutes_given:
+            ui.warn("--minutes only sets the training budget of --train; the shipped weights are used as they are")
         plan = {"preset": str(preset_path), "per_category": n_obj, "views": views, "splits": splits,
                 "categories": categories, "weights": "shipped" if shipped else "trained"}
         if not shipped:
