@@ -119,7 +119,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.model)
     d = cfg.diffusion
-    sched = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule)
+    sched = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule, prediction_type=d.prediction)
     objective = DenoisingObjective(model, sched, cfg.model.conditioning, cfg.model.num_categories > 0)
     opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
     lr_schedule = WarmupCosine(opt, cfg.train.warmup_steps, steps, cfg.train.min_lr_ratio)

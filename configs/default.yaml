@@ -66,6 +66,7 @@ diffusion:
   schedule: linear
   variance: fixed_small
   clip_sample: 0.0
+  prediction: epsilon
 train:
   lr: 0.001
   betas: [0.95, 0.999]

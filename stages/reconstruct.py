@@ -260,6 +260,9 @@ class ReconstructStage:
         prior = None
         if run is not None and dws and list_checkpoints(Path(run) / "prior" / "checkpoints"):
             prior = load_trained(Path(run) / "prior", device, warn=ui.warn)
+            if prior.diffusion.prediction != recon.diffusion.prediction:
+                ui.warn(f"prior predicts {prior.diffusion.prediction}, recon {recon.diffusion.prediction}: DWS off")
+                prior = None
         cat_index = category_index(category, recon, prior)
         norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
         cam = cam.fold_normalization(norm["mean"], norm["scale"])

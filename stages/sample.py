@@ -90,6 +90,10 @@ class SampleStage:
             if prior.arch.num_points != recon.arch.num_points:
                 ctx.ui.warn(f"prior has {prior.arch.num_points} points, recon {recon.arch.num_points}: DWS off")
                 prior = None
+            elif prior.diffusion.prediction != recon.diffusion.prediction:
+                ctx.ui.warn(f"prior predicts {prior.diffusion.prediction}, recon {recon.diffusion.prediction}: "
+                            "DWS off")
+                prior = None
         elif sc.dws:
             ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
         scheduler = scheduler_for(recon.diffusion, sc)

@@ -93,7 +93,7 @@ class TrainStage:
             total = cfg.train.resolved_steps(parse_fraction(split) * 100)
             d = cfg.diffusion
             scheduler = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule,
-                                      clip_sample=d.clip_sample, variance=d.variance)
+                                      clip_sample=d.clip_sample, variance=d.variance, prediction_type=d.prediction)
             torch.manual_seed(cfg.seed)                    # the same initial weights on every rank and rerun
             model = build_model(model_cfg)
             out = ctx.path(output_dir(split, prior))

@@ -231,3 +231,31 @@ def test_configs_validate():
     assert SampleConfig(sampler="ddim").resolved_steps(1000) == 50
     assert SampleConfig().resolved_steps(1000) == 1000
     assert SampleConfig(steps=2000).resolved_steps(1000) == 1000
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample", "v"])
+def test_prediction_types_round_trip_to_the_noise(prediction):
+    """training_target then epsilon gives back the noise that made x_t (so a perfect network of any type
+    drives the sampler exactly as a perfect ε-network); with the true x0 every DDIM step lands on the forward
+    process of that x0."""
+    from pdmcli.diffusion.schedulers import DDIMScheduler
+
+    g = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(3, 16, 3, generator=g), torch.randn(3, 16, 3, generator=g)
+    t = torch.tensor([0, 400, 999])
+    sched = DDIMScheduler(prediction_type=prediction)
+    x_t = sched.add_noise(x0, noise, t)
+    target = sched.training_target(x0, noise, t)
+    torch.testing.assert_close(sched.epsilon(target, t, x_t), noise, rtol=1e-4, atol=1e-4)
+    if prediction == "sample":
+        assert torch.equal(target, x0)
+    sched.set_timesteps(10)
+    step_t = int(sched.timesteps[3])
+    x = sched.add_noise(x0, noise, torch.full((3,), step_t))
+    eps = sched.epsilon(sched.training_target(x0, noise, torch.full((3,), step_t)), step_t, x)
+    prev = int(sched.timesteps[4])
+    torch.testing.assert_close(sched.step(eps, step_t, x), sched.add_noise(x0, noise, torch.full((3,), prev)),
+                               rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="prediction"):
+        DDIMScheduler(prediction_type="x0")
+    assert DDIMScheduler.from_config(sched.to_config()).prediction_type == prediction

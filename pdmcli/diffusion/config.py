@@ -19,6 +19,8 @@ class DiffusionConfig:
 
     clip_sample: clip x̂_0 to ±clip_sample in each sampler step; 0 disables (the reference does not clip).
     variance: the DDPM posterior variance, ``fixed_small`` (β̃, the reference) or ``fixed_large`` (β).
+    prediction: what the network outputs and is trained on: ``epsilon`` (the paper's noise prediction), ``sample``
+    (x0) or ``v`` (sqrt(ᾱ) ε - sqrt(1 - ᾱ) x0); not in the paper, for the diagnostic ladder.
     """
 
     num_train_steps: int = 1000
@@ -27,6 +29,7 @@ class DiffusionConfig:
     schedule: Literal["linear", "scaled_linear", "cosine"] = "linear"
     variance: Literal["fixed_small", "fixed_large"] = "fixed_small"
     clip_sample: float = 0.0
+    prediction: Literal["epsilon", "sample", "v"] = "epsilon"
 
     def __post_init__(self) -> None:
         if self.num_train_steps < 2:
@@ -40,6 +43,8 @@ class DiffusionConfig:
             raise ValueError(f"diffusion.variance must be fixed_small or fixed_large, got {self.variance!r}")
         if self.clip_sample < 0:
             raise ValueError(f"diffusion.clip_sample must be >= 0 (0 = off), got {self.clip_sample}")
+        if self.prediction not in ("epsilon", "sample", "v"):
+            raise ValueError(f"diffusion.prediction must be epsilon, sample or v, got {self.prediction!r}")
 
 
 @dataclass

@@ -55,7 +55,8 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
            progress: ProgressFn | None = None) -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
-    model: ε-predictor ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``.
+    model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
+    what ``scheduler.prediction_type`` says (the prior too: DWS needs both trained alike).
     scheduler: a DDPM/DDIM scheduler; its current grid (``set_timesteps``) is used.
     cond: the model's ``Condition`` (batch B) or None (an unconditional model; then give ``batch_size`` or a
     list of generators). prior, prior_cond: the generative prior and its condition (None for a truly
@@ -84,7 +85,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
 
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
         tt = torch.full((B,), t, dtype=torch.long, device=device)
-        return net(xt, tt, c).float()
+        return scheduler.epsilon(net(xt, tt, c).float(), t, xt)
 
     modes = [(m, m.training) for m in (model, prior) if m is not None]
     for m, _ in modes:
@@ -139,7 +140,8 @@ def scheduler_for(diffusion: Any, sample_cfg: Any):
 
     common = dict(num_train_steps=diffusion.num_train_steps, beta_start=diffusion.beta_start,
                   beta_end=diffusion.beta_end, schedule=diffusion.schedule,
-                  timestep_spacing=sample_cfg.timestep_spacing, clip_sample=diffusion.clip_sample)
+                  timestep_spacing=sample_cfg.timestep_spacing, clip_sample=diffusion.clip_sample,
+                  prediction_type=diffusion.prediction)
     if sample_cfg.sampler == "ddim":
         sched = DDIMScheduler(**common, eta=sample_cfg.eta)
     else:

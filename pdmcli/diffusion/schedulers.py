@@ -1,4 +1,4 @@
-"""Noise schedulers for ε-prediction diffusion: DDPM (ancestral) and DDIM (deterministic at η = 0).
+"""Noise schedulers for diffusion: DDPM (ancestral) and DDIM (deterministic at η = 0).
 
 Diffusers-style plain classes (not ``nn.Module``): they hold the β schedule as float64 CPU tensors and are
 cheap to build. Conventions:
@@ -10,6 +10,9 @@ cheap to build. Conventions:
   after the last grid point the previous ᾱ is 1, i.e. the clean sample).
 * ``t`` passed to :meth:`step` is an ``int`` or a ``(B,)`` tensor of grid timesteps; coefficients are gathered
   per element, so a batch may mix timesteps.
+* ``prediction_type`` says what the network outputs: ``epsilon`` (the paper's and the default), ``sample``
+  (x0) or ``v``. :meth:`training_target` is what it is trained on, :meth:`epsilon` turns its output back into
+  the ε that :meth:`step` takes (the sampling loop calls it).
 * Noise is drawn by :func:`randn`, which accepts one ``torch.Generator`` or a list with one generator per batch
   row, so that a sample's trajectory does not depend on which other samples share its batch.
 """
@@ -24,6 +27,7 @@ import torch
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
 
 SCHEDULES = ("linear", "scaled_linear", "cosine")
+PREDICTIONS = ("epsilon", "sample", "v")
 SPACINGS = ("trailing", "leading", "linspace")
 VARIANCES = ("fixed_small", "fixed_large")
 
@@ -97,7 +101,11 @@ class _Scheduler:
     _extra_keys: tuple[str, ...] = ()
 
     def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
-                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0):
+                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
+                 prediction_type: str = "epsilon"):
+        if prediction_type not in PREDICTIONS:
+            raise ValueError(f"unknown prediction type {prediction_type!r}; expected one of {PREDICTIONS}")
+        self.prediction_type = prediction_type
         if num_train_steps < 1:
             raise ValueError(f"num_train_steps must be >= 1, got {num_train_steps}")
         if schedule != "cosine" and not 0 < beta_start <= beta_end < 1:
@@ -120,7 +128,8 @@ class _Scheduler:
     # ------------------------------------------------------------------ config round trip
     def to_config(self) -> dict[str, Any]:
         """Constructor arguments as a plain dict (``type(self).from_config(d)`` rebuilds an equal scheduler)."""
-        keys = ("num_train_steps", "beta_start", "beta_end", "schedule", "timestep_spacing", "clip_sample")
+        keys = ("num_train_steps", "beta_start", "beta_end", "schedule", "timestep_spacing", "clip_sample",
+                "prediction_type")
         return {"type": type(self).__name__, **{k: getattr(self, k) for k in keys + self._extra_keys}}
 
     @classmethod
@@ -138,6 +147,26 @@ class _Scheduler:
             raise ValueError(f"add_noise: x0 {tuple(x0.shape)} and noise {tuple(noise.shape)} differ")
         abar = self._gather(self.alphas_cumprod, t, x0)
         return abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+
+    def training_target(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """What the network learns to output for ``x_t = add_noise(x0, noise, t)``: ``epsilon`` the noise,
+        ``sample`` x0 itself, ``v`` = sqrt(ᾱ_t) ε - sqrt(1 - ᾱ_t) x0 (Salimans & Ho). x0, noise: (B, ...)."""
+        if self.prediction_type == "epsilon":
+            return noise
+        if self.prediction_type == "sample":
+            return x0
+        abar = self._gather(self.alphas_cumprod, t, x0)
+        return abar.sqrt() * noise - (1 - abar).sqrt() * x0
+
+    def epsilon(self, model_output: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
+        """The ε that ``model_output`` (a :meth:`training_target`-type prediction at x_t, t) implies; the
+        sampler steps take ε. Identity for ``epsilon``."""
+        if self.prediction_type == "epsilon":
+            return model_output
+        abar = self._gather(self.alphas_cumprod, t, x_t)
+        if self.prediction_type == "sample":
+            return (x_t - abar.sqrt() * model_output) / (1 - abar).sqrt()
+        return abar.sqrt() * model_output + (1 - abar).sqrt() * x_t
 
     # ------------------------------------------------------------------ grid
     def set_timesteps(self, num_steps: int) -> None:
@@ -202,11 +231,12 @@ class DDPMScheduler(_Scheduler):
 
     def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
                  schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
-                 variance: str = "fixed_small"):
+                 variance: str = "fixed_small", prediction_type: str = "epsilon"):
         if variance not in VARIANCES:
             raise ValueError(f"unknown variance type {variance!r}; expected one of {VARIANCES}")
         self.variance = variance
-        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample)
+        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample,
+                         prediction_type)
 
     def posterior(self, x0: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -244,11 +274,12 @@ class DDIMScheduler(_Scheduler):
 
     def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
                  schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
-                 eta: float = 0.0):
+                 eta: float = 0.0, prediction_type: str = "epsilon"):
         if eta < 0:
             raise ValueError(f"eta must be >= 0, got {eta}")
         self.eta = float(eta)
-        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample)
+        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample,
+                         prediction_type)
 
     def step(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor,
              generator: GeneratorLike = None) -> torch.Tensor:

@@ -64,8 +64,8 @@ class TrainResult(NamedTuple):
 
 
 class DenoisingObjective(nn.Module):
-    """``mean((ε - model(x_t, t, cond))²)`` for one micro-batch, image features included (so DDP tracks the
-    encoder's parameters too)."""
+    """``mean((target - model(x_t, t, cond))²)`` for one micro-batch, the target ε unless the scheduler's
+    ``prediction_type`` says otherwise; image features included (so DDP tracks the encoder's parameters too)."""
 
     def __init__(self, model: nn.Module, scheduler: DDPMScheduler, conditioning: str, use_category: bool):
         super().__init__()
@@ -78,8 +78,8 @@ class DenoisingObjective(nn.Module):
         cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category,
                                     features=features)
         x_t = self.scheduler.add_noise(x0, noise, t)
-        eps = self.model(x_t, t, cond)
-        return (eps.float() - noise).pow(2).mean()
+        out = self.model(x_t, t, cond)
+        return (out.float() - self.scheduler.training_target(x0, noise, t)).pow(2).mean()
 
 
 def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
