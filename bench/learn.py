@@ -43,15 +43,14 @@ def make_data(out: Path, preset: str, per_category: int, seed: int = 0) -> Path:
 
 
 def floor_score(gt, num_points: int, seeds=(0, 1, 2, 3)):
-    """Mean CD/F1 of random ``num_points`` subsets of gt (P, 3) numpy against gt itself."""
+    """Mean CD/F1 of random ``num_points`` subsets of gt (P, 3) numpy against gt itself (the subsets
+    ``pdm eval`` cuts its reference rows with)."""
     import numpy as np
 
+    from pdmcli.eval.baseline import points_like
     from pdmcli.eval.metrics import score_clouds
 
-    scores = []
-    for s in seeds:
-        idx = np.random.default_rng(s).permutation(len(gt))[:num_points]
-        scores.append(score_clouds(gt[idx], gt))
+    scores = [score_clouds(points_like(gt, num_points, seed=s), gt) for s in seeds]
     return float(np.mean([s.cd for s in scores])), float(np.mean([s.f1 for s in scores]))
 
 

@@ -17,6 +17,7 @@ import torch.nn as nn
 from pdmcli.ops import farthest_point_sample, gather_points, knn
 
 from .curves import curve_order
+from .hfinet import point_norm
 
 
 class Tokens(NamedTuple):
@@ -45,8 +46,6 @@ class MiniPointNet(nn.Module):
     def __init__(self, in_channels: int, dim: int, channels: Sequence[int] = (128, 256, 512),
                  norm: str = "batch") -> None:
         super().__init__()
-        from .hfinet import point_norm
-
         c1, c2, c3 = (int(c) for c in channels)
         self.first = nn.Sequential(nn.Conv1d(in_channels, c1, 1), point_norm(c1, norm), nn.ReLU(inplace=True),
                                    nn.Conv1d(c1, c2, 1))
