@@ -3,7 +3,7 @@ curve, driven through the real CLI.
 
     .venv/bin/python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
         [--quick] [--device cpu|cuda] [--dataset r2n2 --root DIR] [--categories a,b] [--preset NAME] [--recon-steps S]
-        [--prior-steps S] [--results docs/results.md]
+        [--prior-steps S] [--results docs/results.md] [--ledger DIR] [--max-minutes M] [--shard i/n]
 
 Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
 
@@ -23,6 +23,12 @@ Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
 The preset is resolved once into ``OUT/preset.yaml`` and every command uses that copy.
 Everything lands in ``OUT/results.json`` and ``OUT/results.md`` (and ``--results FILE`` when given). A rerun
 with the same ``--out`` skips what is finished (the stages' own resume).
+
+An experiment larger than one sitting: ``--ledger DIR`` keeps one JSON per finished job (its scores and the
+baselines that need its checkpoint; see ``bench/_ledger.py``), skips the jobs already there, and reports
+the rest as not run yet; ``--max-minutes M`` starts no job after M minutes and ``--shard i/n`` splits the
+unfinished jobs between n processes. ``prior: shipped`` (experiment file) uses the shipped demo prior
+instead of training one in every sitting, when the experiment's synthetic data is the demo's.
 """
 
 from __future__ import annotations
@@ -63,18 +69,51 @@ class Score(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------- planning
 def plan_jobs(exp: Mapping[str, Any]) -> list[Job]:
-    """The training jobs of an experiment spec (see configs/experiments/mini-paper.yaml)."""
+    """The training jobs of an experiment spec (see configs/experiments/mini-paper.yaml).
+
+    Default: the full model at every split (the first split with every seed, the others with the first),
+    each ablation at ``ablation_split`` with the first seed. ``all_seeds: true``: every job with every seed,
+    ordered seed by seed (all variants of seed 0 first), so an experiment cut short still has whole seeds."""
     splits, seeds = list(exp["splits"]), [int(s) for s in exp["seeds"]]
     if not splits or not seeds:
         raise ValueError("the experiment needs at least one split and one seed")
     ab_split = exp.get("ablation_split", splits[0])
+    ablations = list((exp.get("ablations") or {}).items())
+    if exp.get("all_seeds"):
+        return [job for seed in seeds for job in (
+            *(Job(f"full-{split}-s{seed}", FULL, split, seed, ()) for split in splits),
+            *(Job(f"{_slug(label)}-{ab_split}-s{seed}", label, ab_split, seed, tuple(ov)) for label, ov in ablations))]
     jobs = []
     for split in splits:
         for seed in (seeds if split == splits[0] else seeds[:1]):
             jobs.append(Job(f"full-{split}-s{seed}", FULL, split, seed, ()))
-    for label, overrides in (exp.get("ablations") or {}).items():
+    for label, overrides in ablations:
         jobs.append(Job(f"{_slug(label)}-{ab_split}-s{seeds[0]}", label, ab_split, seeds[0], tuple(overrides)))
     return jobs
+
+
+def shard(jobs: Sequence[Job], spec: str | None) -> list[Job]:
+    """``"i/n"``: every n-th job starting at the i-th (0-based), for n processes sharing one ledger."""
+    if not spec:
+        return list(jobs)
+    try:
+        i, n = (int(v) for v in spec.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard {spec!r}: give i/n with 0 <= i < n, e.g. 0/2") from None
+    if not 0 <= i < n:
+        raise ValueError(f"--shard {spec!r}: give i/n with 0 <= i < n, e.g. 0/2")
+    return list(jobs[i::n])
+
+
+def recon_steps_for(steps: Mapping[str, Any], split: str) -> int:
+    """``steps.recon`` for ``split``: one number for every split, or a {split: steps} mapping (0: the
+    preset's own schedule)."""
+    recon = steps.get("recon", 0)
+    if isinstance(recon, Mapping):
+        if split not in recon:
+            raise ValueError(f"steps.recon has no entry for split {split}; add one")
+        return int(recon[split])
+    return int(recon or 0)
 
 
 def _slug(label: str) -> str:
@@ -199,18 +238,47 @@ def load_experiment(path: Path, quick: bool) -> dict:
         exp["synth"] = {**exp["synth"], "per_category": q.get("per_category", exp["synth"]["per_category"])}
         exp["steps"] = {"recon": q.get("recon_steps", exp["steps"]["recon"]),
                         "prior": q.get("prior_steps", exp["steps"]["prior"])}
+        exp["prior"] = q.get("prior", exp.get("prior", "train"))
         exp["speed_quality"] = {**exp["speed_quality"], "limit": q.get("limit", 4),
                                 "ddpm_limit": q.get("ddpm_limit", 1)}
     return exp
 
 
-def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None,
-                   log: list) -> dict:
+def _prior(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log: list) -> dict[str, Any]:
+    """Train the shared prior in ``base`` (``pdm train --prior``), or, with ``prior: shipped``, install the
+    shipped demo prior when it was trained on exactly this experiment's synthetic data. Returns what the
+    ledger records of it."""
+    from _pipeline import pdm
+
+    if exp.get("prior") == "shipped":
+        from pdmcli import demo_weights
+
+        sy = exp["synth"]
+        plan = {k: sy[k] for k in ("categories", "per_category", "views", "seed")}
+        if root is not None or not demo_weights.available(plan):
+            raise SystemExit("replicate: prior: shipped needs the synthetic data the demo weights were trained on "
+                             f"(pdmcli/assets/demo/card.json); this experiment has {plan}; set prior: train")
+        card = demo_weights.card() or {}
+        demo_weights.install(base, names=("prior",))
+        return {"source": "shipped demo prior", "step": card["models"]["prior"]["step"],
+                "code_version": card.get("code_version")}
+    steps = exp["steps"].get("prior")
+    pdm(["train", "--run", base, "--prior", *cfg_args([f"train.steps={steps}"] if steps else [])], log=log)
+    return {"source": "trained", "steps": steps}
+
+
+def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None, log: list,
+                   ledger: Path | None = None, shard_spec: str | None = None,
+                   max_minutes: float | None = None) -> dict:
+    """Run (or, with a ``ledger``, complete) the experiment; returns the results mapping that
+    :func:`report` reads. Jobs already in the ledger under their current key are not rerun; with
+    ``max_minutes`` no new job starts after that many minutes; ``shard_spec`` "i/n" runs only every n-th job."""
+    import yaml
+    from _ledger import code_version, job_key, json_safe, read_entry, stale_entries, write_entry
     from _pipeline import link, pdm, read_json, set_args
-    from pdmcli.config import resolve_config
 
     from pdmcli.atomic import write_text
-    from pdmcli.config import dump_config, find_config_file
+    from pdmcli.config import dump_config, find_config_file, resolve_config
 
     out = Path(out).resolve()
     base = out / "base"
@@ -227,82 +295,134 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     def cfg_args(extra: Sequence[str] = ()) -> list[str]:
         return ["--config", preset, *set_args([*common_set, *extra])]
 
-    steps = exp["steps"]
     t_start = time.time()
-    # 1. data + prior
+    version = code_version(Path(__file__).resolve().parent.parent)
+    # What decides every job's numbers apart from the job itself (the ledger key's common part). The preset
+    # enters as its parsed content, so comments or the frozen copy's path do not matter.
+    common_spec = {"preset": yaml.safe_load(frozen.read_text(encoding="utf-8")), "synth": exp["synth"],
+                   "root": str(root) if root is not None else None, "dataset": dataset, "overrides": common_set,
+                   "sample_overrides": sample_set, "prior": exp.get("prior", "train"),
+                   "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}
+    ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
+    jobs = plan_jobs(exp)
+    keys = {j.name: job_key({**common_spec, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)})
+            for j in jobs}
+    results: dict[str, Any] = {"jobs": {}, "retrieval": {}, "speed_quality": [], "code_versions": []}
+    todo = []
+    for job in jobs:
+        entry = read_entry(ledger, job.name, keys[job.name])
+        if entry is not None:
+            results["jobs"][job.name] = entry
+        else:
+            todo.append(job)
+    mine = set(j.name for j in shard(todo, shard_spec))
+    todo = [j for j in todo if j.name in mine]
+    results["stale"] = stale_entries(ledger, keys)
+    print(f"[replicate] {len(jobs)} jobs: {len(results['jobs'])} in the ledger, {len(todo)} to run here"
+          + (f", stale entries ignored: {', '.join(results['stale'])}" if results["stale"] else ""), flush=True)
+
+    # 1. data + prior (needed for the report's data counts and categories even when no job is left)
     # A real root: take the experiment's categories from it (synthetic data holds only those).
     cats = ["--categories", ",".join(exp["synth"]["categories"])] if root is not None else []
     if root is None:
         sy = exp["synth"]
-        root = out / "synth"
-        pdm(["synth", root, "--format", "r2n2", "--categories", ",".join(sy["categories"]), "--per-category",
+        root_dir = out / "synth"
+        pdm(["synth", root_dir, "--format", "r2n2", "--categories", ",".join(sy["categories"]), "--per-category",
              sy["per_category"], "--views", sy["views"], "--seed", sy["seed"]], log=log)
-        dataset = "r2n2"
-    pdm(["preprocess", "--run", base, "--dataset", dataset, "--root", root, *cats, *cfg_args()], log=log)
-    prior_steps = [f"train.steps={steps['prior']}"] if steps.get("prior") else []
-    pdm(["train", "--run", base, "--prior", *cfg_args(prior_steps)], log=log)
-    categories = read_json(base / "data" / "index.json")["categories"]
+        pdm(["preprocess", "--run", base, "--dataset", "r2n2", "--root", root_dir, *cfg_args()], log=log)
+    else:
+        pdm(["preprocess", "--run", base, "--dataset", dataset, "--root", root, *cats, *cfg_args()], log=log)
+    results["categories"] = read_json(base / "data" / "index.json")["categories"]
+    results["data"] = read_json(base / "manifest.json")["stages"]["preprocess"]["outputs"].get("counts")
+    prior_info = _prior(exp, base, root, cfg_args, log) if todo else None
 
     # 2. jobs
-    results: dict[str, Any] = {"jobs": {}, "categories": categories}
-    recon_steps = [f"train.steps={steps['recon']}"] if steps.get("recon") else []
-    jobs = plan_jobs(exp)
-    ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
-    for job in jobs:
+    from pdmcli.train.loading import load_trained
+
+    ev = resolve_config([preset], common_set).eval
+    for job in todo:
+        if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
+            print(f"[replicate] --max-minutes {max_minutes:g} reached; {job.name} and later jobs left for a "
+                  f"later run", flush=True)
+            break
         d = out / "runs" / job.name
         link(base / "data", d / "data")
         link(base / "prior", d / "prior")
-        args = cfg_args([*recon_steps, f"seed={job.seed}", *job.overrides, *sample_set])
+        steps = recon_steps_for(exp["steps"], job.split)
+        args = cfg_args([*([f"train.steps={steps}"] if steps else []), f"seed={job.seed}", *job.overrides,
+                         *sample_set])
         t0 = time.time()
         pdm(["train", "--run", d, "--split", job.split, *args], log=log)
         pdm(["sample", "--run", d, "--split", job.split, *args], log=log)
         pdm(["eval", "--run", d, "--split", job.split, *args], log=log)
-        results["jobs"][job.name] = {**job._asdict(), "metrics": read_json(d / job.split / "eval" / "metrics.json"),
-                                     "seconds": round(time.time() - t0, 1)}
+        entry: dict[str, Any] = {"key": keys[job.name], "job": job._asdict(), "steps": steps,
+                                 "metrics": _slim(read_json(d / job.split / "eval" / "metrics.json")),
+                                 "prior": prior_info}
         if job.variant == FULL and job.split == ab_split:      # Table 5 right: direct sampling
             dd = out / "runs" / f"{job.name}-direct"
             link(base / "data", dd / "data")
             link(d / job.split / "recon", dd / job.split / "recon")
             pdm(["sample", "--run", dd, "--split", job.split, "--no-dws", *args], log=log)
             pdm(["eval", "--run", dd, "--split", job.split, *args], log=log)
-            results["jobs"][job.name]["metrics_direct"] = read_json(dd / job.split / "eval" / "metrics.json")
+            entry["metrics_direct"] = _slim(read_json(dd / job.split / "eval" / "metrics.json"))
+        if job.variant == FULL and job.seed == seeds[0]:
+            # Baselines that need this model's checkpoint are computed now, while it exists: a later run
+            # that reads the entry from the ledger may not have it.
+            model = load_trained(d / job.split / "recon", "cpu").model.eval()
+            entry["retrieval"], entry["retrieval_features"] = retrieval_baseline(base / "data", job.split, ev, model)
+            if job.split == ab_split:
+                from sampling import speed_quality
+
+                sq = exp["speed_quality"]
+                rows = speed_quality(d, ab_split, out / "speed", configs=sq["configs"], limit=sq["limit"],
+                                     ddpm_limit=sq["ddpm_limit"], device=device, log=log)
+                entry["speed_quality"] = [r._asdict() for r in rows]
+        from _machine import describe
+
+        entry.update(seconds=round(time.time() - t0, 1), code_version=version, machine=describe(device),
+                     finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
+        write_entry(ledger, job.name, entry)
+        results["jobs"][job.name] = json_safe(entry)     # as a later run reads it from the ledger
         print(f"[replicate] {job.name} done in {time.time() - t0:.0f} s (total {time.time() - t_start:.0f} s)",
               flush=True)
 
-    # 3. retrieval baseline per split (features of the first-seed full model's encoder, when it has one)
-    from pdmcli.train.loading import load_trained
-
-    ev = resolve_config([preset], common_set).eval
-    results["retrieval"] = {}
+    # 3. what the report reads from the first-seed full models' entries
     for split in exp["splits"]:
-        model = load_trained(out / "runs" / f"full-{split}-s{seeds[0]}" / split / "recon", "cpu").model.eval()
-        res, what = retrieval_baseline(base / "data", split, ev, model)
-        results["retrieval"][split] = res
-        results["retrieval_features"] = what
-
-    # 4. speed / quality
-    from sampling import speed_quality
-
-    sq = exp["speed_quality"]
-    rows = speed_quality(out / "runs" / f"full-{ab_split}-s{seeds[0]}", ab_split, out / "speed", configs=sq["configs"],
-                         limit=sq["limit"], ddpm_limit=sq["ddpm_limit"], device=device, log=log)
-    results["speed_quality"] = [r._asdict() for r in rows]
+        first = results["jobs"].get(f"full-{split}-s{seeds[0]}")
+        if first is not None and "retrieval" in first:
+            results["retrieval"][split] = first["retrieval"]
+            results["retrieval_features"] = first["retrieval_features"]
+            if split == ab_split:
+                results["speed_quality"] = first.get("speed_quality", [])
+    results["pending"] = [j.name for j in jobs if j.name not in results["jobs"]]
+    results["code_versions"] = sorted({e.get("code_version", "unknown") for e in results["jobs"].values()})
     results["total_s"] = round(time.time() - t_start, 1)
-    results["data"] = read_json(base / "manifest.json")["stages"]["preprocess"]["outputs"].get("counts")
     return results
+
+
+def _slim(metrics: Mapping[str, Any]) -> dict[str, Any]:
+    """What the report needs of an eval's metrics.json: the class mean, per category, and the baselines."""
+    return {k: metrics[k] for k in ("n_objects", "class_mean", "per_category", "baseline", "chance") if k in metrics}
 
 
 # ---------------------------------------------------------------------------------------------- report
 def _job_scores(results: Mapping, variant: str, split: str, key: str = "metrics") -> list[Mapping]:
-    return [j[key] for j in results["jobs"].values() if j["variant"] == variant and j["split"] == split and key in j]
+    return [j[key] for j in results["jobs"].values()
+            if j["job"]["variant"] == variant and j["job"]["split"] == split and key in j]
 
 
 def _cat(m: Mapping, c: str) -> dict:
     return m["per_category"][c] if c != "mean" else m["class_mean"]
 
 
+def _maybe(scores: Sequence[Mapping[str, float]]) -> Score | None:
+    """:func:`aggregate`, or None when no job has finished yet (a pending cell)."""
+    return aggregate(scores) if scores else None
+
+
 def report(results: Mapping, exp: Mapping, header: str) -> str:
-    """The markdown tables (Tables 1, 4 left, 5 right, speed/quality) from ``results``."""
+    """The markdown tables (Tables 1, 4 left, 5 right, speed/quality) from ``results``; cells of jobs not
+    run yet show "–" and are listed under the tables."""
     from sampling import SamplerRow, format_rows
 
     cats, splits = list(results["categories"]), list(exp["splits"])
@@ -313,31 +433,47 @@ def report(results: Mapping, exp: Mapping, header: str) -> str:
     for s in splits:
         full = _job_scores(results, FULL, s)
         for c in cols:
-            methods["PDM (mini)"][(c, s)] = aggregate([_cat(m, c) for m in full])
-            methods["mean shape (train medoid)"][(c, s)] = aggregate([_cat(full[0]["baseline"], c)])
-            methods["retrieval (nearest training image)"][(c, s)] = aggregate([results["retrieval"][s][c]])
-    full_ab = aggregate([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split)])
-    t4 = {label: aggregate([_cat(m, "mean") for m in _job_scores(results, label, ab_split)])
+            methods["PDM (mini)"][(c, s)] = _maybe([_cat(m, c) for m in full])
+            methods["mean shape (train medoid)"][(c, s)] = _maybe([_cat(full[0]["baseline"], c)] if full else [])
+            retrieval = results["retrieval"].get(s)
+            methods["retrieval (nearest training image)"][(c, s)] = _maybe([retrieval[c]] if retrieval else [])
+    full_ab = _maybe([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split)])
+    t4 = {label: _maybe([_cat(m, "mean") for m in _job_scores(results, label, ab_split)])
           for label in (exp.get("ablations") or {})}
     t4[FULL] = full_ab
-    direct = aggregate([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split, "metrics_direct")])
+    direct = _maybe([_cat(m, "mean") for m in _job_scores(results, FULL, ab_split, "metrics_direct")])
     t5 = {"Direct Sampling": direct, "Our Sampling (DWS)": full_ab}
-    rows = [SamplerRow(**r) for r in results["speed_quality"]]
+    # the ledger stores a NaN score (nothing scored) as null
+    rows = [SamplerRow(**{k: math.nan if v is None else v for k, v in r.items()}) for r in results["speed_quality"]]
     n_seeds = len(exp["seeds"])
+    ab_seeds = n_seeds if exp.get("all_seeds") else 1
+    spread = f"mean ± half-range of the finished seeds (of {n_seeds})"
+    ab_note = spread if ab_seeds > 1 else f"FULL: {spread}; ablations: seed {exp['seeds'][0]}"
+
+    def gap(v: Score | None, what: str) -> str:
+        if v is None or full_ab is None or min(v.n_seeds, full_ab.n_seeds) < 2:
+            return "pending"
+        return "yes" if beyond_spread(v, full_ab, what) else "no"
+
     lines = [header,
              f"### Table 1 layout: CD↓ (x1000) / F1↑ per category and training fraction (class mean in 'mean'; "
-             f"PDM at {splits[0]}: mean ± half-range of {n_seeds} seeds)", "",
+             f"PDM: {spread})", "",
              table1(methods, cols, splits), "",
              f"### Table 4 (left) layout: architecture ablations at {ab_split}, class mean over {', '.join(cats)}"
-             f" (FULL: mean ± half-range of {n_seeds} seeds)", "", two_column_table(t4, "Method"), "",
-             f"### Table 5 (right) layout: sampling strategy, full model at {ab_split}", "",
-             two_column_table(t5, "Strategy"), "",
-             f"### Speed / quality: full model at {ab_split}, seed {exp['seeds'][0]}", "",
-             format_rows(rows, int(exp["speed_quality"]["ddpm_limit"])), "",
-             "Gaps vs FULL larger than FULL's seed spread (F1 / CD): " + ", ".join(
-                 f"{k} {'yes' if beyond_spread(v, full_ab, 'f1') else 'no'} / "
-                 f"{'yes' if beyond_spread(v, full_ab, 'cd') else 'no'}" for k, v in {**t4, **t5}.items()
-                 if k != FULL and k != "Our Sampling (DWS)"), ""]
+             f" ({ab_note})",
+             "", two_column_table(t4, "Method"), "",
+             f"### Table 5 (right) layout: sampling strategy, full model at {ab_split} ({spread})", "",
+             two_column_table(t5, "Strategy"), ""]
+    if rows:
+        lines += [f"### Speed / quality: full model at {ab_split}, seed {exp['seeds'][0]}", "",
+                  format_rows(rows, int(exp["speed_quality"]["ddpm_limit"])), ""]
+    lines += ["Gaps vs FULL larger than the larger seed spread of the two (F1 / CD; 'pending' until both have "
+              "two seeds): " + ", ".join(f"{k} {gap(v, 'f1')} / {gap(v, 'cd')}" for k, v in {**t4, **t5}.items()
+                                         if k not in (FULL, "Our Sampling (DWS)")), ""]
+    if results.get("pending"):
+        lines += [f"Not run yet ({len(results['pending'])} jobs): {', '.join(results['pending'])}.", ""]
+    if results.get("code_versions"):
+        lines += [f"Code versions of the finished jobs: {', '.join(results['code_versions'])}.", ""]
     return "\n".join(lines)
 
 
@@ -357,7 +493,15 @@ def main() -> None:
     ap.add_argument("--results", type=Path, default=None, help="also write the markdown tables here")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads on the CPU (default 1: 2 threads oversubscribe the shared 2-core machine)")
+    ap.add_argument("--ledger", type=Path, default=None,
+                    help="a folder of finished jobs (one JSON each): jobs found there are not rerun, new ones are "
+                         "added, so the experiment can be completed over several runs or machines")
+    ap.add_argument("--shard", default=None, help="i/n: run only every n-th unfinished job (n processes, one ledger)")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="start no new job after this many minutes (the report marks the rest as not run yet)")
     args = ap.parse_args()
+    if args.shard:
+        shard([], args.shard)  # validates i/n before any work
 
     import torch
 
@@ -378,13 +522,15 @@ def main() -> None:
     machine = describe(args.device)
     print(machine, flush=True)
     log: list = []
-    results = run_experiment(exp, args.out, device=args.device, dataset=args.dataset, root=args.root, log=log)
+    results = run_experiment(exp, args.out, device=args.device, dataset=args.dataset, root=args.root, log=log,
+                             ledger=args.ledger.resolve() if args.ledger else None, shard_spec=args.shard,
+                             max_minutes=args.max_minutes)
     results.update(machine=machine, experiment=exp, commands=log, argv=sys.argv)
     write_json(Path(args.out) / "results.json", results)
     header = (f"Command: `{' '.join(['python', *sys.argv])}`  \n{machine}  \nwall time {results['total_s']:.0f} s; "
               f"preset {exp['preset']}, steps recon {exp['steps']['recon']} / prior {exp['steps']['prior']}, "
               f"seeds {exp['seeds']}; test/train objects per category {results['data']}; retrieval features: "
-              f"{results['retrieval_features']}\n")
+              f"{results.get('retrieval_features', 'not computed yet')}\n")
     md = report(results, exp, header)
     write_text(Path(args.out) / "results.md", md)
     if args.results:

@@ -54,14 +54,17 @@ def destination(run_dir: Path, name: str, step: int) -> Path:
     return checkpoint_path(folder, step)
 
 
-def install(run_dir: Path) -> dict[str, Path]:
-    """Copy the shipped checkpoints into ``run_dir`` (atomically; an identical file already there is kept).
-    Returns {model name: installed path}."""
+def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:
+    """Copy the shipped checkpoints ``names`` (default all of :data:`MODELS`) into ``run_dir`` (atomically;
+    an identical file already there is kept). Returns {model name: installed path}."""
     from .atomic import atomic_open
 
+    unknown = set(names) - set(MODELS)
+    if unknown:
+        raise ValueError(f"install: no shipped model {sorted(unknown)}; choose from {', '.join(MODELS)}")
     c = card() or {}
     out = {}
-    for name in MODELS:
+    for name in names:
         step = int(c.get("models", {}).get(name, {}).get("step", 0))
         dest = destination(Path(run_dir), name, step)
         src = _asset(f"{name}.pt")

@@ -124,3 +124,59 @@ def test_cpu_seconds_by_step_sums_steps_over_rates():
     recs = [{"step": 10, "it_s": 5.0}, {"step": 20, "it_s": 2.0}, {"step": 20, "val_cd": 80.0},
             {"step": 30, "it_s": 10.0}]
     assert demo_weights.cpu_seconds_by_step(recs) == pytest.approx({10: 2.0, 20: 7.0, 30: 8.0})
+
+
+def test_plan_jobs_all_seeds_orders_seed_by_seed_and_shards_split_them():
+    exp = {"splits": ["100pct", "10pct"], "seeds": [0, 1], "ablation_split": "100pct", "all_seeds": True,
+           "ablations": {"w/o LGA": ["model.lga=false"]}}
+    jobs = replicate.plan_jobs(exp)
+    assert [(j.variant, j.split, j.seed) for j in jobs] == [
+        ("FULL", "100pct", 0), ("FULL", "10pct", 0), ("w/o LGA", "100pct", 0),
+        ("FULL", "100pct", 1), ("FULL", "10pct", 1), ("w/o LGA", "100pct", 1)]
+    a, b = replicate.shard(jobs, "0/2"), replicate.shard(jobs, "1/2")
+    assert sorted(j.name for j in a + b) == sorted(j.name for j in jobs) and not set(a) & set(b)
+    for bad in ("2/2", "x", "1/0"):
+        with pytest.raises(ValueError):
+            replicate.shard(jobs, bad)
+    assert replicate.recon_steps_for({"recon": {"10pct": 30, "100pct": 60}}, "10pct") == 30
+    assert replicate.recon_steps_for({"recon": 7}, "10pct") == 7
+    with pytest.raises(ValueError):
+        replicate.recon_steps_for({"recon": {"100pct": 60}}, "10pct")
+
+
+def test_ledger_completes_an_experiment_over_several_runs(tmp_path):
+    """Three sittings of one tiny experiment with one ledger: shard 1/2 runs the second job only, the next
+    run only the first, the third runs nothing and reports the same tables; a changed step count makes
+    every entry stale (ignored, not mixed in)."""
+    import copy
+
+    exp = {"preset": "tiny", "overrides": [], "synth": {"categories": ["chair", "car"], "per_category": 5,
+                                                        "views": 1, "seed": 0},
+           "prior": "train", "steps": {"recon": 4, "prior": 4}, "splits": ["100pct"], "seeds": [0, 1],
+           "all_seeds": True, "ablation_split": "100pct", "ablations": {}, "sample_overrides": [],
+           "speed_quality": {"configs": ["ddim-3"], "limit": 2, "ddpm_limit": 1}}
+    ledger = tmp_path / "ledger"
+
+    def sitting(e, **kw):
+        log: list = []
+        res = replicate.run_experiment(copy.deepcopy(e), tmp_path / "out", device="cpu", dataset="r2n2",
+                                       root=None, log=log, ledger=ledger, **kw)
+        trained = [c for c, _ in log if c.startswith("pdm train") and "--prior" not in c]
+        return res, trained
+
+    res1, trained1 = sitting(exp, shard_spec="1/2")
+    assert len(trained1) == 1 and "full-100pct-s1" in trained1[0]
+    assert res1["pending"] == ["full-100pct-s0"] and (ledger / "full-100pct-s1.json").is_file()
+    res2, trained2 = sitting(exp)
+    assert len(trained2) == 1 and "full-100pct-s0" in trained2[0] and res2["pending"] == []
+    assert "retrieval" in res2["jobs"]["full-100pct-s0"] and len(res2["speed_quality"]) == 2  # plain, + DWS
+    res3, trained3 = sitting(exp)
+    assert trained3 == [] and res3["jobs"] == res2["jobs"]
+    assert replicate.report(res3, exp, "h") == replicate.report(res2, exp, "h")
+    md = replicate.report(res3, exp, "h")
+    assert "± " in md and "Not run yet" not in md     # two seeds: a spread; nothing pending
+
+    changed = {**exp, "steps": {"recon": 5, "prior": 4}}
+    res4, trained4 = sitting(changed, max_minutes=0)
+    assert trained4 == [] and res4["jobs"] == {} and sorted(res4["stale"]) == ["full-100pct-s0", "full-100pct-s1"]
+    assert "Not run yet (2 jobs)" in replicate.report(res4, changed, "h")

@@ -1,0 +1,53 @@
+# python bench/replicate.py --experiment configs/experiments/replication.yaml --out runs/replication \
+#   --ledger docs/replication/ledger --max-minutes 150 [--shard 0/2]
+# The miniature replication at a budget where the full model beats both baselines (mean shape, retrieval),
+# with three seeds for every variant, so the paper's orderings can be read against the seed spread.
+# About 10 CPU-hours in all (one 100pct job ~40 CPU-minutes on this 2-core machine, one 10pct job ~20):
+# more than one sitting, so every finished job is kept in the ledger (docs/replication/ledger/, one JSON
+# per job, in the repository) and a later run does only what is missing. The ledger's tables are in
+# docs/replication/results.md; docs/results.md reads them.
+
+# The demo preset on the demo's data: the shipped demo weights' learning curve says where the model
+# passes the mean shape (about 26 CPU-minutes at 100pct).
+preset: demo
+overrides: []
+synth:
+  categories: [chair, airplane, car]
+  per_category: 30        # 24 train / 6 test per category: exactly pdm demo's data
+  views: 1
+  seed: 0
+
+# DWS's prior: the shipped demo prior (3000 steps on this very data with this preset) instead of training
+# the same prior again in every sitting; `prior: train` trains one with steps.prior.
+prior: shipped
+steps:
+  recon: {100pct: 6000, 10pct: 3000}   # the shipped demo weights' 100pct model: CD 66.8 at ~7000 steps
+  prior: 0
+
+splits: [100pct, 10pct]
+seeds: [0, 1, 2]
+all_seeds: true          # every variant with every seed, seed by seed
+
+# Table 4 (left): the paper ran its ablations on the full Pix3D chair set, so ours run at 100pct.
+ablation_split: 100pct
+ablations:
+  w/o LGA: [model.lga=false]
+  w/o HFINet: [model.hfinet=false]
+  self-attention: [model.mixer=attention]
+  one direction (One-SSM): [model.directions=1]
+
+sample_overrides: []      # the preset's sampler: DDIM-100 (eta 1) with DWS; Table 5 right adds direct sampling
+
+speed_quality:
+  configs: [ddpm-1000, ddim-25, ddim-50, ddim-100]
+  limit: 18               # every test object
+  ddpm_limit: 3
+
+quick:
+  preset: tiny
+  per_category: 8
+  recon_steps: 10
+  prior_steps: 10
+  prior: train
+  limit: 4
+  ddpm_limit: 1
