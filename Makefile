@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean-venv
+.PHONY: setup demo test bench gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ bench: $(STAMP)
 	for script in ops data model flops train sampling bench_eval_viz learn; do \
 	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
 	done
+
+# The one prepared GPU check (CUDA tests, fused vs pure scan, PDM-B step, DDPM-1000 + DWS / DDIM-50), <= 8 min on
+# one CUDA GPU; without CUDA the same code at tiny sizes (< 1 min). Report: runs/gpu-check/gpu-check.{json,md}.
+gpu-check: $(STAMP)
+	$(BIN)/python bench/gpu.py
 
 clean-venv:
 	rm -rf $(VENV)

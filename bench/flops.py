@@ -103,8 +103,9 @@ def main() -> None:
     peak = matmul_rate(n, dev)
     print(f"[matmul] fp32 {n}x{n} @ {n}x{n}: {peak / 1e9:.1f} GFLOP/s sustained (best of 3) = the baseline")
     batch = args.batch or (16 if dev.type == "cuda" else 1)
-    presets = {"PDM-S": ModelConfig(preset="S", num_points=args.points),
-               "PDM-B": ModelConfig(preset="B", num_points=args.points),
+    # the reference network with its ViT-S/16 (untrained weights: FLOPs and time do not depend on them)
+    presets = {"PDM-S": ModelConfig(preset="S", num_points=args.points, encoder_weights="random"),
+               "PDM-B": ModelConfig(preset="B", num_points=args.points, encoder_weights="random"),
                "demo": resolve_config(["demo"]).model}
     if args.quick and dev.type == "cpu":
         presets.pop("PDM-B")                           # a PDM-B step takes tens of seconds on 2 cores

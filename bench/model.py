@@ -130,7 +130,7 @@ def main() -> None:
     print(f"[denoiser] forward+backward, B={batch}, N=4096, encoder cnn (best of {big_reps})")
     t_s4096 = None
     for preset in presets:
-        model = build_model(ModelConfig(preset=preset)).to(dev).train()
+        model = build_model(ModelConfig(preset=preset, encoder="cnn")).to(dev).train()
         t_model = best_of(model_step(model, batch, 4096), big_reps, sync)
         print(f"  PDM-{preset}  {t_model:8.2f} s")
         del model
@@ -156,7 +156,7 @@ def main() -> None:
     # ------------------------------------------------------------------ 4. points scaling
     pb = max(1, batch // 2)
     print(f"[points] PDM-S forward+backward, B={pb} (best of {big_reps})")
-    model = build_model(ModelConfig(preset="S")).to(dev).train()
+    model = build_model(ModelConfig(preset="S", encoder="cnn")).to(dev).train()
     t4 = best_of(model_step(model, pb, 4096), big_reps, sync)
     t16 = best_of(model_step(model, pb, 16384), big_reps, sync)
     print(f"  4096 points {t4:7.2f} s, 16384 points {t16:7.2f} s, ratio {t16 / t4:5.2f}x (target <= 4.5x)")

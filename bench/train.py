@@ -1,6 +1,7 @@
 """Training throughput (optimiser steps per second) of the tiny and the default (PDM-B) model.
 
-B = 16, N = 4096, image-conditioned (CNN encoder), AdamW + grad clip, fp32 on CPU / bf16 autocast on CUDA.
+B = 16, N = 4096, image-conditioned (tiny: CNN encoder; default: the reference ViT-S/16, untrained), AdamW +
+grad clip, fp32 on CPU / bf16 autocast on CUDA.
 Random clouds, images and R2N2 cameras (throughput does not depend on the data). The default model runs only
 ``--default-steps`` steps on CPU. Prints it/s and the ratio tiny / default measured in this process.
 
@@ -21,12 +22,15 @@ sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def presets():
+    import dataclasses
+
+    from pdmcli.config import resolve_config
     from pdmcli.models.config import ModelConfig
 
     return {
-        "tiny": ModelConfig(preset="custom", dim=32, depth=2, num_points=4096, num_groups=16, group_size=16,
-                            encoder_channels=8, lga_k=4),
-        "default": ModelConfig(),
+        # the tiny preset's network at 4096 points (CNN encoder)
+        "tiny": dataclasses.replace(resolve_config(["tiny"]).model, num_points=4096),
+        "default": ModelConfig(encoder_weights="random"),    # the reference network, ViT untrained
     }
 
 

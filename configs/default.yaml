@@ -1,5 +1,8 @@
-# pdm train --run runs/shapenet-chair --split 10pct --config default
-# The resolved defaults: the reference implementation's settings (PDM-B, DDPM 1000 steps, AdamW 1e-3).
+# pdm train --run runs/shapenet-chair --split 10pct --config default --set model.encoder_weights=PATH/vits16_800ep.pth.tar
+# The resolved defaults: the reference implementation's network and recipe (PDM-B with the frozen MSN ViT-S/16,
+# HFINet 1536/1024 + 1024/256 with dropout 0.5, LGA k 4, drop path 0.2; DDPM 1000 steps, AdamW 1e-3,
+# no validation hold-out). Where pdm differs from the reference or the paper: docs/fidelity.md.
+# configs/paper.yaml: the paper's text where it differs (140k steps, DWS every 32 steps).
 # Every other preset overrides some of these; tests check that this file equals the code's defaults.
 # Regenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'
 seed: 42
@@ -33,7 +36,7 @@ model:
   token_order: fps
   patch_channels: [128, 256, 512]
   lga: true
-  lga_k: 8
+  lga_k: 4
   mixer: mamba
   directions: 2
   reverse: sequence
@@ -43,13 +46,18 @@ model:
   scan_impl: auto
   hfinet: true
   hfinet_layers: []
-  hfinet_fp_channels: [512, 256]
-  hfinet_head_channels: [256, 128]
+  hfinet_fp_channels: [1536, 1024]
+  hfinet_head_channels: [1024, 256]
   hfinet_offsets: false
+  hfinet_point_input: xyz
+  hfinet_dropout: 0.5
+  drop_path: 0.2
   point_norm: batch
   conditioning: image
-  encoder: cnn
-  encoder_name: vit_small_patch16_224_msn
+  encoder: vit
+  encoder_size: small
+  encoder_patch_size: 16
+  encoder_name: vit_small_patch16_224
   encoder_weights: ''
   encoder_channels: 64
   cnn_width: 32
@@ -80,7 +88,7 @@ train:
   steps_per_percent: 1000
   precision: auto
   ema_decay: 0.0
-  val_fraction: 0.05
+  val_fraction: 0.0
   val_every: 500
   val_batches: 8
   val_cd_every: 0
@@ -89,7 +97,9 @@ train:
   log_every: 10
   checkpoint_every: 1000
   keep_last: 3
-  num_workers: 0
+  num_workers: auto
+  compile: false
+  feature_cache_mb: 1024
 sample:
   sampler: ddpm
   steps: 0

@@ -17,6 +17,9 @@ model:
   patch_channels: [32, 64, 128]
   hfinet_fp_channels: [256, 256]    # wider where per-point detail is decoded: CD 86.4 vs 93.6 at 2000 steps, 1.2x cost
   hfinet_head_channels: [256, 128]
+  hfinet_point_input: all           # tau sees the projected pixels too (the reference: xyz only)
+  hfinet_dropout: 0.0               # no dropout or drop path: a 0.45 M model that is short of steps, not of data
+  drop_path: 0.0
   d_state: 8
   encoder: none
   use_mask: true

@@ -11,6 +11,11 @@ model:
   num_points: 256
   lga_k: 4
   d_state: 8
+  hfinet_fp_channels: [512, 256]     # the tiny model keeps its own (not the reference's) decoder, no dropout
+  hfinet_head_channels: [256, 128]
+  hfinet_point_input: all
+  hfinet_dropout: 0.0
+  drop_path: 0.0
   encoder: cnn
   encoder_channels: 8
 train:

@@ -134,10 +134,15 @@ def dump_config(cfg: Config, header: str = "") -> str:
     return head + body
 
 
-DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config default\n"
-                  "The resolved defaults: the reference implementation's settings (PDM-B, DDPM 1000 steps, AdamW "
-                  "1e-3).\nEvery other preset overrides some of these; tests check that this file equals the code's "
-                  "defaults.\nRegenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'")
+DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config default "
+                  "--set model.encoder_weights=PATH/vits16_800ep.pth.tar\n"
+                  "The resolved defaults: the reference implementation's network and recipe (PDM-B with the frozen "
+                  "MSN ViT-S/16,\nHFINet 1536/1024 + 1024/256 with dropout 0.5, LGA k 4, drop path 0.2; DDPM 1000 "
+                  "steps, AdamW 1e-3,\nno validation hold-out). Where pdm differs from the reference or the paper: "
+                  "docs/fidelity.md.\nconfigs/paper.yaml: the paper's text where it differs (140k steps, DWS every "
+                  "32 steps).\nEvery other preset overrides some of these; tests check that this file equals the "
+                  "code's defaults.\nRegenerate: python -c 'from pdmcli.config import write_default_yaml; "
+                  "write_default_yaml()'")
 
 
 def write_default_yaml(path: Path | None = None) -> Path:

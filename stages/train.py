@@ -33,7 +33,7 @@ class TrainStage:
     example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior)"
     config_sections = ("seed", "data", "model", "diffusion", "train")
     # how, not what: worker counts and the preprocess error policy never change the trained weights
-    hash_exclude = ("data.workers", "data.on_error", "train.num_workers")
+    hash_exclude = ("data.workers", "data.on_error", "train.num_workers", "train.feature_cache_mb")
     reads = ("data/",)
     writes = ("<split>/recon/", "prior/")
 

@@ -300,6 +300,10 @@ REFUSED = [
                                                      "--set", "model.dim=48"],
          r"\S+step-\d+\.pt was trained with another architecture: dim: 32 in \S+ vs 48 requested; use the "
          r"matching --config or another checkpoint", unchanged=lambda w: [w.archrun]),
+    Case("encoder-vit-without-weights", lambda w: ["train", "--run", str(w.archrun), "--split", "100pct",
+                                                   "--set", "model.encoder=vit"],
+         r"model\.encoder_weights: encoder vit needs a local weights file; download MSN's \S+vits16_800ep\.pth\.tar "
+         r"and give its path \(or use encoder: cnn / none\)", unchanged=lambda w: [w.archrun]),
     Case("reconstruct-run-without-model", lambda w: ["reconstruct", str(w.img / "render.png"), "--run",
                                                       str(w.run), "--split", "10pct", "--out", str(w.out / "o.ply")],
          r"no trained model in \S+/10pct/recon; run `pdm train --run \S+ --split 10pct` first or pass --checkpoint"),

@@ -93,6 +93,8 @@ def test_flops_bench_runs_every_shipped_preset(preset):
 
     cfg = resolve_config([preset]).model
     cfg = dataclasses.replace(cfg, num_points=min(cfg.num_points, 512))   # the default's PDM-B, cut for CPU time
+    if cfg.encoder == "vit":                    # the reference ViT without its weights file (FLOPs do not care)
+        cfg = dataclasses.replace(cfg, encoder_weights="random")
     torch.manual_seed(0)
     f_fwd, f_step, seconds = flops.step_flops(build_model(cfg).train(), 1, cfg.num_points, torch.device("cpu"))
     assert 0 < f_fwd and 2 * f_fwd <= f_step and seconds > 0

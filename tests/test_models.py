@@ -30,7 +30,10 @@ N_POINTS, IMG = 128, 32
 
 def tiny(**overrides) -> ModelConfig:
     base = dict(preset="custom", dim=32, depth=3, num_groups=16, group_size=8, num_points=N_POINTS, lga_k=4,
-                d_state=4, encoder="cnn", encoder_channels=8)
+                d_state=4, encoder="cnn", encoder_channels=8,
+                # the decoder these tests were written for, deterministic in training (not the reference's)
+                hfinet_fp_channels=[512, 256], hfinet_head_channels=[256, 128], hfinet_point_input="all",
+                hfinet_dropout=0.0, drop_path=0.0)
     base.update(overrides)
     return ModelConfig(**base)
 
@@ -91,7 +94,7 @@ def _mamba_branch_params(dim, d_state=16, d_conv=4, expand=2):
 
 @pytest.mark.parametrize("preset", ["S", "B", "L"])
 def test_parameter_counts_of_presets(preset):
-    cfg = ModelConfig(preset=preset)
+    cfg = ModelConfig(preset=preset, encoder_weights="random")      # the reference ViT, untrained
     with torch.device("meta"):
         model = build_model(cfg)
     d = cfg.dim
@@ -108,14 +111,15 @@ def test_parameter_counts_grow_with_preset():
     counts = []
     for preset in "SBL":
         with torch.device("meta"):
-            counts.append(count_parameters(build_model(ModelConfig(preset=preset))))
+            counts.append(count_parameters(build_model(ModelConfig(preset=preset, encoder_weights="random"))))
     assert counts[0] < counts[1] < counts[2]
 
 
 # ---------------------------------------------------------------------------------------------- forward
 VARIANTS = {
     "default": {}, "no_lga": dict(lga=False), "no_hfinet": dict(hfinet=False), "attention": dict(mixer="attention"),
-    "one_ssm": dict(directions=1), "channel_flip": dict(reverse="channel"), "hilbert": dict(token_order="hilbert"),
+    "one_ssm": dict(directions=1), "channel_input": dict(reverse="channel-input"),
+    "reference_flip": dict(reverse="reference"), "hilbert": dict(token_order="hilbert"),
     "zorder": dict(token_order="zorder"), "no_encoder": dict(encoder="none"),
     "mask_dt": dict(use_mask=True, use_distance_transform=True), "categories": dict(num_categories=2),
     "prior": dict(conditioning="none"), "prior_categories": dict(conditioning="none", num_categories=2),
@@ -269,12 +273,12 @@ def test_eval_mode_is_deterministic():
 @pytest.mark.parametrize("mixer", ["mamba"])
 def test_reverse_sequence_really_reverses(mixer):
     """Both branches are causal scans: the forward branch's output at position 0 sees token 0 only; with
-    reverse='sequence' the backward branch's output at 0 depends on the last token, with 'channel' not."""
+    reverse='sequence' the backward branch's output at 0 depends on the last token, with 'channel-input' not."""
     torch.manual_seed(0)
     h = torch.randn(1, 12, 16)
     h2 = h.clone()
     h2[:, -1] += 1.0
-    for reverse, depends in (("sequence", True), ("channel", False)):
+    for reverse, depends in (("sequence", True), ("channel-input", False)):
         ddsm = DDSM(16, directions=2, reverse=reverse, mixer=mixer, d_state=4)
         with torch.no_grad():
             fwd = ddsm.forward_branch(h)[:, 0] - ddsm.forward_branch(h2)[:, 0]
@@ -509,3 +513,71 @@ def test_group_norm_makes_each_cloud_independent_of_its_batch_mates():
         alone = model(x[:1], t[:1], Condition(images=cond.images[:1], camera=cond.camera[0:1], mask=cond.mask[:1],
                                               category=cond.category[:1]))
         assert torch.allclose(both[:1], alone, atol=1e-5) != coupled, kind
+
+
+# ----------------------------------------------------------------------------------------------- drop path, dropout
+def test_drop_path_rates_and_statistics():
+    from pdmcli.models.blocks import DropPath, drop_path_rate
+
+    assert [round(drop_path_rate(0.2, i, 12), 6) for i in (0, 11)] == [0.0, 0.2]
+    assert drop_path_rate(0.2, 5, 11) == pytest.approx(0.1)
+    dp = DropPath(0.25).train()
+    x = torch.ones(4000, 3, 2)
+    torch.manual_seed(0)
+    y = dp(x)
+    kept = (y[:, 0, 0] != 0).float()
+    assert torch.isclose(y, torch.tensor(0.0)).logical_or(torch.isclose(y, torch.tensor(1 / 0.75))).all()
+    assert (y == y[:, :1, :1]).all()                                        # one decision per sample
+    assert abs(kept.mean().item() - 0.75) < 0.03 and abs(y.mean().item() - 1.0) < 0.05
+    assert torch.equal(dp.eval()(x), x) and torch.equal(DropPath(0.0).train()(x), x)
+    with pytest.raises(ValueError):
+        DropPath(1.0)
+
+
+def test_drop_path_and_dropout_act_in_training_only_and_keep_parameter_names():
+    """The switches add no parameters (old checkpoints load), change nothing in eval mode, and do change the
+    training forward."""
+    base = dict(preset="custom", dim=32, depth=3, num_groups=16, group_size=8, num_points=128, lga_k=4,
+                d_state=4, encoder="none", conditioning="none", hfinet_fp_channels=[32, 32],
+                hfinet_head_channels=[32, 16])
+    torch.manual_seed(0)
+    plain = build_model(ModelConfig(**base))
+    torch.manual_seed(0)
+    noisy = build_model(ModelConfig(**base, drop_path=0.5, hfinet_dropout=0.5))
+    assert list(plain.state_dict()) == list(noisy.state_dict())
+    noisy.load_state_dict(plain.state_dict())
+    # the adaLN gates start at zero (a fresh block is the identity): give them weight so drop path shows
+    with torch.no_grad():
+        for m in (plain, noisy):
+            for block in m.blocks:
+                block.modulation[-1].bias.fill_(0.5)
+    x, t = torch.randn(2, 128, 3), torch.tensor([10, 500])
+    plain.eval(), noisy.eval()
+    assert torch.allclose(plain(x, t), noisy(x, t), atol=1e-6)
+    plain.train(), noisy.train()
+    torch.manual_seed(1)
+    a = plain(x, t)
+    torch.manual_seed(1)
+    b = noisy(x, t)
+    assert not torch.allclose(a, b, atol=1e-3)
+    with pytest.raises(ConfigError):
+        ModelConfig(**base, drop_path=1.0)
+    with pytest.raises(ConfigError):
+        ModelConfig(**base, hfinet_dropout=-0.1)
+
+
+def test_complete_arch_builds_older_checkpoints_as_they_were_trained():
+    """A saved architecture from before hfinet_point_input / hfinet_dropout / drop_path existed gets their
+    old values (not today's defaults), other missing keys the default, and the old reverse name is mapped."""
+    import dataclasses
+
+    from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
+
+    cfg = ModelConfig(preset="custom", dim=32, depth=2, hfinet_point_input="xyz", drop_path=0.1)
+    saved = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in INTRODUCED_SWITCHES}
+    saved["reverse"] = "channel"
+    done = complete_arch(saved)
+    assert done["hfinet_point_input"] == "all" and done["hfinet_dropout"] == 0.0 and done["drop_path"] == 0.0
+    assert done["reverse"] == "channel-input" and done["dim"] == 32
+    assert set(done) == {f.name for f in dataclasses.fields(ModelConfig)}
+    assert complete_arch(dataclasses.asdict(cfg)) == dataclasses.asdict(cfg)     # a complete one is kept

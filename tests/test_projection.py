@@ -115,3 +115,63 @@ def test_input_errors():
         project_features(torch.rand(2, 4, 3), cam, torch.rand(2, 1, 16, 20))
     with pytest.raises(ValueError, match="mode"):
         project_features(torch.rand(1, 4, 3), cam, torch.rand(1, 1, 16, 20), mode="bicubic")
+
+
+def _dense_cloud_and_camera():
+    """A dense cloud seen by an R2N2-like camera at 64 px: neighbouring points share pixels, so the z-test
+    decides between depths that differ by far less than bf16's resolution."""
+    cams = Camera.stack([camera_from_r2n2(30.0 + 50.0 * i, 25.0, 0.8, image_size=64) for i in range(2)])
+    pts = torch.randn(2, 3000, 3, generator=_gen(5)) * 0.25
+    feats = torch.rand(2, 4, 64, 64, generator=_gen(6))
+    return pts, cams, feats
+
+
+def test_projection_under_bf16_autocast_equals_fp32_exactly():
+    pts, cams, feats = _dense_cloud_and_camera()
+    ref = project_features(pts, cams, feats)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        amp = project_features(pts, cams, feats)
+    assert amp.uv.dtype == torch.float32 and amp.features.dtype == torch.float32
+    assert torch.equal(amp.visible, ref.visible)
+    assert torch.equal(amp.uv, ref.uv)
+    assert torch.equal(amp.features, ref.features)
+    # bf16 points (not only autocast) are upcast as well: same visibility as the fp32 points rounded to bf16.
+    rounded = pts.to(torch.bfloat16)
+    assert torch.equal(project_features(rounded, cams, feats).visible,
+                       project_features(rounded.float(), cams, feats).visible)
+
+
+def test_without_the_guard_bf16_autocast_flips_visibility():
+    """What the guard prevents: the unguarded projection under bf16 autocast (its matmul in bf16) gives
+    another visibility for a real share of the points."""
+    from pdmcli.geometry.projection import _visibility
+
+    pts, cams, feats = _dense_cloud_and_camera()
+    ref = project_features(pts, cams, feats).visible
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        proj = cams.project(pts)
+    assert not torch.equal(proj.depth, cams.project(pts).depth)  # the matmul did run in bf16
+    flipped = _visibility(proj.uv.float(), proj.depth.float(), (64, 64), splat_radius_px(0.0075, (64, 64)),
+                          1e-4, 1e-6)
+    assert (flipped != ref).float().mean() > 0.01
+
+
+def test_point_inputs_keep_the_camera_in_fp32_for_bf16_points():
+    from pdmcli.models.conditioning import point_inputs
+    from pdmcli.models.config import ModelConfig
+
+    pts, cams, feats = _dense_cloud_and_camera()
+    cfg = ModelConfig(preset="custom", dim=32, depth=2)
+    half = point_inputs(cfg, pts.to(torch.bfloat16), feats, cams)
+    full = point_inputs(cfg, pts.to(torch.bfloat16).float(), feats, cams)
+    assert half.dtype == torch.bfloat16
+    # Same visible set as the fp32 computation on the same (rounded) points.
+    assert torch.equal(half[..., 3:].abs().sum(-1) > 0, full[..., 3:].abs().sum(-1) > 0)
+
+
+def test_elementwise_camera_transform_matches_matmul():
+    """The CUDA form of the camera transform (element-wise, immune to TF32) equals the matmul to rounding."""
+    pts, cams, _ = _dense_cloud_and_camera()
+    a, b = cams.project(pts), cams.project(pts, elementwise=True)
+    torch.testing.assert_close(b.uv, a.uv, rtol=1e-6, atol=1e-4)
+    torch.testing.assert_close(b.depth, a.depth, rtol=1e-6, atol=1e-6)

@@ -19,7 +19,10 @@ from pdmcli.runner import execute
 TINY = ["device=cpu", "model.preset=custom", "model.dim=32", "model.depth=2", "model.num_points=256",
         "model.num_groups=16", "model.group_size=16", "model.encoder_channels=8", "model.lga_k=4",
         "train.steps=6", "train.batch_size=2", "train.warmup_steps=2", "train.checkpoint_every=3",
-        "train.log_every=1", "train.val_every=3", "sample.batch_size=2", "sample.sampler=ddim", "sample.steps=10"]
+        "train.log_every=1", "train.val_every=3", "sample.batch_size=2", "sample.sampler=ddim", "sample.steps=10",
+        # the small network these tests were written for, not the reference's (CNN encoder, narrow HFINet)
+        "model.encoder=cnn", "model.hfinet_fp_channels=[512,256]", "model.hfinet_head_channels=[256,128]",
+        "model.hfinet_point_input=all", "model.hfinet_dropout=0", "model.drop_path=0", "train.val_fraction=0.05"]
 
 
 @functools.lru_cache(maxsize=None)

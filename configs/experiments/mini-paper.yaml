@@ -38,7 +38,7 @@ ablations:
   w/o HFINet: [model.hfinet=false]
   self-attention: [model.mixer=attention]
   one direction (One-SSM): [model.directions=1]
-  channel-flip reverse: [model.reverse=channel]
+  input-channel flip (second forward scan): [model.reverse=channel-input]
 
 # Sampler of every run (the preset's, DDIM-25 for demo). Table 5 right: the full model at ablation_split
 # (every seed) sampled directly (sample.dws=false) and with DWS.

@@ -194,16 +194,31 @@ class _Scheduler:
         abar_prev = self._gather(abar_prev_all, prev, like)
         return abar_t, abar_prev
 
-    @staticmethod
-    def _gather(table: torch.Tensor, t: int | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-        """table[t] computed in float64, cast to like's dtype/device and shaped (B, 1, ..., 1) (or scalar)."""
-        t = torch.as_tensor(t, dtype=torch.long).cpu()
+    def _gather(self, table: torch.Tensor, t: int | torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """table[t] computed in float64, cast to like's dtype/device and shaped (B, 1, ..., 1) (or scalar).
+
+        t on the host (an int, or a CPU tensor as the samplers pass) indexes the host table; a device tensor
+        (the training step's timesteps) indexes a copy of the table on that device, made once: moving t to
+        the host would make every training step wait for the GPU."""
+        t = torch.as_tensor(t, dtype=torch.long)
+        if t.device.type != "cpu":
+            table = self._table_on(table, t.device)
         vals = table[t]
         if vals.ndim == 1:
             if vals.shape[0] != like.shape[0]:
                 raise ValueError(f"t has {vals.shape[0]} entries for a batch of {like.shape[0]}")
             vals = vals.reshape(-1, *([1] * (like.ndim - 1)))
         return vals.to(device=like.device, dtype=like.dtype)
+
+    def _table_on(self, table: torch.Tensor, device: torch.device) -> torch.Tensor:
+        """A cached copy of ``table`` (T,) on ``device`` (float64, float32 where the device has no float64)."""
+        cache = self.__dict__.setdefault("_device_tables", {})
+        key = (id(table), str(device))
+        hit = cache.get(key)
+        if hit is None or hit[0] is not table:  # the table object itself is kept, so its id is never reused
+            dtype = torch.float32 if device.type == "mps" else table.dtype
+            hit = cache[key] = (table, table.to(device=device, dtype=dtype))
+        return hit[1]
 
     def predict_x0(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
         """``x̂_0 = (x_t - sqrt(1 - ᾱ_t) ε) / sqrt(ᾱ_t)``, clipped to ±clip_sample when clip_sample > 0."""

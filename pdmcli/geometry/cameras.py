@@ -140,18 +140,25 @@ class Camera:
         return Camera(self.R[idx], self.T[idx], self.K[idx], self.image_size)
 
     # ------------------------------------------------------------------ geometry
-    def to_camera_frame(self, points: torch.Tensor) -> torch.Tensor:
-        """points: (B, N, 3) object coordinates -> (B, N, 3) camera coordinates."""
-        self._check_points(points)
-        return points @ self.R.transpose(-1, -2).to(points.dtype) + self.T[:, None, :].to(points.dtype)
+    def to_camera_frame(self, points: torch.Tensor, *, elementwise: bool = False) -> torch.Tensor:
+        """points: (B, N, 3) object coordinates -> (B, N, 3) camera coordinates.
 
-    def project(self, points: torch.Tensor, eps: float = 1e-8) -> Projection:
+        elementwise: form ``sum_j R_ij X_j`` with element-wise products instead of a matmul, so that the result
+        is full float32 even where float32 matmuls run in TF32 (CUDA with TF32 enabled: a 10-bit mantissa)."""
+        self._check_points(points)
+        R, T = self.R.to(points.dtype), self.T[:, None, :].to(points.dtype)
+        if elementwise:
+            return (points[..., None, :] * R[:, None]).sum(-1) + T          # (B, N, 1, 3) * (B, 1, 3, 3)
+        return points @ R.transpose(-1, -2) + T
+
+    def project(self, points: torch.Tensor, eps: float = 1e-8, *, elementwise: bool = False) -> Projection:
         """points: (B, N, 3) -> Projection(uv (B, N, 2) pixels, depth (B, N)).
 
         Points at or behind the camera (depth <= eps) get finite but meaningless uv; callers mask them with
-        ``depth > 0``. Differentiable in the points and the camera parameters.
+        ``depth > 0``. Differentiable in the points and the camera parameters. elementwise: see
+        :meth:`to_camera_frame`.
         """
-        cam = self.to_camera_frame(points)
+        cam = self.to_camera_frame(points, elementwise=elementwise)
         z = cam[..., 2]
         z_safe = torch.where(z.abs() > eps, z, torch.full_like(z, eps))
         xy = cam[..., :2] / z_safe[..., None]

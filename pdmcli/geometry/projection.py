@@ -19,12 +19,17 @@ same without a rasteriser:
    in, ``floor(u * Wf / W)``. The feature map may have any resolution (Hf, Wf); it covers the same image.
    Hidden, off-image and behind-camera points get zeros.
 
+Precision: projection, z-test and sampling run with autocast disabled, on float32 points and camera (float64
+stays float64), so a bf16/fp16 training step sees exactly the fp32 visibility and coordinates; on CUDA the
+camera transform avoids the matmul, which TF32 would round.
+
 Gradients flow to the features, and with ``mode="bilinear"`` through ``grid_sample`` to the points (and the
 camera); ``mode="nearest"`` and the visibility mask are discrete.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import NamedTuple
 
@@ -34,7 +39,7 @@ import torch.nn.functional as F
 from .cameras import Camera
 
 __all__ = ["ProjectedFeatures", "project_features", "project_features_naive", "splat_radius_px",
-           "REFERENCE_RADIUS_NDC"]
+           "REFERENCE_RADIUS_NDC", "autocast_disabled", "geometry_dtype"]
 
 #: The splat radius of the reference's PyTorch3D point rasteriser (NDC units).
 REFERENCE_RADIUS_NDC = 0.0075
@@ -43,7 +48,7 @@ REFERENCE_RADIUS_NDC = 0.0075
 class ProjectedFeatures(NamedTuple):
     """Result of :func:`project_features`.
 
-    features: (B, N, C) per-point features, zeros where not visible.
+    features: (B, N, C) per-point features, zeros where not visible (float32 for half-precision inputs).
     visible: (B, N) bool, or None when ``return_mask=False``.
     uv: (B, N, 2) projected pixel coordinates in ``camera.image_size`` (meaningless where depth <= 0).
     """
@@ -111,13 +116,35 @@ def project_features(points: torch.Tensor, camera: Camera, features: torch.Tenso
     _check(points, camera, features, radius_ndc, depth_tol, mode)
     B, N, _ = points.shape
     H, W = camera.image_size
-    proj = camera.project(points)
-    uv, depth = proj.uv, proj.depth
-    with torch.no_grad():
-        visible = _visibility(uv.detach(), depth.detach(), (H, W), splat_radius_px(radius_ndc, (H, W)),
-                              depth_tol, z_near)
-    feats = _sample(features, uv, visible, (H, W), mode)
+    # The projection's matmul and the z-test run in float32 (float64 stays float64) whatever autocast is
+    # active: in bf16 the depths of neighbouring points round together (8 mantissa bits, a relative error of
+    # ~4e-3 against the 1e-4 depth tolerance), and a large share of the points flips visibility.
+    dtype = geometry_dtype(points.dtype)
+    with autocast_disabled(points.device.type):
+        # Off the CPU the 3x3 transform is formed element-wise: `pdm train` enables TF32 on CUDA, under which
+        # a float32 matmul keeps only 10 mantissa bits, as unfit for the z-test as bf16.
+        proj = camera.to(dtype=dtype).project(points.to(dtype), elementwise=points.device.type != "cpu")
+        uv, depth = proj.uv, proj.depth
+        with torch.no_grad():
+            visible = _visibility(uv.detach(), depth.detach(), (H, W), splat_radius_px(radius_ndc, (H, W)),
+                                  depth_tol, z_near)
+        # Half-precision feature maps are sampled in float32 too: grid_sample casts the grid to the features'
+        # dtype, and a bf16 grid is off by up to ~0.9 px at 224 px.
+        feats = _sample(features.to(torch.promote_types(features.dtype, torch.float32)), uv, visible, (H, W), mode)
     return ProjectedFeatures(feats, visible if return_mask else None, uv)
+
+
+def geometry_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype camera geometry is computed in: float64 stays, everything else becomes float32."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def autocast_disabled(device_type: str) -> contextlib.AbstractContextManager:
+    """A context in which autocast is off for ``device_type`` (a no-op where autocast does not exist)."""
+    try:
+        return torch.autocast(device_type, enabled=False)
+    except RuntimeError:  # a device type without autocast support: nothing to disable
+        return contextlib.nullcontext()
 
 
 def _visibility(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int], radius_px: float,

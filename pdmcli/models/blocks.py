@@ -5,6 +5,7 @@ One block, with H (B, S, d) the tokens and t the timestep embedding (B, d):
     H    = H + LGA(H)                                          (when lga; phi's last layer zero-initialised)
     H_mb = H + alpha(t) * DDSM(LN(H) * (1 + beta(t)) + gamma(t))
 
+with stochastic depth (``drop_path``) on both branches in training when the config asks for it.
 adaLN as in DiT: alpha (gate), beta (scale), gamma (shift) come from one linear layer on SiLU(t) whose weights
 and bias start at zero, so a fresh block is the identity. The paper writes the LGA output as the block's
 input; we add it residually (H + LGA(H)) because LGA runs in every block here (12 to 18 of them) and a chain
@@ -46,12 +47,44 @@ class TimestepEmbedder(nn.Module):
         return self.mlp(timestep_embedding(t, self.dim))
 
 
-class PDMBlock(nn.Module):
-    """tokens (B, S, d), time embedding (B, d), neighbour_idx (B, S, n) | None -> tokens (B, S, d)."""
+def drop_path_rate(rate: float, index: int, depth: int) -> float:
+    """Block ``index``'s stochastic-depth rate: linear from 0 (first block) to ``rate`` (last), as the
+    reference (and timm's ViTs) space it."""
+    return rate * index / (depth - 1) if depth > 1 else rate
 
-    def __init__(self, cfg: ModelConfig) -> None:
+
+class DropPath(nn.Module):
+    """Stochastic depth on a residual branch, (B, ...) -> (B, ...): in training each sample's branch output
+    is zeroed with probability ``p`` and the kept ones scaled by 1 / (1 - p), so the expectation is unchanged;
+    the identity in eval mode (and for p = 0)."""
+
+    def __init__(self, p: float = 0.0) -> None:
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"DropPath: p must be in [0, 1), got {p}")
+        self.p = float(p)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = 1.0 - self.p
+        mask = torch.rand((x.shape[0],) + (1,) * (x.ndim - 1), dtype=x.dtype, device=x.device) < keep
+        return x * mask / keep
+
+    def extra_repr(self) -> str:
+        return f"p={self.p:g}"
+
+
+class PDMBlock(nn.Module):
+    """tokens (B, S, d), time embedding (B, d), neighbour_idx (B, S, n) | None -> tokens (B, S, d).
+
+    drop_path: this block's stochastic-depth rate on both residual branches (LGA and DDSM), as the reference
+    applies it."""
+
+    def __init__(self, cfg: ModelConfig, drop_path: float = 0.0) -> None:
         super().__init__()
         dim = cfg.dim
+        self.drop_path = DropPath(drop_path)
         self.lga = LGA(dim) if cfg.lga else None
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.ddsm = DDSM(dim, directions=cfg.directions, reverse=cfg.reverse, mixer=cfg.mixer, d_state=cfg.d_state,
@@ -64,6 +97,6 @@ class PDMBlock(nn.Module):
         if self.lga is not None:
             if neighbour_idx is None:
                 raise ValueError("PDMBlock: LGA needs neighbour_idx (B, S, n)")
-            h = h + self.lga(h, neighbour_idx)
+            h = h + self.drop_path(self.lga(h, neighbour_idx))
         shift, scale, gate = self.modulation(temb)[:, None].chunk(3, dim=-1)   # (B, 1, d) each
-        return h + gate * self.ddsm(self.norm(h) * (1 + scale) + shift)
+        return h + gate * self.drop_path(self.ddsm(self.norm(h) * (1 + scale) + shift))

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import torch
 
 from pdmcli.geometry.cameras import Camera
-from pdmcli.geometry.projection import project_features
+from pdmcli.geometry.projection import geometry_dtype, project_features
 
 from .config import ModelConfig
 from .encoders import imagenet_normalize
@@ -86,9 +86,11 @@ def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | N
     if camera is None or tuple(camera.image_size) != tuple(image.shape[-2:]):
         raise ValueError(f"conditioning: camera image_size {None if camera is None else camera.image_size} "
                          f"must match the image {tuple(image.shape[-2:])}")
-    projected = project_features(points, camera.to(points.device, points.dtype), image.to(points.dtype),
-                                 radius_ndc=cfg.splat_radius_ndc).features
-    return torch.cat([points, projected], dim=-1)
+    # The camera stays in float32 (at least) even for half-precision points: project_features computes the
+    # projection and its z-test in float32 under any autocast, and a bf16 camera would already have lost it.
+    projected = project_features(points, camera.to(points.device, geometry_dtype(points.dtype)),
+                                 image.to(points.dtype), radius_ndc=cfg.splat_radius_ndc).features
+    return torch.cat([points, projected.to(points.dtype)], dim=-1)
 
 
 def distance_transform(foreground: torch.Tensor) -> torch.Tensor:

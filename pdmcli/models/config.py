@@ -22,7 +22,7 @@ to the same network.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 from pdmcli.errors import ConfigError
 
@@ -33,9 +33,13 @@ _DEFAULT_DIM, _DEFAULT_DEPTH = PRESETS["B"]
 
 @dataclass
 class ModelConfig:
-    """Every architectural switch of PDM. Defaults are PDM-B as in the reference implementation, except the
-    image encoder (``cnn``: the reference's frozen timm ViT-S/16 MSN needs the optional ``timm`` extra and a
-    local weights file)."""
+    """Every architectural switch of PDM. Defaults are PDM-B as in the reference implementation, including
+    its frozen ViT-S/16 with MSN weights (``encoder: vit``; building it needs the local weights file, MSN's
+    ``vits16_800ep.pth.tar``, in ``encoder_weights``). docs/fidelity.md lists where pdm differs and why.
+
+    Encoders: ``none``, ``cnn`` (trainable), ``vit`` (the reference: frozen ViT of ``encoder_size`` tiny /
+    small / base / large = 192 / 384 / 768 / 1024 channels, patch ``encoder_patch_size``, weights
+    ``encoder_weights``), ``timm`` (any frozen timm ViT by ``encoder_name``; needs timm), ``efficientnet``."""
 
     # --- size
     preset: Literal["S", "B", "L", "custom"] = "B"
@@ -50,11 +54,14 @@ class ModelConfig:
     patch_channels: list[int] = field(default_factory=lambda: [128, 256, 512])
     # --- LGA (K-Norm + K-Pool over neighbouring tokens)
     lga: bool = True
-    lga_k: int = 8                  # n neighbouring tokens (including the token itself)
+    lga_k: int = 4                  # n neighbouring tokens (including the token itself); the reference: 4
     # --- token mixer
     mixer: Literal["mamba", "attention"] = "mamba"
     directions: Literal[1, 2] = 2   # 2: DDSM forward + reversed branch; 1: forward only ("One-SSM")
-    reverse: Literal["sequence", "channel"] = "sequence"  # "channel": the reference code's flip, for comparison
+    # what DDSM's eta sees: "sequence" (ours) the reversed token order; "reference" the reference code's flip
+    # (shared in_proj, eta scans zeta's gate: pdmcli.models.ddsm); "channel-input" flipped input channels
+    # before eta's own in_proj (a second forward scan). "channel", its former name, is read as "channel-input".
+    reverse: Literal["sequence", "reference", "channel-input", "channel"] = "sequence"
     d_state: int = 16
     d_conv: int = 4
     expand: int = 2
@@ -62,16 +69,24 @@ class ModelConfig:
     # --- HFINet decoder
     hfinet: bool = True
     hfinet_layers: list[int] = field(default_factory=list)  # empty: scaled reference choice (3, 7, 11 at 12)
-    hfinet_fp_channels: list[int] = field(default_factory=lambda: [512, 256])   # tau: feature propagation MLP
-    hfinet_head_channels: list[int] = field(default_factory=lambda: [256, 128])  # phi: the noise head
+    hfinet_fp_channels: list[int] = field(default_factory=lambda: [1536, 1024])  # tau: feature propagation MLP
+    hfinet_head_channels: list[int] = field(default_factory=lambda: [1024, 256])  # phi: the noise head
     hfinet_offsets: bool = False    # tau also sees each point's offsets to its 3 nearest centres (not in the paper)
+    # tau's per-point input next to the interpolated tokens: "xyz" (the reference) or "all" (xyz and the
+    # projected image channels, X_f of the paper's HFINet figure)
+    hfinet_point_input: Literal["xyz", "all"] = "xyz"
+    hfinet_dropout: float = 0.5     # dropout after phi's first layer in training (the reference's)
+    drop_path: float = 0.2          # stochastic depth: block i drops its LGA and DDSM branches per sample with
+                                    # rate drop_path * i / (depth - 1) in training (the reference's)
     # normalisation of the per-point layers (patch encoder, HFINet): batch (the reference) | group (per cloud)
     point_norm: Literal["batch", "group"] = "batch"
     # --- conditioning
     conditioning: Literal["image", "none"] = "image"       # "none": the unconditional prior (xyz only)
-    encoder: Literal["none", "cnn", "timm", "efficientnet"] = "cnn"
-    encoder_name: str = "vit_small_patch16_224_msn"         # timm model name (encoder: timm)
-    encoder_weights: str = ""                               # local weights file (timm; required there)
+    encoder: Literal["none", "cnn", "vit", "timm", "efficientnet"] = "vit"
+    encoder_size: Literal["tiny", "small", "base", "large"] = "small"  # encoder: vit (small = the reference ViT-S)
+    encoder_patch_size: int = 16                            # encoder: vit (MSN also released ViT-L/7)
+    encoder_name: str = "vit_small_patch16_224"             # timm model name (encoder: timm)
+    encoder_weights: str = ""                               # local weights file (vit, timm: required there)
     encoder_channels: int = 64                              # output channels of the small CNN (encoder: cnn)
     cnn_width: int = 32                                     # the small CNN's first width (then 2x, 4x)
     use_mask: bool = False
@@ -108,19 +123,25 @@ class ModelConfig:
 
     # ------------------------------------------------------------------ validation
     def _validate(self) -> None:
+        if self.reverse == "channel":
+            # The former name of the input-channel flip (configs and checkpoints written before the
+            # reference's flip existed): same computation, same parameters, so those checkpoints still load.
+            self.reverse = "channel-input"
+
         def positive(name: str) -> None:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ConfigError(f"model.{name}: {value!r} must be a positive integer; fix it in the config")
 
         for name in ("dim", "depth", "num_groups", "group_size", "num_points", "lga_k", "d_state", "d_conv",
-                     "expand", "encoder_channels", "cnn_width", "image_embedding_width"):
+                     "expand", "encoder_channels", "cnn_width", "image_embedding_width", "encoder_patch_size"):
             positive(name)
         choices = {
             "token_order": ("fps", "hilbert", "zorder"), "mixer": ("mamba", "attention"),
-            "reverse": ("sequence", "channel"), "scan_impl": ("auto", "parallel", "sequential", "fused"),
-            "conditioning": ("image", "none"), "encoder": ("none", "cnn", "timm", "efficientnet"),
-            "point_norm": ("batch", "group"),
+            "reverse": ("sequence", "reference", "channel-input"), "scan_impl": ("auto", "parallel", "sequential", "fused"),
+            "conditioning": ("image", "none"), "encoder": ("none", "cnn", "vit", "timm", "efficientnet"),
+            "encoder_size": ("tiny", "small", "base", "large"),
+            "point_norm": ("batch", "group"), "hfinet_point_input": ("xyz", "all"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -134,6 +155,9 @@ class ModelConfig:
                 raise ConfigError(f"model.{name}: {widths!r} must be {need}; fix it in the config")
         if self.directions not in (1, 2):
             raise ConfigError(f"model.directions: {self.directions!r} must be 1 or 2; fix it in the config")
+        if self.reverse == "reference" and self.mixer != "mamba" and self.directions == 2:
+            raise ConfigError("model.reverse: 'reference' flips the Mamba in_proj's output and needs "
+                              "mixer: mamba; use reverse: sequence with mixer: attention")
         if self.group_size > self.num_points or self.num_groups > self.num_points:
             raise ConfigError(f"model.num_groups/group_size: {self.num_groups}/{self.group_size} exceed "
                               f"num_points {self.num_points}; lower them")
@@ -147,12 +171,42 @@ class ModelConfig:
         if not isinstance(self.splat_radius_ndc, (int, float)) or not 0.0 <= self.splat_radius_ndc < 1.0:
             raise ConfigError(f"model.splat_radius_ndc: {self.splat_radius_ndc!r} must be in [0, 1); "
                               f"the reference uses 0.0075")
+        for name in ("hfinet_dropout", "drop_path"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value < 1.0:
+                raise ConfigError(f"model.{name}: {value!r} must be a rate in [0, 1); the reference uses "
+                                  f"{0.5 if name == 'hfinet_dropout' else 0.2}")
         if not isinstance(self.num_categories, int) or self.num_categories < 0:
             raise ConfigError(f"model.num_categories: {self.num_categories!r} must be >= 0 (0 = no category "
                               f"embedding)")
         if self.conditioning == "image" and self.encoder == "timm" and not self.encoder_weights:
             raise ConfigError("model.encoder_weights: the frozen timm encoder needs a local weights file; "
                               "set its path or use encoder: cnn / efficientnet / none")
+
+
+#: Switches added after checkpoints were first written, with the value every checkpoint written before them
+#: was built with, where that differs from today's default. A saved architecture lacking one of these keys
+#: gets this value (not the default), so an older checkpoint still builds the network it was trained as.
+INTRODUCED_SWITCHES: dict[str, Any] = {"hfinet_point_input": "all", "hfinet_dropout": 0.0, "drop_path": 0.0}
+
+
+def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's saved ``model:`` mapping with every field this code knows: missing keys take their
+    :data:`INTRODUCED_SWITCHES` value, else the field's default (a switch added with its old behaviour as the
+    default). Unknown keys are kept, so that comparing or building still reports them."""
+    import dataclasses
+
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(ModelConfig):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    out.update(INTRODUCED_SWITCHES)
+    out.update(saved)
+    if out.get("reverse") == "channel":       # the input-channel flip's former name
+        out["reverse"] = "channel-input"
+    return out
 
 
 def attention_head_dim(dim: int) -> int:

@@ -86,12 +86,13 @@ class HFINet(nn.Module):
 
     dim: d; num_levels: M; point_channels: C_in (xyz included); fp_channels: widths of tau's shared MLP;
     head_channels: widths of phi's hidden layers. offsets: add :class:`OffsetUpsampling` (width
-    fp_channels[-1]) to tau's input. norm: :func:`point_norm`'s kind.
+    fp_channels[-1]) to tau's input. norm: :func:`point_norm`'s kind. dropout: rate after phi's first
+    layer (training only).
     """
 
     def __init__(self, dim: int, num_levels: int, point_channels: int, *,
                  fp_channels: Sequence[int] = (512, 256), head_channels: Sequence[int] = (256, 128),
-                 offsets: bool = False, norm: str = "batch") -> None:
+                 offsets: bool = False, norm: str = "batch", dropout: float = 0.0) -> None:
         super().__init__()
         fused = dim * num_levels
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(num_levels))
@@ -102,6 +103,9 @@ class HFINet(nn.Module):
         self.head_global = nn.Linear(2 * fused, head_channels[0], bias=False)
         self.head = nn.Sequential(point_norm(head_channels[0], norm), nn.ReLU(inplace=True),
                                   _shared_mlp(head_channels, norm), nn.Conv1d(head_channels[-1], 3, 1))
+        # The reference's dropout sits after phi's first layer. Kept outside ``head`` so that the head's
+        # parameter names (and every checkpoint) are the same with and without it.
+        self.head_dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
     def forward(self, levels: Sequence[torch.Tensor], centers: torch.Tensor, points: torch.Tensor,
                 point_inputs: torch.Tensor) -> torch.Tensor:
@@ -114,7 +118,8 @@ class HFINet(nn.Module):
             per_point.append(self.offset_upsampling(fused, centers, points))
         local = self.propagation[1:](self._first_layer(fused, centers, points, torch.cat(per_point, dim=-1)))
         x = self.head_local(local) + self.head_global(global_ctx)[:, :, None]
-        return self.head(x).transpose(1, 2)
+        x = self.head_dropout(self.head[1](self.head[0](x)))
+        return self.head[2:](x).transpose(1, 2)
 
     def _first_layer(self, fused: torch.Tensor, centers: torch.Tensor, points: torch.Tensor,
                      per_point: torch.Tensor) -> torch.Tensor:

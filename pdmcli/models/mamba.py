@@ -19,21 +19,24 @@ from .selective_scan import ScanImpl, selective_scan
 class MambaMixer(nn.Module):
     """One selective-SSM branch. dim: model width; d_state: N; d_conv: causal conv width; expand: d_inner/dim;
     dt_rank: rank of the step projection (default ceil(dim / 16)); dt_min/dt_max/dt_init_floor: Mamba's
-    initial step range; scan_impl: see :func:`pdmcli.models.selective_scan.selective_scan`."""
+    initial step range; scan_impl: see :func:`pdmcli.models.selective_scan.selective_scan`; projections: False
+    builds the branch without in_proj / out_proj (it then only runs :meth:`ssm` on another mixer's projections)."""
 
     def __init__(self, dim: int, *, d_state: int = 16, d_conv: int = 4, expand: int = 2, dt_rank: int | None = None,
                  dt_min: float = 1e-3, dt_max: float = 0.1, dt_init_floor: float = 1e-4,
-                 scan_impl: ScanImpl = "auto") -> None:
+                 scan_impl: ScanImpl = "auto", projections: bool = True) -> None:
         super().__init__()
         self.dim, self.d_state, self.d_conv = dim, d_state, d_conv
         self.d_inner = expand * dim
         self.dt_rank = dt_rank if dt_rank is not None else math.ceil(dim / 16)
         self.scan_impl = scan_impl
-        self.in_proj = nn.Linear(dim, 2 * self.d_inner, bias=False)
+        # projections=False: no in_proj / out_proj of its own; a caller that shares another mixer's
+        # projections drives :meth:`ssm` directly (DDSM's ``reverse: reference``).
+        self.in_proj = nn.Linear(dim, 2 * self.d_inner, bias=False) if projections else None
         self.conv1d = nn.Conv1d(self.d_inner, self.d_inner, d_conv, groups=self.d_inner, padding=d_conv - 1)
         self.x_proj = nn.Linear(self.d_inner, self.dt_rank + 2 * d_state, bias=False)
         self.dt_proj = nn.Linear(self.dt_rank, self.d_inner, bias=True)
-        self.out_proj = nn.Linear(self.d_inner, dim, bias=False)
+        self.out_proj = nn.Linear(self.d_inner, dim, bias=False) if projections else None
 
         # Mamba's step initialisation: weights ~ U(+-dt_rank^-0.5); bias = softplus^-1(dt) with dt log-uniform
         # in [dt_min, dt_max], so that softplus(bias) starts in that range.
@@ -54,12 +57,22 @@ class MambaMixer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, L, dim) -> (B, L, dim). Causal: output l depends on inputs 0..l only."""
-        length = x.shape[1]
-        u, z = self.in_proj(x).transpose(1, 2).chunk(2, dim=1)              # (B, d_inner, L) each
+        if self.in_proj is None or self.out_proj is None:
+            raise ValueError("MambaMixer: built with projections=False; call ssm() with another mixer's in_proj")
+        u, z = self.project_in(x).chunk(2, dim=1)                           # (B, d_inner, L) each
+        return self.out_proj(self.ssm(u, z).transpose(1, 2))
+
+    def project_in(self, x: torch.Tensor) -> torch.Tensor:
+        """in_proj: x (B, L, dim) -> xz (B, 2 * d_inner, L), the SSM input u then the gate z on the channels."""
+        return self.in_proj(x).transpose(1, 2)
+
+    def ssm(self, u: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Everything between in_proj and out_proj: u, z (B, d_inner, L) -> y (B, d_inner, L), causal in L."""
+        length = u.shape[-1]
         u = F.silu(self.conv1d(u)[..., :length])                            # causal: drop the right padding
         dt, B, C = self.x_proj(u.transpose(1, 2)).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = (dt @ self.dt_proj.weight.T).transpose(1, 2)                   # (B, d_inner, L), bias in the scan
         A = -torch.exp(self.A_log.float())
         y = selective_scan(u, dt, A, B.transpose(1, 2).contiguous(), C.transpose(1, 2).contiguous(), self.D.float(),
                            z, delta_bias=self.dt_proj.bias.float(), delta_softplus=True, impl=self.scan_impl)
-        return self.out_proj(y.transpose(1, 2))
+        return y

@@ -18,7 +18,7 @@ import torch.nn as nn
 
 from pdmcli.ops import knn
 
-from .blocks import PDMBlock, TimestepEmbedder
+from .blocks import PDMBlock, TimestepEmbedder, drop_path_rate
 from .conditioning import Condition, conditioning_image, image_channels, point_inputs
 from .config import ModelConfig
 from .encoders import build_encoder
@@ -45,13 +45,16 @@ class PDM(nn.Module):
         self.tokenizer = PointTokenizer(self.image_channels, cfg.dim, num_groups=cfg.num_groups,
                                         group_size=cfg.group_size, token_order=cfg.token_order,
                                         patch_channels=cfg.patch_channels, norm=cfg.point_norm)
-        self.blocks = nn.ModuleList(PDMBlock(cfg) for _ in range(cfg.depth))
+        self.blocks = nn.ModuleList(PDMBlock(cfg, drop_path_rate(cfg.drop_path, i, cfg.depth))
+                                    for i in range(cfg.depth))
         self.hfinet_layers = cfg.resolved_hfinet_layers() if cfg.hfinet else [cfg.depth - 1]
         if cfg.hfinet:
-            self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), 3 + self.image_channels,
+            point_channels = 3 + (self.image_channels if cfg.hfinet_point_input == "all" else 0)
+            self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), point_channels,
                                              fp_channels=cfg.hfinet_fp_channels,
                                              head_channels=cfg.hfinet_head_channels,
-                                             offsets=cfg.hfinet_offsets, norm=cfg.point_norm)
+                                             offsets=cfg.hfinet_offsets, norm=cfg.point_norm,
+                                             dropout=cfg.hfinet_dropout)
         else:
             self.decoder = TokenDecoder(cfg.dim)
 
@@ -110,7 +113,7 @@ class PDM(nn.Module):
             if i in self.hfinet_layers:
                 levels.append(h)
         if self.cfg.hfinet:
-            return self.decoder(levels, tok.centers, x_t, x_f)
+            return self.decoder(levels, tok.centers, x_t, x_f if self.cfg.hfinet_point_input == "all" else x_t)
         return self.decoder(levels[-1], tok.centers, x_t)
 
 

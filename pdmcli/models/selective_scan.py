@@ -21,10 +21,15 @@ loop over chunks. The chunk length is chosen from the data so that ``|S|`` stays
 (exp of it cannot overflow), which makes the formulation exact up to rounding: no clamping, no approximation.
 Its backward is written by hand (the adjoint recurrence is the same scan run backwards) and recomputes the
 states instead of storing them, so the memory of a layer is that of its inputs, as in the fused kernel.
+
+Choosing the chunk length from the data reads a number back from the device. On CUDA (any non-CPU device,
+:func:`pdmcli.ops.sync.avoid_syncs`) the states come instead from a form with a fixed chunk length and no
+exponentiated sums (:func:`_scan_states_sync_free`), so a training step queues its kernels without waiting.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal
 
@@ -33,6 +38,7 @@ import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
 from pdmcli.errors import ConfigError
+from pdmcli.ops.sync import avoid_syncs
 
 ScanImpl = Literal["auto", "parallel", "sequential", "fused"]
 
@@ -103,6 +109,13 @@ def fused_scan_available(u: torch.Tensor) -> bool:
     """True when mamba_ssm's fused kernel can run on ``u`` (installed and ``u`` on CUDA)."""
     if not u.is_cuda:
         return False
+    return _mamba_ssm_importable()
+
+
+@functools.lru_cache(maxsize=1)
+def _mamba_ssm_importable() -> bool:
+    """Whether mamba_ssm's scan imports; tried once per process (a failed import is not cached by Python,
+    and ``auto`` asks at every scan of every step)."""
     try:
         from mamba_ssm.ops.selective_scan_interface import selective_scan_fn  # noqa: F401
     except Exception:  # ImportError, or a broken CUDA extension raising at import
@@ -142,6 +155,8 @@ def scan_states(delta: torch.Tensor, A: torch.Tensor, x: torch.Tensor) -> torch.
     limit = _EXP_LIMIT.get(x.dtype)
     if limit is None:
         raise ValueError(f"scan_states: float32 or float64 tensors expected, got {x.dtype}")
+    if avoid_syncs(x.device):
+        return _scan_states_sync_free(delta, A, x)
     chunk = _chunk_length(delta, A, limit)
     num_chunks = -(-length // chunk)
     pad = num_chunks * chunk - length
@@ -157,6 +172,40 @@ def scan_states(delta: torch.Tensor, A: torch.Tensor, x: torch.Tensor) -> torch.
         for c in range(1, num_chunks):
             carried.append(h[:, :, c - 1, -1] + decay[:, :, c - 1, -1] * carried[-1])
         h = h + decay * torch.stack(carried, dim=2)[:, :, :, None, :]
+    h = h.reshape(batch, channels, num_chunks * chunk, states)
+    return h[:, :, :length] if pad else h
+
+
+def _scan_states_sync_free(delta: torch.Tensor, A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """:func:`scan_states` without reading anything back from the device (the CUDA path).
+
+    The cumsum form needs a chunk length sized from the data (:func:`_chunk_length`, a host sync); this form
+    has a fixed one, T = ceil(sqrt(L)), and never exponentiates a sum: inside every chunk the plain recurrence
+    ``h_t = A_bar_t h_{t-1} + x_t`` runs for T steps on all chunks at once, then the state is carried across
+    the ~sqrt(L) chunks with the cumulative product of the decays. Every factor is a decay exp(delta A) <= 1
+    (for A <= 0), so nothing can overflow whatever delta is: exact up to rounding, 2 sqrt(L) short steps.
+    Non-finite inputs are not checked (that would be a sync); they propagate.
+    """
+    batch, channels, length, states = x.shape
+    chunk = max(1, math.isqrt(length - 1) + 1) if length > 1 else 1   # ceil(sqrt(L))
+    num_chunks = -(-length // chunk)
+    pad = num_chunks * chunk - length
+    decay = torch.exp(delta[..., None] * A[:, None, :])                # (B, D, L, N): A_bar per step
+    if pad:
+        decay = F.pad(decay, (0, 0, 0, pad), value=1.0)
+        x = F.pad(x, (0, 0, 0, pad))
+    decay = decay.reshape(batch, channels, num_chunks, chunk, states)
+    x = x.reshape(batch, channels, num_chunks, chunk, states)
+    h = torch.empty_like(x)
+    h[:, :, :, 0] = x[:, :, :, 0]
+    for t in range(1, chunk):                                           # all chunks at once
+        torch.addcmul(x[:, :, :, t], decay[:, :, :, t], h[:, :, :, t - 1], out=h[:, :, :, t])
+    if num_chunks > 1:
+        through = torch.cumprod(decay, dim=3)                           # decay from the chunk start to t
+        carried = [h.new_zeros(batch, channels, states)]                # state entering each chunk
+        for c in range(1, num_chunks):
+            carried.append(h[:, :, c - 1, -1] + through[:, :, c - 1, -1] * carried[-1])
+        h = h + through * torch.stack(carried, dim=2)[:, :, :, None, :]
     h = h.reshape(batch, channels, num_chunks * chunk, states)
     return h[:, :, :length] if pad else h
 

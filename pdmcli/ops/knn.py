@@ -17,6 +17,10 @@ product (the (chunk, N) block itself is not kept for backward).
 
 Tie order: neighbours are sorted by (distance, index) ascending, i.e. equal distances come in increasing point
 index. :func:`knn_naive` uses the same order.
+
+On CUDA (:func:`pdmcli.ops.sync.avoid_syncs`) the search reads nothing back from the device: large blocks, and
+the top-k taken on (distance bits, index) keys instead of a float top-k with a data-dependent tie repair.
+Same result, ties included.
 """
 
 from __future__ import annotations
@@ -25,11 +29,17 @@ from typing import NamedTuple
 
 import torch
 
+from .sync import avoid_syncs
+
 __all__ = ["KNN", "knn", "knn_naive", "pairwise_sqdist"]
 
 #: Default number of distance entries per block (B * chunk * N). Small on purpose: 2^18 float32 entries (1 MiB)
 #: stay in cache through distance, top-k and tie check, which is ~3x faster on CPU than one big block.
 _DEFAULT_BLOCK = 1 << 18
+#: The same on the sync-free (CUDA) path: 2^24 entries (64 MiB of float32 distances, 128 MiB of int64 keys),
+#: enough for PDM-B's grouping (16 x 4096 points, 128 queries) and HFINet (16 x 4096 queries, 128 centres) in
+#: one block, i.e. a handful of kernel launches per call instead of one block per few queries.
+_DEVICE_BLOCK = 1 << 24
 
 
 class KNN(NamedTuple):
@@ -138,6 +148,28 @@ def _topk_stable(d: torch.Tensor, k: int) -> torch.Tensor:
     return idx
 
 
+_SIGN_MASK = {torch.float32: (torch.int32, 0x7FFFFFFF), torch.float16: (torch.int16, 0x7FFF),
+              torch.bfloat16: (torch.int16, 0x7FFF)}
+
+
+def _topk_keyed(d: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`_topk_stable` without a host sync (the CUDA path): the same indices, sorted by (d, index).
+
+    d (R, N) must be >= 0 (squared distances). The bit pattern of a non-negative float orders like its value,
+    so ``bits << 32 | index`` is an int64 key whose order is (distance, index): one ``topk`` on distinct keys,
+    no tie repair to decide on the host. The sign bit is masked off so that -0.0 orders as 0 (and a NaN of
+    either sign after every number, as ``topk`` orders NaN). float64 (no room beside the index) falls back to
+    a stable full sort, also sync-free."""
+    R, N = d.shape
+    spec = _SIGN_MASK.get(d.dtype)
+    if spec is None:
+        return d.sort(dim=-1, stable=True).indices[:, :k]
+    int_dtype, mask = spec
+    bits = d.contiguous().view(int_dtype).to(torch.int64) & mask
+    key = (bits << 32) | torch.arange(N, device=d.device)
+    return key.topk(k, dim=-1, largest=False, sorted=True).indices
+
+
 def knn(query: torch.Tensor, points: torch.Tensor, k: int, *, chunk: int | None = None,
         exact: bool | None = None) -> KNN:
     """The k nearest ``points`` of every ``query`` point.
@@ -155,8 +187,10 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, *, chunk: int | None 
     if B == 0 or M == 0:
         empty = torch.empty(B, M, k, dtype=query.dtype, device=query.device)
         return KNN(empty, torch.empty(B, M, k, dtype=torch.long, device=query.device))
+    sync_free = avoid_syncs(query.device)
+    topk = _topk_keyed if sync_free else _topk_stable
     if chunk is None:
-        chunk = max(1, _DEFAULT_BLOCK // max(1, B * N))
+        chunk = max(1, (_DEVICE_BLOCK if sync_free else _DEFAULT_BLOCK) // max(1, B * N))
     if chunk < 1:
         raise ValueError(f"knn: chunk must be >= 1, got {chunk}")
     idx_parts, dist_parts = [], []
@@ -167,13 +201,13 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, *, chunk: int | None 
         if exact:
             with torch.no_grad():
                 d = _sqdist_exact(q.detach(), points.detach(), p_planes)  # (B, m, N)
-                idx_parts.append(_topk_stable(d.reshape(B * m, N), k).reshape(B, m, k))
+                idx_parts.append(topk(d.reshape(B * m, N), k).reshape(B, m, k))
         else:
             # Keep the matrix product in the graph (its backward needs only q and points, not the (m, N)
             # block) and gather the k selected entries from it; clamp after the gather.
             d = _sqdist_expanded_unclamped(q, points)
             with torch.no_grad():
-                i = _topk_stable(d.detach().clamp_min(0.0).reshape(B * m, N), k).reshape(B, m, k)
+                i = topk(d.detach().clamp_min(0.0).reshape(B * m, N), k).reshape(B, m, k)
             idx_parts.append(i)
             dist_parts.append(d.gather(-1, i).clamp_min(0.0))
     idx = idx_parts[0] if len(idx_parts) == 1 else torch.cat(idx_parts, dim=1)

@@ -25,6 +25,15 @@ class TrainConfig:
     The ε-loss plateaus long before the clouds stop improving; this curve shows when a model is done. Only the
     image-conditioned model has it (the prior's samples have no target to compare with).
     ema_decay: 0 disables the EMA of the weights; > 0 keeps one (sampling then uses it).
+    On CUDA, ``precision`` other than ``fp32`` also enables TF32 for the float32 matmuls left outside autocast.
+    num_workers: data-loader worker processes; ``auto`` = none on CPU (measured: a tiny CPU run with 2 workers
+    took 3x as long, the workers competing with the step for the cores), min(8, CPUs / 2) on CUDA, kept alive
+    (``persistent_workers``) there.
+    compile: ``torch.compile`` the model's forward (off by default: the first steps pay the compilation).
+    feature_cache_mb: memory (MB, on the training device) for a frozen image encoder's per-image features,
+    computed once per image and reused (:mod:`pdmcli.train.feature_cache`; ~0.3 MB per image for ViT-S/16 at
+    224, so 1024 MB hold ~3,400 images; size it to the training set). 0 disables; unused without a frozen
+    encoder. It changes speed and memory, never the numbers.
     """
 
     lr: float = 1e-3
@@ -39,7 +48,7 @@ class TrainConfig:
     steps_per_percent: int = 1000
     precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"
     ema_decay: float = 0.0
-    val_fraction: float = 0.05
+    val_fraction: float = 0.0        # the reference holds nothing out; the tiny / demo presets hold 10 %
     val_every: int = 500
     val_batches: int = 8
     val_cd_every: int = 0
@@ -48,7 +57,9 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 1000
     keep_last: int = 3
-    num_workers: int = 0
+    num_workers: int | Literal["auto"] = "auto"
+    compile: bool = False
+    feature_cache_mb: int = 1024
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
@@ -65,7 +76,10 @@ class TrainConfig:
                      "checkpoint_every", "val_cd_objects", "val_cd_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "steps", "keep_last", "num_workers", "val_cd_every"):
+        if self.num_workers != "auto" and (isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int)
+                                           or self.num_workers < 0):
+            raise ValueError(f"train.num_workers must be 'auto' or an integer >= 0, got {self.num_workers!r}")
+        for name in ("warmup_steps", "steps", "keep_last", "val_cd_every", "feature_cache_mb"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size % self.grad_accum:

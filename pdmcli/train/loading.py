@@ -33,7 +33,10 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     loadable checkpoint). CheckpointError (one line) when there is none or it is not a pdm model checkpoint."""
     from ..configtools import from_dict
     from ..diffusion.config import DiffusionConfig
-    from ..models.config import ModelConfig
+    import dataclasses
+
+    from ..models.config import ModelConfig, complete_arch
+    from ..models.encoders import RANDOM_WEIGHTS
     from ..models.pdm import build_model
 
     src = Path(source)
@@ -47,10 +50,18 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
         state, path = load_checkpoint(src, map_location="cpu"), src
     if "arch" not in state or "model" not in state:
         raise CheckpointError(f"checkpoint {path} holds no model architecture; use one written by pdm train")
-    arch = from_dict(ModelConfig, dict(state["arch"]))
+    arch = from_dict(ModelConfig, complete_arch(state["arch"]))
     diffusion = from_dict(DiffusionConfig, dict(state.get("diffusion") or {}))
-    model = build_model(arch)
     weights = state["ema"]["shadow"] if state.get("ema") else state["model"]
+    # A frozen ViT's weights are in the checkpoint: build its skeleton instead of reading the original
+    # encoder file again, so a trained model needs nothing but its checkpoint.
+    if arch.encoder == "vit" and arch.conditioning == "image":
+        model = build_model(dataclasses.replace(arch, encoder_weights=RANDOM_WEIGHTS))
+        pos = weights.get("encoder.backbone.pos_embed")
+        if pos is not None:
+            model.encoder.fit_pos_embed(pos.shape[1] - model.encoder.backbone.num_prefix_tokens)
+    else:
+        model = build_model(arch)
     try:
         model.load_state_dict(weights)
     except RuntimeError as err:

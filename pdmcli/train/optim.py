@@ -83,11 +83,16 @@ class WarmupCosine(torch.optim.lr_scheduler.LambdaLR):
             group["lr"] = lr
 
 
-def clip_grad_norm(parameters: Iterable[nn.Parameter], max_norm: float) -> float:
-    """Clip the global gradient norm to ``max_norm`` (0 = off); returns the norm before clipping."""
+def clip_grad_norm(parameters: Iterable[nn.Parameter], max_norm: float, *,
+                   as_tensor: bool = False) -> float | torch.Tensor:
+    """Clip the global gradient norm to ``max_norm`` (0 = off); returns the norm before clipping, as a float,
+    or with ``as_tensor`` as a 0-d tensor on the gradients' device (no host sync: the training loop reads it
+    only when it logs)."""
     params = [p for p in parameters if p.grad is not None]
     if not params:
-        return 0.0
+        return torch.zeros(()) if as_tensor else 0.0
     if max_norm <= 0:
-        return float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params])))
-    return float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params]))
+    else:
+        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    return norm if as_tensor else float(norm)

@@ -26,12 +26,13 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import random
 import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -45,6 +46,7 @@ from ..diffusion.schedulers import DDPMScheduler
 from ..diffusion.seeding import derive_seed
 from .batches import batch_to, condition_from_batch, draw_training_noise
 from .config import TrainConfig
+from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
 from .distributed import DistInfo, all_reduce_sum, wrap
 from .ema import EMA
 from .optim import WarmupCosine, build_optimizer, clip_grad_norm
@@ -67,14 +69,16 @@ class DenoisingObjective(nn.Module):
     """``mean((target - model(x_t, t, cond))²)`` for one micro-batch, the target ε unless the scheduler's
     ``prediction_type`` says otherwise; image features included (so DDP tracks the encoder's parameters too)."""
 
-    def __init__(self, model: nn.Module, scheduler: DDPMScheduler, conditioning: str, use_category: bool):
+    def __init__(self, model: nn.Module, scheduler: DDPMScheduler, conditioning: str, use_category: bool,
+                 feature_cache: FeatureCache | None = None):
         super().__init__()
         self.model = model
         self.scheduler = scheduler
         self.conditioning, self.use_category = conditioning, use_category
+        self.feature_cache = feature_cache   # a frozen encoder's per-image features (None: encode every call)
 
     def forward(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
-        features = self.model.encode_image(batch["image"]) if self.conditioning == "image" else None
+        features = encode_batch_images(self.model, batch, self.feature_cache) if self.conditioning == "image" else None
         cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category,
                                     features=features)
         x_t = self.scheduler.add_noise(x0, noise, t)
@@ -89,6 +93,39 @@ def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
     if name == "auto":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
+
+
+def compile_model(model: nn.Module) -> None:
+    """``torch.compile`` the model's forward in place (``train.compile``): the module, its parameter names and
+    its checkpoints stay the same, and every call of the module (training, validation, the samplers) goes
+    through the compiled forward; ``encode_image`` is not compiled. A ConfigError where this torch has no
+    ``torch.compile``."""
+    if not hasattr(model, "compile") or not hasattr(torch, "compile"):
+        from ..errors import ConfigError
+
+        raise ConfigError("train.compile: this torch has no torch.compile; set train.compile: false")
+    model.compile()
+
+
+def resolve_num_workers(value: int | str, device: torch.device) -> int:
+    """Data-loader workers for ``train.num_workers``: an integer as given; ``auto`` = 0 on CPU (workers
+    compete with the training step for the cores: 3x slower on the tiny CPU runs), min(8, CPUs / 2) on CUDA."""
+    if value != "auto":
+        return int(value)
+    if device.type != "cuda":
+        return 0
+    return max(1, min(8, (os.cpu_count() or 2) // 2))
+
+
+def configure_device_math(precision: str, device: torch.device) -> None:
+    """On CUDA let the float32 matmuls and convolutions left outside autocast use TF32 unless ``precision``
+    is ``fp32`` (which asks for true float32). Process-wide flags; nothing on other devices. The camera
+    projection does not depend on them (it avoids the matmul on CUDA)."""
+    if device.type != "cuda":
+        return
+    tf32 = precision != "fp32"
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    torch.backends.cudnn.allow_tf32 = tf32
 
 
 def split_validation(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -131,12 +168,17 @@ class Trainer:
         self.dataset, self.collate = dataset, collate
         self.num_points = int(num_points)
         self.conditioning, self.use_category = conditioning, use_category
+        self.feature_cache = build_feature_cache(self.model, cfg.feature_cache_mb)   # frozen encoders only
         self.checkpoint_state = dict(checkpoint_state or {})
-        self.objective = wrap(DenoisingObjective(self.model, scheduler, conditioning, use_category), self.dist)
+        self.objective = wrap(DenoisingObjective(self.model, scheduler, conditioning, use_category,
+                                                 self.feature_cache), self.dist)
         self.optimizer = build_optimizer(self.model, cfg.lr, cfg.betas, cfg.weight_decay)
         self.lr_schedule = WarmupCosine(self.optimizer, cfg.warmup_steps, self.total_steps, cfg.min_lr_ratio)
         self.ema = EMA(self.model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         self.amp_dtype = resolve_precision(cfg.precision, self.device)
+        configure_device_math(cfg.precision, self.device)
+        if cfg.compile:
+            compile_model(self.model)
         self.scaler = torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
         if val_dataset is not None and len(val_dataset) > 0:
             self.val_dataset = val_dataset
@@ -183,7 +225,10 @@ class Trainer:
             return 0
         state, path = found
         if "arch" in self.checkpoint_state and "arch" in state:
-            check_architecture(state["arch"], self.checkpoint_state["arch"], source=str(path))
+            from ..models.config import complete_arch
+
+            check_architecture(complete_arch(state["arch"]), complete_arch(self.checkpoint_state["arch"]),
+                               source=str(path))
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.lr_schedule.load_state_dict(state["lr_schedule"])
@@ -239,13 +284,20 @@ class Trainer:
         if start >= self.total_steps:
             return self._finish(start, sampler, last_ckpt, loss_val, val_loss)
 
+        workers = resolve_num_workers(cfg.num_workers, self.device)
         loader = torch.utils.data.DataLoader(
-            self.dataset, batch_sampler=(mb.items for mb in sampler), collate_fn=self.collate,
-            num_workers=cfg.num_workers, generator=torch.Generator().manual_seed(self.seed),
-            persistent_workers=False, pin_memory=self.device.type == "cuda")
+            self.dataset, batch_sampler=(mb.items for mb in sampler),
+            collate_fn=keyed_collate(self.collate, self.feature_cache),   # + image keys for the cache
+            num_workers=workers, generator=torch.Generator().manual_seed(self.seed),
+            persistent_workers=workers > 0, pin_memory=self.device.type == "cuda")
         self.objective.train()
         step = start
-        window: list[float] = []
+        # Losses and the gradient norm stay on the device between log steps (float64 sums, the same
+        # operations as summing Python floats): reading them back every step would stall the GPU queue.
+        window_sum: torch.Tensor | float = 0.0
+        window_count = 0
+        step_loss_all: torch.Tensor | None = None
+        shown_loss: float | None = None
         t_log = time.perf_counter()
         steps_since_log = 0
         with self._signals(), self.ui.progress("train", total=self.total_steps) as bar:
@@ -266,13 +318,13 @@ class Trainer:
                         loss = self.objective(nb.x0, nb.t, nb.noise, batch)
                     scaled = loss / cfg.grad_accum
                     (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
-                step_loss += float(loss.detach()) / cfg.grad_accum
+                step_loss = step_loss + loss.detach().double() / cfg.grad_accum
                 if not last_micro:
                     continue
 
                 if self.scaler is not None:
                     self.scaler.unscale_(self.optimizer)
-                grad_norm = clip_grad_norm(self.model.parameters(), cfg.grad_clip)
+                grad_norm = clip_grad_norm(self.model.parameters(), cfg.grad_clip, as_tensor=True)
                 lr = self.optimizer.param_groups[0]["lr"]
                 if self.scaler is not None:
                     self.scaler.step(self.optimizer)
@@ -285,32 +337,38 @@ class Trainer:
                 step = mb.step + 1
                 steps_since_log += 1
 
-                # One all-reduce gives the global mean loss and whether any rank was signalled.
-                shared = torch.tensor([step_loss, 1.0 if self._stop_signal is not None else 0.0],
-                                      dtype=torch.float64, device=self.device)
-                shared = all_reduce_sum(shared, self.dist)
-                loss_val = float(shared[0]) / self.dist.world_size
-                stop = bool(shared[1] > 0)
-                window.append(loss_val)
+                if self.dist.enabled:
+                    # One all-reduce gives the global mean loss and whether any rank was signalled; the ranks
+                    # must agree on stopping, so data parallel reads the flag back (one sync per step).
+                    flag = torch.tensor([1.0 if self._stop_signal is not None else 0.0], dtype=torch.float64,
+                                        device=self.device)
+                    shared = all_reduce_sum(torch.cat([step_loss.reshape(1), flag]), self.dist)
+                    step_loss_all = shared[0] / self.dist.world_size
+                    stop = bool(shared[1] > 0)
+                else:
+                    step_loss_all, stop = step_loss, self._stop_signal is not None
+                window_sum = window_sum + step_loss_all
+                window_count += 1
 
                 record: dict[str, Any] | None = None
                 if step % cfg.log_every == 0 or step == self.total_steps or stop:
                     now = time.perf_counter()
-                    record = {"step": step, "loss": sum(window) / len(window), "lr": lr,
-                              "it_s": steps_since_log / max(now - t_log, 1e-9), "grad_norm": grad_norm,
+                    shown_loss = float(window_sum) / window_count                 # the syncs of a log step
+                    record = {"step": step, "loss": shown_loss, "lr": lr,
+                              "it_s": steps_since_log / max(now - t_log, 1e-9), "grad_norm": float(grad_norm),
                               "time": time.time()}
-                    window, t_log, steps_since_log = [], now, 0
+                    window_sum, window_count, t_log, steps_since_log = 0.0, 0, now, 0
                 if self.val_idx and (step % cfg.val_every == 0 or step == self.total_steps):
                     val_loss = self.validate()
-                    record = record or {"step": step, "loss": loss_val, "lr": lr, "time": time.time()}
+                    record = record or {"step": step, "loss": float(step_loss_all), "lr": lr, "time": time.time()}
                     record["val_loss"] = val_loss
                 if self._val_cd_due(step):
-                    record = record or {"step": step, "loss": loss_val, "lr": lr, "time": time.time()}
+                    record = record or {"step": step, "loss": float(step_loss_all), "lr": lr, "time": time.time()}
                     record.update(self.validate_cd())
                 if record is not None and self.dist.is_main:
                     append_jsonl(self.metrics_path, record)
-                extra = {"loss": loss_val} if val_loss is None else {"loss": loss_val, "val": val_loss}
-                bar.advance(1, **extra)
+                extra = {"loss": shown_loss} if val_loss is None else {"loss": shown_loss, "val": val_loss}
+                bar.advance(1, **extra)                                 # the loss of the last log step
                 if step % cfg.checkpoint_every == 0 or step == self.total_steps or stop:
                     last_ckpt = self._save(step, sampler) or last_ckpt
                 if stop:
@@ -321,6 +379,8 @@ class Trainer:
                     raise KeyboardInterrupt
                 if step >= self.total_steps:
                     break
+        if step_loss_all is not None:
+            loss_val = float(step_loss_all)
         return self._finish(step, sampler, last_ckpt, loss_val, val_loss)
 
     def _save(self, step: int, sampler: ResumableBatchSampler) -> Path | None:
