@@ -27,6 +27,46 @@ def job_key(spec: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
+#: ``train`` keys that never change a run's numbers on the CPU (the feature cache is exact, data-loader workers
+#: and compilation change speed only): left out of the key.
+RESULT_NEUTRAL_TRAIN_KEYS = ("feature_cache_mb", "num_workers", "compile")
+
+
+def canonical_config(resolved: Mapping[str, Any]) -> dict[str, Any]:
+    """A resolved config (the parsed frozen preset) in the form the key is computed from, so that code which
+    only *added* switches (with their old behaviour as the value) keys the same run the same way:
+
+    - a model switch at the value every checkpoint before it was built with
+      (:data:`pdmcli.models.config.INTRODUCED_SWITCHES`) is dropped, and the old name of a value is mapped
+      (:func:`pdmcli.models.config.complete_arch`);
+    - the ViT / timm encoder's settings are dropped when the model uses neither;
+    - :data:`RESULT_NEUTRAL_TRAIN_KEYS` are dropped.
+
+    A change of a default that does change the numbers still changes the key: such a change must be pinned in
+    the presets the ledger's experiments use (as the demo preset pins the pre-reference decoder)."""
+    import copy
+
+    from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
+
+    out = copy.deepcopy(dict(resolved))
+    model = out.get("model")
+    if isinstance(model, dict):
+        model = complete_arch(model)
+        for key, legacy in INTRODUCED_SWITCHES.items():
+            if model.get(key) == legacy:
+                model.pop(key, None)
+        if model.get("encoder") not in ("vit", "timm"):
+            for key in ("encoder_size", "encoder_patch_size", "encoder_name", "encoder_weights"):
+                model.pop(key, None)
+        known = set(resolved.get("model", {})) | set(INTRODUCED_SWITCHES)
+        out["model"] = {k: v for k, v in model.items() if k in known}   # no defaults added for absent keys
+    train = out.get("train")
+    if isinstance(train, dict):
+        for key in RESULT_NEUTRAL_TRAIN_KEYS:
+            train.pop(key, None)
+    return out
+
+
 def entry_path(ledger: Path, name: str) -> Path:
     return Path(ledger) / f"{name}.json"
 

@@ -274,7 +274,8 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     :func:`report` reads. Jobs already in the ledger under their current key are not rerun; with
     ``max_minutes`` no new job starts after that many minutes; ``shard_spec`` "i/n" runs only every n-th job."""
     import yaml
-    from _ledger import code_version, job_key, json_safe, read_entry, stale_entries, write_entry
+    from _ledger import (canonical_config, code_version, job_key, json_safe, read_entry, stale_entries,
+                         write_entry)
     from _pipeline import link, pdm, read_json, set_args
 
     from pdmcli.atomic import write_text
@@ -299,7 +300,8 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     version = code_version(Path(__file__).resolve().parent.parent)
     # What decides every job's numbers apart from the job itself (the ledger key's common part). The preset
     # enters as its parsed content, so comments or the frozen copy's path do not matter.
-    common_spec = {"preset": yaml.safe_load(frozen.read_text(encoding="utf-8")), "synth": exp["synth"],
+    common_spec = {"preset": canonical_config(yaml.safe_load(frozen.read_text(encoding="utf-8"))),
+                   "synth": exp["synth"],
                    "root": str(root) if root is not None else None, "dataset": dataset, "overrides": common_set,
                    "sample_overrides": sample_set, "prior": exp.get("prior", "train"),
                    "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}

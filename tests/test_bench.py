@@ -182,3 +182,27 @@ def test_ledger_completes_an_experiment_over_several_runs(tmp_path):
     res4, trained4 = sitting(changed, max_minutes=0)
     assert trained4 == [] and res4["jobs"] == {} and sorted(res4["stale"]) == ["full-100pct-s0", "full-100pct-s1"]
     assert "Not run yet (2 jobs)" in replicate.report(res4, changed, "h")
+
+
+def test_ledger_key_survives_added_switches_but_not_changed_numbers():
+    """The ledger's canonical config: a preset resolved by code that lacked the switches added since (or with
+    them at their old behaviour, or with speed-only train keys) keys the same; a switch that changes the numbers
+    does not."""
+    from _ledger import canonical_config
+
+    from pdmcli.config import resolve_config
+    from pdmcli.configtools import to_dict
+    from pdmcli.models.config import INTRODUCED_SWITCHES
+
+    now = to_dict(resolve_config(["demo"]))
+    assert all(now["model"][k] == v for k, v in INTRODUCED_SWITCHES.items())    # the demo pins the old behaviour
+    old = {**now, "model": {k: v for k, v in now["model"].items()
+                            if k not in (*INTRODUCED_SWITCHES, "encoder_size", "encoder_patch_size")},
+           "train": {k: v for k, v in now["train"].items() if k not in ("compile", "feature_cache_mb")}}
+    old["model"]["encoder_name"] = "vit_small_patch16_224_msn"      # a former default, unused without a ViT
+    old["train"]["num_workers"] = 0
+    assert canonical_config(old) == canonical_config(now)
+    for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8)):
+        section, key = path.split(".")
+        changed = {**now, section: {**now[section], key: value}}
+        assert canonical_config(changed) != canonical_config(now), path
