@@ -30,6 +30,8 @@ sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 from _pipeline import link, pdm, read_json  # noqa: E402
 
+from pdmcli.rundir import RunDir  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "pdmcli" / "assets" / "demo"
 
@@ -155,7 +157,7 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
         link(run / "data", r / "data")
         pdm(["sample", "--run", r, "--config", "demo", "--split", "100pct", "--no-dws"])
         pdm(["eval", "--run", r, "--split", "100pct"])
-        m = read_json(r / "100pct" / "eval" / "metrics.json")
+        m = read_json(RunDir(r).eval_dir("100pct") / "metrics.json")  # the split's (only) sample set
         rows.append({"step": step, "cpu_minutes": round(seconds[step] / 60, 1),
                      "cd": m["class_mean"]["cd"], "f1": m["class_mean"]["f1"],
                      "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]})
@@ -222,12 +224,13 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
 
         shutil.rmtree(check)
     pdm(["demo", "--out", check])
-    summary = read_json(check / "run" / "eval" / "summary.json")
+    summary = read_json(RunDir(check / "run").eval_summary_dir / "summary.json")
     card["scores"] = {s: {"class_mean": m["class_mean"], "per_category": m["per_category"],
                           "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]}
                       for s, m in summary["metrics"].items()}
     write_json(ASSETS / "card.json", card)
-    write_text(ASSETS / "MODEL_CARD.md", model_card_md(card, (check / "run" / "eval" / "summary.md").read_text()))
+    write_text(ASSETS / "MODEL_CARD.md", model_card_md(card, (RunDir(check / "run").eval_summary_dir
+                                                             / "summary.md").read_text()))
     print(f"exported to {ASSETS}; {card['cpu_minutes']} CPU-minutes of training")
 
 

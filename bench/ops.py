@@ -1,7 +1,7 @@
 """Speed of the point-cloud ops at realistic sizes, against their naive twins and scipy / open3d.
 
 Run: ``.venv/bin/python bench/ops.py [--device cpu|cuda] [--quick]``. Sizes: B=16 clouds of N=4096 points,
-S=128 FPS centres, k=32 neighbours (DESIGN §3); evaluation of 1000 pairs of 4096-point clouds (timed on a
+S=128 FPS centres, k=32 neighbours (docs/design.md §3); evaluation of 1000 pairs of 4096-point clouds (timed on a
 subset and extrapolated, stated in the output); projection of B=16 x 4096 points at 224 px. Naive twins are
 timed on smaller sizes (stated) since they are Python loops.
 """

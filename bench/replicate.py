@@ -267,15 +267,28 @@ def _prior(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log:
     return {"source": "trained", "steps": steps}
 
 
+def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root: Path | None, dataset: str,
+             common_set: Sequence[str], sample_set: Sequence[str]) -> dict[str, str]:
+    """{job name: ledger key}: a hash of what decides the job's numbers (see ``bench/_ledger.py``): the frozen
+    preset (canonical form), data, prior, sampler overrides, speed/quality settings, the job and its steps."""
+    import yaml
+    from _ledger import canonical_config, job_key
+
+    common = {"preset": canonical_config(yaml.safe_load(Path(frozen).read_text(encoding="utf-8"))),
+              "synth": exp["synth"], "root": str(root) if root is not None else None, "dataset": dataset,
+              "overrides": list(common_set), "sample_overrides": list(sample_set), "prior": exp.get("prior", "train"),
+              "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}
+    return {j.name: job_key({**common, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)})
+            for j in jobs}
+
+
 def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None, log: list,
                    ledger: Path | None = None, shard_spec: str | None = None,
                    max_minutes: float | None = None) -> dict:
     """Run (or, with a ``ledger``, complete) the experiment; returns the results mapping that
     :func:`report` reads. Jobs already in the ledger under their current key are not rerun; with
     ``max_minutes`` no new job starts after that many minutes; ``shard_spec`` "i/n" runs only every n-th job."""
-    import yaml
-    from _ledger import (canonical_config, code_version, job_key, json_safe, read_entry, stale_entries,
-                         write_entry)
+    from _ledger import code_version, json_safe, read_entry, stale_entries, write_entry
     from _pipeline import link, pdm, read_json, set_args
 
     from pdmcli.atomic import write_text
@@ -298,17 +311,9 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
 
     t_start = time.time()
     version = code_version(Path(__file__).resolve().parent.parent)
-    # What decides every job's numbers apart from the job itself (the ledger key's common part). The preset
-    # enters as its parsed content, so comments or the frozen copy's path do not matter.
-    common_spec = {"preset": canonical_config(yaml.safe_load(frozen.read_text(encoding="utf-8"))),
-                   "synth": exp["synth"],
-                   "root": str(root) if root is not None else None, "dataset": dataset, "overrides": common_set,
-                   "sample_overrides": sample_set, "prior": exp.get("prior", "train"),
-                   "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}
-    ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
     jobs = plan_jobs(exp)
-    keys = {j.name: job_key({**common_spec, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)})
-            for j in jobs}
+    keys = job_keys(exp, jobs, frozen, root=root, dataset=dataset, common_set=common_set, sample_set=sample_set)
+    ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
     results: dict[str, Any] = {"jobs": {}, "retrieval": {}, "speed_quality": [], "code_versions": []}
     todo = []
     for job in jobs:
@@ -339,6 +344,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     prior_info = _prior(exp, base, root, cfg_args, log) if todo else None
 
     # 2. jobs
+    from pdmcli.rundir import RunDir
     from pdmcli.train.loading import load_trained
 
     ev = resolve_config([preset], common_set).eval
@@ -358,7 +364,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         pdm(["sample", "--run", d, "--split", job.split, *args], log=log)
         pdm(["eval", "--run", d, "--split", job.split, *args], log=log)
         entry: dict[str, Any] = {"key": keys[job.name], "job": job._asdict(), "steps": steps,
-                                 "metrics": _slim(read_json(d / job.split / "eval" / "metrics.json")),
+                                 "metrics": _slim(read_json(RunDir(d).eval_dir(job.split) / "metrics.json")),
                                  "prior": prior_info}
         if job.variant == FULL and job.split == ab_split:      # Table 5 right: direct sampling
             dd = out / "runs" / f"{job.name}-direct"
@@ -366,12 +372,16 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
             link(d / job.split / "recon", dd / job.split / "recon")
             pdm(["sample", "--run", dd, "--split", job.split, "--no-dws", *args], log=log)
             pdm(["eval", "--run", dd, "--split", job.split, *args], log=log)
-            entry["metrics_direct"] = _slim(read_json(dd / job.split / "eval" / "metrics.json"))
+            entry["metrics_direct"] = _slim(read_json(RunDir(dd).eval_dir(job.split) / "metrics.json"))
         if job.variant == FULL and job.seed == seeds[0]:
             # Baselines that need this model's checkpoint are computed now, while it exists: a later run
             # that reads the entry from the ledger may not have it.
             model = load_trained(d / job.split / "recon", "cpu").model.eval()
-            entry["retrieval"], entry["retrieval_features"] = retrieval_baseline(base / "data", job.split, ev, model)
+            # as many points of the retrieved shape as the model predicts: F1's recall grows with the point
+            # count, so handing over the whole 4096-point cloud would favour retrieval
+            entry["retrieval"], entry["retrieval_features"] = retrieval_baseline(
+                base / "data", job.split, ev, model, num_points=model.cfg.num_points)
+            entry["retrieval_points"] = model.cfg.num_points
             if job.split == ab_split:
                 from sampling import speed_quality
 

@@ -55,6 +55,8 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     Scratch runs go under ``scratch/<config>[-dws]``; ``overrides`` are extra ``--set`` values."""
     from _pipeline import link, pdm, read_json, set_args
 
+    from pdmcli.rundir import RunDir
+
     run, scratch = Path(run).resolve(), Path(scratch)
     has_prior = (run / "prior" / "checkpoints").is_dir()
     rows: list[SamplerRow] = []
@@ -75,13 +77,15 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
             pdm(["sample", "--run", d, "--split", split, "--sampler", kind, "--steps", steps,
                  "--dws" if dws else "--no-dws", "--limit", k, *cfg], log=log)
             pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
-            m = read_json(d / split / "eval" / "metrics.json")
+            rd = RunDir(d)
+            sample_set = rd.newest_sample_set(split)  # each scratch run holds this one set
+            m = read_json(rd.eval_dir(split, sample_set) / "metrics.json")
             if kind == "ddpm" and common_uids is None:
-                common_uids = [e["uid"] for e in read_json(d / split / "samples" / "index.json")["objects"]]
-            pending.append((name, d, m))
-    for name, d, m in pending:
+                common_uids = [e["uid"] for e in read_json(rd.sample_index_path(split, sample_set))["objects"]]
+            pending.append((name, rd.eval_dir(split, sample_set), m))
+    for name, eval_dir, m in pending:
         eff = m["efficiency"]
-        cdc, f1c = _subset_means(d / split / "eval" / "per_object.csv", common_uids or [])
+        cdc, f1c = _subset_means(eval_dir / "per_object.csv", common_uids or [])
         rows.append(SamplerRow(name, eff["nfe_per_sample"], eff["seconds_per_sample_median"], m["n_scored"],
                                m["mean"]["cd"], m["mean"]["f1"], cdc, f1c))
     return rows

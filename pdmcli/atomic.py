@@ -2,6 +2,11 @@
 
 A crash at any point leaves either the old file or the new one, never a half-written file. All writers in the
 project go through these helpers.
+
+Finished files get the mode any other tool's would: ``0o666`` less the umask (0644 under the usual 022), or what a
+default ACL of the directory prescribes. The temporary file is created with ``os.open(..., 0o666)`` so that the
+kernel applies the umask itself (``tempfile.mkstemp`` would leave 0600); reading the umask would need
+``os.umask``, which changes it process-wide for a moment, and would ignore default ACLs.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ import errno
 import json
 import os
 import re
-import tempfile
+import secrets
 from pathlib import Path
 from typing import IO, Any, Iterator
 
@@ -30,7 +35,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = _create_temp(path)
     except OSError as err:
         raise _as_user_error(err, path) from err
     try:
@@ -51,6 +56,19 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
 _TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
 
 
+def _create_temp(path: Path, attempts: int = 100) -> tuple[int, str]:
+    """Create ``.<name>.<8 hex chars>.tmp`` beside ``path``, exclusively, mode ``0o666`` less the umask (applied
+    by the kernel, as for any new file); returns (descriptor, name). Like ``tempfile.mkstemp`` except the mode."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0)
+    for _ in range(attempts):
+        tmp = str(path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue  # a name another writer holds: draw again
+    raise FileExistsError(errno.EEXIST, f"no free temporary name beside {path} after {attempts} tries")
+
+
 def remove_orphans(directory: str | os.PathLike) -> list[Path]:
     """Delete the temporary files that writers killed inside :func:`atomic_open` left under ``directory``
     (recursively); returns them. Only safe while no other process writes there (hold the run's lock)."""
@@ -63,6 +81,28 @@ def remove_orphans(directory: str | os.PathLike) -> list[Path]:
     return found
 
 
+def check_writable(path: str | os.PathLike, option: str = "--out") -> None:
+    """Refuse an output path that cannot be written, with a one-line UserError naming ``option``, before any
+    work is done: ``path`` is a directory, or its folder (or the nearest existing ancestor, where the missing
+    folders would be created) is not a directory or not writable. Leaves nothing behind."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{option} {path} is a directory; pass a file path")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"{option} {path}: {parent} is not a directory; choose another path")
+    # Permission bits do not tell (root ignores them, /proc refuses anyway): try the real thing.
+    try:
+        fd, tmp = _create_temp(parent / ".pdm-write-check")
+    except OSError as err:
+        raise UserError(f"{option} {path}: cannot write in {parent} ({err.strerror}); choose a writable "
+                        "folder") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
 def _as_user_error(err: OSError, path: Path) -> Exception:
     if err.errno == errno.ENOSPC:
         return UserError(f"no space left on device while writing {path}; free some disk space and rerun "
@@ -70,6 +110,8 @@ def _as_user_error(err: OSError, path: Path) -> Exception:
     if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
         return UserError(f"cannot write {path}: {err.strerror}; make the run directory writable or choose "
                          "another --run")
+    if err.errno in (errno.ENOENT, errno.ENOTDIR, errno.EISDIR):
+        return UserError(f"cannot write {path}: {err.strerror}; choose a path in an existing, writable folder")
     return err
 
 

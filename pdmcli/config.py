@@ -4,7 +4,8 @@ Resolution order (later wins): the dataclass defaults (= ``configs/default.yaml`
 ``config.yaml`` when it exists (so later stages inherit what earlier ones used), each ``--config FILE`` in
 order, then each ``--set section.key=value``. The result is validated into :class:`Config`.
 
-Config files can be named by path or by the name of a file in ``configs/`` (``--config tiny``).
+Config files can be named by path or by the name of a preset (``--config tiny``): the YAML files of the
+repository's ``configs/``, installed as the package data of ``pdmcli.presets`` (see :func:`presets_dir`).
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from .eval.config import EvalConfig, VizConfig
 from .models.config import ModelConfig
 from .train.config import TrainConfig
 
-#: Where the YAML presets live: the repository's top-level ``configs/``.
-CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
+#: The package whose data files are the YAML presets: the repository's top-level ``configs/``, mapped to this
+#: name by ``package-dir`` in pyproject.toml.
+PRESETS_PACKAGE = "pdmcli.presets"
 
 
 @dataclass
@@ -81,15 +83,33 @@ class Config:
             raise ValueError(f"threads must be an integer >= 0 (0 = torch's default), got {self.threads!r}")
 
 
+def presets_dir() -> Path:
+    """The folder of the installed presets, found with :mod:`importlib.resources`: the checkout's ``configs/``
+    in an editable install, ``pdmcli/presets/`` in site-packages in a wheel install."""
+    from importlib import resources
+
+    try:
+        root = resources.files(PRESETS_PACKAGE)
+    except ModuleNotFoundError as err:  # an install made before configs/ became pdmcli.presets
+        raise ConfigError(f"the presets package {PRESETS_PACKAGE} is not installed; reinstall pdm "
+                          "(in a checkout: make setup)") from err
+    # pip installs packages unpacked, so this is a real folder; only a zip import would give another
+    # Traversable, and callers (the demo's plan, --config) need a path that outlives the call.
+    if not isinstance(root, Path):
+        raise ConfigError(f"the presets ({root}) are not a folder on disk; install pdm with pip")
+    return root
+
+
 def find_config_file(name: str | Path) -> Path:
-    """A path, or the name of a preset in ``configs/`` (with or without ``.yaml``)."""
+    """A path, or the name of a preset (with or without ``.yaml``)."""
     p = Path(name)
     if p.is_file():
         return p
-    for cand in (CONFIGS_DIR / f"{name}", CONFIGS_DIR / f"{name}.yaml"):
-        if cand.is_file():
+    root = presets_dir()
+    for cand in (root / f"{name}", root / f"{name}.yaml"):
+        if cand.is_file() and cand.suffix == ".yaml":  # not the package's __init__.py
             return cand
-    presets = sorted(f.stem for f in CONFIGS_DIR.glob("*.yaml")) if CONFIGS_DIR.is_dir() else []
+    presets = sorted(f.stem for f in root.glob("*.yaml"))
     raise ConfigError(f"config file {name} not found; pass a YAML path or one of the presets: "
                       f"{', '.join(presets) or '(none installed)'}")
 
@@ -146,9 +166,10 @@ DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config de
 
 
 def write_default_yaml(path: Path | None = None) -> Path:
-    """Write ``configs/default.yaml`` from the dataclass defaults."""
+    """Write ``configs/default.yaml`` from the dataclass defaults (the preset folder of :func:`presets_dir`,
+    which is the checkout's ``configs/`` in the editable install ``make setup`` makes), or ``path``."""
     from .atomic import write_text
 
-    target = path or CONFIGS_DIR / "default.yaml"
+    target = path or presets_dir() / "default.yaml"
     write_text(target, dump_config(Config(), header=DEFAULT_HEADER))
     return target

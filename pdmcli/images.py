@@ -107,7 +107,7 @@ def _to_mode(im, mode: str, path: Path, what: str = "image"):
         if src == mode:
             return im
     if src in ("RGBA", "LA", "PA", "RGBa", "La") and mode == "RGB":
-        # Alpha is dropped, not composited: that is what the reference does for R2N2 (DESIGN §2); callers
+        # Alpha is dropped, not composited: that is what the reference does for R2N2 (docs/design.md §2); callers
         # that need the silhouette ask for "RGBA".
         return (im if src == "RGBA" else im.convert("RGBA")).convert("RGB")
     try:

@@ -4,6 +4,16 @@ Layout (see docs/architecture.md): ``RUN/config.yaml`` (the latest resolved conf
 (one entry per stage key: status running/done/failed/interrupted, the config hash it used, the config
 sections it saw, start/end time, outputs), ``RUN/.lock``. The lock is an ``fcntl.flock`` on ``RUN/.lock``:
 the kernel drops it when its process dies, so a lock file left by a dead process is simply taken over.
+
+Sample sets and their evaluation (see :mod:`pdmcli.samplesets` for the names):
+
+* ``RUN/<split>/samples/<NAME>/``: one named sample set, ``<uid>.ply`` clouds and ``index.json``; a run written
+  before sets existed has one set directly in ``RUN/<split>/samples/`` (read as the set ``default``);
+* ``RUN/<split>/eval/<NAME>/``: that set's ``metrics.json``, ``per_object.csv``, ``table.md`` and score cache
+  ``scores.jsonl``;
+* ``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``: the split's summary: the main set's record
+  (the one evaluated last by name, else the newest) with every evaluated set side by side under ``sets``;
+* ``RUN/eval/summary.{md,json}``: every split side by side.
 """
 
 from __future__ import annotations
@@ -48,6 +58,72 @@ class RunDir:
 
     def __truediv__(self, other: str) -> Path:
         return self.path / other
+
+    # sample sets and their evaluation
+    def samples_root(self, split: str) -> Path:
+        """``RUN/<split>/samples``: the folder holding the split's sample sets."""
+        return self.path / split / "samples"
+
+    def has_legacy_samples(self, split: str) -> bool:
+        """Whether the split holds samples in the layout before named sets (``samples/index.json``)."""
+        return (self.samples_root(split) / "index.json").is_file()
+
+    def samples_dir(self, split: str, name: str) -> Path:
+        """The folder of sample set ``name``: ``samples/<name>/``, or ``samples/`` itself for the legacy set of
+        a run written before named sets."""
+        from .samplesets import LEGACY_NAME
+
+        if name == LEGACY_NAME and self.has_legacy_samples(split):
+            return self.samples_root(split)
+        return self.samples_root(split) / name
+
+    def sample_index_path(self, split: str, name: str) -> Path:
+        return self.samples_dir(split, name) / "index.json"
+
+    def sample_sets(self, split: str) -> list[str]:
+        """Names of the split's sample sets (those with an ``index.json``), oldest index first."""
+        from .samplesets import LEGACY_NAME
+
+        root = self.samples_root(split)
+        found: list[tuple[int, str]] = []
+        if self.has_legacy_samples(split):
+            found.append(((root / "index.json").stat().st_mtime_ns, LEGACY_NAME))
+        if root.is_dir():
+            for index in root.glob("*/index.json"):
+                if index.parent.name != LEGACY_NAME or not self.has_legacy_samples(split):
+                    found.append((index.stat().st_mtime_ns, index.parent.name))
+        return [name for _, name in sorted(found)]
+
+    def newest_sample_set(self, split: str) -> str | None:
+        """The set whose index was written last (the one ``pdm visualize`` draws by default), or None."""
+        sets = self.sample_sets(split)
+        return sets[-1] if sets else None
+
+    def splits_with_samples(self) -> list[str]:
+        """Names of the folders ``RUN/<split>`` that hold at least one sample set (unsorted, no duplicates)."""
+        found = {p.parent.parent.name for p in self.path.glob("*/samples/index.json")}
+        found |= {p.parent.parent.parent.name for p in self.path.glob("*/samples/*/index.json")}
+        return sorted(found)
+
+    def eval_dir(self, split: str, name: str | None = None) -> Path:
+        """``RUN/<split>/eval`` (the split's summary), or ``RUN/<split>/eval/<name>`` (one set's files)."""
+        root = self.path / split / "eval"
+        return root if name is None else root / name
+
+    def set_eval_files(self, split: str, name: str) -> Path:
+        """Where set ``name``'s metrics.json / per_object.csv are read from: its own eval folder, or for the
+        legacy set of an old run never evaluated since, the split's eval folder the old version wrote."""
+        from .samplesets import LEGACY_NAME
+
+        own = self.eval_dir(split, name)
+        if name == LEGACY_NAME and not (own / "metrics.json").is_file() and self.has_legacy_samples(split):
+            return self.eval_dir(split)
+        return own
+
+    @property
+    def eval_summary_dir(self) -> Path:
+        """``RUN/eval``: the all-splits summary."""
+        return self.path / "eval"
 
     def ensure(self) -> None:
         """Create the directory; a clear RunDirError if it can't be."""

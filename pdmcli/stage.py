@@ -118,3 +118,13 @@ def get_ui(ctx: typer.Context):
 
     obj = ctx.find_root().obj if ctx is not None else None
     return obj if isinstance(obj, UI) else UI()
+
+
+def check_count(option: str, value: int | float | None, *, minimum: int = 1, example: str = "") -> None:
+    """Refuse a numeric CLI option below ``minimum`` with a one-line UserError (instead of letting a config
+    default silently stand in for it: ``--steps 0`` would otherwise mean "the sampler's default")."""
+    from .errors import UserError
+
+    if value is not None and value < minimum:
+        what = "a positive number" if minimum == 1 else f">= {minimum}"
+        raise UserError(f"{option} {value:g} must be {what}" + (f", e.g. {example}" if example else ""))

@@ -75,6 +75,9 @@ class DemoStage:
 
         if minutes is not None and minutes <= 0:
             raise UserError(f"--minutes {minutes} must be > 0, e.g. --minutes 10")
+        if per_category is not None and per_category < 1:
+            # 0 would otherwise mean "the preset's default" (``per_category or d.per_category`` below)
+            raise UserError(f"--per-category {per_category} must be a positive number, e.g. --per-category 6")
         preset_path = find_config_file(preset)
         cfg = resolve_config([preset_path])
         d = cfg.demo

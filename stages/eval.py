@@ -2,9 +2,15 @@
 
 Three forms:
 
-* ``pdm eval --run RUN [--split 10pct|all]`` -> ``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``
-  (and, for several splits, the side-by-side ``RUN/eval/summary.{md,json}``). Resumable: scores are cached
-  per object in ``RUN/<split>/eval/scores.jsonl``; a rerun after resampling rescores what changed.
+* ``pdm eval --run RUN [--split 10pct|all] [--name NAME]`` scores one sample set (``--name``) or every set of
+  each split, each into ``RUN/<split>/eval/<NAME>/{metrics.json, per_object.csv, table.md}`` (manifest entry
+  ``eval:<split>:<NAME>``), then writes the split's summary ``RUN/<split>/eval/{metrics.json, per_object.csv,
+  table.md}``: the main set's record (the named one, else the newest) with every evaluated set side by side
+  (``sets`` in metrics.json, one table row per set). For several splits, also ``RUN/eval/summary.{md,json}``.
+  Resumable: scores are cached per object in ``RUN/<split>/eval/<NAME>/scores.jsonl``; a rerun after resampling
+  rescores what changed. A set in which no object could be scored is refused (exit 2), leaving no file.
+  A run written before named sets (samples directly in ``RUN/<split>/samples/``) is scored as the set
+  ``default``.
 * ``pdm eval --pred DIR --gt DIR [--json OUT]``: any two folders of clouds matched by file name.
 * ``pdm eval --compare RUN_A RUN_B [...] [--split S|all] [--json OUT]``: one table of evaluated runs.
 """
@@ -32,8 +38,8 @@ class EvalStage:
     help = "Score samples against the ground truth: CD (x1000) and F1 per category, efficiency report."
     example = "pdm eval --run runs/demo --split 10pct"
     config_sections = ("eval",)
-    reads = ("data/", "<split>/samples/", "<split>/recon/")
-    writes = ("<split>/eval/", "eval/")
+    reads = ("data/", "<split>/samples/<NAME>/", "<split>/recon/")
+    writes = ("<split>/eval/<NAME>/", "<split>/eval/", "eval/")
 
     @property
     def cli(self):
@@ -52,10 +58,16 @@ class EvalStage:
                     label: Annotated[Optional[str], typer.Option(
                         "--label", help="Name of the model's row in the all-splits table (default: the run "
                                         "folder's name).")] = None,
+                    name: Annotated[Optional[str], typer.Option(
+                        "--name", help="Score only this sample set (default: every set of the split, side by "
+                                       "side).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
+            from pdmcli.atomic import check_writable
             from pdmcli.errors import UserError
 
+            if json_out is not None:
+                check_writable(json_out, "--json")
             if compare:
                 if not runs or len(runs) < 1 or pred or gt:
                     raise UserError("pdm eval --compare needs run directories, e.g. pdm eval --compare runs/a runs/b")
@@ -68,23 +80,34 @@ class EvalStage:
                 return _folders(pred, gt, json_out, _eval_config(config, set_, None), ui)
             if run is None:
                 raise UserError("pdm eval needs --run RUN (or --pred DIR --gt DIR, or --compare RUN_A RUN_B)")
-            _run_splits(self, run, split, config, set_, force, ui, label=label)
+            if name is not None:
+                from pdmcli.samplesets import check_name
+
+                check_name(name)
+            _run_splits(self, run, split, config, set_, force, ui, label=label, name=name)
 
         return command
 
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.atomic import write_json, write_text
+        from pdmcli.errors import DataError
         from pdmcli.eval.efficiency import efficiency_report, efficiency_table_rich
         from pdmcli.eval.evaluate import evaluate_samples
         from pdmcli.eval.tables import category_table_rich, metrics_record, per_object_csv, split_table_md
 
-        split = ctx.params["split"]
+        split, name = ctx.params["split"], ctx.params["name"]
         cfg = ctx.config.eval
-        out = ctx.path(split, "eval")
-        n_total = _count_samples(ctx.path(split, "samples", "index.json"))
-        with ctx.ui.progress(f"eval {split}", total=n_total) as bar:
-            res = evaluate_samples(ctx.run.path, split, cfg,
+        out = ctx.run.eval_dir(split, name)
+        n_total = _count_samples(ctx.run.sample_index_path(split, name))
+        with ctx.ui.progress(f"eval {split} {name}", total=n_total) as bar:
+            res = evaluate_samples(ctx.run.path, split, cfg, name=name,
                                    progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
+        if not any(r.ok for r in res.rows):
+            # Nothing to report: a table of dashes that exits 0 would pass for a result.
+            first = res.rows[0]
+            raise DataError(f"nothing could be scored in sample set {name} of {ctx.run.path}/{split}: all "
+                            f"{len(res.rows)} samples failed (first: {first.uid}: {first.status}); resample with "
+                            f"`pdm sample --run {ctx.run.path} --split {split} --name {name} --force`")
         if res.n_cached:
             ctx.ui.info(f"eval {split}: {res.n_cached} of {len(res.rows)} objects taken from the score cache")
         dws = bool(res.sample_index.get("dws")) if isinstance(res.sample_index, dict) else False
@@ -93,11 +116,12 @@ class EvalStage:
         settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
                     "min_points": cfg.min_points, "backend": cfg.backend}
         metrics = metrics_record(res.rows, split=split, settings=settings, baseline_rows=res.baseline_rows,
-                                 medoids=res.medoids, extra={"efficiency": eff}, chance_rows=res.chance_rows)
+                                 medoids=res.medoids, extra={"set": name, "efficiency": eff},
+                                 chance_rows=res.chance_rows)
         write_text(out / "per_object.csv", per_object_csv(res.rows, res.baseline_rows))
         write_json(out / "metrics.json", metrics)
-        write_text(out / "table.md", split_table_md(metrics, run_name=ctx.run.path.name))
-        ctx.ui.print(category_table_rich(metrics, title=f"{ctx.run.path.name} {split}: CD↓ (x1000) / F1↑"))
+        write_text(out / "table.md", split_table_md(metrics, run_name=f"{ctx.run.path.name} [{name}]"))
+        ctx.ui.print(category_table_rich(metrics, title=f"{ctx.run.path.name} {split} [{name}]: CD↓ (x1000) / F1↑"))
         ctx.ui.print(efficiency_table_rich(eff))
         for f in metrics["failed"][:10]:
             ctx.ui.warn(f"{f['uid']}: {f['status']}")
@@ -140,43 +164,122 @@ def _parameter_counts(ctx, split: str, dws: bool):
     return out[0], (out[1] if dws else None)
 
 
-def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None) -> None:
-    from pdmcli.atomic import write_json, write_text
+def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None,
+                name: str | None = None) -> None:
+    """Score the sample sets of each split (``name``, or every set), write each split's summary, and for
+    several splits the all-splits summary."""
     from pdmcli.errors import UserError
-    from pdmcli.eval.evaluate import iter_splits, load_json, split_fraction
+    from pdmcli.eval.evaluate import iter_splits, split_fraction
     from pdmcli.eval.fingerprint import INPUTS, files_fingerprint, only_inputs_changed
-    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
+    from pdmcli.rundir import RunDir
     from pdmcli.runner import execute
 
     run = Path(run)
+    rd = RunDir(run)
     if split == "all":
         splits = list(iter_splits(run))
         if not splits:
-            raise UserError(f"run {run} has no samples (no <split>/samples/index.json); run `pdm sample --run "
-                            f"{run} --split 10pct` first")
+            raise UserError(f"run {run} has no samples (no <split>/samples/<NAME>/index.json); run `pdm sample "
+                            f"--run {run} --split 10pct` first")
     else:
         split_fraction(split)
         splits = [split]
+    if name is not None:
+        missing = [s for s in splits if name not in rd.sample_sets(s)]
+        if (split != "all" and missing) or len(missing) == len(splits):
+            sets = ", ".join(rd.sample_sets(splits[0])) or "none"
+            raise UserError(f"split {missing[0]} of run {run} has no sample set {name!r} (sets: {sets}); run "
+                            f"`pdm sample --run {run} --split {missing[0]} --name {name}` first")
+        splits = [s for s in splits if s not in missing]
     for s in splits:
-        key = f"eval:{s}"
-        params = {"split": s, INPUTS: files_fingerprint([run / s / "samples" / "index.json",
-                                                         run / "data" / "index.json"])}
-        redo = force or only_inputs_changed(run, key, params, config or (), set_ or (), stage.config_sections)
-        if redo and not force:
-            ui.info(f"eval {s}: the samples changed since the last eval; rescoring what changed")
-        execute(stage, run=run, config_files=config, overrides=set_, force=redo, key=key, params=params, ui=ui,
-                clean=[f"{s}/eval"] if force else [])
+        names = [name] if name is not None else rd.sample_sets(s)
+        if not names:
+            raise UserError(f"split {s} of run {run} has no samples; run `pdm sample --run {run} --split {s}` "
+                            "first")
+        for n in names:
+            key = f"eval:{s}:{n}"
+            params = {"split": s, "name": n, INPUTS: files_fingerprint([rd.sample_index_path(s, n),
+                                                                        run / "data" / "index.json"])}
+            redo = force or only_inputs_changed(run, key, params, config or (), set_ or (), stage.config_sections)
+            if redo and not force:
+                ui.info(f"eval {s} [{n}]: the samples changed since the last eval; rescoring what changed")
+            execute(stage, run=run, config_files=config, overrides=set_, force=redo, key=key, params=params,
+                    ui=ui, clean=[str(rd.eval_dir(s, n).relative_to(run))] if force else [])
+        _write_split_summary(rd, s, main=name, ui=ui, show=len(names) > 1)
     if len(splits) > 1:
-        by_split = {s: load_json(run / s / "eval" / "metrics.json", "metrics", f"rerun pdm eval --run {run}")
-                    for s in splits}
-        name = label or run.name
-        table = paper_table([(name, by_split)])
-        ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
-        write_text(run / "eval" / "summary.md", f"# {name}: all splits\n\n" + paper_table_md(table))
-        write_json(run / "eval" / "summary.json", {"runs": [name], "splits": splits,
-                                                   "metrics": {s: {k: m.get(k) for k in ("per_category", "class_mean",
-                                                                                         "mean", "baseline", "chance")}
-                                                               for s, m in by_split.items()}})
+        _write_run_summary(rd, splits, label or run.name, ui)
+
+
+def _set_records(rd, split: str) -> dict[str, dict]:
+    """{set name: metrics.json} of the split's evaluated sets, oldest sample set first."""
+    from pdmcli.eval.evaluate import load_json
+
+    out = {}
+    for n in rd.sample_sets(split):
+        path = rd.eval_dir(split, n) / "metrics.json"
+        if path.is_file():
+            out[n] = load_json(path, "metrics", f"rerun `pdm eval --run {rd.path} --split {split} --name {n}`")
+    return out
+
+
+def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) -> None:
+    """``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``: the main set's files (``main``, else the
+    newest evaluated set), its metrics.json extended with ``sets`` (every evaluated set's record), and with
+    several sets a table.md holding one row per set. Readers of one set keep reading these files."""
+    import json
+
+    from pdmcli.eval.tables import paper_table, paper_table_rich, sets_table_md
+
+    records = _set_records(rd, split)
+    if not records:
+        return
+    main = main if main in records else list(records)[-1]
+    out = rd.eval_dir(split)
+    own = rd.eval_dir(split, main)
+    table = (own / "table.md").read_bytes() if len(records) == 1 else \
+        sets_table_md(records, run_name=rd.path.name, split=split).encode("utf-8")
+    metrics = json.dumps({**records[main], "set": main, "sets": records}, indent=2, allow_nan=False) + "\n"
+    for fname, data in (("per_object.csv", (own / "per_object.csv").read_bytes()), ("table.md", table),
+                        ("metrics.json", metrics.encode("utf-8"))):
+        _write_if_changed(out / fname, data)
+    if show and len(records) > 1:
+        table = paper_table([(n, {split: m}) for n, m in records.items()])
+        ui.print(paper_table_rich(table, title=f"{rd.path.name} {split}: sample sets side by side, CD↓ (x1000) / F1↑"))
+
+
+def _write_if_changed(path: Path, data: bytes) -> None:
+    """Write ``path`` atomically unless it already holds ``data`` (a skipped eval leaves its files as they
+    were, mtimes included)."""
+    from pdmcli.atomic import write_bytes
+
+    if not (path.is_file() and path.read_bytes() == data):
+        write_bytes(path, data)
+
+
+def _write_run_summary(rd, splits: list[str], name: str, ui) -> None:
+    """``RUN/eval/summary.{md,json}``: every split side by side, one row per sample set (named ``NAME [SET]``
+    when a split has several); ``metrics`` holds each split's main set, ``sets`` every set."""
+    from pdmcli.atomic import write_json, write_text
+    from pdmcli.eval.evaluate import load_json
+    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
+
+    by_split = {s: load_json(rd.eval_dir(s) / "metrics.json", "metrics", f"rerun pdm eval --run {rd.path}")
+                for s in splits}
+    sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
+    names: list[str] = []
+    for sets in sets_by_split.values():
+        names += [n for n in sets if n not in names]
+    several = any(len(sets) > 1 for sets in sets_by_split.values()) or len(names) > 1
+    rows = [(f"{name} [{n}]" if several else name, {s: sets[n] for s, sets in sets_by_split.items() if n in sets})
+            for n in names]
+    table = paper_table(rows)
+    ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
+    write_text(rd.eval_summary_dir / "summary.md", f"# {name}: all splits\n\n" + paper_table_md(table))
+    keep = ("per_category", "class_mean", "mean", "baseline", "chance")
+    write_json(rd.eval_summary_dir / "summary.json", {
+        "runs": [name], "splits": splits,
+        "metrics": {s: {k: m.get(k) for k in keep} for s, m in by_split.items()},
+        "sets": {s: {n: {k: m.get(k) for k in keep} for n, m in sets.items()} for s, sets in sets_by_split.items()}})
 
 
 def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
@@ -185,15 +288,19 @@ def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
     from pdmcli.eval.evaluate import iter_splits, load_json
     from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
 
+    from pdmcli.rundir import RunDir
+
     entries = []
     names = []
     for run in runs:
         run = Path(run)
-        splits = [s for s in iter_splits(run) if (run / s / "eval" / "metrics.json").is_file()] \
+        rd = RunDir(run)
+        # Each split's summary: its main sample set (see _write_split_summary).
+        splits = [s for s in iter_splits(run) if (rd.eval_dir(s) / "metrics.json").is_file()] \
             if split == "all" else [split]
         if not splits:
             raise UserError(f"run {run} has no evaluated split; run `pdm eval --run {run}` first")
-        by_split = {s: load_json(run / s / "eval" / "metrics.json", "metrics",
+        by_split = {s: load_json(rd.eval_dir(s) / "metrics.json", "metrics",
                                  f"run `pdm eval --run {run} --split {s}` first") for s in splits}
         name = run.name if run.name not in names else str(run)
         names.append(name)
@@ -222,6 +329,12 @@ def _folders(pred: Path, gt: Path, json_out: Path | None, cfg, ui) -> None:
     settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
                 "min_points": cfg.min_points, "backend": cfg.backend}
     rec = metrics_record(res.rows, split="folders", settings=settings)
+    if rec["n_scored"] == 0:
+        from pdmcli.errors import DataError
+
+        first = res.rows[0]
+        raise DataError(f"nothing could be scored: all {len(res.rows)} clouds matched between --pred {pred} and "
+                        f"--gt {gt} failed (first: {first.uid}: {first.status}); fix the clouds")
     for f in rec["failed"]:
         ui.warn(f"{f['uid']}: {f['status']}")
     ui.print(category_table_rich(rec, title=f"{pred} vs {gt}: CD↓ (x1000) / F1↑"))

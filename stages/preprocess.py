@@ -38,7 +38,9 @@ class PreprocessStage:
                         "--workers", "-j", help="Worker processes.")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.runner import execute
+            from pdmcli.stage import check_count
 
+            check_count("--workers", workers, example="--workers 2")
             overrides = list(set_ or ())
             if dataset is not None:
                 overrides.append(f"data.dataset={dataset}")

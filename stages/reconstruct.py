@@ -236,6 +236,13 @@ class ReconstructStage:
         ui = ui or UI()
         if (run is None) == (checkpoint is None):
             raise UserError("pdm reconstruct needs exactly one of --run RUN or --checkpoint CKPT")
+        from pdmcli.atomic import check_writable
+        from pdmcli.stage import check_count
+
+        check_count("--steps", steps, example="--steps 50")
+        ply_out = Path(out) if out is not None else Path(image).with_suffix(".ply")
+        check_writable(ply_out, "--out")
+        check_writable(ply_out.with_suffix(".preview.png"), "--out (its preview)")
         extra = list(overrides)
         if sampler is not None:
             extra.append(f"sample.sampler={sampler}")

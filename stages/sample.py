@@ -1,12 +1,17 @@
 """``pdm sample``: one point cloud per test object with the split's trained model (DWS with the prior when
 ``RUN/prior/`` holds a checkpoint and ``sample.dws`` is on).
 
-Outputs ``RUN/<split>/samples/<uid>.ply`` (normalised units, as the training clouds) and ``index.json``:
-``{"split", "sampler", "steps", "dws", "checkpoint", "prior_checkpoint", "objects": [{"uid", "category",
+Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
+clouds) and ``index.json``: ``{"name", "split", "sampler", "steps", "dws", "checkpoint", "prior_checkpoint",
+"objects": [{"uid", "category",
 "seed", "sampler", "steps", "nfe", "seconds", "file"}]}``. ``seconds`` is the wall time of the object's batch
 divided by the batch size. Each object's noise comes from its own generator seeded with (sample.seed, uid), so
 results do not depend on the batch size or on which objects were already done. Resumable: objects listed in
 index.json with their file present are skipped; index.json is rewritten atomically after every batch.
+
+``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``, ``ddim50``,
+the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds a set beside the others
+instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitOption, get_ui
+from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitOption, check_count, get_ui
 
 
 class SampleStage:
@@ -26,7 +31,7 @@ class SampleStage:
     example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
     reads = ("data/", "<split>/recon/", "prior/")
-    writes = ("<split>/samples/",)
+    writes = ("<split>/samples/<NAME>/",)
 
     @property
     def cli(self):
@@ -41,20 +46,27 @@ class SampleStage:
                        "--dws/--no-dws", help="Fuse the prior's trajectory (DWS) when RUN/prior exists.")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
+                   name: Annotated[Optional[str], typer.Option(
+                       "--name", help="Sample set to write, RUN/<split>/samples/NAME/ (default: from the sampler "
+                                      "settings, e.g. ddim50-dws).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
             from pdmcli.runner import execute
 
             ui = get_ui(ctx)
             parse_fraction(split)
+            check_count("--steps", steps, example="--steps 50")
+            check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
             for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit)):
                 if value is not None:
                     overrides.append(f"sample.{key}={value}")
             if dws is not None:
                 overrides.append(f"sample.dws={'true' if dws else 'false'}")
+            name = _set_name(run, split, name, config, overrides)
             res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
-                          key=f"sample:{split}", params={"split": split}, ui=ui, clean=[f"{split}/samples"])
+                          key=f"sample:{split}:{name}", params={"split": split, "name": name}, ui=ui,
+                          clean=[f"{split}/samples/{name}"])
             if not res.skipped and res.outputs:
                 o = res.outputs
                 ui.info(f"[green]sampled[/green] {o.get('objects')} objects ({o.get('new')} new, nfe "
@@ -80,6 +92,7 @@ class SampleStage:
         cfg = ctx.config
         sc = cfg.sample
         split = ctx.params["split"]
+        name = ctx.params["name"]
         device = resolve_device(cfg.device)
         recon = load_trained(ctx.path(split, "recon"), device, warn=ctx.ui.warn)
         if recon.arch.conditioning != "image":
@@ -104,7 +117,7 @@ class SampleStage:
         todo_idx = list(range(len(dataset)))
         if sc.limit:
             todo_idx = todo_idx[: sc.limit]
-        out_dir = ctx.path(split, "samples")
+        out_dir = ctx.run.samples_dir(split, name)
         index_path = out_dir / "index.json"
         done: dict[str, dict] = {}
         # Batch size and limit do not change an object's cloud; every other sample setting does.
@@ -121,7 +134,7 @@ class SampleStage:
                 ctx.ui.warn(f"{index_path} is unreadable; sampling every object again")
         uids = dataset.uids
         todo = [i for i in todo_idx if uids[i] not in done]
-        header = {"settings": settings, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
+        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
                   "dws_schedule": sc.dws_schedule if prior is not None else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None}
@@ -171,7 +184,29 @@ class SampleStage:
         if not todo:
             write_index()
         return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
-                "dws": prior is not None, "dir": str(out_dir.relative_to(ctx.run.path))}
+                "dws": prior is not None, "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+
+
+def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
+    """The sample set this command writes: ``--name`` checked, or the name derived from the resolved sample
+    config and whether ``RUN/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
+    from pdmcli.checkpoint import list_checkpoints
+    from pdmcli.config import resolve_config
+    from pdmcli.errors import UserError
+    from pdmcli.rundir import RunDir
+    from pdmcli.samplesets import LEGACY_NAME, check_name, default_name
+
+    rd = RunDir(run)
+    if name is not None:
+        check_name(name)
+        if name == LEGACY_NAME and rd.has_legacy_samples(split):
+            raise UserError(f"--name {LEGACY_NAME} is the set already stored directly in {rd.samples_root(split)} "
+                            "(written by an older pdm); choose another --name")
+        return name
+    saved = rd.saved_config() if rd.config_path.is_file() else None
+    cfg = resolve_config(list(config or ()), overrides, base=saved)
+    has_prior = bool(list_checkpoints(rd.path / "prior" / "checkpoints"))
+    return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
 
 
 STAGE = SampleStage()

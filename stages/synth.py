@@ -40,6 +40,11 @@ class SynthStage:
                     views: Annotated[int, typer.Option("--views", help="R2N2 renders per object (1-24).")] = 24,
                     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1) -> None:
             ui = get_ui(ctx)
+            from pdmcli.stage import check_count
+
+            check_count("--per-category", per_category, example="--per-category 20")
+            check_count("--views", views, example="--views 24")
+            check_count("--workers", workers, example="--workers 2")
             self._synthesize({"out": str(out), "format": fmt, "categories": categories.split(","),
                               "per_category": per_category, "seed": seed, "views": views, "workers": workers}, ui)
 

@@ -1,8 +1,9 @@
 """``pdm visualize``: comparison grids, turntable GIFs, training curves, CD histograms and ``RUN/viz/index.html``.
 
 It only reads what other stages wrote, so it redraws by itself when those inputs change (sample indexes,
-eval metrics, training metrics); a change of the ``viz`` config is refused like any stage's unless
-``--force``.
+eval metrics, training metrics, or which sample set it draws); a change of the ``viz`` config is refused like
+any stage's unless ``--force``. ``--name NAME`` picks the sample set drawn in each split (default: the newest
+set, or the only one); the report's table lists every evaluated set of the split side by side.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ class VisualizeStage:
     help = "Draw a run: input | reconstruction | ground truth grids, turntables, curves, an HTML report."
     example = "pdm visualize --run runs/demo --split 10pct --n 8"
     config_sections = ("viz",)
-    reads = ("data/", "<split>/samples/", "<split>/eval/", "<split>/recon/metrics.jsonl", "prior/metrics.jsonl")
+    reads = ("data/", "<split>/samples/<NAME>/", "<split>/eval/", "<split>/recon/metrics.jsonl", "prior/metrics.jsonl")
     writes = ("viz/",)
 
     @property
@@ -29,14 +30,21 @@ class VisualizeStage:
                     split: Annotated[str, typer.Option(
                         "--split", help="Training fraction (10pct, ...) or 'all' (every split with samples).")] = "all",
                     n: Annotated[Optional[int], typer.Option("--n", help="Objects in the grid (viz.n_objects).")] = None,
+                    name: Annotated[Optional[str], typer.Option(
+                        "--name", help="Sample set to draw (default: the newest of each split).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.errors import UserError
             from pdmcli.eval.evaluate import iter_splits, split_fraction
             from pdmcli.eval.fingerprint import INPUTS, files_fingerprint, only_inputs_changed
+            from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
+            from pdmcli.samplesets import check_name
+            from pdmcli.stage import check_count
 
             ui = get_ui(ctx)
+            check_count("--n", n, example="--n 8")
             run_dir = Path(run)
+            rd = RunDir(run_dir)
             if split == "all":
                 splits = list(iter_splits(run_dir))
                 if not splits:
@@ -46,11 +54,23 @@ class VisualizeStage:
                 split_fraction(split)
                 splits = [split]
             overrides = list(set_ or ()) + ([f"viz.n_objects={n}"] if n is not None else [])
+            sets = {}
+            for s in splits:
+                available = rd.sample_sets(s)
+                if name is not None and name not in available:
+                    check_name(name)
+                    raise UserError(f"split {s} of run {run_dir} has no sample set {name!r} (sets: "
+                                    f"{', '.join(available) or 'none'}); pick one with --name")
+                sets[s] = name if name is not None else rd.newest_sample_set(s)
+                if sets[s] is None:
+                    raise UserError(f"split {s} of run {run_dir} has no samples to draw; run `pdm sample --run "
+                                    f"{run_dir} --split {s}` first")
             inputs = [run_dir / "data" / "index.json", run_dir / "prior" / "metrics.jsonl"]
             for s in splits:
-                inputs += [run_dir / s / "samples" / "index.json", run_dir / s / "eval" / "metrics.json",
-                           run_dir / s / "recon" / "metrics.jsonl"]
-            params = {"splits": splits, INPUTS: files_fingerprint(inputs)}
+                inputs += [rd.sample_index_path(s, sets[s]), rd.set_eval_files(s, sets[s]) / "metrics.json",
+                           rd.eval_dir(s) / "metrics.json", run_dir / s / "recon" / "metrics.jsonl"]
+            # The drawn sets are inputs too: drawing another set redraws, it is not "another config".
+            params = {"splits": splits, INPUTS: {"files": files_fingerprint(inputs), "sets": sets}}
             key = "visualize" if split == "all" else f"visualize:{split}"
             redo = force or only_inputs_changed(run_dir, key, params, config or (), overrides, self.config_sections)
             execute(self, run=run_dir, config_files=config, overrides=overrides, force=redo, key=key,
@@ -59,9 +79,11 @@ class VisualizeStage:
         return command
 
     def run(self, ctx) -> dict[str, Any]:
+        from pdmcli.eval.fingerprint import INPUTS as INPUTS_KEY
         from pdmcli.viz.visualize import visualize_run
 
-        out = visualize_run(ctx.run.path, ctx.params["splits"], ctx.config.viz, log=ctx.ui.detail)
+        sets = ctx.params[INPUTS_KEY]["sets"]
+        out = visualize_run(ctx.run.path, ctx.params["splits"], ctx.config.viz, log=ctx.ui.detail, sets=sets)
         ctx.ui.info(f"wrote {len(out['files'])} files under {ctx.path('viz')}; open {out['index']}")
         return {"index": out["index"], "n_files": len(out["files"])}
 

@@ -388,7 +388,80 @@ REFUSED = [
     Case("sample-without-trained-model", lambda w: ["sample", "--run", str(w.archrun), "--split", "10pct"],
          r"checkpoint \S+/10pct/recon not found; pass an existing file or train first \(pdm train\)",
          unchanged=lambda w: [w.archrun]),
+    # --- unwritable output paths: refused before any work, nothing written
+    Case("out-unwritable-proc", lambda w: rec("render.png")(w)[:-1] + ["/proc/x.ply"],
+         r"--out /proc/x\.ply: cannot write in /proc \(No such file or directory\); choose a writable folder"),
+    Case("out-under-a-file", lambda w: rec("render.png")(w)[:-1] + [str(w.afile / "x.ply")],
+         r"--out \S+a-file/x\.ply: \S+a-file is not a directory; choose another path",
+         unchanged=lambda w: [w.run, w.out, w.afile]),
+    Case("out-is-a-directory", lambda w: rec("render.png")(w)[:-1] + [str(w.img / "folder.png")],
+         r"--out \S+folder\.png is a directory; pass a file path", unchanged=lambda w: [w.run, w.img]),
+    Case("eval-json-unwritable", lambda w: ["eval", "--pred", str(w.img), "--gt", str(w.img), "--json",
+                                            "/proc/scores.json"],
+         r"--json /proc/scores\.json: cannot write in /proc \(No such file or directory\); choose a writable "
+         r"folder", unchanged=lambda w: [w.img]),
+    # --- numeric options below their range: refused, not replaced by a default
+    Case("sample-steps-zero", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--steps", "0"],
+         r"--steps 0 must be a positive number, e\.g\. --steps 50"),
+    Case("sample-steps-negative", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--steps", "-3"],
+         r"--steps -3 must be a positive number, e\.g\. --steps 50"),
+    Case("sample-limit-negative", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--limit", "-1"],
+         r"--limit -1 must be >= 0, e\.g\. --limit 10 \(0 = all\)"),
+    Case("reconstruct-steps-zero", lambda w: rec("render.png")(w)[:-4] + ["--steps", "0", "--out",
+                                                                          str(w.out / "out.ply")],
+         r"--steps 0 must be a positive number, e\.g\. --steps 50"),
+    Case("visualize-n-zero", lambda w: ["visualize", "--run", str(w.run), "--split", "100pct", "--n", "0"],
+         r"--n 0 must be a positive number, e\.g\. --n 8"),
+    Case("synth-per-category-zero", lambda w: ["synth", str(w.base / "synth-zero"), "--per-category", "0"],
+         r"--per-category 0 must be a positive number, e\.g\. --per-category 20",
+         unchanged=lambda w: [w.base / "synth-zero"]),
+    Case("synth-views-zero", lambda w: ["synth", str(w.base / "synth-zero"), "--views", "0"],
+         r"--views 0 must be a positive number, e\.g\. --views 24", unchanged=lambda w: [w.base / "synth-zero"]),
+    Case("preprocess-workers-zero", lambda w: ["preprocess", "--run", str(fresh_run(w, "workers-zero")), "--root",
+                                               str(w.r2n2), "--workers", "0"],
+         r"--workers 0 must be a positive number, e\.g\. --workers 2", unchanged=fresh("workers-zero")),
+    Case("demo-per-category-zero", lambda w: ["demo", "--out", str(w.base / "demo-zero"), "--per-category", "0"],
+         r"--per-category 0 must be a positive number, e\.g\. --per-category 6",
+         unchanged=lambda w: [w.base / "demo-zero"]),
+    # --- sample sets
+    Case("sample-name-invalid", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--name", "../x"],
+         r"--name '\.\./x' is not a sample-set name; use letters, digits, '\.', '_' or '-' \(at most 64, starting "
+         r"with a letter or digit\), e\.g\. --name ddim50-dws"),
+    Case("eval-name-missing", lambda w: ["eval", "--run", str(w.run), "--split", "100pct", "--name", "nope"],
+         r"split 100pct of run \S+ has no sample set 'nope' \(sets: none\); run `pdm sample --run \S+ --split "
+         r"100pct --name nope` first"),
+    # --- an evaluation in which nothing could be scored: exit 2, no score cache or metrics left behind
+    Case("eval-nothing-scored", lambda w: ["eval", "--run", str(w.unscorable), "--split", "100pct",
+                                           "--set", "eval.baseline=false"],
+         r"nothing could be scored in sample set broken of \S+/100pct: all 2 samples failed \(first: \S+: .*"
+         r"\); resample with `pdm sample --run \S+ --split 100pct --name broken --force`",
+         unchanged=lambda w: [w.unscorable], setup=lambda w: _unscorable_run(w)),
+    Case("eval-folders-nothing-scored", lambda w: ["eval", "--pred", str(w.base / "bad-pred"), "--gt",
+                                                   str(w.base / "good-gt"), "--json", str(w.out / "s.json")],
+         r"nothing could be scored: all 1 clouds matched between --pred \S+bad-pred and --gt \S+good-gt failed "
+         r"\(first: x: .*\); fix the clouds", unchanged=lambda w: [w.out, w.base / "bad-pred"],
+         setup=lambda w: _unscorable_folders(w)),
 ]
+
+
+def _unscorable_run(w) -> None:
+    """``w.unscorable``: the trained run's data with one sample set, ``broken``, whose clouds are text."""
+    w.unscorable = w.base / "unscorable" / "run"
+    shutil.copytree(w.run / "data", w.unscorable / "data")
+    test = [o for o in json.loads((w.run / "data" / "index.json").read_text())["objects"] if o["split"] == "test"]
+    d = w.unscorable / "100pct" / "samples" / "broken"
+    d.mkdir(parents=True)
+    for o in test:
+        (d / f"{o['uid']}.ply").write_text("not a cloud\n")
+    (d / "index.json").write_text(json.dumps({"name": "broken", "objects": [
+        {"uid": o["uid"], "category": o["category"], "file": f"{o['uid']}.ply"} for o in test]}))
+
+
+def _unscorable_folders(w) -> None:
+    (w.base / "bad-pred").mkdir()
+    (w.base / "good-gt").mkdir()
+    (w.base / "bad-pred" / "x.ply").write_text("not a cloud\n")
+    np.save(w.base / "good-gt" / "x.npy", np.zeros((16, 3), np.float32))
 
 _HOLDERS: list[subprocess.Popen] = []
 

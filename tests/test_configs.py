@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pdmcli.config import CONFIGS_DIR, Config, find_config_file, resolve_config
+from pdmcli.config import Config, find_config_file, presets_dir, resolve_config
 from pdmcli.configtools import to_dict
 from pdmcli.errors import ConfigError
 
+CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"  # the checkout's presets (installed: presets_dir())
 PRESETS = sorted(CONFIGS_DIR.glob("*.yaml"))
 
 
@@ -33,7 +34,7 @@ def test_default_yaml_equals_dataclass_defaults():
 
 
 def test_preset_by_name_and_unknown_preset():
-    assert find_config_file("tiny") == CONFIGS_DIR / "tiny.yaml"
+    assert find_config_file("tiny") == presets_dir() / "tiny.yaml"
     with pytest.raises(ConfigError, match="presets: .*tiny"):
         find_config_file("no-such-preset")
 

@@ -21,12 +21,18 @@ def demo_out(tmp_path_factory):
 def test_demo_runs_every_stage(demo_out):
     run = demo_out / "run"
     stages = json.loads((run / "manifest.json").read_text())["stages"]
-    expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:100pct", "sample:10pct",
-                "sample:100pct", "eval:10pct", "eval:100pct"}
+    from pdmcli.rundir import RunDir
+
+    rd = RunDir(run)
+    # One sample set per split, named by the sampler settings (the tiny preset: DDIM, DWS with the prior).
+    names = {split: rd.sample_sets(split) for split in ("10pct", "100pct")}
+    assert all(len(n) == 1 and n[0].endswith("-dws") for n in names.values()), names
+    expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:100pct"}
+    expected |= {f"{kind}:{split}:{n[0]}" for kind in ("sample", "eval") for split, n in names.items()}
     assert expected <= set(stages) and all(stages[k]["status"] == "done" for k in expected)
     for split in ("10pct", "100pct"):
         metrics = json.loads((run / split / "eval" / "metrics.json").read_text())
-        idx = json.loads((run / split / "samples" / "index.json").read_text())
+        idx = json.loads(rd.sample_index_path(split, names[split][0]).read_text())
         assert idx["dws"] is True  # the prior was trained, so sampling fused it in
         n_test = sum(1 for o in json.loads((run / "data" / "index.json").read_text())["objects"]
                      if o["split"] == "test")

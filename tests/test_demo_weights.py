@@ -83,7 +83,7 @@ def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo,
     from pdmcli.data.dataset import PointCloudDataset
     from pdmcli.eval.metrics import score_clouds
     from pdmcli.geometry.pointcloud import read_cloud
-    from stages.reconstruct import STAGE
+    from pdmcli.stages.reconstruct import STAGE
 
     run = shipped_demo / "run"
     test = PointCloudDataset(run / "data", "test")

@@ -404,7 +404,7 @@ def _invoke(args: list[str]) -> None:
     import typer
 
     from pdmcli.console import UI
-    from stages.eval import STAGE
+    from pdmcli.stages.eval import STAGE
 
     app = typer.Typer()
     app.command(STAGE.name)(STAGE.cli)
@@ -432,7 +432,7 @@ def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
     assert eff["nfe_per_sample"] == 50 and eff["sampler"] == "ddim"
     table = (out / "table.md").read_text()
     assert "| method | car 10% CD↓ | car 10% F1↑ | chair 10% CD↓" in table and BASELINE_NAME in table
-    assert RunDir(run).stage_entry("eval:10pct")["status"] == "done"
+    assert RunDir(run).stage_entry("eval:10pct:default")["status"] == "done"  # the old layout: set "default"
     # Unchanged: skipped (the metrics file is not rewritten).
     mtime = (out / "metrics.json").stat().st_mtime_ns
     _invoke(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",

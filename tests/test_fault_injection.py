@@ -40,7 +40,7 @@ STEPS = 12
 PRE = ["--config", "tiny", "--set", "data.num_points=512", "--set", "data.train_fraction=0.5"]
 TRAIN = ["--split", "100pct", "--set", f"train.steps={STEPS}", "--set", "train.checkpoint_every=2",
          "--set", "train.log_every=1", "--set", "train.val_every=100"]
-SAMPLE = ["--split", "100pct", "--set", "sample.batch_size=1"]
+SAMPLE = ["--split", "100pct", "--set", "sample.batch_size=1", "--name", "s"]   # the sample set "s"
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -261,7 +261,7 @@ def test_train_killed_at_several_points_resumes_bit_identically(world, tmp_path)
 # ------------------------------------------------------------------------------------------------ sample
 def test_sample_killed_midway_resumes_skips_done_and_matches(world, tmp_path):
     run = copy_run(world.trained, tmp_path)
-    samples = run / "100pct" / "samples"
+    samples = run / "100pct" / "samples" / "s"
     cmd = pdm("sample", "--run", run, *SAMPLE)
 
     def some_done() -> bool:
@@ -274,8 +274,8 @@ def test_sample_killed_midway_resumes_skips_done_and_matches(world, tmp_path):
     kill_when(cmd, some_done, tmp_path / "log", what="sample")
     n_done = len(json.loads((samples / "index.json").read_text())["objects"])
     out = run_ok(cmd)
-    assert manifest_entry(run, "sample:100pct")["outputs"]["new"] == N_TEST - n_done, out  # done ones skipped
-    ref = world.sampled / "100pct" / "samples"
+    assert manifest_entry(run, "sample:100pct:s")["outputs"]["new"] == N_TEST - n_done, out  # done ones skipped
+    ref = world.sampled / "100pct" / "samples" / "s"
     measured = ("objects", "peak_memory_bytes")  # measurements differ between processes; objects: below
     idx = {k: v for k, v in json.loads((samples / "index.json").read_text()).items() if k not in measured}
     ref_idx = json.loads((ref / "index.json").read_text())
@@ -304,7 +304,7 @@ def test_sample_falls_back_from_a_truncated_checkpoint_and_says_so(world, tmp_pa
     assert f"falling back to {previous}" in errs["truncated"]
     clouds = {}
     for name, run in runs.items():
-        d = run / "100pct" / "samples"
+        d = run / "100pct" / "samples" / "s"
         assert json.loads((d / "index.json").read_text())["checkpoint"].endswith(previous)
         clouds[name] = {k: v for k, v in tree_bytes(d).items() if k.endswith(".ply")}
     assert clouds["truncated"] == clouds["without"] and len(clouds["without"]) == N_TEST
@@ -313,7 +313,7 @@ def test_sample_falls_back_from_a_truncated_checkpoint_and_says_so(world, tmp_pa
 # ------------------------------------------------------------------------------------------------ eval
 def test_eval_killed_midway_resumes_from_its_score_cache_and_matches(world, tmp_path):
     run = copy_run(world.sampled, tmp_path)
-    ev = run / "100pct" / "eval"
+    ev = run / "100pct" / "eval" / "s"
     cmd = pdm("eval", "--run", run, "--split", "100pct")
 
     def model_scores() -> int:
@@ -325,7 +325,7 @@ def test_eval_killed_midway_resumes_from_its_score_cache_and_matches(world, tmp_
     assert 1 <= n_done <= N_TEST and not (ev / "metrics.json").exists()
     out = run_ok(cmd)
     assert f"{n_done} of {N_TEST} objects taken from the score cache" in out, out
-    ref = world.ref / "100pct" / "eval"
+    ref = world.ref / "100pct" / "eval" / "s"
     for name in ("metrics.json", "per_object.csv", "table.md"):
         assert (ev / name).read_bytes() == (ref / name).read_bytes(), name
 
@@ -359,7 +359,7 @@ def test_full_disk_during_sample_is_one_line_and_keeps_the_run_consistent(world,
     from pdmcli.geometry.pointcloud import read_cloud
 
     run = copy_run(world.trained, tmp_path)
-    samples = run / "100pct" / "samples"
+    samples = run / "100pct" / "samples" / "s"
     plys = []
     state = _disk_fills_up(monkeypatch, lambda name: name.endswith(".tmp") and ".ply." in name
                            and (plys.append(name) or len(plys) >= 2))
@@ -373,7 +373,7 @@ def test_full_disk_during_sample_is_one_line_and_keeps_the_run_consistent(world,
                            r"error: no space left on device while writing \S+\.ply; free some disk space and rerun "
                            r"\(the previous version of the file is intact\)")
     monkeypatch.undo()
-    entry = manifest_entry(run, "sample:100pct")  # valid JSON; the failure itself could not be recorded
+    entry = manifest_entry(run, "sample:100pct:s")  # valid JSON; the failure itself could not be recorded
     assert entry["status"] == "running"
     idx = json.loads((samples / "index.json").read_text())
     assert len(idx["objects"]) == 1  # written after the first object, intact
@@ -384,7 +384,7 @@ def test_full_disk_during_sample_is_one_line_and_keeps_the_run_consistent(world,
     assert all(after[k] == before[k] for k in before if k not in ("manifest.json", "config.yaml"))
 
     assert run_cli(["sample", "--run", str(run), *SAMPLE, "--set", "sample.steps=3"]) == 0  # free space: resumes
-    assert manifest_entry(run, "sample:100pct")["outputs"]["new"] == N_TEST - 1
+    assert manifest_entry(run, "sample:100pct:s")["outputs"]["new"] == N_TEST - 1
 
 
 def test_full_disk_at_a_checkpoint_keeps_the_previous_one(world, tmp_path, capsys, monkeypatch):

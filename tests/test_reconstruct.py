@@ -29,7 +29,7 @@ def rgba_path(trained_run, tmp_path):
 
 
 def _rec(run, image, **kw):
-    from stages.reconstruct import STAGE
+    from pdmcli.stages.reconstruct import STAGE
 
     return STAGE.reconstruct(image, run=run, split="100pct", sampler="ddim", steps=5, **kw)
 
@@ -62,7 +62,7 @@ def test_rgb_with_mask_and_bbox_agree_with_alpha(trained_run, rgba_path, tmp_pat
 
 
 def test_square_crop_matches_bbox():
-    from stages.reconstruct import FILL, square_crop
+    from pdmcli.stages.reconstruct import FILL, square_crop
 
     m = np.zeros((100, 200), dtype=np.uint8)
     m[20:60, 50:130] = 1                           # w 80, h 40
@@ -92,7 +92,7 @@ def test_errors_are_one_line_and_write_nothing(trained_run, rgba_path, tmp_path,
         run.mkdir()
     elif case == "bad_bbox":
         kw["bbox"] = "10,10,5"
-    from stages.reconstruct import STAGE
+    from pdmcli.stages.reconstruct import STAGE
 
     with pytest.raises(UserError) as err:
         if case == "both":
@@ -117,7 +117,7 @@ def test_cli_exit_code_2(trained_run, tmp_path, pdm_exe):
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "bad.ply").exists()
     else:
-        code = ("import sys, typer; from stages.reconstruct import STAGE\n"
+        code = ("import sys, typer; from pdmcli.stages.reconstruct import STAGE\n"
                 "from pdmcli.errors import UserError\n"
                 "app = typer.Typer(); app.command('reconstruct')(STAGE.cli); app.command('x')(lambda: None)\n"
                 "try:\n    app(sys.argv[1:], standalone_mode=False)\n"
@@ -130,7 +130,7 @@ def test_cli_exit_code_2(trained_run, tmp_path, pdm_exe):
 def test_category_comes_from_the_user_not_a_constant():
     from types import SimpleNamespace as NS
 
-    from stages.reconstruct import category_index
+    from pdmcli.stages.reconstruct import category_index
 
     def model(n, cats, path="ckpt.pt"):
         return NS(arch=NS(num_categories=n), categories=cats, path=path)

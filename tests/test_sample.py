@@ -33,7 +33,7 @@ def build_trained_run() -> Path:
     from pdmcli.data.config import DataConfig
     from pdmcli.data.preprocess import preprocess
     from pdmcli.data.synth import synthesize
-    from stages.train import STAGE as TRAIN
+    from pdmcli.stages.train import STAGE as TRAIN
 
     root = Path(tempfile.mkdtemp(prefix="pdm-test-run-"))
     atexit.register(shutil.rmtree, root, True)
@@ -52,21 +52,21 @@ def trained_run() -> Path:
 
 
 def _sample(run, *extra, force=False):
-    from stages.sample import STAGE as SAMPLE
+    from pdmcli.stages.sample import STAGE as SAMPLE
 
-    return execute(SAMPLE, run=run, overrides=TINY + list(extra), key="sample:100pct", params={"split": "100pct"},
-                   force=force, clean=["100pct/samples"])
+    return execute(SAMPLE, run=run, overrides=TINY + list(extra), key="sample:100pct:t",
+                   params={"split": "100pct", "name": "t"}, force=force, clean=["100pct/samples/t"])
 
 
 def _clouds(run) -> dict[str, np.ndarray]:
-    d = run / "100pct" / "samples"
+    d = run / "100pct" / "samples" / "t"
     idx = json.loads((d / "index.json").read_text())
     return {e["uid"]: read_cloud(d / e["file"]) for e in idx["objects"]}
 
 
 def test_sample_writes_valid_clouds_with_dws(trained_run):
     res = _sample(trained_run)
-    idx = json.loads((trained_run / "100pct" / "samples" / "index.json").read_text())
+    idx = json.loads((trained_run / "100pct" / "samples" / "t" / "index.json").read_text())
     test_uids = [o["uid"] for o in json.loads((trained_run / "data" / "index.json").read_text())["objects"]
                  if o["split"] == "test"]
     assert sorted(e["uid"] for e in idx["objects"]) == sorted(test_uids)
@@ -99,12 +99,12 @@ def test_sampling_is_deterministic_and_batch_independent(trained_run):
 
 def test_sample_resumes_and_skips_finished_objects(trained_run):
     _sample(trained_run, force=True)
-    d = trained_run / "100pct" / "samples"
+    d = trained_run / "100pct" / "samples" / "t"
     idx = json.loads((d / "index.json").read_text())
     keep, lost = idx["objects"][0], idx["objects"][1]
     before = (d / keep["file"]).stat().st_mtime_ns
     (d / lost["file"]).unlink()
-    RunDir(trained_run).update_stage("sample:100pct", status="interrupted")
+    RunDir(trained_run).update_stage("sample:100pct:t", status="interrupted")
     res = _sample(trained_run)
     assert res.outputs["new"] == 1 and (d / lost["file"]).is_file()
     assert (d / keep["file"]).stat().st_mtime_ns == before

@@ -281,7 +281,7 @@ def test_config_validation():
 
 
 # ----------------------------------------------------------------------------------------------- real CLI
-_LAUNCH = ("import sys, typer; from stages.train import STAGE\n"
+_LAUNCH = ("import sys, typer; from pdmcli.stages.train import STAGE\n"
            "app = typer.Typer(); app.command('train')(STAGE.cli); app.command('x')(lambda: None)\n"
            "app(sys.argv[1:])\n")
 

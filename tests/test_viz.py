@@ -254,7 +254,7 @@ def test_visualize_stage_redraws_when_inputs_change(tmp_path):
     import typer
 
     from pdmcli.console import UI
-    from stages.visualize import STAGE
+    from pdmcli.stages.visualize import STAGE
 
     app = typer.Typer()
     app.command(STAGE.name)(STAGE.cli)

@@ -1,4 +1,4 @@
-"""Pix3D (photos of real objects with aligned CAD models) as read by the reference implementation (DESIGN §2).
+"""Pix3D (photos of real objects with aligned CAD models) as read by the reference implementation (docs/design.md §2).
 
 Layout: ``ROOT/pix3d.json`` (a list of entries) and the files its entries name, relative to ROOT
 (``img/<cat>/NNNN.jpg``, ``mask/<cat>/NNNN.png``, ``model/<cat>/<name>/model.obj``). Fields used: img, mask,

@@ -1,4 +1,4 @@
-"""ShapeNet-R2N2 (renderings + ShapeNet ground truth) as read by the reference implementation (DESIGN §2).
+"""ShapeNet-R2N2 (renderings + ShapeNet ground truth) as read by the reference implementation (docs/design.md §2).
 
 Layout under ROOT::
 

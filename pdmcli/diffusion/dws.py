@@ -2,7 +2,7 @@
 
 Paper eq. (weight) and (weight_fusion): for corresponding points of the prior's cloud ``x_g`` and the
 reconstruction's ``x_r``, ``w_j = sigmoid(δ ||x_g,j - x_r,j||²)`` and ``x̂_j = w_j x_g,j + (1 - w_j) x_r,j``.
-Points correspond by index because both branches start a fusion window from the same tensor (DESIGN §4).
+Points correspond by index because both branches start a fusion window from the same tensor (docs/design.md §4).
 Note that w >= 1/2 always: the farther the branches drift apart, the more the prior is trusted.
 
 When the fusion happens is a list of :class:`FusionWindow` on the *sampler's grid*: at grid index ``start``

@@ -1,6 +1,6 @@
 """Config sections of the ``eval`` and ``visualize`` stages (plain dataclasses; no torch import).
 
-``EvalConfig`` fixes the metric convention (DESIGN §5): both clouds mean-centred, CD x1000 with squared
+``EvalConfig`` fixes the metric convention (docs/design.md §5): both clouds mean-centred, CD x1000 with squared
 distances, F1 with the threshold on the *squared* nearest-neighbour distance. ``VizConfig`` fixes what
 ``pdm visualize`` draws and how large.
 """

@@ -4,7 +4,7 @@ The numbers come from where they are measured:
 
 * seconds per sample and network evaluations (NFE) per sample: from ``samples/index.json``, written by the
   sampling stage, which times one whole sampling call per object at batch 1 (all reconstruction steps plus,
-  with DWS, the prior's steps: the reference's convention, DESIGN §6). The sampling stage measures them with
+  with DWS, the prior's steps: the reference's convention, docs/design.md §6). The sampling stage measures them with
   :func:`timed` and :func:`track_peak_memory` below and stores ``peak_memory_bytes``, ``memory_kind`` and
   ``device`` at the top level of the index (read here when present);
 * parameters: counted on the model (:func:`parameter_counts`), in total and without the image encoder

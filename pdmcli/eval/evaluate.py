@@ -1,9 +1,11 @@
 """Scoring whole sets of clouds: a run's samples against its ground truth, or any two folders.
 
-* :func:`evaluate_samples` scores ``RUN/<split>/samples/<uid>.ply`` (listed in ``samples/index.json``) against
-  ``RUN/data/objects/<uid>.npz`` ``points``. It is resumable: each object's score is appended to
-  ``eval/scores.jsonl`` as soon as it is computed, keyed by the metric settings and the sample file's size
-  and mtime, so a killed eval continues where it stopped and a resampled object is rescored.
+* :func:`evaluate_samples` scores one sample set, ``RUN/<split>/samples/<NAME>/<uid>.ply`` (listed in its
+  ``index.json``; paths from :class:`~pdmcli.rundir.RunDir`), against ``RUN/data/objects/<uid>.npz``
+  ``points``. It is resumable: each object's score is appended to ``eval/<NAME>/scores.jsonl`` as soon as it
+  is computed, keyed by the metric settings and the sample file's size and mtime, so a killed eval continues
+  where it stopped and a resampled object is rescored. Until the first object of a set is scored, failed rows
+  are held back, so an evaluation in which nothing could be scored leaves no file behind.
 * :func:`evaluate_folders` scores two folders of ``.ply/.npy/.xyz/.npz`` clouds matched by file stem; the
   files present on one side only are listed, unreadable or unscorable clouds become failed rows.
 """
@@ -124,10 +126,22 @@ class ScoreCache:
             return None
         return ObjectScore.from_record(rec)
 
+    held: list[dict] = field(default_factory=list)
+    live: bool = False
+
     def put(self, kind: str, row: ObjectScore, signature: Any) -> None:
         rec = {"key": self.key, "kind": kind, "signature": signature, **row.to_record()}
-        append_jsonl(self.path, rec)
         self.records[(kind, row.uid)] = rec
+        # Nothing is written before the first model row is scored: an evaluation of unscorable samples must
+        # leave the run directory as it was (it is refused), and failed rows are cheap to recompute.
+        self.live = self.live or (kind == "model" and row.ok) or self.path.is_file()
+        if not self.live:
+            self.held.append(rec)
+            return
+        for old in self.held:
+            append_jsonl(self.path, old)
+        self.held.clear()
+        append_jsonl(self.path, rec)
 
 
 @dataclass
@@ -143,20 +157,32 @@ class SplitEval:
     chance_rows: list[ObjectScore] = field(default_factory=list)
 
 
-def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, progress: Progress | None = None) -> SplitEval:
-    """Score every sample of ``RUN/<split>/samples`` against ``RUN/data`` (resumable, see module doc)."""
+def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | None = None,
+                     progress: Progress | None = None) -> SplitEval:
+    """Score every sample of the set ``name`` of ``RUN/<split>`` against ``RUN/data`` (resumable, see module
+    doc). ``name`` None: the split's only set (a UserError when it has several)."""
+    from ..rundir import RunDir
+
     run_dir = Path(run_dir)
-    samples_dir = run_dir / split / "samples"
+    rd = RunDir(run_dir)
+    if name is None:
+        sets = rd.sample_sets(split)
+        if len(sets) > 1:
+            raise UserError(f"{rd.samples_root(split)} holds several sample sets ({', '.join(sets)}); name one")
+        from ..samplesets import LEGACY_NAME
+
+        name = sets[0] if sets else LEGACY_NAME
+    samples_dir = rd.samples_dir(split, name)
     data_dir = run_dir / "data"
     sample_index = load_json(samples_dir / "index.json", "sample index",
-                             f"run `pdm sample --run {run_dir} --split {split}` first")
+                             f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
     data_index = load_json(data_dir / "index.json", "data index", f"run `pdm preprocess --run {run_dir}` first")
     data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
     entries = sample_entries(sample_index)
     if not entries:
         raise DataError(f"sample index {samples_dir / 'index.json'} lists no samples; rerun `pdm sample --run "
                         f"{run_dir} --split {split}`")
-    cache = ScoreCache.open(run_dir / split / "eval" / "scores.jsonl", metric_key(cfg))
+    cache = ScoreCache.open(rd.eval_dir(split, name) / "scores.jsonl", metric_key(cfg))
     kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
               min_points=cfg.min_points)
 
@@ -292,10 +318,11 @@ def evaluate_folders(pred_dir: Path, gt_dir: Path, cfg: EvalConfig, *,
 
 
 def iter_splits(run_dir: Path) -> Iterable[str]:
-    """Splits of a run that have samples (``RUN/<split>/samples/index.json``), sorted by fraction."""
+    """Splits of a run that have at least one sample set, sorted by fraction."""
+    from ..rundir import RunDir
+
     found = []
-    for p in Path(run_dir).glob("*/samples/index.json"):
-        name = p.parent.parent.name
+    for name in RunDir(run_dir).splits_with_samples():
         try:
             found.append((split_fraction(name), name))
         except UserError:

@@ -1,4 +1,4 @@
-"""Per-object reconstruction metrics in the reference convention (DESIGN §5), and their averages.
+"""Per-object reconstruction metrics in the reference convention (docs/design.md §5), and their averages.
 
 For a predicted cloud P (N,3) and a ground-truth cloud G (M,3), both mean-centred (each by its own mean):
 

@@ -230,6 +230,25 @@ def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") ->
     return "\n".join(parts)
 
 
+def sets_table_md(records: Mapping[str, Mapping[str, Any]], *, run_name: str, split: str) -> str:
+    """The split summary's ``table.md`` for several sample sets: the paper layout with one row per set (and
+    the reference rows), then a line per set with its sampler, cost and counts. records: {set name:
+    metrics.json}, in the order the rows should appear."""
+    first = next(iter(records.values()))
+    st = first.get("settings", {})
+    parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}, {len(records)} sample sets\n",
+             f"CD x{st.get('cd_scale', 1000):g}; F1 with squared NN distance < {st.get('threshold', 0.01):g}; "
+             f"clouds mean-centred: {st.get('center', True)}. Each set's detail is in `<set>/table.md`.\n",
+             paper_table_md(paper_table([(n, {split: m}) for n, m in records.items()])), "## Sets\n"]
+    for n, m in records.items():
+        eff = m.get("efficiency") or {}
+        how = ", ".join(str(x) for x in (eff.get("sampler"), f"NFE {eff['nfe_per_sample']:g}"
+                                         if isinstance(eff.get("nfe_per_sample"), (int, float)) else None) if x)
+        parts.append(f"- **{_md_escape(n)}**: {m.get('n_scored', 0)} of {m.get('n_objects', 0)} objects scored"
+                     + (f" ({_md_escape(how)})" if how else ""))
+    return "\n".join(parts) + "\n"
+
+
 def category_table_rich(metrics: Mapping[str, Any], title: str = ""):
     from rich.table import Table
 

@@ -12,9 +12,9 @@ Convention, stated once for the whole project
   folded in (:meth:`Camera.fold_normalization`), after which it is a rotation times a scalar; projection and
   visibility are unaffected, depth is scaled.
 
-R2N2 (DESIGN §2) renders with an OpenGL camera (x right, y up, looking down -z) and an NDC focal length
+R2N2 (docs/design.md §2) renders with an OpenGL camera (x right, y up, looking down -z) and an NDC focal length
 ``35/16 = 2.1875``; :func:`r2n2_extrinsics_gl` returns that camera's R, T exactly as the Mesh R-CNN /
-PyTorch3D R2N2 construction (test vectors in ``shared/reference/r2n2_cameras.json``), and
+PyTorch3D R2N2 construction (test vectors in ``tests/data/r2n2_cameras.json``), and
 :func:`camera_from_r2n2` converts them to the frame above (``diag(1, -1, -1)``). Pix3D's annotations use a
 camera frame with x left, y up, z forward (as read by Mesh R-CNN); :func:`camera_from_pix3d` converts it with
 ``diag(-1, -1, 1)``.
@@ -224,7 +224,7 @@ def r2n2_extrinsics_gl(azimuth_deg: float, elevation_deg: float, distance: float
 
     The camera sits at ``distance * (cos(el) cos(az), sin(el), cos(el) sin(az))`` in the ShapeNet v1 object frame
     (y up) and looks at the origin with up +y. This equals the Mesh R-CNN / PyTorch3D ``compute_extrinsic_matrix``
-    followed by its Blender axis fix-up (checked against ``shared/reference/r2n2_cameras.json``).
+    followed by its Blender axis fix-up (checked against ``tests/data/r2n2_cameras.json``).
     """
     az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
     center = distance * np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)])
@@ -264,7 +264,7 @@ class SquareCrop(NamedTuple):
 
 
 def pix3d_square_crop(bbox: Sequence[float], out_size: int = 224) -> SquareCrop:
-    """DESIGN §2: a square centred on bbox [x0, y0, x1, y1] with side max(w, h) (padded where it leaves the
+    """docs/design.md §2: a square centred on bbox [x0, y0, x1, y1] with side max(w, h) (padded where it leaves the
     image), resized to ``out_size``."""
     x0, y0, x1, y1 = (float(v) for v in bbox)
     if not (x1 > x0 and y1 > y0):

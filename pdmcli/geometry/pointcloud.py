@@ -1,6 +1,6 @@
 """Point-cloud utilities: normalisation, PLY / cloud file I/O, mesh surface sampling, random rotations.
 
-Normalisation (DESIGN §2): ``p_n = (p - mean) / scale`` with ``mean`` the per-axis mean (3,) and ``scale`` one
+Normalisation (docs/design.md §2): ``p_n = (p - mean) / scale`` with ``mean`` the per-axis mean (3,) and ``scale`` one
 scalar, the population standard deviation over all 3N coordinates of the *centred* cloud,
 ``scale = sqrt(mean(|p - mean|^2) / 3)``. The reference (PointFlow's ShapeNet-15k loader, kept by PC^2 / BDM)
 takes ``np.std`` of the flattened raw coordinates, i.e. it centres on the scalar mean of all x, y and z values

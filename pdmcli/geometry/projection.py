@@ -1,4 +1,4 @@
-"""Visible-point feature projection (PC^2 projection conditioning, DESIGN §3.2) in pure PyTorch.
+"""Visible-point feature projection (PC^2 projection conditioning, docs/design.md §3.2) in pure PyTorch.
 
 PC^2 rasterises the noisy points with PyTorch3D's point rasteriser (radius 0.0075 NDC, one point per pixel) and
 gives each point that wins a pixel the image feature there; every other point gets zeros. This module does the

@@ -2,7 +2,7 @@
 
 fps: farthest_point_sample. knn: knn -> KNN(dists, idx), pairwise_sqdist. group: gather_points, group ->
 Patches. interpolate: three_nn_interpolate. chamfer: nn_sqdist, chamfer_distance, f_score,
-chamfer_and_f_score (reference metric convention, DESIGN §5). These modules import only torch (scipy is
+chamfer_and_f_score (reference metric convention, docs/design.md §5). These modules import only torch (scipy is
 imported inside the kdtree backend), so importing the package is cheap.
 """
 

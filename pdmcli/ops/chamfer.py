@@ -1,4 +1,4 @@
-"""Chamfer distance and F-score between point clouds, in the reference convention (DESIGN §5).
+"""Chamfer distance and F-score between point clouds, in the reference convention (docs/design.md §5).
 
 Convention (so numbers compare with the published tables):
 
@@ -9,7 +9,7 @@ Convention (so numbers compare with the published tables):
 * ``f_score``: precision = share of predicted points (``x``) whose squared NN distance to the ground truth
   (``y``) is ``< threshold`` (0.01, applied to the *squared* distance as the reference does), recall the same
   from ``y`` to ``x``, ``F = 2PR / (P + R)`` (0 when both are 0).
-* DESIGN §5 mean-centres both clouds before scoring. The functions here take ``center=False`` by default (a
+* docs/design.md §5 mean-centres both clouds before scoring. The functions here take ``center=False`` by default (a
   plain metric); the evaluation code should call ``chamfer_and_f_score(pred, gt, center=True,
   backend="kdtree")`` on CPU (or ``backend="torch"`` on a GPU) and multiply ``chamfer`` by 1000 when reporting.
 
@@ -70,7 +70,7 @@ def _check(x: torch.Tensor, y: torch.Tensor, backend: str) -> None:
 
 
 def center_clouds(x: torch.Tensor) -> torch.Tensor:
-    """x: (B, N, 3) -> each cloud minus its own mean (DESIGN §5 centres both clouds before scoring)."""
+    """x: (B, N, 3) -> each cloud minus its own mean (docs/design.md §5 centres both clouds before scoring)."""
     return x - x.mean(dim=1, keepdim=True)
 
 

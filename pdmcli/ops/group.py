@@ -1,7 +1,7 @@
 """Gathering points by index and grouping them into local patches (FPS centres + KNN neighbourhoods).
 
 ``gather_points`` replaces ``pointnet2_ops.gather_operation`` / PyTorch3D ``knn_gather``; ``group`` builds the
-patches the PDM tokenizer embeds (DESIGN §3: 128 centres, 32 neighbours each).
+patches the PDM tokenizer embeds (docs/design.md §3: 128 centres, 32 neighbours each).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Inverse-distance interpolation of features from a sparse set of points to a dense one.
 
 PointNet++ feature propagation (``three_nn`` + ``three_interpolate`` of ``pointnet2_ops``), used by HFINet
-(DESIGN §3.5) to carry token features from the S group centres back to all N points. Weights are the inverse
+(docs/design.md §3.5) to carry token features from the S group centres back to all N points. Weights are the inverse
 *squared* distances ``1 / (d^2 + eps)`` of the k nearest sources, normalised to sum to 1.
 """
 

@@ -5,7 +5,7 @@ process and K data-parallel processes draw the same numbers, and a resumed run d
 run would have drawn, without any RNG state to carry.
 
 Point clouds are used as stored: the preprocessed clouds are already normalised (split-wide mean and std for
-R2N2, per shape for Pix3D, DESIGN §2), and the reference does not re-centre each object before noising, which
+R2N2, per shape for Pix3D, docs/design.md §2), and the reference does not re-centre each object before noising, which
 would also break the camera that maps the normalised cloud onto the image.
 """
 

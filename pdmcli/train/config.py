@@ -1,4 +1,4 @@
-"""The ``train:`` config section. Defaults are the reference hyper-parameters (DESIGN §4).
+"""The ``train:`` config section. Defaults are the reference hyper-parameters (docs/design.md §4).
 
 No torch import here. The random seed is the run's top-level ``seed`` (42 by default).
 

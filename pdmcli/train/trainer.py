@@ -1,4 +1,4 @@
-"""The training loop: ε-MSE on ``x_t = sqrt(ᾱ_t) x_0 + sqrt(1 - ᾱ_t) ε`` (paper §3.4, DESIGN §4).
+"""The training loop: ε-MSE on ``x_t = sqrt(ᾱ_t) x_0 + sqrt(1 - ᾱ_t) ε`` (paper §3.4, docs/design.md §4).
 
 What a :class:`Trainer` owns, and why it resumes exactly
 ---------------------------------------------------------

@@ -36,12 +36,14 @@ class Figure:
 
 @dataclass
 class Section:
-    """A titled block: optional metrics (a metrics.json dict, rendered as a table), then figures."""
+    """A titled block: optional metrics (a metrics.json dict, rendered as a table), optional sample sets
+    ({set name: metrics.json}, rendered side by side, one row per set), then figures."""
 
     title: str
     figures: list[Figure] = field(default_factory=list)
     metrics: Mapping[str, Any] | None = None
     note: str = ""
+    sets: Mapping[str, Mapping[str, Any]] | None = None
 
 
 def _num(v: Any, digits: int) -> str:
@@ -76,6 +78,30 @@ def metrics_table_html(metrics: Mapping[str, Any]) -> str:
     return "\n".join(out)
 
 
+def sets_table_html(sets: Mapping[str, Mapping[str, Any]]) -> str:
+    """One row per sample set (then the mean-shape and chance rows of the first set that has them): CD↓ and
+    F1↑ per category and of the class mean, so sampler variants (direct vs DWS, DDPM vs DDIM) compare at a
+    glance."""
+    e = html.escape
+    cats = sorted({c for m in sets.values() for c in m.get("per_category", {})})
+    head = ["sample set"] + [f"{c} {k}" for c in cats + ["mean"] for k in ("CD↓", "F1↑")]
+    out = ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
+
+    def row(label: str, m: Mapping[str, Any], cls: str = "") -> str:
+        groups = [m.get("per_category", {}).get(c) or {} for c in cats] + [m.get("class_mean") or {}]
+        cells = [e(label)] + [v for g in groups for v in (_num(g.get("cd"), 2), _num(g.get("f1"), 3))]
+        attr = f' class="{cls}"' if cls else ""
+        return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
+
+    out += [row(str(n), m) for n, m in sets.items()]
+    for key, label in (("baseline", "mean shape"), ("chance", "chance")):
+        ref = next((m[key] for m in sets.values() if m.get(key)), None)
+        if ref:
+            out.append(row(label, ref, "baseline"))
+    out.append("</table>")
+    return "\n".join(out)
+
+
 def render_report(title: str, sections: Sequence[Section]) -> str:
     """The page's HTML text."""
     e = html.escape
@@ -85,6 +111,8 @@ def render_report(title: str, sections: Sequence[Section]) -> str:
         parts.append(f"<h2>{e(sec.title)}</h2>")
         if sec.note:
             parts.append(f"<p>{e(sec.note)}</p>")
+        if sec.sets:
+            parts.append(sets_table_html(sec.sets))
         if sec.metrics:
             parts.append(metrics_table_html(sec.metrics))
         for fig in sec.figures:

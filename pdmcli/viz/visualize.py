@@ -1,5 +1,8 @@
 """Everything ``pdm visualize`` draws for a run, written under ``RUN/viz/``.
 
+Each split shows one sample set (``sets[split]``; default the newest, see :meth:`RunDir.newest_sample_set`), and
+its report section lists every evaluated set of the split side by side.
+
 Per split (``RUN/viz/<split>/``): ``grid.png`` (input | reconstruction | ground truth for ``n_objects``
 test objects, picked round-robin over categories in sample order), ``turntable_<uid>.gif`` for the first
 ``turntables`` of them, ``cd_hist.png`` when the split has been evaluated, ``curves_recon.png`` from
@@ -75,30 +78,40 @@ def _load_npz(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
         return None, None
 
 
-def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, log: Log | None = None) -> Section:
-    """Draw one split's pictures; returns its section of the report (paths relative to ``RUN/viz``)."""
+def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | None = None,
+                    log: Log | None = None) -> Section:
+    """Draw one split's pictures from sample set ``name`` (default: the newest); returns its section of the
+    report (paths relative to ``RUN/viz``)."""
     from ..eval.evaluate import load_json, read_cloud_safe, sample_entries
     from . import curves
     from .grid import GridItem, render_grid, save_png
     from .turntable import save_turntable
 
+    from ..rundir import RunDir
+    from ..samplesets import LEGACY_NAME
+
     run_dir = Path(run_dir)
+    rd = RunDir(run_dir)
     viz = run_dir / "viz"
     out = viz / split
-    samples_dir = run_dir / split / "samples"
+    name = name or rd.newest_sample_set(split) or LEGACY_NAME
+    samples_dir = rd.samples_dir(split, name)
     sample_index = load_json(samples_dir / "index.json", "sample index",
-                             f"run `pdm sample --run {run_dir} --split {split}` first")
+                             f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
     data_index = load_json(run_dir / "data" / "index.json", "data index",
                            f"run `pdm preprocess --run {run_dir}` first")
     data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
     entries = sample_entries(sample_index)
     if not entries:
         raise DataError(f"sample index {samples_dir / 'index.json'} lists no samples; rerun `pdm sample`")
-    eval_dir = run_dir / split / "eval"
+    eval_dir = rd.set_eval_files(split, name)
     scores = _read_per_object(eval_dir / "per_object.csv")
     metrics = json.loads((eval_dir / "metrics.json").read_text(encoding="utf-8")) \
         if (eval_dir / "metrics.json").is_file() else None
-    sec = Section(title=f"split {split}", metrics=metrics,
+    summary = rd.eval_dir(split) / "metrics.json"
+    others = (json.loads(summary.read_text(encoding="utf-8")).get("sets") or {}) if summary.is_file() else {}
+    sec = Section(title=f"split {split} · samples {name}", metrics=metrics,
+                  sets=others if len(others) > 1 else None,
                   note="" if metrics else f"not evaluated yet: run `pdm eval --run {run_dir} --split {split}`")
 
     items, clouds = [], []
@@ -152,13 +165,15 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, log: Log | Non
     return sec
 
 
-def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: Log | None = None) -> dict[str, Any]:
-    """Draw every split in ``splits`` and the prior's curves, then write ``RUN/viz/index.html``."""
+def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: Log | None = None,
+                  sets: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Draw every split in ``splits`` (the sample set ``sets[split]``, default the newest) and the prior's
+    curves, then write ``RUN/viz/index.html``."""
     from . import curves
 
     run_dir = Path(run_dir)
     viz = run_dir / "viz"
-    sections = [visualize_split(run_dir, s, cfg, log=log) for s in splits]
+    sections = [visualize_split(run_dir, s, cfg, name=(sets or {}).get(s), log=log) for s in splits]
     prior = read_jsonl(run_dir / "prior" / "metrics.jsonl")
     if prior:
         try:

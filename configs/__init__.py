@@ -1,0 +1,1 @@
+"""The YAML presets (``--config NAME``), installed as the package data of ``pdmcli.presets``."""

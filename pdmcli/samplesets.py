@@ -1,0 +1,49 @@
+"""Named sample sets: what a set of a split's samples is called, and which names are allowed.
+
+``pdm sample`` writes each sampler configuration to its own folder ``RUN/<split>/samples/<NAME>/`` (clouds and
+``index.json``), so direct and DWS samples, or DDPM and DDIM ones, live side by side and resume on their own.
+
+The default name is derived from the settings that pick the sampler (:func:`default_name`):
+
+* ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
+* ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
+* ``-dws`` when the prior is fused in (DWS requested and ``RUN/prior`` holds a checkpoint), ``-dws-paper`` for
+  the paper's DWS schedule instead of the reference one.
+
+Other settings (seed, timestep spacing, the DWS window/milestones) are not part of the name: changing one under
+the same name is refused by the runner like any changed config, and ``--name`` gives the variant its own set.
+
+A run written before sets existed keeps its samples directly under ``RUN/<split>/samples/`` (with its
+``index.json``); that folder is read as one set named :data:`LEGACY_NAME`, without moving any file.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from .errors import UserError
+
+#: The name of the set stored directly in ``RUN/<split>/samples/`` by versions without named sets.
+LEGACY_NAME = "default"
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def default_name(sample_cfg: Any, num_train_steps: int, dws: bool) -> str:
+    """The set name of a ``sample:`` config (see the module docstring). ``dws``: whether the prior is used."""
+    name = f"{sample_cfg.sampler}{sample_cfg.resolved_steps(num_train_steps)}"
+    if sample_cfg.sampler == "ddim" and sample_cfg.eta:
+        name += f"-eta{sample_cfg.eta:g}"
+    if dws:
+        name += "-dws" if sample_cfg.dws_schedule == "reference" else f"-dws-{sample_cfg.dws_schedule}"
+    return name
+
+
+def check_name(name: str) -> str:
+    """``name`` when it is a valid set name (one folder name: letters, digits, ``.``, ``_``, ``-``, at most 64
+    characters, not starting with a dot or dash); a UserError otherwise."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise UserError(f"--name {name!r} is not a sample-set name; use letters, digits, '.', '_' or '-' "
+                        "(at most 64, starting with a letter or digit), e.g. --name ddim50-dws")
+    return name

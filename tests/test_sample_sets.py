@@ -1,0 +1,157 @@
+"""Named sample sets through the real command line: the default names, DWS and direct sets side by side
+(sampled without --force, scored together with the numbers each set gets alone), a named set that resumes on
+its own, an old-layout run (samples directly in ``<split>/samples/``) that still evaluates, and
+``pdm visualize --name``."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pdmcli.cli import run_cli
+from pdmcli.rundir import RunDir
+
+#: Fast eval settings: the reference rows are not what these tests are about.
+EVAL = ["--set", "eval.baseline=false"]
+#: The sampler of every set here, given explicitly: the shared trained run's stored config is not ours to rely on
+#: (other test modules sample it with other settings).
+SAMPLER = ["--set", "sample.sampler=ddim", "--set", "sample.steps=10"]
+
+
+def _copy_trained(dst: Path) -> Path:
+    from test_sample import build_trained_run
+
+    src = build_trained_run()
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".lock", "samples", "eval", "viz"))
+    # The copy's manifest must not claim the source's sample/eval entries (their files were left out).
+    man = json.loads((dst / "manifest.json").read_text())
+    man["stages"] = {k: v for k, v in man["stages"].items() if not k.startswith(("sample:", "eval:", "visualize"))}
+    (dst / "manifest.json").write_text(json.dumps(man))
+    return dst
+
+
+def _pdm(*argv) -> None:
+    assert run_cli([str(a) for a in argv] + ["--quiet"]) == 0, argv
+
+
+def _clouds(d: Path) -> dict[str, np.ndarray]:
+    from pdmcli.geometry.pointcloud import read_cloud
+
+    idx = json.loads((d / "index.json").read_text())
+    return {e["uid"]: read_cloud(d / e["file"]) for e in idx["objects"]}
+
+
+@pytest.fixture(scope="module")
+def two_sets(tmp_path_factory) -> SimpleNamespace:
+    """A trained run sampled twice at 100pct, with DWS and then with --no-dws, and evaluated (every set)."""
+    run = _copy_trained(tmp_path_factory.mktemp("sets") / "run")
+    _pdm("sample", "--run", run, "--split", "100pct", *SAMPLER)
+    _pdm("sample", "--run", run, "--split", "100pct", "--no-dws", *SAMPLER)  # no --force: a second set
+    _pdm("eval", "--run", run, "--split", "100pct", *EVAL)
+    return SimpleNamespace(run=run, rd=RunDir(run))
+
+
+def test_default_names_follow_the_sampler_settings():
+    from pdmcli.diffusion.config import SampleConfig
+    from pdmcli.errors import UserError
+    from pdmcli.samplesets import check_name, default_name
+
+    assert default_name(SampleConfig(), 1000, dws=True) == "ddpm1000-dws"
+    assert default_name(SampleConfig(sampler="ddim"), 1000, dws=False) == "ddim50"
+    assert default_name(SampleConfig(sampler="ddim", steps=100, eta=1.0), 1000, dws=True) == "ddim100-eta1-dws"
+    assert default_name(SampleConfig(sampler="ddim", steps=100, eta=0.5, dws_schedule="paper"), 1000,
+                        dws=True) == "ddim100-eta0.5-dws-paper"
+    assert default_name(SampleConfig(steps=5000), 1000, dws=False) == "ddpm1000"  # capped like the sampler
+    assert check_name("ddim50-dws") == "ddim50-dws"
+    for bad in ("../x", ".hidden", "a/b", "", "x" * 65, "-x"):
+        with pytest.raises(UserError):
+            check_name(bad)
+
+
+def test_dws_and_direct_sets_coexist_and_are_scored_side_by_side(two_sets, tmp_path):
+    rd = two_sets.rd
+    assert rd.sample_sets("100pct") == ["ddim10-dws", "ddim10"]  # oldest first
+    dws = json.loads(rd.sample_index_path("100pct", "ddim10-dws").read_text())
+    direct = json.loads(rd.sample_index_path("100pct", "ddim10").read_text())
+    assert dws["dws"] is True and direct["dws"] is False and dws["name"] == "ddim10-dws"
+    a, b = _clouds(rd.samples_dir("100pct", "ddim10-dws")), _clouds(rd.samples_dir("100pct", "ddim10"))
+    assert a.keys() == b.keys() and any(np.abs(a[k] - b[k]).max() > 1e-3 for k in a)  # the first set survived
+    summary = json.loads((rd.eval_dir("100pct") / "metrics.json").read_text())
+    assert set(summary["sets"]) == {"ddim10-dws", "ddim10"} and summary["set"] == "ddim10"  # newest is main
+    assert summary["class_mean"] == summary["sets"]["ddim10"]["class_mean"]
+    assert summary["sets"]["ddim10-dws"]["class_mean"]["cd"] != summary["sets"]["ddim10"]["class_mean"]["cd"]
+    table = (rd.eval_dir("100pct") / "table.md").read_text()
+    assert "| ddim10-dws |" in table and "| ddim10 |" in table
+    # Each set scored alone, in a run holding only that set, gives the same numbers.
+    for name in ("ddim10-dws", "ddim10"):
+        alone = _copy_trained(tmp_path / name / "run")
+        shutil.copytree(rd.samples_dir("100pct", name), RunDir(alone).samples_dir("100pct", name))
+        _pdm("eval", "--run", alone, "--split", "100pct", "--name", name, *EVAL)
+        one = json.loads((RunDir(alone).eval_dir("100pct", name) / "metrics.json").read_text())
+        both = summary["sets"][name]
+        assert one["n_scored"] == both["n_scored"] > 0
+        for cat, g in one["per_category"].items():
+            assert g["cd"] == pytest.approx(both["per_category"][cat]["cd"], rel=1e-9)
+            assert g["f1"] == pytest.approx(both["per_category"][cat]["f1"], rel=1e-9)
+    # Rerunning an eval that is done changes nothing (every set skipped, the summary left as it was).
+    before = (rd.eval_dir("100pct") / "metrics.json").stat().st_mtime_ns
+    _pdm("eval", "--run", two_sets.run, "--split", "100pct", *EVAL)
+    assert (rd.eval_dir("100pct") / "metrics.json").stat().st_mtime_ns == before
+
+
+def test_a_named_set_resumes_on_its_own_and_equals_an_uninterrupted_one(two_sets):
+    run, rd = two_sets.run, two_sets.rd
+    d = rd.samples_dir("100pct", "ddim10-dws")
+    whole = _clouds(d)
+    other = {p.name: p.stat().st_mtime_ns for p in rd.samples_dir("100pct", "ddim10").iterdir()}
+    idx = json.loads((d / "index.json").read_text())
+    lost = idx["objects"][0]["file"]
+    (d / lost).unlink()
+    rd.update_stage("sample:100pct:ddim10-dws", status="interrupted")
+    _pdm("sample", "--run", run, "--split", "100pct", "--dws", *SAMPLER)
+    resumed = _clouds(d)
+    assert resumed.keys() == whole.keys()
+    for k in whole:
+        np.testing.assert_allclose(resumed[k], whole[k], rtol=0, atol=1e-5)
+    assert {p.name: p.stat().st_mtime_ns for p in rd.samples_dir("100pct", "ddim10").iterdir()} == other
+
+
+def test_visualize_draws_the_newest_set_or_the_named_one(two_sets):
+    run, rd = two_sets.run, two_sets.rd
+    newest = rd.newest_sample_set("100pct")  # the resume test may have rewritten the DWS set's index
+    older = next(n for n in rd.sample_sets("100pct") if n != newest)
+    viz = ["--set", "viz.gif_frames=2", "--set", "viz.image_size=48", "--set", "viz.turntables=0"]
+    _pdm("visualize", "--run", run, "--split", "100pct", "--n", "2", *viz)
+    page = (run / "viz" / "index.html").read_text()
+    assert f"split 100pct · samples {newest}</h2>" in page
+    assert "<td>ddim10-dws</td>" in page and "<td>ddim10</td>" in page  # every set, side by side
+    _pdm("visualize", "--run", run, "--split", "100pct", "--n", "2", "--name", older, *viz)  # no --force
+    assert f"split 100pct · samples {older}</h2>" in (run / "viz" / "index.html").read_text()
+
+
+def test_old_layout_run_still_evaluates_as_the_default_set(two_sets, tmp_path):
+    """A run written before named sets: clouds and index.json directly in <split>/samples/. It is scored as
+    the set ``default`` without moving a file, with the numbers of the same clouds in a named set."""
+    run = _copy_trained(tmp_path / "old" / "run")
+    src = two_sets.rd.samples_dir("100pct", "ddim10")
+    shutil.copytree(src, run / "100pct" / "samples")
+    legacy = json.loads((run / "100pct" / "samples" / "index.json").read_text())
+    legacy.pop("name")  # the old index had no name
+    (run / "100pct" / "samples" / "index.json").write_text(json.dumps(legacy))
+    files = sorted(p.name for p in (run / "100pct" / "samples").iterdir())
+    rd = RunDir(run)
+    assert rd.sample_sets("100pct") == ["default"] and rd.samples_dir("100pct", "default") == run / "100pct" / "samples"
+    _pdm("eval", "--run", run, "--split", "100pct", *EVAL)
+    assert sorted(p.name for p in (run / "100pct" / "samples").iterdir()) == files  # nothing moved
+    got = json.loads((rd.eval_dir("100pct", "default") / "metrics.json").read_text())
+    want = json.loads((two_sets.rd.eval_dir("100pct", "ddim10") / "metrics.json").read_text())
+    assert got["n_scored"] == want["n_scored"] > 0
+    assert got["class_mean"]["cd"] == pytest.approx(want["class_mean"]["cd"], rel=1e-9)
+    assert json.loads((rd.eval_dir("100pct") / "metrics.json").read_text())["set"] == "default"
+    # A new set beside the old one needs no --force either; the name "default" stays the old set's.
+    assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--name", "default", "--quiet"]) == 2
