@@ -168,10 +168,7 @@ def scan_states(delta: torch.Tensor, A: torch.Tensor, x: torch.Tensor) -> torch.
     x = x.reshape(batch, channels, num_chunks, chunk, states)
     h = decay * torch.cumsum(x / decay, dim=3)                     # chunk-local states (zero at chunk start)
     if num_chunks > 1:
-        carried = [h.new_zeros(batch, channels, states)]           # state entering each chunk
-        for c in range(1, num_chunks):
-            carried.append(h[:, :, c - 1, -1] + decay[:, :, c - 1, -1] * carried[-1])
-        h = h + decay * torch.stack(carried, dim=2)[:, :, :, None, :]
+        h = _carry_across_chunks(h, decay)
     h = h.reshape(batch, channels, num_chunks * chunk, states)
     return h[:, :, :length] if pad else h
 
@@ -201,13 +198,19 @@ def _scan_states_sync_free(delta: torch.Tensor, A: torch.Tensor, x: torch.Tensor
     for t in range(1, chunk):                                           # all chunks at once
         torch.addcmul(x[:, :, :, t], decay[:, :, :, t], h[:, :, :, t - 1], out=h[:, :, :, t])
     if num_chunks > 1:
-        through = torch.cumprod(decay, dim=3)                           # decay from the chunk start to t
-        carried = [h.new_zeros(batch, channels, states)]                # state entering each chunk
-        for c in range(1, num_chunks):
-            carried.append(h[:, :, c - 1, -1] + through[:, :, c - 1, -1] * carried[-1])
-        h = h + through * torch.stack(carried, dim=2)[:, :, :, None, :]
+        h = _carry_across_chunks(h, torch.cumprod(decay, dim=3))      # decay from the chunk start to t
     h = h.reshape(batch, channels, num_chunks * chunk, states)
     return h[:, :, :length] if pad else h
+
+
+def _carry_across_chunks(h: torch.Tensor, through: torch.Tensor) -> torch.Tensor:
+    """Chunk-local states h (B, D, c, T, N), each chunk started from zero, plus the state carried in from the
+    chunks before: ``through`` (B, D, c, T, N) is the decay from a chunk's start to each step. A short loop over
+    the c chunks."""
+    carried = [h.new_zeros(h.shape[0], h.shape[1], h.shape[4])]      # state entering each chunk
+    for c in range(1, h.shape[2]):
+        carried.append(h[:, :, c - 1, -1] + through[:, :, c - 1, -1] * carried[-1])
+    return h + through * torch.stack(carried, dim=2)[:, :, :, None, :]
 
 
 def _chunk_length(delta: torch.Tensor, A: torch.Tensor, limit: float) -> int:
