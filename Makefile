@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench gpu-check clean-venv
+.PHONY: setup demo test test-quick test-reversed bench gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -23,11 +23,20 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# The quick lane: everything but the tests marked slow (whole pipelines, worker processes, the wheel).
+test-quick: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+# The whole suite last test first (tests/conftest.py's --reverse-order): a test that passes only after
+# another has run fails here. Add `-m "not slow"` through PYTEST_ARGS for the quick lane reversed.
+test-reversed: $(STAMP)
+	$(BIN)/python -m pytest -p no:randomly --reverse-order $(PYTEST_ARGS)
+
 # Every bench script in quick mode (< 10 min on 2 shared CPU cores; full sizes: see docs/benchmarks.md).
 # One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
 	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
-	for script in ops data model flops train sampling bench_eval_viz learn; do \
+	for script in ops data model flops train cpu_step sampling bench_eval_viz learn; do \
 	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
 	done
 

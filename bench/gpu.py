@@ -376,7 +376,7 @@ def make_train_step(cfg, device, batch: dict, *, precision: str = "bf16"):
     import torch
 
     from pdmcli.diffusion.config import DiffusionConfig
-    from pdmcli.diffusion.schedulers import DDPMScheduler
+    from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.models.pdm import build_model
     from pdmcli.train.batches import draw_training_noise
     from pdmcli.train.config import TrainConfig
@@ -387,8 +387,7 @@ def make_train_step(cfg, device, batch: dict, *, precision: str = "bf16"):
     tc, dc = TrainConfig(), DiffusionConfig()
     torch.manual_seed(0)
     model = build_model(cfg).to(device)
-    sched = DDPMScheduler(num_train_steps=dc.num_train_steps, beta_start=dc.beta_start, beta_end=dc.beta_end,
-                          schedule=dc.schedule, variance=dc.variance, prediction_type=dc.prediction)
+    sched = make_scheduler(dc)
     objective = DenoisingObjective(model, sched, "image", False).train()
     opt = build_optimizer(model, tc.lr, tc.betas, tc.weight_decay)
     lr_schedule = WarmupCosine(opt, tc.warmup_steps, 100_000, tc.min_lr_ratio)

@@ -109,7 +109,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     import torch
 
     from pdmcli.data.dataset import collate
-    from pdmcli.diffusion.schedulers import DDPMScheduler
+    from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.models.pdm import build_model, count_parameters
     from pdmcli.train.batches import draw_training_noise
     from pdmcli.train.optim import WarmupCosine, build_optimizer, clip_grad_norm
@@ -118,7 +118,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.model)
     d = cfg.diffusion
-    sched = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule, prediction_type=d.prediction)
+    sched = make_scheduler(d)
     objective = DenoisingObjective(model, sched, cfg.model.conditioning, cfg.model.num_categories > 0)
     opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
     lr_schedule = WarmupCosine(opt, cfg.train.warmup_steps, steps, cfg.train.min_lr_ratio)

@@ -181,11 +181,11 @@ def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | N
     import torch
 
     from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.data.splits import parse_fraction
     from pdmcli.eval.baseline import points_like
-    from pdmcli.eval.evaluate import split_fraction
     from pdmcli.eval.metrics import score_clouds
 
-    train = PointCloudDataset(data_dir, "train", fraction=split_fraction(split))
+    train = PointCloudDataset(data_dir, "train", fraction=parse_fraction(split))
     test = PointCloudDataset(data_dir, "test")
 
     def features(ds) -> torch.Tensor:

@@ -56,9 +56,11 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     from _pipeline import link, pdm, read_json, set_args
 
     from pdmcli.rundir import RunDir
+    from pdmcli.sampleindex import read_sample_index
 
     run, scratch = Path(run).resolve(), Path(scratch)
-    has_prior = (run / "prior" / "checkpoints").is_dir()
+    src = RunDir(run)
+    has_prior = src.prior.checkpoints.is_dir()
     rows: list[SamplerRow] = []
     common_uids: list[str] | None = None
     pending = []
@@ -67,25 +69,26 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
         for dws in ((False, True) if has_prior else (False,)):
             name = f"{spec}{' + DWS' if dws else ''}"
             d = scratch / f"{spec}{'-dws' if dws else ''}"
-            link(run / "data", d / "data")
-            link(run / split / "recon", d / split / "recon")
+            rd = RunDir(d)
+            link(src.data.path, rd.data.path)
+            link(src.recon(split).path, rd.recon(split).path)
             if dws:
-                link(run / "prior", d / "prior")
+                link(src.prior.path, rd.prior.path)
             k = ddpm_limit if kind == "ddpm" else limit
-            cfg = ["--config", run / "config.yaml", *set_args([f"device={device}", "sample.batch_size=1",
+            cfg = ["--config", src.config_path, *set_args([f"device={device}", "sample.batch_size=1",
                                                                *overrides])]
             pdm(["sample", "--run", d, "--split", split, "--sampler", kind, "--steps", steps,
                  "--dws" if dws else "--no-dws", "--limit", k, *cfg], log=log)
             pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
-            rd = RunDir(d)
             sample_set = rd.newest_sample_set(split)  # each scratch run holds this one set
-            m = read_json(rd.eval_dir(split, sample_set) / "metrics.json")
+            m = read_json(rd.eval_files(split, sample_set).metrics)
             if kind == "ddpm" and common_uids is None:
-                common_uids = [e["uid"] for e in read_json(rd.sample_index_path(split, sample_set))["objects"]]
-            pending.append((name, rd.eval_dir(split, sample_set), m))
-    for name, eval_dir, m in pending:
+                index = read_sample_index(rd.sample_index_path(split, sample_set), fix="rerun the benchmark")
+                common_uids = [r.uid for r in index.rows]
+            pending.append((name, rd.eval_files(split, sample_set), m))
+    for name, eval_files, m in pending:
         eff = m["efficiency"]
-        cdc, f1c = _subset_means(eval_dir / "per_object.csv", common_uids or [])
+        cdc, f1c = _subset_means(eval_files.per_object, common_uids or [])
         rows.append(SamplerRow(name, eff["nfe_per_sample"], eff["seconds_per_sample_median"], m["n_scored"],
                                m["mean"]["cd"], m["mean"]["f1"], cdc, f1c))
     return rows

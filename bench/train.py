@@ -37,7 +37,8 @@ def presets():
 def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> float:
     import torch
 
-    from pdmcli.diffusion.schedulers import DDPMScheduler
+    from pdmcli.diffusion.config import DiffusionConfig
+    from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
     from pdmcli.models.pdm import build_model
     from pdmcli.train.optim import build_optimizer, clip_grad_norm
@@ -45,7 +46,7 @@ def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> floa
 
     torch.manual_seed(0)
     model = build_model(cfg).to(device)
-    obj = DenoisingObjective(model, DDPMScheduler(), "image", False)
+    obj = DenoisingObjective(model, make_scheduler(DiffusionConfig()), "image", False)
     opt = build_optimizer(model, 1e-3, (0.95, 0.999), 0.05)
     amp = resolve_precision("auto", device)
     cam = camera_from_r2n2(30.0, 25.0, 0.8)

@@ -1,7 +1,8 @@
 """The ``pdm`` command line: a Typer app whose sub-commands are the discovered stages.
 
-Built-in commands: ``pdm stages`` (every stage and the distribution it came from) and ``pdm status --run DIR``
-(the run's manifest). Everything else comes from the entry-point group ``pdmcli.stages``.
+Built-in commands: ``pdm stages`` (every stage and one-shot command, and the distribution it came from) and
+``pdm status --run DIR`` (the run's manifest). Everything else comes from the entry-point group ``pdmcli.stages``:
+run-directory :class:`~pdmcli.stage.Stage` objects and one-shot :class:`~pdmcli.stage.Command` objects alike.
 
 Errors: a :class:`~pdmcli.errors.UserError` prints one line and exits with code 2 (``--debug`` shows the
 traceback); usage errors exit 2 as usual; ``--quiet``/``--verbose``/``--debug`` are accepted anywhere.
@@ -56,16 +57,19 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
             typer.echo(ctx.get_help())
             raise typer.Exit(0)
 
-    @app.command("stages", help="List every stage with the distribution it came from.\n\nExample: pdm stages")
+    @app.command("stages", help="List every stage and one-shot command with the distribution it came from."
+                                "\n\nExample: pdm stages")
     def _stages(ctx: typer.Context) -> None:
         ui = _ui(ctx)
-        table = Table(title="pdm stages")
-        for col in ("command", "distribution", "entry point", "reads", "writes", "summary"):
+        table = Table(title="pdm stages (stage: runs in a run directory, resumable; command: one-shot)")
+        for col in ("command", "kind", "distribution", "entry point", "reads", "writes", "summary"):
             table.add_column(col)
-        for d in sorted(stages, key=lambda d: d.stage.name):
+        # Run-directory stages first, then the one-shot commands; by name within each kind.
+        for d in sorted(stages, key=lambda d: (d.kind != "stage", d.stage.name)):
             s = d.stage
-            table.add_row(s.name, d.distribution, d.entry_point, ", ".join(s.reads) or "-",
-                          ", ".join(s.writes) or "-", s.help)
+            table.add_row(s.name, d.kind, d.distribution, d.entry_point,
+                          ", ".join(getattr(s, "reads", ())) or "-", ", ".join(getattr(s, "writes", ())) or "-",
+                          s.help)
         ui.console.print(table)
         for b in broken:
             ui.warn(f"stage '{b.name}' from distribution '{b.distribution}' failed to load: {b.error}")

@@ -49,9 +49,9 @@ def available(plan: dict[str, Any]) -> bool:
 def destination(run_dir: Path, name: str, step: int) -> Path:
     """Where ``pdm train`` keeps model ``name``'s checkpoint of ``step`` in ``run_dir``."""
     from .checkpoint import checkpoint_path
+    from .rundir import RunDir
 
-    folder = run_dir / ("prior" if name == "prior" else f"{name}/recon") / "checkpoints"
-    return checkpoint_path(folder, step)
+    return checkpoint_path(RunDir(run_dir).model(name, prior=name == "prior").checkpoints, step)
 
 
 def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:

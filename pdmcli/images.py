@@ -16,8 +16,10 @@ What is checked, in order, for :func:`load_image`:
    same rule Pillow applies to 16-bit RGB PNGs), grayscale / palette / CMYK / bilevel are converted with
    Pillow's conversions, a palette image with a transparent index keeps that transparency in ``"RGBA"``.
 
-EXIF orientation is deliberately *not* applied: dataset annotations (Pix3D's bbox, img_size) refer to the
-stored pixel grid.
+EXIF orientation is deliberately *not* applied by :func:`load_image`: dataset annotations (Pix3D's bbox,
+img_size) refer to the stored pixel grid. :func:`load_photo` (a user's photo, for ``pdm reconstruct``) runs the
+same checks, then applies it (``PIL.ImageOps.exif_transpose``: the pixels as a viewer shows them; an unreadable
+EXIF block counts as no orientation) and reports whether the file has an alpha channel.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -132,14 +135,76 @@ def load_image(path: str | os.PathLike, *, mode: str = "RGB", max_pixels: int = 
 
 
 def _load(path: Path, mode: str, max_pixels: int, min_side: int, what: str) -> np.ndarray:
+    return _load_full(path, mode, max_pixels, min_side, what)[0]
+
+
+def _load_full(path: Path, mode: str, max_pixels: int, min_side: int, what: str,
+               orient: bool = False) -> tuple[np.ndarray, bool, int]:
+    """Checks 1-6 (+ the EXIF orientation when ``orient``) -> (pixels, source has alpha, EXIF orientation)."""
     im = _open_checked(path, max_pixels, min_side, what)
     try:
         _decode(im, path, what)
-        out = _to_mode(im, mode, path, what)
-        arr = np.asarray(out, dtype=np.uint8).copy()
+        # Alpha as a channel, or as a transparent palette index / colour key (PNG tRNS), which "RGBA" turns into
+        # alpha; 16-bit grey's colour key is not kept (the rescaling above goes through a new image).
+        has_alpha = im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or (
+            "transparency" in im.info and im.mode in ("P", "L", "RGB"))
+        orientation = 1
+        src = im
+        if orient:
+            orientation, src = _exif_oriented(im)
+        try:
+            out = _to_mode(src, mode, path, what)
+            arr = np.asarray(out, dtype=np.uint8).copy()
+        finally:
+            if src is not im:
+                src.close()
     finally:
         im.close()
-    return arr
+    return arr, has_alpha, orientation
+
+
+def _exif_oriented(im) -> tuple[int, Any]:
+    """(EXIF orientation 1-8, the image turned upright). An unreadable or out-of-range tag counts as 1."""
+    from PIL import ImageOps
+
+    try:
+        orientation = int(im.getexif().get(0x0112, 1))
+    except Exception:  # a malformed EXIF block: metadata, not pixels; the photo stays as stored
+        return 1, im
+    if orientation not in range(2, 9):
+        return 1, im
+    return orientation, ImageOps.exif_transpose(im)
+
+
+class Photo(NamedTuple):
+    """A user's photo as :func:`load_photo` reads it.
+
+    rgb: (H, W, 3) uint8, upright (EXIF orientation applied). alpha: (H, W) uint8, or None when the file has
+    no alpha channel (nor a transparent palette index / colour key). orientation: the EXIF orientation tag that
+    was applied (1 = none; 6 and 8 swap H and W)."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray | None
+    orientation: int
+
+    @property
+    def rgba(self) -> np.ndarray:
+        """(H, W, 4) uint8, alpha 255 where the file has none."""
+        a = self.alpha if self.alpha is not None else np.full(self.rgb.shape[:2], 255, np.uint8)
+        return np.concatenate([self.rgb, a[..., None]], axis=2)
+
+
+def load_photo(path: str | os.PathLike, *, max_pixels: int = DEFAULT_MAX_PIXELS,
+               min_side: int = DEFAULT_MIN_SIDE) -> Photo:
+    """Load a photo (JPEG, PNG, ..., any mode: 16-bit, grey, palette, CMYK) upright, with its alpha if any.
+
+    The checks and conversions of :func:`load_image` (``mode="RGBA"``), then the EXIF orientation (the module
+    docstring). Raises :class:`DataError` (one line) for every malformed input."""
+    if max_pixels <= 0 or min_side <= 0:
+        raise ValueError(f"max_pixels and min_side must be > 0, got {max_pixels}, {min_side}")
+    rgba, has_alpha, orientation = _load_full(Path(path), "RGBA", max_pixels, min_side, "image", orient=True)
+    alpha = np.ascontiguousarray(rgba[..., 3]) if has_alpha else None
+    return Photo(np.ascontiguousarray(rgba[..., :3]), alpha, orientation)
 
 
 def image_size(path: str | os.PathLike, *, max_pixels: int = DEFAULT_MAX_PIXELS,

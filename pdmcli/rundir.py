@@ -1,19 +1,59 @@
-"""The run directory: ``config.yaml``, ``manifest.json`` and one fcntl lock.
+"""The run directory: every artifact path of its layout, ``config.yaml``, ``manifest.json`` and one fcntl lock.
 
-Layout (see docs/architecture.md): ``RUN/config.yaml`` (the latest resolved config), ``RUN/manifest.json``
-(one entry per stage key: status running/done/failed/interrupted, the config hash it used, the config
-sections it saw, start/end time, outputs), ``RUN/.lock``. The lock is an ``fcntl.flock`` on ``RUN/.lock``:
-the kernel drops it when its process dies, so a lock file left by a dead process is simply taken over.
+This docstring is the one place that documents the whole layout; every path below has an accessor here, and
+the code builds no run-directory path from a literal elsewhere (``tests/test_rundir_layout.py`` checks that a
+run built by the CLI holds exactly the files these accessors name)::
 
-Sample sets and their evaluation (see :mod:`pdmcli.samplesets` for the names):
+    RUN/config.yaml                        config_path: the latest resolved config
+    RUN/manifest.json                      manifest_path: one entry per stage key (below)
+    RUN/.lock                              lock_path: the fcntl lock
+    RUN/data/                              data (a DataDir): pdm preprocess
+        index.json                           DataDir.index_path: the objects, their split and order
+        objects/<uid>.npz                    DataDir.objects_dir, record_path(uid) (record_file(uid) relative,
+                                             entry_path(index entry)): one record per sample (data/records.py)
+        datacard.json, datacard.md           DataDir.datacard_json / datacard_md
+        .preprocess_state.json, .work/       DataDir.state_path / work_dir: preprocessing's resume state
+    RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split>
+    RUN/prior/                             prior (a ModelDir): pdm train --prior (model(split, prior): either)
+        checkpoints/step-XXXXXXXX.pt         ModelDir.checkpoints (pdmcli/checkpoint.py names the files)
+        metrics.jsonl                        ModelDir.metrics: the training log
+        model.safetensors                    ModelDir.weights: the exported weights
+    RUN/<split>/samples/                   samples_root(split): the split's sample sets (sample_sets(split),
+                                           newest_sample_set(split); splits_with_samples() of the run)
+    RUN/<split>/samples/<NAME>/            samples_dir(split, name): pdm sample, one named sample set
+        index.json                           sample_index_path(split, name) (pdmcli/sampleindex.py)
+        <uid>.ply                            the clouds, named by the index's ``file`` fields
+    RUN/<split>/eval/<NAME>/               eval_files(split, name) (an EvalFiles; eval_dir(split, name) the
+                                           folder): pdm eval of one set
+        metrics.json, per_object.csv,        EvalFiles.metrics / per_object / table
+        table.md, scores.jsonl               EvalFiles.table / scores (the per-object score cache)
+    RUN/<split>/eval/<NAME>+mesh-<METHOD>/ mesh_eval_files(split, name, method) (mesh_eval_name(name, method)
+                                           the folder's name; mesh_evals(split, name) the methods done):
+                                           pdm eval --mesh, the same four files for the set's clouds meshed by
+                                           METHOD (poisson, ball-pivoting, alpha), cloud and mesh side by side
+    RUN/<split>/eval/                      eval_files(split): the split's summary: the main set's record
+        metrics.json, per_object.csv,        (the one evaluated last by name, else the newest) with every
+        table.md                             evaluated set side by side under ``sets``
+    RUN/eval/                              eval_summary_dir
+        summary.md, summary.json             run_summary_md / run_summary_json: every split side by side
+    RUN/viz/                               viz_dir: pdm visualize (the files: pdmcli/viz/visualize.py)
+        index.html                           viz_report
+        <split>/                             viz_split_dir(split)
+        viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 
-* ``RUN/<split>/samples/<NAME>/``: one named sample set, ``<uid>.ply`` clouds and ``index.json``; a run written
-  before sets existed has one set directly in ``RUN/<split>/samples/`` (read as the set ``default``);
-* ``RUN/<split>/eval/<NAME>/``: that set's ``metrics.json``, ``per_object.csv``, ``table.md`` and score cache
-  ``scores.jsonl``;
-* ``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``: the split's summary: the main set's record
-  (the one evaluated last by name, else the newest) with every evaluated set side by side under ``sets``;
-* ``RUN/eval/summary.{md,json}``: every split side by side.
+``<split>`` is a training fraction (``10pct``, any ``Npct``); ``<NAME>`` a sample-set name
+(:mod:`pdmcli.samplesets`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
+runner's ``clean`` paths and manifest entries take).
+
+Old layouts still read: a run written before named sample sets holds one set directly in
+``RUN/<split>/samples/`` (clouds and ``index.json``; ``has_legacy_samples(split)``), read as the set
+``default`` without moving any file; its metrics are in ``RUN/<split>/eval/`` until it is evaluated again
+(``set_eval_files(split, name)`` finds them).
+
+The manifest: one entry per stage key (status running/done/failed/interrupted, the config hash it used, the
+config sections it saw, its parameters, the fingerprints of its input files, start/end time, outputs).
+The lock is an ``fcntl.flock`` on ``RUN/.lock``: the kernel drops it when its process dies, so a lock file left
+by a dead process is simply taken over.
 """
 
 from __future__ import annotations
@@ -26,6 +66,7 @@ import os
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -35,6 +76,100 @@ from .errors import RunDirError
 
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+@dataclass(frozen=True)
+class DataDir:
+    """A preprocessed data folder (``RUN/data/``, or any folder ``pdm preprocess`` writes; see the module doc)."""
+
+    path: Path
+
+    @property
+    def index_path(self) -> Path:
+        return self.path / "index.json"
+
+    @property
+    def objects_dir(self) -> Path:
+        return self.path / "objects"
+
+    @staticmethod
+    def record_file(uid: str) -> str:
+        """A record's path relative to the folder, as the index's ``file`` field holds it."""
+        return f"objects/{uid}.npz"
+
+    def record_path(self, uid: str) -> Path:
+        return self.path / self.record_file(uid)
+
+    def entry_path(self, entry: Any) -> Path:
+        """The record of one data-index entry: its ``file`` field, else the record of its ``uid``."""
+        return self.path / str(entry.get("file") or self.record_file(str(entry["uid"])))
+
+    @property
+    def datacard_json(self) -> Path:
+        return self.path / "datacard.json"
+
+    @property
+    def datacard_md(self) -> Path:
+        return self.path / "datacard.md"
+
+    @property
+    def state_path(self) -> Path:
+        """The fingerprint of the settings the records were made with (preprocessing's resume test)."""
+        return self.path / ".preprocess_state.json"
+
+    @property
+    def work_dir(self) -> Path:
+        """Preprocessing's per-object ground-truth cache while it runs (removed at the end)."""
+        return self.path / ".work"
+
+
+@dataclass(frozen=True)
+class ModelDir:
+    """A training output folder: ``RUN/<split>/recon/`` or ``RUN/prior/``."""
+
+    path: Path
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def metrics(self) -> Path:
+        """The training log, one JSON record per line."""
+        return self.path / "metrics.jsonl"
+
+    @property
+    def weights(self) -> Path:
+        """The exported weights (safetensors)."""
+        return self.path / "model.safetensors"
+
+
+@dataclass(frozen=True)
+class EvalFiles:
+    """The files of one evaluation folder: ``RUN/<split>/eval/<NAME>/`` (a set) or ``RUN/<split>/eval/``."""
+
+    path: Path
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / "metrics.json"
+
+    @property
+    def per_object(self) -> Path:
+        return self.path / "per_object.csv"
+
+    @property
+    def table(self) -> Path:
+        return self.path / "table.md"
+
+    @property
+    def scores(self) -> Path:
+        """The per-object score cache (a set's folder only)."""
+        return self.path / "scores.jsonl"
+
+
+_SAMPLES, _INDEX, _EVAL = "samples", "index.json", "eval"
+_MESH_EVAL = "+mesh-"  # between a set's name and a meshing method: RUN/<split>/eval/<NAME>+mesh-<METHOD>/
 
 
 class RunDir:
@@ -59,14 +194,40 @@ class RunDir:
     def __truediv__(self, other: str) -> Path:
         return self.path / other
 
+    def rel(self, path: str | os.PathLike) -> str:
+        """``path`` (an accessor's) relative to the run directory, e.g. ``10pct/samples/ddim50``."""
+        return Path(path).relative_to(self.path).as_posix()
+
+    # data and trained models
+    @property
+    def data(self) -> DataDir:
+        """``RUN/data``: the preprocessed data."""
+        return DataDir(self.path / "data")
+
+    def recon(self, split: str) -> ModelDir:
+        """``RUN/<split>/recon``: the split's reconstruction model."""
+        return ModelDir(self.path / split / "recon")
+
+    @property
+    def prior(self) -> ModelDir:
+        """``RUN/prior``: the unconditional prior (DWS)."""
+        return ModelDir(self.path / "prior")
+
+    def model(self, split: str, prior: bool = False) -> ModelDir:
+        """The output folder of ``pdm train`` (``--prior``: the prior's, whatever the split)."""
+        return self.prior if prior else self.recon(split)
+
     # sample sets and their evaluation
     def samples_root(self, split: str) -> Path:
         """``RUN/<split>/samples``: the folder holding the split's sample sets."""
-        return self.path / split / "samples"
+        return self.path / split / _SAMPLES
+
+    def _legacy_index(self, split: str) -> Path:
+        return self.samples_root(split) / _INDEX
 
     def has_legacy_samples(self, split: str) -> bool:
         """Whether the split holds samples in the layout before named sets (``samples/index.json``)."""
-        return (self.samples_root(split) / "index.json").is_file()
+        return self._legacy_index(split).is_file()
 
     def samples_dir(self, split: str, name: str) -> Path:
         """The folder of sample set ``name``: ``samples/<name>/``, or ``samples/`` itself for the legacy set of
@@ -78,7 +239,8 @@ class RunDir:
         return self.samples_root(split) / name
 
     def sample_index_path(self, split: str, name: str) -> Path:
-        return self.samples_dir(split, name) / "index.json"
+        """The set's index (:mod:`pdmcli.sampleindex` reads and writes it)."""
+        return self.samples_dir(split, name) / _INDEX
 
     def sample_sets(self, split: str) -> list[str]:
         """Names of the split's sample sets (those with an ``index.json``), oldest index first."""
@@ -87,9 +249,9 @@ class RunDir:
         root = self.samples_root(split)
         found: list[tuple[int, str]] = []
         if self.has_legacy_samples(split):
-            found.append(((root / "index.json").stat().st_mtime_ns, LEGACY_NAME))
+            found.append((self._legacy_index(split).stat().st_mtime_ns, LEGACY_NAME))
         if root.is_dir():
-            for index in root.glob("*/index.json"):
+            for index in root.glob(f"*/{_INDEX}"):
                 if index.parent.name != LEGACY_NAME or not self.has_legacy_samples(split):
                     found.append((index.stat().st_mtime_ns, index.parent.name))
         return [name for _, name in sorted(found)]
@@ -101,29 +263,72 @@ class RunDir:
 
     def splits_with_samples(self) -> list[str]:
         """Names of the folders ``RUN/<split>`` that hold at least one sample set (unsorted, no duplicates)."""
-        found = {p.parent.parent.name for p in self.path.glob("*/samples/index.json")}
-        found |= {p.parent.parent.parent.name for p in self.path.glob("*/samples/*/index.json")}
+        found = {p.parent.parent.name for p in self.path.glob(f"*/{_SAMPLES}/{_INDEX}")}
+        found |= {p.parent.parent.parent.name for p in self.path.glob(f"*/{_SAMPLES}/*/{_INDEX}")}
         return sorted(found)
 
     def eval_dir(self, split: str, name: str | None = None) -> Path:
         """``RUN/<split>/eval`` (the split's summary), or ``RUN/<split>/eval/<name>`` (one set's files)."""
-        root = self.path / split / "eval"
+        root = self.path / split / _EVAL
         return root if name is None else root / name
 
-    def set_eval_files(self, split: str, name: str) -> Path:
+    def eval_files(self, split: str, name: str | None = None) -> EvalFiles:
+        """The files of :meth:`eval_dir` (``metrics``, ``per_object``, ``table``, ``scores``)."""
+        return EvalFiles(self.eval_dir(split, name))
+
+    def set_eval_files(self, split: str, name: str) -> EvalFiles:
         """Where set ``name``'s metrics.json / per_object.csv are read from: its own eval folder, or for the
         legacy set of an old run never evaluated since, the split's eval folder the old version wrote."""
         from .samplesets import LEGACY_NAME
 
-        own = self.eval_dir(split, name)
-        if name == LEGACY_NAME and not (own / "metrics.json").is_file() and self.has_legacy_samples(split):
-            return self.eval_dir(split)
+        own = self.eval_files(split, name)
+        if name == LEGACY_NAME and not own.metrics.is_file() and self.has_legacy_samples(split):
+            return self.eval_files(split)
         return own
+
+    @staticmethod
+    def mesh_eval_name(name: str, method: str) -> str:
+        """The evaluation name of set ``name``'s clouds meshed by ``method`` (``pdm eval --mesh``), e.g.
+        ``ddim50+mesh-poisson``; no sample set can be called that (``+`` is not allowed in set names)."""
+        return f"{name}{_MESH_EVAL}{method}"
+
+    def mesh_eval_files(self, split: str, name: str, method: str) -> EvalFiles:
+        """``RUN/<split>/eval/<name>+mesh-<method>``: the scores of set ``name``'s meshes (same files as a set)."""
+        return self.eval_files(split, self.mesh_eval_name(name, method))
+
+    def mesh_evals(self, split: str, name: str) -> list[str]:
+        """The meshing methods whose scores of set ``name`` exist (a ``metrics.json``), sorted."""
+        prefix = self.mesh_eval_name(name, "")
+        root = self.eval_dir(split)
+        return sorted(p.parent.name[len(prefix):] for p in root.glob(f"*/{EvalFiles(root).metrics.name}")
+                      if p.parent.name.startswith(prefix) and len(p.parent.name) > len(prefix))
 
     @property
     def eval_summary_dir(self) -> Path:
         """``RUN/eval``: the all-splits summary."""
-        return self.path / "eval"
+        return self.path / _EVAL
+
+    @property
+    def run_summary_md(self) -> Path:
+        return self.eval_summary_dir / "summary.md"
+
+    @property
+    def run_summary_json(self) -> Path:
+        return self.eval_summary_dir / "summary.json"
+
+    # pictures
+    @property
+    def viz_dir(self) -> Path:
+        """``RUN/viz``: what ``pdm visualize`` draws."""
+        return self.path / "viz"
+
+    def viz_split_dir(self, split: str) -> Path:
+        return self.viz_dir / split
+
+    @property
+    def viz_report(self) -> Path:
+        """``RUN/viz/index.html``: the page linking every picture."""
+        return self.viz_dir / "index.html"
 
     def ensure(self) -> None:
         """Create the directory; a clear RunDirError if it can't be."""

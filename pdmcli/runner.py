@@ -5,23 +5,32 @@
 1. resolve the config (defaults <- RUN/config.yaml <- --config files <- --set overrides);
 2. hash the stage's config sections (plus its parameters) and compare with the manifest entry:
    * done with the same hash            -> skip, and say so;
+   * done, same hash, other inputs      -> redo, naming the inputs that changed (see below);
    * another hash (done or not)         -> refuse, listing the changed keys, unless ``--force``;
    * running/failed/interrupted, same   -> resume (the stage's ``run`` picks up its own partial state);
 3. hold the run directory's lock while the stage runs; record running/done/failed in the manifest.
    A first attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
    config.yaml and manifest.json are put back, so the corrected command needs no --force.
 
+Inputs: a stage that is a pure function of files other stages write (``pdm eval`` of the samples, ``pdm
+visualize`` of everything) passes them as ``inputs``: run-directory paths, fingerprinted by content, or named
+values (e.g. which sample set is drawn). Their fingerprints are recorded in the manifest entry, outside the config
+hash: when only they changed since the stage last finished, it is rerun without ``--force`` and without
+removing its outputs, and the runner says which inputs changed (``inputs changed (10pct/samples/ddim50),
+re-scoring``: the stage's ``redo_message``). A change of the stage's own config is still refused.
+
 Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other ranks just run.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence, Union
 
 from .atomic import remove_orphans
 from .config import Config, diff_keys, dump_config, resolve_config
@@ -29,6 +38,10 @@ from .configtools import stable_hash, to_dict
 from .console import UI
 from .errors import ConfigError, RunDirError, UserError
 from .rundir import RunDir, now_iso
+
+
+#: A stage's inputs: paths (labelled by their run-relative path), or {label: path | JSON-able value}.
+Inputs = Union[Sequence[Union[str, os.PathLike]], Mapping[str, Any]]
 
 
 def dist_rank() -> int:
@@ -47,6 +60,8 @@ class StageContext:
     ui: UI = field(default_factory=UI)
     force: bool = False
     resumed: bool = False
+    #: the ``inputs`` given to :func:`execute`, as {label: path or value}
+    inputs: dict[str, Any] = field(default_factory=dict)
 
     @property
     def is_main_process(self) -> bool:
@@ -66,17 +81,20 @@ class StageResult:
 def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] | None = (),
             overrides: Sequence[str] | None = (), force: bool = False, key: str | None = None,
             params: dict[str, Any] | None = None, ui: UI | None = None,
-            clean: Sequence[str] = ()) -> StageResult:
+            clean: Sequence[str] = (), inputs: Inputs | None = None) -> StageResult:
     """Run ``stage`` in run directory ``run`` (see the module docstring).
 
     key: the manifest key (default: the stage name; e.g. ``train:10pct:recon``). params: stage parameters that
     enter the hash (e.g. the split). clean: run-directory-relative paths removed before a ``--force`` restart.
+    inputs: the files (and named values) the stage reads that other stages write: a change of only these
+    reruns a finished stage (module docstring); None: the stage has none it tracks.
     """
     ui = ui or UI()
     rd = RunDir(run)
     key = key or stage.name
     params = dict(params or {})
-    saved = rd.saved_config() if (rd.path / "config.yaml").is_file() else None
+    named_inputs = _named_inputs(rd, inputs)
+    saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config_files or ()), list(overrides or ()), base=saved)
     if cfg.threads:
         import torch
@@ -88,8 +106,9 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     seen = _drop_keys({s: to_dict(getattr(cfg, s)) for s in sections}, getattr(stage, "hash_exclude", ()))
     digest = stable_hash({**seen, "_params": params} if params else seen)
     if dist_rank() != 0:
-        ctx = StageContext(rd, cfg, key, params, ui, force)
+        ctx = StageContext(rd, cfg, key, params, ui, force, inputs=named_inputs)
         return StageResult(key, False, stage.run(ctx) or {})
+    fingerprints = _input_fingerprints(named_inputs) if inputs is not None else None
 
     with rd.lock(f"pdm {stage.name} ({key})") as note:
         if note:
@@ -97,7 +116,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         entry = rd.stage_entry(key)
         resumed = False
         if entry and not force:
-            if entry.get("hash") != digest:
+            if entry.get("hash") != digest and not _legacy_inputs_entry(entry, seen, params, fingerprints):
                 changed = diff_keys(entry.get("config", {}), seen)
                 if entry.get("params", {}) != params:
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
@@ -105,12 +124,20 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                 what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
                 raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
                                   "rerun with --force to start it afresh, or use another --run")
-            if entry.get("status") == "done":
+            changed_inputs = _changed_inputs(entry, fingerprints)
+            what = ", ".join(changed_inputs[:4]) + (" ..." if len(changed_inputs) > 4 else "")
+            if entry.get("status") == "done" and not changed_inputs:
                 ui.info(f"[green]skip[/green] {key}: already done with this config (hash {digest}); "
                         "--force reruns it")
                 return StageResult(key, True, entry.get("outputs", {}))
-            resumed = True
-            ui.info(f"[cyan]resume[/cyan] {key}: continuing an earlier {entry.get('status', 'run')}")
+            if entry.get("status") == "done":
+                # Not a resume and not --force: the stage runs again over its own outputs (caches included).
+                ui.info(f"[cyan]redo[/cyan] {key}: inputs changed ({what}), "
+                        f"{getattr(stage, 'redo_message', 'rerunning')}")
+            else:
+                resumed = True
+                ui.info(f"[cyan]resume[/cyan] {key}: continuing an earlier {entry.get('status', 'run')}"
+                        + (f"; inputs changed ({what})" if changed_inputs else ""))
         if resumed:
             # A killed attempt may have left atomic_open's temporary files (a checkpoint's can be GBs); the lock
             # makes this the only writer, so they are orphans.
@@ -127,8 +154,9 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         rd.write_config(dump_config(cfg, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
         rd.update_stage(key, stage=stage.name, status="running", hash=digest, config=seen, params=params,
-                        started=now_iso(), ended=None, pid=os.getpid(), error=None)
-        ctx = StageContext(rd, cfg, key, params, ui, force, resumed)
+                        started=now_iso(), ended=None, pid=os.getpid(), error=None,
+                        **({"inputs": fingerprints} if fingerprints is not None else {}))
+        ctx = StageContext(rd, cfg, key, params, ui, force, resumed, inputs=named_inputs)
         t0 = time.time()
         try:
             outputs = stage.run(ctx) or {}
@@ -142,6 +170,69 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         rd.update_stage(key, status="done", ended=now_iso(), seconds=round(time.time() - t0, 3),
                         outputs=_jsonable(outputs))
         return StageResult(key, False, outputs)
+
+
+def _named_inputs(rd: RunDir, inputs: Inputs | None) -> dict[str, Any]:
+    """{label: path or value}: a sequence's paths are labelled by their run-relative path."""
+    if inputs is None:
+        return {}
+    if isinstance(inputs, Mapping):
+        return {str(k): v for k, v in inputs.items()}
+    out: dict[str, Any] = {}
+    for p in inputs:
+        p = Path(p)
+        try:
+            label = rd.rel(p)
+        except ValueError:  # outside the run directory
+            label = str(p)
+        out[label] = p
+    return out
+
+
+def file_fingerprint(path: Path) -> str:
+    """A short hash of a file's bytes ("missing" when absent); of a folder, of its files' names, sizes and
+    modification times (a folder of records need not be read whole)."""
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_dir():
+        for p in sorted(q for q in path.rglob("*") if q.is_file()):
+            st = p.stat()
+            h.update(f"{p.relative_to(path).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0".encode("utf-8"))
+        return "dir:" + h.hexdigest()[:16]
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return "missing"
+    return h.hexdigest()[:16]
+
+
+def _input_fingerprints(named: Mapping[str, Any]) -> dict[str, str]:
+    """{label: fingerprint}: a path's content hash, a value's stable hash."""
+    return {label: file_fingerprint(Path(v)) if isinstance(v, os.PathLike) else "value:" + stable_hash(v)
+            for label, v in named.items()}
+
+
+def _changed_inputs(entry: Mapping[str, Any], fingerprints: Mapping[str, str] | None) -> list[str]:
+    """Labels of the inputs whose fingerprint differs from the entry's (sorted); [] when none are tracked."""
+    if fingerprints is None:
+        return []
+    old = entry.get("inputs")
+    if not isinstance(old, Mapping):
+        return ["recorded by an older pdm"] if "inputs" in entry.get("params", {}) else sorted(fingerprints)
+    return sorted(k for k in set(old) | set(fingerprints) if old.get(k) != fingerprints.get(k))
+
+
+def _legacy_inputs_entry(entry: Mapping[str, Any], seen: Mapping[str, Any], params: Mapping[str, Any],
+                         fingerprints: Mapping[str, str] | None) -> bool:
+    """An entry of an older pdm kept its input fingerprint as the parameter ``inputs`` (so in its hash): the same
+    config and other parameters are the same stage, whose inputs are then taken as changed."""
+    old_params = dict(entry.get("params", {}))
+    if fingerprints is None or "inputs" not in old_params or "inputs" in entry:
+        return False
+    old_params.pop("inputs")
+    return entry.get("config") == seen and old_params == dict(params)
 
 
 def _record_failure(rd: RunDir, key: str, **fields: Any) -> None:

@@ -1,18 +1,29 @@
-"""The stage protocol and plug-in discovery.
+"""The stage and command protocols and plug-in discovery.
 
-A stage is a small object — not a base class with behaviour — that the CLI turns into a sub-command:
+A plug-in is a small object — not a base class with behaviour — that the CLI turns into a sub-command. Two
+kinds share the entry-point group:
+
+A :class:`Command` (one-shot: ``pdm synth``, ``pdm reconstruct``, ``pdm demo``) does its whole job in ``cli``:
 
     name             the command name (``pdm <name>``)
     help             one-line summary
     example          an example command line, shown in ``--help``
-    config_sections  the config sections whose values enter the stage's hash (a change reruns it)
-    reads / writes   run-directory paths it reads and writes (documentation; ``pdm stages`` shows them)
-    hash_exclude     (optional) dotted config keys left out of the hash: how, not what (e.g. data.workers)
-    cli              a function with Typer-annotated parameters; it parses options and calls
-                     :func:`pdmcli.runner.execute` (or does its one-shot job, e.g. ``pdm reconstruct``)
-    run(ctx)         the work, given a :class:`pdmcli.runner.StageContext`; returns a dict of outputs
+    cli              a function with Typer-annotated parameters that parses options and does the job
+    reads / writes   (optional) what it reads and writes (documentation; ``pdm stages`` shows them)
+    no_args_is_help  (optional, default True) False for a command that runs with no arguments (the demo)
 
-Stages are found through the entry-point group ``pdmcli.stages``; the built-in ones are declared in this
+A :class:`Stage` is a Command that works in a run directory under :func:`pdmcli.runner.execute` (skip /
+resume / refuse / ``--force``, a manifest entry); it adds:
+
+    config_sections  the config sections whose values enter the stage's hash (a change reruns it)
+    reads / writes   run-directory paths it reads and writes (required)
+    hash_exclude     (optional) dotted config keys left out of the hash: how, not what (e.g. data.workers)
+    redo_message     (optional) what the runner says it does when only the stage's ``inputs`` changed
+                     (e.g. "re-scoring what changed"; default "rerunning")
+    run(ctx)         the work, given a :class:`pdmcli.runner.StageContext`; returns a dict of outputs
+                     (its ``cli`` parses options and calls :func:`pdmcli.runner.execute`)
+
+Both are found through the entry-point group ``pdmcli.stages``; the built-in ones are declared in this
 project's ``pyproject.toml`` exactly like a third-party package would declare its own.
 """
 
@@ -31,7 +42,21 @@ ENTRY_POINT_GROUP = "pdmcli.stages"
 
 
 @runtime_checkable
+class Command(Protocol):
+    """A one-shot sub-command: no run directory, no manifest entry (see the module docstring)."""
+
+    name: str
+    help: str
+    example: str
+
+    @property
+    def cli(self) -> Callable[..., None]: ...
+
+
+@runtime_checkable
 class Stage(Protocol):
+    """A run-directory stage, run by :func:`pdmcli.runner.execute` (see the module docstring)."""
+
     name: str
     help: str
     example: str
@@ -47,9 +72,40 @@ class Stage(Protocol):
 
 @dataclass
 class DiscoveredStage:
+    """A loaded plug-in: ``stage`` is a :class:`Stage` or a :class:`Command`."""
+
     stage: Any
     distribution: str
     entry_point: str
+
+    @property
+    def kind(self) -> str:
+        """``"stage"`` (runs in a run directory under the runner) or ``"command"`` (one-shot)."""
+        return classify(self.stage)[0] or "?"
+
+
+_COMMAND_MEMBERS = ("name", "help", "example", "cli")
+_STAGE_MEMBERS = ("config_sections", "reads", "writes", "run")
+
+
+def classify(obj: Any) -> tuple[str | None, str]:
+    """(kind, problem) of a loaded plug-in object: ``("stage", "")`` for a :class:`Stage`, ``("command", "")``
+    for a :class:`Command` without ``run``, else ``(None, what is wrong)``: a member of Command missing, a
+    ``cli`` or ``run`` that is not callable, or a ``run`` without the rest of the Stage protocol (a stage that
+    forgot e.g. ``config_sections`` is broken, not silently a one-shot command whose ``run`` nobody calls)."""
+    missing = [m for m in _COMMAND_MEMBERS if not hasattr(obj, m)]
+    if missing:
+        return None, f"lacks {', '.join(missing)}"
+    if not callable(obj.cli):
+        return None, "has a cli that is not callable"
+    if not hasattr(obj, "run"):
+        return "command", ""
+    missing = [m for m in _STAGE_MEMBERS if not hasattr(obj, m)]
+    if missing:
+        return None, f"has run() but lacks {', '.join(missing)} of the Stage protocol"
+    if not callable(obj.run):
+        return None, "has a run that is not callable"
+    return "stage", ""
 
 
 @dataclass
@@ -60,10 +116,11 @@ class BrokenStage:
 
 
 def discover_stages(group: str = ENTRY_POINT_GROUP) -> tuple[list[DiscoveredStage], list[BrokenStage], list[str]]:
-    """Load every stage in the entry-point group.
+    """Load every stage and command in the entry-point group.
 
-    Returns (stages, broken, conflicts): a stage whose import fails is reported in ``broken`` (the rest still
-    load); two stages with the same name produce a conflict message naming both distributions.
+    Returns (found, broken, conflicts): ``found`` holds both kinds (:attr:`DiscoveredStage.kind`); a plug-in
+    whose import fails, or that provides neither protocol, is reported in ``broken`` (the rest still load); two
+    plug-ins with the same name produce a conflict message naming both distributions.
     """
     from importlib.metadata import entry_points
 
@@ -83,9 +140,11 @@ def discover_stages(group: str = ENTRY_POINT_GROUP) -> tuple[list[DiscoveredStag
         except Exception as err:  # a broken plug-in must not break the CLI
             broken.append(BrokenStage(ep.name, dist, f"{type(err).__name__}: {err}"))
             continue
-        if not isinstance(obj, Stage):
-            broken.append(BrokenStage(ep.name, dist, f"{ep.value} does not provide the Stage protocol "
-                                      "(name, help, example, config_sections, reads, writes, cli, run)"))
+        kind, problem = classify(obj)
+        if kind is None:
+            broken.append(BrokenStage(ep.name, dist, f"{ep.value} {problem}: a plug-in provides the Command protocol "
+                                      "(name, help, example, cli) or the Stage protocol (those + config_sections, "
+                                      "reads, writes, run)"))
             continue
         if obj.name in seen:
             other = seen[obj.name]

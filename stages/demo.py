@@ -25,11 +25,13 @@ import typer
 
 from pdmcli.stage import get_ui
 
-class DemoStage:
+class DemoCommand:
+    """The one-shot ``pdm demo`` (a :class:`pdmcli.stage.Command`): it drives the stages through the CLI itself,
+    so it has no ``run`` and no config hash of its own."""
+
     name = "demo"
     help = "Run the whole pipeline on built-in synthetic data and print the results table."
     example = "pdm demo --out runs/demo   (about 10 minutes on 2 CPU cores; rerun resumes)"
-    config_sections: tuple[str, ...] = ()
     reads: tuple[str, ...] = ()
     writes = ("OUT/data/", "OUT/run/")
     no_args_is_help = False
@@ -56,14 +58,6 @@ class DemoStage:
 
         return demo
 
-    def run(self, ctx: Any) -> dict[str, Any]:
-        """The demo from a context whose params hold the CLI options (out, minutes, preset, per_category)."""
-        p = ctx.params
-        minutes = p.get("minutes")
-        return self.run_demo(Path(p["out"]), minutes=None if minutes is None else float(minutes),
-                             preset=p.get("preset", "demo"), per_category=p.get("per_category"),
-                             train=bool(p.get("train", False)), ui=ctx.ui)
-
     # ----------------------------------------------------------------------------------------------------------
     def run_demo(self, out: Path, *, minutes: float | None, preset: str, per_category: int | None, ui: Any,
                  train: bool = False) -> dict:
@@ -72,6 +66,7 @@ class DemoStage:
         from pdmcli.cli import run_cli
         from pdmcli.config import find_config_file, resolve_config
         from pdmcli.errors import UserError
+        from pdmcli.rundir import RunDir
 
         if minutes is not None and minutes <= 0:
             raise UserError(f"--minutes {minutes} must be > 0, e.g. --minutes 10")
@@ -148,11 +143,11 @@ class DemoStage:
         step("visualize", ["visualize", "--run", str(run_dir), "--split", "all"])
         total = round(time.time() - t_start, 1)
         write_json(previous, {"plan": plan, "timings_s": timings, "total_s": total})
-        report = run_dir / "viz" / "index.html"
+        report = RunDir(run_dir).viz_report
         ui.info(f"\n[bold green]demo finished[/bold green] in {total:.0f} s "
                 f"({', '.join(f'{k} {v:.0f}s' for k, v in timings.items())})")
         # The eval step printed the table; point at the files that keep it.
-        ui.info(f"table: {(run_dir / 'eval' / 'summary.md').resolve()}")
+        ui.info(f"table: {RunDir(run_dir).run_summary_md.resolve()}")
         ui.info(f"report: {report.resolve()}")
         return {"report": str(report), "seconds": total}
 
@@ -162,4 +157,4 @@ def _plan_diff(old: dict, new: dict) -> str:
     return ", ".join(f"{k}: {old.get(k)} -> {new.get(k)}" for k in keys) or "unknown"
 
 
-STAGE = DemoStage()
+STAGE = DemoCommand()

@@ -11,6 +11,13 @@ Three forms:
   rescores what changed. A set in which no object could be scored is refused (exit 2), leaving no file.
   A run written before named sets (samples directly in ``RUN/<split>/samples/``) is scored as the set
   ``default``.
+  ``--mesh [--mesh-method poisson|ball-pivoting|alpha]`` also meshes every cloud of each scored set, samples the
+  mesh's surface with as many points as the ground truth (seeded per object) and scores those points with the
+  clouds' metric settings (:mod:`pdmcli.eval.mesh_scores`), into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/`` (the
+  same four files; manifest entry ``eval:<split>:<NAME>+mesh-<METHOD>``, whose parameters hold the method, so
+  the cloud and mesh scores coexist). A cloud that cannot be meshed is a failed object with its reason. The
+  tables show the set's cloud row, its mesh row and their difference side by side; the split's summary lists
+  each set's current mesh scores (of the same samples and settings) under its own row.
 * ``pdm eval --pred DIR --gt DIR [--json OUT]``: any two folders of clouds matched by file name.
 * ``pdm eval --compare RUN_A RUN_B [...] [--split S|all] [--json OUT]``: one table of evaluated runs.
 """
@@ -29,7 +36,7 @@ def _eval_config(config: list[str] | None, set_: list[str] | None, run: Path | N
     from pdmcli.config import resolve_config
     from pdmcli.rundir import RunDir
 
-    saved = RunDir(run).saved_config() if run is not None and (Path(run) / "config.yaml").is_file() else None
+    saved = RunDir(run).saved_config() if run is not None and RunDir(run).config_path.is_file() else None
     return resolve_config(list(config or ()), list(set_ or ()), base=saved).eval
 
 
@@ -39,7 +46,8 @@ class EvalStage:
     example = "pdm eval --run runs/demo --split 10pct"
     config_sections = ("eval",)
     reads = ("data/", "<split>/samples/<NAME>/", "<split>/recon/")
-    writes = ("<split>/eval/<NAME>/", "<split>/eval/", "eval/")
+    writes = ("<split>/eval/<NAME>/", "<split>/eval/<NAME>+mesh-<METHOD>/", "<split>/eval/", "eval/")
+    redo_message = "re-scoring what changed"  # the runner's words when only the samples changed
 
     @property
     def cli(self):
@@ -61,6 +69,13 @@ class EvalStage:
                     name: Annotated[Optional[str], typer.Option(
                         "--name", help="Score only this sample set (default: every set of the split, side by "
                                        "side).")] = None,
+                    mesh: Annotated[bool, typer.Option(
+                        "--mesh", help="Also mesh each cloud, sample the mesh's surface (as many points as the "
+                                       "ground truth) and score it the same way: cloud and mesh rows side by "
+                                       "side (needs open3d).")] = False,
+                    mesh_method: Annotated[Optional[str], typer.Option(
+                        "--mesh-method", help="Meshing method of --mesh (implies it): poisson (default), "
+                                              "ball-pivoting or alpha (docs/meshing.md).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
             from pdmcli.atomic import check_writable
@@ -68,6 +83,7 @@ class EvalStage:
 
             if json_out is not None:
                 check_writable(json_out, "--json")
+            method = _mesh_method(mesh, mesh_method, other_form=compare or pred is not None or gt is not None)
             if compare:
                 if not runs or len(runs) < 1 or pred or gt:
                     raise UserError("pdm eval --compare needs run directories, e.g. pdm eval --compare runs/a runs/b")
@@ -84,7 +100,7 @@ class EvalStage:
                 from pdmcli.samplesets import check_name
 
                 check_name(name)
-            _run_splits(self, run, split, config, set_, force, ui, label=label, name=name)
+            _run_splits(self, run, split, config, set_, force, ui, label=label, name=name, mesh=method)
 
         return command
 
@@ -95,9 +111,11 @@ class EvalStage:
         from pdmcli.eval.evaluate import evaluate_samples
         from pdmcli.eval.tables import category_table_rich, metrics_record, per_object_csv, split_table_md
 
+        if ctx.params.get("mesh"):
+            return _run_mesh(ctx)
         split, name = ctx.params["split"], ctx.params["name"]
         cfg = ctx.config.eval
-        out = ctx.run.eval_dir(split, name)
+        out = ctx.run.eval_files(split, name)
         n_total = _count_samples(ctx.run.sample_index_path(split, name))
         with ctx.ui.progress(f"eval {split} {name}", total=n_total) as bar:
             res = evaluate_samples(ctx.run.path, split, cfg, name=name,
@@ -110,36 +128,104 @@ class EvalStage:
                             f"`pdm sample --run {ctx.run.path} --split {split} --name {name} --force`")
         if res.n_cached:
             ctx.ui.info(f"eval {split}: {res.n_cached} of {len(res.rows)} objects taken from the score cache")
-        dws = bool(res.sample_index.get("dws")) if isinstance(res.sample_index, dict) else False
+        dws = res.sample_index.dws
         params, prior_params = _parameter_counts(ctx, split, dws)
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
-        settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
-                    "min_points": cfg.min_points, "backend": cfg.backend}
-        metrics = metrics_record(res.rows, split=split, settings=settings, baseline_rows=res.baseline_rows,
+        metrics = metrics_record(res.rows, split=split, settings=_metric_settings(cfg),
+                                 baseline_rows=res.baseline_rows,
                                  medoids=res.medoids, extra={"set": name, "efficiency": eff},
                                  chance_rows=res.chance_rows)
-        write_text(out / "per_object.csv", per_object_csv(res.rows, res.baseline_rows))
-        write_json(out / "metrics.json", metrics)
-        write_text(out / "table.md", split_table_md(metrics, run_name=f"{ctx.run.path.name} [{name}]"))
+        write_text(out.per_object, per_object_csv(res.rows, res.baseline_rows))
+        write_json(out.metrics, metrics)
+        write_text(out.table, split_table_md(metrics, run_name=f"{ctx.run.path.name} [{name}]"))
         ctx.ui.print(category_table_rich(metrics, title=f"{ctx.run.path.name} {split} [{name}]: CD↓ (x1000) / F1↑"))
         ctx.ui.print(efficiency_table_rich(eff))
         for f in metrics["failed"][:10]:
             ctx.ui.warn(f"{f['uid']}: {f['status']}")
         if len(metrics["failed"]) > 10:
-            ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out / 'per_object.csv'}")
+            ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out.per_object}")
         mean = metrics["class_mean"]
-        return {"metrics": str(out / "metrics.json"), "cd": mean["cd"], "f1": mean["f1"],
+        return {"metrics": str(out.metrics), "cd": mean["cd"], "f1": mean["f1"],
                 "n_failed": metrics["n_failed"]}
 
 
-def _count_samples(index_path: Path) -> int | None:
-    import json
+def _metric_settings(cfg) -> dict[str, Any]:
+    """The ``settings`` of a metrics.json: the eval config values a score depends on (and the NN backend)."""
+    return {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
+            "min_points": cfg.min_points, "backend": cfg.backend}
 
-    from pdmcli.eval.evaluate import sample_entries
+
+def _mesh_method(mesh: bool, method: str | None, *, other_form: bool) -> str | None:
+    """The meshing method of ``--mesh`` / ``--mesh-method`` (None: no mesh scores); UserError for an unknown
+    method or the folder / compare forms, which score no sample sets."""
+    from pdmcli.errors import UserError
+    from pdmcli.geometry.meshing import METHODS
+
+    if not mesh and method is None:
+        return None
+    if other_form:
+        raise UserError("--mesh scores the meshes of a run's sample sets; use it with --run RUN, not with "
+                        "--pred/--gt or --compare")
+    method = "poisson" if method is None else method
+    if method not in METHODS:
+        raise UserError(f"--mesh-method {method!r} is not one of {', '.join(METHODS)}; e.g. --mesh-method poisson")
+    return method
+
+
+def _run_mesh(ctx) -> dict[str, Any]:
+    """``eval:<split>:<NAME>+mesh-<METHOD>``: the set's clouds meshed, sampled and scored
+    (:mod:`pdmcli.eval.mesh_scores`) into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/``, next to the set's cloud
+    scores (which :func:`_run_splits` computes first)."""
+    from pdmcli.atomic import write_json, write_text
+    from pdmcli.errors import DataError
+    from pdmcli.eval.evaluate import load_json
+    from pdmcli.eval.mesh_scores import evaluate_meshes
+    from pdmcli.eval.tables import (mesh_table_md, mesh_vs_cloud_table, metrics_record, paper_table_rich,
+                                    per_object_csv)
+
+    split, name, method = ctx.params["split"], ctx.params["name"], ctx.params["mesh"]
+    rd = ctx.run
+    mesh_name = rd.mesh_eval_name(name, method)
+    out = rd.mesh_eval_files(split, name, method)
+    cloud = load_json(rd.eval_files(split, name).metrics, "metrics",
+                      f"run `pdm eval --run {rd.path} --split {split} --name {name}` first")
+    with ctx.ui.progress(f"eval {split} {mesh_name}", total=_count_samples(rd.sample_index_path(split, name))) as bar:
+        res = evaluate_meshes(rd.path, split, ctx.config.eval, name=name, method=method,
+                              progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
+    if not any(r.ok for r in res.rows):
+        first = res.rows[0]
+        raise DataError(f"no cloud of sample set {name} of {rd.path}/{split} could be meshed by {method} and "
+                        f"scored (first: {first.uid}: {first.status}); try another --mesh-method")
+    if res.n_cached:
+        ctx.ui.info(f"eval {split} {mesh_name}: {res.n_cached} of {len(res.rows)} objects taken from the score "
+                    "cache")
+    metrics = metrics_record(res.rows, split=split, settings=_metric_settings(ctx.config.eval),
+                             extra={"set": name, "mesh": res.summary()})
+    write_text(out.per_object, per_object_csv(res.rows))
+    write_json(out.metrics, metrics)
+    write_text(out.table, mesh_table_md(cloud, metrics, run_name=rd.path.name, split=split, cloud_name=name,
+                                        mesh_name=mesh_name))
+    ctx.ui.print(paper_table_rich(mesh_vs_cloud_table(cloud, metrics, split=split, cloud_name=name,
+                                                      mesh_name=mesh_name),
+                                  title=f"{rd.path.name} {split}: clouds vs {method} meshes, CD↓ (x1000) / F1↑"))
+    for f in metrics["failed"][:10]:
+        ctx.ui.warn(f"{f['uid']}: {f['status']}")
+    if len(metrics["failed"]) > 10:
+        ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out.per_object}")
+    mean = metrics["class_mean"]
+    return {"metrics": str(out.metrics), "cd": mean["cd"], "f1": mean["f1"], "n_failed": metrics["n_failed"],
+            "method": method}
+
+
+def _count_samples(index_path: Path) -> int | None:
+    """The number of samples the set lists (for the progress bar), None when its index can't be read (the eval
+    itself then says why)."""
+    from pdmcli.errors import UserError
+    from pdmcli.sampleindex import read_sample_index
 
     try:
-        return len(sample_entries(json.loads(index_path.read_text(encoding="utf-8"))))
-    except (OSError, ValueError):
+        return len(read_sample_index(index_path, fix="").rows)
+    except UserError:
         return None
 
 
@@ -152,7 +238,7 @@ def _parameter_counts(ctx, split: str, dws: bool):
     from pdmcli.train.loading import load_trained
 
     out = []
-    for folder in [ctx.path(split, "recon")] + ([ctx.path("prior")] if dws else []):
+    for folder in [ctx.run.recon(split).path] + ([ctx.run.prior.path] if dws else []):
         try:
             model = load_trained(folder, "cpu").model
         except UserError as err:
@@ -165,12 +251,12 @@ def _parameter_counts(ctx, split: str, dws: bool):
 
 
 def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None,
-                name: str | None = None) -> None:
-    """Score the sample sets of each split (``name``, or every set), write each split's summary, and for
-    several splits the all-splits summary."""
+                name: str | None = None, mesh: str | None = None) -> None:
+    """Score the sample sets of each split (``name``, or every set), with ``mesh`` (a meshing method) their
+    meshes too, write each split's summary, and for several splits the all-splits summary."""
     from pdmcli.errors import UserError
-    from pdmcli.eval.evaluate import iter_splits, split_fraction
-    from pdmcli.eval.fingerprint import INPUTS, files_fingerprint, only_inputs_changed
+    from pdmcli.data.splits import parse_fraction
+    from pdmcli.eval.evaluate import iter_splits
     from pdmcli.rundir import RunDir
     from pdmcli.runner import execute
 
@@ -182,7 +268,7 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
             raise UserError(f"run {run} has no samples (no <split>/samples/<NAME>/index.json); run `pdm sample "
                             f"--run {run} --split 10pct` first")
     else:
-        split_fraction(split)
+        parse_fraction(split, "--split")
         splits = [split]
     if name is not None:
         missing = [s for s in splits if name not in rd.sample_sets(s)]
@@ -197,17 +283,49 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
             raise UserError(f"split {s} of run {run} has no samples; run `pdm sample --run {run} --split {s}` "
                             "first")
         for n in names:
-            key = f"eval:{s}:{n}"
-            params = {"split": s, "name": n, INPUTS: files_fingerprint([rd.sample_index_path(s, n),
-                                                                        run / "data" / "index.json"])}
-            redo = force or only_inputs_changed(run, key, params, config or (), set_ or (), stage.config_sections)
-            if redo and not force:
-                ui.info(f"eval {s} [{n}]: the samples changed since the last eval; rescoring what changed")
-            execute(stage, run=run, config_files=config, overrides=set_, force=redo, key=key, params=params,
-                    ui=ui, clean=[str(rd.eval_dir(s, n).relative_to(run))] if force else [])
+            # The samples and the ground truth are inputs: a resampled set is re-scored (what changed: the score
+            # cache keeps the rest), a changed eval config is refused without --force.
+            inputs = {rd.rel(rd.samples_dir(s, n)): rd.sample_index_path(s, n), rd.rel(rd.data.index_path):
+                      rd.data.index_path}
+            execute(stage, run=run, config_files=config, overrides=set_, force=force, key=_key(s, n),
+                    params={"split": s, "name": n}, ui=ui, clean=[rd.rel(rd.eval_dir(s, n))], inputs=inputs)
+            if mesh is not None:
+                # Its own entry (the method a parameter): with and without --mesh both stay done, no --force.
+                m = rd.mesh_eval_name(n, mesh)
+                execute(stage, run=run, config_files=config, overrides=set_, force=force, key=_key(s, m),
+                        params={"split": s, "name": n, "mesh": mesh}, ui=ui, clean=[rd.rel(rd.eval_dir(s, m))],
+                        inputs=inputs)
         _write_split_summary(rd, s, main=name, ui=ui, show=len(names) > 1)
     if len(splits) > 1:
         _write_run_summary(rd, splits, label or run.name, ui)
+
+
+def _key(split: str, name: str) -> str:
+    """The manifest key of the evaluation ``name`` (a sample set, or its meshes) of ``split``."""
+    return f"eval:{split}:{name}"
+
+
+def _mesh_records(rd, split: str, name: str, cloud: dict, ui) -> dict[str, dict]:
+    """{``<name>+mesh-<method>``: metrics.json} of set ``name``'s mesh evaluations that are current: made from
+    the same samples and ground truth (the manifest entries' input fingerprints) with the same settings as the
+    cloud record. A stale one is left out of the summary, with a note."""
+    from pdmcli.eval.evaluate import load_json
+
+    out = {}
+    cloud_entry = rd.stage_entry(_key(split, name)) or {}
+    for method in rd.mesh_evals(split, name):
+        m = rd.mesh_eval_name(name, method)
+        entry = rd.stage_entry(_key(split, m)) or {}
+        rec = load_json(rd.mesh_eval_files(split, name, method).metrics, "metrics",
+                        f"rerun `pdm eval --run {rd.path} --split {split} --name {name} --mesh-method {method}`")
+        if entry.get("status") == "done" and entry.get("inputs") == cloud_entry.get("inputs") \
+                and rec.get("settings") == cloud.get("settings"):
+            out[m] = rec
+        else:
+            ui.info(f"{split}: the {method} mesh scores of {name} are older than its samples or eval settings, "
+                    f"left out of the summary; `pdm eval --run {rd.path} --split {split} --name {name} "
+                    f"--mesh-method {method}` updates them")
+    return out
 
 
 def _set_records(rd, split: str) -> dict[str, dict]:
@@ -216,7 +334,7 @@ def _set_records(rd, split: str) -> dict[str, dict]:
 
     out = {}
     for n in rd.sample_sets(split):
-        path = rd.eval_dir(split, n) / "metrics.json"
+        path = rd.eval_files(split, n).metrics
         if path.is_file():
             out[n] = load_json(path, "metrics", f"rerun `pdm eval --run {rd.path} --split {split} --name {n}`")
     return out
@@ -224,8 +342,9 @@ def _set_records(rd, split: str) -> dict[str, dict]:
 
 def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) -> None:
     """``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``: the main set's files (``main``, else the
-    newest evaluated set), its metrics.json extended with ``sets`` (every evaluated set's record), and with
-    several sets a table.md holding one row per set. Readers of one set keep reading these files."""
+    newest evaluated set), its metrics.json extended with ``sets`` (every evaluated set's record, each followed
+    by its current mesh scores, ``<set>+mesh-<method>``), and with several records a table.md holding one row
+    per record. Readers of one set keep reading these files."""
     import json
 
     from pdmcli.eval.tables import paper_table, paper_table_rich, sets_table_md
@@ -234,14 +353,19 @@ def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) ->
     if not records:
         return
     main = main if main in records else list(records)[-1]
-    out = rd.eval_dir(split)
-    own = rd.eval_dir(split, main)
-    table = (own / "table.md").read_bytes() if len(records) == 1 else \
+    out = rd.eval_files(split)
+    own = rd.eval_files(split, main)
+    rows: dict[str, dict] = {}
+    for n, rec in records.items():
+        rows[n] = rec
+        rows.update(_mesh_records(rd, split, n, rec, ui))
+    records = rows
+    table = own.table.read_bytes() if len(records) == 1 else \
         sets_table_md(records, run_name=rd.path.name, split=split).encode("utf-8")
     metrics = json.dumps({**records[main], "set": main, "sets": records}, indent=2, allow_nan=False) + "\n"
-    for fname, data in (("per_object.csv", (own / "per_object.csv").read_bytes()), ("table.md", table),
-                        ("metrics.json", metrics.encode("utf-8"))):
-        _write_if_changed(out / fname, data)
+    for path, data in ((out.per_object, own.per_object.read_bytes()), (out.table, table),
+                       (out.metrics, metrics.encode("utf-8"))):
+        _write_if_changed(path, data)
     if show and len(records) > 1:
         table = paper_table([(n, {split: m}) for n, m in records.items()])
         ui.print(paper_table_rich(table, title=f"{rd.path.name} {split}: sample sets side by side, CD↓ (x1000) / F1↑"))
@@ -263,7 +387,7 @@ def _write_run_summary(rd, splits: list[str], name: str, ui) -> None:
     from pdmcli.eval.evaluate import load_json
     from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
 
-    by_split = {s: load_json(rd.eval_dir(s) / "metrics.json", "metrics", f"rerun pdm eval --run {rd.path}")
+    by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun pdm eval --run {rd.path}")
                 for s in splits}
     sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
     names: list[str] = []
@@ -274,9 +398,9 @@ def _write_run_summary(rd, splits: list[str], name: str, ui) -> None:
             for n in names]
     table = paper_table(rows)
     ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
-    write_text(rd.eval_summary_dir / "summary.md", f"# {name}: all splits\n\n" + paper_table_md(table))
+    write_text(rd.run_summary_md, f"# {name}: all splits\n\n" + paper_table_md(table))
     keep = ("per_category", "class_mean", "mean", "baseline", "chance")
-    write_json(rd.eval_summary_dir / "summary.json", {
+    write_json(rd.run_summary_json, {
         "runs": [name], "splits": splits,
         "metrics": {s: {k: m.get(k) for k in keep} for s, m in by_split.items()},
         "sets": {s: {n: {k: m.get(k) for k in keep} for n, m in sets.items()} for s, sets in sets_by_split.items()}})
@@ -296,11 +420,11 @@ def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
         run = Path(run)
         rd = RunDir(run)
         # Each split's summary: its main sample set (see _write_split_summary).
-        splits = [s for s in iter_splits(run) if (rd.eval_dir(s) / "metrics.json").is_file()] \
+        splits = [s for s in iter_splits(run) if rd.eval_files(s).metrics.is_file()] \
             if split == "all" else [split]
         if not splits:
             raise UserError(f"run {run} has no evaluated split; run `pdm eval --run {run}` first")
-        by_split = {s: load_json(rd.eval_dir(s) / "metrics.json", "metrics",
+        by_split = {s: load_json(rd.eval_files(s).metrics, "metrics",
                                  f"run `pdm eval --run {run} --split {s}` first") for s in splits}
         name = run.name if run.name not in names else str(run)
         names.append(name)

@@ -37,6 +37,7 @@ class PreprocessStage:
                     workers: Annotated[Optional[int], typer.Option(
                         "--workers", "-j", help="Worker processes.")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
+            from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
             from pdmcli.stage import check_count
 
@@ -52,7 +53,7 @@ class PreprocessStage:
             if workers is not None:
                 overrides.append(f"data.workers={int(workers)}")
             execute(self, run=run, config_files=config, overrides=overrides, force=force, ui=get_ui(ctx),
-                    clean=["data"])
+                    clean=[RunDir(run).rel(RunDir(run).data.path)])
 
         return command
 
@@ -72,14 +73,14 @@ class PreprocessStage:
             def progress(phase: str, done: int, total: int) -> None:
                 bars[phase].set_completed(done)
 
-            report = preprocess(cfg.dataset, cfg.root, ctx.path("data"), cfg=cfg, progress=progress)
+            report = preprocess(cfg.dataset, cfg.root, ctx.run.data.path, cfg=cfg, progress=progress)
         per_cat = ", ".join(f"{c} {n['train']}/{n['test']}" for c, n in report.counts.items())
         ui.info(f"{cfg.dataset}: {report.total} samples (train/test: {per_cat}); {report.written} written, "
                 f"{report.reused} kept from an earlier run, {len(report.skipped)} skipped "
-                f"(see {ctx.path('data', 'datacard.md')})")
+                f"(see {ctx.run.data.datacard_md})")
         return {"samples": report.total, "counts": report.counts, "written": report.written,
                 "reused": report.reused, "skipped": len(report.skipped),
-                "index": str(ctx.path("data", "index.json"))}
+                "index": str(ctx.run.data.index_path)}
 
 
 STAGE = PreprocessStage()

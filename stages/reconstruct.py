@@ -1,32 +1,41 @@
-"""``pdm reconstruct IMAGE``: one photo in, a point cloud (``.ply``) and a preview PNG out.
+"""``pdm reconstruct IMAGE``: one photo in, a point cloud (``.ply``) and a preview PNG out; or many photos.
 
-Steps (each failure is one UserError line, exit 2, nothing written):
-
-1. the image (PNG/JPEG, RGB or RGBA, any size) via :func:`pdmcli.images.load_image`;
-2. the object's mask: ``--mask FILE``, else ``--bbox x0,y0,x1,y1`` (a rectangle), else the alpha channel
-   (foreground where alpha > 0), else the whole image (with a warning);
-3. a square crop centred on the mask's bounding box, of side ``max(w, h) / FILL`` (FILL = 0.7: in the R2N2
-   renders the object spans about 0.5-0.8 of the frame, so the crop shows it at the size the model was trained
-   on), padded with black where it leaves the image, resized to 224 (as preprocessing does for Pix3D);
-4. the camera: ``--camera FILE`` (JSON with ``R``, ``T``, ``K`` for the *original* image, OpenCV convention as
-   in :mod:`pdmcli.geometry.cameras`; or an R2N2 metadata row ``{"azimuth", "elevation", "distance_ratio"}``
-   for an R2N2-style render, taken as given for the cropped frame), else a canonical R2N2 camera (azimuth 0,
-   elevation 30°, distance ratio 0.8). Either way the model's normalisation (stored in the checkpoint) is
-   folded in. A photo's azimuth is unknown, so with the canonical camera the reconstruction is expressed in
-   that camera's object frame: its pose relative to the camera is what the model inferred, the absolute
-   orientation is the canonical camera's;
-5. sampling with the checkpoint (``--run RUN`` uses ``RUN/<split>/recon`` and, with DWS on, ``RUN/prior``;
-   ``--checkpoint`` a checkpoint file or training folder), in the model's normalised units. A model trained
-   with a category embedding needs ``--category NAME`` (one of the categories stored in its checkpoint).
+A one-shot :class:`~pdmcli.stage.Command` (no run directory of its own): it parses the options, frames the
+photo (:func:`pdmcli.inference.framing.frame_image`: upright by its EXIF orientation; ``--mask FILE``, else the
+alpha channel when the photo has real transparency (``--bbox`` there: a rectangle), else the object segmented
+automatically with GrabCut (:mod:`pdmcli.segmentation`, from ``--bbox`` when given; ``--no-segment``: the
+``--bbox`` rectangle or the whole image); the square crop; ``--camera FILE`` or the canonical camera), loads a
+:class:`pdmcli.inference.reconstructor.Reconstructor` (``--run RUN`` uses ``RUN/<split>/recon`` and, with DWS
+on, ``RUN/prior``; ``--checkpoint`` a checkpoint file or training folder), samples in the model's normalised
+units, and writes the files. A model trained with a category embedding needs ``--category NAME``. Each
+failure is one UserError line, exit 2, nothing written (every check runs before the first write).
 
 Outputs: ``OUT.ply`` (default: ``<image stem>.ply`` beside the image) and ``OUT.preview.png``: the crop | the
-reconstruction from two views.
+reconstruction from two views (:mod:`pdmcli.viz.preview`), both written by :meth:`ReconstructCommand.write_outputs`;
+when the mask was segmented automatically, ``OUT.automask.png`` (the mask used, at the photo's upright size:
+edit it and pass ``--mask`` to override) and one line saying so; a segmentation that finds no object or the
+whole frame is refused (one line, exit 2, nothing written). With ``--mesh``, ``OUT.mesh.ply`` (``--mesh-format
+obj|glb``): the cloud meshed by :func:`pdmcli.geometry.meshing.mesh_from_cloud` (``--mesh-method poisson``,
+``ball-pivoting`` or ``alpha``; docs/meshing.md), in the cloud's units. A cloud that cannot be meshed keeps its
+``.ply`` and preview; one warning line names the reason and the exit code is 2 (batch mode: that image counts
+as failed). Every output path is checked writable before any work.
+
+Batch mode (``pdm reconstruct DIR | 'GLOB' | IMG IMG ... --out OUTDIR``; :mod:`pdmcli.inference.batch`): the
+model is loaded once and ``--batch-size`` photos (default ``sample.batch_size``) are sampled per sampler call.
+Each photo's mask is ``<stem>_mask.png`` or ``<stem>.mask.png`` beside it, else its alpha channel, else the
+automatic segmentation (``OUTDIR/<stem>.automask.png``, one line per image; never read back as an input or a
+mask), and its camera ``<stem>.json`` beside it, else the canonical one (``--mask``, ``--bbox`` and
+``--camera`` are for one image and refused here); every photo gets the noise of ``--seed``, so
+``OUTDIR/<stem>.ply`` is what
+``pdm reconstruct <that photo> --seed S`` writes (up to float rounding). Bad command-line input is refused
+before the model loads; a photo that fails (unreadable, no object, a bad mask or camera file) prints one line
+naming it and the reason and the others go on. A progress bar runs while sampling; a summary table (image,
+status, points, seconds, output) ends the run. Exit 0 when every photo was written, 2 when any failed (one
+``error:`` line counts them) or nothing matched.
 """
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -35,270 +44,340 @@ import typer
 from pdmcli.errors import UserError
 from pdmcli.stage import get_ui
 
-#: Share of the crop's side the object's bounding box spans (see step 3).
-FILL = 0.7
-IMAGE_SIZE = 224
-CANONICAL_VIEW = {"azimuth": 0.0, "elevation": 30.0, "distance_ratio": 0.8}
 
+class ReconstructCommand:
+    """The one-shot ``pdm reconstruct`` (a :class:`pdmcli.stage.Command`: no ``run``, no config hash)."""
 
-def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
-    """``"x0,y0,x1,y1"`` (pixels, x1/y1 exclusive) -> ints clipped to the image; UserError when malformed or
-    empty."""
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 4:
-        raise UserError(f"--bbox {text!r}: expected four numbers x0,y0,x1,y1 in pixels, e.g. --bbox 10,20,200,220")
-    x0, y0 = max(0, int(round(vals[0]))), max(0, int(round(vals[1])))
-    x1, y1 = min(width, int(round(vals[2]))), min(height, int(round(vals[3])))
-    if x1 <= x0 or y1 <= y0:
-        raise UserError(f"--bbox {text!r}: empty inside the {width}x{height} image; give x0 < x1 and y0 < y1 "
-                        "within the image")
-    return x0, y0, x1, y1
-
-
-def object_mask(rgba, mask_path: Path | None, bbox: str | None, warn) -> Any:
-    """(H, W) uint8 {0, 1} mask of the object (step 2 of the module docstring)."""
-    import numpy as np
-
-    from pdmcli.errors import DataError
-    from pdmcli.images import load_mask
-
-    H, W = rgba.shape[:2]
-    if mask_path is not None:
-        return load_mask(mask_path, size=(H, W))
-    if bbox is not None:
-        x0, y0, x1, y1 = parse_bbox(bbox, W, H)
-        m = np.zeros((H, W), dtype=np.uint8)
-        m[y0:y1, x0:x1] = 1
-        return m
-    alpha = rgba[..., 3]
-    if alpha.min() < 255:
-        m = (alpha > 0).astype(np.uint8)
-        if not m.any():
-            raise DataError("the image's alpha channel is empty (fully transparent); pass --mask or --bbox")
-        return m
-    warn("no mask (no --mask, no --bbox, no transparency): using the whole image as the object's box")
-    return np.ones((H, W), dtype=np.uint8)
-
-
-def square_crop(mask) -> Any:
-    """The :class:`~pdmcli.geometry.cameras.SquareCrop` around the mask's bounding box (step 3)."""
-    import numpy as np
-
-    from pdmcli.geometry.cameras import SquareCrop
-
-    ys, xs = np.nonzero(mask)
-    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
-    side = max(x1 - x0, y1 - y0) / FILL
-    cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
-    return SquareCrop(float(cx - side / 2), float(cy - side / 2), float(side), IMAGE_SIZE)
-
-
-def load_camera(path: Path | None, crop, image_hw: tuple[int, int]):
-    """The camera of the 224 crop (step 4), before folding the normalisation in."""
-    import numpy as np
-
-    from pdmcli.errors import DataError
-    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
-
-    if path is None:
-        v = CANONICAL_VIEW
-        return camera_from_r2n2(v["azimuth"], v["elevation"], v["distance_ratio"], image_size=IMAGE_SIZE)
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataError(f"--camera {path}: not found; pass a JSON file with R, T, K or azimuth/elevation/"
-                        "distance_ratio") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DataError(f"--camera {path}: not valid JSON ({type(err).__name__}); fix the file") from None
-    try:
-        if isinstance(data, dict) and {"R", "T", "K"} <= set(data):
-            R, T, K = (np.asarray(data[k], dtype=np.float32) for k in ("R", "T", "K"))
-            cam = Camera.from_numpy(R.reshape(3, 3), T.reshape(3), K.reshape(3, 3), image_hw)
-            return cam.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
-        if isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data):
-            return camera_from_r2n2(float(data["azimuth"]), float(data["elevation"]), float(data["distance_ratio"]),
-                                    image_size=IMAGE_SIZE)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"--camera {path}: bad values ({str(err).splitlines()[0][:100]}); R and K must be 3x3, "
-                        "T 3 numbers") from None
-    raise DataError(f"--camera {path}: needs keys R, T, K (OpenCV, for the original image) or azimuth, "
-                    "elevation, distance_ratio (an R2N2 metadata row)")
-
-
-def write_preview(path: Path, crop_rgb, points) -> None:
-    """crop | reconstruction from two views, side by side (viz splatter)."""
-    import numpy as np
-    from PIL import Image
-
-    from pdmcli.atomic import write_bytes
-    from pdmcli.viz.splat import framing, splat
-
-    pts = np.asarray(points, dtype=np.float32)
-    center, extent = framing(pts)
-    views = [splat(pts, azimuth=az, elevation=20.0, image_size=IMAGE_SIZE, extent=extent, center=center).image
-             for az in (30.0, 120.0)]
-    strip = np.concatenate([np.asarray(crop_rgb, dtype=np.uint8)] + views, axis=1)
-    import io
-
-    buf = io.BytesIO()
-    Image.fromarray(strip).save(buf, format="PNG")
-    write_bytes(path, buf.getvalue())
-
-
-def category_index(name: str | None, recon: Any, prior: Any = None) -> int | None:
-    """Index of ``--category`` in the checkpoint's category list; UserError when a model that uses categories
-    gets none (or an unknown one). None when neither model uses categories (then --category is ignored)."""
-    uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
-    if not uses:
-        return None
-    known = list(uses[0].categories)
-    if name is None:
-        raise UserError(f"{uses[0].path} was trained with categories: pass --category, one of "
-                        f"{', '.join(known) or '(none recorded)'}")
-    if name not in known:
-        raise UserError(f"--category {name!r} is not one the model was trained on; choose one of "
-                        f"{', '.join(known)}")
-    for m in uses[1:]:
-        if list(m.categories) != known:
-            raise UserError(f"{m.path} and {uses[0].path} were trained on different category lists; "
-                            "retrain the prior on the same data or pass --no-dws")
-    return known.index(name)
-
-
-class ReconstructStage:
     name = "reconstruct"
-    help = "Reconstruct one image: a .ply point cloud and a preview PNG."
+    help = ("Reconstruct an image, a folder or a glob of images: a .ply point cloud and a preview PNG each "
+            "(photos without transparency or --mask are segmented automatically; --mesh adds a mesh).")
     example = "pdm reconstruct photo.png --run runs/demo --split 10pct --sampler ddim --steps 50"
-    config_sections = ("sample",)
-    reads = ("<split>/recon/", "prior/")
-    writes = ()
+    reads = ("RUN/<split>/recon/, RUN/prior/ (or --checkpoint)",)
+    writes = ("OUT.ply, OUT.preview.png, OUT.automask.png (segmented photos), OUT.mesh.ply (--mesh) "
+              "(batch: OUTDIR/<stem>.ply, ...)",)
 
     @property
     def cli(self):
         stage = self
 
         def reconstruct(ctx: typer.Context,
-                        image: Annotated[Path, typer.Argument(help="PNG/JPEG photo (RGB or RGBA).")],
+                        images: Annotated[list[str], typer.Argument(
+                            metavar="IMAGE",
+                            help="A photo (PNG/JPEG/BMP/TIFF/WebP, RGB or RGBA); or a folder, a quoted glob "
+                                 "('photos/*.jpg', '**' recurses) or several photos: batch mode, one model load, "
+                                 "OUTDIR/<stem>.ply each, per-image masks <stem>_mask.png or <stem>.mask.png "
+                                 "(else alpha, else segmented) and cameras <stem>.json. Exit code 0 when every "
+                                 "image succeeded, 2 when any failed or nothing matched.")],
                         run: Annotated[Optional[Path], typer.Option("--run", "-r", help="Run directory.")] = None,
                         split: Annotated[str, typer.Option("--split", help="Which trained split (with --run).")] = "10pct",
                         checkpoint: Annotated[Optional[Path], typer.Option(
                             "--checkpoint", help="Checkpoint file or training folder (instead of --run).")] = None,
-                        mask: Annotated[Optional[Path], typer.Option("--mask", help="Binary mask image.")] = None,
+                        mask: Annotated[Optional[Path], typer.Option(
+                            "--mask", help="Binary mask image of the upright photo (wins over alpha and "
+                                           "segmentation).")] = None,
                         bbox: Annotated[Optional[str], typer.Option("--bbox", help="Object box x0,y0,x1,y1.")] = None,
-                        out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output .ply.")] = None,
+                        out: Annotated[Optional[Path], typer.Option(
+                            "--out", "-o", help="Output .ply (batch mode: an output folder; default: beside each "
+                                                "image).")] = None,
                         camera: Annotated[Optional[Path], typer.Option("--camera", help="Camera JSON.")] = None,
                         sampler: Annotated[Optional[str], typer.Option("--sampler", help="ddpm or ddim.")] = None,
                         steps: Annotated[Optional[int], typer.Option("--steps", help="Sampler steps.")] = None,
-                        seed: Annotated[int, typer.Option("--seed", help="Noise seed.")] = 0,
+                        seed: Annotated[int, typer.Option("--seed", help="Noise seed (batch mode: every image's)."
+                                                          )] = 0,
+                        batch_size: Annotated[Optional[int], typer.Option(
+                            "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
+                        )] = None,
                         dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Use RUN/prior (DWS).")] = True,
                         category: Annotated[Optional[str], typer.Option(
                             "--category", help="Object category (for a model trained with categories).")] = None,
+                        segment: Annotated[bool, typer.Option(
+                            "--segment/--no-segment",
+                            help="A photo without --mask and without transparency: segment the object "
+                                 "automatically (GrabCut, from --bbox when given), save the mask as "
+                                 "OUT.automask.png and say so; exit 2 when it finds nothing or the whole frame. "
+                                 "--no-segment: the --bbox rectangle, else the whole image.")] = True,
+                        mesh: Annotated[bool, typer.Option(
+                            "--mesh", help="Also mesh each cloud: OUT.mesh.ply (see --mesh-method, --mesh-format). "
+                                           "A cloud that cannot be meshed keeps its .ply; one warning line names "
+                                           "the reason and the exit code is 2 (batch mode: that image counts as "
+                                           "failed).")] = False,
+                        mesh_method: Annotated[Optional[str], typer.Option(
+                            "--mesh-method", help="With --mesh: poisson (default), ball-pivoting or alpha "
+                                                  "(docs/meshing.md).")] = None,
+                        mesh_format: Annotated[Optional[str], typer.Option(
+                            "--mesh-format", help="With --mesh: ply (default), obj or glb.")] = None,
                         set_: Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Config override.")] = None
                         ) -> None:
             ui = get_ui(ctx)
+            from pdmcli.inference.batch import is_batch
+            from pdmcli.stage import check_count
+
+            if is_batch(images):
+                results = stage.reconstruct_batch(images, run=run, split=split, checkpoint=checkpoint, mask=mask,
+                                                  bbox=bbox, out=out, camera=camera, sampler=sampler, steps=steps,
+                                                  seed=seed, dws=dws, category=category, batch_size=batch_size,
+                                                  segment=segment, mesh=mesh, mesh_method=mesh_method,
+                                                  mesh_format=mesh_format, overrides=set_ or [], ui=ui)
+                failed = [r for r in results if not r.ok]
+                if failed:
+                    raise UserError(f"{len(failed)} of {len(results)} images failed (each named above); the other "
+                                    f"{len(results) - len(failed)} were written")
+                return
+            check_count("--batch-size", batch_size, example="--batch-size 8")   # one image: a batch of one
+            image = Path(images[0])
             res = stage.reconstruct(image, run=run, split=split, checkpoint=checkpoint, mask=mask, bbox=bbox,
                                     out=out, camera=camera, sampler=sampler, steps=steps, seed=seed, dws=dws,
-                                    category=category, overrides=set_ or [], ui=ui)
-            ui.info(f"[green]reconstructed[/green] {image} -> {res['ply']} (preview {res['preview']}, nfe "
+                                    category=category, segment=segment, mesh=mesh, mesh_method=mesh_method,
+                                    mesh_format=mesh_format, overrides=set_ or [], ui=ui)
+            meshed = f", mesh {res['mesh']}" if res.get("mesh") else ""
+            ui.info(f"[green]reconstructed[/green] {image} -> {res['ply']} (preview {res['preview']}{meshed}, nfe "
                     f"{res['nfe']}, {res['seconds']:.1f} s)")
+            if res.get("mesh_error"):
+                # The cloud and preview are written; the warning line (printed by write_outputs) names why there
+                # is no mesh, and the exit code says that not everything asked for was made.
+                raise typer.Exit(2)
 
         return reconstruct
-
-    def run(self, ctx) -> dict[str, Any]:
-        raise UserError("pdm reconstruct is a one-shot command: call it as `pdm reconstruct IMAGE --run RUN`")
 
     def reconstruct(self, image: Path, *, run: Path | None = None, split: str = "10pct",
                     checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                     out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
                     steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
-                    overrides: list[str] = (), ui=None) -> dict[str, Any]:
-        """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths and stats."""
-        import torch
-
-        from pdmcli.config import resolve_config
+                    segment: bool = True, mesh: bool = False, mesh_method: str | None = None,
+                    mesh_format: str | None = None, overrides: list[str] = (), ui=None) -> dict[str, Any]:
+        """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths (``ply``,
+        ``preview``, ``automask`` and ``mesh``: None when not written), ``mesh_error`` (why ``--mesh`` gave no
+        mesh, else None) and stats."""
+        from pdmcli.atomic import check_writable
         from pdmcli.console import UI
-        from pdmcli.data.pix3d import crop_square
-        from pdmcli.diffusion.dws import DWS
-        from pdmcli.diffusion.sampling import sample, scheduler_for
-        from pdmcli.diffusion.seeding import generator_for
-        from pdmcli.geometry.cameras import Camera
-        from pdmcli.geometry.pointcloud import write_ply
-        from pdmcli.images import load_image
-        from pdmcli.models.conditioning import Condition
-        from pdmcli.rundir import RunDir
-        from pdmcli.runner import resolve_device
-        from pdmcli.checkpoint import list_checkpoints
-        from pdmcli.train.loading import load_trained
+        from pdmcli.inference.framing import frame_image
+        from pdmcli.stage import check_count
 
         ui = ui or UI()
         if (run is None) == (checkpoint is None):
             raise UserError("pdm reconstruct needs exactly one of --run RUN or --checkpoint CKPT")
+        check_count("--steps", steps, example="--steps 50")
+        method, suffix = _mesh_options(mesh, mesh_method, mesh_format)
+        ply = Path(out) if out is not None else Path(image).with_suffix(".ply")
+        # The automatic mask's path is checked whenever segmentation may happen (no --mask): whether it will is
+        # known only once the photo is read, and nothing is written or loaded before these checks.
+        for path, option in self.output_paths(ply, automask=segment and mask is None, mesh_suffix=suffix):
+            check_writable(path, option)
+        extra = _sampler_overrides(overrides, sampler, steps)
+
+        # Everything that can fail on user input happens before anything is written: the photo first (cheap,
+        # a few seconds when it is segmented), then the models, then the category (checked by the reconstructor
+        # before it samples).
+        framed = frame_image(image, mask=mask, bbox=bbox, camera=camera, warn=ui.warn, segment=segment)
+        rec = _load(run, split, checkpoint, dws, extra, ui)
+        res = rec.reconstruct_framed(framed, category=category, seed=seed)
+
+        written = self.write_outputs(res, ply, mesh_method=method, mesh_suffix=suffix, ui=ui)
+        if written["mesh_error"]:
+            from rich.text import Text
+
+            # One line, never wrapped, the path not read as markup (as batch mode's failure lines).
+            ui.err_console.print(Text.assemble(("warning: ", "yellow"), f"no mesh for {ply} (the cloud and its "
+                                               f"preview are written): {written['mesh_error']}"), soft_wrap=True)
+        return {**written, "nfe": res.nfe, "seconds": res.seconds, "dws": res.dws}
+
+    @staticmethod
+    def output_paths(ply: Path, *, automask: bool = False, mesh_suffix: str | None = None
+                     ) -> list[tuple[Path, str]]:
+        """Every file :meth:`write_outputs` may write for the cloud ``ply``, with the option that named it
+        (checked writable before any work): the cloud, its preview, with ``automask`` the automatic mask
+        ``<stem>.automask.png``, with ``mesh_suffix`` (``".ply"``, ...) the mesh ``<stem>.mesh<suffix>``."""
+        paths = [(ply, "--out"), (ply.with_suffix(".preview.png"), "--out (its preview)")]
+        if automask:
+            paths.append((_automask_path(ply), "--out (its automatic mask)"))
+        if mesh_suffix is not None:
+            paths.append((_mesh_path(ply, mesh_suffix), "--out (its mesh)"))
+        return paths
+
+    @staticmethod
+    def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str = ".ply",
+                      ui=None, name: str | None = None) -> dict[str, Any]:
+        """The per-image "write outputs" step of both modes, each file atomically: the cloud ``ply``, its
+        preview beside it; when the mask was segmented automatically (``res.framed.segmentation``) the mask
+        as ``<stem>.automask.png`` and one line saying so; with ``mesh_method`` the mesh
+        ``<stem>.mesh<mesh_suffix>``. A cloud that cannot be meshed (a one-line DataError from the mesher)
+        leaves the other files written and its reason is returned as ``mesh_error`` (the caller reports it:
+        a warning line, or batch mode's failure line). name: batch mode's image name (prefixes the line; the
+        override hint names the ``<stem>_mask.png`` batch mode reads). Returns ``{"ply", "preview",
+        "automask", "mesh", "mesh_error"}`` (None where not written or no error)."""
+        from pdmcli.atomic import write_bytes
+        from pdmcli.console import UI
+        from pdmcli.geometry.pointcloud import write_ply
+        from pdmcli.viz.preview import write_preview
+
+        ui = ui or UI()
+        prefix = f"{name}: " if name else ""
+        preview = ply.with_suffix(".preview.png")
+        write_ply(ply, res.points)
+        write_preview(preview, res.crop_rgb, res.points.numpy())
+        written: dict[str, Any] = {"ply": ply, "preview": preview, "automask": None, "mesh": None,
+                                   "mesh_error": None}
+        seg = getattr(res.framed, "segmentation", None)
+        if seg is not None:
+            from pdmcli.segmentation import mask_png_bytes
+
+            written["automask"] = _automask_path(ply)
+            write_bytes(written["automask"], mask_png_bytes(seg.mask))
+            how = (f"rename it to {Path(name).stem}_mask.png beside the photo" if name
+                   else "edit it and pass --mask")
+            _line(ui, f"{prefix}{seg.describe()}; mask saved to {written['automask']} ({how} to override)")
+        if mesh_method is not None:
+            from pdmcli.errors import DataError
+            from pdmcli.geometry.meshing import mesh_from_cloud, write_mesh
+
+            try:
+                result = mesh_from_cloud(res.points.numpy(), mesh_method)
+            except DataError as err:
+                written["mesh_error"] = str(err)
+            else:
+                written["mesh"] = _mesh_path(ply, mesh_suffix)
+                write_mesh(written["mesh"], result)
+        return written
+
+    def reconstruct_batch(self, images: list[str | Path], *, run: Path | None = None, split: str = "10pct",
+                          checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
+                          out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
+                          steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
+                          batch_size: int | None = None, segment: bool = True, mesh: bool = False,
+                          mesh_method: str | None = None, mesh_format: str | None = None,
+                          overrides: list[str] = (), ui=None) -> list[Any]:
+        """Batch mode (module docstring): returns one :class:`~pdmcli.inference.batch.JobResult` per image, in
+        the order of :func:`~pdmcli.inference.batch.find_images`, after printing one line per failed image and
+        the summary table. UserError (nothing written, the model not loaded) for bad command-line input."""
         from pdmcli.atomic import check_writable
+        from pdmcli.console import UI
+        from pdmcli.inference.batch import find_images, plan_jobs, reconstruct_jobs
+        from pdmcli.inference.reconstructor import category_index
         from pdmcli.stage import check_count
 
+        ui = ui or UI()
+        if (run is None) == (checkpoint is None):
+            raise UserError("pdm reconstruct needs exactly one of --run RUN or --checkpoint CKPT")
+        for option, value in (("--mask", mask), ("--bbox", bbox), ("--camera", camera)):
+            if value is not None:
+                raise UserError(f"{option} is for one image; with a folder or a glob each image uses the files "
+                                "beside it (<stem>_mask.png or <stem>.mask.png, else its alpha, else segmented; "
+                                "<stem>.json)")
         check_count("--steps", steps, example="--steps 50")
-        ply_out = Path(out) if out is not None else Path(image).with_suffix(".ply")
-        check_writable(ply_out, "--out")
-        check_writable(ply_out.with_suffix(".preview.png"), "--out (its preview)")
-        extra = list(overrides)
-        if sampler is not None:
-            extra.append(f"sample.sampler={sampler}")
-        if steps is not None:
-            extra.append(f"sample.steps={steps}")
-        saved = RunDir(run).saved_config() if run is not None and (Path(run) / "config.yaml").is_file() else None
-        cfg = resolve_config([], extra, base=saved)
-        device = resolve_device(cfg.device)
+        check_count("--batch-size", batch_size, example="--batch-size 8")
+        method, suffix = _mesh_options(mesh, mesh_method, mesh_format)
+        found = find_images(images)
+        if out is not None and (out.is_file() or out.suffix.lower() == ".ply"):
+            raise UserError(f"--out {out}: with a folder or a glob of images --out is an output folder; pass a "
+                            "folder path")
+        jobs = plan_jobs(found, out)
+        if out is not None:
+            check_writable(out / "probe.ply", "--out")
+        rec = _load(run, split, checkpoint, dws, _sampler_overrides(overrides, sampler, steps), ui)
+        category_index(category, rec.recon, rec.prior)           # a bad --category fails before any sampling
 
-        # Everything that can fail on user input happens before anything is written.
-        rgba = load_image(image, mode="RGBA")
-        m = object_mask(rgba, mask, bbox, ui.warn)
-        crop = square_crop(m)
-        cam = load_camera(camera, crop, rgba.shape[:2])
-        source = Path(run) / split / "recon" if run is not None else Path(checkpoint)
-        if run is not None and not source.is_dir():
-            raise UserError(f"no trained model in {source}; run `pdm train --run {run} --split {split}` first "
-                            "or pass --checkpoint")
-        recon = load_trained(source, device, warn=ui.warn)
-        if recon.arch.conditioning != "image":
-            raise UserError(f"{recon.path} is the unconditional prior; pass a reconstruction checkpoint")
-        prior = None
-        if run is not None and dws and list_checkpoints(Path(run) / "prior" / "checkpoints"):
-            prior = load_trained(Path(run) / "prior", device, warn=ui.warn)
-            if prior.diffusion.prediction != recon.diffusion.prediction:
-                ui.warn(f"prior predicts {prior.diffusion.prediction}, recon {recon.diffusion.prediction}: DWS off")
-                prior = None
-        cat_index = category_index(category, recon, prior)
-        norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
-        cam = cam.fold_normalization(norm["mean"], norm["scale"])
+        def write(res, job):
+            written = self.write_outputs(res, job.out, mesh_method=method, mesh_suffix=suffix, ui=ui,
+                                         name=job.name)
+            if written["mesh_error"]:
+                # --mesh asked for a mesh: this image failed (its cloud and preview stay written).
+                raise UserError(f"cloud written to {job.out}, but no mesh: {written['mesh_error']}")
+            return written
 
-        rgb = crop_square(rgba[..., :3], crop)
-        msk = crop_square(m * 255, crop) >= 128
-        images = torch.from_numpy(rgb.copy()).permute(2, 0, 1).float().div(255.0)[None].to(device)
-        mask_t = torch.from_numpy(msk.astype("float32"))[None, None].to(device)
-        cam = Camera(cam.R, cam.T, cam.K, cam.image_size).to(device)
-        cat_t = torch.tensor([cat_index if cat_index is not None else 0], dtype=torch.long, device=device)
-        cond = Condition(images=images, features=None, camera=cam, mask=mask_t,
-                         category=cat_t if recon.arch.num_categories > 0 else None)
-        pcond = None
-        if prior is not None and prior.arch.num_categories > 0:
-            pcond = Condition(category=cat_t)
-        scheduler = scheduler_for(recon.diffusion, cfg.sample)
-        t0 = time.perf_counter()
-        res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                     prior=prior.model if prior is not None else None, prior_cond=pcond,
-                     dws=DWS.from_config(cfg.sample) if prior is not None else None,
-                     generator=[generator_for("reconstruct", seed)])
-        seconds = time.perf_counter() - t0
-        points = res.points[0].float().cpu()
-
-        ply = Path(out) if out is not None else Path(image).with_suffix(".ply")
-        preview = ply.with_suffix(".preview.png")
-        write_ply(ply, points)
-        write_preview(preview, rgb, points.numpy())
-        return {"ply": ply, "preview": preview, "nfe": res.nfe, "seconds": seconds, "dws": prior is not None}
+        results = []
+        with ui.progress("reconstruct", total=len(jobs)) as bar:
+            for r in reconstruct_jobs(rec, jobs, write, category=category, seed=seed, batch_size=batch_size,
+                                      warn=ui.warn, segment=segment):
+                results.append(r)
+                if not r.ok:
+                    _failure_line(ui, r)
+                bar.advance(1)
+        ui.print(_summary_table(results))
+        return results
 
 
-STAGE = ReconstructStage()
+def _automask_path(ply: Path) -> Path:
+    """``<stem>.automask.png`` beside the cloud ``ply`` (batch mode never reads it as a photo or a mask)."""
+    from pdmcli.inference.batch import AUTOMASK_SUFFIX
+
+    return ply.with_suffix(AUTOMASK_SUFFIX)
+
+
+def _mesh_path(ply: Path, suffix: str) -> Path:
+    """``<stem>.mesh<suffix>`` beside the cloud ``ply`` (``suffix``: ``".ply"``, ``".obj"`` or ``".glb"``)."""
+    return ply.with_suffix(".mesh" + suffix)
+
+
+def _mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str | None, str | None]:
+    """``(method, ".suffix")`` for ``--mesh [--mesh-method M] [--mesh-format F]``, ``(None, None)`` without
+    ``--mesh``; UserError for an unknown method or format, for either option without ``--mesh``, or when
+    open3d (the mesher) is missing: all before any work."""
+    import importlib.util
+
+    from pdmcli.geometry.meshing import MESH_SUFFIXES, METHODS
+
+    if not mesh:
+        for option, value in (("--mesh-method", method), ("--mesh-format", fmt)):
+            if value is not None:
+                raise UserError(f"{option} {value} needs --mesh; e.g. --mesh {option} {value}")
+        return None, None
+    method = method if method is not None else METHODS[0]
+    if method not in METHODS:
+        raise UserError(f"--mesh-method {method!r} is not one of {', '.join(METHODS)}; e.g. --mesh-method poisson")
+    fmt = (fmt if fmt is not None else "ply").lower().lstrip(".")
+    formats = [s.lstrip(".") for s in MESH_SUFFIXES]
+    if fmt not in formats:
+        raise UserError(f"--mesh-format {fmt!r} is not one of {', '.join(formats)}; e.g. --mesh-format glb")
+    if importlib.util.find_spec("open3d") is None:
+        raise UserError("--mesh needs open3d, which is not installed; pip install 'pdm-recon[open3d]' (or open3d)")
+    return method, "." + fmt
+
+
+def _sampler_overrides(overrides: list[str], sampler: str | None, steps: int | None) -> list[str]:
+    """``--set`` values plus the sugar options ``--sampler`` / ``--steps``."""
+    extra = list(overrides)
+    if sampler is not None:
+        extra.append(f"sample.sampler={sampler}")
+    if steps is not None:
+        extra.append(f"sample.steps={steps}")
+    return extra
+
+
+def _load(run: Path | None, split: str, checkpoint: Path | None, dws: bool, overrides: list[str], ui) -> Any:
+    """The Reconstructor of ``--run`` (+ prior) or ``--checkpoint``."""
+    from pdmcli.inference.reconstructor import Reconstructor
+
+    if run is not None:
+        return Reconstructor.from_run(run, split, dws=dws, overrides=overrides, warn=ui.warn)
+    return Reconstructor.from_checkpoint(checkpoint, overrides=overrides, warn=ui.warn)
+
+
+def _line(ui, text: str) -> None:
+    """One stdout line, never wrapped nor read as markup (it holds paths), unless ``--quiet``."""
+    if not ui.quiet:
+        ui.console.print(text, soft_wrap=True, markup=False, highlight=False)
+
+
+def _failure_line(ui, result) -> None:
+    """One stderr line: ``failed NAME: REASON`` (never wrapped, so one failure is one line)."""
+    from rich.text import Text
+
+    ui.err_console.print(Text.assemble(("failed ", "red"), f"{result.job.name}: {result.reason}"), soft_wrap=True)
+
+
+def _summary_table(results: list[Any]) -> Any:
+    """The rich table ending a batch: image, status, points, seconds, output (the .ply, or "-")."""
+    from rich.table import Table
+
+    ok = sum(r.ok for r in results)
+    table = Table(title=f"pdm reconstruct: {ok} of {len(results)} images reconstructed")
+    for col, justify in (("image", "left"), ("status", "left"), ("points", "right"), ("seconds", "right"),
+                         ("output", "left")):
+        table.add_column(col, justify=justify, overflow="fold")
+    for r in results:
+        table.add_row(r.job.name, "ok" if r.ok else "[red]failed[/red]", str(r.points) if r.ok else "-",
+                      f"{r.seconds:.2f}", str(r.outputs["ply"]) if r.ok else "-")
+    return table
+
+
+STAGE = ReconstructCommand()

@@ -2,12 +2,10 @@
 ``RUN/prior/`` holds a checkpoint and ``sample.dws`` is on).
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
-clouds) and ``index.json``: ``{"name", "split", "sampler", "steps", "dws", "checkpoint", "prior_checkpoint",
-"objects": [{"uid", "category",
-"seed", "sampler", "steps", "nfe", "seconds", "file"}]}``. ``seconds`` is the wall time of the object's batch
-divided by the batch size. Each object's noise comes from its own generator seeded with (sample.seed, uid), so
-results do not depend on the batch size or on which objects were already done. Resumable: objects listed in
-index.json with their file present are skipped; index.json is rewritten atomically after every batch.
+clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
+noise comes from its own generator seeded with (sample.seed, uid), so results do not depend on the batch size
+or on which objects were already done. Resumable: objects listed in index.json with their file present are
+skipped; index.json is rewritten atomically after every batch.
 
 ``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``, ``ddim50``,
 the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds a set beside the others
@@ -16,7 +14,6 @@ instead of needing ``--force``. Each set is its own manifest entry ``sample:<spl
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Annotated, Any, Optional
 
@@ -51,10 +48,11 @@ class SampleStage:
                                       "settings, e.g. ddim50-dws).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
+            from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
             ui = get_ui(ctx)
-            parse_fraction(split)
+            parse_fraction(split, "--split")
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
@@ -64,9 +62,10 @@ class SampleStage:
             if dws is not None:
                 overrides.append(f"sample.dws={'true' if dws else 'false'}")
             name = _set_name(run, split, name, config, overrides)
+            rd = RunDir(run)
             res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
                           key=f"sample:{split}:{name}", params={"split": split, "name": name}, ui=ui,
-                          clean=[f"{split}/samples/{name}"])
+                          clean=[rd.rel(rd.samples_dir(split, name))])
             if not res.skipped and res.outputs:
                 o = res.outputs
                 ui.info(f"[green]sampled[/green] {o.get('objects')} objects ({o.get('new')} new, nfe "
@@ -75,63 +74,52 @@ class SampleStage:
         return sample
 
     def run(self, ctx) -> dict[str, Any]:
-        import torch
-
-        from pdmcli.atomic import write_json
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate
         from pdmcli.diffusion.dws import DWS
         from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import derive_seed, generator_for
+        from pdmcli.errors import UserError
         from pdmcli.geometry.pointcloud import write_ply
         from pdmcli.runner import resolve_device
-        from pdmcli.checkpoint import list_checkpoints
+        from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
         from pdmcli.train.batches import batch_to, condition_from_batch
-        from pdmcli.train.loading import load_trained
+        from pdmcli.train.loading import load_for_sampling
 
         cfg = ctx.config
         sc = cfg.sample
         split = ctx.params["split"]
         name = ctx.params["name"]
         device = resolve_device(cfg.device)
-        recon = load_trained(ctx.path(split, "recon"), device, warn=ctx.ui.warn)
-        if recon.arch.conditioning != "image":
-            raise ValueError(f"{recon.path} is not an image-conditioned model")
-        prior = None
-        if sc.dws and list_checkpoints(ctx.path("prior", "checkpoints")):
-            prior = load_trained(ctx.path("prior"), device, warn=ctx.ui.warn)
-            if prior.arch.num_points != recon.arch.num_points:
-                ctx.ui.warn(f"prior has {prior.arch.num_points} points, recon {recon.arch.num_points}: DWS off")
-                prior = None
-            elif prior.diffusion.prediction != recon.diffusion.prediction:
-                ctx.ui.warn(f"prior predicts {prior.diffusion.prediction}, recon {recon.diffusion.prediction}: "
-                            "DWS off")
-                prior = None
-        elif sc.dws:
+        # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
+        # the file and the fix), not silently dropped.
+        recon, prior = load_for_sampling(ctx.run.recon(split).path, ctx.run.prior.path if sc.dws else None,
+                                         device=device, warn=ctx.ui.warn,
+                                         missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
+        if sc.dws and prior is None:
             ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
         scheduler = scheduler_for(recon.diffusion, sc)
         dws = DWS.from_config(sc) if prior is not None else None
         steps = len(scheduler.timesteps)
 
-        dataset = PointCloudDataset(ctx.path("data"), "test")
+        dataset = PointCloudDataset(ctx.run.data.path, "test")
         todo_idx = list(range(len(dataset)))
         if sc.limit:
             todo_idx = todo_idx[: sc.limit]
         out_dir = ctx.run.samples_dir(split, name)
-        index_path = out_dir / "index.json"
-        done: dict[str, dict] = {}
+        index_path = ctx.run.sample_index_path(split, name)
+        done: dict[str, SampleRow] = {}
         # Batch size and limit do not change an object's cloud; every other sample setting does.
         settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit")}
         settings["checkpoint"] = str(recon.path.name)
         if index_path.is_file():
             try:
-                old = json.loads(index_path.read_text(encoding="utf-8"))
+                old = read_sample_index(index_path, fix="sampling every object again")
+            except UserError as err:
+                ctx.ui.warn(str(err))
+            else:
                 if old.get("settings") == settings:
-                    for e in old.get("objects", []):
-                        if (out_dir / e["file"]).is_file():
-                            done[e["uid"]] = e
-            except (OSError, json.JSONDecodeError, KeyError, TypeError):
-                ctx.ui.warn(f"{index_path} is unreadable; sampling every object again")
+                    done = {r.uid: r for r in old.rows if old.cloud_path(r).is_file()}
         uids = dataset.uids
         todo = [i for i in todo_idx if uids[i] not in done]
         header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
@@ -141,8 +129,8 @@ class SampleStage:
 
         def write_index() -> None:
             order = {u: k for k, u in enumerate(uids)}
-            objs = sorted(done.values(), key=lambda e: order.get(e["uid"], len(order)))
-            write_json(index_path, {**header, "objects": objs})
+            rows = sorted(done.values(), key=lambda r: order.get(r.uid, len(order)))
+            write_sample_index(index_path, header, rows)
 
         from pdmcli.eval.efficiency import device_name, track_peak_memory
 
@@ -176,9 +164,8 @@ class SampleStage:
                     fname = f"{uid}.ply"
                     write_ply(out_dir / fname, res.points[b].float().cpu())
                     cat = int(batch["category"][b])
-                    done[uid] = {"uid": uid, "category": dataset.categories[cat], "seed": seeds[b],
-                                 "sampler": sc.sampler, "steps": steps, "nfe": res.nfe, "seconds": round(per, 4),
-                                 "file": fname}
+                    done[uid] = SampleRow(uid=uid, file=fname, category=dataset.categories[cat], seed=seeds[b],
+                                          sampler=sc.sampler, steps=steps, nfe=res.nfe, seconds=round(per, 4))
                 write_index()
                 bar.advance(len(chunk))
         if not todo:
@@ -205,7 +192,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
-    has_prior = bool(list_checkpoints(rd.path / "prior" / "checkpoints"))
+    has_prior = bool(list_checkpoints(rd.prior.checkpoints))
     return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
 
 

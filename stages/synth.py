@@ -1,6 +1,6 @@
 """``pdm synth OUT``: write a synthetic dataset in the real ShapeNet-R2N2 or Pix3D on-disk format.
 
-A one-shot stage outside any run directory (like ``pdm reconstruct``): OUT becomes a dataset root that
+A one-shot :class:`~pdmcli.stage.Command` outside any run directory (like ``pdm reconstruct``): OUT becomes a dataset root that
 ``pdm preprocess`` reads exactly like a downloaded R2N2 or Pix3D. It is deterministic for a seed, runs
 ``--workers`` processes and resumes an interrupted run (objects already written are skipped); rerunning
 with other parameters into the same OUT is refused. All the work is :func:`pdmcli.data.synth.synthesize`.
@@ -18,11 +18,12 @@ from pdmcli.stage import get_ui
 DEFAULT_CATEGORIES = "chair,table,sofa,airplane,car"
 
 
-class SynthStage:
+class SynthCommand:
+    """The one-shot ``pdm synth`` (a :class:`pdmcli.stage.Command`: no ``run``, no config hash)."""
+
     name = "synth"
     help = "Generate a synthetic dataset in the ShapeNet-R2N2 or Pix3D layout (no download needed)."
     example = "pdm synth data/synth-r2n2 --format r2n2 --categories chair,airplane,car --per-category 50 --seed 0"
-    config_sections: tuple[str, ...] = ()
     reads: tuple[str, ...] = ()
     writes = ("OUT/ShapeNetRendering/, OUT/ShapeNetCore.v1/, OUT/ShapeNetCore.v2.PC15k/, OUT/splits/ (r2n2)",
               "OUT/pix3d.json, OUT/img/, OUT/mask/, OUT/model/ (pix3d)")
@@ -50,13 +51,6 @@ class SynthStage:
 
         return command
 
-    def run(self, ctx) -> dict[str, Any]:
-        """Run from a :class:`pdmcli.runner.StageContext` whose ``params`` hold the options of :attr:`cli`
-        (``out`` relative to the run directory unless absolute) — e.g. for ``pdm demo``."""
-        params = dict(ctx.params)
-        params["out"] = str(ctx.path(params["out"])) if not Path(params["out"]).is_absolute() else params["out"]
-        return self._synthesize(params, ctx.ui)
-
     @staticmethod
     def _synthesize(params: dict[str, Any], ui) -> dict[str, Any]:
         from pdmcli.data.synth import synthesize
@@ -77,4 +71,4 @@ class SynthStage:
                 "skipped": report.skipped, "index": str(report.index)}
 
 
-STAGE = SynthStage()
+STAGE = SynthCommand()

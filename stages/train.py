@@ -22,11 +22,6 @@ DEFAULT_RECON_SPLIT = "10pct"
 DEFAULT_PRIOR_SPLIT = "100pct"
 
 
-def output_dir(split: str, prior: bool) -> str:
-    """Run-directory-relative output folder of a training run."""
-    return "prior" if prior else f"{split}/recon"
-
-
 class TrainStage:
     name = "train"
     help = "Train the reconstruction model on a split (or --prior: the unconditional prior)."
@@ -49,15 +44,16 @@ class TrainStage:
                                                                       "(for DWS) instead.")] = False,
                   config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
+            from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
             ui = get_ui(ctx)
             split_name = split or (DEFAULT_PRIOR_SPLIT if prior else DEFAULT_RECON_SPLIT)
-            parse_fraction(split_name)                       # a bad --split is a UserError before any work
+            parse_fraction(split_name, "--split")            # a bad --split is a UserError before any work
             key = f"train:prior:{split_name}" if prior else f"train:{split_name}:recon"
             res = execute(stage, run=run, config_files=config, overrides=set_, force=force, key=key,
                           params={"split": split_name, "prior": prior}, ui=ui,
-                          clean=[output_dir(split_name, prior)])
+                          clean=[RunDir(run).rel(RunDir(run).model(split_name, prior).path)])
             if not res.skipped and res.outputs:
                 o = res.outputs
                 ui.info(f"[green]trained[/green] {key}: {o.get('step')} steps, loss {o.get('loss')}, "
@@ -71,7 +67,7 @@ class TrainStage:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate
         from pdmcli.data.splits import parse_fraction
-        from pdmcli.diffusion.schedulers import DDPMScheduler
+        from pdmcli.diffusion.schedulers import make_scheduler
         from pdmcli.errors import ConfigError
         from pdmcli.models.pdm import build_model
         from pdmcli.runner import resolve_device
@@ -83,7 +79,7 @@ class TrainStage:
         model_cfg = dataclasses.replace(cfg.model, conditioning="none") if prior else cfg.model
         info = distributed.init(resolve_device(cfg.device))
         try:
-            data_dir = ctx.path("data")
+            data_dir = ctx.run.data.path
             dataset = PointCloudDataset(data_dir, "train", split)
             val = PointCloudDataset(data_dir, "val") if float(dataset.index.get("val_fraction", 0) or 0) > 0 else None
             if 0 < model_cfg.num_categories < len(dataset.categories):
@@ -91,12 +87,10 @@ class TrainStage:
                                   f"{len(dataset.categories)} categories ({', '.join(dataset.categories)}); set "
                                   f"model.num_categories={len(dataset.categories)} (or 0 for none)")
             total = cfg.train.resolved_steps(parse_fraction(split) * 100)
-            d = cfg.diffusion
-            scheduler = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule,
-                                      clip_sample=d.clip_sample, variance=d.variance, prediction_type=d.prediction)
+            scheduler = make_scheduler(cfg.diffusion)      # the forward process of training: a DDPM
             torch.manual_seed(cfg.seed)                    # the same initial weights on every rank and rerun
             model = build_model(model_cfg)
-            out = ctx.path(output_dir(split, prior))
+            out = ctx.run.model(split, prior).path
             state = {"kind": "prior" if prior else "recon", "split": split, "arch": to_dict(model_cfg),
                      "diffusion": to_dict(cfg.diffusion), "config": to_dict(cfg),
                      "categories": list(dataset.categories),
@@ -123,14 +117,17 @@ def _normalization(dataset, max_files: int = 32) -> dict[str, Any] | None:
     is a typical one). Stored in checkpoints for ``pdm reconstruct``'s default camera."""
     import numpy as np
 
+    from pdmcli.data.records import RecordError, read_record
+    from pdmcli.rundir import DataDir
+
     means, scales = [], []
     for row in dataset.rows[:max_files]:
         try:
-            with np.load(dataset.data_dir / row["file"], allow_pickle=False) as z:
-                means.append(np.asarray(z["norm_mean"], dtype=np.float64))
-                scales.append(float(z["norm_scale"]))
-        except (OSError, KeyError, ValueError):
+            z = read_record(DataDir(dataset.data_dir).entry_path(row), ("norm_mean", "norm_scale"))
+        except RecordError:
             continue
+        means.append(np.asarray(z["norm_mean"], dtype=np.float64))
+        scales.append(float(z["norm_scale"]))
     if not scales:
         return None
     return {"mean": [float(v) for v in np.median(np.stack(means), axis=0)], "scale": float(np.median(scales))}

@@ -23,6 +23,7 @@ class VisualizeStage:
     config_sections = ("viz",)
     reads = ("data/", "<split>/samples/<NAME>/", "<split>/eval/", "<split>/recon/metrics.jsonl", "prior/metrics.jsonl")
     writes = ("viz/",)
+    redo_message = "redrawing"  # the runner's words when only the inputs changed
 
     @property
     def cli(self):
@@ -34,8 +35,8 @@ class VisualizeStage:
                         "--name", help="Sample set to draw (default: the newest of each split).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.errors import UserError
-            from pdmcli.eval.evaluate import iter_splits, split_fraction
-            from pdmcli.eval.fingerprint import INPUTS, files_fingerprint, only_inputs_changed
+            from pdmcli.data.splits import parse_fraction
+            from pdmcli.eval.evaluate import iter_splits
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
             from pdmcli.samplesets import check_name
@@ -51,7 +52,7 @@ class VisualizeStage:
                     raise UserError(f"run {run_dir} has no samples to draw; run `pdm sample --run {run_dir} "
                                     "--split 10pct` first")
             else:
-                split_fraction(split)
+                parse_fraction(split, "--split")
                 splits = [split]
             overrides = list(set_ or ()) + ([f"viz.n_objects={n}"] if n is not None else [])
             sets = {}
@@ -65,26 +66,24 @@ class VisualizeStage:
                 if sets[s] is None:
                     raise UserError(f"split {s} of run {run_dir} has no samples to draw; run `pdm sample --run "
                                     f"{run_dir} --split {s}` first")
-            inputs = [run_dir / "data" / "index.json", run_dir / "prior" / "metrics.jsonl"]
+            files = [rd.data.index_path, rd.prior.metrics]
             for s in splits:
-                inputs += [rd.sample_index_path(s, sets[s]), rd.set_eval_files(s, sets[s]) / "metrics.json",
-                           rd.eval_dir(s) / "metrics.json", run_dir / s / "recon" / "metrics.jsonl"]
+                files += [rd.sample_index_path(s, sets[s]), rd.set_eval_files(s, sets[s]).metrics,
+                          rd.eval_files(s).metrics, rd.recon(s).metrics]
             # The drawn sets are inputs too: drawing another set redraws, it is not "another config".
-            params = {"splits": splits, INPUTS: {"files": files_fingerprint(inputs), "sets": sets}}
+            inputs = {**{rd.rel(f): f for f in files}, "sets": sets}
             key = "visualize" if split == "all" else f"visualize:{split}"
-            redo = force or only_inputs_changed(run_dir, key, params, config or (), overrides, self.config_sections)
-            execute(self, run=run_dir, config_files=config, overrides=overrides, force=redo, key=key,
-                    params=params, ui=ui, clean=["viz"] if force else [])
+            execute(self, run=run_dir, config_files=config, overrides=overrides, force=force, key=key,
+                    params={"splits": splits}, ui=ui, clean=[rd.rel(rd.viz_dir)], inputs=inputs)
 
         return command
 
     def run(self, ctx) -> dict[str, Any]:
-        from pdmcli.eval.fingerprint import INPUTS as INPUTS_KEY
         from pdmcli.viz.visualize import visualize_run
 
-        sets = ctx.params[INPUTS_KEY]["sets"]
+        sets = ctx.inputs["sets"]
         out = visualize_run(ctx.run.path, ctx.params["splits"], ctx.config.viz, log=ctx.ui.detail, sets=sets)
-        ctx.ui.info(f"wrote {len(out['files'])} files under {ctx.path('viz')}; open {out['index']}")
+        ctx.ui.info(f"wrote {len(out['files'])} files under {ctx.run.viz_dir}; open {out['index']}")
         return {"index": out["index"], "n_files": len(out["files"])}
 
 

@@ -97,7 +97,8 @@ def _threads():
 def world(tmp_path_factory) -> SimpleNamespace:
     """Everything the rows use, prepared before any row runs."""
     from pdmcli.data.synth import synthesize
-    from test_sample import build_trained_run
+
+    from builders.trained_run import build_trained_run
 
     n = _one_thread()
     base = tmp_path_factory.mktemp("bad")
@@ -271,7 +272,10 @@ REFUSED = [
          r"image \S+bomb-9000\.png: 9000x9000 = 81000000 pixels exceeds the limit of 64000000 "
          r"\(decompression-bomb guard\); downscale the image or raise max_pixels"),
     Case("image-missing", rec("nope.png"), r"image \S+nope\.png: file not found; check the path"),
-    Case("image-is-a-folder", rec("folder.png"), r"image \S+folder\.png: not a regular file; pass an image file"),
+    # a folder is a batch of its images (pdm reconstruct DIR); this one holds none
+    Case("image-is-a-folder", rec("folder.png"),
+         r"pdm reconstruct \S+folder\.png: no image matched \(png, jpg, jpeg, bmp, tif, tiff, webp\); check the "
+         r"folder or the pattern \(quote a glob so the shell does not expand it\)"),
     # --- masks, boxes, cameras
     Case("mask-empty", rec("rgb.png", "--mask", "MASK:mask-empty.png"),
          r"mask \S+mask-empty\.png: empty \(no pixel >= 128\); use a mask that covers the object"),
@@ -359,9 +363,9 @@ REFUSED = [
                                                   str(w.r2n2), "--set", "data.image_size=-224"],
          r"data\.image_size: -224 is outside 8\.\.4096", unchanged=lambda w: [w.fresh / "image-size"]),
     Case("config-split-150pct", lambda w: ["train", "--run", str(w.run), "--split", "150pct"],
-         r"fraction '150pct': must be between 0pct \(exclusive\) and 100pct"),
+         r"--split '150pct': must be between 0pct \(exclusive\) and 100pct"),
     Case("config-split-garbage", lambda w: ["sample", "--run", str(w.run), "--split", "half"],
-         r"fraction 'half': not understood; write it like '10pct', '50pct' or '100pct'"),
+         r"--split 'half': not understood; write it like '10pct', '50pct' or '100pct'"),
     Case("config-set-without-equals", train_on_trained("--set", "train.lr"),
          r"--set 'train\.lr' must look like section\.key=value, e\.g\. --set train\.lr=3e-4"),
     Case("config-yaml-syntax", lambda w: ["train", "--run", str(w.run), "--config", str(w.yaml / "syntax.yaml")],
@@ -386,7 +390,7 @@ REFUSED = [
          r"\S+manifest\.json is not valid JSON; restore it or start another --run",
          unchanged=lambda w: [w.badmanifest]),
     Case("sample-without-trained-model", lambda w: ["sample", "--run", str(w.archrun), "--split", "10pct"],
-         r"checkpoint \S+/10pct/recon not found; pass an existing file or train first \(pdm train\)",
+         r"no trained model in \S+/10pct/recon; run `pdm train --run \S+ --split 10pct` first",
          unchanged=lambda w: [w.archrun]),
     # --- unwritable output paths: refused before any work, nothing written
     Case("out-unwritable-proc", lambda w: rec("render.png")(w)[:-1] + ["/proc/x.ply"],
@@ -464,14 +468,20 @@ def _unscorable_folders(w) -> None:
     np.save(w.base / "good-gt" / "x.npy", np.zeros((16, 3), np.float32))
 
 _HOLDERS: list[subprocess.Popen] = []
+#: The lock files the holders took: a killed holder leaves its lock behind, and a later row would meet it as a
+#: stale lock (one more warning line), so the row that took it removes it.
+_HELD_LOCKS: list[Path] = []
 
 
 def _hold_lock(run: Path) -> None:
+    from pdmcli.rundir import RunDir
+
     code = (f"from pdmcli.rundir import RunDir\nimport sys, time\nwith RunDir({str(run)!r}).lock('pdm holder'):\n"
             "    print('locked', flush=True)\n    time.sleep(120)\n")
     proc = subprocess.Popen([sys.executable, "-c", code], env=ENV, stdout=subprocess.PIPE)
     assert proc.stdout.readline().strip() == b"locked"
     _HOLDERS.append(proc)
+    _HELD_LOCKS.append(RunDir(run).lock_path)
 
 
 def _resolve(argv: list[str], w) -> list[str]:
@@ -512,6 +522,9 @@ def test_refused_with_one_line_exit_2_and_nothing_changed(case: Case, world, cap
             proc.kill()
             proc.wait()
         _HOLDERS.clear()
+        for lock in _HELD_LOCKS:
+            lock.unlink(missing_ok=True)
+        _HELD_LOCKS.clear()
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert code == 2, f"exit {code}: {err}"
     assert len(lines) == 1 and lines[0].startswith("error: "), f"not one error line:\n{err}"
@@ -548,14 +561,16 @@ def test_read_only_run_directory_is_refused(world, capsys, monkeypatch):
                                         ("cmyk.jpg", "CMYK")])
 def test_accepted_image_kinds_reconstruct(world, capsys, image, mode):
     """A JPEG named .png is accepted by content (pixels matter, extensions lie); 16-bit, grayscale and CMYK
-    are converted. Each gives a finite cloud and a preview whose left panel is the converted crop."""
+    are converted. Each gives a finite cloud and a preview whose left panel is the converted crop. The pixels
+    are noise with a whole-frame --bbox, nothing to segment: --no-segment takes the box as the mask (automatic
+    masks of each kind: tests/test_reconstruct_photo.py)."""
     from pdmcli.geometry.pointcloud import read_cloud
 
     assert Image.open(world.img / image).mode == mode
     out = world.out / "accepted" / f"{Path(image).stem}.ply"
     before = snapshot(world.run)
     assert run_cli(["reconstruct", str(world.img / image), "--run", str(world.run), "--split", "100pct",
-                    "--steps", "2", "--bbox", "0,0,64,64", "--out", str(out)]) == 0
+                    "--steps", "2", "--bbox", "0,0,64,64", "--no-segment", "--out", str(out)]) == 0
     pts = read_cloud(out)
     assert pts.shape == (256, 3) and np.isfinite(pts).all()
     preview = np.asarray(Image.open(out.with_suffix(".preview.png")))

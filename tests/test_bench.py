@@ -79,7 +79,12 @@ def test_subset_means_skips_failed_and_missing(tmp_path):
 SHIPPED_PRESETS = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 
 
-@pytest.mark.parametrize("preset", SHIPPED_PRESETS)
+#: The full-size presets take ~20 s each on the CPU: the quick lane (pytest -m "not slow") runs the small ones.
+_BIG_PRESETS = ("default", "paper")
+
+
+@pytest.mark.parametrize("preset", [pytest.param(p, marks=pytest.mark.slow) if p in _BIG_PRESETS else p
+                                    for p in SHIPPED_PRESETS])
 def test_flops_bench_runs_every_shipped_preset(preset):
     """bench/flops.py drives each preset's network with its own conditioning (a preset that gains a switch,
     e.g. the demo's category embedding, must not break `make bench`); a backward costs more than a forward."""
@@ -100,6 +105,7 @@ def test_flops_bench_runs_every_shipped_preset(preset):
     assert 0 < f_fwd and 2 * f_fwd <= f_step and seconds > 0
 
 
+@pytest.mark.slow  # quick lane: pytest -m "not slow"
 def test_learning_ladder_quick(tmp_path):
     """bench/learn.py --quick: the one-shape rung on the tiny preset writes its record; the floor is the
     score of the ground truth's own subset, and the reported ratio is the last CD over it."""
@@ -146,6 +152,7 @@ def test_plan_jobs_all_seeds_orders_seed_by_seed_and_shards_split_them():
         replicate.recon_steps_for({"recon": {"100pct": 60}}, "10pct")
 
 
+@pytest.mark.slow  # three sittings of a tiny experiment
 def test_ledger_completes_an_experiment_over_several_runs(tmp_path):
     """Three sittings of one tiny experiment with one ledger: shard 1/2 runs the second job only, the next
     run only the first, the third runs nothing and reports the same tables; a changed step count makes
@@ -206,3 +213,30 @@ def test_ledger_key_survives_added_switches_but_not_changed_numbers():
         section, key = path.split(".")
         changed = {**now, section: {**now[section], key: value}}
         assert canonical_config(changed) != canonical_config(now), path
+
+
+def test_cpu_step_bench_alternatives_compute_the_same():
+    """bench/cpu_step.py times alternatives of the same computation: the sync-free scan form must give the
+    CPU form's output and gradients, and channels-last Linear + BatchNorm over (B*N, C) the Conv1d layers'
+    output, gradients and running statistics (BatchNorm1d's statistics over B and N are those over B*N rows)."""
+    import torch
+
+    import cpu_step
+
+    inputs = cpu_step.scan_inputs(2, 8, 12, 4, seed=1)
+    (y0, g0), (y1, g1) = cpu_step.scan_grads(inputs, False), cpu_step.scan_grads(inputs, True)
+    torch.testing.assert_close(y1, y0, rtol=1e-4, atol=1e-5)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+    conv_layers, lin_layers = cpu_step.per_point_layers([5, 7, 3]), cpu_step.per_point_layers([5, 7, 3])
+    x = torch.randn(3, 5, 11, requires_grad=True)
+    out_c = cpu_step.run_conv(conv_layers, x)
+    (gc,) = torch.autograd.grad(out_c.square().sum(), x)
+    out_l = cpu_step.run_linear(lin_layers, x)
+    (gl,) = torch.autograd.grad(out_l.square().sum(), x)
+    torch.testing.assert_close(out_l, out_c, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gl, gc, rtol=1e-4, atol=1e-5)
+    for (_, bn_c), (_, bn_l) in zip(conv_layers, lin_layers):
+        torch.testing.assert_close(bn_l.running_mean, bn_c.running_mean)
+        torch.testing.assert_close(bn_l.running_var, bn_c.running_var)

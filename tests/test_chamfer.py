@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from pdmcli.ops import (chamfer_and_f_score, chamfer_distance, chamfer_distance_naive, f_score, nn_sqdist,
-                        nn_sqdist_naive)
+from pdmcli.ops import (NNDists, chamfer_and_f_score, chamfer_distance, chamfer_distance_naive, f_score,
+                        metrics_from_nn, nn_sqdist, nn_sqdist_naive)
 
 
 def _gen(seed=0):
@@ -86,3 +86,23 @@ def test_errors_and_empty_batch():
     with pytest.raises(ValueError, match="threshold"):
         f_score(torch.rand(1, 3, 3), torch.rand(1, 3, 3), threshold=0.0)
     assert chamfer_distance(torch.rand(0, 3, 3), torch.rand(0, 4, 3)).shape == (0,)
+
+
+def test_metrics_from_nn_by_hand():
+    """The one CD / F-score formula (pdmcli.eval.metrics scores through it), from given squared NN distances."""
+    nn = NNDists(torch.tensor([[0.0, 0.02, 0.005], [0.5, 0.5, 0.5]], dtype=torch.float64),
+                 torch.tensor([[0.5, 0.001], [0.01, 0.2]], dtype=torch.float64))
+    m = metrics_from_nn(nn, 0.01)
+    torch.testing.assert_close(m.chamfer, torch.tensor([0.025 / 3 + 0.501 / 2, 0.5 + 0.105], dtype=torch.float64))
+    # Row 0: precision 2/3 (0 and 0.005 < 0.01), recall 1/2 -> F = 2 (2/3)(1/2) / (7/6) = 4/7. Row 1: nothing
+    # is strictly below the threshold (0.01 is not < 0.01) -> 0, not NaN.
+    torch.testing.assert_close(m.precision, torch.tensor([2 / 3, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(m.recall, torch.tensor([0.5, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(m.f, torch.tensor([4 / 7, 0.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match="threshold"):
+        metrics_from_nn(nn, 0.0)
+    # chamfer_and_f_score is this formula over nn_sqdist.
+    x, y = _two_clouds()
+    got, want = chamfer_and_f_score(x, y, 0.01), metrics_from_nn(nn_sqdist(x, y), 0.01)
+    for a, b in zip(got, want):
+        assert torch.equal(a, b)

@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
 from pdmcli.atomic import read_jsonl
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_train import CloudSet, make_trainer  # noqa: E402
+from builders.stub_trainer import CloudSet, make_trainer
 
 
 def _compile_works() -> bool:
@@ -21,6 +17,7 @@ def _compile_works() -> bool:
         return False
 
 
+@pytest.mark.slow  # builds C++ kernels (quick lane: pytest -m "not slow")
 def test_compiled_training_matches_eager(tmp_path):
     if not _compile_works():
         pytest.skip("torch.compile is unavailable here")

@@ -46,16 +46,32 @@ def write_data(tmp_path, train_objects: dict[str, int], test_objects: dict[str, 
 
 
 @pytest.mark.parametrize("text, value", [("10pct", 0.1), ("50pct", 0.5), ("100pct", 1.0), ("2.5pct", 0.025),
-                                         (" 25pct ", 0.25), (0.3, 0.3)])
+                                         (" 25pct ", 0.25), ("10 pct", 0.1), ("007pct", 0.07), (0.3, 0.3),
+                                         (1, 1.0)])
 def test_parse_fraction(text, value):
     assert parse_fraction(text) == pytest.approx(value)
+    assert parse_fraction(text, "--split") == parse_fraction(text)  # the option only changes the error text
 
 
-@pytest.mark.parametrize("text", ["150pct", "abc", "0pct", "10", "-5pct", 1.5, 0.0, "10 %"])
+# The one rule (also for `pdm eval/visualize --split` and a run's split folders, which once had a looser twin):
+# lower-case pct after plain decimal digits; no other case, exponent, sign, underscore or bare decimal point.
+@pytest.mark.parametrize("text", ["150pct", "abc", "0pct", "10", "-5pct", 1.5, 0.0, "10 %", "10PCT", "10Pct",
+                                  "1e1pct", "+10pct", "1_0pct", ".5pct", "5.pct", "nanpct", "infpct", "pct", "",
+                                  True, "100.001pct"])
 def test_parse_fraction_rejects(text):
     with pytest.raises(UserError) as err:
         parse_fraction(text)
     assert "\n" not in str(err.value)
+    assert str(err.value).startswith(f"fraction {text!r}: ")
+
+
+@pytest.mark.parametrize("text, reason", [("half", "not understood; write it like '10pct', '50pct' or '100pct'"),
+                                          ("150pct", "must be between 0pct (exclusive) and 100pct"),
+                                          (2.0, "must be in (0, 1] or written like '10pct'")])
+def test_parse_fraction_error_names_the_option(text, reason):
+    with pytest.raises(UserError) as err:
+        parse_fraction(text, "--split")
+    assert str(err.value) == f"--split {text!r}: {reason}"
 
 
 @pytest.mark.parametrize("fraction", ["10pct", "50pct", "100pct", "1pct", "33pct"])

@@ -10,6 +10,9 @@ import pytest
 
 from pdmcli.cli import run_cli
 
+#: The whole demo (synth, preprocess, three trainings, sampling, eval, viz): ~30-60 s, out of the quick lane.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def demo_out(tmp_path_factory):

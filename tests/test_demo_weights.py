@@ -27,6 +27,7 @@ def test_current_arch_drops_only_retired_switches_that_were_off():
         demo_weights.current_arch({"dim": 64, "never_known": 0}, retired)
 
 
+@pytest.mark.slow  # synth, preprocess and two trainings through the CLI
 def test_export_then_install_gives_the_trained_model(tmp_path):
     data, run = tmp_path / "synth", tmp_path / "run"
     assert run_cli(["synth", str(data), "--format", "r2n2", "--categories", "chair,car", "--per-category", "4",
@@ -62,6 +63,7 @@ def shipped_demo(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # the whole shipped demo, ~1 min (quick lane: pytest -m "not slow")
 @needs_card
 def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
     plan = json.loads((shipped_demo / "demo.json").read_text())["plan"]
@@ -76,6 +78,7 @@ def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
     assert "| PDM (shipped demo weights" in (shipped_demo / "run" / "eval" / "summary.md").read_text()
 
 
+@pytest.mark.slow
 @needs_card
 def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo, tmp_path):
     """Every test chair's, airplane's and car's render, reconstructed by the shipped 100pct model, is closer

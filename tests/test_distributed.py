@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import socket
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
@@ -20,7 +21,7 @@ from pdmcli.train.config import TrainConfig
 from pdmcli.diffusion.schedulers import DDPMScheduler
 from pdmcli.train.trainer import Trainer
 
-from test_train import CloudSet, StubDenoiser, collate  # noqa: E402  (tests/ is on sys.path under pytest)
+from builders.stub_trainer import CloudSet, StubDenoiser, collate
 
 STEPS = 8
 
@@ -53,6 +54,7 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
         distributed.shutdown()
 
 
+@pytest.mark.slow  # spawns two processes (quick lane: pytest -m "not slow")
 def test_two_gloo_processes_match_one(tmp_path):
     single = _train(str(tmp_path / "one"), distributed.DistInfo())
     mp.spawn(_worker, args=(2, _free_port(), str(tmp_path / "two")), nprocs=2, join=True)

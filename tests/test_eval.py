@@ -20,6 +20,8 @@ from pdmcli.eval.metrics import (ObjectScore, cloud_problem, score_clouds, score
 from pdmcli.eval.tables import (BASELINE_NAME, category_table_md, metrics_record, paper_table, paper_table_md,
                                 per_object_csv, split_table_md)
 
+from builders.eval_run import invoke_eval, make_run
+
 
 # ------------------------------------------------------------------------------------------ metrics by hand
 def test_two_point_clouds_by_hand_centered():
@@ -212,7 +214,7 @@ def test_efficiency_report_fields():
     md = efficiency_table_md(rec)
     assert "| parameters (M) | 56.34 | 56.34 |" in md and "CPU memory, peak RSS (GB)" in md
     assert "runtime per sample, batch 1 (s) | 2.000 |" in md and rep.batch_size == 1
-    empty = efficiency_report([{"uid": "a"}])
+    empty = efficiency_report({"objects": [{"uid": "a"}]})  # the minimal index (a bare list is not one)
     assert empty.seconds_per_sample is None and empty.parameters_m is None and empty.n_timed == 0
 
 
@@ -240,46 +242,6 @@ def test_eval_config_checks():
 
 
 # ------------------------------------------------------------------------------------------ fake run / folders
-def _shape(category: str, rng: np.random.Generator, n: int = 256) -> np.ndarray:
-    """Points of a box (chair) or a sphere (car) with a random size, so categories differ."""
-    if category == "chair":
-        p = rng.uniform(-1, 1, size=(n, 3))
-        axis = rng.integers(0, 3, size=n)
-        p[np.arange(n), axis] = np.sign(p[np.arange(n), axis])
-        return (p * rng.uniform(0.5, 1.0, size=3)).astype(np.float32)
-    v = rng.normal(size=(n, 3))
-    return (v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0.6, 1.0)).astype(np.float32)
-
-
-def make_run(root: Path, *, n_test: int = 3, n_train: int = 4, noise: float = 0.02, seed: int = 0) -> Path:
-    """RUN/data (index.json, objects/*.npz) and RUN/10pct/samples (*.ply, index.json): samples are the ground
-    truth plus Gaussian noise."""
-    from pdmcli.geometry.pointcloud import write_ply
-
-    rng = np.random.default_rng(seed)
-    run = root / "run"
-    (run / "data" / "objects").mkdir(parents=True)
-    objs, samples = [], []
-    for cat in ("car", "chair"):
-        for split, count in (("train", n_train), ("test", n_test)):
-            for i in range(count):
-                uid = f"{cat}_{split}_{i}"
-                pts = _shape(cat, rng)
-                np.savez(run / "data" / "objects" / f"{uid}.npz", points=pts,
-                         image=np.full((224, 224, 3), 200, np.uint8), category=np.array(cat))
-                objs.append({"uid": uid, "category": cat, "split": split, "order": i,
-                             "file": f"objects/{uid}.npz"})
-                if split == "test":
-                    write_ply(run / "10pct" / "samples" / f"{uid}.ply",
-                              pts + rng.normal(scale=noise, size=pts.shape).astype(np.float32))
-                    samples.append({"uid": uid, "category": cat, "seed": i, "sampler": "ddim", "steps": 50,
-                                    "nfe": 50, "seconds": 0.5 + i})
-    (run / "data" / "index.json").write_text(json.dumps({"dataset": "synth", "categories": ["car", "chair"],
-                                                          "objects": objs}))
-    (run / "10pct" / "samples" / "index.json").write_text(json.dumps({"objects": samples}))
-    return run
-
-
 def test_evaluate_samples_matches_direct_scores(tmp_path):
     from pdmcli.eval.evaluate import evaluate_samples
     from pdmcli.geometry.pointcloud import read_cloud
@@ -399,26 +361,12 @@ def test_evaluate_folders_matching_nan_and_unmatched(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------ the stage
-def _invoke(args: list[str]) -> None:
-    """Run the eval stage's command line (without needing the entry point to be installed)."""
-    import typer
-
-    from pdmcli.console import UI
-    from pdmcli.stages.eval import STAGE
-
-    app = typer.Typer()
-    app.command(STAGE.name)(STAGE.cli)
-    app.command("_unused")(lambda: None)  # two commands keep the sub-command name in argv
-    typer.main.get_command(app).main(args=[STAGE.name, *args], prog_name="pdm", obj=UI(quiet=True),
-                                     standalone_mode=False)
-
-
 def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
     from pdmcli.geometry.pointcloud import write_ply
     from pdmcli.rundir import RunDir
 
     run = make_run(tmp_path)
-    _invoke(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
+    invoke_eval(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
              "--set", "eval.baseline_points=64"])
     out = run / "10pct" / "eval"
     metrics = json.loads((out / "metrics.json").read_text())
@@ -435,7 +383,7 @@ def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
     assert RunDir(run).stage_entry("eval:10pct:default")["status"] == "done"  # the old layout: set "default"
     # Unchanged: skipped (the metrics file is not rewritten).
     mtime = (out / "metrics.json").stat().st_mtime_ns
-    _invoke(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
+    invoke_eval(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
              "--set", "eval.baseline_points=64"])
     assert (out / "metrics.json").stat().st_mtime_ns == mtime
     # Resampled: a new cloud and a new index -> redone without --force, the new score appears.
@@ -443,7 +391,7 @@ def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
     index = json.loads((run / "10pct" / "samples" / "index.json").read_text())
     index["objects"][0]["seconds"] = 0.7
     (run / "10pct" / "samples" / "index.json").write_text(json.dumps(index))
-    _invoke(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
+    invoke_eval(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
              "--set", "eval.baseline_points=64"])
     rows2 = {r["uid"]: r for r in csv.DictReader(open(out / "per_object.csv"))}
     assert float(rows2["car_test_0"]["cd"]) > 10 * float(rows[0]["cd"])
@@ -451,7 +399,7 @@ def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
     from pdmcli.errors import RunDirError
 
     with pytest.raises(RunDirError, match="eval.threshold"):
-        _invoke(["--run", str(run), "--split", "10pct", "--set", "eval.threshold=0.02",
+        invoke_eval(["--run", str(run), "--split", "10pct", "--set", "eval.threshold=0.02",
                  "--set", "eval.baseline_max_shapes=3", "--set", "eval.baseline_points=64"])
 
 
@@ -463,7 +411,7 @@ def test_eval_stage_folders_json_and_compare(tmp_path):
     np.save(pred / "x.npy", a)
     np.save(gt / "x.npy", a * 1.2)
     np.save(gt / "lonely.npy", a)
-    _invoke(["--pred", str(pred), "--gt", str(gt), "--json", str(tmp_path / "s.json")])
+    invoke_eval(["--pred", str(pred), "--gt", str(gt), "--json", str(tmp_path / "s.json")])
     rec = json.loads((tmp_path / "s.json").read_text())
     assert rec["only_gt"] == ["lonely"] and rec["only_pred"] == []
     assert rec["objects"][0]["uid"] == "x"
@@ -473,8 +421,8 @@ def test_eval_stage_folders_json_and_compare(tmp_path):
     run_a = make_run(tmp_path / "a", noise=0.01)
     run_b = make_run(tmp_path / "b", noise=0.05)
     for r in (run_a, run_b):
-        _invoke(["--run", str(r), "--set", "eval.baseline=false"])
-    _invoke(["--compare", str(run_a), str(run_b), "--json", str(tmp_path / "cmp.json")])
+        invoke_eval(["--run", str(r), "--set", "eval.baseline=false"])
+    invoke_eval(["--compare", str(run_a), str(run_b), "--json", str(tmp_path / "cmp.json")])
     cmp = json.loads((tmp_path / "cmp.json").read_text())
     lines = cmp["table_md"].strip().splitlines()
     assert len(lines) == 4  # header, rule, one row per run (no baseline: disabled)

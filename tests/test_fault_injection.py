@@ -32,6 +32,9 @@ import torch
 from pdmcli.atomic import read_jsonl
 from pdmcli.checkpoint import list_checkpoints, load_checkpoint
 
+#: Minutes of real pipelines killed and resumed: out of the quick lane (pytest -m "not slow").
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "COLUMNS": "250",
        "PYTHONPATH": str(REPO)}

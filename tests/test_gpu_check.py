@@ -205,10 +205,14 @@ def test_full_sizes_are_the_papers_and_fit_the_budget():
 def test_cuda_marker_is_registered_and_carried_by_the_cuda_tests():
     markers = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]["markers"]
     assert any(m.startswith("cuda:") for m in markers)
-    import test_cuda
+    # Read from the source, not imported: a test module imported by another couples them (tests/builders/).
+    import ast
 
-    assert any(m.name == "cuda" for m in test_cuda.pytestmark)
-    assert any(m.name == "skipif" for m in test_cuda.pytestmark)
+    tree = ast.parse((REPO / "tests" / "test_cuda.py").read_text())
+    [value] = [n.value for n in tree.body if isinstance(n, ast.Assign)
+               and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)]
+    marks = {ast.unparse(m.func if isinstance(m, ast.Call) else m) for m in value.elts}
+    assert {"pytest.mark.cuda", "pytest.mark.skipif"} <= marks, marks
 
 
 @pytest.mark.parametrize("scale,status", [(1.0, "ok"), (1.01, "failed")])

@@ -298,6 +298,7 @@ def test_mamba_mixer_is_causal():
         assert (mixer(h)[:, 6:] - mixer(h2)[:, 6:]).abs().max() > 1e-4
 
 
+@pytest.mark.slow  # quick lane: pytest -m "not slow"
 def test_overfits_one_batch():
     torch.manual_seed(0)
     model = build_model(tiny(dim=32, depth=2)).train()
@@ -363,6 +364,26 @@ def test_hfinet_split_head_equals_conv_over_concatenation(offsets, first_width):
         conv.weight.copy_(torch.cat([net.head_local.weight, net.head_global.weight[:, :, None]], dim=1))
     expected = net.head(conv(torch.cat([local, glob], 1))).transpose(1, 2)
     torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_patch_encoder_split_layer_equals_conv_over_concatenation(mode):
+    """MiniPointNet's second MLP applies its first layer as W_p pooled + W_x x: the same output and gradients
+    as Point-BERT's form (max-pool, broadcast to the k points, concatenate, one 1x1 conv)."""
+    from pdmcli.models.tokenizer import MiniPointNet
+
+    torch.manual_seed(0)
+    net = getattr(MiniPointNet(5, 6, (4, 7, 9)), mode)()
+    patches = torch.randn(2, 3, 8, 5, requires_grad=True)
+    out = net(patches)
+    (grad,) = torch.autograd.grad(out.square().sum(), patches)
+
+    x = net.first(patches.reshape(6, 8, 5).transpose(1, 2))                 # (BS, c2, k)
+    pooled = x.amax(dim=2, keepdim=True).expand(-1, -1, 8)
+    expected = net.second(torch.cat([pooled, x], dim=1)).amax(dim=2).reshape(2, 3, 6)
+    (expected_grad,) = torch.autograd.grad(expected.square().sum(), patches)
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-6)
 
 
 def test_hilbert_curve_steps_to_face_neighbours():

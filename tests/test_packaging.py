@@ -108,6 +108,8 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_demo_from_any_folder(tm
     wheel = build_wheel(copy_sources(tmp_path / "src"), tmp_path / "dist")
     names = zipfile.ZipFile(wheel).namelist()
     assert {"pdmcli/stages/train.py", "pdmcli/presets/tiny.yaml", "pdmcli/presets/default.yaml"} <= set(names)
+    viewer = {f"pdmcli/assets/viewer/{n}" for n in ("three.min.js", "viewer.js", "three-LICENSE.txt", "README.md")}
+    assert viewer <= set(names), viewer - set(names)  # the report's WebGL viewer, with three.js's licence
     assert {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")} == {"pdmcli"}
 
     venv, elsewhere = tmp_path / "venv", tmp_path / "elsewhere"
@@ -141,3 +143,4 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_demo_from_any_folder(tm
     rows = [line for line in table.read_text().splitlines() if line.startswith("| ")]
     assert rows[0].startswith("| method |") and any(r.startswith("| PDM") for r in rows[1:]), rows
     assert "<html" in report.read_text().lower()
+    assert (report.parent / "viewer" / "three.min.js").is_file()  # the viewer's scripts, from the installed package

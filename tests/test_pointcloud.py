@@ -116,6 +116,24 @@ def test_sample_mesh_deterministic_area_weighted_on_surface():
         sample_mesh(trimesh.Trimesh(verts[:3], np.array([[0, 1, 1]]), process=False), 10, seed=0)
 
 
+def test_sample_mesh_seed_or_generator_and_dtype():
+    # The one surface sampler serves the loaders (int seed, float32) and the synthetic writers (a Generator
+    # they keep drawing from, float64): the same stream, rounded only at the end.
+    mesh = trimesh.creation.box(extents=[1.0, 2.0, 3.0])
+    f32 = sample_mesh(mesh, 500, seed=9)
+    f64 = sample_mesh(mesh, 500, np.random.default_rng(9), dtype=np.float64)
+    assert f64.dtype == np.float64 and f32.dtype == np.float32
+    np.testing.assert_array_equal(f64.astype(np.float32), f32)
+    assert not np.array_equal(f64, f32.astype(np.float64))  # float64 really is unrounded
+    # A Generator is advanced, not copied: two calls continue one stream, unlike two calls with the seed.
+    rng = np.random.default_rng(9)
+    first, second = sample_mesh(mesh, 500, rng), sample_mesh(mesh, 500, rng)
+    np.testing.assert_array_equal(first, f32)
+    assert not np.array_equal(second, first)
+    assert (np.abs(f64) <= np.array([0.5, 1.0, 1.5]) + 1e-12).all()
+    assert np.isclose(np.abs(f64), [0.5, 1.0, 1.5]).any(axis=1).all()  # every point on a face of the box
+
+
 def test_random_rotation_is_rotation_and_deterministic():
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     R = random_rotation(g1, batch_size=2000, dtype=torch.float64)

@@ -14,8 +14,8 @@ from pdmcli.data.config import DataConfig
 from pdmcli.data.preprocess import preprocess, read_npz
 from pdmcli.errors import DataError
 
-from test_pix3d import photo_area_in_crop, points_in_mask, write_pix3d
-from test_r2n2 import CHAIR, PLANE, write_r2n2
+from builders.pix3d_files import photo_area_in_crop, points_in_mask, write_pix3d
+from builders.r2n2_files import CHAIR, PLANE, write_r2n2
 
 V2_TO_V1 = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
@@ -144,6 +144,7 @@ def test_fixture_invariant_all_views(r2n2_root, tmp_path):
         assert points_in_mask(z["points"], z["R"], z["T"], z["K"], z["mask"]) >= 0.95, uid
 
 
+@pytest.mark.slow  # worker processes (quick lane: pytest -m "not slow")
 def test_deterministic_across_workers(r2n2_root, tmp_path):
     cfg = DataConfig(views="all", num_points=512)
     preprocess("r2n2", r2n2_root, tmp_path / "w1", cfg=cfg)
@@ -182,6 +183,7 @@ def test_resume_after_interrupt(r2n2_root, tmp_path):
     assert (part / "index.json").read_bytes() == (tmp_path / "full" / "index.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_interrupt_during_geometry_and_with_workers(r2n2_root, tmp_path):
     def progress(phase, done, total):
         if phase == "geometry" and done == 2:

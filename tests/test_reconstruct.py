@@ -1,4 +1,6 @@
-"""``pdm reconstruct``: an RGBA render, an RGB photo + mask, a bbox; and the one-line errors (nothing written)."""
+"""Single-image reconstruction: the library (:mod:`pdmcli.inference`) on an RGBA render, an RGB photo + mask, a
+bbox, arrays; ``pdm reconstruct`` writing exactly the library's result; and the one-line errors (nothing
+written)."""
 
 from __future__ import annotations
 
@@ -11,12 +13,7 @@ from PIL import Image
 from pdmcli.errors import UserError
 from pdmcli.geometry.pointcloud import read_cloud
 
-from test_sample import build_trained_run
-
-
-@pytest.fixture()
-def trained_run():
-    return build_trained_run()
+# ``trained_run`` (conftest.py): this test's own copy of the shared tiny trained run, renders beside it.
 
 
 @pytest.fixture()
@@ -29,19 +26,41 @@ def rgba_path(trained_run, tmp_path):
 
 
 def _rec(run, image, **kw):
-    from pdmcli.stages.reconstruct import STAGE
+    from pdmcli.inference.reconstructor import Reconstructor
 
-    return STAGE.reconstruct(image, run=run, split="100pct", sampler="ddim", steps=5, **kw)
+    rec = Reconstructor.from_run(run, "100pct", overrides=["sample.sampler=ddim", "sample.steps=5"])
+    return rec.reconstruct(image, **kw)
 
 
-def test_rgba_image(trained_run, rgba_path, tmp_path):
-    res = _rec(trained_run, rgba_path, out=tmp_path / "o" / "chair.ply")
-    pts = read_cloud(res["ply"])
+def test_rgba_image(trained_run, rgba_path):
+    res = _rec(trained_run, rgba_path)
+    pts = res.points.numpy()
     assert pts.shape == (256, 3) and np.isfinite(pts).all()
-    prev = np.asarray(Image.open(res["preview"]))
-    assert prev.shape == (224, 3 * 224, 3)
-    # The preview's first panel is the crop: the object (alpha > 0) is centred in it.
-    assert res["dws"] is True and res["nfe"] > 5
+    # The mask is the alpha channel and the crop is centred on the object's box.
+    alpha = np.asarray(Image.open(rgba_path))[..., 3]
+    assert (res.mask == (alpha > 0)).all()
+    ys, xs = np.nonzero(alpha)
+    assert res.crop.x0 + res.crop.side / 2 == pytest.approx((xs.min() + xs.max() + 1) / 2)
+    assert res.crop.y0 + res.crop.side / 2 == pytest.approx((ys.min() + ys.max() + 1) / 2)
+    assert res.crop_rgb.shape == (224, 224, 3) and res.crop_rgb.dtype == np.uint8
+    assert res.dws is True and res.nfe > 5
+
+
+def test_cli_writes_exactly_the_library_result(trained_run, rgba_path, tmp_path, capsys):
+    """``pdm reconstruct`` is a thin shell: its .ply is the library's cloud and its preview the library's
+    preview image, bit for bit (same seed, same device)."""
+    from pdmcli.cli import run_cli
+    from pdmcli.viz.preview import preview_image
+
+    out = tmp_path / "o" / "chair.ply"
+    assert run_cli(["reconstruct", str(rgba_path), "--run", str(trained_run), "--split", "100pct", "--sampler",
+                    "ddim", "--steps", "5", "--seed", "3", "--out", str(out)]) == 0
+    res = _rec(trained_run, rgba_path, seed=3)
+    assert np.array_equal(read_cloud(out), res.points.numpy())
+    prev = np.asarray(Image.open(out.with_suffix(".preview.png")))
+    assert prev.shape == (224, 3 * 224, 3) and np.array_equal(prev[:, :224], res.crop_rgb)
+    assert np.array_equal(prev, preview_image(res.crop_rgb, res.points))
+    assert not np.array_equal(read_cloud(out), _rec(trained_run, rgba_path, seed=4).points.numpy())
 
 
 def test_rgb_with_mask_and_bbox_agree_with_alpha(trained_run, rgba_path, tmp_path):
@@ -49,20 +68,26 @@ def test_rgb_with_mask_and_bbox_agree_with_alpha(trained_run, rgba_path, tmp_pat
     rgb_path, mask_path = tmp_path / "photo.jpg", tmp_path / "mask.png"
     Image.fromarray(rgba[..., :3]).save(rgb_path, quality=95)
     Image.fromarray(((rgba[..., 3] > 0) * 255).astype(np.uint8)).save(mask_path)
-    a = _rec(trained_run, rgba_path, out=tmp_path / "a.ply", seed=3)
-    b = _rec(trained_run, rgb_path, mask=mask_path, out=tmp_path / "b.ply", seed=3)
-    assert b["ply"].is_file() and b["preview"].is_file()
+    a = _rec(trained_run, rgba_path, seed=3)
+    b = _rec(trained_run, rgb_path, mask=mask_path, seed=3)
     # The same crop and camera; only JPEG noise in the pixels differs, so the clouds are close but not equal.
-    pa, pb = read_cloud(a["ply"]), read_cloud(b["ply"])
+    assert b.crop == a.crop and (b.mask == a.mask).all()
+    pa, pb = a.points.numpy(), b.points.numpy()
     assert np.abs(pa - pb).mean() < 0.5
     ys, xs = np.nonzero(rgba[..., 3])
     bbox = f"{xs.min()},{ys.min()},{xs.max() + 1},{ys.max() + 1}"
-    c = _rec(trained_run, rgb_path, bbox=bbox, out=tmp_path / "c.ply", seed=3)
-    assert read_cloud(c["ply"]).shape == (256, 3)
+    c = _rec(trained_run, rgb_path, bbox=bbox, seed=3)
+    assert c.points.shape == (256, 3)
+    # Arrays in place of files (the library's other input form) give the very same cloud.
+    rgb = np.asarray(Image.open(rgb_path))
+    d = _rec(trained_run, rgb, mask=rgba[..., 3] > 0, seed=3)
+    assert np.array_equal(d.points.numpy(), pb)
+    e = _rec(trained_run, rgb, bbox=(xs.min(), ys.min(), xs.max() + 1, ys.max() + 1), seed=3)
+    assert np.array_equal(e.points.numpy(), c.points.numpy())
 
 
 def test_square_crop_matches_bbox():
-    from pdmcli.stages.reconstruct import FILL, square_crop
+    from pdmcli.inference.framing import FILL, square_crop
 
     m = np.zeros((100, 200), dtype=np.uint8)
     m[20:60, 50:130] = 1                           # w 80, h 40
@@ -72,9 +97,11 @@ def test_square_crop_matches_bbox():
 
 
 @pytest.mark.parametrize("case", ["text", "truncated", "empty_mask", "no_checkpoint", "bad_bbox", "both"])
-def test_errors_are_one_line_and_write_nothing(trained_run, rgba_path, tmp_path, case):
+def test_errors_are_one_line_and_write_nothing(trained_run, rgba_path, tmp_path, case, capsys):
+    from pdmcli.cli import run_cli
+
     out = tmp_path / "out"
-    kw = {"out": out / "r.ply"}
+    kw = {}
     image = rgba_path
     run = trained_run
     if case == "text":
@@ -86,20 +113,21 @@ def test_errors_are_one_line_and_write_nothing(trained_run, rgba_path, tmp_path,
     elif case == "empty_mask":
         mask = tmp_path / "m.png"
         Image.fromarray(np.zeros(np.asarray(Image.open(rgba_path)).shape[:2], np.uint8)).save(mask)
-        kw["mask"] = mask
+        kw["--mask"] = str(mask)
     elif case == "no_checkpoint":
         run = tmp_path / "empty_run"
         run.mkdir()
     elif case == "bad_bbox":
-        kw["bbox"] = "10,10,5"
-    from pdmcli.stages.reconstruct import STAGE
-
-    with pytest.raises(UserError) as err:
-        if case == "both":
-            STAGE.reconstruct(image, run=run, checkpoint=tmp_path / "x.pt", **kw)
-        else:
-            STAGE.reconstruct(image, run=run, split="100pct", sampler="ddim", steps=2, **kw)
-    assert "\n" not in str(err.value)
+        kw["--bbox"] = "10,10,5"
+    argv = ["reconstruct", str(image), "--run", str(run), "--out", str(out / "r.ply")]
+    if case == "both":
+        argv += ["--checkpoint", str(tmp_path / "x.pt")]
+    else:
+        argv += ["--split", "100pct", "--sampler", "ddim", "--steps", "2"]
+    capsys.readouterr()
+    code = run_cli([*argv, *(a for kv in kw.items() for a in kv)])
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: "), lines
     assert not out.exists() or not any(out.iterdir())
 
 
@@ -130,7 +158,7 @@ def test_cli_exit_code_2(trained_run, tmp_path, pdm_exe):
 def test_category_comes_from_the_user_not_a_constant():
     from types import SimpleNamespace as NS
 
-    from pdmcli.stages.reconstruct import category_index
+    from pdmcli.inference.reconstructor import category_index
 
     def model(n, cats, path="ckpt.pt"):
         return NS(arch=NS(num_categories=n), categories=cats, path=path)
@@ -140,8 +168,8 @@ def test_category_comes_from_the_user_not_a_constant():
     recon = model(2, ["car", "chair"])
     assert category_index("chair", recon) == 1 and category_index("car", recon, model(2, ["car", "chair"])) == 0
     assert category_index("chair", plain, model(2, ["car", "chair"], "prior.pt")) == 1      # only the prior uses it
+    # (that recon and prior share one list is checked when they are loaded: tests/test_sampling_models.py)
     for name, prior, match in ((None, None, "pass --category, one of car, chair"),
-                               ("plane", None, "not one the model was trained on"),
-                               ("car", model(2, ["chair", "car"]), "different category lists")):
+                               ("plane", None, "not one the model was trained on")):
         with pytest.raises(UserError, match=match):
             category_index(name, recon, prior)

@@ -2,53 +2,18 @@
 
 from __future__ import annotations
 
-import atexit
-import functools
 import json
-import shutil
-import tempfile
-from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pdmcli.geometry.pointcloud import read_cloud
 from pdmcli.rundir import RunDir
 from pdmcli.runner import execute
 
-TINY = ["device=cpu", "model.preset=custom", "model.dim=32", "model.depth=2", "model.num_points=256",
-        "model.num_groups=16", "model.group_size=16", "model.encoder_channels=8", "model.lga_k=4",
-        "train.steps=6", "train.batch_size=2", "train.warmup_steps=2", "train.checkpoint_every=3",
-        "train.log_every=1", "train.val_every=3", "sample.batch_size=2", "sample.sampler=ddim", "sample.steps=10",
-        # the small network these tests were written for, not the reference's (CNN encoder, narrow HFINet)
-        "model.encoder=cnn", "model.hfinet_fp_channels=[512,256]", "model.hfinet_head_channels=[256,128]",
-        "model.hfinet_point_input=all", "model.hfinet_dropout=0", "model.drop_path=0", "train.val_fraction=0.05"]
+from builders.trained_run import TINY
 
-
-@functools.lru_cache(maxsize=None)
-def build_trained_run() -> Path:
-    """Once per test process (shared by test_sample / test_reconstruct / test_train): a preprocessed tiny
-    synthetic R2N2 set (6 chairs: 4 train, 2 test; 512 points) and a run with a 6-step reconstruction model on
-    100pct and a 6-step prior. Removed at exit."""
-    from pdmcli.data.config import DataConfig
-    from pdmcli.data.preprocess import preprocess
-    from pdmcli.data.synth import synthesize
-    from pdmcli.stages.train import STAGE as TRAIN
-
-    root = Path(tempfile.mkdtemp(prefix="pdm-test-run-"))
-    atexit.register(shutil.rmtree, root, True)
-    synthesize(root / "r2n2", "r2n2", categories=("chair",), per_category=6, seed=0, views=1)
-    preprocess("r2n2", root / "r2n2", root / "data", cfg=DataConfig(num_points=512))
-    run = root / "run"
-    shutil.copytree(root / "data", run / "data")
-    execute(TRAIN, run=run, overrides=TINY, key="train:100pct:recon", params={"split": "100pct", "prior": False})
-    execute(TRAIN, run=run, overrides=TINY, key="train:prior:100pct", params={"split": "100pct", "prior": True})
-    return run
-
-
-@pytest.fixture()
-def trained_run() -> Path:
-    return build_trained_run()
+# ``trained_run`` (conftest.py) is each test's own copy of the shared run: these tests sample into it, and a
+# test that met another's samples (or its stored sample config) would depend on the order they ran in.
 
 
 def _sample(run, *extra, force=False):

@@ -18,21 +18,17 @@ from pdmcli.rundir import RunDir
 
 #: Fast eval settings: the reference rows are not what these tests are about.
 EVAL = ["--set", "eval.baseline=false"]
-#: The sampler of every set here, given explicitly: the shared trained run's stored config is not ours to rely on
-#: (other test modules sample it with other settings).
+#: The sampler of every set here, given explicitly: the set names follow from it, and the trained run's stored
+#: config is not ours to rely on.
 SAMPLER = ["--set", "sample.sampler=ddim", "--set", "sample.steps=10"]
 
 
 def _copy_trained(dst: Path) -> Path:
-    from test_sample import build_trained_run
+    """A private copy of the shared trained run at ``dst`` (``.../run``): it was only trained, never sampled."""
+    from builders.trained_run import copy_trained_run
 
-    src = build_trained_run()
-    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".lock", "samples", "eval", "viz"))
-    # The copy's manifest must not claim the source's sample/eval entries (their files were left out).
-    man = json.loads((dst / "manifest.json").read_text())
-    man["stages"] = {k: v for k, v in man["stages"].items() if not k.startswith(("sample:", "eval:", "visualize"))}
-    (dst / "manifest.json").write_text(json.dumps(man))
-    return dst
+    assert dst.name == "run", dst
+    return copy_trained_run(dst.parent)
 
 
 def _pdm(*argv) -> None:
@@ -47,12 +43,21 @@ def _clouds(d: Path) -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def two_sets(tmp_path_factory) -> SimpleNamespace:
-    """A trained run sampled twice at 100pct, with DWS and then with --no-dws, and evaluated (every set)."""
+def two_sets_source(tmp_path_factory) -> Path:
+    """A trained run sampled twice at 100pct, with DWS and then with --no-dws, and evaluated (every set). Built
+    once per module and only copied: the resume and visualize tests write into their run."""
     run = _copy_trained(tmp_path_factory.mktemp("sets") / "run")
     _pdm("sample", "--run", run, "--split", "100pct", *SAMPLER)
     _pdm("sample", "--run", run, "--split", "100pct", "--no-dws", *SAMPLER)  # no --force: a second set
     _pdm("eval", "--run", run, "--split", "100pct", *EVAL)
+    return run
+
+
+@pytest.fixture
+def two_sets(two_sets_source, tmp_path) -> SimpleNamespace:
+    """This test's own copy of ``two_sets_source`` (file times kept: the sets' order is by age)."""
+    run = tmp_path / "two-sets" / "run"
+    shutil.copytree(two_sets_source, run, ignore=shutil.ignore_patterns(".lock"))
     return SimpleNamespace(run=run, rd=RunDir(run))
 
 
@@ -116,8 +121,8 @@ def test_a_named_set_resumes_on_its_own_and_equals_an_uninterrupted_one(two_sets
     _pdm("sample", "--run", run, "--split", "100pct", "--dws", *SAMPLER)
     resumed = _clouds(d)
     assert resumed.keys() == whole.keys()
-    for k in whole:
-        np.testing.assert_allclose(resumed[k], whole[k], rtol=0, atol=1e-5)
+    for k in whole:  # resumed alone vs in a batch of two: test_sample.py's batch-independence tolerance
+        np.testing.assert_allclose(resumed[k], whole[k], rtol=0, atol=1e-4)
     assert {p.name: p.stat().st_mtime_ns for p in rd.samples_dir("100pct", "ddim10").iterdir()} == other
 
 

@@ -9,7 +9,7 @@ import torch
 
 from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
 from pdmcli.diffusion.sampling import sample
-from pdmcli.diffusion.schedulers import (DDIMScheduler, DDPMScheduler, make_timesteps, randn,
+from pdmcli.diffusion.schedulers import (DDIMScheduler, DDPMScheduler, make_scheduler, make_timesteps, randn,
                                          scheduler_from_config)
 
 
@@ -100,6 +100,37 @@ def test_config_round_trip():
         torch.testing.assert_close(r.alphas_cumprod, s.alphas_cumprod)
     with pytest.raises(ValueError):
         DDPMScheduler.from_config(DDIMScheduler().to_config())
+
+
+def _same_scheduler(a, b):
+    assert type(a) is type(b) and a.to_config() == b.to_config()
+    for name in ("betas", "alphas", "alphas_cumprod", "timesteps"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("d", [DiffusionConfig(), DiffusionConfig(num_train_steps=100, beta_start=1e-4, beta_end=0.02,
+                                                                  schedule="cosine", variance="fixed_large",
+                                                                  clip_sample=1.5, prediction="v")])
+def test_make_scheduler_equals_the_class_built_by_hand(d):
+    """make_scheduler (the one builder every stage, the trainer and bench/ use) reads every forward-process field."""
+    by_hand = DDPMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule, clip_sample=d.clip_sample,
+                            variance=d.variance, prediction_type=d.prediction)
+    _same_scheduler(make_scheduler(d), by_hand)
+    ddim = DDIMScheduler(d.num_train_steps, d.beta_start, d.beta_end, d.schedule, timestep_spacing="leading",
+                         clip_sample=d.clip_sample, eta=0.4, prediction_type=d.prediction)
+    ddim.set_timesteps(20)
+    got = make_scheduler(d, "ddim", eta=0.4, timestep_spacing="leading", steps=20)
+    _same_scheduler(got, ddim)
+    assert len(got.timesteps) == 20 and got.timesteps[0] < d.num_train_steps - 1  # the leading 20-step grid
+    # A scheduler as the source: its forward process, another sampler (the trainer's validation DDIM twin).
+    _same_scheduler(make_scheduler(by_hand, "ddim", eta=0.4, timestep_spacing="leading", steps=20), ddim)
+    _same_scheduler(make_scheduler(by_hand), by_hand)
+    # The sampling stage's adapter is the same builder.
+    from pdmcli.diffusion.sampling import scheduler_for
+    _same_scheduler(scheduler_for(d, SampleConfig(sampler="ddim", eta=0.4, steps=20, timestep_spacing="leading")),
+                    ddim)
+    with pytest.raises(ValueError, match="unknown scheduler kind"):
+        make_scheduler(d, "euler")
 
 
 def test_ddim_eta1_full_grid_equals_ddpm_given_same_noise():

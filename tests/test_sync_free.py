@@ -197,10 +197,7 @@ def test_cuda_training_step_has_no_syncs():
 def test_training_loop_reads_the_loss_back_only_when_it_logs(tmp_path, log_every):
     """The loop keeps loss and gradient norm on the device between log steps: with one log at the end the
     whole run reads back a constant handful of numbers; logging every step reads them every step."""
-    import sys
-
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
-    from test_train import CloudSet, make_trainer
+    from builders.stub_trainer import CloudSet, make_trainer
 
     trainer = make_trainer(tmp_path, CloudSet(), total=8, log_every=log_every, val_fraction=0.0,
                            checkpoint_every=100)

@@ -13,10 +13,10 @@ from PIL import Image
 
 from pdmcli.data.synth import synthesize
 from pdmcli.data.synth import pipeline, r2n2_writer
-from pdmcli.data.synth.shapes import (CATEGORY_SYNSETS, extrude, make_object, sample_surface,
-                                      triangulate_polygon)
+from pdmcli.data.synth.shapes import CATEGORY_SYNSETS, extrude, make_object, triangulate_polygon
 from pdmcli.errors import UserError
 from pdmcli.geometry.cameras import camera_from_pix3d, camera_from_r2n2
+from pdmcli.geometry.pointcloud import sample_mesh
 
 R2N2_CATS = ("chair", "airplane", "car")
 PIX3D_CATS = ("chair", "sofa", "table")
@@ -100,7 +100,7 @@ def test_triangulation_and_extrusion_of_a_non_convex_profile():
 
 def test_surface_samples_lie_on_the_surface():
     box = trimesh.creation.box(extents=[1.0, 2.0, 3.0])
-    pts = sample_surface(box, 2000, np.random.default_rng(0))
+    pts = sample_mesh(box, 2000, np.random.default_rng(0), dtype=np.float64)
     on_face = np.isclose(np.abs(pts), [0.5, 1.0, 1.5]).any(axis=1)
     assert on_face.all() and (np.abs(pts) <= np.array([0.5, 1.0, 1.5]) + 1e-12).all()
     # area-weighted: the two 2x3 faces (x = +-0.5) hold 12 / 22 of the area
@@ -189,6 +189,7 @@ def test_r2n2_24_views_by_default_and_bad_arguments(tmp_path):
             synthesize(tmp_path / "bad", **{"fmt": "r2n2", "categories": ["chair"], "per_category": 1, **kwargs})
 
 
+@pytest.mark.slow  # worker processes (quick lane: pytest -m "not slow")
 def test_r2n2_is_deterministic_across_runs_and_workers(r2n2_root, tmp_path):
     again = tmp_path / "again"
     synthesize(again, fmt="r2n2", categories=R2N2_CATS, per_category=3, seed=5, views=4, workers=2)
@@ -266,7 +267,7 @@ def test_pix3d_mesh_points_project_into_the_mask_and_truncation_is_real(pix3d_ro
     flags = []
     for e in entries:
         mesh = trimesh.load(pix3d_root / e["model"], force="mesh")
-        pts = sample_surface(mesh, 3000, np.random.default_rng(0))
+        pts = sample_mesh(mesh, 3000, np.random.default_rng(0), dtype=np.float64)
         cam = camera_from_pix3d(e, dtype=torch.float64)
         w, h = e["img_size"]
         np.testing.assert_allclose(cam.K[0, 0, 0].item(), e["focal_length"] * w / 32.0)
@@ -285,6 +286,7 @@ def test_pix3d_mesh_points_project_into_the_mask_and_truncation_is_real(pix3d_ro
     assert any(flags) and not all(flags)
 
 
+@pytest.mark.slow
 def test_pix3d_is_deterministic_across_workers(pix3d_root, tmp_path):
     again = tmp_path / "again"
     synthesize(again, fmt="pix3d", categories=PIX3D_CATS, per_category=5, seed=3, workers=2)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import html
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pdmcli.viz.splat import BACKGROUND, framing, project, shade_colors, splat, splat_naive
+
+from builders.viz_run import make_run
 
 
 # ------------------------------------------------------------------------------------------ splatter
@@ -95,49 +96,7 @@ def test_framing_is_shared_and_scale_consistent():
     assert 0 < s2.mask.sum() < s1.mask.sum()
 
 
-# ------------------------------------------------------------------------------------------ fake run
-def _cloud(category: str, rng: np.random.Generator, n: int = 2048) -> np.ndarray:
-    if category == "chair":  # a box surface
-        p = rng.uniform(-1, 1, size=(n, 3))
-        ax = rng.integers(0, 3, size=n)
-        p[np.arange(n), ax] = np.sign(p[np.arange(n), ax])
-        return (p * np.array([0.6, 1.0, 0.6])).astype(np.float32)
-    v = rng.normal(size=(n, 3))
-    return (v / np.linalg.norm(v, axis=1, keepdims=True) * np.array([1.2, 0.5, 0.7])).astype(np.float32)
-
-
-def make_run(root: Path, n_test: int = 3) -> Path:
-    """A tiny run: RUN/data, RUN/10pct/samples (GT + noise), training metrics.jsonl for recon and prior."""
-    from pdmcli.geometry.pointcloud import write_ply
-
-    rng = np.random.default_rng(0)
-    run = root / "run"
-    (run / "data" / "objects").mkdir(parents=True)
-    objs, samples = [], []
-    for cat in ("car", "chair"):
-        for split, count in (("train", 3), ("test", n_test)):
-            for i in range(count):
-                uid = f"{cat}/<{split}> {i}" if (cat, split, i) == ("chair", "test", 0) else f"{cat}_{split}_{i}"
-                pts = _cloud(cat, rng)
-                image = splat(pts, azimuth=40, elevation=25, image_size=224, point_radius=2).image
-                fname = f"objects/{cat}_{split}_{i}.npz"
-                np.savez(run / "data" / fname, points=pts, image=image)
-                objs.append({"uid": uid, "category": cat, "split": split, "order": i, "file": fname})
-                if split == "test":
-                    write_ply(run / "10pct" / "samples" / f"{cat}_{split}_{i}.ply",
-                              pts + rng.normal(scale=0.03, size=pts.shape).astype(np.float32))
-                    samples.append({"uid": uid, "category": cat, "file": f"{cat}_{split}_{i}.ply", "seed": i,
-                                    "sampler": "ddim", "steps": 50, "nfe": 50, "seconds": 0.5})
-    (run / "data" / "index.json").write_text(json.dumps({"dataset": "synth", "objects": objs}))
-    (run / "10pct" / "samples" / "index.json").write_text(json.dumps({"objects": samples}))
-    for sub in ("10pct/recon", "prior"):
-        (run / sub).mkdir(parents=True, exist_ok=True)
-        lines = [json.dumps({"step": s, "loss": 1.0 / (1 + s / 10) + 0.01 * rng.random(), "lr": 1e-3 * min(1, s / 20),
-                             **({"val_loss": 1.0 / (1 + s / 10)} if s % 25 == 0 else {})}) for s in range(0, 200, 5)]
-        (run / sub / "metrics.jsonl").write_text("\n".join(lines) + "\n{\"step\": 20")  # torn last line
-    return run
-
-
+# --------------------------------------------------------------------------------------- fake run (builders/viz_run.py)
 def _object_fraction(img: np.ndarray) -> float:
     return float((np.abs(img.astype(int) - np.array(BACKGROUND)).sum(-1) > 30).mean())
 
@@ -185,13 +144,16 @@ def test_visualize_run_writes_readable_outputs(tmp_path):
         assert img.shape[0] > 100 and (img < 200).any(axis=-1).mean() > 0.01, name  # not blank
 
     page = (viz / "index.html").read_text()
-    links = re.findall(r'src="([^"]+)"', page)
+    links = re.findall(r'<img src="([^"]+)"', page)
     assert len(links) == len(set(links)) == 6  # grid, 2 GIFs, histogram, 2 curve plots
     from urllib.parse import unquote
 
     for link in links:
         assert (viz / unquote(html.unescape(link))).is_file(), link
-    assert "mean shape CD" in page and "<script" not in page
+    assert "mean shape CD" in page
+    # The only scripts are the WebGL viewer's, copied next to the page (tests/test_viewer.py checks the view).
+    assert re.findall(r'<script src="([^"]+)"', page) == ["viewer/three.min.js", "viewer/viewer.js"]
+    assert all((viz / "viewer" / name).is_file() for name in ("three.min.js", "viewer.js"))
     assert "chair/&lt;test&gt; 0: reconstruction" in page  # an awkward uid, escaped
     assert (viz / "10pct" / "turntable_chair_test_0.gif").is_file()  # and made file-name safe
     assert set(out["files"]) >= {"index.html", "10pct/grid.png", "curves_prior.png"}

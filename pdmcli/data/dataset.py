@@ -13,7 +13,6 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 from torch.utils.data import Dataset
 
@@ -27,7 +26,9 @@ __all__ = ["PointCloudDataset", "collate", "parse_fraction", "load_index"]
 
 def load_index(data_dir: str | Path) -> dict:
     """``DATA/index.json``; DataError if the folder was not (completely) preprocessed."""
-    path = Path(data_dir) / "index.json"
+    from ..rundir import DataDir
+
+    path = DataDir(Path(data_dir)).index_path
     if not path.is_file():
         raise DataError(f"{path}: not found; run `pdm preprocess` for this run first (an interrupted preprocess "
                         "resumes when rerun)")
@@ -95,15 +96,11 @@ class PointCloudDataset(Dataset):
         return [r["uid"] for r in self.rows]
 
     def _load(self, i: int) -> dict[str, Any]:
+        from ..rundir import DataDir
+        from .records import read_record
+
         row = self.rows[i]
-        path = self.data_dir / row["file"]
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in ("image", "mask", "points", "R", "T", "K")}
-        except FileNotFoundError:
-            raise DataError(f"{path}: missing although index.json lists it; rerun `pdm preprocess --force`") from None
-        except Exception as err:
-            raise DataError(f"{path}: unreadable ({type(err).__name__}); rerun `pdm preprocess --force`") from None
+        arrays = read_record(DataDir(self.data_dir).entry_path(row), ("image", "mask", "points", "R", "T", "K"))
         return {
             "image": torch.from_numpy(arrays["image"]).permute(2, 0, 1).float().div_(255.0),
             "mask": torch.from_numpy(arrays["mask"]).float()[None],

@@ -26,10 +26,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import importlib
-import io
 import json
 import shutil
-import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,21 +35,19 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..atomic import write_bytes, write_json, write_text
+from ..atomic import write_json, write_text
 from ..errors import DataError
+from ..rundir import DataDir
 from .config import DataConfig
-from .records import EntryRef, Geometry, LoaderIndex, NormStats, ObjectRef, Skip, combine_stats
+from .records import (RECORD_KEYS, EntryRef, Geometry, LoaderIndex, NormStats, ObjectRef, Skip, combine_stats,
+                      npz_bytes, read_npz, write_record)
 
 #: Bump when the npz content changes meaning: old folders are then rebuilt instead of reused.
 FORMAT_VERSION = 1
-NPZ_KEYS = ("image", "mask", "points", "R", "T", "K", "norm_mean", "norm_scale", "category", "uid", "source_id")
-STATE_FILE = ".preprocess_state.json"
-WORK_DIR = ".work"
+NPZ_KEYS = RECORD_KEYS
 #: std ddof per normalisation scope: the reference's split-wide statistics are torch.std (ddof 1), its
 #: per-shape ones numpy .std (ddof 0).
 SCOPE_DDOF = {"split": 1, "shape": 0}
-_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
-
 Progress = Callable[[str, int, int], None]
 
 
@@ -74,26 +70,8 @@ class PreprocessReport:
         return sum(n for c in self.counts.values() for n in c.values())
 
 
-# ------------------------------------------------------------------------------------------- npz io
-def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """An uncompressed .npz (readable by ``np.load``) with fixed zip timestamps, so equal arrays give equal
-    bytes (``np.savez`` stamps the current time). Uncompressed: loading is a memcpy."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
-        for name, value in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
-            with zf.open(info, "w", force_zip64=True) as fh:
-                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
-    return buf.getvalue()
-
-
-def read_npz(path: Path) -> dict[str, np.ndarray] | None:
-    """All arrays of an npz, or None if it is missing or unreadable."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception:  # zipfile / format errors of a damaged file: treated as absent
-        return None
+# npz writing and reading live in .records (the one place that opens them); re-exported for callers.
+__all__ = ["preprocess", "PreprocessReport", "normalise_sample", "npz_bytes", "read_npz"]
 
 
 # ------------------------------------------------------------------------------------------- workers
@@ -108,7 +86,7 @@ def _init_worker() -> None:
 
 
 def _geometry_path(data_dir: Path, key: str) -> Path:
-    return data_dir / WORK_DIR / "geom" / f"{key}.npz"
+    return DataDir(data_dir).work_dir / "geom" / f"{key}.npz"
 
 
 def _read_geometry(path: Path, num_points: int) -> Geometry | None:
@@ -128,9 +106,9 @@ def _geometry_task(args: tuple) -> tuple[str, tuple | None, str | None]:
             geo = _loader(cfg.dataset).load_geometry(obj, root, cfg)
         except (DataError, OSError) as err:
             return obj.key, None, str(err)
-        write_bytes(path, npz_bytes({"points": geo.points, "stat_count": np.int64(geo.stat_count),
+        write_record(path, {"points": geo.points, "stat_count": np.int64(geo.stat_count),
                                      "stat_sum": geo.stat_sum, "stat_sumsq": np.float64(geo.stat_sumsq),
-                                     "canonical": geo.canonical}))
+                            "canonical": geo.canonical})
     return obj.key, ((geo.stat_count, geo.stat_sum, geo.stat_sumsq), geo.canonical), None
 
 
@@ -183,7 +161,7 @@ def _sample_task(args: tuple) -> tuple[str, str | None]:
         arrays = _sample_arrays(entry, view, geo, stats, cfg.image_size)
     except (DataError, OSError) as err:
         return entry.uid, str(err)
-    write_bytes(data_dir / "objects" / f"{entry.uid}.npz", npz_bytes(arrays))
+    write_record(DataDir(data_dir).record_path(entry.uid), arrays)
     return entry.uid, None
 
 
@@ -236,7 +214,8 @@ def _fingerprint(cfg: DataConfig, root: Path) -> str:
 
 def _prepare_dir(data_dir: Path, fingerprint: str) -> None:
     """Keep earlier files only if they were made with the same settings."""
-    state = data_dir / STATE_FILE
+    dd = DataDir(data_dir)
+    state = dd.state_path
     old = None
     if state.is_file():
         try:
@@ -244,11 +223,11 @@ def _prepare_dir(data_dir: Path, fingerprint: str) -> None:
         except (OSError, json.JSONDecodeError):
             old = None
     if old != fingerprint:
-        for sub in ("objects", WORK_DIR):
-            if (data_dir / sub).exists():
-                shutil.rmtree(data_dir / sub)
-        (data_dir / "index.json").unlink(missing_ok=True)
-    (data_dir / "objects").mkdir(parents=True, exist_ok=True)
+        for sub in (dd.objects_dir, dd.work_dir):
+            if sub.exists():
+                shutil.rmtree(sub)
+        dd.index_path.unlink(missing_ok=True)
+    dd.objects_dir.mkdir(parents=True, exist_ok=True)
     write_json(state, {"fingerprint": fingerprint, "format": FORMAT_VERSION})
 
 
@@ -381,7 +360,7 @@ def _run_passes(pool: "_Workers", index: LoaderIndex, root: Path, data_dir: Path
     todo, reused = [], 0
     done[0] = 0
     for e in entries:
-        if _valid_npz(data_dir / "objects" / f"{e.uid}.npz", e, stats[e.uid], canonical[e.object_key], cfg):
+        if _valid_npz(DataDir(data_dir).record_path(e.uid), e, stats[e.uid], canonical[e.object_key], cfg):
             reused += 1
             done[0] += 1
             tick("samples", done[0], len(entries))
@@ -412,7 +391,7 @@ def _run_passes(pool: "_Workers", index: LoaderIndex, root: Path, data_dir: Path
     # Index: dense order of the surviving objects per (category, split); stale npz files removed.
     report = _write_outputs(data_dir, index, final, skipped, stats_summary, cfg, root, reused,
                             len(todo) - len(sample_errors))
-    shutil.rmtree(data_dir / WORK_DIR, ignore_errors=True)
+    shutil.rmtree(DataDir(data_dir).work_dir, ignore_errors=True)
     return report
 
 
@@ -435,11 +414,12 @@ def _write_outputs(data_dir: Path, index: LoaderIndex, final: list[EntryRef], sk
             n_objects[e.category][e.split] += 1
         counts[e.category][e.split] += 1
         rows.append({"uid": e.uid, "category": e.category, "split": e.split, "order": order[k],
-                     "file": f"objects/{e.uid}.npz", "source_id": e.source_id, "object": e.object_key,
+                     "file": DataDir.record_file(e.uid), "source_id": e.source_id, "object": e.object_key,
                      "view": e.view})
-    keep = {f"{e.uid}.npz" for e in final}
-    for p in (data_dir / "objects").glob("*.npz"):
-        if p.name not in keep:
+    dd = DataDir(data_dir)
+    keep = {dd.record_path(e.uid) for e in final}
+    for p in dd.objects_dir.glob("*.npz"):
+        if p not in keep:
             p.unlink()
 
     exclusions = [s for s in skipped if _is_exclusion(s)]
@@ -448,9 +428,9 @@ def _write_outputs(data_dir: Path, index: LoaderIndex, final: list[EntryRef], sk
             "samples": counts, "objects": n_objects, "total_samples": len(rows),
             "skipped": [s._asdict() for s in errors], "excluded": [s._asdict() for s in exclusions],
             "normalization": stats_summary, "notes": index.notes, "config": dataclasses.asdict(cfg)}
-    write_json(data_dir / "datacard.json", card)
-    write_text(data_dir / "datacard.md", _datacard_md(card))
-    write_json(data_dir / "index.json", {
+    write_json(dd.datacard_json, card)
+    write_text(dd.datacard_md, _datacard_md(card))
+    write_json(dd.index_path, {
         "dataset": index.dataset, "categories": index.categories, "image_size": cfg.image_size,
         "num_points": cfg.num_points, "views": cfg.views, "val_fraction": cfg.val_fraction,
         "normalization": {"scope": stats_summary["scope"], "std_ddof": stats_summary["std_ddof"]},

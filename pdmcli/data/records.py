@@ -11,14 +11,22 @@ A loader (``r2n2``, ``pix3d``, ``meshes``) exposes three functions:
 
 Both loaders raise :class:`~pdmcli.errors.DataError` for a bad input; preprocessing records it as the reason of
 a skipped entry (or re-raises it with ``on_error="fail"``).
+
+The stored records (the end of this module) are the one place that writes and opens the ``.npz`` files of a
+data folder (``DATA/objects/<uid>.npz``, see docs/architecture.md "Preprocessed data", and preprocessing's
+ground-truth cache): :func:`npz_bytes` / :func:`write_record` write them byte-reproducibly, :func:`read_record`
+opens one for the dataset, eval, visualize and train (a one-line :class:`RecordError` naming the file when it
+is missing, unreadable or lacks an array), :func:`read_npz` for preprocessing's validation (None when damaged).
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -175,3 +183,68 @@ def choose_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     return np.asarray(points[np.sort(idx)], dtype=np.float64)
 
 
+
+
+# ------------------------------------------------------------------------------------------ stored records
+#: The arrays of a sample's record ``DATA/objects/<uid>.npz`` (docs/architecture.md, "Preprocessed data").
+RECORD_KEYS = ("image", "mask", "points", "R", "T", "K", "norm_mean", "norm_scale", "category", "uid", "source_id")
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+class RecordError(DataError):
+    """A stored record that cannot be read. missing: the file is absent (rather than damaged or incomplete)."""
+
+    def __init__(self, message: str, *, missing: bool = False):
+        super().__init__(message)
+        self.missing = missing
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """An uncompressed .npz (readable by ``np.load``) with fixed zip timestamps, so equal arrays give equal
+    bytes (``np.savez`` stamps the current time). Uncompressed: loading is a memcpy."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_record(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` as the npz ``path``, atomically and byte-reproducibly (:func:`npz_bytes`)."""
+    from ..atomic import write_bytes
+
+    write_bytes(path, npz_bytes(arrays))
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray] | None:
+    """All arrays of an npz, or None if it is missing or unreadable (never unpickles: object arrays fail)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception:  # zipfile / format errors of a damaged file: treated as absent
+        return None
+
+
+def read_record(path: Path, keys: Sequence[str], *, optional: Sequence[str] = (),
+                fix: str = "rerun `pdm preprocess --force`") -> dict[str, np.ndarray]:
+    """The arrays ``keys`` (required) and those of ``optional`` present in the record ``path``.
+
+    RecordError (one line naming the file, ending with ``fix``) when it is missing (``missing`` set), unreadable
+    or lacks a required array. Never unpickles.
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            absent = [k for k in keys if k not in z.files]
+            if absent:
+                raise RecordError(f"{path}: has no array {absent[0]!r} (not a pdm record); {fix}")
+            return {k: np.asarray(z[k]) for k in (*keys, *optional) if k in z.files}
+    except FileNotFoundError:
+        raise RecordError(f"{path}: missing although index.json lists it; {fix}", missing=True) from None
+    except RecordError:
+        raise
+    except Exception as err:  # zip / npy format errors, a pickled array, a folder in its place
+        raise RecordError(f"{path}: unreadable ({type(err).__name__}: {' '.join(str(err).split())[:120]}); "
+                          f"{fix}") from None

@@ -136,15 +136,8 @@ def _batch_size(cond: Any, generator: GeneratorLike, batch_size: int | None, x_T
 def scheduler_for(diffusion: Any, sample_cfg: Any):
     """The sampler ``sample_cfg`` asks for (``sampler``, ``steps``, ``eta``, ``timestep_spacing``) over the
     forward process ``diffusion`` (a :class:`~pdmcli.diffusion.config.DiffusionConfig`), grid already set."""
-    from .schedulers import DDIMScheduler, DDPMScheduler
+    from .schedulers import make_scheduler
 
-    common = dict(num_train_steps=diffusion.num_train_steps, beta_start=diffusion.beta_start,
-                  beta_end=diffusion.beta_end, schedule=diffusion.schedule,
-                  timestep_spacing=sample_cfg.timestep_spacing, clip_sample=diffusion.clip_sample,
-                  prediction_type=diffusion.prediction)
-    if sample_cfg.sampler == "ddim":
-        sched = DDIMScheduler(**common, eta=sample_cfg.eta)
-    else:
-        sched = DDPMScheduler(**common, variance=diffusion.variance)
-    sched.set_timesteps(sample_cfg.resolved_steps(diffusion.num_train_steps))
-    return sched
+    return make_scheduler(diffusion, sample_cfg.sampler, eta=sample_cfg.eta,
+                          timestep_spacing=sample_cfg.timestep_spacing,
+                          steps=sample_cfg.resolved_steps(diffusion.num_train_steps))

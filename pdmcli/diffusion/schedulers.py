@@ -314,6 +314,32 @@ class DDIMScheduler(_Scheduler):
 SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler}
 
 
+def make_scheduler(diffusion: Any, kind: str = "ddpm", *, eta: float = 0.0, timestep_spacing: str = "trailing",
+                   steps: int | None = None) -> _Scheduler:
+    """The one way the project builds a scheduler from its configuration: a ``kind`` (``"ddpm"`` or ``"ddim"``)
+    sampler over the forward process ``diffusion``.
+
+    diffusion: the ``diffusion:`` section (:class:`~pdmcli.diffusion.config.DiffusionConfig`: num_train_steps,
+    beta_start, beta_end, schedule, clip_sample, prediction, and for DDPM variance), or a scheduler whose forward
+    process to reuse (the trainer's validation sampler is the DDIM twin of its training scheduler).
+    eta: DDIM's noise scale (a DDPM has none and ignores it). timestep_spacing and steps: the sampling grid
+    (``steps`` None: the full grid T-1, ..., 0, as the constructor sets it).
+    """
+    if kind not in SCHEDULERS:
+        raise ValueError(f"unknown scheduler kind {kind!r}; expected one of {tuple(SCHEDULERS)}")
+    if isinstance(diffusion, _Scheduler):
+        prediction, variance = diffusion.prediction_type, getattr(diffusion, "variance", "fixed_small")
+    else:
+        prediction, variance = diffusion.prediction, diffusion.variance
+    common = dict(num_train_steps=diffusion.num_train_steps, beta_start=diffusion.beta_start,
+                  beta_end=diffusion.beta_end, schedule=diffusion.schedule, timestep_spacing=timestep_spacing,
+                  clip_sample=diffusion.clip_sample, prediction_type=prediction)
+    sched = DDIMScheduler(**common, eta=eta) if kind == "ddim" else DDPMScheduler(**common, variance=variance)
+    if steps is not None:
+        sched.set_timesteps(steps)
+    return sched
+
+
 def scheduler_from_config(config: dict[str, Any]) -> _Scheduler:
     """Rebuild a scheduler from :meth:`to_config` output (dispatching on its ``type``)."""
     kind = config.get("type")

@@ -198,8 +198,8 @@ class EfficiencyReport:
         return rec
 
 
-def _numbers(entries: Sequence[Mapping], key: str) -> np.ndarray:
-    vals = [e.get(key) for e in entries]
+def _numbers(entries: Sequence[Any], key: str) -> np.ndarray:
+    vals = [getattr(e, key) for e in entries]
     arr = np.array([float(v) for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)],
                    dtype=np.float64)
     return arr[np.isfinite(arr)]
@@ -207,7 +207,8 @@ def _numbers(entries: Sequence[Mapping], key: str) -> np.ndarray:
 
 def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
                       prior_params: ParameterCounts | None = None) -> EfficiencyReport:
-    """Table 3 from a parsed ``samples/index.json`` (see the module doc) and the models' parameter counts.
+    """Table 3 from a sample index (a :class:`~pdmcli.sampleindex.SampleIndex`, or its parsed JSON: see the
+    module doc) and the models' parameter counts.
 
     Read from the index: per object ``seconds``, ``nfe``, ``steps``, ``sampler``; at the top level (when the
     sampling stage records them) ``dws``, ``batch_size``, ``peak_memory_bytes``, ``memory_kind``, ``device``.
@@ -215,16 +216,18 @@ def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
     The first timed sample is dropped when there are several, since it includes one-time warm-up (kernel
     selection, allocator growth) that a per-sample figure should not carry.
     """
-    from .evaluate import sample_entries
+    from ..sampleindex import SampleIndex, parse_sample_index
 
-    entries = sample_entries(sample_index)
-    top = sample_index if isinstance(sample_index, Mapping) else {}
+    if not isinstance(sample_index, SampleIndex):
+        sample_index = parse_sample_index(sample_index)
+    entries = sample_index.rows
+    top = sample_index.header
     secs = _numbers(entries, "seconds")
     if secs.size > 1:
         secs = secs[1:]
     nfe = _numbers(entries, "nfe")
     steps = _numbers(entries, "steps")
-    samplers = sorted({str(e["sampler"]) for e in entries if e.get("sampler") is not None})
+    samplers = sorted({str(e.sampler) for e in entries if e.sampler is not None})
     if samplers and top.get("dws"):
         samplers = [f"{s} + DWS" for s in samplers]
     peak = top.get("peak_memory_bytes")

@@ -1,10 +1,11 @@
 """Scoring whole sets of clouds: a run's samples against its ground truth, or any two folders.
 
 * :func:`evaluate_samples` scores one sample set, ``RUN/<split>/samples/<NAME>/<uid>.ply`` (listed in its
-  ``index.json``; paths from :class:`~pdmcli.rundir.RunDir`), against ``RUN/data/objects/<uid>.npz``
-  ``points``. It is resumable: each object's score is appended to ``eval/<NAME>/scores.jsonl`` as soon as it
-  is computed, keyed by the metric settings and the sample file's size and mtime, so a killed eval continues
-  where it stopped and a resampled object is rescored. Until the first object of a set is scored, failed rows
+  ``index.json``, read by :mod:`pdmcli.sampleindex`; paths from :class:`~pdmcli.rundir.RunDir`), against the
+  ``points`` of the records ``RUN/data/objects/<uid>.npz`` (read by :mod:`pdmcli.data.records`). It is
+  resumable: each object's score is appended to ``eval/<NAME>/scores.jsonl`` as soon as it is computed, keyed
+  by the metric settings and the sample file's size and mtime, so a killed eval continues where it stopped and
+  a resampled object is rescored. Until the first object of a set is scored, failed rows
   are held back, so an evaluation in which nothing could be scored leaves no file behind.
 * :func:`evaluate_folders` scores two folders of ``.ply/.npy/.xyz/.npz`` clouds matched by file stem; the
   files present on one side only are listed, unreadable or unscorable clouds become failed rows.
@@ -21,7 +22,9 @@ import numpy as np
 
 from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
+from ..data.splits import parse_fraction
 from ..errors import DataError, UserError
+from ..sampleindex import SampleIndex, read_sample_index
 from .config import EvalConfig
 from .baseline import chance_score, points_like
 from .metrics import ObjectScore, score_object
@@ -36,19 +39,6 @@ def metric_key(cfg: EvalConfig) -> str:
     """Hash of the settings that change a score (the NN backend does not)."""
     return stable_hash({"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
                         "min_points": cfg.min_points})
-
-
-def split_fraction(split: str) -> float:
-    """``"10pct"`` -> 0.1. A UserError for anything else."""
-    s = split.strip().lower()
-    if s.endswith("pct"):
-        try:
-            v = float(s[:-3])
-        except ValueError:
-            v = -1.0
-        if 0 < v <= 100:
-            return v / 100.0
-    raise UserError(f"--split {split!r} is not a training fraction; use 10pct, 50pct, 100pct or any Npct")
 
 
 # ------------------------------------------------------------------------------------------ reading inputs
@@ -72,26 +62,17 @@ def load_json(path: Path, what: str, fix: str) -> Any:
         raise DataError(f"{what} {path} is not valid JSON; {fix}") from None
 
 
-def sample_entries(index: Any) -> list[dict]:
-    """The per-object entries of a ``samples/index.json`` (a list, or a mapping with ``objects``/``samples``)."""
-    if isinstance(index, list):
-        entries = index
-    elif isinstance(index, Mapping):
-        entries = index.get("objects", index.get("samples", []))
-    else:
-        entries = []
-    return [e for e in entries if isinstance(e, Mapping) and "uid" in e]
-
-
 def load_gt(data_dir: Path, entry: Mapping) -> tuple[np.ndarray | None, str | None]:
-    """Ground-truth points of one data-index entry from its npz, or (None, reason)."""
-    path = data_dir / str(entry.get("file", f"objects/{entry['uid']}.npz"))
-    if not path.is_file():
-        return None, f"ground truth {path.name} missing"
+    """Ground-truth points of one data-index entry from its record, or (None, reason)."""
+    from ..data.records import RecordError, read_record
+    from ..rundir import DataDir
+
+    path = DataDir(Path(data_dir)).entry_path(entry)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return np.asarray(z["points"]), None
-    except (OSError, ValueError, KeyError, EOFError) as err:
+        return read_record(path, ("points",))["points"], None
+    except RecordError as err:
+        if err.missing:
+            return None, f"ground truth {path.name} missing"
         return None, f"ground truth {path.name} unreadable: {' '.join(str(err).split())[:160]}"
 
 
@@ -101,6 +82,18 @@ def _signature(path: Path) -> list[int] | None:
     except OSError:
         return None
     return [int(st.st_size), int(st.st_mtime_ns)]
+
+
+def objects_by_uid(data_index: Mapping) -> dict[str, Mapping]:
+    """The objects of a data index (``RUN/data/index.json``, loaded) by uid; malformed entries are skipped."""
+    return {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
+
+
+def entry_category(entry: Any, data_entry: Mapping | None) -> str:
+    """A sample's category: its sample-index row's, else its data-index entry's, else ``"?"``."""
+    if entry.category is not None:
+        return entry.category
+    return str(data_entry.get("category", "?")) if data_entry else "?"
 
 
 # ------------------------------------------------------------------------------------------ run samples
@@ -129,8 +122,10 @@ class ScoreCache:
     held: list[dict] = field(default_factory=list)
     live: bool = False
 
-    def put(self, kind: str, row: ObjectScore, signature: Any) -> None:
-        rec = {"key": self.key, "kind": kind, "signature": signature, **row.to_record()}
+    def put(self, kind: str, row: ObjectScore, signature: Any, extra: Mapping[str, Any] | None = None) -> None:
+        """Cache ``row``; ``extra``: more JSON fields kept with it (e.g. a mesh's face count), read back from
+        ``records``."""
+        rec = {"key": self.key, "kind": kind, "signature": signature, **row.to_record(), **(extra or {})}
         self.records[(kind, row.uid)] = rec
         # Nothing is written before the first model row is scored: an evaluation of unscorable samples must
         # leave the run directory as it was (it is refused), and failed rows are cheap to recompute.
@@ -147,11 +142,11 @@ class ScoreCache:
 @dataclass
 class SplitEval:
     """Result of :func:`evaluate_samples`. rows: model scores; baseline_rows: the mean-shape baseline's
-    (empty when disabled); sample_index: the parsed ``samples/index.json``; n_cached: rows reused."""
+    (empty when disabled); sample_index: the set's ``index.json``; n_cached: rows reused."""
 
     rows: list[ObjectScore]
     baseline_rows: list[ObjectScore]
-    sample_index: Any
+    sample_index: SampleIndex
     n_cached: int
     medoids: dict[str, str]
     chance_rows: list[ObjectScore] = field(default_factory=list)
@@ -172,17 +167,16 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
         from ..samplesets import LEGACY_NAME
 
         name = sets[0] if sets else LEGACY_NAME
-    samples_dir = rd.samples_dir(split, name)
-    data_dir = run_dir / "data"
-    sample_index = load_json(samples_dir / "index.json", "sample index",
-                             f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
-    data_index = load_json(data_dir / "index.json", "data index", f"run `pdm preprocess --run {run_dir}` first")
-    data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
-    entries = sample_entries(sample_index)
+    data_dir = rd.data.path
+    sample_index = read_sample_index(rd.sample_index_path(split, name),
+                                     fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
+    data_index = load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first")
+    data_by_uid = objects_by_uid(data_index)
+    entries = sample_index.rows
     if not entries:
-        raise DataError(f"sample index {samples_dir / 'index.json'} lists no samples; rerun `pdm sample --run "
+        raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample --run "
                         f"{run_dir} --split {split}`")
-    cache = ScoreCache.open(rd.eval_dir(split, name) / "scores.jsonl", metric_key(cfg))
+    cache = ScoreCache.open(rd.eval_files(split, name).scores, metric_key(cfg))
     kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
               min_points=cfg.min_points)
 
@@ -206,17 +200,17 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
     chance_rows: list[ObjectScore] = []
     n_cached = 0
     for entry in entries:
-        uid = str(entry["uid"])
+        uid = entry.uid
         data_entry = data_by_uid.get(uid)
-        category = str(entry.get("category", data_entry.get("category", "?") if data_entry else "?"))
-        sample_path = samples_dir / str(entry.get("file", f"{uid}.ply"))
+        category = entry_category(entry, data_entry)
+        sample_path = sample_index.cloud_path(entry)
         sig = _signature(sample_path)
         row = cache.get("model", uid, sig)
         gt: np.ndarray | None = None
         gt_problem = None
         if row is None:
             if data_entry is None:
-                gt_problem = f"uid {uid} not in {data_dir / 'index.json'}"
+                gt_problem = f"uid {uid} not in {rd.data.index_path}"
             else:
                 gt, gt_problem = load_gt(data_dir, data_entry)
             pred, problem = (None, f"sample {sample_path.name} missing") if sig is None else read_cloud_safe(sample_path)
@@ -263,7 +257,7 @@ def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: Eval
             raise DataError(f"{problem}; rerun `pdm preprocess` to rebuild {data_dir}")
         return pts
 
-    cands = training_candidates(data_index, load_points, fraction=split_fraction(split),
+    cands = training_candidates(data_index, load_points, fraction=parse_fraction(split),
                                 max_shapes=cfg.baseline_max_shapes)
     medoids = category_medoids(cands, max_shapes=cfg.baseline_max_shapes, n_points=cfg.baseline_points,
                                center=cfg.center, backend=cfg.backend)
@@ -324,7 +318,7 @@ def iter_splits(run_dir: Path) -> Iterable[str]:
     found = []
     for name in RunDir(run_dir).splits_with_samples():
         try:
-            found.append((split_fraction(name), name))
+            found.append((parse_fraction(name), name))
         except UserError:
             continue
     return [name for _, name in sorted(found)]

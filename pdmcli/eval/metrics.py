@@ -12,17 +12,21 @@ Scores are averaged over objects, per category and overall. A cloud that cannot 
 coordinates, too few points, a wrong shape, an unreadable file) is reported as a failed :class:`ObjectScore`
 with the reason; it is left out of the means and counted in ``n_failed``, never crashes a run.
 
-:func:`score_clouds` uses the nearest-neighbour op of :mod:`pdmcli.ops` (one NN query per direction gives both
-CD and F1), in float64 after centring; :func:`score_clouds_naive` is its brute-force numpy twin for tests.
+:func:`score_clouds` computes both through :func:`pdmcli.ops.chamfer_and_f_score` (one NN query per direction
+gives CD and F1), in float64 after centring; :func:`score_clouds_naive` is its twin for tests: a brute-force numpy
+NN search, then the same :func:`pdmcli.ops.metrics_from_nn`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, NamedTuple, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:  # torch is imported only when a cloud is scored
+    from ..ops.chamfer import CloudMetrics
 
 #: status of a scored object; anything else is the reason it was not scored.
 OK = "ok"
@@ -95,16 +99,9 @@ def _prepare(points: np.ndarray, center: bool) -> np.ndarray:
     return p - p.mean(axis=0, keepdims=True) if center else p
 
 
-def scores_from_sqdists(d_pred: np.ndarray, d_gt: np.ndarray, *, threshold: float = 0.01,
-                        cd_scale: float = 1000.0) -> CloudScore:
-    """CD/F1 from the two directional squared NN distances: d_pred (N,) pred->gt, d_gt (M,) gt->pred."""
-    d_pred = np.asarray(d_pred, dtype=np.float64)
-    d_gt = np.asarray(d_gt, dtype=np.float64)
-    cd = cd_scale * (d_pred.mean() + d_gt.mean())
-    precision = float((d_pred < threshold).mean())
-    recall = float((d_gt < threshold).mean())
-    f1 = 2.0 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
-    return CloudScore(float(cd), float(f1), precision, recall)
+def _cloud_score(m: CloudMetrics, cd_scale: float) -> CloudScore:
+    """The one pair of a :class:`pdmcli.ops.CloudMetrics` (float64, batch of 1) as a CloudScore, CD x cd_scale."""
+    return CloudScore(cd_scale * float(m.chamfer[0]), float(m.f[0]), float(m.precision[0]), float(m.recall[0]))
 
 
 def _check_pair(pred: np.ndarray, gt: np.ndarray, threshold: float, cd_scale: float) -> None:
@@ -123,12 +120,14 @@ def score_clouds(pred: np.ndarray, gt: np.ndarray, *, threshold: float = 0.01, c
     _check_pair(pred, gt, threshold, cd_scale)
     import torch
 
-    from ..ops.chamfer import nn_sqdist
+    from ..ops.chamfer import chamfer_and_f_score
 
-    # Clouds live on the CPU here, where the k-d tree is the fast exact path ("auto").
-    nn = nn_sqdist(torch.from_numpy(_prepare(pred, center))[None], torch.from_numpy(_prepare(gt, center))[None],
-                   backend="kdtree" if backend == "auto" else backend)
-    return scores_from_sqdists(nn.x_to_y[0].numpy(), nn.y_to_x[0].numpy(), threshold=threshold, cd_scale=cd_scale)
+    # Clouds live on the CPU here, where the k-d tree is the fast exact path ("auto"). Centred here in float64
+    # (numpy), so the op gets the clouds as the metric convention defines them and does not centre again.
+    m = chamfer_and_f_score(torch.from_numpy(_prepare(pred, center))[None],
+                            torch.from_numpy(_prepare(gt, center))[None], threshold,
+                            backend="kdtree" if backend == "auto" else backend)
+    return _cloud_score(m, cd_scale)
 
 
 def _brute_sqdist(x: np.ndarray, y: np.ndarray, chunk: int = 1024) -> np.ndarray:
@@ -143,9 +142,15 @@ def _brute_sqdist(x: np.ndarray, y: np.ndarray, chunk: int = 1024) -> np.ndarray
 def score_clouds_naive(pred: np.ndarray, gt: np.ndarray, *, threshold: float = 0.01, center: bool = True,
                        cd_scale: float = 1000.0) -> CloudScore:
     """Brute-force twin of :func:`score_clouds` (O(N M) memory per chunk); for tests and small clouds."""
+    import torch
+
+    from ..ops.chamfer import NNDists, metrics_from_nn
+
     _check_pair(pred, gt, threshold, cd_scale)
     p, g = _prepare(pred, center), _prepare(gt, center)
-    return scores_from_sqdists(_brute_sqdist(p, g), _brute_sqdist(g, p), threshold=threshold, cd_scale=cd_scale)
+    # Only the NN search is naive; CD / F1 from the distances is the op's one formula.
+    nn = NNDists(torch.from_numpy(_brute_sqdist(p, g))[None], torch.from_numpy(_brute_sqdist(g, p))[None])
+    return _cloud_score(metrics_from_nn(nn, threshold), cd_scale)
 
 
 def score_object(uid: str, category: str, pred: np.ndarray | None, gt: np.ndarray | None, *,

@@ -1,6 +1,6 @@
 """Eval outputs: ``metrics.json``, ``per_object.csv``, ``table.md`` and the printed tables.
 
-Two table layouts:
+Three table layouts:
 
 * the paper's Table 1 (:func:`paper_table`): one row per method/run (plus the "mean shape" baseline),
   column groups category x split, each with ``CD↓`` and ``F1↑``, and a final ``mean`` group (the unweighted
@@ -8,7 +8,9 @@ Two table layouts:
   side by side;
 * the per-split detail (:func:`category_table_md`): one row per category (objects scored and failed, CD,
   F1, precision, recall, and the baseline's CD/F1), then a ``mean`` row (class mean) and an ``all objects``
-  row (object-weighted mean).
+  row (object-weighted mean);
+* a set's clouds vs their meshes (:func:`mesh_vs_cloud_table`, ``pdm eval --mesh``): the paper layout with the
+  cloud row, the mesh row and their difference; :func:`mesh_table_md` is the mesh evaluation's ``table.md``.
 
 CD is printed with 2 decimals, F1 with 3, as in the paper; a value that could not be computed is ``–``.
 """
@@ -236,7 +238,11 @@ def sets_table_md(records: Mapping[str, Mapping[str, Any]], *, run_name: str, sp
     metrics.json}, in the order the rows should appear."""
     first = next(iter(records.values()))
     st = first.get("settings", {})
-    parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}, {len(records)} sample sets\n",
+    n_mesh = sum(1 for m in records.values() if m.get("mesh"))  # pdm eval --mesh records (mesh_table_md)
+    n_sets = len(records) - n_mesh
+    what = f"{n_sets} sample set{'s' * (n_sets != 1)}" + \
+        (f", {n_mesh} mesh evaluation{'s' * (n_mesh != 1)}" if n_mesh else "")
+    parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}, {what}\n",
              f"CD x{st.get('cd_scale', 1000):g}; F1 with squared NN distance < {st.get('threshold', 0.01):g}; "
              f"clouds mean-centred: {st.get('center', True)}. Each set's detail is in `<set>/table.md`.\n",
              paper_table_md(paper_table([(n, {split: m}) for n, m in records.items()])), "## Sets\n"]
@@ -244,8 +250,57 @@ def sets_table_md(records: Mapping[str, Mapping[str, Any]], *, run_name: str, sp
         eff = m.get("efficiency") or {}
         how = ", ".join(str(x) for x in (eff.get("sampler"), f"NFE {eff['nfe_per_sample']:g}"
                                          if isinstance(eff.get("nfe_per_sample"), (int, float)) else None) if x)
+        if m.get("mesh"):
+            how = f"set {m.get('set', '?')}'s clouds meshed by {(m.get('mesh') or {}).get('method', '?')}"
         parts.append(f"- **{_md_escape(n)}**: {m.get('n_scored', 0)} of {m.get('n_objects', 0)} objects scored"
                      + (f" ({_md_escape(how)})" if how else ""))
+    return "\n".join(parts) + "\n"
+
+
+#: the row name of the mesh-minus-cloud difference in the cloud vs mesh tables.
+DELTA_NAME = "Δ mesh − cloud"
+
+
+def mesh_vs_cloud_table(cloud: Mapping[str, Any], mesh: Mapping[str, Any], *, split: str, cloud_name: str,
+                        mesh_name: str) -> PaperTable:
+    """The paper layout of one split with the cloud row, the mesh row (metrics.json of ``pdm eval --mesh``) and
+    their difference (mesh minus cloud: a positive CD, a negative F1 is what meshing costs)."""
+    table = paper_table([(cloud_name, {split: cloud}), (mesh_name, {split: mesh})], baseline_from=None)
+    (_, c), (_, m) = table.rows
+    nan = (math.nan, math.nan)
+    delta = {col: (m.get(col, nan)[0] - c.get(col, nan)[0], m.get(col, nan)[1] - c.get(col, nan)[1])
+             for col in table.columns}
+    table.rows.append((DELTA_NAME, delta))
+    return table
+
+
+def mesh_table_md(cloud: Mapping[str, Any], mesh: Mapping[str, Any], *, run_name: str, split: str,
+                  cloud_name: str, mesh_name: str) -> str:
+    """The ``table.md`` of a mesh evaluation: how the clouds were meshed and sampled, the clouds and their meshes
+    side by side (:func:`mesh_vs_cloud_table`), the meshes' per-category detail and the objects that failed."""
+    info = mesh.get("mesh") or {}
+    st = mesh.get("settings", {})
+    secs = info.get("seconds_per_mesh")
+    faces = info.get("faces_mean")
+    parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}, set {_md_escape(cloud_name)}: "
+             f"clouds vs their meshes ({_md_escape(info.get('method', '?'))})\n",
+             f"Each cloud meshed by `{_md_escape(info.get('method', '?'))}` (pdm mesh's defaults, "
+             "docs/meshing.md), its surface sampled with as many points as the ground truth (seeded per object) "
+             f"and scored like the clouds: CD x{st.get('cd_scale', 1000):g}, F1 with squared NN distance < "
+             f"{st.get('threshold', 0.01):g}, clouds mean-centred: {st.get('center', True)}. "
+             f"{info.get('n_meshed', 0)} of {mesh.get('n_objects', 0)} clouds meshed, "
+             f"{info.get('n_watertight', 0)} watertight"
+             + (f", {faces:.0f} faces and {secs:.2f} s per mesh on average" if faces is not None and secs is not None
+                else "") + ".\n",
+             paper_table_md(mesh_vs_cloud_table(cloud, mesh, split=split, cloud_name=cloud_name,
+                                                mesh_name=mesh_name)),
+             "## Per category (meshes)\n", category_table_md(mesh)]
+    failed = mesh.get("failed", [])
+    if failed:
+        parts.append(f"## Failed objects ({len(failed)})\n")
+        parts += [f"- `{_md_escape(f['uid'])}` ({_md_escape(f['category'])}): {_md_escape(f['status'])}"
+                  for f in failed[:50]]
+        parts.append("" if len(failed) <= 50 else f"- ... and {len(failed) - 50} more (see per_object.csv)")
     return "\n".join(parts) + "\n"
 
 

@@ -258,10 +258,16 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- sampling
-def sample_mesh(mesh: Any, n: int, seed: int) -> np.ndarray:
-    """n points (n, 3) float32 drawn uniformly on the surface of a ``trimesh.Trimesh``: faces chosen with
-    probability proportional to their area, then a uniform point in the triangle. Deterministic for a seed
-    (a private ``numpy.random.Generator``; no global RNG). Raises DataError for a mesh without area."""
+def sample_mesh(mesh: Any, n: int, seed: int | np.random.Generator, *, dtype: Any = np.float32) -> np.ndarray:
+    """n points (n, 3) of ``dtype`` drawn uniformly on the surface of a ``trimesh.Trimesh``: faces chosen with
+    probability proportional to their area, then a uniform point in the triangle. Raises DataError for a mesh
+    without area.
+
+    The project's one area-weighted surface sampler. ``seed``: an int (a private ``numpy.random.Generator``
+    made from it; no global RNG) or a Generator to draw from (and advance), so
+    ``sample_mesh(m, n, s)`` equals ``sample_mesh(m, n, np.random.default_rng(s))``. The points are computed in
+    float64 and rounded to ``dtype`` at the end: the dataset loaders keep float32 (through
+    :func:`pdmcli.data.meshes.sample_surface`), the synthetic-data writers ask for float64."""
     if n < 1:
         raise ValueError(f"sample_mesh: n must be >= 1, got {n}")
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
@@ -273,7 +279,7 @@ def sample_mesh(mesh: Any, n: int, seed: int) -> np.ndarray:
     total = area.sum()
     if not np.isfinite(total) or total <= 0:
         raise DataError("mesh: its faces have no area (degenerate or non-finite); check the mesh file")
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # a Generator passes through unchanged
     face = rng.choice(len(faces), size=n, p=area / total)
     r1, r2 = rng.random(n), rng.random(n)
     # Uniform barycentric sample: fold the unit square onto the triangle.
@@ -281,7 +287,7 @@ def sample_mesh(mesh: Any, n: int, seed: int) -> np.ndarray:
     r1, r2 = np.where(flip, 1.0 - r1, r1), np.where(flip, 1.0 - r2, r2)
     a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
     pts = a + r1[:, None] * (b - a) + r2[:, None] * (c - a)
-    return pts.astype(np.float32)
+    return pts.astype(dtype, copy=False)
 
 
 def random_rotation(generator: torch.Generator | None = None, *, batch_size: int | None = None,

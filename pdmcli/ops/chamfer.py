@@ -26,7 +26,7 @@ from typing import NamedTuple
 import torch
 
 __all__ = ["NNDists", "FScore", "CloudMetrics", "center_clouds", "nn_sqdist", "nn_sqdist_naive",
-           "chamfer_distance", "chamfer_distance_naive", "f_score", "chamfer_and_f_score"]
+           "chamfer_distance", "chamfer_distance_naive", "f_score", "chamfer_and_f_score", "metrics_from_nn"]
 
 #: Distance entries per block of the torch backend (B * chunk * M).
 _DEFAULT_BLOCK = 1 << 20
@@ -188,6 +188,14 @@ def chamfer_and_f_score(x: torch.Tensor, y: torch.Tensor, threshold: float = 0.0
     ``center=True`` and reports ``1000 * chamfer``."""
     if not threshold > 0:
         raise ValueError(f"chamfer_and_f_score: threshold must be > 0, got {threshold}")
-    nn = nn_sqdist(x, y, backend=backend, center=center, chunk=chunk, workers=workers)
+    return metrics_from_nn(nn_sqdist(x, y, backend=backend, center=center, chunk=chunk, workers=workers), threshold)
+
+
+def metrics_from_nn(nn: NNDists, threshold: float = 0.01) -> CloudMetrics:
+    """Chamfer distance and F-score from given squared NN distances (x_to_y (B, N), y_to_x (B, M)) ->
+    CloudMetrics, each (B,). The one place the two metrics are computed: :func:`chamfer_and_f_score` calls it
+    on :func:`nn_sqdist`'s output, ``pdmcli.eval.metrics``' brute-force twin on its own NN distances."""
+    if not threshold > 0:
+        raise ValueError(f"metrics_from_nn: threshold must be > 0, got {threshold}")
     fs = _f_from_nn(nn, threshold)
     return CloudMetrics(nn.x_to_y.mean(dim=1) + nn.y_to_x.mean(dim=1), fs.f, fs.precision, fs.recall)

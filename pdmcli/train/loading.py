@@ -41,7 +41,7 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
 
     src = Path(source)
     if src.is_dir():
-        found = load_latest(src / "checkpoints" if (src / "checkpoints").is_dir() else src, warn=warn,
+        found = load_latest(_checkpoint_dir(src), warn=warn,
                             map_location="cpu")
         if found is None:
             raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass --checkpoint FILE")
@@ -70,3 +70,72 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     model.to(device).eval()
     return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
                         int(state["step"]), Path(path), state.get("normalization"))
+
+
+class SamplingModels(NamedTuple):
+    """What sampling needs: ``recon`` (image-conditioned) and, for Dynamic Weighted Sampling, ``prior`` (the
+    unconditional model, None when DWS is off or no prior was trained)."""
+
+    recon: TrainedModel
+    prior: TrainedModel | None
+
+
+def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None = None, *,
+                      device: torch.device | str = "cpu", warn: Callable[[str], None] | None = None,
+                      missing_fix: str | None = None) -> SamplingModels:
+    """The reconstruction model and the optional DWS prior, checked against each other: the one loader of
+    ``pdm sample`` and ``pdm reconstruct``, so both refuse the same mistakes with the same words.
+
+    ``recon_source``: a checkpoint file or a training folder (``RUN/<split>/recon``). ``prior_source``: the
+    prior's training folder (``RUN/prior``), or None for no DWS; a folder without a checkpoint means "no prior
+    trained" (prior None), not an error. ``missing_fix``: when given, a ``recon_source`` holding no checkpoint
+    (absent, or a folder without one) is refused as "no trained model in SOURCE; <missing_fix>"; otherwise
+    :func:`load_trained`'s own message stands (e.g. for a ``--checkpoint FILE`` the user typed).
+
+    Every refusal is a one-line :class:`~pdmcli.errors.CheckpointError` (a UserError, exit 2) naming the file
+    and the fix: a recon source without a model, a prior where a reconstruction model belongs, and a prior
+    that cannot be fused with the reconstruction model (not unconditional, another point count, another
+    prediction target, another category list).
+    """
+    from ..checkpoint import list_checkpoints
+
+    src = Path(recon_source)
+    if missing_fix is not None and not (src.is_file() or list_checkpoints(_checkpoint_dir(src))):
+        raise CheckpointError(f"no trained model in {src}; {missing_fix}")
+    recon = load_trained(src, device, warn=warn)
+    if recon.arch.conditioning != "image":
+        raise CheckpointError(f"{recon.path} is the unconditional prior (pdm train --prior), not a reconstruction "
+                              "model; pass a checkpoint of pdm train without --prior")
+    prior = None
+    if prior_source is not None and list_checkpoints(_checkpoint_dir(Path(prior_source))):
+        prior = load_trained(prior_source, device, warn=warn)
+        check_prior(recon, prior)
+    return SamplingModels(recon, prior)
+
+
+def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
+    """CheckpointError (one line, naming the prior's file and the fix) unless ``prior`` can be fused with
+    ``recon`` by DWS: an unconditional model with the same point count N (the two trajectories are (B, N, 3)
+    tensors averaged point by point), the same prediction target (eps / x0 / v outputs are not comparable),
+    and, when both embed categories, the same category list (a category id means the same object class)."""
+    fix = "retrain the prior (pdm train --prior) on the same data and model settings, or pass --no-dws"
+    if prior.arch.conditioning != "none":
+        raise CheckpointError(f"{prior.path} is an image-conditioned model, not the unconditional prior; {fix}")
+    if prior.arch.num_points != recon.arch.num_points:
+        raise CheckpointError(f"{prior.path} samples {prior.arch.num_points} points but {recon.path} "
+                              f"{recon.arch.num_points}; {fix}")
+    if prior.diffusion.prediction != recon.diffusion.prediction:
+        raise CheckpointError(f"{prior.path} predicts {prior.diffusion.prediction} but {recon.path} "
+                              f"{recon.diffusion.prediction}; {fix}")
+    if (prior.arch.num_categories > 0 and recon.arch.num_categories > 0
+            and list(prior.categories) != list(recon.categories)):
+        raise CheckpointError(f"{prior.path} and {recon.path} were trained on different category lists "
+                              f"({', '.join(prior.categories)} vs {', '.join(recon.categories)}); {fix}")
+
+
+def _checkpoint_dir(src: Path) -> Path:
+    """Where a training folder keeps its checkpoints (``src/checkpoints``, or ``src`` itself), as load_trained."""
+    from ..rundir import ModelDir
+
+    ckpts = ModelDir(src).checkpoints
+    return ckpts if ckpts.is_dir() else src

@@ -44,6 +44,7 @@ from ..checkpoint import (capture_rng, check_architecture, export_safetensors, l
 from ..console import UI
 from ..diffusion.schedulers import DDPMScheduler
 from ..diffusion.seeding import derive_seed
+from ..rundir import ModelDir
 from .batches import batch_to, condition_from_batch, draw_training_noise
 from .config import TrainConfig
 from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
@@ -191,17 +192,18 @@ class Trainer:
         self._stop_signal: int | None = None
 
     # ------------------------------------------------------------------ paths
+    # The folder's layout is the run directory's (pdmcli.rundir.ModelDir).
     @property
     def checkpoint_dir(self) -> Path:
-        return self.out_dir / "checkpoints"
+        return ModelDir(self.out_dir).checkpoints
 
     @property
     def metrics_path(self) -> Path:
-        return self.out_dir / "metrics.jsonl"
+        return ModelDir(self.out_dir).metrics
 
     @property
     def weights_path(self) -> Path:
-        return self.out_dir / "model.safetensors"
+        return ModelDir(self.out_dir).weights
 
     # ------------------------------------------------------------------ state
     def state_dict(self, step: int, sampler: ResumableBatchSampler) -> dict[str, Any]:
@@ -417,12 +419,11 @@ class Trainer:
 
         Sampling draws only from its own generators: the global RNG (and so a resumed run) is untouched."""
         from ..diffusion.sampling import sample
-        from ..diffusion.schedulers import DDIMScheduler
+        from ..diffusion.schedulers import make_scheduler
         from ..eval.metrics import score_clouds
 
-        sched = DDIMScheduler(**{k: v for k, v in self.scheduler.to_config().items()
-                                 if k not in ("type", "variance")}, eta=1.0)
-        sched.set_timesteps(min(self.cfg.val_cd_steps, sched.num_train_steps))
+        sched = make_scheduler(self.scheduler, "ddim", eta=1.0, timestep_spacing=self.scheduler.timestep_spacing,
+                               steps=min(self.cfg.val_cd_steps, self.scheduler.num_train_steps))
         idx = self.val_idx[: self.cfg.val_cd_objects]
         batch = batch_to(self.collate([self.val_dataset[i] for i in idx]), self.device)
         cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category)

@@ -1,7 +1,11 @@
-"""``RUN/viz/index.html``: one static page linking every picture, with the eval tables.
+"""``RUN/viz/index.html``: one page linking every picture, with the eval tables and, per section that has one, an
+interactive WebGL view of the reconstructions next to their ground truth (:mod:`pdmcli.viz.viewer`).
 
 All text that reaches the page (titles, captions, uids, categories, paths) goes through ``html.escape``;
-links are relative to the page and percent-encoded, so the folder can be moved or served as is.
+links are relative to the page and percent-encoded, so the folder can be moved or served as is. The viewer's
+scripts are copied into ``viewer/`` next to the page (``VIEWER_DIR``) and its clouds are embedded in the page,
+so it works offline and from a ``file://`` URL; the static pictures stay on the page as the fallback (no
+WebGL, scripts off).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ class Section:
     metrics: Mapping[str, Any] | None = None
     note: str = ""
     sets: Mapping[str, Mapping[str, Any]] | None = None
+    viewer: Any = None  # a pdmcli.viz.viewer.Viewer: the section's interactive view, above its figures
 
 
 def _num(v: Any, digits: int) -> str:
@@ -102,11 +107,19 @@ def sets_table_html(sets: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(out)
 
 
+#: the folder next to the page that holds the viewer's scripts.
+VIEWER_DIR = "viewer"
+
+
 def render_report(title: str, sections: Sequence[Section]) -> str:
-    """The page's HTML text."""
+    """The page's HTML text (with the viewer's script tags when a section has a viewer)."""
+    from .viewer import STYLE as VIEWER_STYLE, script_tags, viewer_html
+
     e = html.escape
+    has_viewer = any(sec.viewer is not None for sec in sections)
+    style = _STYLE + (VIEWER_STYLE if has_viewer else "")
     parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{e(title)}</title>",
-             f"<style>{_STYLE}</style></head><body>", f"<h1>{e(title)}</h1>"]
+             f"<style>{style}</style></head><body>", f"<h1>{e(title)}</h1>"]
     for sec in sections:
         parts.append(f"<h2>{e(sec.title)}</h2>")
         if sec.note:
@@ -115,23 +128,31 @@ def render_report(title: str, sections: Sequence[Section]) -> str:
             parts.append(sets_table_html(sec.sets))
         if sec.metrics:
             parts.append(metrics_table_html(sec.metrics))
+        if sec.viewer is not None:
+            parts.append(viewer_html(sec.viewer))
         for fig in sec.figures:
             href = quote(fig.path)
             parts.append(f'<figure><a href="{e(href)}"><img src="{e(href)}" alt="{e(fig.caption or fig.path)}">'
                          f"</a><figcaption>{e(fig.caption)}</figcaption></figure>")
+    if has_viewer:  # at the end: the viewers' elements exist when the scripts run
+        parts.append(script_tags(VIEWER_DIR))
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 
 
 def write_report(path: str | Path, title: str, sections: Sequence[Section]) -> Path:
-    """Write the page atomically. Figures must exist relative to the page's folder (ValueError otherwise,
-    so a broken link is caught when it is made)."""
+    """Write the page atomically (and the viewer's scripts into ``VIEWER_DIR`` next to it when a section has a
+    viewer). Figures must exist relative to the page's folder (ValueError otherwise, so a broken link is caught
+    when it is made)."""
     from ..atomic import write_text
+    from .viewer import copy_assets
 
     path = Path(path)
     for sec in sections:
         for fig in sec.figures:
             if not (path.parent / fig.path).is_file():
                 raise ValueError(f"report figure {fig.path} does not exist under {path.parent}")
+    if any(sec.viewer is not None for sec in sections):
+        copy_assets(path.parent / VIEWER_DIR)
     write_text(path, render_report(title, sections))
     return path

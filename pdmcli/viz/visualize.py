@@ -7,7 +7,9 @@ Per split (``RUN/viz/<split>/``): ``grid.png`` (input | reconstruction | ground 
 test objects, picked round-robin over categories in sample order), ``turntable_<uid>.gif`` for the first
 ``turntables`` of them, ``cd_hist.png`` when the split has been evaluated, ``curves_recon.png`` from
 ``RUN/<split>/recon/metrics.jsonl``. For the run: ``curves_prior.png`` from ``RUN/prior/metrics.jsonl`` and
-``index.html`` linking all of it with the eval tables.
+``index.html`` linking all of it with the eval tables, each split's section opening with a rotatable WebGL view
+of the grid's objects (reconstruction next to ground truth; scripts in ``RUN/viz/viewer/``, see
+:mod:`pdmcli.viz.viewer`).
 """
 
 from __future__ import annotations
@@ -34,14 +36,15 @@ def _safe_name(uid: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", uid)[:120] or "object"
 
 
-def pick_objects(entries: Sequence[Mapping], n: int) -> list[Mapping]:
-    """Up to ``n`` entries, taking one per category in turn (categories in order of first appearance), so
-    every category shows up in a short grid."""
-    by_cat: dict[str, list[Mapping]] = {}
+def pick_objects(entries: Sequence[Any], n: int) -> list[Any]:
+    """Up to ``n`` entries (sample-index rows, or mappings with a ``category``), taking one per category in
+    turn (categories in order of first appearance), so every category shows up in a short grid."""
+    by_cat: dict[str, list[Any]] = {}
     for e in entries:
-        by_cat.setdefault(str(e.get("category", "?")), []).append(e)
+        cat = e.get("category") if isinstance(e, Mapping) else e.category
+        by_cat.setdefault(str(cat if cat is not None else "?"), []).append(e)
     queues = list(by_cat.values())
-    out: list[Mapping] = []
+    out: list[Any] = []
     k = 0
     while len(out) < n and any(k < len(q) for q in queues):
         for q in queues:
@@ -67,48 +70,47 @@ def _read_per_object(path: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def _load_npz(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
-    if not path.is_file():
-        return None, None
+def _load_record(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(image, points) of a data record, each None when absent; both None when it cannot be read."""
+    from ..data.records import RecordError, read_record
+
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return (np.asarray(z["image"]) if "image" in z.files else None,
-                    np.asarray(z["points"]) if "points" in z.files else None)
-    except (OSError, ValueError, EOFError):
+        z = read_record(path, (), optional=("image", "points"))
+    except RecordError:
         return None, None
+    return z.get("image"), z.get("points")
 
 
 def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | None = None,
                     log: Log | None = None) -> Section:
     """Draw one split's pictures from sample set ``name`` (default: the newest); returns its section of the
     report (paths relative to ``RUN/viz``)."""
-    from ..eval.evaluate import load_json, read_cloud_safe, sample_entries
+    from ..eval.evaluate import load_json, read_cloud_safe
+    from ..sampleindex import read_sample_index
     from . import curves
     from .grid import GridItem, render_grid, save_png
+    from .splat import BLUE, ORANGE
     from .turntable import save_turntable
+    from .viewer import Panel, Viewer, ViewerItem
 
     from ..rundir import RunDir
     from ..samplesets import LEGACY_NAME
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
-    viz = run_dir / "viz"
-    out = viz / split
+    out = rd.viz_split_dir(split)
     name = name or rd.newest_sample_set(split) or LEGACY_NAME
-    samples_dir = rd.samples_dir(split, name)
-    sample_index = load_json(samples_dir / "index.json", "sample index",
-                             f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
-    data_index = load_json(run_dir / "data" / "index.json", "data index",
-                           f"run `pdm preprocess --run {run_dir}` first")
+    sample_index = read_sample_index(rd.sample_index_path(split, name),
+                                     fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
+    data_index = load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first")
     data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
-    entries = sample_entries(sample_index)
+    entries = sample_index.rows
     if not entries:
-        raise DataError(f"sample index {samples_dir / 'index.json'} lists no samples; rerun `pdm sample`")
-    eval_dir = rd.set_eval_files(split, name)
-    scores = _read_per_object(eval_dir / "per_object.csv")
-    metrics = json.loads((eval_dir / "metrics.json").read_text(encoding="utf-8")) \
-        if (eval_dir / "metrics.json").is_file() else None
-    summary = rd.eval_dir(split) / "metrics.json"
+        raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample`")
+    eval_files = rd.set_eval_files(split, name)
+    scores = _read_per_object(eval_files.per_object)
+    metrics = json.loads(eval_files.metrics.read_text(encoding="utf-8")) if eval_files.metrics.is_file() else None
+    summary = rd.eval_files(split).metrics
     others = (json.loads(summary.read_text(encoding="utf-8")).get("sets") or {}) if summary.is_file() else {}
     sec = Section(title=f"split {split} · samples {name}", metrics=metrics,
                   sets=others if len(others) > 1 else None,
@@ -116,12 +118,12 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
 
     items, clouds = [], []
     for e in pick_objects(entries, cfg.n_objects):
-        uid = str(e["uid"])
-        pred, problem = read_cloud_safe(samples_dir / str(e.get("file", f"{uid}.ply")))
+        uid = e.uid
+        pred, problem = read_cloud_safe(sample_index.cloud_path(e))
         d = data_by_uid.get(uid)
-        image, gt = _load_npz(run_dir / "data" / str(d.get("file", f"objects/{uid}.npz"))) if d else (None, None)
+        image, gt = _load_record(rd.data.entry_path(d)) if d else (None, None)
         s = scores.get(uid)
-        label = f"{uid}  ·  {e.get('category', '?')}"
+        label = f"{uid}  ·  {e.category or '?'}"
         if s and math.isfinite(s["cd"]):
             label += f"  ·  CD {s['cd']:.1f}  F1 {s['f1']:.3f}"
             if math.isfinite(s.get("baseline_cd", math.nan)):
@@ -137,6 +139,10 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
     save_png(out / "grid.png", grid)
     sec.figures.append(Figure(f"{split}/grid.png", f"{split}: input | reconstruction (blue) | ground truth "
                                                    f"(orange), azimuths {', '.join(f'{a:g}' for a in cfg.azimuths)}°"))
+    # The same objects in the report's interactive view (the grid above stays as its static fallback).
+    sec.viewer = Viewer([ViewerItem(it.label, [Panel("reconstruction", it.pred, BLUE, missing="prediction unreadable"),
+                                               Panel("ground truth", it.gt, ORANGE, missing="ground truth missing")])
+                         for it in items], azimuth=cfg.azimuths[0], elevation=cfg.elevation)
     if log:
         log(f"wrote {out / 'grid.png'} ({len(items)} objects)")
     for uid, pred, gt in clouds[:cfg.turntables]:
@@ -155,7 +161,7 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
             sec.figures.append(Figure(f"{split}/cd_hist.png", "per-object CD; dashed: the mean-shape baseline"))
         except ValueError:  # every object failed: nothing to draw
             pass
-    recs = read_jsonl(run_dir / split / "recon" / "metrics.jsonl")
+    recs = read_jsonl(rd.recon(split).metrics)
     if recs:
         try:
             curves.save(out / "curves_recon.png", curves.training_curves_png(recs, title=f"recon {split}"))
@@ -171,16 +177,19 @@ def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: 
     curves, then write ``RUN/viz/index.html``."""
     from . import curves
 
+    from ..rundir import RunDir
+
     run_dir = Path(run_dir)
-    viz = run_dir / "viz"
+    rd = RunDir(run_dir)
+    viz = rd.viz_dir
     sections = [visualize_split(run_dir, s, cfg, name=(sets or {}).get(s), log=log) for s in splits]
-    prior = read_jsonl(run_dir / "prior" / "metrics.jsonl")
+    prior = read_jsonl(rd.prior.metrics)
     if prior:
         try:
             curves.save(viz / "curves_prior.png", curves.training_curves_png(prior, title="prior"))
             sections.append(Section("generative prior", [Figure("curves_prior.png", "training curves, prior")]))
         except ValueError:
             pass
-    page = write_report(viz / "index.html", f"pdm run {run_dir.name}", sections)
+    page = write_report(rd.viz_report, f"pdm run {run_dir.name}", sections)
     files = sorted(str(p.relative_to(viz)) for p in viz.rglob("*") if p.is_file())
     return {"index": str(page), "files": files}

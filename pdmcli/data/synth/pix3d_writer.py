@@ -159,9 +159,9 @@ def voxel_mat_bytes(mesh, rng: np.random.Generator, resolution: int = VOXEL_RESO
     """MATLAB v5 file with ``voxel``: (R, R, R) uint8 surface occupancy of the mesh's bounding cube."""
     import scipy.io
 
-    from .shapes import sample_surface
+    from ...geometry.pointcloud import sample_mesh
 
-    pts = sample_surface(mesh, 200_000, rng)
+    pts = sample_mesh(mesh, 200_000, rng, dtype=np.float64)
     lo, hi = mesh.bounds
     side = float((hi - lo).max())
     idx = np.clip(((pts - (lo + hi) / 2) / side + 0.5) * resolution, 0, resolution - 1).astype(np.int64)

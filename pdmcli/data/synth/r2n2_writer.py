@@ -133,7 +133,7 @@ def paths(root: Path, synset: str, oid: str, split: str) -> dict[str, Path]:
 def write_object(root: Path, *, category: str, synset: str, oid: str, split: str, mesh,
                  view_rng: np.random.Generator, point_rng: np.random.Generator, views: int) -> dict[str, Any]:
     """Write all files of one object (each atomically). Returns the object's record (for the marker)."""
-    from .shapes import sample_surface
+    from ...geometry.pointcloud import sample_mesh
 
     p = paths(root, synset, oid, split)
     metadata = format_metadata(sample_views(view_rng, views))
@@ -144,7 +144,7 @@ def write_object(root: Path, *, category: str, synset: str, oid: str, split: str
     atomic.write_text(p["renderings_txt"], "".join(n + "\n" for n in names))
     atomic.write_text(p["metadata_txt"], metadata)
     atomic.write_text(p["obj"], obj_text(mesh))
-    cloud = v1_to_v2(sample_surface(mesh, PC15K_POINTS, point_rng)).astype(np.float32)
+    cloud = v1_to_v2(sample_mesh(mesh, PC15K_POINTS, point_rng, dtype=np.float64)).astype(np.float32)
     atomic.write_bytes(p["pc15k"], npy_bytes(cloud))
     return {"category": category, "synset": synset, "id": oid, "split": split, "views": views,
             "faces": int(len(mesh.faces)), "parts": int(mesh.metadata.get("parts", 0))}

@@ -513,15 +513,3 @@ def surface_texture(mesh: trimesh.Trimesh) -> Callable[[np.ndarray, np.ndarray],
         return grain * face_noise[face_idx]
 
     return texture
-
-
-def sample_surface(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` points uniformly distributed on the surface (area-weighted). Returns (count, 3) float64."""
-    tri = np.asarray(mesh.triangles, dtype=np.float64)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    face = rng.choice(len(tri), size=count, p=area / area.sum())
-    u, v = rng.random(count), rng.random(count)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    t = tri[face]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])

@@ -1,0 +1,139 @@
+"""Where a small model's CPU training step could go faster: alternatives measured side by side in one process.
+
+Each comparison runs the project's code path and an alternative on the same inputs, checks that they agree, and
+times them in alternating repeats (medians), so the ratios hold on a loaded machine:
+
+* ``scan``    the selective scan (forward + backward) at the demo's shape: the CPU's data-sized cumsum form vs the
+              fixed-chunk sync-free form that CUDA takes (:func:`pdmcli.ops.sync.forced`).
+* ``linear``  HFINet-like per-point layers (1x1 Conv1d + BatchNorm + ReLU, as the model has them) vs the same
+              weights applied with ``F.linear`` on channels-last tensors and BatchNorm over (B*N, C).
+
+    python bench/cpu_step.py [--repeats 5] [--quick]
+
+``--quick`` (``make bench``): small shapes, 2 repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+
+
+def _median_ms(fn, repeats: int, inner: int) -> float:
+    fn()                                                    # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        times.append((time.perf_counter() - t0) / inner * 1e3)
+    return statistics.median(times)
+
+
+def side_by_side(fns: dict, repeats: int, inner: int) -> dict[str, float]:
+    """Median ms per call of each function, the repeats interleaved (a, b, a, b, ...) so load drifts hit both."""
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            samples[name].append(_median_ms(fn, 1, inner))
+    return {name: statistics.median(v) for name, v in samples.items()}
+
+
+def scan_inputs(batch: int, channels: int, length: int, states: int, seed: int = 0):
+    """u, delta (B, D, L), A (D, N), B, C (B, N, L), all requiring grad; A < 0 as a trained Mamba's."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    u = torch.randn(batch, channels, length, generator=g)
+    delta = torch.randn(batch, channels, length, generator=g)
+    A = -torch.rand(channels, states, generator=g) - 0.5
+    B = torch.randn(batch, states, length, generator=g)
+    C = torch.randn(batch, states, length, generator=g)
+    return [t.requires_grad_() for t in (u, delta, A, B, C)]
+
+
+def scan_grads(inputs, sync_free: bool):
+    """(y, grads of sum(y^2)) of the pure-PyTorch scan with the CPU form or the sync-free form."""
+    import torch
+
+    from pdmcli.models.selective_scan import selective_scan_parallel
+    from pdmcli.ops.sync import forced
+
+    with forced(sync_free):
+        y = selective_scan_parallel(*inputs, delta_softplus=True)
+        return y.detach(), torch.autograd.grad(y.square().sum(), inputs)
+
+
+def per_point_layers(channels: list[int], seed: int = 0):
+    """The model's layer type: [(Conv1d 1x1 without bias, BatchNorm1d)] for consecutive widths."""
+    import torch
+    import torch.nn as nn
+
+    torch.manual_seed(seed)
+    return [(nn.Conv1d(a, b, 1, bias=False), nn.BatchNorm1d(b)) for a, b in zip(channels[:-1], channels[1:])]
+
+
+def run_conv(layers, x):
+    """x (B, C, N) through Conv1d + BN + ReLU -> (B, C', N), as the model computes it."""
+    import torch.nn.functional as F
+
+    for conv, bn in layers:
+        x = F.relu(bn(conv(x)))
+    return x
+
+
+def run_linear(layers, x):
+    """The same layers on channels-last: F.linear with the conv's weight, BN over (B*N, C) -> (B, C', N)."""
+    import torch.nn.functional as F
+
+    x = x.transpose(1, 2)
+    for conv, bn in layers:
+        x = F.linear(x, conv.weight[:, :, 0])
+        x = F.relu(bn(x.reshape(-1, x.shape[-1])).reshape(x.shape))
+    return x.transpose(1, 2)
+
+
+def main() -> None:
+    import torch
+
+    from _machine import add_common_args, describe
+
+    ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    ap.add_argument("--repeats", type=int, default=None, help="alternating repeats (default 5; quick 2)")
+    args = ap.parse_args()
+    repeats = args.repeats or (2 if args.quick else 5)
+    torch.set_num_threads(1)                      # small models run fastest on one thread here
+    print(describe("cpu"))
+
+    shape = (2, 32, 16, 8) if args.quick else (8, 128, 32, 8)          # the demo preset: B 8, D 128, L 32, N 8
+    inputs = scan_inputs(*shape)
+    (y_cpu, g_cpu), (y_free, g_free) = scan_grads(inputs, False), scan_grads(inputs, True)
+    worst = max(float((a - b).abs().max() / b.abs().max().clamp_min(1e-30)) for a, b in
+                zip([y_cpu, *g_cpu], [y_free, *g_free]))
+    t = side_by_side({"cumsum (CPU)": lambda: scan_grads(inputs, False),
+                      "sync-free (CUDA)": lambda: scan_grads(inputs, True)}, repeats, 5 if args.quick else 20)
+    a, b = t.values()
+    print(f"scan fwd+bwd B{shape[0]} D{shape[1]} L{shape[2]} N{shape[3]}: cumsum form {a:.2f} ms, sync-free form "
+          f"{b:.2f} ms, cumsum is {b / a:.2f}x faster (forms agree to {worst:.1e} relative)")
+
+    batch, points = (2, 128) if args.quick else (8, 512)
+    widths = [67, 64, 64, 32] if args.quick else [199, 256, 256, 256, 128]   # the demo preset's HFINet widths
+    layers = per_point_layers(widths)
+    x = torch.randn(batch, widths[0], points, requires_grad=True)
+    diff = float((run_conv(layers, x) - run_linear(layers, x)).detach().abs().max())
+    t = side_by_side({"conv": lambda: run_conv(layers, x).square().mean().backward(),
+                      "linear": lambda: run_linear(layers, x).square().mean().backward()},
+                     repeats, 2 if args.quick else 10)
+    a, b = t.values()
+    print(f"per-point layers {widths} at B{batch} x {points} points, fwd+bwd: Conv1d {a:.1f} ms, channels-last "
+          f"Linear {b:.1f} ms, ratio conv/linear {a / b:.2f} (outputs agree to {diff:.1e})")
+
+
+if __name__ == "__main__":
+    main()

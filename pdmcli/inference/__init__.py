@@ -1,0 +1,4 @@
+"""Single-image reconstruction as a library (what ``pdm reconstruct`` calls): framing a photo for the model
+(:mod:`.framing`), the camera of the crop (:mod:`.camera`) and the loaded model that samples a cloud
+(:mod:`.reconstructor`); many photos at once: the files, per-image masks and cameras, the batch loop
+(:mod:`.batch`)."""

@@ -1,0 +1,171 @@
+"""Framing one photo for the model: the object's mask and the square crop around it.
+
+1. the image (PNG/JPEG/..., RGB, RGBA, grey, 16-bit, CMYK, any size) via :func:`pdmcli.images.load_photo`:
+   upright (its EXIF orientation applied, so a ``--mask`` must match the photo as a viewer shows it), with its
+   alpha channel if the file has one;
+2. the object's mask, the first that applies: a mask (file or array); the alpha channel (foreground where
+   alpha > 0) when it is *real* (some pixel below 255; an all-opaque alpha counts as none), or a box
+   ``x0,y0,x1,y1`` as a rectangle on such a photo; for a photo without real alpha, the object segmented
+   automatically (:func:`pdmcli.segmentation.segment_object`: GrabCut from the box when one is given, else from
+   a border background model; a one-line refusal when it finds nothing or the whole frame), kept in
+   :attr:`FramedImage.segmentation` so the caller can say so and save the mask; with ``segment=False``
+   (``--no-segment``) the box as a rectangle, else the whole image (with a warning);
+3. a square crop centred on the mask's bounding box, of side ``max(w, h) / FILL`` (FILL = 0.7: in the R2N2
+   renders the object spans about 0.5-0.8 of the frame, so the crop shows it at the size the model was trained
+   on), padded with black where it leaves the image, resized to 224 (as preprocessing does for Pix3D).
+
+Bad input is a one-line :class:`~pdmcli.errors.UserError` (the messages name ``pdm reconstruct``'s options).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, NamedTuple, Sequence
+
+#: Share of the crop's side the object's bounding box spans (see step 3).
+FILL = 0.7
+#: Side in pixels of the crop the model sees.
+IMAGE_SIZE = 224
+
+
+class FramedImage(NamedTuple):
+    """One photo framed for the model.
+
+    rgba: (H, W, 4) uint8, the input image. mask: (H, W) uint8 {0, 1}, the object in it. crop: the
+    :class:`~pdmcli.geometry.cameras.SquareCrop` of the image the model sees. crop_rgb: (224, 224, 3) uint8 and
+    crop_mask: (224, 224) bool, the crop of the image and of the mask. camera: the camera of the 224 crop
+    (batch 1), before the model's normalisation is folded in (:mod:`pdmcli.inference.camera`). segmentation:
+    the :class:`~pdmcli.segmentation.Segmentation` the mask came from when it was segmented automatically
+    (step 2), else None."""
+
+    rgba: Any
+    mask: Any
+    crop: Any
+    crop_rgb: Any
+    crop_mask: Any
+    camera: Any
+    segmentation: Any = None
+
+
+def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
+    """``"x0,y0,x1,y1"`` (pixels, x1/y1 exclusive) -> ints clipped to the image; UserError when malformed or
+    empty."""
+    from pdmcli.errors import UserError
+
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 4:
+        raise UserError(f"--bbox {text!r}: expected four numbers x0,y0,x1,y1 in pixels, e.g. --bbox 10,20,200,220")
+    x0, y0 = max(0, int(round(vals[0]))), max(0, int(round(vals[1])))
+    x1, y1 = min(width, int(round(vals[2]))), min(height, int(round(vals[3])))
+    if x1 <= x0 or y1 <= y0:
+        raise UserError(f"--bbox {text!r}: empty inside the {width}x{height} image; give x0 < x1 and y0 < y1 "
+                        "within the image")
+    return x0, y0, x1, y1
+
+
+def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence[float] | None = None,
+                warn: Callable[[str], None] | None = None, *, segment: bool = True) -> tuple[Any, Any]:
+    """``(mask, segmentation)``: the (H, W) uint8 {0, 1} mask of the object (step 2 of the module docstring)
+    and the :class:`~pdmcli.segmentation.Segmentation` it came from (None unless segmented automatically).
+
+    rgba: (H, W, 4) uint8 (alpha 255 everywhere = no transparency). mask: a mask image file (foreground where
+    gray >= 128) or an (H, W) array (foreground where non-zero). bbox: ``"x0,y0,x1,y1"`` or four numbers, in
+    pixels, x1/y1 exclusive. segment: segment a photo without real alpha automatically (False: the box as a
+    rectangle, else the whole image)."""
+    import numpy as np
+
+    from pdmcli.errors import DataError
+    from pdmcli.images import load_mask
+
+    H, W = rgba.shape[:2]
+    if isinstance(mask, (str, Path)):
+        return load_mask(mask, size=(H, W)), None
+    if mask is not None:
+        m = np.asarray(mask)
+        if m.shape != (H, W):
+            raise ValueError(f"mask of shape {m.shape} for an image of {H}x{W}: expected (H, W) = ({H}, {W})")
+        if not m.any():
+            raise DataError("the mask is empty (no foreground pixel); use a mask that covers the object")
+        return (m != 0).astype(np.uint8), None
+    alpha = rgba[..., 3]
+    has_alpha = bool(alpha.min() < 255)
+    box = None
+    if bbox is not None:
+        # Parsed first, whatever comes next: a malformed or empty box is refused with --bbox's own message.
+        text = bbox if isinstance(bbox, str) else ",".join(f"{float(v):g}" for v in bbox)
+        box = parse_bbox(text, W, H)
+    if box is not None and (has_alpha or not segment):
+        x0, y0, x1, y1 = box
+        m = np.zeros((H, W), dtype=np.uint8)
+        m[y0:y1, x0:x1] = 1
+        return m, None
+    if has_alpha:
+        m = (alpha > 0).astype(np.uint8)
+        if not m.any():
+            raise DataError("the image's alpha channel is empty (fully transparent); pass --mask or --bbox")
+        return m, None
+    if segment:
+        from pdmcli.segmentation import segment_object
+
+        from pdmcli.errors import UserError
+
+        # The photo's pixels only: its (all-opaque) alpha says nothing. UserError (one line) when GrabCut finds
+        # no object or the whole frame; it names --mask / --bbox, and here also the way back to the old framing.
+        try:
+            seg = segment_object(np.ascontiguousarray(rgba[..., :3]), bbox=box)
+        except UserError as err:
+            old = "the --bbox rectangle" if box is not None else "the whole image"
+            raise UserError(f"{err} (or --no-segment to frame {old})") from None
+        return seg.mask.astype(np.uint8), seg
+    if warn is not None:
+        warn("no mask (no --mask, no --bbox, no transparency, --no-segment): using the whole image as the "
+             "object's box")
+    return np.ones((H, W), dtype=np.uint8), None
+
+
+def square_crop(mask) -> Any:
+    """The :class:`~pdmcli.geometry.cameras.SquareCrop` around the bounding box of ``mask`` ((H, W), non-zero =
+    object; step 3), of side ``max(w, h) / FILL``, output size 224."""
+    import numpy as np
+
+    from pdmcli.geometry.cameras import SquareCrop
+
+    ys, xs = np.nonzero(mask)
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    side = max(x1 - x0, y1 - y0) / FILL
+    cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
+    return SquareCrop(float(cx - side / 2), float(cy - side / 2), float(side), IMAGE_SIZE)
+
+
+def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None,
+                bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
+                warn: Callable[[str], None] | None = None, segment: bool = True) -> FramedImage:
+    """Steps 1-3 and the crop's camera: everything about the input that can be refused, without a model.
+
+    image: a file (PNG/JPEG/..., any mode, read safely, EXIF orientation applied) or an (H, W, 3|4) uint8
+    array (taken as upright). mask, bbox, segment: see :func:`object_mask`. camera: see
+    :func:`pdmcli.inference.camera.crop_camera` (a JSON file, its dict, a
+    :class:`~pdmcli.geometry.cameras.Camera` of the upright image, or None for the canonical view)."""
+    import numpy as np
+
+    from pdmcli.data.pix3d import crop_square
+    from pdmcli.images import load_photo
+
+    from .camera import crop_camera
+
+    if isinstance(image, (str, Path)):
+        rgba = load_photo(image).rgba
+    else:
+        rgba = np.asarray(image, dtype=np.uint8)
+        if rgba.ndim != 3 or rgba.shape[2] not in (3, 4):
+            raise ValueError(f"image of shape {rgba.shape}: expected (H, W, 3) RGB or (H, W, 4) RGBA uint8")
+        if rgba.shape[2] == 3:
+            rgba = np.concatenate([rgba, np.full(rgba.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    m, seg = object_mask(rgba, mask, bbox, warn, segment=segment)
+    crop = square_crop(m)
+    cam = crop_camera(camera, crop, rgba.shape[:2])
+    return FramedImage(rgba, m, crop, crop_square(rgba[..., :3], crop), crop_square(m * 255, crop) >= 128, cam,
+                       seg)

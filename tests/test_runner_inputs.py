@@ -1,0 +1,153 @@
+"""The runner's "redo when only the inputs changed" policy (``execute(..., inputs=...)``): an unchanged input is
+skipped, a changed one reruns the stage without --force (keeping its outputs) and says which input changed, a
+changed config is still refused, and an entry written by an older pdm (the fingerprint as a parameter) is
+redone once rather than refused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pdmcli.console import UI
+from pdmcli.errors import RunDirError
+from pdmcli.rundir import RunDir
+from pdmcli.runner import execute, file_fingerprint
+
+
+class RecordingUI(UI):
+    def __init__(self):
+        super().__init__()
+        self.lines: list[str] = []
+
+    def info(self, msg: str) -> None:
+        self.lines.append(msg)
+
+    def warn(self, msg: str) -> None:
+        self.lines.append(msg)
+
+
+class Counter:
+    """Counts its runs into ``RUN/out/count`` (never removed unless --force) and reads ``RUN/in.txt``."""
+
+    name = "counter"
+    help = "count"
+    example = "-"
+    config_sections = ("seed",)
+    reads = ("in.txt",)
+    writes = ("out/",)
+    redo_message = "counting again"
+
+    def __init__(self):
+        self.contexts = []
+
+    def run(self, ctx):
+        self.contexts.append(ctx)
+        out = ctx.run.path / "out"
+        out.mkdir(exist_ok=True)
+        count = out / "count"
+        n = int(count.read_text()) + 1 if count.exists() else 1
+        count.write_text(str(n))
+        return {"n": n, "read": (ctx.run.path / "in.txt").read_text()}
+
+
+def _go(stage, run, ui, *, force=False, overrides=(), inputs=None):
+    inputs = [run / "in.txt"] if inputs is None else inputs
+    return execute(stage, run=run, overrides=list(overrides), force=force, ui=ui, clean=["out"], inputs=inputs)
+
+
+def test_unchanged_inputs_skip_and_changed_inputs_rerun_with_an_honest_message(tmp_path):
+    run, stage = tmp_path / "run", Counter()
+    run.mkdir()
+    (run / "in.txt").write_text("one")
+    ui = RecordingUI()
+    assert _go(stage, run, ui).outputs == {"n": 1, "read": "one"}
+    entry = RunDir(run).stage_entry("counter")
+    assert entry["inputs"] == {"in.txt": file_fingerprint(run / "in.txt")} and "inputs" not in entry["params"]
+
+    ui.lines.clear()
+    res = _go(stage, run, ui)                                    # nothing changed: skipped, the body not run
+    assert res.skipped and len(stage.contexts) == 1 and ui.lines[0].startswith("[green]skip")
+
+    (run / "in.txt").write_text("two")                            # only the input changed: rerun, no --force
+    ui.lines.clear()
+    res = _go(stage, run, ui)
+    assert not res.skipped and res.outputs == {"n": 2, "read": "two"}  # outputs kept (n counts on), not cleaned
+    assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (in.txt), counting again"]
+    assert not any("--force" in line or "afresh" in line for line in ui.lines)
+    assert stage.contexts[-1].force is False and stage.contexts[-1].resumed is False
+    assert RunDir(run).stage_entry("counter")["status"] == "done"
+
+    ui.lines.clear()
+    assert _go(stage, run, ui).skipped                            # and the new inputs are the recorded ones
+
+
+def test_a_config_change_is_refused_even_when_inputs_changed_and_force_still_cleans(tmp_path):
+    run, stage = tmp_path / "run", Counter()
+    run.mkdir()
+    (run / "in.txt").write_text("one")
+    ui = RecordingUI()
+    _go(stage, run, ui)
+    (run / "in.txt").write_text("two")
+    with pytest.raises(RunDirError, match="changed: seed"):
+        _go(stage, run, ui, overrides=["seed=5"])
+    ui.lines.clear()
+    res = _go(stage, run, ui, overrides=["seed=5"], force=True)
+    assert res.outputs["n"] == 1 and "--force, starting afresh" in ui.lines[-1]  # the user did pass --force
+
+
+def test_named_values_and_missing_files_are_inputs_too(tmp_path):
+    run, stage = tmp_path / "run", Counter()
+    run.mkdir()
+    (run / "in.txt").write_text("x")
+    ui = RecordingUI()
+    _go(stage, run, ui, inputs={"sets": {"10pct": "a"}, "extra": run / "absent.txt"})
+    assert stage.contexts[-1].inputs == {"sets": {"10pct": "a"}, "extra": run / "absent.txt"}
+    assert RunDir(run).stage_entry("counter")["inputs"]["extra"] == "missing"
+    ui.lines.clear()
+    _go(stage, run, ui, inputs={"sets": {"10pct": "b"}, "extra": run / "absent.txt"})
+    assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (sets), counting again"]
+    assert stage.contexts[-1].inputs["sets"] == {"10pct": "b"}
+    (run / "absent.txt").write_text("now here")
+    ui.lines.clear()
+    _go(stage, run, ui, inputs={"sets": {"10pct": "b"}, "extra": run / "absent.txt"})
+    assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (extra), counting again"]
+
+
+def test_an_entry_of_an_older_pdm_is_redone_once_not_refused(tmp_path):
+    """Older versions put the fingerprint into the parameters (so into the hash): the same config and other
+    parameters must not read as "run with another config"."""
+    from pdmcli.configtools import stable_hash
+
+    run, stage = tmp_path / "run", Counter()
+    run.mkdir()
+    (run / "in.txt").write_text("one")
+    ui = RecordingUI()
+    _go(stage, run, ui)
+    man = json.loads((run / "manifest.json").read_text())
+    entry = man["stages"]["counter"]
+    entry.pop("inputs")
+    entry["params"] = {"inputs": "0123456789abcdef"}
+    entry["hash"] = stable_hash({**entry["config"], "_params": entry["params"]})
+    (run / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(RunDirError, match="changed: seed"):       # another config is still another config
+        _go(stage, run, ui, overrides=["seed=5"])
+    ui.lines.clear()
+    res = _go(stage, run, ui)
+    assert not res.skipped and res.outputs["n"] == 2
+    assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (recorded by an older pdm), counting again"]
+    assert "inputs" not in RunDir(run).stage_entry("counter")["params"]  # rewritten in the new form
+    ui.lines.clear()
+    assert _go(stage, run, ui).skipped
+
+
+def test_file_fingerprint_follows_content_not_mtime(tmp_path):
+    import os
+
+    f = tmp_path / "a"
+    f.write_bytes(b"abc")
+    before = file_fingerprint(f)
+    os.utime(f, ns=(1, 1))
+    assert file_fingerprint(f) == before                          # touching is not changing
+    f.write_bytes(b"abd")
+    assert file_fingerprint(f) != before and file_fingerprint(tmp_path / "none") == "missing"
