@@ -27,6 +27,7 @@ def _scores(path) -> dict[str, dict]:
     return out
 
 
+@pytest.mark.slow  # Poisson meshes of every cloud of a run, twice
 def test_eval_mesh_scores_by_hand_degenerate_cloud_tables_and_skip(tmp_path):
     from pdmcli.data.records import seed_for
     from pdmcli.eval.metrics import score_clouds

@@ -34,6 +34,7 @@ def _parts(rec):
     return {p["name"]: p for p in rec["parts"]}
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_cpu_run_succeeds_in_order_and_within_a_minute(cpu_run):
     rc, rec, _ = cpu_run
     assert rc == 0
@@ -48,6 +49,7 @@ def test_cpu_run_succeeds_in_order_and_within_a_minute(cpu_run):
         assert 0 < p["wall_s"] <= p["cap_s"] + 5                         # the caps hold (one call of slack)
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_cuda_tests_part_collects_the_marked_tests_and_skips_them_on_cpu(cpu_run):
     p = _parts(cpu_run[1])["cuda_tests"]
     n_marked = len(re.findall(r"^def test_", (REPO / "tests" / "test_cuda.py").read_text(), re.M))
@@ -57,6 +59,7 @@ def test_cuda_tests_part_collects_the_marked_tests_and_skips_them_on_cpu(cpu_run
     assert f["passed"] == f["failed"] == f["errors"] == 0 and f["returncode"] == 0
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_scan_part_times_the_pure_scan_and_says_why_fused_is_missing(cpu_run):
     p = _parts(cpu_run[1])["scan"]
     f = p["figures"]
@@ -66,6 +69,7 @@ def test_scan_part_times_the_pure_scan_and_says_why_fused_is_missing(cpu_run):
     assert f["shape_BDLN"] == list(gpu.tiny_sizes().scan_shape)
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_train_part_figures(cpu_run):
     p = _parts(cpu_run[1])["train"]
     f = p["figures"]
@@ -78,6 +82,7 @@ def test_train_part_figures(cpu_run):
     assert f["hours_per_100k_steps"] == pytest.approx(f["seconds_per_step"] * 1e5 / 3600)
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_sampling_part_figures(cpu_run):
     from pdmcli.diffusion.config import SampleConfig
     from pdmcli.diffusion.dws import DWS
@@ -101,6 +106,7 @@ def test_sampling_part_figures(cpu_run):
     assert f["ratio_to_paper_seconds"] is None                     # tiny sizes are not the paper's
 
 
+@pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_markdown_lists_every_part_and_every_reason(cpu_run):
     _, rec, md = cpu_run
     assert md.startswith("# GPU check") and rec["machine"] in md

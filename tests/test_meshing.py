@@ -314,6 +314,7 @@ def test_cli_bad_input_is_one_line_exit_2(cloud_ply, tmp_path, case, capsys):
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 
+@pytest.mark.slow  # the installed console script in a subprocess
 def test_cli_exit_code_2_through_the_console_script(tmp_path, pdm_exe):
     import subprocess
 

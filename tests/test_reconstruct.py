@@ -131,6 +131,7 @@ def test_errors_are_one_line_and_write_nothing(trained_run, rgba_path, tmp_path,
     assert not out.exists() or not any(out.iterdir())
 
 
+@pytest.mark.slow  # the installed console script in a subprocess
 def test_cli_exit_code_2(trained_run, tmp_path, pdm_exe):
     """Through the real CLI when the stage is registered (entry point), else through the stage's Typer command."""
     import subprocess

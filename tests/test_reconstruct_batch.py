@@ -15,6 +15,9 @@ from PIL import Image
 from pdmcli.errors import UserError
 from pdmcli.geometry.pointcloud import read_cloud
 
+# Folders of photos through the CLI, each sampled batched and one by one: the full suite's, not the quick lane's.
+pytestmark = pytest.mark.slow
+
 # ``trained_run_source`` (conftest.py): the shared tiny trained run (read only: reconstruct writes only --out).
 FAST = ["--split", "100pct", "--sampler", "ddim", "--steps", "3"]
 

@@ -20,6 +20,9 @@ from PIL import Image
 
 from pdmcli.geometry.pointcloud import read_cloud
 
+# Whole photo -> GrabCut -> cloud -> mesh pipelines through the CLI: the full suite's, not the quick lane's.
+pytestmark = pytest.mark.slow
+
 # ``trained_run`` (conftest.py): this test's own copy of the shared tiny trained run, renders beside it.
 FAST = ["--split", "100pct", "--sampler", "ddim", "--steps", "5"]
 #: IoU of the automatic mask with the true silhouette (measured 0.835 for the JPEG; module docstring).

@@ -233,6 +233,7 @@ def test_samplers_on_gaussian_toy_match_closed_form(kind, steps, eta):
         assert expect == pytest.approx(s * s, rel=0.03)      # the full grid recovers the data distribution
 
 
+@pytest.mark.slow  # a distribution test: thousands of samples through both samplers
 def test_ddim_eta1_matches_ddpm_in_distribution_from_gaussian_start():
     mu, s = -0.2, 0.5
     stats = []

@@ -247,6 +247,7 @@ def _colour_share(img: np.ndarray, rgb) -> float:
     return float((sign * (img[..., 2] - img[..., 0]) > 40).mean())
 
 
+@pytest.mark.slow  # a real headless Chromium
 def test_the_report_viewer_draws_both_clouds_and_turns_when_dragged(tmp_path, browser):
     from builders.browser import crop, viewer_rect, wait_rendered
 
@@ -292,6 +293,7 @@ def test_the_report_viewer_draws_both_clouds_and_turns_when_dragged(tmp_path, br
     assert browser.eval("document.querySelector('img[src=\"grid.png\"]').naturalWidth") == 8
 
 
+@pytest.mark.slow  # a real headless Chromium
 def test_the_report_falls_back_to_the_pictures_without_three_js(tmp_path, browser):
     page, _ = _report(tmp_path)
     (tmp_path / "viewer" / "three.min.js").unlink()
@@ -303,6 +305,7 @@ def test_the_report_falls_back_to_the_pictures_without_three_js(tmp_path, browse
     assert browser.eval("document.querySelectorAll('canvas').length") == 0
 
 
+@pytest.mark.slow  # a real headless Chromium
 def test_pdm_view_page_shows_a_mesh_in_the_browser(tmp_path, browser, opened):
     from builders.browser import crop, viewer_rect
 
