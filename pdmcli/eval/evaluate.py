@@ -89,6 +89,15 @@ def objects_by_uid(data_index: Mapping) -> dict[str, Mapping]:
     return {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
 
 
+def sample_object(entry: Any, sample_index: Any, data_by_uid: Mapping[str, Mapping], cache: "ScoreCache"):
+    """What scoring one sampled object starts from: (uid, its data-index entry or None, category, the cloud's
+    path, that file's signature, the cached model score for that signature or None)."""
+    data_entry = data_by_uid.get(entry.uid)
+    path = sample_index.cloud_path(entry)
+    sig = _signature(path)
+    return entry.uid, data_entry, entry_category(entry, data_entry), path, sig, cache.get("model", entry.uid, sig)
+
+
 def entry_category(entry: Any, data_entry: Mapping | None) -> str:
     """A sample's category: its sample-index row's, else its data-index entry's, else ``"?"``."""
     if entry.category is not None:
@@ -200,12 +209,7 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
     chance_rows: list[ObjectScore] = []
     n_cached = 0
     for entry in entries:
-        uid = entry.uid
-        data_entry = data_by_uid.get(uid)
-        category = entry_category(entry, data_entry)
-        sample_path = sample_index.cloud_path(entry)
-        sig = _signature(sample_path)
-        row = cache.get("model", uid, sig)
+        uid, data_entry, category, sample_path, sig, row = sample_object(entry, sample_index, data_by_uid, cache)
         gt: np.ndarray | None = None
         gt_problem = None
         if row is None:

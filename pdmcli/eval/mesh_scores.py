@@ -36,8 +36,8 @@ from ..data.records import seed_for
 from ..errors import DataError
 from ..sampleindex import read_sample_index
 from .config import EvalConfig
-from .evaluate import (ScoreCache, _signature, entry_category, load_gt, load_json, metric_key,
-                       objects_by_uid, read_cloud_safe)
+from .evaluate import (ScoreCache, load_gt, load_json, metric_key, objects_by_uid,
+                       read_cloud_safe, sample_object)
 from .metrics import ObjectScore, cloud_problem, score_object
 
 Progress = Callable[[ObjectScore], None]
@@ -120,12 +120,7 @@ def evaluate_meshes(run_dir: Path, split: str, cfg: EvalConfig, *, name: str, me
     cache = ScoreCache.open(rd.mesh_eval_files(split, name, method).scores, cache_key(cfg, method))
     out = MeshEval(method, [])
     for entry in sample_index.rows:
-        uid = entry.uid
-        data_entry = data_by_uid.get(uid)
-        category = entry_category(entry, data_entry)
-        sample_path = sample_index.cloud_path(entry)
-        sig = _signature(sample_path)
-        row = cache.get("model", uid, sig)
+        uid, data_entry, category, sample_path, sig, row = sample_object(entry, sample_index, data_by_uid, cache)
         facts = cache.records.get(("model", uid), {}).get("mesh") if row is not None else None
         if row is None:
             gt, problem = (None, f"uid {uid} not in {rd.data.index_path}") if data_entry is None else \

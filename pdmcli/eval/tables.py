@@ -217,12 +217,8 @@ def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") ->
                      f"to the other training shapes, predicted for every test object ({meds}). *{CHANCE_NAME}*: "
                      "the mean score of every candidate training shape, of any category. Both are cut to the "
                      "number of points of the model's sample.\n")
-    failed = metrics.get("failed", [])
-    if failed:
-        parts.append(f"## Failed objects ({len(failed)})\n")
-        parts += [f"- `{_md_escape(f['uid'])}` ({_md_escape(f['category'])}): {_md_escape(f['status'])}"
-                  for f in failed[:50]]
-        parts.append("" if len(failed) <= 50 else f"- ... and {len(failed) - 50} more (see per_object.csv)")
+    parts += _failed_md(metrics.get("failed", []))
+    if metrics.get("failed"):
         parts.append("")
     eff = metrics.get("efficiency")
     if eff:
@@ -295,12 +291,7 @@ def mesh_table_md(cloud: Mapping[str, Any], mesh: Mapping[str, Any], *, run_name
              paper_table_md(mesh_vs_cloud_table(cloud, mesh, split=split, cloud_name=cloud_name,
                                                 mesh_name=mesh_name)),
              "## Per category (meshes)\n", category_table_md(mesh)]
-    failed = mesh.get("failed", [])
-    if failed:
-        parts.append(f"## Failed objects ({len(failed)})\n")
-        parts += [f"- `{_md_escape(f['uid'])}` ({_md_escape(f['category'])}): {_md_escape(f['status'])}"
-                  for f in failed[:50]]
-        parts.append("" if len(failed) <= 50 else f"- ... and {len(failed) - 50} more (see per_object.csv)")
+    parts += _failed_md(mesh.get("failed", []))
     return "\n".join(parts) + "\n"
 
 
@@ -332,3 +323,14 @@ def _f(v: Any) -> float:
 def _md_escape(text: Any) -> str:
     """Keep user text (uids, categories, reasons) from breaking a Markdown table."""
     return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def _failed_md(failed: list[dict]) -> list[str]:
+    """The "Failed objects" section of a table.md (the first 50 and a count of the rest); [] when none failed."""
+    if not failed:
+        return []
+    lines = [f"## Failed objects ({len(failed)})\n"]
+    lines += [f"- `{_md_escape(f['uid'])}` ({_md_escape(f['category'])}): {_md_escape(f['status'])}"
+              for f in failed[:50]]
+    lines.append("" if len(failed) <= 50 else f"- ... and {len(failed) - 50} more (see per_object.csv)")
+    return lines
