@@ -167,6 +167,18 @@ def beyond_spread(a: Score, b: Score, what: str) -> bool:
     return gap > max(getattr(a, f"{what}_spread"), getattr(b, f"{what}_spread"))
 
 
+def seed_wins(variant: Mapping[int, Mapping[str, float]], full: Mapping[int, Mapping[str, float]],
+              what: str) -> tuple[int, int]:
+    """Paired by training seed: in how many of the seeds both have, ``variant`` scores better than ``full``
+    (lower CD, higher F1). ``variant[seed] -> {"cd", "f1"}``. Returns ``(wins, common seeds)``: with the same
+    data and seed, 3 of 3 one way is a sign the half-range alone may miss (and 0 of 3 the other way)."""
+    if what not in ("cd", "f1"):
+        raise ValueError(f"what={what!r}: give 'cd' or 'f1'")
+    common = sorted(set(variant) & set(full))
+    better = (lambda a, b: a < b) if what == "cd" else (lambda a, b: a > b)
+    return sum(better(float(variant[s][what]), float(full[s][what])) for s in common), len(common)
+
+
 # ---------------------------------------------------------------------------------------------- baselines
 def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | None = None,
                        pool: int = 28, num_points: int | None = None) -> tuple[dict[str, dict[str, float]], str]:
@@ -423,6 +435,12 @@ def _job_scores(results: Mapping, variant: str, split: str, key: str = "metrics"
             if j["job"]["variant"] == variant and j["job"]["split"] == split and key in j]
 
 
+def _scores_by_seed(results: Mapping, variant: str, split: str, key: str = "metrics") -> dict[int, Mapping]:
+    """``{seed: class-mean {"cd", "f1"}}`` of a variant's finished jobs."""
+    return {int(j["job"]["seed"]): j[key]["class_mean"] for j in results["jobs"].values()
+            if j["job"]["variant"] == variant and j["job"]["split"] == split and key in j}
+
+
 def _cat(m: Mapping, c: str) -> dict:
     return m["per_category"][c] if c != "mean" else m["class_mean"]
 
@@ -482,6 +500,16 @@ def report(results: Mapping, exp: Mapping, header: str) -> str:
     lines += ["Gaps vs FULL larger than the larger seed spread of the two (F1 / CD; 'pending' until both have "
               "two seeds): " + ", ".join(f"{k} {gap(v, 'f1')} / {gap(v, 'cd')}" for k, v in {**t4, **t5}.items()
                                          if k not in (FULL, "Our Sampling (DWS)")), ""]
+    full_seeds = _scores_by_seed(results, FULL, ab_split)
+    paired = {label: _scores_by_seed(results, label, ab_split) for label in (exp.get("ablations") or {})}
+    paired["Direct Sampling"] = _scores_by_seed(results, FULL, ab_split, "metrics_direct")
+
+    def wins(label: str) -> str:
+        (cw, n), (fw, _) = (seed_wins(paired[label], full_seeds, w) for w in ("cd", "f1"))
+        return f"{label} CD {cw}/{n}, F1 {fw}/{n}" if n else f"{label} pending"
+
+    lines += ["Seed by seed (same data and training seed; how often each scores better than FULL, lower CD / "
+              "higher F1): " + ", ".join(wins(k) for k in paired), ""]
     if results.get("pending"):
         lines += [f"Not run yet ({len(results['pending'])} jobs): {', '.join(results['pending'])}.", ""]
     if results.get("code_versions"):

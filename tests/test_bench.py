@@ -55,6 +55,18 @@ def test_beyond_spread():
     assert replicate.beyond_spread(replicate.Score(85.0, 0.50), full, "f1")          # 0.07 > 0.03
 
 
+def test_seed_wins_pairs_by_seed_and_counts_only_common_seeds():
+    full = {0: {"cd": 68.0, "f1": 0.28}, 1: {"cd": 66.0, "f1": 0.27}, 2: {"cd": 70.0, "f1": 0.30}}
+    variant = {0: {"cd": 67.0, "f1": 0.29}, 1: {"cd": 69.0, "f1": 0.26}, 3: {"cd": 1.0, "f1": 0.9}}
+    # seed 0: lower CD and higher F1; seed 1: neither; seed 3 has no FULL twin, seed 2 no variant
+    assert replicate.seed_wins(variant, full, "cd") == (1, 2)
+    assert replicate.seed_wins(variant, full, "f1") == (1, 2)
+    assert replicate.seed_wins({}, full, "cd") == (0, 0)
+    assert replicate.seed_wins(full, full, "cd") == (0, 3)   # ties are not wins
+    with pytest.raises(ValueError):
+        replicate.seed_wins(variant, full, "iou")
+
+
 def test_plan_jobs_full_at_every_split_seeds_at_first_and_ablations():
     exp = {"splits": ["10pct", "100pct"], "seeds": [0, 1], "ablation_split": "10pct",
            "ablations": {"w/o LGA": ["model.lga=false"]}}
