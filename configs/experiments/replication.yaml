@@ -2,7 +2,8 @@
 #   --ledger docs/replication/ledger --max-minutes 150 [--shard 0/2]
 # The miniature replication at a budget where the full model beats both baselines (mean shape, retrieval),
 # with three seeds for every variant, so the paper's orderings can be read against the seed spread.
-# About 10 CPU-hours in all (one 100pct job ~40 CPU-minutes on this 2-core machine, one 10pct job ~20):
+# About 9 CPU-hours in all (8.8 measured over the 18 jobs; one 100pct job 17-40 CPU-minutes on this 2-core
+# machine depending on its load, one 10pct job 15-20):
 # more than one sitting, so every finished job is kept in the ledger (docs/replication/ledger/, one JSON
 # per job, in the repository) and a later run does only what is missing. The ledger's tables are in
 # docs/replication/results.md; docs/results.md reads them.
