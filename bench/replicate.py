@@ -430,15 +430,19 @@ def _slim(metrics: Mapping[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- report
-def _job_scores(results: Mapping, variant: str, split: str, key: str = "metrics") -> list[Mapping]:
-    return [j[key] for j in results["jobs"].values()
+def _finished(results: Mapping, variant: str, split: str, key: str) -> list[Mapping]:
+    """The finished jobs of ``variant`` at ``split`` that carry ``key`` (e.g. "metrics", "metrics_direct")."""
+    return [j for j in results["jobs"].values()
             if j["job"]["variant"] == variant and j["job"]["split"] == split and key in j]
+
+
+def _job_scores(results: Mapping, variant: str, split: str, key: str = "metrics") -> list[Mapping]:
+    return [j[key] for j in _finished(results, variant, split, key)]
 
 
 def _scores_by_seed(results: Mapping, variant: str, split: str, key: str = "metrics") -> dict[int, Mapping]:
     """``{seed: class-mean {"cd", "f1"}}`` of a variant's finished jobs."""
-    return {int(j["job"]["seed"]): j[key]["class_mean"] for j in results["jobs"].values()
-            if j["job"]["variant"] == variant and j["job"]["split"] == split and key in j}
+    return {int(j["job"]["seed"]): j[key]["class_mean"] for j in _finished(results, variant, split, key)}
 
 
 def _cat(m: Mapping, c: str) -> dict:
