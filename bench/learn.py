@@ -103,15 +103,20 @@ def sampler_variant(cfg, spec: str):
 
 
 def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, samples_per_item: int, log=print,
-                    samplers=()):
+                    samplers=(), scorer=None):
     """Train a fresh model of ``cfg`` on ``train_items`` for ``steps`` steps (batches of cfg.train.batch_size
-    drawn with replacement), scoring ``eval_items`` at each step of ``eval_at``. Returns the curve."""
+    drawn with replacement; the config's conditioning drops and EMA as the trainer applies them), scoring
+    ``eval_items`` at each step of ``eval_at``: with :func:`evaluate`, or ``scorer(model, step) -> dict`` of
+    figures (``cd`` and ``f1`` among them) when given. Returns the curve."""
+    import copy
+
     import torch
 
     from pdmcli.data.dataset import collate
     from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.models.pdm import build_model, count_parameters
-    from pdmcli.train.batches import draw_training_noise
+    from pdmcli.train.batches import draw_condition_drops, draw_training_noise
+    from pdmcli.train.ema import EMA
     from pdmcli.train.optim import WarmupCosine, build_optimizer, clip_grad_norm
     from pdmcli.train.trainer import DenoisingObjective
 
@@ -124,6 +129,8 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     lr_schedule = WarmupCosine(opt, cfg.train.warmup_steps, steps, cfg.train.min_lr_ratio)
     g = torch.Generator().manual_seed(cfg.seed)
     bs = cfg.train.batch_size
+    tc = cfg.train
+    ema = EMA(model, tc.ema_decay) if tc.ema_decay > 0 else None
     curve, t0, losses, clouds = [], time.perf_counter(), [], []
     train_seconds = 0.0
     for step in range(1, steps + 1):
@@ -132,22 +139,38 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
         batch = collate([train_items[i] for i in pick])
         nb = draw_training_noise(batch["points"], list(range(bs)), step, cfg.seed, d.num_train_steps,
                                  cfg.model.num_points)
+        drops = (draw_condition_drops(list(range(bs)), step, cfg.seed, tc.image_drop, tc.category_drop)
+                 if cfg.model.conditioning == "image" else None)
         objective.train()
-        loss = objective(nb.x0, nb.t, nb.noise, batch)
+        loss = objective(nb.x0, nb.t, nb.noise, batch, drops)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         clip_grad_norm(model.parameters(), cfg.train.grad_clip)
         opt.step()
         lr_schedule.step()
+        if ema is not None:
+            ema.update(model)
         losses.append(float(loss.detach()))
         train_seconds += time.perf_counter() - ts
         if step in eval_at:
-            cd, f1, clouds = evaluate(model, cfg, eval_items, samples_per_item)
-            rec = {"step": step, "cd": round(cd, 2), "f1": round(f1, 4),
+            scored = model
+            if ema is not None:   # sample the averaged weights, as pdm sample does with an EMA checkpoint
+                scored = copy.deepcopy(model)
+                scored.load_state_dict(ema.shadow)
+            if scorer is not None:
+                extra = scorer(scored, step)
+                cd, f1 = extra["cd"], extra["f1"]
+            else:
+                cd, f1, clouds = evaluate(scored, cfg, eval_items, samples_per_item)
+                extra = {}
+            rec = {"step": step, **extra, "cd": round(cd, 2), "f1": round(f1, 4),
                    "loss": round(sum(losses[-50:]) / len(losses[-50:]), 4), "train_s": round(train_seconds, 1)}
             curve.append(rec)
             log(f"  step {step:6d}  CD {cd:8.2f}  F1 {f1:.3f}  loss {rec['loss']:.4f}  "
-                f"train {train_seconds:6.1f} s  ({time.perf_counter() - t0:.0f} s with scoring)")
+                f"train {train_seconds:6.1f} s  ({time.perf_counter() - t0:.0f} s with scoring)"
+                + ("".join(f"  {k} {v}" for k, v in extra.items() if k not in ("cd", "f1")) if extra else ""))
+    if ema is not None:
+        model.load_state_dict(ema.shadow)
     by_sampler = {}
     for spec in samplers:           # the final model under other samplers (same objects, same seeds)
         t_s = time.perf_counter()

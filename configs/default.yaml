@@ -98,6 +98,8 @@ train:
   checkpoint_every: 1000
   keep_last: 3
   num_workers: auto
+  image_drop: 0.0
+  category_drop: 0.0
   compile: false
   feature_cache_mb: 1024
 sample:
@@ -114,6 +116,8 @@ sample:
   dws_window: 16
   dws_every: 32
   dws_delta: 1.0
+  guidance: 1.0
+  condition: image
 eval:
   threshold: 0.01
   center: true
@@ -123,6 +127,8 @@ eval:
   baseline: true
   baseline_max_shapes: 32
   baseline_points: 1024
+  instance: true
+  instance_max_objects: 50
 viz:
   n_objects: 8
   azimuths: [30.0, 120.0, 210.0]

@@ -7,8 +7,11 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
+* ``-g<w>`` for image guidance w != 1;
 * ``-dws`` when the prior is fused in (DWS requested and ``RUN/prior`` holds a checkpoint), ``-dws-paper`` for
-  the paper's DWS schedule instead of the reference one.
+  the paper's DWS schedule instead of the reference one;
+* the reference sets: ``-swapped`` for ``sample.condition: swapped`` (each object from another object's photo),
+  ``prior-<sampler><steps>[-eta<eta>]`` for ``condition: none`` (no photo).
 
 Other settings (seed, timestep spacing, the DWS window/milestones) are not part of the name: changing one under
 the same name is refused by the runner like any changed config, and ``--name`` gives the variant its own set.
@@ -32,11 +35,18 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 def default_name(sample_cfg: Any, num_train_steps: int, dws: bool) -> str:
     """The set name of a ``sample:`` config (see the module docstring). ``dws``: whether the prior is used."""
+    condition = getattr(sample_cfg, "condition", "image")
     name = f"{sample_cfg.sampler}{sample_cfg.resolved_steps(num_train_steps)}"
     if sample_cfg.sampler == "ddim" and sample_cfg.eta:
         name += f"-eta{sample_cfg.eta:g}"
+    if condition == "none":          # no photo: the prior alone, never fused with anything
+        return f"prior-{name}"
+    if getattr(sample_cfg, "guidance", 1.0) != 1.0:
+        name += f"-g{sample_cfg.guidance:g}"
     if dws:
         name += "-dws" if sample_cfg.dws_schedule == "reference" else f"-dws-{sample_cfg.dws_schedule}"
+    if condition == "swapped":
+        name += "-swapped"
     return name
 
 

@@ -1,6 +1,7 @@
 """``pdm demo``: the whole pipeline on built-in synthetic data, sized for a laptop CPU.
 
-synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + DWS) -> eval -> visualize.
+synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + DWS; and the reference sets: each
+object from another object's photo, and the prior alone) -> eval -> visualize.
 
 By default the three trainings are replaced by the weights shipped with the package (:mod:`pdmcli.demo_weights`:
 trained by ``bench/demo_weights.py`` with these same commands on exactly this data, for longer than a demo
@@ -139,6 +140,10 @@ class DemoCommand:
             label = f"PDM (trained here, {minutes:g} min)"
         for split in splits:
             step(f"sample {split}", ["sample", *common, "--split", split])
+            # The reference rows: each object from another test object's photo, and no photo at all (the
+            # prior alone). A reconstruction that ignores its photo scores as well as these.
+            step(f"sample {split} swapped", ["sample", *common, "--split", split, "--condition", "swapped"])
+            step(f"sample {split} prior only", ["sample", *common, "--split", split, "--condition", "none"])
         step("eval", ["eval", "--run", str(run_dir), "--split", "all", "--label", label])
         step("visualize", ["visualize", "--run", str(run_dir), "--split", "all"])
         total = round(time.time() - t_start, 1)

@@ -133,8 +133,12 @@ class EvalStage:
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
         metrics = metrics_record(res.rows, split=split, settings=_metric_settings(cfg),
                                  baseline_rows=res.baseline_rows,
-                                 medoids=res.medoids, extra={"set": name, "efficiency": eff},
-                                 chance_rows=res.chance_rows)
+                                 medoids=res.medoids,
+                                 extra={"set": name, "efficiency": eff,
+                                        "condition": (res.sample_index.get("settings") or {}).get("condition",
+                                                                                                  "image")},
+                                 chance_rows=res.chance_rows, instance=res.instance,
+                                 baseline_instance=res.baseline_instance)
         write_text(out.per_object, per_object_csv(res.rows, res.baseline_rows))
         write_json(out.metrics, metrics)
         write_text(out.table, split_table_md(metrics, run_name=f"{ctx.run.path.name} [{name}]"))
@@ -347,7 +351,8 @@ def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) ->
     per record. Readers of one set keep reading these files."""
     import json
 
-    from pdmcli.eval.tables import paper_table, paper_table_rich, sets_table_md
+    from pdmcli.eval.tables import (instance_table, instance_table_rich, paper_table, paper_table_rich, set_label,
+                                    sets_table_md)
 
     records = _set_records(rd, split)
     if not records:
@@ -367,8 +372,13 @@ def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) ->
                        (out.metrics, metrics.encode("utf-8"))):
         _write_if_changed(path, data)
     if show and len(records) > 1:
-        table = paper_table([(n, {split: m}) for n, m in records.items()])
+        rows = [(set_label(n, m), {split: m}) for n, m in records.items()]
+        table = paper_table(rows)
         ui.print(paper_table_rich(table, title=f"{rd.path.name} {split}: sample sets side by side, CD↓ (x1000) / F1↑"))
+        inst = instance_table([row for row, n in zip(rows, records) if not records[n].get("mesh")])
+        if inst is not None:
+            ui.print(instance_table_rich(inst, title=f"{rd.path.name} {split}: does each reconstruction follow "
+                                                     "its photo? (identified, own/other CD)"))
 
 
 def _write_if_changed(path: Path, data: bytes) -> None:
@@ -385,21 +395,30 @@ def _write_run_summary(rd, splits: list[str], name: str, ui) -> None:
     when a split has several); ``metrics`` holds each split's main set, ``sets`` every set."""
     from pdmcli.atomic import write_json, write_text
     from pdmcli.eval.evaluate import load_json
-    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
+    from pdmcli.eval.tables import (INSTANCE_NOTE, instance_table, instance_table_md, instance_table_rich,
+                                    paper_table, paper_table_md, paper_table_rich, set_rows)
 
     by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun pdm eval --run {rd.path}")
                 for s in splits}
     sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
-    names: list[str] = []
+    first: dict[str, dict] = {}     # each set name's first record (its condition names its row)
     for sets in sets_by_split.values():
-        names += [n for n in sets if n not in names]
-    several = any(len(sets) > 1 for sets in sets_by_split.values()) or len(names) > 1
-    rows = [(f"{name} [{n}]" if several else name, {s: sets[n] for s, sets in sets_by_split.items() if n in sets})
-            for n in names]
+        for n, m in sets.items():
+            first.setdefault(n, m)
+    rows = [(label, {s: sets[n] for s, sets in sets_by_split.items() if n in sets})
+            for label, n in set_rows(name, first)]
     table = paper_table(rows)
     ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
-    write_text(rd.run_summary_md, f"# {name}: all splits\n\n" + paper_table_md(table))
-    keep = ("per_category", "class_mean", "mean", "baseline", "chance")
+    text = f"# {name}: all splits\n\n" + paper_table_md(table)
+    inst = instance_table([(label, by) for (label, by), (_, n) in zip(rows, set_rows(name, first))
+                           if not first[n].get("mesh")])
+    if inst is not None:
+        ui.print(instance_table_rich(inst, title=f"{name}: does each reconstruction follow its photo? "
+                                                 "(identified, own/other CD)"))
+        text += "\n## Does each reconstruction follow its photo?\n\n" + instance_table_md(inst) + \
+            f"\n{INSTANCE_NOTE}.\n"
+    write_text(rd.run_summary_md, text)
+    keep = ("per_category", "class_mean", "mean", "baseline", "chance", "instance", "condition")
     write_json(rd.run_summary_json, {
         "runs": [name], "splits": splits,
         "metrics": {s: {k: m.get(k) for k in keep} for s, m in by_split.items()},

@@ -41,6 +41,13 @@ class SampleStage:
                        "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
                    dws: Annotated[Optional[bool], typer.Option(
                        "--dws/--no-dws", help="Fuse the prior's trajectory (DWS) when RUN/prior exists.")] = None,
+                   condition: Annotated[Optional[str], typer.Option(
+                       "--condition", help="image (each object's photo), swapped (each object from the next "
+                                           "test object's photo of its category) or none (no photo: the prior "
+                                           "alone): the last two are the reference rows of pdm eval.")] = None,
+                   guidance: Annotated[Optional[float], typer.Option(
+                       "--guidance", help="Image guidance scale (1 = none; > 1 follows the photo more, two "
+                                          "network calls per step; needs train.image_drop > 0).")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
                    name: Annotated[Optional[str], typer.Option(
@@ -56,7 +63,13 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
-            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit)):
+            if condition is not None and condition not in ("image", "swapped", "none"):
+                from pdmcli.errors import UserError
+
+                raise UserError(f"--condition {condition!r} is not one of image, swapped, none; e.g. "
+                                "--condition swapped")
+            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("condition", condition),
+                               ("guidance", guidance)):
                 if value is not None:
                     overrides.append(f"sample.{key}={value}")
             if dws is not None:
@@ -75,7 +88,7 @@ class SampleStage:
 
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.configtools import to_dict
-        from pdmcli.data.dataset import PointCloudDataset, collate
+        from pdmcli.data.dataset import PointCloudDataset, collate, swap_photos, with_photo_of
         from pdmcli.diffusion.dws import DWS
         from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import derive_seed, generator_for
@@ -85,6 +98,7 @@ class SampleStage:
         from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
         from pdmcli.train.batches import batch_to, condition_from_batch
         from pdmcli.train.loading import load_for_sampling
+        import torch
 
         cfg = ctx.config
         sc = cfg.sample
@@ -93,13 +107,21 @@ class SampleStage:
         device = resolve_device(cfg.device)
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
-        recon, prior = load_for_sampling(ctx.run.recon(split).path, ctx.run.prior.path if sc.dws else None,
+        alone = sc.condition == "none"     # the "prior only" reference: no photo at all
+        recon, prior = load_for_sampling(ctx.run.recon(split).path,
+                                         ctx.run.prior.path if (sc.dws or alone) else None,
                                          device=device, warn=ctx.ui.warn,
                                          missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
-        if sc.dws and prior is None:
+        if alone and prior is None and recon.image_drop <= 0:
+            raise UserError(f"--condition none needs the prior (RUN/prior/) or a reconstruction model trained "
+                            f"with train.image_drop > 0; run `pdm train --run {ctx.run.path} --prior` first")
+        if sc.guidance != 1.0 and recon.image_drop <= 0:
+            ctx.ui.warn(f"{recon.path} was trained without train.image_drop: image guidance {sc.guidance:g} uses a "
+                        "withheld-image branch it never learned")
+        if sc.dws and prior is None and not alone:
             ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
         scheduler = scheduler_for(recon.diffusion, sc)
-        dws = DWS.from_config(sc) if prior is not None else None
+        dws = DWS.from_config(sc) if prior is not None and not alone else None
         steps = len(scheduler.timesteps)
 
         dataset = PointCloudDataset(ctx.run.data.path, "test")
@@ -122,10 +144,13 @@ class SampleStage:
                     done = {r.uid: r for r in old.rows if old.cloud_path(r).is_file()}
         uids = dataset.uids
         todo = [i for i in todo_idx if uids[i] not in done]
-        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
-                  "dws_schedule": sc.dws_schedule if prior is not None else None,
+        photo_of = swap_photos([r["category"] for r in dataset.rows]) if sc.condition == "swapped" \
+            else list(range(len(dataset)))
+        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps,
+                  "dws": dws is not None, "dws_schedule": sc.dws_schedule if dws is not None else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
-                  "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None}
+                  "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
+                  "condition": sc.condition, "guidance": sc.guidance}
 
         def write_index() -> None:
             order = {u: k for k, u in enumerate(uids)}
@@ -143,7 +168,9 @@ class SampleStage:
             bar.set_completed(len(todo_idx) - len(todo))
             for lo in range(0, len(todo), sc.batch_size):
                 chunk = todo[lo:lo + sc.batch_size]
-                batch = batch_to(collate([dataset[i] for i in chunk]), device)
+                items = [dataset[i] if photo_of[i] == i else with_photo_of(dataset[i], dataset[photo_of[i]])
+                         for i in chunk]
+                batch = batch_to(collate(items), device)
                 cond = condition_from_batch(batch, conditioning="image", use_category=use_cat)
                 pcond = (condition_from_batch(batch, conditioning="none", use_category=True)
                          if prior_use_cat else None)
@@ -152,9 +179,17 @@ class SampleStage:
                 gens = [generator_for(sc.seed, u) for u in names]
                 t0 = time.perf_counter()
                 with track_peak_memory(device) as mem:
-                    res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                                 prior=prior.model if prior is not None else None, prior_cond=pcond, dws=dws,
-                                 generator=gens)
+                    if alone and prior is not None:
+                        res = sample(prior.model, scheduler, pcond, prior.arch.num_points, generator=gens)
+                    elif alone:   # the model with the image withheld
+                        res = sample(recon.model, scheduler,
+                                     cond._replace(keep_image=torch.zeros(len(chunk), dtype=torch.bool,
+                                                                          device=device)),
+                                     recon.arch.num_points, generator=gens)
+                    else:
+                        res = sample(recon.model, scheduler, cond, recon.arch.num_points,
+                                     prior=prior.model if dws is not None else None, prior_cond=pcond, dws=dws,
+                                     generator=gens, guidance=sc.guidance)
                 per = (time.perf_counter() - t0) / len(chunk)
                 if mem.bytes is not None:
                     header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))
@@ -171,7 +206,7 @@ class SampleStage:
         if not todo:
             write_index()
         return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
-                "dws": prior is not None, "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+                "dws": dws is not None, "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:

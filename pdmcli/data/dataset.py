@@ -140,3 +140,28 @@ def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     H, W = out["image"].shape[-2:]
     out["camera"] = Camera(out["R"], out["T"], out["K"], (int(H), int(W)))
     return out
+
+
+#: the fields of a data item that make up its photo (the image, its mask and its camera)
+PHOTO_KEYS = ("image", "mask", "R", "T", "K")
+
+
+def swap_photos(categories: Sequence[Any]) -> list[int]:
+    """For each test object (by position), the position whose photo it is sampled from in ``condition:
+    swapped``: the next object of the same category, cyclically (a derangement within every category of at
+    least two objects; an object alone in its category keeps its own)."""
+    by_cat: dict[Any, list[int]] = {}
+    for i, c in enumerate(categories):
+        by_cat.setdefault(c, []).append(i)
+    out = list(range(len(categories)))
+    for idx in by_cat.values():
+        for a, b in zip(idx, idx[1:] + idx[:1]):
+            out[a] = b
+    return out
+
+
+def with_photo_of(item: dict, other: dict) -> dict:
+    """``item`` (its uid, category and points) with ``other``'s photo, mask and camera."""
+    if other is item:
+        return item
+    return {**item, **{k: other[k] for k in PHOTO_KEYS if k in other}}

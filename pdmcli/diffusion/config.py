@@ -58,6 +58,13 @@ class SampleConfig:
     and period are in *training* timesteps and are mapped onto the sampler's grid (diffusion/dws.py).
     seed: the base seed; each object's seed is derived from (seed, uid), so batching does not change results.
     limit: sample only the first ``limit`` test objects (0 = all).
+    guidance: image guidance scale w (classifier-free style): each step uses eps_u + w (eps_c - eps_u), eps_u
+    the same model with the image withheld; 1 = plain conditional sampling (one network call per step), > 1
+    follows the photo more (two calls per step; needs a model trained with ``train.image_drop`` > 0).
+    condition: what the reconstruction is conditioned on: ``image`` (each object's own photo), ``swapped``
+    (each object gets the photo, mask and camera of the next test object of its category: the "image swapped"
+    reference row) or ``none`` (no photo: the split's prior alone, else the model with the image withheld:
+    the "prior only" reference row).
     """
 
     sampler: Literal["ddpm", "ddim"] = "ddpm"
@@ -73,8 +80,15 @@ class SampleConfig:
     dws_window: int = 16
     dws_every: int = 32
     dws_delta: float = 1.0
+    guidance: float = 1.0
+    condition: Literal["image", "swapped", "none"] = "image"
 
     def __post_init__(self) -> None:
+        if isinstance(self.guidance, bool) or not isinstance(self.guidance, (int, float)) or \
+                not 0 <= self.guidance <= 20:
+            raise ValueError(f"sample.guidance must be a number in [0, 20] (1 = no guidance), got {self.guidance!r}")
+        if self.condition not in ("image", "swapped", "none"):
+            raise ValueError(f"sample.condition must be image, swapped or none, got {self.condition!r}")
         if self.sampler not in ("ddpm", "ddim"):
             raise ValueError(f"sample.sampler must be ddpm or ddim, got {self.sampler!r}")
         if self.steps < 0:

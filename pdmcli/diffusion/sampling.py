@@ -52,7 +52,7 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, dws: DWS | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None,
-           progress: ProgressFn | None = None) -> SampleResult:
+           progress: ProgressFn | None = None, guidance: float = 1.0) -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -63,6 +63,8 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     unconditional prior); used only with ``dws``. generator: one generator or one per sample (then each
     sample's result does not depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from
     ``generator`` when None. progress: called as ``progress(done_steps, total_steps)`` after each grid step.
+    guidance: image guidance scale w; != 1 makes each reconstruction step eps_u + w (eps_c - eps_u), with eps_u
+    the model's prediction with the image withheld (``Condition.keep_image`` False), two calls per step.
     """
     if (prior is None) != (dws is None):
         raise ValueError("sample: DWS needs both a prior model and a DWS plan (or neither)")
@@ -83,9 +85,19 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     windows = dws.windows(timesteps, scheduler.num_train_steps) if dws is not None else []
     starts = {w.start: w.length for w in windows}
 
+    guided = guidance != 1.0
+    if guided and (cond is None or getattr(cond, "images", None) is None):
+        raise ValueError("sample: image guidance needs an image-conditioned model and its Condition")
+    uncond = cond._replace(keep_image=torch.zeros(B, dtype=torch.bool, device=device)) if guided else None
+    calls = 2 if guided else 1  # network calls per reconstruction step
+
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
         tt = torch.full((B,), t, dtype=torch.long, device=device)
-        return scheduler.epsilon(net(xt, tt, c).float(), t, xt)
+        eps = scheduler.epsilon(net(xt, tt, c).float(), t, xt)
+        if guided and net is model:
+            eps_u = scheduler.epsilon(net(xt, tt, uncond).float(), t, xt)
+            eps = eps_u + guidance * (eps - eps_u)
+        return eps
 
     modes = [(m, m.training) for m in (model, prior) if m is not None]
     for m, _ in modes:
@@ -101,7 +113,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
                     t = int(timesteps[j])
                     x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
                     x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
-                    nfe += 2
+                    nfe += calls + 1
                     if progress is not None:
                         progress(j + 1, n)
                 x = dws_fuse(x_g, x_r, dws.delta)
@@ -109,7 +121,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
             else:
                 t = int(timesteps[i])
                 x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
-                nfe += 1
+                nfe += calls
                 i += 1
                 if progress is not None:
                     progress(i, n)

@@ -25,6 +25,10 @@ class EvalConfig:
     baseline_max_shapes: the medoid is chosen among at most this many training shapes per category.
     baseline_points: training clouds are subsampled to this many points to choose the medoid (the chosen
         medoid is then scored with all its points).
+    instance: also compute the instance metrics (:mod:`pdmcli.eval.instance`: identification, own/other CD,
+        the between-instances CD) of every set, and of the mean-shape row.
+    instance_max_objects: at most this many test objects per category (the first in sample order) enter
+        them: the cross matrix costs n^2 Chamfer distances.
     """
 
     threshold: float = 0.01
@@ -35,6 +39,8 @@ class EvalConfig:
     baseline: bool = True
     baseline_max_shapes: int = 32
     baseline_points: int = 1024
+    instance: bool = True
+    instance_max_objects: int = 50
 
     def __post_init__(self) -> None:
         if not self.threshold > 0:
@@ -47,6 +53,8 @@ class EvalConfig:
             raise ValueError(f"baseline_max_shapes must be >= 1, got {self.baseline_max_shapes}")
         if self.baseline_points < 1:
             raise ValueError(f"baseline_points must be >= 1, got {self.baseline_points}")
+        if self.instance_max_objects < 2:
+            raise ValueError(f"instance_max_objects must be >= 2, got {self.instance_max_objects}")
 
 
 @dataclass

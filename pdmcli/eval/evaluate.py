@@ -159,6 +159,8 @@ class SplitEval:
     n_cached: int
     medoids: dict[str, str]
     chance_rows: list[ObjectScore] = field(default_factory=list)
+    instance: dict | None = None           # the model's instance section (pdmcli.eval.instance), or None
+    baseline_instance: dict | None = None  # the same for the mean-shape row
 
 
 def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | None = None,
@@ -248,8 +250,48 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
                 cache.put("chance", crow, csig)
             base_rows.append(brow)
             chance_rows.append(crow)
+    instance = baseline_instance = None
+    if cfg.instance:
+        instance, baseline_instance = _instance_sections(
+            rows, {e.uid: sample_index.cloud_path(e) for e in entries}, data_by_uid, data_dir, cfg,
+            {c: m.points for c, m in (medoids or {}).items()})
     return SplitEval(rows, base_rows, sample_index, n_cached,
-                     {c: m.uid for c, m in (medoids or {}).items()}, chance_rows)
+                     {c: m.uid for c, m in (medoids or {}).items()}, chance_rows, instance, baseline_instance)
+
+
+def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data_by_uid: Mapping[str, Mapping],
+                       data_dir: Path, cfg: EvalConfig, medoids: Mapping[str, np.ndarray]):
+    """The ``instance`` sections (:mod:`pdmcli.eval.instance`) of the model's clouds and of the mean shape,
+    over the first ``cfg.instance_max_objects`` scored objects of each category (both None when no category
+    has two). The between-instances CD cuts each ground truth to the model's point count, as the reference
+    rows are cut."""
+    from .instance import between_instances, cross_cd, instance_scores, pick_objects, summarize_instances
+
+    ok: dict[str, list[ObjectScore]] = {}
+    for r in rows:
+        if r.ok:
+            ok.setdefault(r.category, []).append(r)
+    picked = pick_objects({c: [r.uid for r in rs] for c, rs in ok.items()}, cfg.instance_max_objects)
+    if not picked:
+        return None, None
+    n_pred = {r.uid: r.n_pred for rs in ok.values() for r in rs}
+    kw = dict(center=cfg.center, cd_scale=cfg.cd_scale)
+    model, base, between = {}, {}, {}
+    for cat, uids in picked.items():
+        preds, gts = [], []
+        for uid in uids:
+            pred, _ = read_cloud_safe(clouds[uid])
+            gt, _ = load_gt(data_dir, data_by_uid[uid])
+            preds.append(pred)
+            gts.append(gt)
+        model[cat] = instance_scores(cross_cd(preds, gts, **kw))
+        n = int(np.median([n_pred[u] for u in uids])) or None
+        between[cat] = between_instances(gts, n, **kw)
+        if cat in medoids:
+            same = points_like(medoids[cat], n)
+            # one prediction for every object: one column, repeated
+            base[cat] = instance_scores(np.repeat(cross_cd([same], gts, **kw), len(gts), axis=1))
+    return summarize_instances(model, between), (summarize_instances(base, between) if base else None)
 
 
 def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: EvalConfig):

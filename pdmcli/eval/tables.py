@@ -30,6 +30,10 @@ DASH = "–"
 BASELINE_NAME = "mean shape (train medoid)"
 #: the row name of the chance level (a random training shape of any category).
 CHANCE_NAME = "chance (random train shape)"
+#: the row names of the reference sample sets (``sample.condition``: swapped / none).
+SWAPPED_NAME = "image swapped"
+PRIOR_ONLY_NAME = "prior only"
+REFERENCE_NAMES = {"swapped": SWAPPED_NAME, "none": PRIOR_ONLY_NAME}
 
 
 def fmt_cd(x: Any) -> str:
@@ -38,6 +42,46 @@ def fmt_cd(x: Any) -> str:
 
 def fmt_f1(x: Any) -> str:
     return f"{x:.3f}" if isinstance(x, (int, float)) and math.isfinite(x) else DASH
+
+
+def fmt_pct(x: Any) -> str:
+    return f"{100 * x:.0f}%" if isinstance(x, (int, float)) and math.isfinite(x) else DASH
+
+
+def fmt_ratio(x: Any) -> str:
+    return f"{x:.2f}" if isinstance(x, (int, float)) and math.isfinite(x) else DASH
+
+
+def set_condition(metrics: Mapping[str, Any]) -> str:
+    """What a set's reconstructions were conditioned on (``image``, ``swapped`` or ``none``; metrics.json's
+    ``condition``, ``image`` for records written before it existed)."""
+    return str(metrics.get("condition") or "image")
+
+
+def set_rows(run_name: str, records: Mapping[str, Mapping[str, Any]]) -> list[tuple[str, str]]:
+    """(row label, set name) for a split's or a run's sample sets: the model's sets first, named ``run_name``
+    (``run_name [SET]`` when there are several), then the reference sets as ``image swapped`` / ``prior
+    only`` (with ``[SET]`` when a condition has several sets). records: {set name: a metrics.json of it}."""
+    groups: dict[str, list[str]] = {"image": [], "swapped": [], "none": []}
+    for n, m in records.items():
+        groups.setdefault(set_condition(m), []).append(n)
+    out = []
+    for cond, names in groups.items():
+        base = run_name if cond == "image" else REFERENCE_NAMES.get(cond, cond)
+        out += [(f"{base} [{n}]" if len(names) > 1 else base, n) for n in names]
+    return out
+
+
+def set_label(name: str, metrics: Mapping[str, Any]) -> str:
+    """A set's row name in a split's tables: its name, prefixed by ``image swapped`` / ``prior only`` for the
+    reference sets."""
+    ref = REFERENCE_NAMES.get(set_condition(metrics))
+    return f"{ref} [{name}]" if ref else name
+
+
+def _n_instance(metrics: Mapping[str, Any]) -> str:
+    n = [g.get("n") for g in ((metrics.get("instance") or {}).get("per_category") or {}).values()]
+    return "/".join(str(v) for v in n) if n else "0"
 
 
 def split_label(split: str) -> str:
@@ -69,18 +113,23 @@ def per_object_csv(rows: Sequence[ObjectScore], baseline_rows: Sequence[ObjectSc
 
 def metrics_record(rows: Sequence[ObjectScore], *, split: str, settings: Mapping[str, Any],
                    baseline_rows: Sequence[ObjectScore] = (), medoids: Mapping[str, str] | None = None,
-                   extra: Mapping[str, Any] | None = None, chance_rows: Sequence[ObjectScore] = ()) -> dict:
+                   extra: Mapping[str, Any] | None = None, chance_rows: Sequence[ObjectScore] = (),
+                   instance: Mapping[str, Any] | None = None,
+                   baseline_instance: Mapping[str, Any] | None = None) -> dict:
     """The content of ``metrics.json``: settings, counts, per-category and mean scores, the failed objects,
-    the baseline's and the chance level's scores (or None) and any ``extra`` sections (e.g. ``efficiency``)."""
+    the baseline's and the chance level's scores (or None), the instance metrics of the model and of the
+    baseline (:mod:`pdmcli.eval.instance`; or None) and any ``extra`` sections (e.g. ``efficiency``)."""
     summary = summarize(rows)
     rec: dict[str, Any] = {"split": split, "settings": dict(settings), "n_objects": len(rows),
                            "n_scored": summary.overall.n, "n_failed": summary.overall.n_failed,
                            **summary_to_record(summary),
                            "failed": [{"uid": r.uid, "category": r.category, "status": r.status}
                                       for r in rows if not r.ok]}
+    rec["instance"] = dict(instance) if instance else None
     if baseline_rows:
         rec["baseline"] = {"name": BASELINE_NAME, "medoids": dict(medoids or {}),
-                           **summary_to_record(summarize(baseline_rows))}
+                           **summary_to_record(summarize(baseline_rows)),
+                           "instance": dict(baseline_instance) if baseline_instance else None}
     else:
         rec["baseline"] = None
     rec["chance"] = ({"name": CHANCE_NAME, **summary_to_record(summarize(chance_rows))} if chance_rows
@@ -129,15 +178,131 @@ def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
             cells.update(_cells(metrics, split))
         rows.append((name, cells))
     if baseline_from is not None and runs:
-        for key, name in (("baseline", BASELINE_NAME), ("chance", CHANCE_NAME)):
+        for key, name in (("baseline", BASELINE_NAME), ("between", BETWEEN_NAME), ("chance", CHANCE_NAME)):
             cells = {}
             for split, metrics in runs[baseline_from][1].items():
-                if metrics.get(key):
+                if key == "between":   # a reference row: shown with the others (eval.baseline)
+                    if metrics.get("baseline"):
+                        cells.update(between_cells(metrics, split))
+                elif metrics.get(key):
                     cells.update(_cells(metrics[key], split))
             if cells:
                 rows.append((name, cells))
     columns = [(c, s) for c in sorted(cats) for s in splits] + [("mean", s) for s in splits]
     return PaperTable(columns, rows)
+
+
+#: the row name of the between-instances reference (another test object's true shape, same category).
+BETWEEN_NAME = "another test object (its true shape)"
+#: the row name of the chance level of the instance table.
+CHANCE_LEVEL_NAME = "chance level"
+
+
+def between_cells(metrics: Mapping[str, Any], split: str) -> dict[tuple[str, str], tuple[float, float]]:
+    """The between-instances CD of a metrics.json's instance section as paper-table cells (no F1)."""
+    inst = metrics.get("instance") or {}
+    out = {(c, split): (_f(g.get("between_cd")), math.nan) for c, g in (inst.get("per_category") or {}).items()}
+    if inst.get("class_mean"):
+        out[("mean", split)] = (_f(inst["class_mean"].get("between_cd")), math.nan)
+    return out
+
+
+@dataclass
+class InstanceTable:
+    """Identification and own/other CD as data, laid out like :class:`PaperTable`: columns (category,
+    split) then ("mean", split); rows (name, cells) with cells[col] = (identification, own/other ratio)."""
+
+    columns: list[tuple[str, str]]
+    rows: list[tuple[str, dict[tuple[str, str], tuple[float, float]]]]
+
+
+def _instance_cells(section: Mapping[str, Any] | None, split: str) -> dict[tuple[str, str], tuple[float, float]]:
+    section = section or {}
+    out = {(c, split): (_f(g.get("identification")), _f(g.get("ratio")))
+           for c, g in (section.get("per_category") or {}).items()}
+    if section.get("class_mean"):
+        out[("mean", split)] = (_f(section["class_mean"].get("identification")),
+                                _f(section["class_mean"].get("ratio")))
+    return out
+
+
+def instance_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
+                   baseline_from: int | None = 0) -> InstanceTable | None:
+    """The instance metrics of ``runs`` ([(row name, {split: metrics.json})], as :func:`paper_table`), with
+    the mean-shape row and the chance level (identification 1/n, own/other 1) from ``runs[baseline_from]``;
+    None when no run has instance metrics."""
+    splits: list[str] = []
+    cats: set[str] = set()
+    rows = []
+    for name, by_split in runs:
+        cells: dict[tuple[str, str], tuple[float, float]] = {}
+        for split, metrics in by_split.items():
+            if not metrics.get("instance"):
+                continue
+            if split not in splits:
+                splits.append(split)
+            cats |= set((metrics["instance"].get("per_category") or {}))
+            cells.update(_instance_cells(metrics["instance"], split))
+        if cells:
+            rows.append((name, cells))
+    if not rows:
+        return None
+    if baseline_from is not None and runs:
+        base, chance = {}, {}
+        for split, metrics in runs[baseline_from][1].items():
+            base.update(_instance_cells((metrics.get("baseline") or {}).get("instance"), split))
+            chance.update({col: (v[0], 1.0) for col, v in _instance_cells(
+                {"per_category": {c: {"identification": g.get("chance")} for c, g in
+                                  ((metrics.get("instance") or {}).get("per_category") or {}).items()},
+                 "class_mean": {"identification": ((metrics.get("instance") or {}).get("class_mean") or {})
+                                .get("chance")}}, split).items()})
+        if base:
+            rows.append((BASELINE_NAME, base))
+        if chance:
+            rows.append((CHANCE_LEVEL_NAME, chance))
+    columns = [(c, s) for c in sorted(cats) for s in splits] + [("mean", s) for s in splits]
+    return InstanceTable(columns, rows)
+
+
+def instance_table_md(table: InstanceTable) -> str:
+    """Markdown: ``method | chair 10% identified↑ | chair 10% own/other↓ | ...``."""
+    head = ["method"] + [f"{c} {split_label(s)} {m}" for c, s in table.columns
+                         for m in ("identified↑", "own/other↓")]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
+    for name, cells in table.rows:
+        vals = []
+        for col in table.columns:
+            ident, ratio = cells.get(col, (math.nan, math.nan))
+            vals += [fmt_pct(ident), fmt_ratio(ratio)]
+        lines.append("| " + " | ".join([_md_escape(name)] + vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def instance_table_rich(table: InstanceTable, title: str = "Does each reconstruction follow its photo?"):
+    """A rich Table of the same numbers, transposed for a terminal: a row per (category, split), one column
+    per method holding ``identified own/other``."""
+    from rich.table import Table
+
+    t = Table(title=title, header_style="bold")
+    t.add_column("category", no_wrap=True)
+    t.add_column("split", no_wrap=True)
+    for name, _ in table.rows:
+        dim = "dim" if name in (BASELINE_NAME, CHANCE_LEVEL_NAME) else None
+        t.add_column(f"{name}\nident. own/other", justify="right", style=dim)
+    for col in table.columns:
+        c, s = col
+        vals = []
+        for _, cells in table.rows:
+            ident, ratio = cells.get(col, (math.nan, math.nan))
+            vals.append(f"{fmt_pct(ident)} {fmt_ratio(ratio)}")
+        t.add_row(c, split_label(s), *vals, end_section=c == "mean")
+    return t
+
+
+INSTANCE_NOTE = ("identified: share of test objects whose own reconstruction is nearer (CD) to their ground "
+                 "truth than every other test object's reconstruction of their category (chance 1/n); "
+                 "own/other: their mean CD to the own ground truth over the mean CD to the other objects' "
+                 "(1 = the photo is ignored)")
 
 
 def paper_table_md(table: PaperTable) -> str:
@@ -162,7 +327,7 @@ def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
     t.add_column("category", no_wrap=True)
     t.add_column("split", no_wrap=True)
     for name, _ in table.rows:
-        dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME) else None
+        dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME, BETWEEN_NAME) else None
         t.add_column(f"{name}\nCD↓", justify="right", style=dim)
         t.add_column(f"{name}\nF1↑", justify="right", style=dim)
     for col in table.columns:
@@ -179,24 +344,32 @@ def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
 def category_table_md(metrics: Mapping[str, Any]) -> str:
     """Markdown of one split's metrics.json: a row per category, the mean row and the all-objects row."""
     base = metrics.get("baseline") or {}
+    inst = metrics.get("instance") or {}
     head = ["category", "scored", "failed", "CD↓", "F1↑", "precision", "recall"]
     if base:
         head += ["baseline CD↓", "baseline F1↑"]
+    if inst:
+        head += ["identified↑", "chance", "own/other CD↓", "between instances CD"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
 
-    def line(label: str, g: Mapping | None, b: Mapping | None) -> str:
+    def line(label: str, g: Mapping | None, b: Mapping | None, i: Mapping | None) -> str:
         g = g or {}
         vals = [str(g.get("n", 0)), str(g.get("n_failed", 0)), fmt_cd(_f(g.get("cd"))), fmt_f1(_f(g.get("f1"))),
                 fmt_f1(_f(g.get("precision"))), fmt_f1(_f(g.get("recall")))]
         if base:
             b = b or {}
             vals += [fmt_cd(_f(b.get("cd"))), fmt_f1(_f(b.get("f1")))]
+        if inst:
+            i = i or {}
+            vals += [fmt_pct(_f(i.get("identification"))), fmt_pct(_f(i.get("chance"))),
+                     fmt_ratio(_f(i.get("ratio"))), fmt_cd(_f(i.get("between_cd")))]
         return "| " + " | ".join([_md_escape(label)] + vals) + " |"
 
     for cat, g in metrics.get("per_category", {}).items():
-        lines.append(line(cat, g, base.get("per_category", {}).get(cat)))
-    lines.append(line("**mean** (of categories)", metrics.get("class_mean"), base.get("class_mean")))
-    lines.append(line("all objects", metrics.get("mean"), base.get("mean")))
+        lines.append(line(cat, g, base.get("per_category", {}).get(cat), inst.get("per_category", {}).get(cat)))
+    lines.append(line("**mean** (of categories)", metrics.get("class_mean"), base.get("class_mean"),
+                      inst.get("class_mean")))
+    lines.append(line("all objects", metrics.get("mean"), base.get("mean"), None))
     return "\n".join(lines) + "\n"
 
 
@@ -210,6 +383,10 @@ def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") ->
              f"{metrics.get('n_scored', 0)} of {metrics.get('n_objects', 0)} objects scored.\n",
              paper_table_md(paper_table([(run_name, {split: metrics})])), "## Per category\n",
              category_table_md(metrics)]
+    if metrics.get("instance"):
+        parts.append(f"Instance metrics over the first {_n_instance(metrics)} scored test objects per category: "
+                     f"{INSTANCE_NOTE}. *between instances*: the mean CD of another test object's true shape "
+                     "(cut to the model's point count) to an object's ground truth.\n")
     base = metrics.get("baseline")
     if base:
         meds = ", ".join(f"{_md_escape(c)}: `{_md_escape(u)}`" for c, u in base.get("medoids", {}).items())
@@ -241,7 +418,12 @@ def sets_table_md(records: Mapping[str, Mapping[str, Any]], *, run_name: str, sp
     parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}, {what}\n",
              f"CD x{st.get('cd_scale', 1000):g}; F1 with squared NN distance < {st.get('threshold', 0.01):g}; "
              f"clouds mean-centred: {st.get('center', True)}. Each set's detail is in `<set>/table.md`.\n",
-             paper_table_md(paper_table([(n, {split: m}) for n, m in records.items()])), "## Sets\n"]
+             paper_table_md(paper_table([(set_label(n, m), {split: m}) for n, m in records.items()]))]
+    inst = instance_table([(set_label(n, m), {split: m}) for n, m in records.items() if not m.get("mesh")])
+    if inst is not None:
+        parts += ["## Does each reconstruction follow its photo?\n", instance_table_md(inst),
+                  f"{INSTANCE_NOTE}.\n"]
+    parts.append("## Sets\n")
     for n, m in records.items():
         eff = m.get("efficiency") or {}
         how = ", ".join(str(x) for x in (eff.get("sampler"), f"NFE {eff['nfe_per_sample']:g}"
@@ -299,20 +481,26 @@ def category_table_rich(metrics: Mapping[str, Any], title: str = ""):
     from rich.table import Table
 
     base = metrics.get("baseline") or {}
+    inst = metrics.get("instance") or {}
     t = Table(title=title or f"split {metrics.get('split', '?')}", header_style="bold")
-    for col in ["category", "scored", "failed", "CD↓", "F1↑"] + (["baseline CD↓", "baseline F1↑"] if base else []):
+    for col in ["category", "scored", "failed", "CD↓", "F1↑"] + (["baseline CD↓", "baseline F1↑"] if base else []) \
+            + (["identified↑ (chance)", "own/other↓"] if inst else []):
         t.add_column(col, justify="left" if col == "category" else "right")
 
-    def add(label: str, g: Mapping | None, b: Mapping | None, **kw: Any) -> None:
+    def add(label: str, g: Mapping | None, b: Mapping | None, i: Mapping | None, **kw: Any) -> None:
         g = g or {}
         vals = [str(g.get("n", 0)), str(g.get("n_failed", 0)), fmt_cd(_f(g.get("cd"))), fmt_f1(_f(g.get("f1")))]
         if base:
             vals += [fmt_cd(_f((b or {}).get("cd"))), fmt_f1(_f((b or {}).get("f1")))]
+        if inst:
+            i = i or {}
+            vals += [f"{fmt_pct(_f(i.get('identification')))} ({fmt_pct(_f(i.get('chance')))})",
+                     fmt_ratio(_f(i.get("ratio")))]
         t.add_row(label, *vals, **kw)
 
     for cat, g in metrics.get("per_category", {}).items():
-        add(cat, g, base.get("per_category", {}).get(cat))
-    add("mean", metrics.get("class_mean"), base.get("class_mean"), style="bold")
+        add(cat, g, base.get("per_category", {}).get(cat), inst.get("per_category", {}).get(cat))
+    add("mean", metrics.get("class_mean"), base.get("class_mean"), inst.get("class_mean"), style="bold")
     return t
 
 

@@ -26,9 +26,12 @@ class Condition(NamedTuple):
 
     images: (B, 3, H, W) in [0, 1]. features: (B, C, H, W) from ``PDM.encode_image`` or None (then the model
     encodes ``images`` itself). camera: B cameras of the (H, W) image. mask: (B, 1, H, W) in {0, 1} or None.
-    category: (B,) int64 or None. distance: (B, 1, H, W) the mask's normalised distance transform from
-    :func:`mask_distance`, or None (then it is computed from ``mask`` on every call; a sampler fills it once).
-    The prior needs only ``category`` (or no Condition at all).
+    category: (B,) int64 or None; a value of -1 withholds the category of that sample (its embedding is zero,
+    as in training with ``train.category_drop``). distance: (B, 1, H, W) the mask's normalised distance
+    transform from :func:`mask_distance`, or None (then it is computed from ``mask`` on every call; a sampler
+    fills it once). keep_image: (B,) bool or None (all kept): False withholds that sample's image, i.e. every
+    projected channel is zero, as in training with ``train.image_drop`` (the unconditional branch of image
+    guidance, and the "image withheld" reference). The prior needs only ``category`` (or no Condition at all).
     """
 
     images: torch.Tensor | None = None
@@ -37,6 +40,7 @@ class Condition(NamedTuple):
     mask: torch.Tensor | None = None
     category: torch.Tensor | None = None
     distance: torch.Tensor | None = None
+    keep_image: torch.Tensor | None = None
 
 
 def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:

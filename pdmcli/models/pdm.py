@@ -76,7 +76,8 @@ class PDM(nn.Module):
         """x_t (B, N, 3) noisy points, t (B,) int64 timesteps, cond -> predicted noise eps (B, N, 3).
 
         For an image-conditioned model ``cond`` needs images and camera (and mask when the config uses it);
-        ``cond.features`` from :meth:`encode_image` is used when given, else the images are encoded here.
+        ``cond.features`` from :meth:`encode_image` is used when given, else the images are encoded here;
+        ``cond.keep_image`` False and ``cond.category`` -1 withhold a sample's image / category.
         The prior ignores everything in ``cond`` but ``category``.
         """
         if x_t.ndim != 3 or x_t.shape[-1] != 3:
@@ -88,17 +89,27 @@ class PDM(nn.Module):
         if self.category_embed is not None:
             if cond is None or cond.category is None:
                 raise ValueError("PDM: num_categories > 0 needs Condition.category (B,)")
-            temb = temb + self.category_embed(cond.category.to(x_t.device))
+            category = cond.category.to(x_t.device)
+            # -1 withholds a sample's category (train.category_drop): a zero embedding, the "no label" input.
+            known = (category >= 0).to(temb.dtype)[:, None]
+            temb = temb + self.category_embed(category.clamp_min(0)) * known
 
         if self.conditional:
             if cond is None or cond.images is None or cond.camera is None:
                 raise ValueError("PDM: an image-conditioned model needs a Condition with images and camera")
+            keep = None if cond.keep_image is None else cond.keep_image.to(x_t.device, torch.bool)
+            if keep is not None and keep.shape != (batch,):
+                raise ValueError(f"PDM: Condition.keep_image must be (B,) = ({batch},), got {tuple(keep.shape)}")
             if self.image_embed is not None:
-                temb = temb + self.image_embed(cond.images, cond.mask if self.cfg.use_mask else None)
+                code = self.image_embed(cond.images, cond.mask if self.cfg.use_mask else None)
+                temb = temb + (code if keep is None else code * keep[:, None].to(code.dtype))
             features = cond.features
             if features is None and self.encoder.out_channels > 0:
                 features = self.encode_image(cond.images)
             x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features), cond.camera)
+            if keep is not None:
+                # A withheld image: every projected channel zero, as if no point were visible.
+                x_f = torch.cat([x_f[..., :3], x_f[..., 3:] * keep[:, None, None].to(x_f.dtype)], dim=-1)
         else:
             x_f = x_t
 

@@ -61,6 +61,33 @@ def draw_training_noise(points: torch.Tensor, positions: Sequence[int], step: in
     return NoisedBatch(x0.float(), torch.cat(ts).to(dev), torch.stack(eps).to(dev))
 
 
+class ConditionDrops(NamedTuple):
+    """Which samples of a training batch keep their image and their category. keep_image, keep_category: (B,)
+    bool (on the batch's device)."""
+
+    keep_image: torch.Tensor
+    keep_category: torch.Tensor
+
+
+def draw_condition_drops(positions: Sequence[int], step: int, seed: int, image_drop: float,
+                         category_drop: float, device: torch.device | str = "cpu") -> ConditionDrops | None:
+    """Per sample, withhold the image with probability ``image_drop`` and the category with probability
+    ``category_drop`` (independently): the unconditional branch that image guidance needs, and a model that
+    does not need the label. None when both rates are 0 (nothing is drawn, the batch is used as is).
+
+    Drawn from their own stream, seeded by (seed, step, position) like :func:`draw_training_noise`, so the
+    noise, timesteps and point subsets are the same with and without drops, and a resumed run draws the same."""
+    if not image_drop and not category_drop:
+        return None
+    img, cat = [], []
+    for pos in positions:
+        g = torch.Generator().manual_seed(derive_seed("drop", seed, step, int(pos)))
+        u = torch.rand(2, generator=g)
+        img.append(bool(u[0] >= image_drop))
+        cat.append(bool(u[1] >= category_drop))
+    return ConditionDrops(torch.tensor(img, device=device), torch.tensor(cat, device=device))
+
+
 def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
     """Move a collated batch's tensors (and its Camera) to ``device``."""
     out: dict[str, Any] = {}
@@ -75,14 +102,17 @@ def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
 
 
 def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_category: bool,
-                         features: torch.Tensor | None = None) -> Any:
+                         features: torch.Tensor | None = None, drops: ConditionDrops | None = None) -> Any:
     """The model's ``Condition`` for a collated batch (already on the model's device).
 
     conditioning ``image``: images (B,3,H,W), features (from ``model.encode_image``, or None to be filled),
     camera, mask (B,1,H,W), category (B,) when ``use_category``. ``none`` (the prior): None, or a Condition with
-    only ``category`` when ``use_category``.
+    only ``category`` when ``use_category``. drops: samples whose image (``keep_image`` False) or category
+    (set to -1) is withheld (:func:`draw_condition_drops`).
     """
     category = batch.get("category") if use_category else None
+    if category is not None and drops is not None:
+        category = torch.where(drops.keep_category, category, torch.full_like(category, -1))
     if conditioning == "none" and category is None:
         return None
     from ..models.conditioning import Condition
@@ -90,4 +120,4 @@ def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_cat
     if conditioning == "none":
         return Condition(images=None, features=None, camera=None, mask=None, category=category)
     return Condition(images=batch["image"], features=features, camera=batch["camera"], mask=batch.get("mask"),
-                     category=category)
+                     category=category, keep_image=None if drops is None else drops.keep_image)

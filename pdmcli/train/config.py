@@ -58,6 +58,12 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_last: int = 3
     num_workers: int | Literal["auto"] = "auto"
+    # Conditioning dropout of the image-conditioned model (per sample, independent, seeded like the noise):
+    # image_drop withholds the image (every projected channel zero), which trains the unconditional branch
+    # that image guidance (sample.guidance) needs; category_drop withholds the category embedding, so the
+    # model must be able to tell the category from the photo. 0 = never (the reference).
+    image_drop: float = 0.0
+    category_drop: float = 0.0
     compile: bool = False
     feature_cache_mb: int = 1024
 
@@ -91,6 +97,10 @@ class TrainConfig:
             raise ValueError(f"train.ema_decay must be in [0, 1) (0 = no EMA), got {self.ema_decay}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"train.val_fraction must be in [0, 1), got {self.val_fraction}")
+        for name in ("image_drop", "category_drop"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < 1:
+                raise ValueError(f"train.{name} must be a rate in [0, 1) (0 = never), got {value!r}")
 
     def resolved_steps(self, percent: float) -> int:
         """Total optimiser steps for a split of ``percent`` % of the training set (see the module docstring)."""

@@ -15,7 +15,8 @@ class TrainedModel(NamedTuple):
     """model: the network in eval mode (EMA weights when the run kept an EMA). arch: its ModelConfig.
     diffusion: the DiffusionConfig it was trained with. kind: "recon" or "prior". categories: the training
     data's category names (index = category id). step: training steps done. path: the checkpoint file.
-    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown)."""
+    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown).
+    image_drop: the rate at which training withheld the image (``train.image_drop``; 0 for older checkpoints)."""
 
     model: torch.nn.Module
     arch: Any
@@ -25,6 +26,7 @@ class TrainedModel(NamedTuple):
     step: int
     path: Path
     normalization: dict | None = None
+    image_drop: float = 0.0     # train.image_drop it was trained with (> 0: it knows a withheld image)
 
 
 def load_trained(source: str | Path, device: torch.device | str = "cpu",
@@ -68,8 +70,10 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
         raise CheckpointError(f"checkpoint {path} does not fit its own architecture "
                               f"({str(err).splitlines()[0][:120]}); retrain or use another checkpoint") from None
     model.to(device).eval()
+    train_cfg = (state.get("config") or {}).get("train") if isinstance(state.get("config"), dict) else None
+    image_drop = float((train_cfg or {}).get("image_drop") or 0.0) if isinstance(train_cfg, dict) else 0.0
     return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
-                        int(state["step"]), Path(path), state.get("normalization"))
+                        int(state["step"]), Path(path), state.get("normalization"), image_drop)
 
 
 class SamplingModels(NamedTuple):

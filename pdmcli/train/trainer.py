@@ -45,7 +45,7 @@ from ..console import UI
 from ..diffusion.schedulers import DDPMScheduler
 from ..diffusion.seeding import derive_seed
 from ..rundir import ModelDir
-from .batches import batch_to, condition_from_batch, draw_training_noise
+from .batches import ConditionDrops, batch_to, condition_from_batch, draw_condition_drops, draw_training_noise
 from .config import TrainConfig
 from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
 from .distributed import DistInfo, all_reduce_sum, wrap
@@ -78,10 +78,11 @@ class DenoisingObjective(nn.Module):
         self.conditioning, self.use_category = conditioning, use_category
         self.feature_cache = feature_cache   # a frozen encoder's per-image features (None: encode every call)
 
-    def forward(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+    def forward(self, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, batch: dict[str, Any],
+                drops: ConditionDrops | None = None) -> torch.Tensor:
         features = encode_batch_images(self.model, batch, self.feature_cache) if self.conditioning == "image" else None
         cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category,
-                                    features=features)
+                                    features=features, drops=drops)
         x_t = self.scheduler.add_noise(x0, noise, t)
         out = self.model(x_t, t, cond)
         return (out.float() - self.scheduler.training_target(x0, noise, t)).pow(2).mean()
@@ -312,12 +313,14 @@ class Trainer:
                 batch = batch_to(batch, self.device)
                 nb = draw_training_noise(batch["points"], mb.positions, mb.step, self.seed,
                                          self.scheduler.num_train_steps, self.num_points)
+                drops = draw_condition_drops(mb.positions, mb.step, self.seed, cfg.image_drop, cfg.category_drop,
+                                             self.device) if self.conditioning == "image" else None
                 last_micro = mb.accum == cfg.grad_accum - 1
                 sync = contextlib.nullcontext() if last_micro or not self.dist.enabled else self.objective.no_sync()
                 with sync:
                     with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
                                         enabled=self.amp_dtype is not None):
-                        loss = self.objective(nb.x0, nb.t, nb.noise, batch)
+                        loss = self.objective(nb.x0, nb.t, nb.noise, batch, drops)
                     scaled = loss / cfg.grad_accum
                     (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
                 step_loss = step_loss + loss.detach().double() / cfg.grad_accum

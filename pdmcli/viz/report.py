@@ -59,26 +59,36 @@ def metrics_table_html(metrics: Mapping[str, Any]) -> str:
     """Per-category table of a split's metrics.json (CD↓, F1↑, and those of the mean-shape baseline and of
     chance, when present)."""
     e = html.escape
+    from ..eval.tables import fmt_pct, fmt_ratio
+
     base = metrics.get("baseline") or {}
     chance = metrics.get("chance") or {}
+    inst = metrics.get("instance") or {}
     head = (["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else [])
-            + (["chance CD↓", "chance F1↑"] if chance else []))
+            + (["chance CD↓", "chance F1↑"] if chance else [])
+            + (["identified↑ (chance)", "own/other CD↓", "between instances CD"] if inst else []))
     out = ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
 
-    def row(label: str, g: Mapping | None, b: Mapping | None, c: Mapping | None, cls: str = "") -> str:
+    def row(label: str, g: Mapping | None, b: Mapping | None, c: Mapping | None, i: Mapping | None,
+            cls: str = "") -> str:
         g = g or {}
         cells = [e(label), e(str(g.get("n", 0))), e(str(g.get("n_failed", 0))), _num(g.get("cd"), 2),
                  _num(g.get("f1"), 3)]
         for section, values in ((base, b), (chance, c)):
             if section:
                 cells += [_num((values or {}).get("cd"), 2), _num((values or {}).get("f1"), 3)]
+        if inst:
+            i = i or {}
+            cells += [e(f"{fmt_pct(i.get('identification'))} ({fmt_pct(i.get('chance'))})"),
+                      e(fmt_ratio(i.get("ratio"))), _num(i.get("between_cd"), 2)]
         attr = f' class="{cls}"' if cls else ""
         return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
 
     for cat, g in metrics.get("per_category", {}).items():
-        out.append(row(str(cat), g, base.get("per_category", {}).get(cat), chance.get("per_category", {}).get(cat)))
+        out.append(row(str(cat), g, base.get("per_category", {}).get(cat), chance.get("per_category", {}).get(cat),
+                       (inst.get("per_category") or {}).get(cat)))
     out.append(row("mean (of categories)", metrics.get("class_mean"), base.get("class_mean"),
-                   chance.get("class_mean"), "mean"))
+                   chance.get("class_mean"), inst.get("class_mean"), "mean"))
     out.append("</table>")
     return "\n".join(out)
 
@@ -98,12 +108,27 @@ def sets_table_html(sets: Mapping[str, Mapping[str, Any]]) -> str:
         attr = f' class="{cls}"' if cls else ""
         return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
 
-    out += [row(str(n), m) for n, m in sets.items()]
+    from ..eval.tables import BASELINE_NAME, CHANCE_LEVEL_NAME, fmt_pct, fmt_ratio, instance_table, set_label
+
+    out += [row(set_label(str(n), m), m) for n, m in sets.items()]
     for key, label in (("baseline", "mean shape"), ("chance", "chance")):
         ref = next((m[key] for m in sets.values() if m.get(key)), None)
         if ref:
             out.append(row(label, ref, "baseline"))
     out.append("</table>")
+    inst = instance_table([(set_label(str(n), m), {str(m.get("split", "")): m}) for n, m in sets.items()
+                           if not m.get("mesh")])
+    if inst is not None:
+        # Does each reconstruction follow its photo: identification and own/other CD per set.
+        out += ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in
+                                              ["identified↑ / own/other CD↓"] + [c for c, _ in inst.columns])
+                + "</tr>"]
+        for name, cells in inst.rows:
+            vals = [e(f"{fmt_pct(cells.get(col, (None, None))[0])} / {fmt_ratio(cells.get(col, (None, None))[1])}")
+                    for col in inst.columns]
+            cls = ' class="baseline"' if name in (BASELINE_NAME, CHANCE_LEVEL_NAME) else ""
+            out.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in [e(name)] + vals) + "</tr>")
+        out.append("</table>")
     return "\n".join(out)
 
 
