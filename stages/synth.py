@@ -9,7 +9,7 @@ with other parameters into the same OUT is refused. All the work is :func:`pdmcl
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Optional
 
 import typer
 
@@ -39,15 +39,21 @@ class SynthCommand:
                         "--per-category", "-n", help="R2N2 objects or Pix3D photos per category.")] = 20,
                     seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same bytes).")] = 0,
                     views: Annotated[int, typer.Option("--views", help="R2N2 renders per object (1-24).")] = 24,
-                    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1) -> None:
+                    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
+                    test_per_category: Annotated[Optional[int], typer.Option(
+                        "--test-per-category", help="R2N2: this many test objects per category (default: the "
+                                                    "80/20 rule's 20 %).")] = None) -> None:
             ui = get_ui(ctx)
             from pdmcli.stage import check_count
 
             check_count("--per-category", per_category, example="--per-category 20")
             check_count("--views", views, example="--views 24")
             check_count("--workers", workers, example="--workers 2")
+            if test_per_category is not None:
+                check_count("--test-per-category", test_per_category, example="--test-per-category 20")
             self._synthesize({"out": str(out), "format": fmt, "categories": categories.split(","),
-                              "per_category": per_category, "seed": seed, "views": views, "workers": workers}, ui)
+                              "per_category": per_category, "seed": seed, "views": views, "workers": workers,
+                              "test_per_category": test_per_category}, ui)
 
         return command
 
@@ -63,7 +69,7 @@ class SynthCommand:
             report = synthesize(params["out"], fmt=params["format"], categories=params["categories"],
                                 per_category=int(params["per_category"]), seed=int(params["seed"]),
                                 views=int(params.get("views", 24)), workers=int(params.get("workers", 1)),
-                                progress=progress)
+                                progress=progress, test_per_category=params.get("test_per_category"))
         ui.info(f"{report.fmt}: {report.objects} {'objects' if report.fmt == 'r2n2' else 'photos'} in "
                 f"{report.out_dir} ({report.written} {unit} written, {report.skipped} already there, "
                 f"{report.seconds:.1f} s); index {report.index}")

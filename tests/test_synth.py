@@ -189,6 +189,23 @@ def test_r2n2_24_views_by_default_and_bad_arguments(tmp_path):
             synthesize(tmp_path / "bad", **{"fmt": "r2n2", "categories": ["chair"], "per_category": 1, **kwargs})
 
 
+def test_r2n2_test_per_category_fixes_the_test_split(tmp_path):
+    import json
+
+    synthesize(tmp_path / "s", fmt="r2n2", categories=["car"], per_category=7, seed=0, views=1,
+               test_per_category=2)
+    split = json.loads((tmp_path / "s" / "splits" / "r2n2_split.json").read_text())
+    (ids,) = split.values()
+    assert len(ids["train"]) == 5 and len(ids["test"]) == 2
+    assert ids["test"] == sorted(ids["train"] + ids["test"])[-2:]          # the last sorted ids
+    assert len(list((tmp_path / "s" / "ShapeNetCore.v2.PC15k").glob("*/test/*.npy"))) == 2
+    with pytest.raises(UserError, match="test_per_category"):             # same directory, other split
+        synthesize(tmp_path / "s", fmt="r2n2", categories=["car"], per_category=7, seed=0, views=1)
+    for n in (0, 7):
+        with pytest.raises(UserError, match="--test-per-category"):
+            synthesize(tmp_path / "bad", fmt="r2n2", categories=["car"], per_category=7, test_per_category=n)
+
+
 @pytest.mark.slow  # worker processes (quick lane: pytest -m "not slow")
 def test_r2n2_is_deterministic_across_runs_and_workers(r2n2_root, tmp_path):
     again = tmp_path / "again"

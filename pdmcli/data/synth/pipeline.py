@@ -129,7 +129,7 @@ def _check_args(fmt: str, categories: Sequence[str], per_category: int, seed: in
 
 
 def _plan(out_dir: Path, fmt: str, cats: tuple[str, ...], per_category: int, seed: int,
-          views: int) -> list[dict[str, Any]]:
+          views: int, test_per_category: int | None = None) -> list[dict[str, Any]]:
     from . import pix3d_writer, r2n2_writer
     from .shapes import CATEGORY_SYNSETS
 
@@ -138,7 +138,7 @@ def _plan(out_dir: Path, fmt: str, cats: tuple[str, ...], per_category: int, see
         synset = CATEGORY_SYNSETS[cat]
         if fmt == "r2n2":
             ids = [r2n2_writer.object_id(seed, cat, i) for i in range(per_category)]
-            train = set(r2n2_writer.split_ids(ids)["train"])
+            train = set(r2n2_writer.split_ids(ids, test_per_category)["train"])
             for i, oid in enumerate(ids):
                 jobs.append({"fmt": fmt, "category": cat, "synset": synset, "index": i, "key": oid, "seed": seed,
                              "views": views, "split": "train" if oid in train else "test"})
@@ -166,9 +166,12 @@ def _check_manifest(out_dir: Path, params: dict[str, Any]) -> None:
         old = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as err:
         raise DataError(f"{path}: unreadable synth manifest ({err}); delete the directory and rerun") from err
-    old_params = {k: old.get(k) for k in params}
-    if old_params != params:
-        diff = ", ".join(f"{k}={old_params[k]!r} (now {params[k]!r})" for k in params if old_params[k] != params[k])
+    keys = list(params) + [k for k in ("test_per_category",) if k not in params]   # optional: absent = default
+    old_params = {k: old.get(k) for k in keys}
+    new_params = {k: params.get(k) for k in keys}
+    if old_params != new_params:
+        diff = ", ".join(f"{k}={old_params[k]!r} (now {new_params[k]!r})" for k in keys
+                         if old_params[k] != new_params[k])
         raise UserError(f"{out_dir}: holds a synthetic dataset made with {diff}; choose another output "
                         "directory or rerun with the same parameters")
 
@@ -176,19 +179,28 @@ def _check_manifest(out_dir: Path, params: dict[str, Any]) -> None:
 # ------------------------------------------------------------------------------------------ entry point
 def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequence[str] = ("chair",),
                per_category: int = 10, seed: int = 0, views: int = 24, workers: int = 1,
-               progress: Callable[[int, int], None] | None = None) -> SynthReport:
+               progress: Callable[[int, int], None] | None = None,
+               test_per_category: int | None = None) -> SynthReport:
     """Generate a synthetic dataset in the R2N2 or the Pix3D layout. See :mod:`pdmcli.data.synth`."""
     t0 = time.perf_counter()
     cats = _check_args(fmt, categories, per_category, seed, views, workers)
+    if test_per_category is not None:
+        if fmt != "r2n2":
+            raise UserError("--test-per-category sets the R2N2 split; Pix3D's split is the 80/20 rule in json order")
+        if not 1 <= test_per_category < per_category:
+            raise UserError(f"--test-per-category {test_per_category}: must be at least 1 and below "
+                            f"--per-category {per_category}")
     out = Path(out_dir)
     params = {"format": fmt, "categories": list(cats), "per_category": per_category, "seed": seed,
               "views": views if fmt == "r2n2" else None}
+    if test_per_category is not None:    # absent for the default 80/20 split (older manifests have none)
+        params["test_per_category"] = int(test_per_category)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory; choose another output directory")
     _check_manifest(out, params)
     atomic.write_json(out / MANIFEST, {**params, "generator": "pdm synth", "complete": False})
 
-    jobs = _plan(out, fmt, cats, per_category, seed, views)
+    jobs = _plan(out, fmt, cats, per_category, seed, views, test_per_category)
     todo = [j for j in jobs if not Path(j["marker"]).exists()]
     total, done = len(jobs), len(jobs) - len(todo)
     if progress is not None:
@@ -209,13 +221,14 @@ def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequen
                     progress(done, total)
 
     records = [json.loads(Path(j["marker"]).read_text(encoding="utf-8")) for j in jobs]
-    index = _write_index(out, fmt, cats, records)
+    index = _write_index(out, fmt, cats, records, test_per_category)
     objects = sum(len(r["entries"]) for r in records) if fmt == "pix3d" else len(records)
     atomic.write_json(out / MANIFEST, {**params, "generator": "pdm synth", "complete": True, "objects": objects})
     return SynthReport(out, fmt, cats, objects, len(todo), len(jobs) - len(todo), time.perf_counter() - t0, index)
 
 
-def _write_index(out: Path, fmt: str, cats: tuple[str, ...], records: list[dict[str, Any]]) -> Path:
+def _write_index(out: Path, fmt: str, cats: tuple[str, ...], records: list[dict[str, Any]],
+                 test_per_category: int | None = None) -> Path:
     from . import r2n2_writer
     from .shapes import CATEGORY_SYNSETS
 
@@ -223,7 +236,7 @@ def _write_index(out: Path, fmt: str, cats: tuple[str, ...], records: list[dict[
         ids: dict[str, list[str]] = {CATEGORY_SYNSETS[c]: [] for c in cats}
         for r in records:
             ids[r["synset"]].append(r["id"])
-        r2n2_writer.write_index(out, ids, {CATEGORY_SYNSETS[c]: c for c in cats})
+        r2n2_writer.write_index(out, ids, {CATEGORY_SYNSETS[c]: c for c in cats}, test_per_category)
         return out / "splits" / "r2n2_split.json"
     entries = sorted((e for r in records for e in r["entries"]),
                      key=lambda e: (cats.index(e["category"]), e["img"]))

@@ -150,15 +150,17 @@ def write_object(root: Path, *, category: str, synset: str, oid: str, split: str
             "faces": int(len(mesh.faces)), "parts": int(mesh.metadata.get("parts", 0))}
 
 
-def split_ids(ids: Sequence[str]) -> dict[str, list[str]]:
-    """The reference rule: sorted ids, first ``int(0.8 n)`` train, the rest test."""
+def split_ids(ids: Sequence[str], n_test: int | None = None) -> dict[str, list[str]]:
+    """The reference rule: sorted ids, first ``int(0.8 n)`` train, the rest test; with ``n_test``, the last
+    ``n_test`` sorted ids test (at least one id stays in train)."""
     ordered = sorted(ids)
-    n_train = int(len(ordered) * TRAIN_FRACTION)
+    n_train = int(len(ordered) * TRAIN_FRACTION) if n_test is None else max(1, len(ordered) - int(n_test))
     return {"train": ordered[:n_train], "test": ordered[n_train:]}
 
 
-def write_index(root: Path, ids_by_synset: dict[str, Sequence[str]], names: dict[str, str]) -> None:
+def write_index(root: Path, ids_by_synset: dict[str, Sequence[str]], names: dict[str, str],
+                n_test: int | None = None) -> None:
     """Write ``splits/r2n2_split.json`` and the taxonomy ``ShapeNet.json`` for the given synsets."""
     atomic.write_json(root / "splits" / "r2n2_split.json",
-                      {s: split_ids(ids) for s, ids in sorted(ids_by_synset.items())})
+                      {s: split_ids(ids, n_test) for s, ids in sorted(ids_by_synset.items())})
     atomic.write_json(root / "ShapeNet.json", {s: {"id": s, "name": names[s]} for s in sorted(ids_by_synset)})

@@ -359,7 +359,9 @@ def _trapezoid_wing(root_x: float, root_chord: float, tip_chord: float, span: fl
 
 def _airplane(rng: np.random.Generator) -> list[Part]:
     length = 1.0
-    r = rng.uniform(0.035, 0.075)
+    # jet airliner, a fighter with a swept delta wing, or a straight-winged light aircraft
+    kind = str(rng.choice(["airliner", "delta", "light"], p=[0.5, 0.25, 0.25]))
+    r = rng.uniform(0.03, 0.085) if kind == "airliner" else rng.uniform(0.03, 0.06)
     livery, accent = _pick(rng, "livery"), _pick(rng, "paint")
     nose, tail = length / 2, -length / 2
     parts: list[Part] = [(capsule([tail + r, 0, 0], [nose - r, 0, 0], r, 14), livery)]
@@ -367,12 +369,23 @@ def _airplane(rng: np.random.Generator) -> list[Part]:
         cone = trimesh.creation.cone(radius=r * 0.9, height=0.25, sections=16)
         cone.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], [-1, 0, 0]))
         parts.append((cone.apply_translation([tail + 0.2, r * 0.1, 0]), livery))
-    span = rng.uniform(0.35, 0.6)
-    root_chord = rng.uniform(0.15, 0.3)
-    tip_chord = root_chord * rng.uniform(0.25, 0.8)
-    sweep = math.radians(rng.uniform(0, 38))
-    wing_y = rng.choice([-0.6, 0.0, 0.6]) * r
-    wing_x = rng.uniform(-0.02, 0.12) + root_chord / 2
+    if kind == "delta":
+        span = rng.uniform(0.22, 0.38)
+        root_chord = rng.uniform(0.35, 0.55)
+        tip_chord = root_chord * rng.uniform(0.05, 0.25)
+        sweep = math.radians(rng.uniform(40, 60))
+    elif kind == "light":
+        span = rng.uniform(0.5, 0.8)
+        root_chord = rng.uniform(0.1, 0.18)
+        tip_chord = root_chord * rng.uniform(0.6, 1.0)
+        sweep = math.radians(rng.uniform(0, 8))
+    else:
+        span = rng.uniform(0.35, 0.65)
+        root_chord = rng.uniform(0.15, 0.3)
+        tip_chord = root_chord * rng.uniform(0.25, 0.8)
+        sweep = math.radians(rng.uniform(15, 40))
+    wing_y = (rng.choice([-0.6, 0.0, 0.6]) if kind != "light" else rng.choice([-0.7, 0.9])) * r
+    wing_x = (rng.uniform(-0.02, 0.12) if kind != "delta" else rng.uniform(-0.25, -0.1)) + root_chord / 2
     dihedral = math.radians(rng.uniform(0, 7))
     thick = rng.uniform(0.012, 0.025)
     for side in (-1, 1):
@@ -392,7 +405,7 @@ def _airplane(rng: np.random.Generator) -> list[Part]:
         parts.append((_trapezoid_wing(x0 + fin_root * (0.55 if t_tail else 0.8) + (fin_sweep if t_tail else 0),
                                       fin_root * 0.6, fin_root * 0.3, stab_span, math.radians(25), thick * 0.8,
                                       stab_y, side, 0.0, 0.0), accent))
-    engines = int(rng.choice([0, 2, 4], p=[0.3, 0.5, 0.2]))
+    engines = int(rng.choice([0, 2, 4], p=[0.3, 0.5, 0.2])) if kind == "airliner" else 0
     if engines:
         er = rng.uniform(0.02, 0.035)
         el = rng.uniform(0.1, 0.16)
@@ -406,13 +419,26 @@ def _airplane(rng: np.random.Generator) -> list[Part]:
     return parts
 
 
+#: car body types with their (width, body height, cabin height, clearance) ranges: from a low sports car to a
+#: van, as ShapeNet's car synset mixes them (the kinds differ in silhouette, not only in size).
+_CAR_KINDS: dict[str, tuple[tuple[float, float], ...]] = {
+    "sedan": ((0.38, 0.48), (0.14, 0.2), (0.12, 0.18), (0.03, 0.07)),
+    "hatch": ((0.38, 0.46), (0.14, 0.2), (0.13, 0.2), (0.03, 0.07)),
+    "sports": ((0.42, 0.52), (0.09, 0.13), (0.07, 0.11), (0.015, 0.035)),
+    "suv": ((0.40, 0.50), (0.18, 0.26), (0.16, 0.24), (0.06, 0.11)),
+    "pickup": ((0.38, 0.48), (0.16, 0.24), (0.13, 0.2), (0.05, 0.1)),
+    "van": ((0.38, 0.46), (0.18, 0.26), (0.22, 0.32), (0.04, 0.08)),
+}
+
+
 def _car(rng: np.random.Generator) -> list[Part]:
     length = 1.0
-    width = rng.uniform(0.38, 0.48)
-    wheel_r = rng.uniform(0.07, 0.1)
-    clearance = rng.uniform(0.03, 0.08)
-    body_h = rng.uniform(0.14, 0.22)
-    kind = rng.choice(["sedan", "hatch", "suv", "pickup"])
+    kind = str(rng.choice(list(_CAR_KINDS)))
+    widths, body_hs, cabin_hs, clearances = _CAR_KINDS[kind]
+    width = rng.uniform(*widths)
+    wheel_r = rng.uniform(0.06, 0.1) if kind != "suv" else rng.uniform(0.09, 0.12)
+    clearance = rng.uniform(*clearances)
+    body_h = rng.uniform(*body_hs)
     paint, glass, tyre = _pick(rng, "paint"), (0.12, 0.15, 0.2), (0.08, 0.08, 0.08)
     half = length / 2
     y0, y1 = clearance + wheel_r * 0.3, clearance + wheel_r * 0.3 + body_h
@@ -420,16 +446,18 @@ def _car(rng: np.random.Generator) -> list[Part]:
     body = [(-half, y0), (half, y0), (half, y1 - chamf_f), (half - chamf_f * 1.5, y1), (-half + chamf_b, y1),
             (-half, y1 - chamf_b)]
     parts: list[Part] = [(extrude(body, -width / 2, width / 2, plane="xy"), paint)]
-    cabin_h = rng.uniform(0.12, 0.2) * (1.2 if kind == "suv" else 1.0)
+    cabin_h = rng.uniform(*cabin_hs)
     cab_w = width * rng.uniform(0.8, 0.92)
     if kind == "pickup":
         front, back = rng.uniform(0.05, 0.2), -rng.uniform(0.0, 0.1)
-    elif kind == "sedan":
-        front, back = rng.uniform(0.1, 0.22), -rng.uniform(0.15, 0.3)
+    elif kind in ("sedan", "sports"):
+        front, back = rng.uniform(0.05, 0.22), -rng.uniform(0.12, 0.32)
+    elif kind == "van":
+        front, back = half - rng.uniform(0.05, 0.2), -half + rng.uniform(0.01, 0.04)
     else:
         front, back = rng.uniform(0.1, 0.22), -half + rng.uniform(0.03, 0.08)
-    wind = rng.uniform(0.08, 0.18)
-    rear = rng.uniform(0.02, 0.14) if kind != "sedan" else rng.uniform(0.08, 0.16)
+    wind = rng.uniform(0.08, 0.18) if kind != "van" else rng.uniform(0.03, 0.12)
+    rear = rng.uniform(0.02, 0.14) if kind not in ("sedan", "sports") else rng.uniform(0.08, 0.2)
     cabin = [(back, y1 - 0.005), (front, y1 - 0.005), (front - wind, y1 + cabin_h), (back + rear, y1 + cabin_h)]
     parts.append((extrude(cabin, -cab_w / 2, cab_w / 2, plane="xy"), glass))
     parts.append((box([abs(front - wind - back - rear) * 0.9, 0.01, cab_w * 1.02],
