@@ -3,7 +3,7 @@ a small trained run for the scripts that need one.
 
 Every command goes through :func:`pdmcli.cli.run_cli` (the user's code path, minus the interpreter start-up).
 Runs that share preprocessed data or a prior link them (symlinks) instead of copying: ``data/`` and
-``prior/`` are only read by ``train`` / ``sample`` / ``eval``.
+``<split>/prior/`` are only read by ``train`` / ``sample`` / ``eval``.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def build_small_run(out: Path, *, preset: str = "demo", per_category: int = 10, 
                     prior_steps: int = 60, split: str = "100pct", device: str = "cpu",
                     log: list | None = None) -> Path:
     """Synthesize chair/airplane/car (``per_category`` each, 1 view), preprocess, train a recon model on
-    ``split`` and a prior, with ``preset``; returns the run directory (``out/run``)."""
+    ``split`` and the split's prior, with ``preset``; returns the run directory (``out/run``)."""
     out = Path(out)
     data, run = out / "synth", out / "run"
     common = ["--run", run, "--config", preset, "--set", f"device={device}"]
@@ -70,5 +70,5 @@ def build_small_run(out: Path, *, preset: str = "demo", per_category: int = 10, 
          per_category, "--views", 1, "--seed", 0], log=log)
     pdm(["preprocess", *common, "--dataset", "r2n2", "--root", data], log=log)
     pdm(["train", *common, "--split", split, "--set", f"train.steps={recon_steps}"], log=log)
-    pdm(["train", *common, "--prior", "--set", f"train.steps={prior_steps}"], log=log)
+    pdm(["train", *common, "--prior", "--split", split, "--set", f"train.steps={prior_steps}"], log=log)
     return run

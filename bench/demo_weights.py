@@ -1,19 +1,25 @@
 """Train the weights that ``pdm demo`` ships, with the project's own commands, and write their model card.
 
     python bench/demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
-    python bench/demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, 10pct + prior in another
+    python bench/demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, the rest in another
+    python bench/demo_weights.py --out runs/demo-weights --models prior-10pct   # only these; the others shipped
 
 Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
 
 1. ``pdm synth`` + ``pdm preprocess``: exactly the demo's data (configs/demo.yaml's categories, objects per
    category, views and seed), so the demo's test objects are the ones the card scores;
-2. ``pdm train`` for each split of the demo and ``pdm train --prior``, with ``--steps`` of this script
-   (checkpoints kept every ``--checkpoint-every`` steps, for the learning curve);
+2. ``pdm train`` for each split of the demo and ``pdm train --prior`` for each split (its own prior, on the
+   split's shapes), with ``--steps-*`` of this script (checkpoints kept every ``--checkpoint-every`` steps, for
+   the learning curve);
 3. the learning curve: for the kept 100pct checkpoints nearest to ``--curve-minutes`` CPU-minutes of training,
    ``pdm sample`` + ``pdm eval`` of the demo's test objects (the same sampler as the demo);
 4. export: each final model as weights-only ``pdmcli/assets/demo/<name>.pt`` (no optimiser state; read with
    ``torch.load(weights_only=True)``), ``card.json`` with what the test checks (the scores per split) and
    ``MODEL_CARD.md`` (command, config hash, data seed, code version, learning curve).
+
+``--models a,b`` trains and exports only those models (names: the splits, ``prior-<split>``); the others stay
+as shipped, their card entries kept, and the learning curve is kept unless ``100pct`` is among them. The
+scores are always those of ``pdm demo`` with the whole new set.
 """
 
 from __future__ import annotations
@@ -37,13 +43,16 @@ ASSETS = ROOT / "pdmcli" / "assets" / "demo"
 
 
 def train_commands(run: Path, steps: dict[str, int], checkpoint_every: int) -> dict[str, list[str]]:
-    """{name: pdm argv} of the trainings (names: the splits and "prior")."""
+    """{name: pdm argv} of the trainings (names: the splits and ``prior-<split>``, pdmcli.demo_weights)."""
+    from pdmcli.demo_weights import model_split
+
     common = ["--run", str(run), "--config", "demo", "--set", f"train.checkpoint_every={checkpoint_every}",
               "--set", "train.keep_last=0"]
     out = {}
     for name, n in steps.items():
-        split = ["--prior"] if name == "prior" else ["--split", name]
-        out[name] = ["train", *common, *split, "--set", f"train.steps={n}"]
+        split, prior = model_split(name)
+        out[name] = ["train", *common, *(["--prior"] if prior else []), "--split", split, "--set",
+                     f"train.steps={n}"]
     return out
 
 
@@ -74,20 +83,31 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/demo-weights"))
     ap.add_argument("--steps-10pct", type=int, default=3000)
     ap.add_argument("--steps-100pct", type=int, default=10000)
-    ap.add_argument("--steps-prior", type=int, default=3000)
+    ap.add_argument("--steps-prior", type=int, default=3000, help="each split's prior")
     ap.add_argument("--checkpoint-every", type=int, default=500)
     ap.add_argument("--jobs", type=int, choices=(1, 2), default=1)
     ap.add_argument("--train-only", action="store_true")
     ap.add_argument("--export-only", action="store_true", help="skip data and training (already done)")
+    ap.add_argument("--models", default=None,
+                    help="comma-separated models to train and export (default all: 10pct,100pct,prior-10pct,"
+                         "prior-100pct); the others stay as shipped")
     ap.add_argument("--curve-minutes", default="5,10,20,40", help="CPU-minutes of the learning curve's points")
     args = ap.parse_args(argv)
 
+    from pdmcli import demo_weights
     from pdmcli.config import resolve_config
 
     cfg = resolve_config(["demo"])
     out = args.out.resolve()
     data, run = out / "data", out / "run"
-    steps = {"10pct": args.steps_10pct, "100pct": args.steps_100pct, "prior": args.steps_prior}
+    recon_steps = {"10pct": args.steps_10pct, "100pct": args.steps_100pct}
+    steps = {**recon_steps, **{demo_weights.model_name(s, True): args.steps_prior for s in recon_steps}}
+    if args.models:
+        chosen = [m.strip() for m in args.models.split(",") if m.strip()]
+        unknown = sorted(set(chosen) - set(steps))
+        if unknown:
+            raise SystemExit(f"--models: unknown {', '.join(unknown)}; choose from {', '.join(steps)}")
+        steps = {k: v for k, v in steps.items() if k in chosen}
     commands = train_commands(run, steps, args.checkpoint_every)
     if args.jobs == 2:
         side = out / "run-b"
@@ -96,7 +116,8 @@ def main(argv=None) -> int:
     if not args.export_only:
         train_all(args, cfg, data, run, commands)
     runs = {name: Path(cmd[cmd.index("--run") + 1]) for name, cmd in commands.items()}
-    curve = learning_curve(out, runs["100pct"], [float(m) for m in args.curve_minutes.split(",")])
+    curve = (learning_curve(out, runs["100pct"], [float(m) for m in args.curve_minutes.split(",")])
+             if "100pct" in runs else None)
     export(out, runs, commands, steps, curve)
     return 0
 
@@ -185,37 +206,43 @@ def git_version() -> str:
 
 
 def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], steps: dict[str, int],
-           curve: list[dict]) -> None:
-    """Weights-only checkpoints + card.json into the package's assets, then ``pdm demo`` with them (its
-    scores go into the card), then MODEL_CARD.md."""
+           curve: list[dict] | None) -> None:
+    """Weights-only checkpoints of the models in ``runs`` + card.json into the package's assets (the card's
+    entries of the other shipped models kept, and its curve when ``curve`` is None), then ``pdm demo`` with
+    them (its scores go into the card), then MODEL_CARD.md."""
     from pdmcli import demo_weights
     from pdmcli.atomic import read_jsonl, write_json, write_text
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
 
     cfg = resolve_config(["demo"])
-    manifest = read_json(runs["100pct"] / "manifest.json")
-    models, cpu = {}, 0.0
-    for name in demo_weights.MODELS:
-        folder = runs[name] / ("prior" if name == "prior" else f"{name}/recon")
+    old = demo_weights.card() or {}
+    kept = {n: m for n, m in (old.get("models") or {}).items() if n in demo_weights.MODELS and n not in runs}
+    models = dict(kept)
+    for name, run in runs.items():
+        folder = RunDir(run).model(*demo_weights.model_split(name)).path
         last = list_checkpoints(folder / "checkpoints")[-1]
         seconds = cpu_seconds_by_step(read_jsonl(folder / "metrics.jsonl"))
-        cpu += max(seconds.values()) if seconds else 0.0
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
         origin = {"command": command, "trained_by": "bench/demo_weights.py",
                   "code_version": git_version()}
         demo_weights.export(last, ASSETS / f"{name}.pt", origin)
         models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
                         "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
-    config_hash = {k: v.get("hash") for k, v in manifest.get("stages", {}).items() if isinstance(v, dict)}
-    if runs["10pct"] != runs["100pct"]:
-        side = read_json(runs["10pct"] / "manifest.json").get("stages", {})
-        config_hash.update({k: v.get("hash") for k, v in side.items() if isinstance(v, dict)})
+        if kept:
+            models[name]["code_version"] = origin["code_version"]
+    models = {n: models[n] for n in demo_weights.MODELS if n in models}
+    config_hash = dict(old.get("run_manifest") or {}) if kept else {}
+    for run in dict.fromkeys(runs.values()):
+        stages = read_json(run / "manifest.json").get("stages", {})
+        config_hash.update({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)})
     d = cfg.demo
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
                      "seed": cfg.seed},
-            "models": models, "cpu_minutes": round(cpu / 60), "code_version": git_version(),
-            "config": "configs/demo.yaml", "run_manifest": config_hash, "curve": curve,
+            "models": models, "cpu_minutes": round(sum(m["train_cpu_minutes"] for m in models.values())),
+            "code_version": git_version() if not kept else old.get("code_version", "unknown"),
+            "config": "configs/demo.yaml", "run_manifest": config_hash,
+            "curve": curve if curve is not None else old.get("curve", []),
             "sampler": f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"}
     write_json(ASSETS / "card.json", card)
     check = out / "demo-check"
@@ -244,7 +271,10 @@ def model_card_md(card: dict, summary_md: str) -> str:
              "then `pdm preprocess --config demo`",
              f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
     for name, m in card["models"].items():
-        lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min: `{m['command']}`")
+        later = f" (code `{m['code_version']}`)" if m.get("code_version") else ""
+        note = f" ({m['note']})" if m.get("note") else ""
+        lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min{later}: `{m['command']}`"
+                     f"{note}")
     hashes = card.get("run_manifest", {})
     if hashes:
         lines.append("- config hashes (RUN/manifest.json): " + ", ".join(f"`{k}` {v}" for k, v in hashes.items()))

@@ -7,11 +7,12 @@ curve, driven through the real CLI.
 
 Pipeline (every step a ``pdm`` command through :func:`pdmcli.cli.run_cli`):
 
-1. ``pdm synth`` (or the real ``--root``) and ``pdm preprocess`` into ``OUT/base``; ``pdm train --prior``
-   there: one preprocessed data folder and one prior that every variant links (symlinks ``data/``, ``prior/``).
+1. ``pdm synth`` (or the real ``--root``) and ``pdm preprocess`` into ``OUT/base``; ``pdm train --prior --split
+   S`` there for each split S: one preprocessed data folder and one prior per split (trained on the split's own
+   shapes) that every variant links (symlinks ``data/``, ``<split>/prior/``).
 2. One run directory per job under ``OUT/runs/``: the full model at every split (the first split with every
    seed), each ablation at ``ablation_split`` with the first seed; ``pdm train`` -> ``pdm sample`` (the preset's
-   sampler, DWS with the shared prior) -> ``pdm eval``. The full model at ``ablation_split`` is also sampled
+   sampler, DWS with the split's prior) -> ``pdm eval``. The full model at ``ablation_split`` is also sampled
    directly (``--no-dws``) in a run that links its checkpoints (Table 5 right).
 3. Baselines, scored like ``pdm eval`` (same threshold, centring, CD scale) on the same test objects: the
    per-category training medoid (``pdm eval``'s "mean shape (train medoid)") and nearest-training-shape
@@ -27,8 +28,8 @@ with the same ``--out`` skips what is finished (the stages' own resume).
 An experiment larger than one sitting: ``--ledger DIR`` keeps one JSON per finished job (its scores and the
 baselines that need its checkpoint; see ``bench/_ledger.py``), skips the jobs already there, and reports
 the rest as not run yet; ``--max-minutes M`` starts no job after M minutes and ``--shard i/n`` splits the
-unfinished jobs between n processes. ``prior: shipped`` (experiment file) uses the shipped demo prior
-instead of training one in every sitting, when the experiment's synthetic data is the demo's.
+unfinished jobs between n processes. ``prior: shipped`` (experiment file) uses the shipped demo priors (one
+per split) instead of training them in every sitting, when the experiment's synthetic data is the demo's.
 """
 
 from __future__ import annotations
@@ -256,27 +257,46 @@ def load_experiment(path: Path, quick: bool) -> dict:
     return exp
 
 
-def _prior(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log: list) -> dict[str, Any]:
-    """Train the shared prior in ``base`` (``pdm train --prior``), or, with ``prior: shipped``, install the
-    shipped demo prior when it was trained on exactly this experiment's synthetic data. Returns what the
-    ledger records of it."""
+def _priors(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log: list,
+            splits: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Each of ``splits`` gets its own prior in ``base`` (``RUN/<split>/prior``): trained on the split's shapes
+    (``pdm train --prior --split S``), or, with ``prior: shipped``, the shipped demo prior of that split when
+    the demos were trained on exactly this experiment's synthetic data. Returns {split: what the ledger
+    records of its prior}."""
     from _pipeline import pdm
 
-    if exp.get("prior") == "shipped":
-        from pdmcli import demo_weights
+    from pdmcli import demo_weights
 
+    out: dict[str, dict[str, Any]] = {}
+    if exp.get("prior") == "shipped":
         sy = exp["synth"]
         plan = {k: sy[k] for k in ("categories", "per_category", "views", "seed")}
         if root is not None or not demo_weights.available(plan):
             raise SystemExit("replicate: prior: shipped needs the synthetic data the demo weights were trained on "
                              f"(pdmcli/assets/demo/card.json); this experiment has {plan}; set prior: train")
+        names = {s: demo_weights.model_name(s, True) for s in splits}
+        missing = sorted(n for n in names.values() if n not in demo_weights.MODELS)
+        if missing:
+            raise SystemExit(f"replicate: prior: shipped has no {', '.join(missing)} (the demo ships "
+                             f"{', '.join(demo_weights.MODELS)}); set prior: train")
         card = demo_weights.card() or {}
-        demo_weights.install(base, names=("prior",))
-        return {"source": "shipped demo prior", "step": card["models"]["prior"]["step"],
-                "code_version": card.get("code_version")}
+        demo_weights.install(base, names=tuple(names.values()))
+        for split, name in names.items():
+            m = card["models"][name]
+            out[split] = {"source": f"shipped demo prior {name}", "step": m["step"],
+                          "code_version": m.get("code_version", card.get("code_version"))}
+        return out
     steps = exp["steps"].get("prior")
-    pdm(["train", "--run", base, "--prior", *cfg_args([f"train.steps={steps}"] if steps else [])], log=log)
-    return {"source": "trained", "steps": steps}
+    for split in splits:
+        pdm(["train", "--run", base, "--prior", "--split", split,
+             *cfg_args([f"train.steps={steps}"] if steps else [])], log=log)
+        out[split] = {"source": "trained", "steps": steps, "split": split}
+    return out
+
+
+#: The split every job's prior was trained on before per-split priors: a job of that split keys as before
+#: (its prior is the same), a job of any other split gets its prior's split in the key (bench/_ledger.py).
+LEGACY_PRIOR_SPLIT = "100pct"
 
 
 def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root: Path | None, dataset: str,
@@ -290,8 +310,13 @@ def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root:
               "synth": exp["synth"], "root": str(root) if root is not None else None, "dataset": dataset,
               "overrides": list(common_set), "sample_overrides": list(sample_set), "prior": exp.get("prior", "train"),
               "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}
-    return {j.name: job_key({**common, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)})
-            for j in jobs}
+    def spec(j: Job) -> dict[str, Any]:
+        out = {**common, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)}
+        if j.split != LEGACY_PRIOR_SPLIT:
+            out["prior_split"] = j.split
+        return out
+
+    return {j.name: job_key(spec(j)) for j in jobs}
 
 
 def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None, log: list,
@@ -353,7 +378,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         pdm(["preprocess", "--run", base, "--dataset", dataset, "--root", root, *cats, *cfg_args()], log=log)
     results["categories"] = read_json(base / "data" / "index.json")["categories"]
     results["data"] = read_json(base / "manifest.json")["stages"]["preprocess"]["outputs"].get("counts")
-    prior_info = _prior(exp, base, root, cfg_args, log) if todo else None
+    priors = _priors(exp, base, root, cfg_args, log, sorted({j.split for j in todo})) if todo else {}
 
     # 2. jobs
     from pdmcli.rundir import RunDir
@@ -367,7 +392,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
             break
         d = out / "runs" / job.name
         link(base / "data", d / "data")
-        link(base / "prior", d / "prior")
+        link(RunDir(base).prior(job.split).path, RunDir(d).prior(job.split).path)
         steps = recon_steps_for(exp["steps"], job.split)
         args = cfg_args([*([f"train.steps={steps}"] if steps else []), f"seed={job.seed}", *job.overrides,
                          *sample_set])
@@ -377,7 +402,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         pdm(["eval", "--run", d, "--split", job.split, *args], log=log)
         entry: dict[str, Any] = {"key": keys[job.name], "job": job._asdict(), "steps": steps,
                                  "metrics": _slim(read_json(RunDir(d).eval_dir(job.split) / "metrics.json")),
-                                 "prior": prior_info}
+                                 "prior": priors[job.split]}
         if job.variant == FULL and job.split == ab_split:      # Table 5 right: direct sampling
             dd = out / "runs" / f"{job.name}-direct"
             link(base / "data", dd / "data")

@@ -3,7 +3,7 @@ sampler reaches on the same test objects, for ddpm-1000 and ddim-{25,50,100}, ea
 
     .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
 
-``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/prior``); without ``--run`` the script
+``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/<split>/prior``); without ``--run`` the script
 trains a demo-preset model and prior for a few steps in its own temporary run first (stated in the output).
 Each configuration is the real CLI (``pdm sample --limit K --set sample.batch_size=1`` then ``pdm eval``) in
 a scratch run that links the trained run's data, checkpoints and prior, so the wall time per sample is the
@@ -60,7 +60,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
 
     run, scratch = Path(run).resolve(), Path(scratch)
     src = RunDir(run)
-    has_prior = src.prior.checkpoints.is_dir()
+    has_prior = src.prior(split).checkpoints.is_dir()
     rows: list[SamplerRow] = []
     common_uids: list[str] | None = None
     pending = []
@@ -73,7 +73,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
             link(src.data.path, rd.data.path)
             link(src.recon(split).path, rd.recon(split).path)
             if dws:
-                link(src.prior.path, rd.prior.path)
+                link(src.prior(split).path, rd.prior(split).path)
             k = ddpm_limit if kind == "ddpm" else limit
             cfg = ["--config", src.config_path, *set_args([f"device={device}", "sample.batch_size=1",
                                                                *overrides])]
@@ -140,7 +140,7 @@ def main() -> None:
                   "model; the wall times do not depend on the weights, the CD/F1 do")
         else:
             run, split = args.run, args.split or "10pct"
-            print(f"model: {run}/{split}/recon, prior {run}/prior")
+            print(f"model: {run}/{split}/recon, prior {run}/{split}/prior")
         rows = speed_quality(run, split, Path(tmp) / "scratch", configs=args.configs.split(","), limit=limit,
                              ddpm_limit=ddpm_limit, device=args.device, log=log)
     print(format_rows(rows, ddpm_limit))

@@ -31,7 +31,8 @@ PRESETS_PACKAGE = "pdmcli.presets"
 class DemoConfig:
     """What ``pdm demo`` builds; read by the demo only. ``minutes`` is the budget the steps were sized for:
     ``pdm demo --minutes M`` scales the training steps by M / minutes. ``recon_steps``: the reconstruction
-    model's training steps, one value per entry of ``splits`` (or a single value for all of them)."""
+    model's training steps, one value per entry of ``splits`` (or a single value for all of them);
+    ``prior_steps``: the training steps of each split's own prior."""
 
     categories: list[str] = field(default_factory=lambda: ["chair", "airplane", "car"])
     per_category: int = 30

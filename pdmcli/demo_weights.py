@@ -4,13 +4,14 @@ commands on exactly the demo's synthetic data) and stored as package data under 
     card.json        what they are: the data plan they were trained on, the command, config hash, code
                      version, and the scores ``pdm demo`` reproduces with them (the test suite checks them)
     MODEL_CARD.md    the same for people, with the learning curve
-    <name>.pt        one weights-only checkpoint per model (``10pct``, ``100pct``, ``prior``): the
+    <name>.pt        one weights-only checkpoint per model (``10pct``, ``100pct``: the reconstruction models;
+                     ``prior-10pct``, ``prior-100pct``: the priors, each trained on its split's shapes): the
                      ``pdm train`` checkpoint without optimiser, schedule, RNG state or full run config (the
                      architecture and diffusion settings it needs stay), loadable with
                      ``torch.load(weights_only=True)`` like any pdm checkpoint
 
 :func:`install` puts them where ``pdm train`` would have left its checkpoints (``RUN/<split>/recon/checkpoints/``,
-``RUN/prior/checkpoints/``), so ``pdm sample`` and ``pdm reconstruct`` use them unchanged.
+``RUN/<split>/prior/checkpoints/``), so ``pdm sample`` and ``pdm reconstruct`` use them unchanged.
 """
 
 from __future__ import annotations
@@ -21,7 +22,19 @@ from pathlib import Path
 from typing import Any
 
 CARD = "card.json"
-MODELS = ("10pct", "100pct", "prior")
+MODELS = ("10pct", "100pct", "prior-10pct", "prior-100pct")
+PRIOR = "prior-"   # a prior's name: PRIOR + its split
+
+
+def model_split(name: str) -> tuple[str, bool]:
+    """``(split, is_prior)`` of a shipped model's name: ``"10pct"`` -> ``("10pct", False)``, ``"prior-10pct"``
+    -> ``("10pct", True)``."""
+    return (name[len(PRIOR):], True) if name.startswith(PRIOR) else (name, False)
+
+
+def model_name(split: str, prior: bool) -> str:
+    """The inverse of :func:`model_split`."""
+    return f"{PRIOR}{split}" if prior else split
 
 
 def _asset(name: str):
@@ -51,7 +64,8 @@ def destination(run_dir: Path, name: str, step: int) -> Path:
     from .checkpoint import checkpoint_path
     from .rundir import RunDir
 
-    return checkpoint_path(RunDir(run_dir).model(name, prior=name == "prior").checkpoints, step)
+    split, prior = model_split(name)
+    return checkpoint_path(RunDir(run_dir).model(split, prior=prior).checkpoints, step)
 
 
 def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:

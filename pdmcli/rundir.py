@@ -14,7 +14,8 @@ run built by the CLI holds exactly the files these accessors name)::
         datacard.json, datacard.md           DataDir.datacard_json / datacard_md
         .preprocess_state.json, .work/       DataDir.state_path / work_dir: preprocessing's resume state
     RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split>
-    RUN/prior/                             prior (a ModelDir): pdm train --prior (model(split, prior): either)
+    RUN/<split>/prior/                     prior(split) (a ModelDir): pdm train --prior --split <split>, the
+                                           split's own unconditional prior (model(split, prior): either)
         checkpoints/step-XXXXXXXX.pt         ModelDir.checkpoints (pdmcli/checkpoint.py names the files)
         metrics.jsonl                        ModelDir.metrics: the training log
         model.safetensors                    ModelDir.weights: the exported weights
@@ -45,7 +46,10 @@ run built by the CLI holds exactly the files these accessors name)::
 (:mod:`pdmcli.samplesets`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
 runner's ``clean`` paths and manifest entries take).
 
-Old layouts still read: a run written before named sample sets holds one set directly in
+Old layouts: a run trained before per-split priors holds one prior shared by every split in ``RUN/prior/``
+(``shared_prior``); it is never used, only detected, so that sampling names the command that trains the
+split's own (:func:`pdmcli.train.loading.split_prior`).
+A run written before named sample sets holds one set directly in
 ``RUN/<split>/samples/`` (clouds and ``index.json``; ``has_legacy_samples(split)``), read as the set
 ``default`` without moving any file; its metrics are in ``RUN/<split>/eval/`` until it is evaluated again
 (``set_eval_files(split, name)`` finds them).
@@ -125,7 +129,7 @@ class DataDir:
 
 @dataclass(frozen=True)
 class ModelDir:
-    """A training output folder: ``RUN/<split>/recon/`` or ``RUN/prior/``."""
+    """A training output folder: ``RUN/<split>/recon/`` or ``RUN/<split>/prior/``."""
 
     path: Path
 
@@ -208,14 +212,19 @@ class RunDir:
         """``RUN/<split>/recon``: the split's reconstruction model."""
         return ModelDir(self.path / split / "recon")
 
+    def prior(self, split: str) -> ModelDir:
+        """``RUN/<split>/prior``: the unconditional prior (DWS, BDM) trained on the split's own training shapes."""
+        return ModelDir(self.path / split / "prior")
+
     @property
-    def prior(self) -> ModelDir:
-        """``RUN/prior``: the unconditional prior (DWS)."""
+    def shared_prior(self) -> ModelDir:
+        """``RUN/prior``: where pdm before per-split priors kept one prior for every split (read-only: detected
+        to tell the user which split prior to train, never sampled with)."""
         return ModelDir(self.path / "prior")
 
     def model(self, split: str, prior: bool = False) -> ModelDir:
-        """The output folder of ``pdm train`` (``--prior``: the prior's, whatever the split)."""
-        return self.prior if prior else self.recon(split)
+        """The output folder of ``pdm train --split <split>`` (``--prior``: the split's prior)."""
+        return self.prior(split) if prior else self.recon(split)
 
     # sample sets and their evaluation
     def samples_root(self, split: str) -> Path:

@@ -7,7 +7,7 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
-* ``-dws`` when the prior is fused in (DWS requested and ``RUN/prior`` holds a checkpoint), ``-dws-paper`` for
+* ``-dws`` when the prior is fused in (DWS requested and ``RUN/<split>/prior`` holds a checkpoint), ``-dws-paper`` for
   the paper's DWS schedule instead of the reference one.
 
 Other settings (seed, timestep spacing, the DWS window/milestones) are not part of the name: changing one under

@@ -1,8 +1,9 @@
 """``pdm demo``: the whole pipeline on built-in synthetic data, sized for a laptop CPU.
 
-synth -> preprocess -> train (10pct, 100pct) -> train --prior -> sample (DDIM + DWS) -> eval -> visualize.
+synth -> preprocess -> train (10pct, 100pct) -> train --prior (each split's own) -> sample (DDIM + DWS) -> eval
+-> visualize.
 
-By default the three trainings are replaced by the weights shipped with the package (:mod:`pdmcli.demo_weights`:
+By default the four trainings are replaced by the weights shipped with the package (:mod:`pdmcli.demo_weights`:
 trained by ``bench/demo_weights.py`` with these same commands on exactly this data, for longer than a demo
 can wait), so the demo shows in about a minute what the model does when trained; ``--train`` trains from
 scratch within ``--minutes`` instead. The results table's model row says which of the two ran.
@@ -80,8 +81,9 @@ class DemoCommand:
         minutes_given = minutes is not None
         minutes = d.minutes if minutes is None else minutes
         scale = minutes / d.minutes
+        prior_steps = max(10, round(d.prior_steps * scale))
         steps = {**{split: max(10, round(n * scale)) for split, n in d.split_steps().items()},
-                 "prior": max(10, round(d.prior_steps * scale))}
+                 **{demo_weights.model_name(split, True): prior_steps for split in d.splits}}
         splits, views = list(d.splits), d.views
         categories = ",".join(d.categories)
         out = Path(out)
@@ -135,7 +137,10 @@ class DemoCommand:
             for split in splits:
                 step(f"train {split}", ["train", *common, "--split", split,
                                         "--set", f"train.steps={steps[split]}"])
-            step("train prior", ["train", *common, "--prior", "--set", f"train.steps={steps['prior']}"])
+            for split in splits:
+                prior = demo_weights.model_name(split, True)
+                step(f"train {prior}", ["train", *common, "--prior", "--split", split,
+                                        "--set", f"train.steps={steps[prior]}"])
             label = f"PDM (trained here, {minutes:g} min)"
         for split in splits:
             step(f"sample {split}", ["sample", *common, "--split", split])

@@ -129,7 +129,7 @@ class EvalStage:
         if res.n_cached:
             ctx.ui.info(f"eval {split}: {res.n_cached} of {len(res.rows)} objects taken from the score cache")
         dws = res.sample_index.dws
-        params, prior_params = _parameter_counts(ctx, split, dws)
+        params, prior_params = _parameter_counts(ctx, split, dws, res.sample_index.get("prior_checkpoint"))
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
         metrics = metrics_record(res.rows, split=split, settings=_metric_settings(cfg),
                                  baseline_rows=res.baseline_rows,
@@ -229,16 +229,18 @@ def _count_samples(index_path: Path) -> int | None:
         return None
 
 
-def _parameter_counts(ctx, split: str, dws: bool):
+def _parameter_counts(ctx, split: str, dws: bool, prior_checkpoint: str | None = None):
     """Parameter counts of the split's trained reconstruction model (and of the prior when the samples used
-    DWS), from their checkpoints; None with a warning where a checkpoint cannot be loaded."""
+    DWS: the checkpoint their index names, run-relative, else the split's prior), from their checkpoints; None
+    with a warning where a checkpoint cannot be loaded."""
     from pdmcli.errors import UserError
     from pdmcli.eval.efficiency import ParameterCounts
     from pdmcli.models.pdm import count_parameters
     from pdmcli.train.loading import load_trained
 
     out = []
-    for folder in [ctx.run.recon(split).path] + ([ctx.run.prior.path] if dws else []):
+    prior = ctx.run.path / prior_checkpoint if prior_checkpoint else ctx.run.prior(split).path
+    for folder in [ctx.run.recon(split).path] + ([prior] if dws else []):
         try:
             model = load_trained(folder, "cpu").model
         except UserError as err:

@@ -6,7 +6,7 @@ alpha channel when the photo has real transparency (``--bbox`` there: a rectangl
 automatically with GrabCut (:mod:`pdmcli.segmentation`, from ``--bbox`` when given; ``--no-segment``: the
 ``--bbox`` rectangle or the whole image); the square crop; ``--camera FILE`` or the canonical camera), loads a
 :class:`pdmcli.inference.reconstructor.Reconstructor` (``--run RUN`` uses ``RUN/<split>/recon`` and, with DWS
-on, ``RUN/prior``; ``--checkpoint`` a checkpoint file or training folder), samples in the model's normalised
+on, ``RUN/<split>/prior``; ``--checkpoint`` a checkpoint file or training folder), samples in the model's normalised
 units, and writes the files. A model trained with a category embedding needs ``--category NAME``. Each
 failure is one UserError line, exit 2, nothing written (every check runs before the first write).
 
@@ -52,7 +52,7 @@ class ReconstructCommand:
     help = ("Reconstruct an image, a folder or a glob of images: a .ply point cloud and a preview PNG each "
             "(photos without transparency or --mask are segmented automatically; --mesh adds a mesh).")
     example = "pdm reconstruct photo.png --run runs/demo --split 10pct --sampler ddim --steps 50"
-    reads = ("RUN/<split>/recon/, RUN/prior/ (or --checkpoint)",)
+    reads = ("RUN/<split>/recon/, RUN/<split>/prior/ (or --checkpoint)",)
     writes = ("OUT.ply, OUT.preview.png, OUT.automask.png (segmented photos), OUT.mesh.ply (--mesh) "
               "(batch: OUTDIR/<stem>.ply, ...)",)
 
@@ -87,7 +87,7 @@ class ReconstructCommand:
                         batch_size: Annotated[Optional[int], typer.Option(
                             "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
                         )] = None,
-                        dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Use RUN/prior (DWS).")] = True,
+                        dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Use RUN/<split>/prior (DWS).")] = True,
                         category: Annotated[Optional[str], typer.Option(
                             "--category", help="Object category (for a model trained with categories).")] = None,
                         segment: Annotated[bool, typer.Option(

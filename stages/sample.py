@@ -1,5 +1,5 @@
-"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the prior when
-``RUN/prior/`` holds a checkpoint and ``sample.dws`` is on).
+"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the split's prior
+when ``RUN/<split>/prior/`` holds a checkpoint and ``sample.dws`` is on).
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
 clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
@@ -27,7 +27,7 @@ class SampleStage:
     help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
     example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
-    reads = ("data/", "<split>/recon/", "prior/")
+    reads = ("data/", "<split>/recon/", "<split>/prior/")
     writes = ("<split>/samples/<NAME>/",)
 
     @property
@@ -40,7 +40,8 @@ class SampleStage:
                    steps: Annotated[Optional[int], typer.Option(
                        "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
                    dws: Annotated[Optional[bool], typer.Option(
-                       "--dws/--no-dws", help="Fuse the prior's trajectory (DWS) when RUN/prior exists.")] = None,
+                       "--dws/--no-dws",
+                       help="Fuse the split's prior's trajectory (DWS) when RUN/<split>/prior exists.")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
                    name: Annotated[Optional[str], typer.Option(
@@ -84,7 +85,7 @@ class SampleStage:
         from pdmcli.runner import resolve_device
         from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
         from pdmcli.train.batches import batch_to, condition_from_batch
-        from pdmcli.train.loading import load_for_sampling
+        from pdmcli.train.loading import load_for_sampling, split_prior
 
         cfg = ctx.config
         sc = cfg.sample
@@ -93,11 +94,11 @@ class SampleStage:
         device = resolve_device(cfg.device)
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
-        recon, prior = load_for_sampling(ctx.run.recon(split).path, ctx.run.prior.path if sc.dws else None,
-                                         device=device, warn=ctx.ui.warn,
+        prior_dir = split_prior(ctx.run, split) if sc.dws else None
+        recon, prior = load_for_sampling(ctx.run.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
                                          missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
         if sc.dws and prior is None:
-            ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
+            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without DWS")
         scheduler = scheduler_for(recon.diffusion, sc)
         dws = DWS.from_config(sc) if prior is not None else None
         steps = len(scheduler.timesteps)
@@ -176,7 +177,7 @@ class SampleStage:
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
     """The sample set this command writes: ``--name`` checked, or the name derived from the resolved sample
-    config and whether ``RUN/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
+    config and whether ``RUN/<split>/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
     from pdmcli.errors import UserError
@@ -192,7 +193,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
-    has_prior = bool(list_checkpoints(rd.prior.checkpoints))
+    has_prior = bool(list_checkpoints(rd.prior(split).checkpoints))
     return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
 
 

@@ -1,9 +1,11 @@
 """``pdm train``: train the image-conditioned reconstruction model, or (``--prior``) the generative prior.
 
-Outputs: ``RUN/<split>/recon/`` or ``RUN/prior/`` with ``checkpoints/``, ``metrics.jsonl`` and
-``model.safetensors`` (see :mod:`pdmcli.train.trainer`). The prior trains on all training shapes unless
-``--split`` restricts it, with ``model.conditioning`` forced to ``none``. Steps default to 1000 x the split's
-percentage (10k / 50k / 100k for 10 / 50 / 100 %; the prior's default is the 100 % figure). Rerunning an
+Outputs: ``RUN/<split>/recon/`` or (``--prior``) ``RUN/<split>/prior/`` with ``checkpoints/``, ``metrics.jsonl``
+and ``model.safetensors`` (see :mod:`pdmcli.train.trainer`). The prior trains on the split's own training
+shapes, as the reference trains its prior on the same subset as the reconstruction model (a prior of all
+shapes would hand a 10pct model ten times the shapes the split allows), with ``model.conditioning`` forced to
+``none``. Both default to ``--split 10pct``. Steps default to 1000 x the split's percentage (10k / 50k / 100k
+for 10 / 50 / 100 %, the prior's as the reconstruction model's, as in the reference). Rerunning an
 interrupted ``pdm train`` with the same command resumes from its last checkpoint; under
 ``torchrun --nproc_per_node=K -m pdmcli train ...`` it trains data-parallel with the same global batch.
 """
@@ -18,19 +20,18 @@ import typer
 
 from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, get_ui
 
-DEFAULT_RECON_SPLIT = "10pct"
-DEFAULT_PRIOR_SPLIT = "100pct"
+DEFAULT_SPLIT = "10pct"
 
 
 class TrainStage:
     name = "train"
     help = "Train the reconstruction model on a split (or --prior: the unconditional prior)."
-    example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior)"
+    example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior --split 10pct)"
     config_sections = ("seed", "data", "model", "diffusion", "train")
     # how, not what: worker counts and the preprocess error policy never change the trained weights
     hash_exclude = ("data.workers", "data.on_error", "train.num_workers", "train.feature_cache_mb")
     reads = ("data/",)
-    writes = ("<split>/recon/", "prior/")
+    writes = ("<split>/recon/", "<split>/prior/")
 
     @property
     def cli(self):
@@ -38,17 +39,17 @@ class TrainStage:
 
         def train(ctx: typer.Context, run: RunOption,
                   split: Annotated[Optional[str], typer.Option(
-                      "--split", help="Training fraction, e.g. 10pct (recon default 10pct; the prior defaults "
-                                      "to all training shapes).")] = None,
-                  prior: Annotated[bool, typer.Option("--prior", help="Train the unconditional generative prior "
-                                                                      "(for DWS) instead.")] = False,
+                      "--split", help="Training fraction, e.g. 10pct (default 10pct); the prior trains on the "
+                                      "same shapes.")] = None,
+                  prior: Annotated[bool, typer.Option("--prior", help="Train the split's unconditional generative "
+                                                                      "prior (for DWS / BDM) instead.")] = False,
                   config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
             ui = get_ui(ctx)
-            split_name = split or (DEFAULT_PRIOR_SPLIT if prior else DEFAULT_RECON_SPLIT)
+            split_name = split or DEFAULT_SPLIT
             parse_fraction(split_name, "--split")            # a bad --split is a UserError before any work
             key = f"train:prior:{split_name}" if prior else f"train:{split_name}:recon"
             res = execute(stage, run=run, config_files=config, overrides=set_, force=force, key=key,
@@ -108,7 +109,7 @@ class TrainStage:
             distributed.shutdown()
         rel = lambda p: str(Path(p).relative_to(ctx.run.path)) if p else None  # noqa: E731
         return {"step": res.step, "loss": _round(res.loss), "val_loss": _round(res.val_loss),
-                "checkpoint": rel(res.checkpoint), "weights": rel(res.weights)}
+                "checkpoint": rel(res.checkpoint), "weights": rel(res.weights), "items": len(trainer.train_idx)}
 
 
 def _normalization(dataset, max_files: int = 32) -> dict[str, Any] | None:

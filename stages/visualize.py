@@ -21,7 +21,8 @@ class VisualizeStage:
     help = "Draw a run: input | reconstruction | ground truth grids, turntables, curves, an HTML report."
     example = "pdm visualize --run runs/demo --split 10pct --n 8"
     config_sections = ("viz",)
-    reads = ("data/", "<split>/samples/<NAME>/", "<split>/eval/", "<split>/recon/metrics.jsonl", "prior/metrics.jsonl")
+    reads = ("data/", "<split>/samples/<NAME>/", "<split>/eval/", "<split>/recon/metrics.jsonl",
+             "<split>/prior/metrics.jsonl")
     writes = ("viz/",)
     redo_message = "redrawing"  # the runner's words when only the inputs changed
 
@@ -66,10 +67,10 @@ class VisualizeStage:
                 if sets[s] is None:
                     raise UserError(f"split {s} of run {run_dir} has no samples to draw; run `pdm sample --run "
                                     f"{run_dir} --split {s}` first")
-            files = [rd.data.index_path, rd.prior.metrics]
+            files = [rd.data.index_path]
             for s in splits:
                 files += [rd.sample_index_path(s, sets[s]), rd.set_eval_files(s, sets[s]).metrics,
-                          rd.eval_files(s).metrics, rd.recon(s).metrics]
+                          rd.eval_files(s).metrics, rd.recon(s).metrics, rd.prior(s).metrics]
             # The drawn sets are inputs too: drawing another set redraws, it is not "another config".
             inputs = {**{rd.rel(f): f for f in files}, "sets": sets}
             key = "visualize" if split == "all" else f"visualize:{split}"

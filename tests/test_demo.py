@@ -30,13 +30,14 @@ def test_demo_runs_every_stage(demo_out):
     # One sample set per split, named by the sampler settings (the tiny preset: DDIM, DWS with the prior).
     names = {split: rd.sample_sets(split) for split in ("10pct", "100pct")}
     assert all(len(n) == 1 and n[0].endswith("-dws") for n in names.values()), names
-    expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:100pct"}
+    expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:10pct", "train:prior:100pct"}
     expected |= {f"{kind}:{split}:{n[0]}" for kind in ("sample", "eval") for split, n in names.items()}
     assert expected <= set(stages) and all(stages[k]["status"] == "done" for k in expected)
     for split in ("10pct", "100pct"):
         metrics = json.loads((run / split / "eval" / "metrics.json").read_text())
         idx = json.loads(rd.sample_index_path(split, names[split][0]).read_text())
-        assert idx["dws"] is True  # the prior was trained, so sampling fused it in
+        assert idx["dws"] is True  # the split's prior was trained, so sampling fused it in
+        assert idx["prior_checkpoint"].startswith(f"{split}/prior/")
         n_test = sum(1 for o in json.loads((run / "data" / "index.json").read_text())["objects"]
                      if o["split"] == "test")
         assert len(idx["objects"]) == n_test
@@ -51,10 +52,10 @@ def test_demo_runs_every_stage(demo_out):
     assert "grid.png" in html
     plan = json.loads((demo_out / "demo.json").read_text())
     assert plan["plan"]["categories"] == "chair,airplane,car" and plan["total_s"] > 0
-    # The tiny preset's per-split budgets (demo.recon_steps: [20, 30], prior 30) are what was trained.
-    assert plan["plan"]["steps"] == {"10pct": 20, "100pct": 30, "prior": 30}
-    assert [stages[k]["outputs"]["step"] for k in ("train:10pct:recon", "train:100pct:recon",
-                                                   "train:prior:100pct")] == [20, 30, 30]
+    # The tiny preset's per-split budgets (demo.recon_steps: [20, 30], prior 30 per split) are what was trained.
+    assert plan["plan"]["steps"] == {"10pct": 20, "100pct": 30, "prior-10pct": 30, "prior-100pct": 30}
+    assert [stages[k]["outputs"]["step"] for k in ("train:10pct:recon", "train:100pct:recon", "train:prior:10pct",
+                                                   "train:prior:100pct")] == [20, 30, 30, 30]
     # The chance row: a random training shape of any category is far worse than one's own category's medoid.
     for split in ("10pct", "100pct"):
         metrics = json.loads((run / split / "eval" / "metrics.json").read_text())

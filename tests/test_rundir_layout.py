@@ -52,7 +52,7 @@ def test_the_built_run_holds_exactly_the_files_the_accessors_name(built):
                         rd.data.datacard_json, rd.data.datacard_md, rd.data.state_path}
     named |= {rd.data.entry_path(o) for o in data["objects"]}
     assert {rd.data.entry_path(o) for o in data["objects"]} == {rd.data.record_path(o["uid"]) for o in data["objects"]}
-    for model in (rd.recon("100pct"), rd.prior):
+    for model in (rd.recon("100pct"), rd.prior("100pct")):
         named |= {model.metrics, model.weights} | _files_under(model.checkpoints)
         assert _files_under(model.checkpoints), model             # checkpoints are where the accessor says
     index = read_sample_index(rd.sample_index_path("100pct", "s"), fix="")

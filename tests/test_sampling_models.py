@@ -5,6 +5,7 @@ one line, nothing written)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 import shutil
 from pathlib import Path
@@ -77,7 +78,7 @@ def test_a_prior_that_cannot_be_fused_is_refused_naming_it(tmp_path, prior_kw, p
     msg = _one_line(err)
     m = re.match(pattern, msg)
     assert m and m.group(1) == str(bad), msg
-    assert msg.endswith("(pdm train --prior) on the same data and model settings, or pass --no-dws")
+    assert msg.endswith("(pdm train --prior --split 100pct) on the same data and model settings, or pass --no-dws")
 
 
 def test_category_lists_must_agree_when_both_models_embed_categories(tmp_path):
@@ -118,12 +119,13 @@ def test_missing_model_names_the_folder_and_the_fix(tmp_path):
 
 def _mismatched_prior(run: Path) -> Path:
     """Replace ``run``'s prior by one that samples 128 points (the recon samples 256); returns its file."""
-    shutil.rmtree(run / "prior" / "checkpoints")
-    return write_model(run / "prior", prior=True, num_points=128)
+    shutil.rmtree(run / "100pct" / "prior" / "checkpoints")
+    return write_model(run / "100pct" / "prior", prior=True, num_points=128)
 
 
 PRIOR_REFUSED = (r"error: (\S+step-\d+\.pt) samples 128 points but \S+100pct/recon/checkpoints/step-\d+\.pt 256; "
-                 r"retrain the prior \(pdm train --prior\) on the same data and model settings, or pass --no-dws")
+                 r"retrain the prior \(pdm train --prior --split 100pct\) on the same data and model settings, or "
+                 r"pass --no-dws")
 
 
 @pytest.mark.parametrize("command", ["sample", "reconstruct"])
@@ -145,3 +147,35 @@ def test_both_clis_refuse_a_mismatched_prior_with_one_line_exit_2(trained_run, t
     assert not (trained_run / "100pct" / "samples" / "x").exists() and not out.parent.exists()
     # --no-dws (the fix the message names) leaves the prior out, so the same command then succeeds.
     assert run_cli(argv + ["--no-dws"]) == 0
+
+
+@pytest.mark.parametrize("command", ["sample", "reconstruct"])
+def test_a_run_with_the_old_shared_prior_gets_one_line_naming_the_split_prior_to_train(trained_run, tmp_path,
+                                                                                      capsys, command):
+    """A run trained before per-split priors keeps its one prior in RUN/prior: sampling with DWS is refused
+    (exit 2, one line, nothing written) with the command that trains the split's own; --no-dws still works;
+    after that command the split's prior is the one fused."""
+    from pdmcli.cli import run_cli
+    from pdmcli.rundir import RunDir
+
+    rd = RunDir(trained_run)
+    shutil.move(rd.prior("100pct").path, rd.shared_prior.path)
+    render = sorted((trained_run.parent / "r2n2").rglob("00.png"))[0]
+    out = tmp_path / "out" / "r.ply"
+    argv = {"sample": ["sample", "--run", str(trained_run), "--split", "100pct", "--name", "x"],
+            "reconstruct": ["reconstruct", str(render), "--run", str(trained_run), "--split", "100pct",
+                            "--out", str(out)]}[command]
+    capsys.readouterr()
+    assert run_cli(argv) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert lines == [f"error: {rd.shared_prior.path} is one prior shared by every split (an older pdm); the split's "
+                     f"own prior is used now: run `pdm train --run {trained_run} --prior --split 100pct` (or sample "
+                     "without fusion, --no-dws)"]
+    assert not rd.samples_dir("100pct", "x").exists() and not out.parent.exists()
+    assert run_cli(argv + ["--no-dws"]) == 0
+    # The split's own prior (here: the old one moved where the split's belongs) is then fused.
+    shutil.move(rd.shared_prior.path, rd.prior("100pct").path)
+    if command == "sample":
+        assert run_cli(argv[:-2] + ["--name", "y", "--dws", "--quiet"]) == 0
+        index = json.loads(rd.sample_index_path("100pct", "y").read_text())
+        assert index["dws"] and index["prior_checkpoint"].startswith("100pct/prior/checkpoints/")

@@ -255,7 +255,7 @@ def test_sigkill_then_rerun_gives_bit_identical_weights(tmp_path, trained_run_so
     subprocess.run(_train_cmd(runs["whole"], STEPS), check=True, env=env, capture_output=True, timeout=300)
     proc = subprocess.Popen(_train_cmd(runs["killed"], STEPS), env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    ckdir = runs["killed"] / "prior" / "checkpoints"
+    ckdir = runs["killed"] / "100pct" / "prior" / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and not (ckdir / "step-00000006.pt").exists() and proc.poll() is None:
         time.sleep(0.02)
@@ -265,11 +265,11 @@ def test_sigkill_then_rerun_gives_bit_identical_weights(tmp_path, trained_run_so
     assert done_before and "step-00000012.pt" not in done_before, f"not killed mid-run: {done_before}"
     r = subprocess.run(_train_cmd(runs["killed"], STEPS), env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    a = load_checkpoint(runs["whole"] / "prior" / "checkpoints" / "step-00000012.pt")
+    a = load_checkpoint(runs["whole"] / "100pct" / "prior" / "checkpoints" / "step-00000012.pt")
     b = load_checkpoint(ckdir / "step-00000012.pt")
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
-    steps = [rec["step"] for rec in read_jsonl(runs["killed"] / "prior" / "metrics.jsonl")]
+    steps = [rec["step"] for rec in read_jsonl(runs["killed"] / "100pct" / "prior" / "metrics.jsonl")]
     assert steps == list(range(1, STEPS + 1))
 
 
@@ -326,3 +326,24 @@ def test_validation_cd_is_off_for_the_prior(tmp_path):
     tr = make_trainer(tmp_path, CloudSet(), total=4, val_cd_every=2)
     tr.fit()
     assert not any("val_cd" in r for r in read_jsonl(tmp_path / "metrics.jsonl"))
+
+
+def test_the_prior_of_a_split_trains_on_that_split_s_shapes_into_its_own_folder(trained_run):
+    """``pdm train --prior --split 50pct`` trains RUN/50pct/prior on the 50pct subset's training shapes (the
+    reconstruction model's of that split), not on every shape; the 100pct prior beside it is untouched."""
+    from pdmcli.cli import run_cli
+    from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.rundir import RunDir
+
+    from builders.trained_run import TINY
+
+    rd = RunDir(trained_run)
+    before = {p.name: p.read_bytes() for p in rd.prior("100pct").checkpoints.iterdir()}
+    args = [a for s in TINY + ["train.steps=2", "train.val_fraction=0"] for a in ("--set", s)]
+    assert run_cli(["train", "--run", str(trained_run), "--prior", "--split", "50pct", *args, "--quiet"]) == 0
+    entry = rd.stage_entry("train:prior:50pct")
+    subset = PointCloudDataset(rd.data.path, "train", "50pct")
+    assert entry["outputs"]["items"] == len(subset) < len(PointCloudDataset(rd.data.path, "train", "100pct"))
+    assert [p.name for p in rd.prior("50pct").checkpoints.iterdir()] == ["step-00000002.pt"]
+    assert not rd.shared_prior.path.exists()
+    assert {p.name: p.read_bytes() for p in rd.prior("100pct").checkpoints.iterdir()} == before

@@ -139,7 +139,7 @@ def test_visualize_run_writes_readable_outputs(tmp_path):
     assert np.abs(frames[0].astype(int) - frames[1].astype(int)).sum() > 0  # it turns
     assert 0.02 < _object_fraction(frames[0][:, :96]) < 0.6
 
-    for name in ("10pct/cd_hist.png", "10pct/curves_recon.png", "curves_prior.png"):
+    for name in ("10pct/cd_hist.png", "10pct/curves_recon.png", "10pct/curves_prior.png"):
         img = np.asarray(Image.open(viz / name).convert("RGB"))
         assert img.shape[0] > 100 and (img < 200).any(axis=-1).mean() > 0.01, name  # not blank
 
@@ -156,7 +156,7 @@ def test_visualize_run_writes_readable_outputs(tmp_path):
     assert all((viz / "viewer" / name).is_file() for name in ("three.min.js", "viewer.js"))
     assert "chair/&lt;test&gt; 0: reconstruction" in page  # an awkward uid, escaped
     assert (viz / "10pct" / "turntable_chair_test_0.gif").is_file()  # and made file-name safe
-    assert set(out["files"]) >= {"index.html", "10pct/grid.png", "curves_prior.png"}
+    assert set(out["files"]) >= {"index.html", "10pct/grid.png", "10pct/curves_prior.png"}
 
 
 def test_report_escapes_text(tmp_path):

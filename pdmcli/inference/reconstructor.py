@@ -6,7 +6,7 @@
     many = rec.reconstruct_many([frame_image(p) for p in paths], seeds=0, batch_size=8)   # one call per 8
 
 The models come from :func:`pdmcli.train.loading.load_for_sampling` (``RUN/<split>/recon`` and, with DWS on,
-``RUN/prior``; or one checkpoint file or training folder), the sampler settings from the run's saved config
+``RUN/<split>/prior``; or one checkpoint file or training folder), the sampler settings from the run's saved config
 plus ``--set``-style overrides. The photo is framed by :func:`pdmcli.inference.framing.frame_image` (mask, crop,
 camera); the model's normalisation (stored in the checkpoint) is folded into the crop's camera; a model
 trained with a category embedding needs ``category`` (one of the categories stored in its checkpoint).
@@ -87,16 +87,17 @@ class Reconstructor:
     @classmethod
     def from_run(cls, run: str | Path, split: str = "10pct", *, dws: bool = True, overrides: Sequence[str] = (),
                  warn: Callable[[str], None] | None = None) -> "Reconstructor":
-        """The model of ``RUN/<split>/recon`` and, when ``dws`` and ``RUN/prior`` holds a checkpoint, the prior;
-        sampler settings from ``RUN/config.yaml`` (when present) + ``overrides`` (``"sample.steps=50"``, ...)."""
+        """The model of ``RUN/<split>/recon`` and, when ``dws`` and ``RUN/<split>/prior`` holds a checkpoint, the
+        split's prior; sampler settings from ``RUN/config.yaml`` (when present) + ``overrides`` (``"sample.steps=50"``, ...)."""
         from pdmcli.rundir import RunDir
-        from pdmcli.train.loading import load_for_sampling
+        from pdmcli.train.loading import load_for_sampling, split_prior
 
         run = Path(run)
         rd = RunDir(run)
         saved = rd.saved_config()                  # None when the run has no config.yaml
         cfg, device = _config(overrides, saved)
-        models = load_for_sampling(rd.recon(split).path, rd.prior.path if dws else None, device=device, warn=warn,
+        models = load_for_sampling(rd.recon(split).path, split_prior(rd, split) if dws else None, device=device,
+                                   warn=warn,
                                    missing_fix=f"run `pdm train --run {run} --split {split}` first or pass "
                                                "--checkpoint")
         return cls(models, cfg.sample, device)

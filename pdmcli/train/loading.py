@@ -15,7 +15,8 @@ class TrainedModel(NamedTuple):
     """model: the network in eval mode (EMA weights when the run kept an EMA). arch: its ModelConfig.
     diffusion: the DiffusionConfig it was trained with. kind: "recon" or "prior". categories: the training
     data's category names (index = category id). step: training steps done. path: the checkpoint file.
-    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown)."""
+    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown).
+    split: the training fraction it was trained on (None for a checkpoint that does not say)."""
 
     model: torch.nn.Module
     arch: Any
@@ -25,11 +26,12 @@ class TrainedModel(NamedTuple):
     step: int
     path: Path
     normalization: dict | None = None
+    split: str | None = None
 
 
 def load_trained(source: str | Path, device: torch.device | str = "cpu",
                  warn: Callable[[str], None] | None = None) -> TrainedModel:
-    """From a checkpoint file, or a training output folder (``RUN/10pct/recon``, ``RUN/prior``: its newest
+    """From a checkpoint file, or a training output folder (``RUN/10pct/recon``, ``RUN/10pct/prior``: its newest
     loadable checkpoint). CheckpointError (one line) when there is none or it is not a pdm model checkpoint."""
     from ..configtools import from_dict
     from ..diffusion.config import DiffusionConfig
@@ -69,7 +71,7 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
                               f"({str(err).splitlines()[0][:120]}); retrain or use another checkpoint") from None
     model.to(device).eval()
     return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
-                        int(state["step"]), Path(path), state.get("normalization"))
+                        int(state["step"]), Path(path), state.get("normalization"), state.get("split"))
 
 
 class SamplingModels(NamedTuple):
@@ -87,8 +89,8 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
     ``pdm sample`` and ``pdm reconstruct``, so both refuse the same mistakes with the same words.
 
     ``recon_source``: a checkpoint file or a training folder (``RUN/<split>/recon``). ``prior_source``: the
-    prior's training folder (``RUN/prior``), or None for no DWS; a folder without a checkpoint means "no prior
-    trained" (prior None), not an error. ``missing_fix``: when given, a ``recon_source`` holding no checkpoint
+    prior's training folder (``RUN/<split>/prior``, :func:`split_prior`), or None for no DWS; a folder without
+    a checkpoint means "no prior trained" (prior None), not an error. ``missing_fix``: when given, a ``recon_source`` holding no checkpoint
     (absent, or a folder without one) is refused as "no trained model in SOURCE; <missing_fix>"; otherwise
     :func:`load_trained`'s own message stands (e.g. for a ``--checkpoint FILE`` the user typed).
 
@@ -113,12 +115,29 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
     return SamplingModels(recon, prior)
 
 
+def split_prior(run: Any, split: str) -> Path:
+    """The prior folder sampling fuses for ``split`` of ``run`` (a :class:`~pdmcli.rundir.RunDir`): the split's
+    own ``RUN/<split>/prior`` (a folder without a checkpoint there means "no prior trained", as in
+    :func:`load_for_sampling`). A run trained before per-split priors, whose only prior is the shared
+    ``RUN/prior``, is refused with one line naming the command that trains the split's own: that prior saw
+    every split's shapes, so fusing it into a 10pct model would not test what the split allows."""
+    from ..checkpoint import list_checkpoints
+
+    own = run.prior(split).path
+    if not list_checkpoints(_checkpoint_dir(own)) and list_checkpoints(_checkpoint_dir(run.shared_prior.path)):
+        raise CheckpointError(f"{run.shared_prior.path} is one prior shared by every split (an older pdm); the "
+                              f"split's own prior is used now: run `pdm train --run {run.path} --prior --split "
+                              f"{split}` (or sample without fusion, --no-dws)")
+    return own
+
+
 def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
     """CheckpointError (one line, naming the prior's file and the fix) unless ``prior`` can be fused with
     ``recon`` by DWS: an unconditional model with the same point count N (the two trajectories are (B, N, 3)
     tensors averaged point by point), the same prediction target (eps / x0 / v outputs are not comparable),
     and, when both embed categories, the same category list (a category id means the same object class)."""
-    fix = "retrain the prior (pdm train --prior) on the same data and model settings, or pass --no-dws"
+    fix = (f"retrain the prior (pdm train --prior --split {recon.split or 'SPLIT'}) on the same data and model "
+           "settings, or pass --no-dws")
     if prior.arch.conditioning != "none":
         raise CheckpointError(f"{prior.path} is an image-conditioned model, not the unconditional prior; {fix}")
     if prior.arch.num_points != recon.arch.num_points:

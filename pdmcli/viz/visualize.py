@@ -5,10 +5,10 @@ its report section lists every evaluated set of the split side by side.
 
 Per split (``RUN/viz/<split>/``): ``grid.png`` (input | reconstruction | ground truth for ``n_objects``
 test objects, picked round-robin over categories in sample order), ``turntable_<uid>.gif`` for the first
-``turntables`` of them, ``cd_hist.png`` when the split has been evaluated, ``curves_recon.png`` from
-``RUN/<split>/recon/metrics.jsonl``. For the run: ``curves_prior.png`` from ``RUN/prior/metrics.jsonl`` and
-``index.html`` linking all of it with the eval tables, each split's section opening with a rotatable WebGL view
-of the grid's objects (reconstruction next to ground truth; scripts in ``RUN/viz/viewer/``, see
+``turntables`` of them, ``cd_hist.png`` when the split has been evaluated, ``curves_recon.png`` and
+``curves_prior.png`` from ``RUN/<split>/recon/metrics.jsonl`` and ``RUN/<split>/prior/metrics.jsonl``. For
+the run: ``index.html`` linking all of it with the eval tables, each split's section opening with a rotatable
+WebGL view of the grid's objects (reconstruction next to ground truth; scripts in ``RUN/viz/viewer/``, see
 :mod:`pdmcli.viz.viewer`).
 """
 
@@ -161,35 +161,28 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
             sec.figures.append(Figure(f"{split}/cd_hist.png", "per-object CD; dashed: the mean-shape baseline"))
         except ValueError:  # every object failed: nothing to draw
             pass
-    recs = read_jsonl(rd.recon(split).metrics)
-    if recs:
-        try:
-            curves.save(out / "curves_recon.png", curves.training_curves_png(recs, title=f"recon {split}"))
-            sec.figures.append(Figure(f"{split}/curves_recon.png", f"training curves, reconstruction model {split}"))
-        except ValueError:
-            pass
+    for kind, model, what in (("recon", rd.recon(split), "reconstruction model"),
+                              ("prior", rd.prior(split), "prior")):
+        recs = read_jsonl(model.metrics)
+        if recs:
+            try:
+                curves.save(out / f"curves_{kind}.png", curves.training_curves_png(recs, title=f"{kind} {split}"))
+                sec.figures.append(Figure(f"{split}/curves_{kind}.png", f"training curves, {what} {split}"))
+            except ValueError:
+                pass
     return sec
 
 
 def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: Log | None = None,
                   sets: Mapping[str, str] | None = None) -> dict[str, Any]:
-    """Draw every split in ``splits`` (the sample set ``sets[split]``, default the newest) and the prior's
-    curves, then write ``RUN/viz/index.html``."""
-    from . import curves
-
+    """Draw every split in ``splits`` (the sample set ``sets[split]``, default the newest), then write
+    ``RUN/viz/index.html``."""
     from ..rundir import RunDir
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
     viz = rd.viz_dir
     sections = [visualize_split(run_dir, s, cfg, name=(sets or {}).get(s), log=log) for s in splits]
-    prior = read_jsonl(rd.prior.metrics)
-    if prior:
-        try:
-            curves.save(viz / "curves_prior.png", curves.training_curves_png(prior, title="prior"))
-            sections.append(Section("generative prior", [Figure("curves_prior.png", "training curves, prior")]))
-        except ValueError:
-            pass
     page = write_report(rd.viz_report, f"pdm run {run_dir.name}", sections)
     files = sorted(str(p.relative_to(viz)) for p in viz.rglob("*") if p.is_file())
     return {"index": str(page), "files": files}

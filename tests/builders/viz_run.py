@@ -22,7 +22,7 @@ def _cloud(category: str, rng: np.random.Generator, n: int = 2048) -> np.ndarray
 
 
 def make_run(root: Path, n_test: int = 3) -> Path:
-    """A tiny run: RUN/data, RUN/10pct/samples (GT + noise), training metrics.jsonl for recon and prior."""
+    """A tiny run: RUN/data, RUN/10pct/samples (GT + noise), training metrics.jsonl for the recon model and prior of 10pct."""
     from pdmcli.geometry.pointcloud import write_ply
 
     rng = np.random.default_rng(0)
@@ -45,7 +45,7 @@ def make_run(root: Path, n_test: int = 3) -> Path:
                                     "sampler": "ddim", "steps": 50, "nfe": 50, "seconds": 0.5})
     (run / "data" / "index.json").write_text(json.dumps({"dataset": "synth", "objects": objs}))
     (run / "10pct" / "samples" / "index.json").write_text(json.dumps({"objects": samples}))
-    for sub in ("10pct/recon", "prior"):
+    for sub in ("10pct/recon", "10pct/prior"):
         (run / sub).mkdir(parents=True, exist_ok=True)
         lines = [json.dumps({"step": s, "loss": 1.0 / (1 + s / 10) + 0.01 * rng.random(), "lr": 1e-3 * min(1, s / 20),
                              **({"val_loss": 1.0 / (1 + s / 10)} if s % 25 == 0 else {})}) for s in range(0, 200, 5)]
