@@ -8,8 +8,8 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
 * ``-g<w>`` for image guidance w != 1;
-* ``-dws`` when the prior is fused in (DWS requested and ``RUN/prior`` holds a checkpoint), ``-dws-paper`` for
-  the paper's DWS schedule instead of the reference one;
+* ``-dws`` when the prior is fused in (DWS requested and ``RUN/<split>/prior`` holds a checkpoint),
+  ``-dws-paper`` for the paper's DWS schedule instead of the reference one;
 * the reference sets: ``-swapped`` for ``sample.condition: swapped`` (each object from another object's photo),
   ``prior-<sampler><steps>[-eta<eta>]`` for ``condition: none`` (no photo).
 

@@ -1,5 +1,5 @@
-"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the prior when
-``RUN/prior/`` holds a checkpoint and ``sample.dws`` is on).
+"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the split's prior
+when ``RUN/<split>/prior/`` holds a checkpoint and ``sample.dws`` is on).
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
 clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
@@ -27,7 +27,7 @@ class SampleStage:
     help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
     example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
-    reads = ("data/", "<split>/recon/", "prior/")
+    reads = ("data/", "<split>/recon/", "<split>/prior/")
     writes = ("<split>/samples/<NAME>/",)
 
     @property
@@ -40,11 +40,13 @@ class SampleStage:
                    steps: Annotated[Optional[int], typer.Option(
                        "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
                    dws: Annotated[Optional[bool], typer.Option(
-                       "--dws/--no-dws", help="Fuse the prior's trajectory (DWS) when RUN/prior exists.")] = None,
+                       "--dws/--no-dws",
+                       help="Fuse the split's prior's trajectory (DWS) when RUN/<split>/prior exists.")] = None,
                    condition: Annotated[Optional[str], typer.Option(
                        "--condition", help="image (each object's photo), swapped (each object from the next "
-                                           "test object's photo of its category) or none (no photo: the prior "
-                                           "alone): the last two are the reference rows of pdm eval.")] = None,
+                                           "test object's photo of its category) or none (no photo: the "
+                                           "split's prior alone): the last two are the reference rows of pdm "
+                                           "eval.")] = None,
                    guidance: Annotated[Optional[float], typer.Option(
                        "--guidance", help="Image guidance scale (1 = none; > 1 follows the photo more, two "
                                           "network calls per step; needs train.image_drop > 0).")] = None,
@@ -97,7 +99,7 @@ class SampleStage:
         from pdmcli.runner import resolve_device
         from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
         from pdmcli.train.batches import batch_to, condition_from_batch
-        from pdmcli.train.loading import load_for_sampling
+        from pdmcli.train.loading import load_for_sampling, split_prior
         import torch
 
         cfg = ctx.config
@@ -108,18 +110,18 @@ class SampleStage:
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
         alone = sc.condition == "none"     # the "prior only" reference: no photo at all
-        recon, prior = load_for_sampling(ctx.run.recon(split).path,
-                                         ctx.run.prior.path if (sc.dws or alone) else None,
-                                         device=device, warn=ctx.ui.warn,
+        prior_dir = split_prior(ctx.run, split) if (sc.dws or alone) else None
+        recon, prior = load_for_sampling(ctx.run.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
                                          missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
         if alone and prior is None and recon.image_drop <= 0:
-            raise UserError(f"--condition none needs the prior (RUN/prior/) or a reconstruction model trained "
-                            f"with train.image_drop > 0; run `pdm train --run {ctx.run.path} --prior` first")
+            raise UserError(f"--condition none needs the split's prior (RUN/{split}/prior/) or a reconstruction "
+                            f"model trained with train.image_drop > 0; run `pdm train --run {ctx.run.path} --prior "
+                            f"--split {split}` first")
         if sc.guidance != 1.0 and recon.image_drop <= 0:
             ctx.ui.warn(f"{recon.path} was trained without train.image_drop: image guidance {sc.guidance:g} uses a "
                         "withheld-image branch it never learned")
         if sc.dws and prior is None and not alone:
-            ctx.ui.info("no prior in RUN/prior/ (pdm train --prior): sampling without DWS")
+            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without DWS")
         scheduler = scheduler_for(recon.diffusion, sc)
         dws = DWS.from_config(sc) if prior is not None and not alone else None
         steps = len(scheduler.timesteps)
@@ -211,7 +213,7 @@ class SampleStage:
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
     """The sample set this command writes: ``--name`` checked, or the name derived from the resolved sample
-    config and whether ``RUN/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
+    config and whether ``RUN/<split>/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
     from pdmcli.errors import UserError
@@ -227,7 +229,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
-    has_prior = bool(list_checkpoints(rd.prior.checkpoints))
+    has_prior = bool(list_checkpoints(rd.prior(split).checkpoints))
     return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
 
 
