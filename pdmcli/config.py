@@ -32,10 +32,12 @@ class DemoConfig:
     """What ``pdm demo`` builds; read by the demo only. ``minutes`` is the budget the steps were sized for:
     ``pdm demo --minutes M`` scales the training steps by M / minutes. ``recon_steps``: the reconstruction
     model's training steps, one value per entry of ``splits`` (or a single value for all of them);
-    ``prior_steps``: the training steps of each split's own prior."""
+    ``prior_steps``: the training steps of each split's own prior. ``test_per_category``: the test objects per
+    category of the synthetic split (``pdm synth --test-per-category``; 0 = the 80/20 rule)."""
 
     categories: list[str] = field(default_factory=lambda: ["chair", "airplane", "car"])
     per_category: int = 30
+    test_per_category: int = 0
     views: int = 1
     splits: list[str] = field(default_factory=lambda: ["10pct", "100pct"])
     recon_steps: list[int] = field(default_factory=lambda: [300])
@@ -46,6 +48,9 @@ class DemoConfig:
         for name in ("per_category", "views", "prior_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"demo.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.test_per_category < self.per_category:
+            raise ValueError(f"demo.test_per_category must be in [0, per_category) (0 = the 80/20 split), got "
+                             f"{self.test_per_category}")
         if len(self.recon_steps) not in (1, len(self.splits)) or any(n < 1 for n in self.recon_steps):
             raise ValueError(f"demo.recon_steps must be one positive number, or one per split ({self.splits}), "
                              f"got {self.recon_steps}")

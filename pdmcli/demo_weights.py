@@ -51,12 +51,14 @@ def card() -> dict[str, Any] | None:
 
 def available(plan: dict[str, Any]) -> bool:
     """True when weights are shipped and were trained on exactly the data ``plan`` describes (categories,
-    objects per category, views, seed): other data would put training objects among the test objects."""
+    objects per category, views, seed, test objects per category): other data would put training objects among
+    the test objects."""
     c = card()
     if c is None or not all(_asset(f"{m}.pt").is_file() for m in MODELS):
         return False
     trained = c.get("data", {})
-    return all(trained.get(k) == plan.get(k) for k in ("categories", "per_category", "views", "seed"))
+    return all(trained.get(k) == plan.get(k) for k in ("categories", "per_category", "views", "seed",
+                                                       "test_per_category"))
 
 
 def destination(run_dir: Path, name: str, step: int) -> Path:

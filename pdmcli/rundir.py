@@ -266,9 +266,23 @@ class RunDir:
         return [name for _, name in sorted(found)]
 
     def newest_sample_set(self, split: str) -> str | None:
-        """The set whose index was written last (the one ``pdm visualize`` draws by default), or None."""
+        """The set whose index was written last among those conditioned on each object's own photo (the one
+        ``pdm visualize`` draws and ``pdm eval`` summarises by default; the reference sets of ``sample.condition``
+        swapped / none only when there is nothing else), or None."""
         sets = self.sample_sets(split)
-        return sets[-1] if sets else None
+        own = [n for n in sets if self.sample_set_condition(split, n) == "image"]
+        return (own or sets)[-1] if sets else None
+
+    def sample_set_condition(self, split: str, name: str) -> str:
+        """What set ``name``'s clouds were conditioned on (``sample.condition`` in its index.json's settings:
+        image, swapped or none; ``image`` when the index does not say or cannot be read)."""
+        try:
+            header = json.loads(self.sample_index_path(split, name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return "image"
+        settings = header.get("settings") if isinstance(header, dict) else None
+        value = settings.get("condition") if isinstance(settings, dict) else None
+        return value if value in ("image", "swapped", "none") else "image"
 
     def splits_with_samples(self) -> list[str]:
         """Names of the folders ``RUN/<split>`` that hold at least one sample set (unsorted, no duplicates)."""

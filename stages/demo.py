@@ -89,7 +89,9 @@ class DemoCommand:
         categories = ",".join(d.categories)
         out = Path(out)
         data_dir, run_dir = out / "data", out / "run"
-        data_plan = {"categories": list(d.categories), "per_category": n_obj, "views": views, "seed": cfg.seed}
+        n_test = d.test_per_category if d.test_per_category and d.test_per_category < n_obj else None
+        data_plan = {"categories": list(d.categories), "per_category": n_obj, "views": views, "seed": cfg.seed,
+                     "test_per_category": n_test}
         shipped = not train and preset_path.stem == "demo" and demo_weights.available(data_plan)
         if not train and not shipped:
             ui.info("[yellow]no shipped weights for this preset/data[/yellow]: training from scratch "
@@ -98,6 +100,8 @@ class DemoCommand:
             ui.warn("--minutes only sets the training budget of --train; the shipped weights are used as they are")
         plan = {"preset": str(preset_path), "per_category": n_obj, "views": views, "splits": splits,
                 "categories": categories, "weights": "shipped" if shipped else "trained"}
+        if n_test:
+            plan["test_per_category"] = n_test
         if not shipped:
             plan.update(minutes=minutes, steps=steps)
         previous = out / "demo.json"
@@ -122,7 +126,8 @@ class DemoCommand:
 
         common = ["--run", str(run_dir), "--config", str(preset_path)]
         step("synth", ["synth", str(data_dir), "--format", "r2n2", "--categories", categories,
-                       "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed)])
+                       "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed)]
+             + (["--test-per-category", str(n_test)] if n_test else []))
         step("preprocess", ["preprocess", *common, "--dataset", "r2n2", "--root", str(data_dir)])
         if shipped:
             c = demo_weights.card() or {}

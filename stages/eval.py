@@ -353,13 +353,15 @@ def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) ->
     per record. Readers of one set keep reading these files."""
     import json
 
-    from pdmcli.eval.tables import (instance_table, instance_table_rich, paper_table, paper_table_rich, set_label,
-                                    sets_table_md)
+    from pdmcli.eval.tables import (instance_table, instance_table_rich, paper_table, paper_table_rich,
+                                    set_condition, set_label, sets_table_md)
 
     records = _set_records(rd, split)
     if not records:
         return
-    main = main if main in records else list(records)[-1]
+    if main not in records:   # the newest set of the model's own photos (not a reference set)
+        own = [n for n in records if set_condition(records[n]) == "image"]
+        main = (own or list(records))[-1]
     out = rd.eval_files(split)
     own = rd.eval_files(split, main)
     rows: dict[str, dict] = {}

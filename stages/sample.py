@@ -42,11 +42,12 @@ class SampleStage:
                    dws: Annotated[Optional[bool], typer.Option(
                        "--dws/--no-dws",
                        help="Fuse the split's prior's trajectory (DWS) when RUN/<split>/prior exists.")] = None,
-                   condition: Annotated[Optional[str], typer.Option(
+                   condition: Annotated[str, typer.Option(
                        "--condition", help="image (each object's photo), swapped (each object from the next "
                                            "test object's photo of its category) or none (no photo: the "
                                            "split's prior alone): the last two are the reference rows of pdm "
-                                           "eval.")] = None,
+                                           "eval. Not kept in the run's config: each call says its own.")]
+                   = "image",
                    guidance: Annotated[Optional[float], typer.Option(
                        "--guidance", help="Image guidance scale (1 = none; > 1 follows the photo more, two "
                                           "network calls per step; needs train.image_drop > 0).")] = None,
@@ -65,7 +66,7 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
-            if condition is not None and condition not in ("image", "swapped", "none"):
+            if condition not in ("image", "swapped", "none"):
                 from pdmcli.errors import UserError
 
                 raise UserError(f"--condition {condition!r} is not one of image, swapped, none; e.g. "

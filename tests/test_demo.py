@@ -27,9 +27,11 @@ def test_demo_runs_every_stage(demo_out):
     from pdmcli.rundir import RunDir
 
     rd = RunDir(run)
-    # One sample set per split, named by the sampler settings (the tiny preset: DDIM, DWS with the prior).
-    names = {split: rd.sample_sets(split) for split in ("10pct", "100pct")}
-    assert all(len(n) == 1 and n[0].endswith("-dws") for n in names.values()), names
+    # Per split the model's sample set, named by the sampler settings (the tiny preset: DDIM, DWS with the
+    # prior), and the two reference sets: each object from another object's photo, and the prior alone.
+    sets = {split: rd.sample_sets(split) for split in ("10pct", "100pct")}
+    assert all(sorted(n) == ["ddim10-dws", "ddim10-dws-swapped", "prior-ddim10"] for n in sets.values()), sets
+    names = {split: ["ddim10-dws"] for split in sets}
     expected = {"preprocess", "train:10pct:recon", "train:100pct:recon", "train:prior:10pct", "train:prior:100pct"}
     expected |= {f"{kind}:{split}:{n[0]}" for kind in ("sample", "eval") for split, n in names.items()}
     assert expected <= set(stages) and all(stages[k]["status"] == "done" for k in expected)
@@ -62,6 +64,13 @@ def test_demo_runs_every_stage(demo_out):
         assert metrics["chance"]["class_mean"]["cd"] > 1.5 * metrics["baseline"]["class_mean"]["cd"]
     summary = (run / "eval" / "summary.md").read_text()
     assert "chance (random train shape)" in summary
+    # the reference rows and the instance table: identification beside its chance level
+    for row in ("| image swapped |", "| prior only |", "| another test object (its true shape) |",
+                "| chance level |", "Does each reconstruction follow its photo?"):
+        assert row in summary, row
+    for split in ("10pct", "100pct"):
+        swapped = json.loads(rd.eval_files(split, "ddim10-dws-swapped").metrics.read_text())
+        assert swapped["condition"] == "swapped" and swapped["instance"]["per_category"]
     # No weights ship for the tiny preset: it trained, and the table's model row says so.
     assert plan["plan"]["weights"] == "trained" and "| PDM (trained here, 1 min) |" in summary
 
