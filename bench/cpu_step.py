@@ -7,6 +7,8 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
               fixed-chunk sync-free form that CUDA takes (:func:`pdmcli.ops.sync.forced`).
 * ``linear``  HFINet-like per-point layers (1x1 Conv1d + BatchNorm + ReLU, as the model has them) vs the same
               weights applied with ``F.linear`` on channels-last tensors and BatchNorm over (B*N, C).
+* ``step``    the demo preset's whole training step (forward, backward, AdamW): float32 vs bfloat16 autocast on
+              the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU).
 
     python bench/cpu_step.py [--repeats 5] [--quick]
 
@@ -99,6 +101,45 @@ def run_linear(layers, x):
     return x.transpose(1, 2)
 
 
+def demo_step(batch: int, bf16: bool, seed: int = 0):
+    """A closure running one training step of the demo preset (random images, masks, R2N2 cameras, clouds):
+    the trainer's objective, backward, clipping and AdamW step; ``bf16``: under CPU bfloat16 autocast."""
+    import torch
+
+    from pdmcli.config import resolve_config
+    from pdmcli.diffusion.schedulers import make_scheduler
+    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
+    from pdmcli.models.pdm import build_model
+    from pdmcli.train.optim import build_optimizer, clip_grad_norm
+    from pdmcli.train.trainer import DenoisingObjective
+
+    cfg = resolve_config(["demo"])
+    torch.manual_seed(seed)
+    model = build_model(cfg.model)
+    objective = DenoisingObjective(model, make_scheduler(cfg.diffusion), "image", cfg.model.num_categories > 0)
+    opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
+    g = torch.Generator().manual_seed(seed)
+    n = cfg.model.num_points
+    data = {"image": torch.rand(batch, 3, 224, 224, generator=g),
+            "mask": (torch.rand(batch, 1, 224, 224, generator=g) > 0.5).float(),
+            "camera": Camera.stack([camera_from_r2n2(30.0 * i, 25.0, 1.0) for i in range(batch)]),
+            "category": torch.arange(batch) % 3}
+    x0 = torch.randn(batch, n, 3, generator=g) * 0.5
+    t = torch.randint(0, 1000, (batch,), generator=g)
+    noise = torch.randn(batch, n, 3, generator=g)
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = objective(x0, t, noise, data)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip_grad_norm(model.parameters(), cfg.train.grad_clip)
+        opt.step()
+        return float(loss.detach())
+
+    return step
+
+
 def main() -> None:
     import torch
 
@@ -133,6 +174,15 @@ def main() -> None:
     a, b = t.values()
     print(f"per-point layers {widths} at B{batch} x {points} points, fwd+bwd: Conv1d {a:.1f} ms, channels-last "
           f"Linear {b:.1f} ms, ratio conv/linear {a / b:.2f} (outputs agree to {diff:.1e})")
+
+    sizes = (2, 4) if args.quick else (8, 16, 32)
+    fns = {f"fp32 B{b}": demo_step(b, False) for b in sizes}
+    fns[f"bf16 B{sizes[0]}"] = demo_step(sizes[0], True)
+    t = side_by_side(fns, repeats, 1 if args.quick else 3)
+    base = t[f"fp32 B{sizes[0]}"] / sizes[0]
+    parts = [f"{k} {v:.0f} ms/step = {v / int(k.split('B')[1]):.1f} ms/sample ({base / (v / int(k.split('B')[1])):.2f}x "
+             f"the B{sizes[0]} fp32 throughput)" for k, v in t.items()]
+    print("demo-preset training step (fwd + bwd + AdamW): " + "; ".join(parts))
 
 
 if __name__ == "__main__":
