@@ -18,7 +18,7 @@ import os
 import re
 import secrets
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any, Iterable, Iterator
 
 from .errors import UserError
 
@@ -101,6 +101,33 @@ def check_writable(path: str | os.PathLike, option: str = "--out") -> None:
                         "folder") from None
     os.close(fd)
     os.unlink(tmp)
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether two paths name one file: the same inode (through links, ``..``, case-folding mounts) when both
+    exist, else the same absolute path with symlinks resolved."""
+    a, b = Path(a), Path(b)
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
+
+
+def check_not_input(outputs: Iterable[tuple[str | os.PathLike, str]],
+                    inputs: Iterable[tuple[str | os.PathLike, str]]) -> None:
+    """Refuse, before any work, an output that is one of the inputs (writing it would destroy what is read):
+    a one-line UserError naming both options. outputs, inputs: ``(path, option)`` pairs, e.g.
+    ``(Path("a.ply"), "--out")``, ``(Path("a.ply"), "CLOUD")``; None paths are skipped."""
+    ins = [(Path(p), o) for p, o in inputs if p is not None]
+    for path, option in outputs:
+        if path is None:
+            continue
+        for src, what in ins:
+            if same_file(path, src):
+                raise UserError(f"{option} {path} is the input {what} {src}; writing it would overwrite the "
+                                "input: choose another output path")
 
 
 def _as_user_error(err: OSError, path: Path) -> Exception:

@@ -25,7 +25,7 @@ except ImportError:  # pragma: no cover
 from rich.table import Table
 
 from . import __version__
-from .console import UI
+from .console import UI, fit_table
 from .errors import UserError
 from .stage import discover_stages, get_ui as _ui
 
@@ -70,7 +70,7 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
             table.add_row(s.name, d.kind, d.distribution, d.entry_point,
                           ", ".join(getattr(s, "reads", ())) or "-", ", ".join(getattr(s, "writes", ())) or "-",
                           s.help)
-        ui.console.print(table)
+        ui.console.print(fit_table(table, ui.console))
         for b in broken:
             ui.warn(f"stage '{b.name}' from distribution '{b.distribution}' failed to load: {b.error}")
 
@@ -78,10 +78,14 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
                                 "Example: pdm status --run runs/demo")
     def _status(ctx: typer.Context,
                 run: Annotated[Path, typer.Option("--run", "-r", help="Run directory.")]) -> None:
-        from .rundir import RunDir
+        from .rundir import RunDir, demo_run
 
         ui = _ui(ctx)
         rd = RunDir(run)
+        inner = demo_run(run)
+        if inner is not None:
+            ui.line(f"{run} is the folder of pdm demo: showing its run, {inner}")
+            rd = RunDir(inner)
         if not rd.path.is_dir():
             raise UserError(f"run directory {run} does not exist; pass the --run of an earlier pdm command")
         man = rd.manifest()
@@ -95,7 +99,7 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
             table.add_row(key, f"[{colors.get(st, 'white')}]{st}[/]", str(e.get("hash", "")),
                           str(e.get("started") or ""), str(e.get("ended") or ""), str(e.get("seconds", "")),
                           ", ".join(f"{k}={v}" for k, v in list(outs.items())[:3]) if isinstance(outs, dict) else "")
-        ui.console.print(table)
+        ui.console.print(fit_table(table, ui.console))
         if not man["stages"]:
             ui.info("no stage has run in this directory yet")
 
@@ -108,6 +112,17 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
         app.command(s.name, help=f"{s.help}\n\nExample: {s.example}",
                     no_args_is_help=getattr(s, "no_args_is_help", True))(s.cli)
     return app, conflicts, broken
+
+
+def _flags_as_flags(cmd) -> None:
+    """Show on/off options as bare flags in ``--help`` (``--train``, ``--dws/--no-dws``), not with a value type
+    (``--train <bool>``): Typer's rich help prints a type for every option unless it has a metavar."""
+    params = list(getattr(cmd, "params", []))
+    for param in params:
+        if getattr(param, "is_flag", False) and getattr(param, "metavar", None) is None:
+            param.metavar = ""
+    for sub in getattr(cmd, "commands", {}).values():
+        _flags_as_flags(sub)
 
 
 def _split_global_flags(argv: list[str]) -> tuple[list[str], dict[str, bool]]:
@@ -151,6 +166,7 @@ def run_cli(argv: list[str]) -> int:
         if conflicts:
             raise UserError(conflicts[0])
         cmd = typer.main.get_command(app)
+        _flags_as_flags(cmd)
         # Non-standalone Typer returns the exit code of a typer.Exit (and turns Ctrl-C into Exit(130)) instead
         # of raising it; a command's own return value (None) means success.
         code = cmd.main(args=args, prog_name="pdm", obj=ui, standalone_mode=False)

@@ -23,7 +23,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
-from .errors import ConfigError
+from .errors import ConfigError, shown
 
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
@@ -56,7 +56,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
     origin = get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ConfigError(f"config key '{path}' must be a mapping of {tp.__name__} fields, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be a mapping of {tp.__name__} fields, got {shown(value)}")
         return from_dict(tp, value, path)
     if tp is Any:
         return value
@@ -65,7 +65,7 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
         if value not in allowed:
             hint = _suggest(str(value), [str(a) for a in allowed])
             raise ConfigError(f"config key '{path}' must be one of {', '.join(map(repr, allowed))}, "
-                              f"got {value!r}{hint}")
+                              f"got {shown(value)}{hint}")
         return value
     if origin in (Union, types.UnionType):
         args = get_args(tp)
@@ -79,34 +79,34 @@ def _coerce(value: Any, tp: Any, path: str) -> Any:
                 return _coerce(value, arg, path)
             except ConfigError as err:
                 errors.append(str(err))
-        raise ConfigError(f"config key '{path}' must be {_type_name(tp)}, got {value!r}")
+        raise ConfigError(f"config key '{path}' must be {_type_name(tp)}, got {shown(value)}")
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"config key '{path}' must be a {_type_name(tp)}, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be a {_type_name(tp)}, got {shown(value)}")
         args = [a for a in get_args(tp) if a is not Ellipsis]
         item_tp = args[0] if args else Any
         items = [_coerce(v, item_tp, f"{path}[{i}]") for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"config key '{path}' must be true or false, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be true or false, got {shown(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
                 return int(value)
-            raise ConfigError(f"config key '{path}' must be an integer, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be an integer, got {shown(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"config key '{path}' must be a number, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be a number, got {shown(value)}")
         value = float(value)
         if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"config key '{path}' must be a finite number, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be a finite number, got {shown(value)}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"config key '{path}' must be a string, got {value!r}")
+            raise ConfigError(f"config key '{path}' must be a string, got {shown(value)}")
         return value
     raise ValueError(f"unsupported config annotation {tp!r} at {path}")
 
@@ -155,11 +155,11 @@ def parse_override(text: str) -> dict:
     """``'train.lr=3e-4'`` -> ``{'train': {'lr': 0.0003}}``. The value is parsed as YAML (so ``true``,
     ``[3, 7, 11]`` and ``null`` work); YAML's ``3e-4`` (no dot) is read as a number, not a string."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r} must look like section.key=value, e.g. --set train.lr=3e-4")
+        raise ConfigError(f"--set {shown(text)} must look like section.key=value, e.g. --set train.lr=3e-4")
     key, raw = text.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
-        raise ConfigError(f"--set {text!r} has an empty key; write it like --set train.lr=3e-4")
+        raise ConfigError(f"--set {shown(text)} has an empty key; write it like --set train.lr=3e-4")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:

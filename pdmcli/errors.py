@@ -8,6 +8,31 @@ code raises it (or a plain ``ValueError`` for programming errors inside the libr
 
 from __future__ import annotations
 
+from typing import Any
+
+#: The longest a value the user gave is shown in a message (:func:`shown`), and the longest a message gets.
+SHOWN_CHARS = 80
+MESSAGE_CHARS = 1000
+
+
+def shown(value: Any, limit: int = SHOWN_CHARS) -> str:
+    """``repr(value)`` for an error message, bounded: nested containers are abbreviated (:mod:`reprlib`, whose
+    cost does not grow with the value: a 700-byte YAML alias bomb expands to gigabytes in a plain repr) and
+    the text is cut to ``limit`` characters with ``...``."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxtuple, r.maxdict, r.maxset = 3, 4, 4, 4, 4
+    r.maxstring, r.maxother, r.maxlong = limit, limit, limit
+    text = r.repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def clip(text: Any, limit: int = SHOWN_CHARS) -> str:
+    """``str(text)`` (a user's option value or path) cut to ``limit`` characters with ``...``."""
+    text = str(text)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
 
 class UserError(Exception):
     """A mistake in the user's input. ``str(err)`` is one line naming the thing and the fix."""
@@ -19,6 +44,9 @@ class UserError(Exception):
         message = " ".join(str(message).split())
         if hint:
             message = f"{message} ({' '.join(hint.split())})"
+        if len(message) > MESSAGE_CHARS:
+            # A value echoed without shown(): keep the start (the thing) and the end (the fix).
+            message = f"{message[:MESSAGE_CHARS * 2 // 3]} ... {message[-MESSAGE_CHARS // 3:]}"
         super().__init__(message)
 
 

@@ -74,6 +74,21 @@ from .atomic import write_json, write_text
 from .errors import RunDirError
 
 
+#: ``pdm demo --out OUT`` writes its run to ``OUT/<DEMO_RUN>`` and its plan to ``OUT/<DEMO_PLAN>`` (its data to OUT/data).
+DEMO_RUN, DEMO_PLAN = "run", "demo.json"
+
+
+def demo_run(path: str | os.PathLike) -> Path | None:
+    """The run directory inside a ``pdm demo --out`` folder ``path`` (``path/run``), when ``path`` is one (it
+    holds demo.json and a run with a manifest or config) and is not itself a run directory; else None. Lets a
+    command read ``--run runs/demo`` as the demo's run ``runs/demo/run``."""
+    p = Path(path)
+    inner = RunDir(p / DEMO_RUN)
+    if not (p / DEMO_PLAN).is_file() or RunDir(p).manifest_path.is_file() or RunDir(p).config_path.is_file():
+        return None
+    return inner.path if inner.manifest_path.is_file() or inner.config_path.is_file() else None
+
+
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
@@ -212,6 +227,26 @@ class RunDir:
     def prior(self) -> ModelDir:
         """``RUN/prior``: the unconditional prior (DWS)."""
         return ModelDir(self.path / "prior")
+
+    def trained_splits(self) -> list[str]:
+        """The splits (``Npct`` folders) holding a finished reconstruction model, smallest fraction first: a
+        checkpoint in ``RUN/<split>/recon``, and no unfinished ``train:<split>:recon`` entry in the manifest
+        (installed weights, e.g. the demo's, have no entry and count as finished)."""
+        from .checkpoint import list_checkpoints
+        from .data.splits import parse_fraction
+        from .errors import UserError
+
+        stages = self.manifest()["stages"] if self.manifest_path.is_file() else {}
+        found = []
+        for d in self.path.glob("*pct"):
+            try:
+                fraction = parse_fraction(d.name)
+            except UserError:
+                continue
+            entry = stages.get(f"train:{d.name}:recon")
+            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or entry.get("status") == "done"):
+                found.append((fraction, d.name))
+        return [name for _, name in sorted(found)]
 
     def model(self, split: str, prior: bool = False) -> ModelDir:
         """The output folder of ``pdm train`` (``--prior``: the prior's, whatever the split)."""

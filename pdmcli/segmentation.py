@@ -22,6 +22,13 @@
    the frame* (at least ``max_fraction`` of what the border band leaves: the object fills the photo up to a thin
    margin, or the background model failed; either way the crop it would give is the whole image).
 
+6. *doubtful* results are kept but flagged (:attr:`Segmentation.warnings`, one reason each; the caller prints one
+   warning line naming ``--bbox`` / ``--mask``): a mask over ``SUSPICIOUS_FRACTION`` (50 %) of the frame (the
+   background joined the object more often than an object fills half a photo), one that reaches the border
+   band on two or more sides (the border model's mask is then bounded by the band, not by the object: it runs
+   off the frame or swallowed the floor and walls), or other large foreground regions that step 4 dropped
+   (GrabCut found several objects; the largest was kept).
+
 Known limits (classical colour models, no learnt prior): background regions of a colour the border never shows
 (a picture on the wall behind the object) can join the object when they touch it, and an object of the
 background's colours loses those parts; ``--bbox`` helps with the first, ``--mask`` with both.
@@ -44,6 +51,10 @@ MIN_FRACTION = 0.002
 HOLE_FRACTION = 0.01
 #: At or above this share of the area inside the border band the foreground covers the frame (step 5).
 MAX_FRACTION = 0.9
+#: Above this share of the frame a mask is flagged as doubtful (step 6).
+SUSPICIOUS_FRACTION = 0.5
+#: A dropped foreground region is "large" (step 6) from this share of the kept one's area (and 1 % of the frame).
+LARGE_COMPONENT = 0.2
 
 
 class Segmentation(NamedTuple):
@@ -51,12 +62,14 @@ class Segmentation(NamedTuple):
 
     mask: (H, W) bool, the object. bbox: (x0, y0, x1, y1) ints, the mask's bounding box in pixels (x1, y1
     exclusive, as ``--bbox``). method: how GrabCut was initialised, ``"grabcut-bbox"`` or ``"grabcut-border"``.
-    foreground_fraction: the mask's share of the frame, in (0, 1)."""
+    foreground_fraction: the mask's share of the frame, in (0, 1). warnings: why the mask looks doubtful (step 6
+    of the module docstring; empty when it does not), e.g. ``"57.5 % of the frame"``."""
 
     mask: Any
     bbox: tuple[int, int, int, int]
     method: str
     foreground_fraction: float
+    warnings: tuple[str, ...] = ()
 
     def describe(self) -> str:
         """One line for the user: what was segmented, from what, how much of the frame."""
@@ -64,6 +77,11 @@ class Segmentation(NamedTuple):
         x0, y0, x1, y1 = self.bbox
         return (f"no mask given and no transparency: segmented the object with GrabCut from {init} "
                 f"({100 * self.foreground_fraction:.1f} % of the frame, box {x0},{y0},{x1},{y1})")
+
+    def doubt(self) -> str | None:
+        """The reasons of :attr:`warnings` as one clause (``"57.5 % of the frame; it reaches 3 edges of the
+        frame"``), or None when the mask does not look doubtful."""
+        return "; ".join(self.warnings) if self.warnings else None
 
 
 def _band(H: int, W: int, border: float) -> int:
@@ -164,6 +182,7 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
         raise UserError(f"automatic segmentation failed (GrabCut: {detail}); pass --mask FILE or --bbox "
                         "x0,y0,x1,y1") from None
     fg = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
+    dropped = _large_others(fg)
 
     # Step 4 (at the working resolution, then once more after scaling back: resizing can split a thin part).
     fg = _largest_component_filled(fg)
@@ -185,7 +204,40 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
                         "x0,y0,x1,y1")
     ys, xs = np.nonzero(fg)
     box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-    return Segmentation(fg, box, method, frac)
+    # Reaching the band: within a pixel of it at the working resolution (scaled back to the photo's).
+    reach = B + int(np.ceil(1.0 / scale)) + 1 if bbox is None else None
+    return Segmentation(fg, box, method, frac, _doubts(fg, frac, reach, dropped))
+
+
+def _large_others(fg) -> int:
+    """How many 8-connected foreground regions besides the largest are large (step 6): at least
+    ``LARGE_COMPONENT`` of the largest's area and 1 % of the frame."""
+    import cv2
+    import numpy as np
+
+    n, _, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return 0
+    areas = np.sort(stats[1:, cv2.CC_STAT_AREA])[::-1]
+    floor = max(LARGE_COMPONENT * areas[0], 0.01 * fg.size)
+    return int((areas[1:] >= floor).sum())
+
+
+def _doubts(fg, fraction: float, reach: int | None, dropped: int) -> tuple[str, ...]:
+    """The reasons the mask ``fg`` (H, W) bool looks doubtful (step 6). reach: with the border model, how many
+    pixels from the frame's edge count as reaching the border band (on two or more sides: a reason); None for
+    a ``--bbox`` (a tight box touches the object on every side)."""
+    out = []
+    if fraction > SUSPICIOUS_FRACTION:
+        out.append(f"{100 * fraction:.1f} % of the frame")
+    if reach is not None:
+        H, W = fg.shape
+        sides = sum(bool(part.any()) for part in (fg[:reach], fg[H - reach:], fg[:, :reach], fg[:, W - reach:]))
+        if sides >= 2:
+            out.append(f"it reaches {sides} edges of the frame")
+    if dropped:
+        out.append(f"{dropped} other large region{'s' if dropped > 1 else ''} left out")
+    return tuple(out)
 
 
 def mask_png_bytes(mask) -> bytes:

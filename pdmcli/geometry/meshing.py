@@ -45,10 +45,12 @@ import numpy as np
 
 from ..errors import DataError, UserError
 
-__all__ = ["METHODS", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
+__all__ = ["METHODS", "DEFAULT_METHOD", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
            "poisson_depth", "write_mesh", "sample_mesh_surface"]
 
 METHODS = ("poisson", "ball-pivoting", "alpha")
+#: What ``pdm mesh``, ``pdm reconstruct --mesh`` and ``pdm eval --mesh`` use without ``--method``.
+DEFAULT_METHOD = "poisson"
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
 MIN_POINTS = 10
 #: Default parameters, in units of the mean nearest-neighbour spacing (see the module docstring).
@@ -137,14 +139,26 @@ def poisson_depth(points: np.ndarray, spacing: float | None = None) -> int:
 
 # ----------------------------------------------------------------------------------------------- meshing
 def _o3d():
+    """open3d, imported; UserError (one line) when it is missing or installed but cannot load."""
     try:
         import open3d as o3d
-    except ImportError:  # an optional dependency (the `open3d` extra)
-        raise UserError("meshing needs open3d, which is not installed; pip install 'pdm-recon[open3d]' "
-                        "(or open3d)") from None
+    except ImportError as err:  # an optional dependency (the `open3d` extra)
+        if ".so" not in str(err):
+            raise UserError("meshing needs open3d, which is not installed; pip install 'pdm-recon[open3d]' "
+                            "(or open3d)") from None
+        # Installed, but a system library it links to is missing.
+        lib = str(err).split(":")[0]
+        fix = ("install Debian's libusb-1.0-0 (apt-get install libusb-1.0-0)" if "libusb" in lib
+               else "install the system library it names, or reinstall open3d")
+        raise UserError(f"meshing needs open3d, which is installed but cannot load ({lib[:80]}); {fix}") from None
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     return o3d
+
+
+def check_mesher() -> None:
+    """UserError (one line) unless open3d loads: commands that mesh call it before any work."""
+    _o3d()
 
 
 def _oriented_cloud(o3d, pts: np.ndarray, normal_k: int):

@@ -12,6 +12,12 @@
    (:meth:`~pdmcli.inference.reconstructor.Reconstructor.reconstruct_many`), hand each cloud to ``write`` (the
    caller's "write outputs" step); yields one result per job, in order.
 
+Per-image categories (a model with a category embedding; :func:`assign_categories`): the ``"category"`` field of
+``<stem>.json`` beside the image (the camera file, which may hold only that field), else the name of the
+image's folder when it is one of the model's categories (``photos/chair/a.jpg``), else ``--category``. An image
+whose category is missing or unknown fails alone; when no image has one the whole batch is refused before any
+work, with one line saying how to give them. A model without a category embedding needs none.
+
 Per-image masks: ``<stem>_mask.png``, else ``<stem>.mask.png`` (foreground where gray >= 128), else the
 image's alpha channel (when real: some pixel below 255), else the object segmented automatically (GrabCut,
 :func:`pdmcli.segmentation.segment_object`; a photo where it finds nothing or the whole frame fails alone),
@@ -44,14 +50,17 @@ _GLOB_CHARS = frozenset("*?[")
 class ImageJob(NamedTuple):
     """One image of a batch. image: the photo. mask, camera: its mask and camera files (None: the alpha
     channel or the automatic segmentation / the canonical camera). out: the ``.ply`` to write (the preview, and
-    any automatic mask or mesh, go beside it). name: how reports
-    call it (its path below the images' common folder)."""
+    any automatic mask or mesh, go beside it). name: how reports call it (its path below the images' common
+    folder). category: its category (None: none given or needed); category_from: where it came from
+    (``"a.json"``, ``"folder chair/"``, ``"--category"``), or why it has none (:func:`assign_categories`)."""
 
     image: Path
     mask: Path | None
     camera: Path | None
     out: Path
     name: str
+    category: str | None = None
+    category_from: str | None = None
 
 
 class JobResult(NamedTuple):
@@ -99,7 +108,14 @@ def find_images(inputs: Sequence[str | Path]) -> list[Path]:
         else:
             found.update(Path(m) for m in glob.glob(text, recursive=True) if Path(m).is_file() and is_image_name(m))
     if not found:
-        shown = " ".join(str(i) for i in inputs)
+        from pdmcli.errors import clip
+
+        shown = clip(" ".join(str(i) for i in inputs), 200)
+        deeper = next((Path(i) for i in inputs if Path(i).is_dir() and any(
+            c.is_file() and is_image_name(c) for c in Path(i).rglob("*"))), None)
+        if deeper is not None:
+            raise UserError(f"pdm reconstruct {shown}: no image directly in {deeper}, but its sub-folders hold some; "
+                            f"pass '{deeper}/**/*' (quoted) to take them all")
         raise UserError(f"pdm reconstruct {shown}: no image matched ({', '.join(s[1:] for s in IMAGE_SUFFIXES)}); "
                         "check the folder or the pattern (quote a glob so the shell does not expand it)")
     return sorted(found)
@@ -123,6 +139,70 @@ def decide_camera(image: Path) -> Path | None:
     return cand if cand.is_file() else None
 
 
+def _file_category(camera: Path | None) -> tuple[Any, bool]:
+    """``(value, found)``: the ``"category"`` field of an image's ``<stem>.json``. A missing or unreadable
+    file, or one without the field, is ``(None, False)`` (an unreadable one fails the image when it is framed,
+    with the camera's message)."""
+    import json
+
+    if camera is None:
+        return None, False
+    try:
+        data = json.loads(camera.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None, False
+    if isinstance(data, dict) and "category" in data:
+        return data["category"], True
+    return None, False
+
+
+def assign_categories(jobs: Sequence[ImageJob], known: Sequence[str], default: str | None) -> list[ImageJob]:
+    """Each job with its category (the module docstring's rule): its ``<stem>.json`` field, else its folder's
+    name when that is in ``known``, else ``default`` (``--category``). ``known``: the model's categories; empty
+    for a model without a category embedding (then every job keeps None: the image decides).
+
+    A job whose category is missing, not a string, or not in ``known`` keeps ``category`` as found and
+    ``category_from`` saying why (:func:`category_problem` then fails it alone). UserError (one line, before
+    any work) when the model needs categories and not one job has any."""
+    from pdmcli.errors import UserError
+
+    if not known:
+        return list(jobs)
+    out = []
+    for job in jobs:
+        value, found = _file_category(job.camera)
+        if found:
+            out.append(job._replace(category=value, category_from=job.camera.name))
+        elif job.image.parent.name in known:
+            out.append(job._replace(category=job.image.parent.name, category_from=f"folder {job.image.parent.name}/"))
+        elif default is not None:
+            out.append(job._replace(category=default, category_from="--category"))
+        else:
+            out.append(job._replace(category=None, category_from=None))
+    if all(j.category_from is None for j in out):
+        raise UserError(f"this model was trained with a category per object and none of the {len(out)} images "
+                        f"has one: pass --category NAME for all (one of {', '.join(known)}), or per image "
+                        f'{{"category": "{known[0]}"}} in <stem>.json beside it or a sub-folder named by its '
+                        f"category (photos/{known[0]}/a.jpg)")
+    return out
+
+
+def category_problem(job: ImageJob, known: Sequence[str]) -> str | None:
+    """Why ``job`` cannot be reconstructed by a model with categories ``known`` (one line), or None."""
+    from pdmcli.errors import shown
+
+    if not known:
+        return None
+    if job.category_from is None:
+        return (f"no category (the model needs one): put {{\"category\": \"{known[0]}\"}} in "
+                f"{job.image.with_suffix('.json').name} beside it, move it into a sub-folder named by its "
+                "category, or pass --category")
+    if not isinstance(job.category, str) or job.category not in known:
+        return (f"category {shown(job.category)} from {job.category_from} is not one the model was trained on; "
+                f"use one of {', '.join(known)}")
+    return None
+
+
 def plan_jobs(images: Sequence[Path], out_dir: Path | None) -> list[ImageJob]:
     """One job per image. With ``out_dir``: ``out_dir/<path below the common folder>.ply`` (for one folder:
     ``out_dir/<stem>.ply``); without: ``<image stem>.ply`` beside the image. UserError when two images would
@@ -144,34 +224,49 @@ def plan_jobs(images: Sequence[Path], out_dir: Path | None) -> list[ImageJob]:
 
 
 def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, ImageJob], dict], *,
-                     category: str | None = None, seed: int = 0, batch_size: int | None = None,
-                     warn: Callable[[str], None] | None = None, segment: bool = True) -> Iterator[JobResult]:
+                     seed: int = 0, batch_size: int | None = None, warn: Callable[[str], None] | None = None,
+                     segment: bool = True, on_framed: Callable[[int], None] | None = None,
+                     on_sampled: Callable[[float], None] | None = None) -> Iterator[JobResult]:
     """Reconstruct ``jobs`` with ``rec`` (a loaded Reconstructor), ``batch_size`` per sampler call (default
     ``rec.sample_cfg.batch_size``), yielding one JobResult per job in order, a batch at a time.
 
-    write(reconstruction, job) -> dict writes a job's outputs. A UserError while framing or writing one image
-    fails that image only (its message is the result's reason); anything else propagates. category: the one
-    category of all images (checked before the first sampler call); seed: every image's noise seed.
-    warn(message) receives framing warnings, prefixed with the image's name. segment: segment photos without
-    mask file or real alpha automatically (:func:`frame_job`)."""
+    write(reconstruction, job) -> dict writes a job's outputs. A UserError while framing or writing one image,
+    or a category problem (:func:`category_problem`), fails that image only (its message is the result's
+    reason); anything else propagates. Each job's category is its own (:func:`assign_categories`); seed: every
+    image's noise seed. warn(message) receives framing warnings, prefixed with the image's name. segment:
+    segment photos without mask file or real alpha automatically (:func:`frame_job`). on_framed(n): called
+    after each image is framed (or failed), with the images framed so far; on_sampled(done): the images
+    sampled so far, fractions included (progress bars)."""
     from pdmcli.errors import UserError
 
     bs = int(batch_size if batch_size is not None else rec.sample_cfg.batch_size)
     if bs < 1:
         raise ValueError(f"reconstruct_jobs: batch_size must be >= 1, got {bs}")
+    known = rec.categories if rec.needs_category else []
     for lo in range(0, len(jobs), bs):
         chunk = list(jobs[lo:lo + bs])
         results: list[JobResult | None] = [None] * len(chunk)
         framed, where, spent = [], [], {}
         for k, job in enumerate(chunk):
             t0 = time.perf_counter()
+            problem = category_problem(job, known)
             try:
-                framed.append(frame_job(job, warn, segment=segment))
+                if problem is not None:
+                    raise UserError(problem)
+                framed.append(frame_job(job, warn, segment=segment, fill=rec.fill))
                 where.append(k)
             except UserError as err:
                 results[k] = JobResult(job, False, str(err), 0, time.perf_counter() - t0, {})
             spent[k] = time.perf_counter() - t0
-        recs = rec.reconstruct_many(framed, categories=category, seeds=seed, batch_size=len(framed)) if framed else []
+            if on_framed is not None:
+                on_framed(lo + k + 1)
+        tick = None if on_sampled is None else (lambda done, lo=lo, skipped=len(chunk) - len(framed):
+                                               on_sampled(lo + skipped + done))
+        cats = [chunk[k].category if known else None for k in where]
+        recs = rec.reconstruct_many(framed, categories=cats, seeds=seed, batch_size=len(framed),
+                                    progress=tick) if framed else []
+        if on_sampled is not None:
+            on_sampled(lo + len(chunk))
         for k, res in zip(where, recs):
             job = chunk[k]
             t0 = time.perf_counter()
@@ -185,10 +280,12 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
         yield from results
 
 
-def frame_job(job: ImageJob, warn: Callable[[str], None] | None = None, *, segment: bool = True) -> Any:
+def frame_job(job: ImageJob, warn: Callable[[str], None] | None = None, *, segment: bool = True,
+              fill: str = "black") -> Any:
     """The FramedImage of one job: its image with the mask and camera the plan chose (no mask file and no real
-    alpha: segmented automatically unless ``segment`` is False; see ``FramedImage.segmentation``)."""
+    alpha: segmented automatically unless ``segment`` is False; see ``FramedImage.segmentation``), the
+    background filled as ``fill`` says (the model's, :attr:`Reconstructor.fill`)."""
     from .framing import frame_image
 
     named = (lambda msg: warn(f"{job.name}: {msg}")) if warn is not None else None
-    return frame_image(job.image, mask=job.mask, camera=job.camera, warn=named, segment=segment)
+    return frame_image(job.image, mask=job.mask, camera=job.camera, warn=named, segment=segment, fill=fill)

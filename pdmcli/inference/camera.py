@@ -19,6 +19,8 @@ from .framing import IMAGE_SIZE
 
 #: The camera used when none is given (an R2N2 metadata row).
 CANONICAL_VIEW = {"azimuth": 0.0, "elevation": 30.0, "distance_ratio": 0.8}
+#: Keys a camera file may hold besides the camera's (batch mode's ``<stem>.json``: the photo's category).
+NON_CAMERA_KEYS = frozenset({"category"})
 
 
 def read_camera_file(path: str | Path) -> Any:
@@ -61,5 +63,8 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
     except (TypeError, ValueError) as err:
         raise DataError(f"{label}: bad values ({str(err).splitlines()[0][:100]}); R and K must be 3x3, "
                         "T 3 numbers") from None
+    if isinstance(data, dict) and set(data) <= NON_CAMERA_KEYS and data:
+        # Batch mode's <stem>.json may hold only the photo's category: the canonical view then.
+        return crop_camera(None, crop, image_hw)
     raise DataError(f"{label}: needs keys R, T, K (OpenCV, for the original image) or azimuth, "
                     "elevation, distance_ratio (an R2N2 metadata row)")

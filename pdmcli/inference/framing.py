@@ -10,7 +10,12 @@
    a border background model; a one-line refusal when it finds nothing or the whole frame), kept in
    :attr:`FramedImage.segmentation` so the caller can say so and save the mask; with ``segment=False``
    (``--no-segment``) the box as a rectangle, else the whole image (with a warning);
-3. a square crop centred on the mask's bounding box, of side ``max(w, h) / FILL`` (FILL = 0.7: in the R2N2
+3. only the object reaches the model: with ``fill="black"`` (the default) every pixel outside the mask is set
+   to black *before* cropping and resizing, which is what the model saw in training on R2N2 renders and mesh
+   folders (their transparent background is dropped, not composited, and holds black: docs/design.md §2.1), so
+   the same object with the same mask gives the same crop, bit for bit, on any background; ``fill="photo"``
+   keeps the photo's pixels (a model trained on Pix3D photos saw their backgrounds);
+4. a square crop centred on the mask's bounding box, of side ``max(w, h) / FILL`` (FILL = 0.7: in the R2N2
    renders the object spans about 0.5-0.8 of the frame, so the crop shows it at the size the model was trained
    on), padded with black where it leaves the image, resized to 224 (as preprocessing does for Pix3D).
 
@@ -26,17 +31,19 @@ from typing import Any, Callable, NamedTuple, Sequence
 FILL = 0.7
 #: Side in pixels of the crop the model sees.
 IMAGE_SIZE = 224
+#: What fills the pixels outside the mask (step 3): ``black`` (the R2N2 / meshes training renders) or ``photo``.
+FILLS = ("black", "photo")
 
 
 class FramedImage(NamedTuple):
     """One photo framed for the model.
 
     rgba: (H, W, 4) uint8, the input image. mask: (H, W) uint8 {0, 1}, the object in it. crop: the
-    :class:`~pdmcli.geometry.cameras.SquareCrop` of the image the model sees. crop_rgb: (224, 224, 3) uint8 and
-    crop_mask: (224, 224) bool, the crop of the image and of the mask. camera: the camera of the 224 crop
+    :class:`~pdmcli.geometry.cameras.SquareCrop` of the image the model sees. crop_rgb: (224, 224, 3) uint8, the
+    crop the model sees (outside the mask filled, step 3), and crop_mask: (224, 224) bool, the crop of the mask. camera: the camera of the 224 crop
     (batch 1), before the model's normalisation is folded in (:mod:`pdmcli.inference.camera`). segmentation:
     the :class:`~pdmcli.segmentation.Segmentation` the mask came from when it was segmented automatically
-    (step 2), else None."""
+    (step 2), else None. fill: what filled the pixels outside the mask (:data:`FILLS`)."""
 
     rgba: Any
     mask: Any
@@ -45,6 +52,7 @@ class FramedImage(NamedTuple):
     crop_mask: Any
     camera: Any
     segmentation: Any = None
+    fill: str = "black"
 
 
 def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
@@ -126,9 +134,22 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
     return np.ones((H, W), dtype=np.uint8), None
 
 
+def fill_background(rgb, mask, fill: str = "black"):
+    """(H, W, 3) uint8 with the pixels outside ``mask`` ((H, W), non-zero = object) set as ``fill`` says (step 3
+    of the module docstring): ``black`` -> 0, ``photo`` -> kept. A new array; ``rgb`` is not changed."""
+    import numpy as np
+
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    rgb = np.asarray(rgb, dtype=np.uint8)
+    if fill == "photo":
+        return rgb.copy()
+    return np.where(np.asarray(mask)[..., None] != 0, rgb, np.uint8(0)).astype(np.uint8)
+
+
 def square_crop(mask) -> Any:
     """The :class:`~pdmcli.geometry.cameras.SquareCrop` around the bounding box of ``mask`` ((H, W), non-zero =
-    object; step 3), of side ``max(w, h) / FILL``, output size 224."""
+    object; step 4), of side ``max(w, h) / FILL``, output size 224."""
     import numpy as np
 
     from pdmcli.geometry.cameras import SquareCrop
@@ -142,11 +163,13 @@ def square_crop(mask) -> Any:
 
 def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None,
                 bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
-                warn: Callable[[str], None] | None = None, segment: bool = True) -> FramedImage:
-    """Steps 1-3 and the crop's camera: everything about the input that can be refused, without a model.
+                warn: Callable[[str], None] | None = None, segment: bool = True,
+                fill: str = "black") -> FramedImage:
+    """Steps 1-4 and the crop's camera: everything about the input that can be refused, without a model.
 
     image: a file (PNG/JPEG/..., any mode, read safely, EXIF orientation applied) or an (H, W, 3|4) uint8
-    array (taken as upright). mask, bbox, segment: see :func:`object_mask`. camera: see
+    array (taken as upright). mask, bbox, segment: see :func:`object_mask`. fill: what the model sees outside
+    the mask (:func:`fill_background`; the Reconstructor passes its model's). camera: see
     :func:`pdmcli.inference.camera.crop_camera` (a JSON file, its dict, a
     :class:`~pdmcli.geometry.cameras.Camera` of the upright image, or None for the canonical view)."""
     import numpy as np
@@ -164,8 +187,12 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
             raise ValueError(f"image of shape {rgba.shape}: expected (H, W, 3) RGB or (H, W, 4) RGBA uint8")
         if rgba.shape[2] == 3:
             rgba = np.concatenate([rgba, np.full(rgba.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
     m, seg = object_mask(rgba, mask, bbox, warn, segment=segment)
     crop = square_crop(m)
     cam = crop_camera(camera, crop, rgba.shape[:2])
-    return FramedImage(rgba, m, crop, crop_square(rgba[..., :3], crop), crop_square(m * 255, crop) >= 128, cam,
-                       seg)
+    # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no
+    # trace of the background (step 3).
+    shown = crop_square(fill_background(rgba[..., :3], m, fill), crop)
+    return FramedImage(rgba, m, crop, shown, crop_square(m * 255, crop) >= 128, cam, seg, fill)

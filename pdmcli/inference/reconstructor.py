@@ -1,15 +1,20 @@
 """``Reconstructor``: a trained model (and the optional DWS prior), loaded once, that turns photos into clouds.
 
-    rec = Reconstructor.from_run("runs/demo/run", split="100pct", overrides=["sample.sampler=ddim"])
+    rec = Reconstructor.from_run("runs/demo", overrides=["sample.sampler=ddim"])   # the demo's run, best split
+    rec.notes    # what was chosen: ["using split 100pct of runs/demo/run (...)", ...]
     res = rec.reconstruct("photo.png", bbox=(10, 20, 200, 220), category="chair")
     res.points   # (N, 3) float32, in the model's normalised units
-    many = rec.reconstruct_many([frame_image(p) for p in paths], seeds=0, batch_size=8)   # one call per 8
+    many = rec.reconstruct_many([rec.frame(p) for p in paths], seeds=0, batch_size=8)   # one call per 8
 
 The models come from :func:`pdmcli.train.loading.load_for_sampling` (``RUN/<split>/recon`` and, with DWS on,
-``RUN/prior``; or one checkpoint file or training folder), the sampler settings from the run's saved config
-plus ``--set``-style overrides. The photo is framed by :func:`pdmcli.inference.framing.frame_image` (mask, crop,
-camera); the model's normalisation (stored in the checkpoint) is folded into the crop's camera; a model
-trained with a category embedding needs ``category`` (one of the categories stored in its checkpoint).
+the run's prior; or one checkpoint file or training folder), the sampler settings from the run's saved config
+plus ``--set``-style overrides. ``from_run`` takes a run directory or the folder of ``pdm demo --out`` (its run
+``OUT/run``), and without a split the largest trained fraction (:func:`locate_run`). The photo is framed by
+:func:`pdmcli.inference.framing.frame_image` (mask, crop, camera) with the background the model was trained on
+(:attr:`Reconstructor.fill`: only the masked object reaches the model); the model's normalisation (stored in
+the checkpoint) is folded into the crop's camera; a model trained with a category embedding needs
+``category`` (one of the categories stored in its checkpoint; :meth:`Reconstructor.check_category` refuses a
+missing or unknown one before any work), a model without one takes none: the image decides.
 ``reconstruct_many`` samples several framed photos per sampler call, each with its own seeded generator, so
 batching changes a photo's cloud by float rounding only. Nothing here writes a file: ``pdm reconstruct``
 writes the cloud and the preview.
@@ -56,19 +61,45 @@ def category_index(name: str | None, recon: Any, prior: Any = None) -> int | Non
     """Index of ``name`` in the checkpoint's category list; UserError when a model that uses categories gets
     none (or an unknown one). None when neither model uses categories (then ``name`` is ignored). That recon
     and prior share one list is checked when they are loaded (:func:`pdmcli.train.loading.check_prior`)."""
-    from pdmcli.errors import UserError
+    from pdmcli.errors import UserError, shown
 
     uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
     if not uses:
         return None
     known = list(uses[0].categories)
+    example = known[0] if known else "NAME"
     if name is None:
-        raise UserError(f"{uses[0].path} was trained with categories: pass --category, one of "
-                        f"{', '.join(known) or '(none recorded)'}")
+        raise UserError(f"this model ({uses[0].path}) was trained with a category per object: pass the photo's "
+                        f"category with --category NAME (one of {', '.join(known) or 'none recorded'}), e.g. "
+                        f"--category {example}")
     if name not in known:
-        raise UserError(f"--category {name!r} is not one the model was trained on; choose one of "
-                        f"{', '.join(known)}")
+        raise UserError(f"--category {shown(name)} is not one the model was trained on; choose one of "
+                        f"{', '.join(known)}, e.g. --category {example}")
     return known.index(name)
+
+
+def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, list[str]]:
+    """``(run directory, split, notes)`` for ``--run RUN [--split S]``: ``RUN`` may be the folder of ``pdm demo
+    --out`` (its run is ``RUN/run``); without ``split`` the largest training fraction with a finished
+    reconstruction model (:meth:`pdmcli.rundir.RunDir.trained_splits`; ``10pct`` when none is trained, so the
+    loader's "no trained model" message names it). ``notes``: one line per choice made for the user."""
+    from pdmcli.rundir import RunDir, demo_run
+
+    run = Path(run)
+    notes = []
+    inner = demo_run(run)
+    if inner is not None:
+        notes.append(f"{run} is the folder of pdm demo: using its run {inner}")
+        run = inner
+    if split is None:
+        trained = RunDir(run).trained_splits()
+        split = trained[-1] if trained else "10pct"
+        if len(trained) > 1:
+            notes.append(f"using split {split}, the largest trained fraction of {run} (also trained: "
+                         f"{', '.join(trained[:-1])}; --split to choose)")
+        elif trained:
+            notes.append(f"using split {split}, the one trained in {run}")
+    return run, split, notes
 
 
 class Reconstructor:
@@ -78,44 +109,79 @@ class Reconstructor:
     a :class:`~pdmcli.diffusion.config.SampleConfig` (sampler, steps, DWS schedule). device: where the models
     are."""
 
-    def __init__(self, models: Any, sample_cfg: Any, device: Any) -> None:
+    def __init__(self, models: Any, sample_cfg: Any, device: Any, notes: Sequence[str] = ()) -> None:
         self.recon = models.recon
         self.prior = models.prior
         self.sample_cfg = sample_cfg
         self.device = device
+        #: What was chosen for the caller (the run, the split, the sampler's steps): one line each, to print.
+        self.notes = list(notes)
 
     @classmethod
-    def from_run(cls, run: str | Path, split: str = "10pct", *, dws: bool = True, overrides: Sequence[str] = (),
+    def from_run(cls, run: str | Path, split: str | None = None, *, dws: bool = True,
+                 overrides: Sequence[str] = (), sampler: str | None = None, steps: int | None = None,
                  warn: Callable[[str], None] | None = None) -> "Reconstructor":
-        """The model of ``RUN/<split>/recon`` and, when ``dws`` and ``RUN/prior`` holds a checkpoint, the prior;
-        sampler settings from ``RUN/config.yaml`` (when present) + ``overrides`` (``"sample.steps=50"``, ...)."""
+        """The model of ``RUN/<split>/recon`` and, when ``dws`` and the run holds a prior checkpoint, the prior;
+        sampler settings from ``RUN/config.yaml`` (when present) + ``overrides`` (``"sample.steps=50"``, ...)
+        + ``sampler`` / ``steps`` (:func:`sampler_settings`). ``run``, ``split``: see :func:`locate_run`."""
         from pdmcli.rundir import RunDir
         from pdmcli.train.loading import load_for_sampling
 
-        run = Path(run)
+        run, split, notes = locate_run(run, split)
         rd = RunDir(run)
         saved = rd.saved_config()                  # None when the run has no config.yaml
-        cfg, device = _config(overrides, saved)
+        cfg, device, note = _config(overrides, saved, sampler, steps)
         models = load_for_sampling(rd.recon(split).path, rd.prior.path if dws else None, device=device, warn=warn,
                                    missing_fix=f"run `pdm train --run {run} --split {split}` first or pass "
                                                "--checkpoint")
-        return cls(models, cfg.sample, device)
+        return cls(models, cfg.sample, device, notes + ([note] if note else []))
 
     @classmethod
-    def from_checkpoint(cls, checkpoint: str | Path, *, overrides: Sequence[str] = (),
-                        warn: Callable[[str], None] | None = None) -> "Reconstructor":
-        """The model of one checkpoint file or training folder (no prior: DWS needs a run's ``prior/``);
-        sampler settings from the defaults + ``overrides``."""
+    def from_checkpoint(cls, checkpoint: str | Path, *, overrides: Sequence[str] = (), sampler: str | None = None,
+                        steps: int | None = None, warn: Callable[[str], None] | None = None) -> "Reconstructor":
+        """The model of one checkpoint file or training folder (no prior: DWS needs a run's prior); sampler
+        settings from the defaults + ``overrides`` + ``sampler`` / ``steps``."""
         from pdmcli.train.loading import load_for_sampling
 
-        cfg, device = _config(overrides, None)
-        return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device)
+        cfg, device, note = _config(overrides, None, sampler, steps)
+        return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device,
+                   [note] if note else [])
 
     @property
     def categories(self) -> list[str]:
         """The category names ``reconstruct(category=...)`` accepts (empty when the models use none)."""
         uses = [m for m in (self.recon, self.prior) if m is not None and m.arch.num_categories > 0]
         return list(uses[0].categories) if uses else []
+
+    @property
+    def needs_category(self) -> bool:
+        """Whether a photo needs its category (a model with a category embedding); else the image decides."""
+        return bool(self.categories) or any(m is not None and m.arch.num_categories > 0
+                                            for m in (self.recon, self.prior))
+
+    def check_category(self, name: str | None) -> int | None:
+        """:func:`category_index` for these models: the index of ``name``, None for a model without categories;
+        UserError (one line saying how to pass it) for a missing or unknown one. Cheap: call it before any
+        work on the photo."""
+        return category_index(name, self.recon, self.prior)
+
+    @property
+    def fill(self) -> str:
+        """What fills a photo outside its mask (:func:`pdmcli.inference.framing.fill_background`): the
+        background the reconstruction model was trained on (``black`` renders, ``photo`` for Pix3D)."""
+        return self.recon.background
+
+    @property
+    def steps(self) -> int:
+        """Sampler steps per photo (the grid's length)."""
+        return self.sample_cfg.resolved_steps(self.recon.diffusion.num_train_steps)
+
+    def frame(self, image: str | Path | Any, **options: Any) -> Any:
+        """:func:`~pdmcli.inference.framing.frame_image` with this model's :attr:`fill` (options: mask, bbox,
+        camera, warn, segment)."""
+        from .framing import frame_image
+
+        return frame_image(image, fill=self.fill, **options)
 
     def reconstruct(self, image: str | Path | Any, *, mask: str | Path | Any | None = None,
                     bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
@@ -125,20 +191,24 @@ class Reconstructor:
         :func:`~pdmcli.inference.framing.frame_image` (a photo without mask or real alpha is segmented
         automatically: ``res.framed.segmentation``); category: the object's category name (needed by a model
         trained with categories); seed: the noise seed (same seed, same cloud)."""
-        from .framing import frame_image
-
-        framed = frame_image(image, mask=mask, bbox=bbox, camera=camera, warn=warn, segment=segment)
+        self.check_category(category)            # before the photo is read or segmented
+        framed = self.frame(image, mask=mask, bbox=bbox, camera=camera, warn=warn, segment=segment)
         return self.reconstruct_framed(framed, category=category, seed=seed)
 
-    def reconstruct_framed(self, framed: Any, *, category: str | None = None, seed: int = 0) -> Reconstruction:
+    def reconstruct_framed(self, framed: Any, *, category: str | None = None, seed: int = 0,
+                           progress: Callable[[float], None] | None = None) -> Reconstruction:
         """:meth:`reconstruct` for an already framed photo (a FramedImage from ``frame_image``)."""
-        return self.reconstruct_many([framed], categories=category, seeds=seed, batch_size=1)[0]
+        return self.reconstruct_many([framed], categories=category, seeds=seed, batch_size=1, progress=progress)[0]
 
     def reconstruct_many(self, framed: Sequence[Any], *, categories: str | None | Sequence[str | None] = None,
-                         seeds: int | Sequence[int] = 0, batch_size: int | None = None) -> list[Reconstruction]:
+                         seeds: int | Sequence[int] = 0, batch_size: int | None = None,
+                         progress: Callable[[float], None] | None = None) -> list[Reconstruction]:
         """Many framed photos -> one Reconstruction each, in order, ``batch_size`` photos per sampler call
         (default ``sample.batch_size``).
 
+        progress(done): called after every sampler step with the photos done so far in this call, counting
+        the current batch's share of its steps (a batch of 4 half-way through adds 2.0), so a bar can move
+        while one sampler call covers several photos.
         categories: one name for all, or one per photo. seeds: one seed for all, or one per photo. Each photo's
         noise comes from its own generator seeded by its seed alone (the sampler takes one generator per
         sample), so its cloud does not depend on its batch-mates: ``reconstruct_many(fs, seeds=s)[i]`` is
@@ -159,11 +229,15 @@ class Reconstructor:
         indices = [category_index(c, self.recon, self.prior) for c in cats]
         out: list[Reconstruction] = []
         for lo in range(0, n, bs):
-            out.extend(self._sample_batch(framed[lo:lo + bs], indices[lo:lo + bs], seed_list[lo:lo + bs]))
+            size = len(framed[lo:lo + bs])
+            tick = None if progress is None else (
+                lambda i, total, lo=lo, size=size: progress(lo + size * i / max(total, 1)))
+            out.extend(self._sample_batch(framed[lo:lo + bs], indices[lo:lo + bs], seed_list[lo:lo + bs], tick))
         return out
 
     def _sample_batch(self, framed: Sequence[Any], cat_indices: Sequence[int | None],
-                      seeds: Sequence[int]) -> list[Reconstruction]:
+                      seeds: Sequence[int], progress: Callable[[int, int], None] | None = None
+                      ) -> list[Reconstruction]:
         """One sampler call for B framed photos: images (B, 3, 224, 224), masks (B, 1, 224, 224), cameras with
         the normalisation folded in (B), categories (B,), one generator per photo."""
         import torch
@@ -192,17 +266,46 @@ class Reconstructor:
         res = sample(recon.model, scheduler, cond, recon.arch.num_points,
                      prior=prior.model if prior is not None else None, prior_cond=pcond,
                      dws=DWS.from_config(self.sample_cfg) if prior is not None else None,
-                     generator=[generator_for("reconstruct", s) for s in seeds])
+                     generator=[generator_for("reconstruct", s) for s in seeds], progress=progress)
         seconds = (time.perf_counter() - t0) / len(framed)
         points = res.points.float().cpu()
         return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, prior is not None)
                 for b, f in enumerate(framed)]
 
 
-def _config(overrides: Sequence[str], saved: dict | None) -> tuple[Any, Any]:
-    """(the resolved Config, its torch device)."""
+def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[list[str], str | None]:
+    """The overrides of ``--sampler`` / ``--steps`` over the resolved config ``cfg``, and a note for the user.
+
+    A sampler named without ``--steps`` that is not the config's own runs at *its* default (``sample.steps=0``:
+    DDPM the full 1000-step grid, DDIM 50) rather than the other sampler's step count, and the note says so;
+    the config's own sampler keeps the config's steps."""
+    out: list[str] = []
+    note = None
+    if sampler is not None:
+        out.append(f"sample.sampler={sampler}")
+        if steps is None and sampler != cfg.sample.sampler:
+            out.append("sample.steps=0")
+            n = 0
+            if sampler in ("ddpm", "ddim"):
+                from pdmcli.diffusion.config import SampleConfig
+
+                n = SampleConfig(sampler=sampler).resolved_steps(cfg.diffusion.num_train_steps)
+            note = (f"--sampler {sampler} without --steps: {n} steps, {sampler.upper()}'s default (the config's "
+                    f"{cfg.sample.resolved_steps(cfg.diffusion.num_train_steps)} were for "
+                    f"{cfg.sample.sampler}; --steps N to choose)")
+    if steps is not None:
+        out.append(f"sample.steps={steps}")
+    return out, note
+
+
+def _config(overrides: Sequence[str], saved: dict | None, sampler: str | None = None,
+            steps: int | None = None) -> tuple[Any, Any, str | None]:
+    """(the resolved Config, its torch device, the note of :func:`sampler_settings`)."""
     from pdmcli.config import resolve_config
     from pdmcli.runner import resolve_device
 
     cfg = resolve_config([], list(overrides), base=saved)
-    return cfg, resolve_device(cfg.device)
+    extra, note = sampler_settings(cfg, sampler, steps)
+    if extra:
+        cfg = resolve_config([], [*overrides, *extra], base=saved)
+    return cfg, resolve_device(cfg.device), note

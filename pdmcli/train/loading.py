@@ -15,7 +15,8 @@ class TrainedModel(NamedTuple):
     """model: the network in eval mode (EMA weights when the run kept an EMA). arch: its ModelConfig.
     diffusion: the DiffusionConfig it was trained with. kind: "recon" or "prior". categories: the training
     data's category names (index = category id). step: training steps done. path: the checkpoint file.
-    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown)."""
+    normalization: {"mean": [3], "scale"} of the training clouds' normalised units (None if unknown).
+    dataset: the ``data.dataset`` it was trained on (``r2n2``, ``pix3d``, ``meshes``; None if unrecorded)."""
 
     model: torch.nn.Module
     arch: Any
@@ -25,6 +26,72 @@ class TrainedModel(NamedTuple):
     step: int
     path: Path
     normalization: dict | None = None
+    dataset: str | None = None
+
+    @property
+    def background(self) -> str:
+        """What the model saw outside the object in training (:data:`pdmcli.inference.framing.FILLS`):
+        ``photo`` for Pix3D photos, ``black`` for renders (R2N2, mesh folders: the transparent background
+        dropped) and when unrecorded."""
+        return "photo" if self.dataset == "pix3d" else "black"
+
+
+def _checked_state(state: dict, path: Path) -> None:
+    """CheckpointError (one line naming the file and the field) unless ``state`` has what loading reads: a
+    model, its architecture, a step, and well-formed optional fields (EMA, categories, normalisation)."""
+    import math
+
+    fix = "use a checkpoint written by pdm train (or retrain)"
+
+    def bad(what: str) -> CheckpointError:
+        return CheckpointError(f"checkpoint {path} {what}; {fix}")
+
+    if "arch" not in state or "model" not in state:
+        raise CheckpointError(f"checkpoint {path} holds no model architecture; use one written by pdm train")
+    if not isinstance(state["arch"], dict) or not isinstance(state["model"], dict):
+        raise bad("has a malformed 'arch' or 'model' field (not a mapping)")
+    step = state.get("step")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise bad("lacks its training 'step' (a whole number)")
+    ema = state.get("ema")
+    if ema and not (isinstance(ema, dict) and isinstance(ema.get("shadow"), dict)):
+        raise bad("has an 'ema' field without its 'shadow' weights")
+    cats = state.get("categories", [])
+    if not isinstance(cats, (list, tuple)) or not all(isinstance(c, str) for c in cats):
+        raise bad("has a 'categories' field that is not a list of names")
+    norm = state.get("normalization")
+    if norm is not None:
+        try:
+            ok = (len(norm["mean"]) == 3 and all(math.isfinite(float(v)) for v in norm["mean"])
+                  and math.isfinite(float(norm["scale"])) and float(norm["scale"]) > 0)
+        except (KeyError, TypeError, ValueError, IndexError):
+            ok = False
+        if not ok:
+            raise bad("has a 'normalization' field without a finite mean (3 numbers) and a positive scale")
+    for key in ("diffusion", "config"):
+        if state.get(key) is not None and not isinstance(state[key], dict):
+            raise bad(f"has a malformed '{key}' field (not a mapping)")
+
+
+def _latest(src: Path, warn: Callable[[str], None] | None) -> tuple[dict, Path]:
+    """The newest loadable checkpoint of the training folder ``src``. When none loads, the newest file's own
+    reason is the error (a refused pickle is reported as such, not as a missing checkpoint); a fallback to an
+    older file is passed to ``warn``."""
+    from ..checkpoint import list_checkpoints
+
+    problems: list[str] = []
+    found = load_latest(_checkpoint_dir(src), warn=problems.append, map_location="cpu")
+    if found is None:
+        if not list_checkpoints(_checkpoint_dir(src)):
+            raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass --checkpoint FILE")
+        first = problems[0].rsplit("; no older checkpoint left", 1)[0].rsplit("; falling back to ", 1)[0]
+        others = f" (and {len(problems) - 1} older checkpoint{'s' if len(problems) > 2 else ''} failed too)" \
+            if len(problems) > 1 else ""
+        raise CheckpointError(first + others)
+    for line in problems:
+        if warn is not None:
+            warn(line)
+    return found
 
 
 def load_trained(source: str | Path, device: torch.device | str = "cpu",
@@ -39,19 +106,20 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     from ..models.encoders import RANDOM_WEIGHTS
     from ..models.pdm import build_model
 
+    from ..errors import ConfigError
+
     src = Path(source)
     if src.is_dir():
-        found = load_latest(_checkpoint_dir(src), warn=warn,
-                            map_location="cpu")
-        if found is None:
-            raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass --checkpoint FILE")
-        state, path = found
+        state, path = _latest(src, warn)
     else:
         state, path = load_checkpoint(src, map_location="cpu"), src
-    if "arch" not in state or "model" not in state:
-        raise CheckpointError(f"checkpoint {path} holds no model architecture; use one written by pdm train")
-    arch = from_dict(ModelConfig, complete_arch(state["arch"]))
-    diffusion = from_dict(DiffusionConfig, dict(state.get("diffusion") or {}))
+    _checked_state(state, Path(path))
+    try:
+        arch = from_dict(ModelConfig, complete_arch(state["arch"]), "model")
+        diffusion = from_dict(DiffusionConfig, dict(state.get("diffusion") or {}), "diffusion")
+    except ConfigError as err:
+        raise CheckpointError(f"checkpoint {path} holds settings this version of pdm cannot build ({err}); "
+                              "use a checkpoint written by this version's pdm train") from None
     weights = state["ema"]["shadow"] if state.get("ema") else state["model"]
     # A frozen ViT's weights are in the checkpoint: build its skeleton instead of reading the original
     # encoder file again, so a trained model needs nothing but its checkpoint.
@@ -68,8 +136,10 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
         raise CheckpointError(f"checkpoint {path} does not fit its own architecture "
                               f"({str(err).splitlines()[0][:120]}); retrain or use another checkpoint") from None
     model.to(device).eval()
+    data = (state.get("config") or {}).get("data")
+    dataset = data.get("dataset") if isinstance(data, dict) and isinstance(data.get("dataset"), str) else None
     return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
-                        int(state["step"]), Path(path), state.get("normalization"))
+                        int(state["step"]), Path(path), state.get("normalization"), dataset)
 
 
 class SamplingModels(NamedTuple):
