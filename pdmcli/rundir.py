@@ -89,6 +89,14 @@ def demo_run(path: str | os.PathLike) -> Path | None:
     return inner.path if inner.manifest_path.is_file() or inner.config_path.is_file() else None
 
 
+def refuse_demo_folder(path: str | os.PathLike) -> None:
+    """RunDirError (one line) when ``path`` is the folder of ``pdm demo --out`` rather than a run: a stage run
+    there would start a second run beside the demo's. Names the run to pass instead."""
+    inner = demo_run(path)
+    if inner is not None:
+        raise RunDirError(f"--run {path} is the folder of pdm demo, not a run; its run is {inner}: pass --run {inner}")
+
+
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
@@ -205,6 +213,16 @@ class RunDir:
     @property
     def lock_path(self) -> Path:
         return self.path / ".lock"
+
+    @property
+    def title(self) -> str:
+        """How a report names the run: ``pdm demo`` for the run of a ``pdm demo --out`` folder, else ``pdm run
+        NAME`` with its folder's name (and its parent's when the name alone says nothing: ``run``)."""
+        parent = self.path.resolve().parent
+        if self.path.name == DEMO_RUN and (parent / DEMO_PLAN).is_file():
+            return f"pdm demo ({parent.name})" if parent.name != "demo" else "pdm demo"
+        name = self.path.resolve().name
+        return f"pdm run {parent.name}/{name}" if name == DEMO_RUN else f"pdm run {name}"
 
     def __truediv__(self, other: str) -> Path:
         return self.path / other

@@ -37,7 +37,7 @@ from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
 from .errors import ConfigError, RunDirError, UserError
-from .rundir import RunDir, now_iso
+from .rundir import RunDir, now_iso, refuse_demo_folder
 
 
 #: A stage's inputs: paths (labelled by their run-relative path), or {label: path | JSON-able value}.
@@ -91,6 +91,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     """
     ui = ui or UI()
     rd = RunDir(run)
+    refuse_demo_folder(run)
     key = key or stage.name
     params = dict(params or {})
     named_inputs = _named_inputs(rd, inputs)
@@ -104,6 +105,9 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     # Operational knobs (worker counts, error policy) don't change a stage's results: a stage lists them in
     # ``hash_exclude`` (dotted keys) so changing them doesn't block a resume.
     seen = _drop_keys({s: to_dict(getattr(cfg, s)) for s in sections}, getattr(stage, "hash_exclude", ()))
+    # Keys added to a section after runs were made leave the hash while at the value that reproduces those
+    # runs (a stage's ``hash_defaults``), so a finished stage of such a run is still the same stage.
+    seen = _drop_keys(seen, [k for k, v in getattr(stage, "hash_defaults", {}).items() if _dotted(seen, k) == v])
     digest = stable_hash({**seen, "_params": params} if params else seen)
     if dist_rank() != 0:
         ctx = StageContext(rd, cfg, key, params, ui, force, inputs=named_inputs)
@@ -289,6 +293,14 @@ def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]
         if root.is_dir():
             out.setdefault(f"{rel}/", (0, 0))  # an empty output folder counts as written
     return out
+
+
+def _dotted(tree: dict, key: str) -> Any:
+    """The value at the dotted ``key`` of a nested dict (None when absent)."""
+    node: Any = tree
+    for part in key.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return node
 
 
 def _drop_keys(tree: dict, dotted: Sequence[str]) -> dict:

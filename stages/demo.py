@@ -31,7 +31,9 @@ class DemoCommand:
 
     name = "demo"
     help = "Run the whole pipeline on built-in synthetic data and print the results table."
-    example = "pdm demo --out runs/demo   (about 10 minutes on 2 CPU cores; rerun resumes)"
+    example = ("pdm demo --out runs/demo   (with the shipped weights: about 2 minutes on 2 CPU cores; --train: "
+               "about 10 minutes; a rerun skips what is finished)\n\n"
+               "pdm reconstruct photo.jpg --run runs/demo --category chair   (then: your own photo)")
     reads: tuple[str, ...] = ()
     writes = ("OUT/data/", "OUT/run/")
     no_args_is_help = False
@@ -66,7 +68,7 @@ class DemoCommand:
         from pdmcli.cli import run_cli
         from pdmcli.config import find_config_file, resolve_config
         from pdmcli.errors import UserError
-        from pdmcli.rundir import RunDir
+        from pdmcli.rundir import DEMO_PLAN, DEMO_RUN, RunDir
 
         if minutes is not None and minutes <= 0:
             raise UserError(f"--minutes {minutes} must be > 0, e.g. --minutes 10")
@@ -85,7 +87,8 @@ class DemoCommand:
         splits, views = list(d.splits), d.views
         categories = ",".join(d.categories)
         out = Path(out)
-        data_dir, run_dir = out / "data", out / "run"
+        _check_out(out)
+        data_dir, run_dir = out / "data", out / DEMO_RUN
         data_plan = {"categories": list(d.categories), "per_category": n_obj, "views": views, "seed": cfg.seed}
         shipped = not train and preset_path.stem == "demo" and demo_weights.available(data_plan)
         if not train and not shipped:
@@ -97,9 +100,9 @@ class DemoCommand:
                 "categories": categories, "weights": "shipped" if shipped else "trained"}
         if not shipped:
             plan.update(minutes=minutes, steps=steps)
-        previous = out / "demo.json"
+        previous = out / DEMO_PLAN
         if previous.is_file():
-            old = json.loads(previous.read_text())
+            old = _read_plan(previous, out)
             if old.get("plan") != plan:
                 raise UserError(f"{out} holds a demo made with other settings ({_plan_diff(old.get('plan', {}), plan)});"
                                 " rerun with the same options, or choose another --out")
@@ -150,6 +153,32 @@ class DemoCommand:
         ui.info(f"table: {RunDir(run_dir).run_summary_md.resolve()}")
         ui.info(f"report: {report.resolve()}")
         return {"report": str(report), "seconds": total}
+
+
+def _check_out(out: Path) -> None:
+    """UserError (one line, nothing written) unless ``--out`` can hold the demo: a folder, or a path whose
+    nearest existing ancestor is a writable folder."""
+    from pdmcli.atomic import check_writable
+    from pdmcli.errors import UserError
+
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file, not a folder; pass a folder for the demo's data and run, e.g. "
+                        "--out runs/demo")
+    check_writable(out / "demo.json.check", "--out")
+
+
+def _read_plan(path: Path, out: Path) -> dict:
+    """The demo.json of an earlier demo in ``out``; UserError (one line) for a torn or foreign file."""
+    from pdmcli.errors import UserError
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        data = None
+    if not isinstance(data, dict) or not isinstance(data.get("plan", {}), dict):
+        raise UserError(f"{path} is not a demo plan (torn or edited JSON); delete it to rerun the demo in {out} "
+                        "(finished steps are kept), or choose another --out")
+    return data
 
 
 def _plan_diff(old: dict, new: dict) -> str:

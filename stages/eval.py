@@ -43,7 +43,7 @@ def _eval_config(config: list[str] | None, set_: list[str] | None, run: Path | N
 class EvalStage:
     name = "eval"
     help = "Score samples against the ground truth: CD (x1000) and F1 per category, efficiency report."
-    example = "pdm eval --run runs/demo --split 10pct"
+    example = "pdm eval --run runs/demo/run --split 10pct   (runs/demo/run: the run pdm demo makes)"
     config_sections = ("eval",)
     reads = ("data/", "<split>/samples/<NAME>/", "<split>/recon/")
     writes = ("<split>/eval/<NAME>/", "<split>/eval/<NAME>+mesh-<METHOD>/", "<split>/eval/", "eval/")
@@ -257,10 +257,11 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
     from pdmcli.errors import UserError
     from pdmcli.data.splits import parse_fraction
     from pdmcli.eval.evaluate import iter_splits
-    from pdmcli.rundir import RunDir
+    from pdmcli.rundir import RunDir, refuse_demo_folder
     from pdmcli.runner import execute
 
     run = Path(run)
+    refuse_demo_folder(run)
     rd = RunDir(run)
     if split == "all":
         splits = list(iter_splits(run))

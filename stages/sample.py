@@ -25,7 +25,7 @@ from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitO
 class SampleStage:
     name = "sample"
     help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
-    example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
+    example = "pdm sample --run runs/demo/run --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
     reads = ("data/", "<split>/recon/", "prior/")
     writes = ("<split>/samples/<NAME>/",)

@@ -25,7 +25,7 @@ DEFAULT_PRIOR_SPLIT = "100pct"
 class TrainStage:
     name = "train"
     help = "Train the reconstruction model on a split (or --prior: the unconditional prior)."
-    example = "pdm train --run runs/demo --split 10pct  (then: pdm train --run runs/demo --prior)"
+    example = "pdm train --run runs/chairs --split 10pct  (then: pdm train --run runs/chairs --prior)"
     config_sections = ("seed", "data", "model", "diffusion", "train")
     # how, not what: worker counts and the preprocess error policy never change the trained weights
     hash_exclude = ("data.workers", "data.on_error", "train.num_workers", "train.feature_cache_mb")

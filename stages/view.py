@@ -5,7 +5,9 @@ A one-shot :class:`~pdmcli.stage.Command` (no run directory): it reads FILE (a `
 a mesh), writes one self-contained HTML page (three.js and the viewer inlined, the geometry embedded: it opens
 offline, from a ``file://`` URL, and can be mailed as one file) and opens it with :mod:`webbrowser` unless
 ``--no-open``. All the work is :func:`pdmcli.viz.viewer.file_viewer` and :func:`pdmcli.viz.viewer.write_viewer_page`.
-A missing, unsupported or malformed FILE, or an unwritable ``--out``, is one line, exit 2, nothing written.
+A missing, unsupported or malformed FILE, an unwritable ``--out`` or one not ending in ``.html``, is one line,
+exit 2, nothing written. The page shows the object centred and scaled to unit size (it looks the same; no
+coordinate overflows the GPU's float32).
 """
 
 from __future__ import annotations
@@ -37,11 +39,16 @@ class ViewCommand:
                         "--no-open", help="Write the page but do not open a browser.")] = False) -> None:
             import webbrowser
 
-            from pdmcli.atomic import check_writable
+            from pdmcli.atomic import check_not_input, check_writable
+            from pdmcli.errors import UserError
             from pdmcli.viz.viewer import file_viewer, write_viewer_page
 
             ui = get_ui(ctx)
             out = Path(out) if out is not None else file.with_name(file.name + ".html")
+            if out.suffix.lower() not in (".html", ".htm"):
+                raise UserError(f"--out {out}: pdm view writes an HTML page; pass a name ending in .html, e.g. "
+                                f"--out {out.with_suffix('.html')}")
+            check_not_input([(out, "--out")], [(file, "FILE")])
             viewer, what = file_viewer(file)  # every input check before the first write
             check_writable(out, "--out")
             page = write_viewer_page(out, f"pdm view {file.name}", viewer, note=f"{file}: {what}")

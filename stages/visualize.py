@@ -19,7 +19,7 @@ from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, get_ui
 class VisualizeStage:
     name = "visualize"
     help = "Draw a run: input | reconstruction | ground truth grids, turntables, curves, an HTML report."
-    example = "pdm visualize --run runs/demo --split 10pct --n 8"
+    example = "pdm visualize --run runs/demo/run --split 10pct --n 8"
     config_sections = ("viz",)
     reads = ("data/", "<split>/samples/<NAME>/", "<split>/eval/", "<split>/recon/metrics.jsonl", "prior/metrics.jsonl")
     writes = ("viz/",)
@@ -37,7 +37,7 @@ class VisualizeStage:
             from pdmcli.errors import UserError
             from pdmcli.data.splits import parse_fraction
             from pdmcli.eval.evaluate import iter_splits
-            from pdmcli.rundir import RunDir
+            from pdmcli.rundir import RunDir, refuse_demo_folder
             from pdmcli.runner import execute
             from pdmcli.samplesets import check_name
             from pdmcli.stage import check_count
@@ -45,6 +45,7 @@ class VisualizeStage:
             ui = get_ui(ctx)
             check_count("--n", n, example="--n 8")
             run_dir = Path(run)
+            refuse_demo_folder(run_dir)
             rd = RunDir(run_dir)
             if split == "all":
                 splits = list(iter_splits(run_dir))

@@ -11,6 +11,8 @@ VIEWS = ("first", "all")
 GT_SOURCES = ("pc15k", "mesh")
 ON_ERROR = ("skip", "fail")
 NORM_STATS = ("split", "train")
+#: data.up_axis values: the axis that points up in the mesh files (meshes), with its sign; "y" means "+y".
+UP_AXES = ("+y", "-y", "+z", "-z", "+x", "-x")
 
 
 @dataclass
@@ -36,6 +38,9 @@ class DataConfig:
     val_fraction: share of each category's training objects (the last ones in the fixed order) served as the
         "val" split by PointCloudDataset; 0 = no validation split.
     mesh_views: meshes: camera views rendered per mesh when views="all" (one when views="first").
+    up_axis: meshes: the axis pointing up in the mesh files, with its sign (``+y`` default, the ShapeNet / glTF
+        convention; ``+z`` for Blender / CAD / many scanned collections; ``y`` = ``+y``); every mesh is turned so
+        that this axis points up (+y) before it is rendered and sampled (:mod:`pdmcli.data.meshes`).
     seed: seed of point sampling and of the meshes dataset's random cameras.
     """
 
@@ -55,7 +60,14 @@ class DataConfig:
     workers: int = 1
     val_fraction: float = 0.0
     mesh_views: int = 4
+    up_axis: str = "+y"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        # "y" / "z" / "x" are the positive axes (the spelling people use); stored signed, so one value has one
+        # hash.
+        if isinstance(self.up_axis, str) and self.up_axis.strip().lower() in ("x", "y", "z"):
+            self.up_axis = "+" + self.up_axis.strip().lower()
 
     def validate(self) -> None:
         """Raise ConfigError (one line naming the key) for a value outside its allowed set."""
@@ -76,5 +88,13 @@ class DataConfig:
             raise ConfigError(f"data.workers: {self.workers} must be >= 1")
         if self.mesh_views < 1:
             raise ConfigError(f"data.mesh_views: {self.mesh_views} must be >= 1")
+        if self.up_axis not in UP_AXES:
+            from ..errors import clip
+
+            raise ConfigError(f"data.up_axis: {clip(self.up_axis)!r} is not one of y, z, x with an optional sign "
+                              f"({', '.join(UP_AXES)}), e.g. --set data.up_axis=z for z-up meshes")
+        if self.up_axis != "+y" and self.dataset != "meshes":
+            raise ConfigError(f"data.up_axis: {self.up_axis} applies to --dataset meshes only ({self.dataset} "
+                              "has its own axes); remove the setting")
         if not all(isinstance(c, str) and c for c in self.categories):
             raise ConfigError(f"data.categories: {self.categories!r} must be a list of non-empty names")

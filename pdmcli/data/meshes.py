@@ -6,8 +6,10 @@ object; its category is the name of the folder it is in directly below ROOT (``R
 ``ROOT`` takes ROOT's own name). ``categories`` filters by those names, except that a single given category that
 matches no folder labels *every* mesh with it (a flat folder of chairs: ``--categories chair``).
 
-Each mesh is centred on its bounding box and scaled to a unit bounding-box diagonal (the ShapeNet v1
-convention the R2N2 cameras were designed for), rendered with the synthetic renderer
+Each mesh is first turned so that its up axis points up, +y (``data.up_axis``: ``+y`` by default, the ShapeNet
+and glTF convention; ``+z`` / ``z`` for z-up collections, ``-y``, ``-z``, ``+x``, ``-x``; :func:`up_rotation`, a
+proper rotation, so nothing is mirrored), then centred on its bounding box and scaled to a unit bounding-box
+diagonal (the ShapeNet v1 convention the R2N2 cameras were designed for), rendered with the synthetic renderer
 (:func:`pdmcli.data.synth.render.render_mesh`) from R2N2-style cameras drawn per (mesh, view) from the seed:
 azimuth uniform in [0, 360), elevation uniform in [25, 30] degrees, distance ratio uniform in [0.65, 0.95]
 (the ranges of the R2N2 metadata). Ground truth: ``num_points`` surface samples, normalised per shape (mean and
@@ -61,6 +63,22 @@ def sample_surface(mesh, n: int, seed: int) -> np.ndarray:
     from ..geometry.pointcloud import sample_mesh
 
     return np.asarray(sample_mesh(mesh, int(n), int(seed)), dtype=np.float64)
+
+
+def up_rotation(up_axis: str) -> np.ndarray:
+    """The rotation (3, 3) that turns a mesh whose up axis is ``up_axis`` (``"+y"``, ``"-z"``, ...) into y-up:
+    ``v' = R v`` maps the up axis to +y by a quarter or half turn (det +1). ``+y``: the identity."""
+    turns = {
+        "+y": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        "-y": [[1, 0, 0], [0, -1, 0], [0, 0, -1]],    # half a turn about x
+        "+z": [[1, 0, 0], [0, 0, 1], [0, -1, 0]],     # a quarter turn about x: z -> y, y -> -z
+        "-z": [[1, 0, 0], [0, 0, -1], [0, 1, 0]],
+        "+x": [[0, -1, 0], [1, 0, 0], [0, 0, 1]],     # a quarter turn about z: x -> y, y -> -x
+        "-x": [[0, 1, 0], [-1, 0, 0], [0, 0, 1]],
+    }
+    if up_axis not in turns:
+        raise ValueError(f"up_rotation: up_axis must be one of {sorted(turns)}, got {up_axis!r}")
+    return np.asarray(turns[up_axis], dtype=np.float64)
 
 
 def unit_box_transform(vertices: np.ndarray) -> tuple[np.ndarray, float]:
@@ -122,19 +140,26 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
                                             {"path": rel}))
     notes = {"cameras": {"azimuth_deg": [0.0, 360.0], "elevation_deg": list(ELEVATION_RANGE),
                          "distance_ratio": list(DISTANCE_RATIO_RANGE)},
-             "mesh_frame": "bounding box centred at 0, unit diagonal"}
+             "up_axis": cfg.up_axis,
+             "mesh_frame": f"turned so that the files' {cfg.up_axis} axis points up (+y), then bounding box "
+                           "centred at 0, unit diagonal"}
     return LoaderIndex("meshes", categories, objects, entries, skipped, "shape", notes)
 
 
-def _normalised_mesh(root: Path, rel: str):
+def _normalised_mesh(root: Path, rel: str, up_axis: str = "+y"):
+    """The mesh ``root/rel`` turned y-up (:func:`up_rotation`), centred on its bounding box, unit diagonal:
+    the one frame both its render and its ground-truth cloud are made in."""
     mesh = load_mesh(root / rel, rel)
-    centre, scale = unit_box_transform(np.asarray(mesh.vertices, dtype=np.float64))
-    mesh.vertices = (np.asarray(mesh.vertices, dtype=np.float64) - centre) / scale
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    if up_axis != "+y":
+        vertices = vertices @ up_rotation(up_axis).T
+    centre, scale = unit_box_transform(vertices)
+    mesh.vertices = (vertices - centre) / scale
     return mesh
 
 
 def load_geometry(obj: ObjectRef, root: Path, cfg: DataConfig) -> Geometry:
-    mesh = _normalised_mesh(root, obj.info["path"])
+    mesh = _normalised_mesh(root, obj.info["path"], cfg.up_axis)
     pts = check_points(sample_surface(mesh, cfg.num_points, seed_for(cfg.seed, "points", obj.key)), obj.source)
     n, s, q = point_stats(pts)
     return Geometry(pts, n, s, q, np.eye(3))
@@ -171,7 +196,7 @@ def _ensure_face_colors(mesh) -> None:
 def load_view(entry: EntryRef, root: Path, cfg: DataConfig) -> View:
     from .synth.render import render_mesh
 
-    mesh = _normalised_mesh(root, entry.info["path"])
+    mesh = _normalised_mesh(root, entry.info["path"], cfg.up_axis)
     _ensure_face_colors(mesh)
     cam, _ = view_camera(entry.object_key, entry.view, cfg.seed, cfg.image_size)
     out = render_mesh(mesh, cam)

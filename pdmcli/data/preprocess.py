@@ -206,6 +206,8 @@ class _Workers:
 def _fingerprint(cfg: DataConfig, root: Path) -> str:
     keys = ("dataset", "categories", "image_size", "num_points", "views", "gt_source", "split_file",
             "train_fraction", "norm_stats", "exclude_occluded", "exclude_truncated", "mesh_views", "seed")
+    if cfg.up_axis != "+y":  # a new key enters only when set, so the folders made before it keep their fingerprint
+        keys = keys + ("up_axis",)
     payload = {k: getattr(cfg, k) for k in keys}
     payload["root"] = str(root.resolve())
     payload["format"] = FORMAT_VERSION

@@ -113,6 +113,30 @@ def _checked(points: Any) -> np.ndarray:
     return pts
 
 
+def _unit_frame(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(unit, offset, scale)``: the cloud in the frame it is meshed in, ``pts = unit * scale + offset``.
+    ``scale`` is the power of two nearest the largest extent (a power of two changes no rounding, so a cloud
+    of ordinary size meshes exactly as it would unscaled) and ``offset`` is zero unless the cloud lies
+    farther from the origin than a million times its size (then its bounding-box centre). Every default is
+    relative to the spacing, so the mesh does not change; what changes is that no size overflows open3d (its
+    Poisson octree fails on coordinates beyond about 1e15). DataError when the extent is not a finite number
+    or the points collapse in that frame (spread over more orders of magnitude than float64 keeps apart)."""
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        extent = float((hi - lo).max())
+        centre = (lo + hi) / 2.0
+    if not (np.isfinite(extent) and extent > 0 and np.isfinite(centre).all()):
+        raise DataError(f"cloud: coordinates up to {float(np.abs(pts).max()):.3g} are too large to mesh (their "
+                        "extent is not a finite number); rescale the cloud")
+    scale = float(2.0 ** round(math.log2(extent)))
+    offset = centre if float(np.abs(centre).max()) > 1e6 * extent else np.zeros(3)
+    unit = (pts - offset) / scale
+    if len(np.unique(unit, axis=0)) < MIN_POINTS:
+        raise DataError(f"cloud: its points are too far apart to mesh (extent {extent:.3g}, most of them one "
+                        "point at that scale); drop the far outliers or rescale the cloud")
+    return unit, offset, scale
+
+
 def _flatness(pts: np.ndarray) -> tuple[bool, bool]:
     """(collinear, planar) from the singular values of the centred cloud (planar includes collinear)."""
     s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
@@ -244,7 +268,11 @@ def mesh_from_cloud(points: Any, method: str = "poisson", *, depth: int | None =
     if alpha is not None and alpha <= 0:
         raise ValueError(f"mesh_from_cloud: alpha must be positive, got {alpha}")
     t0 = time.perf_counter()
-    pts = _checked(points)
+    pts, offset, size = _unit_frame(_checked(points))
+    if radii is not None:
+        radii = [float(r) / size for r in radii]
+    if alpha is not None:
+        alpha = float(alpha) / size
     collinear, planar = _flatness(pts)
     if collinear:
         raise DataError(f"cloud: all {len(pts)} points lie on a line, which bounds no surface; pass a 3-D cloud")
@@ -294,6 +322,13 @@ def mesh_from_cloud(points: Any, method: str = "poisson", *, depth: int | None =
         raise DataError(f"cloud: --method {method} produced no triangles from {len(pts)} points; try {hint}")
     if not np.isfinite(vertices).all():
         raise DataError(f"cloud: --method {method} produced non-finite vertices; try another --method")
+    # Back from the unit frame: vertices, the spacing and the absolute parameters in the cloud's own units.
+    vertices = vertices * size + offset
+    h *= size
+    if "radii" in params:
+        params["radii"] = [r * size for r in params["radii"]]
+    if "alpha" in params:
+        params["alpha"] *= size
     return MeshResult(vertices, faces, method, _watertight(faces), len(pts), h, params, trimmed,
                       time.perf_counter() - t0)
 

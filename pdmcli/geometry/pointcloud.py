@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_open
-from ..errors import DataError
+from ..errors import DataError, clip
 
 __all__ = ["Normalized", "normalize", "denormalize", "fit_normalization", "Cloud", "write_ply", "read_ply",
            "read_cloud", "sample_mesh", "random_rotation", "CLOUD_SUFFIXES"]
@@ -161,15 +161,21 @@ def read_ply(path: str | os.PathLike) -> Cloud:
             continue
         if tok[0] == "format" and len(tok) >= 2:
             fmt = tok[1]
-        elif tok[0] == "element" and len(tok) == 3 and tok[2].isdigit():
+        elif tok[0] == "element" and len(tok) == 3:
+            if not (tok[2].isascii() and tok[2].isdigit()):
+                raise _bad(path, f"element {clip(tok[1], 40)!r} has the count {clip(tok[2], 40)!r}, not a whole "
+                                 "number")
             elements.append((tok[1], int(tok[2]), []))
         elif tok[0] == "property" and elements:
-            if tok[1] == "list":
+            if len(tok) >= 2 and tok[1] == "list":
                 elements[-1][2].append(("list", " ".join(tok[2:])))
-            elif len(tok) == 3 and tok[1] in _PLY_TYPES:
+            elif len(tok) == 3 and tok[1] in _PLY_TYPES and tok[2].isascii() and tok[2].isprintable():
+                if tok[2] in [n for n, _ in elements[-1][2]]:
+                    raise _bad(path, f"element {clip(elements[-1][0], 40)!r} declares the property "
+                                     f"{clip(tok[2], 40)!r} twice")
                 elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
             else:
-                raise _bad(path, f"unsupported property line {line.strip()!r}")
+                raise _bad(path, f"unsupported property line {clip(line.strip())!r}")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise _bad(path, f"unknown PLY format {fmt!r}")
     offset = 0  # bytes (binary) or lines (ascii) consumed by elements before the vertices
@@ -194,12 +200,15 @@ def read_ply(path: str | os.PathLike) -> Cloud:
             col = {n: arr[:, i] for i, n in enumerate(names)}
         else:
             endian = "<" if fmt == "binary_little_endian" else ">"
-            dt = np.dtype([(n, endian + t) for n, t in props])
+            try:
+                dt = np.dtype([(n, endian + t) for n, t in props])
+            except (ValueError, TypeError) as err:   # names numpy will not take as fields
+                raise _bad(path, f"a vertex property numpy cannot read ({clip(str(err), 80)})") from None
             if len(body) < offset + count * dt.itemsize:
                 raise _bad(path, f"truncated: {count} vertices announced, the file is shorter")
             data = np.frombuffer(body, dtype=dt, count=count, offset=offset)
             col = {n: data[n] for n in names}
-        points = np.stack([col["x"], col["y"], col["z"]], axis=1).astype(np.float32)
+        points = np.stack([col["x"], col["y"], col["z"]], axis=1).astype(np.float64)
         colors = None
         if {"red", "green", "blue"} <= set(names):
             colors = np.stack([col["red"], col["green"], col["blue"]], axis=1)
@@ -208,14 +217,25 @@ def read_ply(path: str | os.PathLike) -> Cloud:
     raise _bad(path, "no vertex element")
 
 
+#: The largest magnitude a float32 coordinate holds; clouds are kept as float32.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _validated(points: np.ndarray, path: Path) -> np.ndarray:
+    """``points`` as a (N, 3) float32 array; DataError for another shape, no points, NaN / inf, or values
+    float32 cannot hold (checked before the cast, which would turn them into inf)."""
     if points.ndim != 2 or points.shape[1] != 3:
         raise _bad(path, f"expected an (N, 3) array, got shape {points.shape}")
     if len(points) == 0:
         raise _bad(path, "it holds no points")
-    if not np.isfinite(points).all():
+    pts = np.asarray(points, dtype=np.float64) if points.dtype.kind != "f" or points.itemsize > 8 else points
+    if not np.isfinite(pts).all():
         raise _bad(path, "it holds NaN or infinite coordinates")
-    return np.ascontiguousarray(points, dtype=np.float32)
+    largest = float(np.abs(pts).max())
+    if largest > FLOAT32_MAX:
+        raise DataError(f"point cloud {path}: coordinates up to {largest:.3g} overflow float32 (at most "
+                        f"{FLOAT32_MAX:.3g}); rescale the cloud (e.g. to metres) and save it again")
+    return np.ascontiguousarray(pts, dtype=np.float32)
 
 
 def read_cloud(path: str | os.PathLike) -> np.ndarray:
@@ -252,7 +272,7 @@ def read_cloud(path: str | os.PathLike) -> np.ndarray:
         raise
     except (ValueError, OSError, EOFError) as err:
         raise _bad(path, f"cannot parse it ({' '.join(str(err).split())[:120]})") from err
-    if not np.issubdtype(np.asarray(arr).dtype, np.number):
+    if not np.issubdtype(np.asarray(arr).dtype, np.number) or np.issubdtype(np.asarray(arr).dtype, np.complexfloating):
         raise _bad(path, f"non-numeric array of dtype {np.asarray(arr).dtype}")
     return _validated(np.asarray(arr), path)
 

@@ -12,6 +12,7 @@ The model's normalisation is folded in later, by the reconstructor (it lives in 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -36,13 +37,46 @@ def read_camera_file(path: str | Path) -> Any:
         raise DataError(f"--camera {path}: not valid JSON ({type(err).__name__}); fix the file") from None
 
 
+def _check_row(azimuth: float, elevation: float, ratio: float, label: str) -> None:
+    """DataError unless an R2N2 row is usable: finite angles, elevation within +-90 degrees, and a positive
+    finite distance ratio (the camera in front of the object)."""
+    from pdmcli.errors import DataError
+
+    if not all(math.isfinite(v) for v in (azimuth, elevation, ratio)):
+        raise DataError(f"{label}: azimuth, elevation and distance_ratio must be finite numbers (got "
+                        f"{azimuth:g}, {elevation:g}, {ratio:g}); fix the file")
+    if ratio <= 0:
+        raise DataError(f"{label}: distance_ratio {ratio:g} must be positive (the camera's distance from the "
+                        "object; R2N2 rows hold 0.65-0.95); fix the file")
+    if abs(elevation) > 90:
+        raise DataError(f"{label}: elevation {elevation:g} must be within -90..90 degrees; fix the file")
+
+
+def _check_matrices(R, T, K, label: str) -> None:
+    """DataError unless R, T, K make a camera that sees the object: finite, R a rotation, K with positive
+    focal lengths and last row (0, 0, 1), and the object's centre at a positive depth (T_z > 0)."""
+    import numpy as np
+
+    from pdmcli.errors import DataError
+
+    if not (np.isfinite(R).all() and np.isfinite(T).all() and np.isfinite(K).all()):
+        raise DataError(f"{label}: R, T and K must hold finite numbers (no NaN or inf); fix the file")
+    if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.linalg.det(R) > 0):
+        raise DataError(f"{label}: R is not a rotation matrix (orthonormal, determinant +1); fix the file")
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+        raise DataError(f"{label}: K must have positive focal lengths fx, fy and last row 0 0 1; fix the file")
+    if not T[2] > 0:
+        raise DataError(f"{label}: T puts the object at depth {T[2]:g}, not in front of the camera (T_z must be "
+                        "positive: the distance along the camera's axis); fix the file")
+
+
 def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[int, int]):
     """The :class:`~pdmcli.geometry.cameras.Camera` (batch 1) of the 224 crop ``crop`` (a SquareCrop of an image
     of ``image_hw`` = (H, W) pixels), before folding the normalisation in. ``camera``: None (canonical view), a
     JSON file, its dict, or a Camera of the original image. DataError (one line) for a bad file or values."""
     import numpy as np
 
-    from pdmcli.errors import DataError
+    from pdmcli.errors import DataError, clip
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 
     if camera is None:
@@ -54,15 +88,18 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
     data = read_camera_file(camera) if isinstance(camera, (str, Path)) else camera
     try:
         if isinstance(data, dict) and {"R", "T", "K"} <= set(data):
-            R, T, K = (np.asarray(data[k], dtype=np.float32) for k in ("R", "T", "K"))
-            cam = Camera.from_numpy(R.reshape(3, 3), T.reshape(3), K.reshape(3, 3), image_hw)
+            R, T, K = (np.asarray(data[k], dtype=np.float64) for k in ("R", "T", "K"))
+            R, T, K = R.reshape(3, 3), T.reshape(3), K.reshape(3, 3)
+            _check_matrices(R, T, K, label)
+            cam = Camera.from_numpy(R.astype(np.float32), T.astype(np.float32), K.astype(np.float32), image_hw)
             return cam.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
         if isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data):
-            return camera_from_r2n2(float(data["azimuth"]), float(data["elevation"]), float(data["distance_ratio"]),
-                                    image_size=IMAGE_SIZE)
-    except (TypeError, ValueError) as err:
-        raise DataError(f"{label}: bad values ({str(err).splitlines()[0][:100]}); R and K must be 3x3, "
-                        "T 3 numbers") from None
+            az, el, ratio = (float(data[k]) for k in ("azimuth", "elevation", "distance_ratio"))
+            _check_row(az, el, ratio, label)
+            return camera_from_r2n2(az, el, ratio, image_size=IMAGE_SIZE)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise DataError(f"{label}: bad values ({clip(str(err).splitlines()[0] if str(err) else type(err).__name__)}); "
+                        "R and K must be 3x3, T 3 numbers, azimuth / elevation / distance_ratio numbers") from None
     if isinstance(data, dict) and set(data) <= NON_CAMERA_KEYS and data:
         # Batch mode's <stem>.json may hold only the photo's category: the canonical view then.
         return crop_camera(None, crop, image_hw)

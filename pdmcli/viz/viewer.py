@@ -208,9 +208,19 @@ def _ply_face_count(path: Path) -> int:
         raise DataError(f"{path}: not a PLY file (no 'ply' magic or no end_header in its first 64 KiB)")
     for line in head[:end].decode("ascii", errors="replace").splitlines():
         tok = line.split()
-        if len(tok) == 3 and tok[:2] == ["element", "face"] and tok[2].isdigit():
+        if len(tok) == 3 and tok[:2] == ["element", "face"] and tok[2].isascii() and tok[2].isdigit():
             return int(tok[2])
     return 0
+
+
+def _display_frame(points: Any) -> np.ndarray:
+    """(N, 3) float32 ``points`` centred on their bounding box and scaled to a largest extent of 1, in float64
+    first: the page looks the same (the viewer frames the object's bounding sphere), and no coordinate
+    overflows the GPU's float32 arithmetic (a cloud in units of 1e30 would otherwise draw nothing)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    extent = float((hi - lo).max())
+    return ((pts - (lo + hi) / 2.0) / (extent if extent > 0 else 1.0)).astype(np.float32)
 
 
 def file_viewer(path: str | Path, *, azimuth: float = 30.0, elevation: float = 20.0) -> tuple[Viewer, str]:
@@ -232,13 +242,13 @@ def file_viewer(path: str | Path, *, azimuth: float = 30.0, elevation: float = 2
         from ..data.meshes import load_mesh
 
         mesh = load_mesh(path, str(path))
-        verts, faces = np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
+        verts, faces = _display_frame(mesh.vertices), np.asarray(mesh.faces, dtype=np.int64)
         panel = Panel(path.name, verts, (150, 160, 175), faces=faces)
         what = f"{len(verts)} vertices, {len(faces)} faces"
     else:
         from ..geometry.pointcloud import read_cloud
 
         points = read_cloud(path)
-        panel = Panel(path.name, points, BLUE)
+        panel = Panel(path.name, _display_frame(points), BLUE)
         what = f"{len(points)} points" + (f" (the view shows {MAX_POINTS})" if len(points) > MAX_POINTS else "")
     return Viewer([ViewerItem(path.name, [panel])], azimuth=azimuth, elevation=elevation), what

@@ -190,6 +190,6 @@ def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: 
             sections.append(Section("generative prior", [Figure("curves_prior.png", "training curves, prior")]))
         except ValueError:
             pass
-    page = write_report(rd.viz_report, f"pdm run {run_dir.name}", sections)
+    page = write_report(rd.viz_report, rd.title, sections)
     files = sorted(str(p.relative_to(viz)) for p in viz.rglob("*") if p.is_file())
     return {"index": str(page), "files": files}
