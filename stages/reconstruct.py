@@ -359,7 +359,7 @@ def _check_source(run: Path | None, checkpoint: Path | None) -> None:
 def _cloud_path(ply: Path, given: bool) -> Path:
     """``--out``'s cloud path, refused (one line) unless it ends in ``.ply``: a point cloud is written as PLY,
     and a name that promises another format (``chair.obj``) would hold a PLY."""
-    if ply.suffix.lower() == CLOUD_SUFFIX:
+    if ply.suffix.lower() == CLOUD_SUFFIX or ply.is_dir():   # a folder: check_writable names that
         return ply
     if not given:
         return ply.with_suffix(CLOUD_SUFFIX)

@@ -174,7 +174,62 @@ def world(tmp_path_factory) -> SimpleNamespace:
     w.badmanifest = base / "badmanifest"
     w.badmanifest.mkdir()
     (w.badmanifest / "manifest.json").write_text('{"stages": {"preprocess": ')
+    _prepare_user_path(w, ck[-1])
     return w
+
+
+def _ply(path: Path, header: list[str], body: bytes) -> None:
+    path.write_bytes(("\n".join(["ply", "format binary_little_endian 1.0", *header, "end_header"]) + "\n").encode()
+                     + body)
+
+
+def _alias_bomb(path: Path, key: str, levels: int = 8) -> None:
+    """A few hundred bytes of YAML whose value at ``key`` (``section.key``) expands to 9**levels items through
+    anchors and aliases: printed in full, it would be hundreds of megabytes."""
+    expr = "&a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"
+    for i in range(1, levels):
+        expr = f"&a{i} [" + ", ".join([expr] + [f"*a{i - 1}"] * 8) + "]"
+    section, name = key.split(".")
+    path.write_text(f"{section}:\n  {name}: {expr}\n")
+
+
+def _prepare_user_path(w, checkpoint: Path) -> None:
+    """The inputs of the rows for a new user's path (issue 25): outputs that are inputs, PLY headers numpy
+    refuses, values float32 cannot hold, camera files a camera cannot be made of, checkpoints missing a field,
+    values echoed back, the demo's output folder, a refused pickle inside a training folder."""
+    u = w.base / "user"
+    u.mkdir()
+    pts = np.random.default_rng(1).normal(size=(64, 3)).astype(np.float32)
+    np.save(u / "cloud.npy", pts)
+    xyz = np.stack([pts[:, 0], pts[:, 0], pts[:, 1], pts[:, 2]], 1).astype("<f4")
+    _ply(u / "dup-x.ply", ["element vertex 64", *[f"property float {n}" for n in ("x", "x", "y", "z")]],
+         xyz.tobytes())
+    _ply(u / "count-not-a-number.ply", ["element vertex ६४", "property float x", "property float y",
+                                         "property float z"], pts.tobytes())
+    np.save(u / "beyond-float32.npy", pts.astype(np.float64) * 1e39)
+    Image.fromarray(np.zeros((64, 64), np.uint8) + 255).save(u / "m.preview.png")   # a mask named like a preview
+    for name, cam in (("cam-nan.json", '{"azimuth": 30, "elevation": 25, "distance_ratio": NaN}'),
+                      ("cam-zero-distance.json", '{"azimuth": 30, "elevation": 25, "distance_ratio": 0}'),
+                      ("cam-behind.json", json.dumps({"R": np.eye(3).tolist(), "T": [0, 0, -2],
+                                                      "K": [[200, 0, 32], [0, 200, 32], [0, 0, 1]]})),
+                      ("cam-not-a-rotation.json", json.dumps({"R": (2 * np.eye(3)).tolist(), "T": [0, 0, 2],
+                                                              "K": [[200, 0, 32], [0, 200, 32], [0, 0, 1]]}))):
+        (u / name).write_text(cam)
+    state = torch.load(checkpoint, weights_only=True)
+    for name, change in (("no-step.pt", lambda s: s.pop("step")),
+                         ("no-scale.pt", lambda s: s.__setitem__("normalization", {"mean": [0.0, 0.0, 0.0]})),
+                         ("ema-without-shadow.pt", lambda s: s.__setitem__("ema", {"decay": 0.999}))):
+        broken = dict(state)
+        change(broken)
+        torch.save(broken, u / name)
+    _alias_bomb(u / "bomb.yaml", "train.steps")
+    (u / "a-file").write_text("not a folder\n")
+    (u / "torn-demo").mkdir()
+    (u / "torn-demo" / "demo.json").write_text('{"plan": {"preset": "con')
+    refused = u / "refused-folder" / "checkpoints"
+    refused.mkdir(parents=True)
+    shutil.copy(w.ckpt / "payload.pt", refused / "step-00000006.pt")
+    w.user = u
 
 
 def pix3d_variant(w, name: str, mutate: Callable[[list, Path], None]) -> Path:
@@ -440,6 +495,87 @@ REFUSED = [
          r"nothing could be scored in sample set broken of \S+/100pct: all 2 samples failed \(first: \S+: .*"
          r"\); resample with `pdm sample --run \S+ --split 100pct --name broken --force`",
          unchanged=lambda w: [w.unscorable], setup=lambda w: _unscorable_run(w)),
+    # --- a new user's path (issue 25): an output that is an input
+    Case("mesh-out-is-its-cloud", lambda w: ["mesh", str(w.user / "dup-x.ply"), "--out", str(w.user / "dup-x.ply")],
+         r"--out \S+dup-x\.ply is the input CLOUD \S+dup-x\.ply; writing it would overwrite the input: choose "
+         r"another output path", unchanged=lambda w: [w.user]),
+    Case("reconstruct-preview-is-the-mask", lambda w: rec("rgb.png")(w)[:-1] + [str(w.user / "m.ply"), "--mask",
+                                                                                  str(w.user / "m.preview.png")],
+         r"--out \(its preview\) \S+m\.preview\.png is the input --mask \S+m\.preview\.png; writing it would "
+         r"overwrite the input: choose another output path", unchanged=lambda w: [w.run, w.user]),
+    Case("reconstruct-out-obj", lambda w: rec("render.png")(w)[:-1] + [str(w.out / "chair.obj")],
+         r"--out \S+chair\.obj: a point cloud is written as \.ply, not \.obj; pass --out \S+chair\.ply; for an OBJ "
+         r"mesh add --mesh --mesh-format obj"),
+    Case("view-out-not-html", lambda w: ["view", str(w.user / "cloud.npy"), "--out", str(w.user / "cloud.ply"),
+                                         "--no-open"],
+         r"--out \S+cloud\.ply: pdm view writes an HTML page; pass a name ending in \.html, e\.g\. --out "
+         r"\S+cloud\.html", unchanged=lambda w: [w.user]),
+    # PLY headers numpy refuses, values float32 cannot hold
+    Case("ply-duplicate-property", lambda w: ["view", str(w.user / "dup-x.ply"), "--out", str(w.out / "v.html"),
+                                              "--no-open"],
+         r"point cloud \S+dup-x\.ply: element 'vertex' declares the property 'x' twice; re-export it as a PLY/NPY "
+         r"with an \(N, 3\) array of xyz", unchanged=lambda w: [w.user, w.out]),
+    Case("ply-count-not-a-number", lambda w: ["mesh", str(w.user / "count-not-a-number.ply"), "--out",
+                                              str(w.out / "m.ply")],
+         r"point cloud \S+count-not-a-number\.ply: element 'vertex' has the count '\\\\xe0\\\\xa5\\\\xac.*', not a whole "
+         r"number; .*",
+         unchanged=lambda w: [w.user, w.out]),
+    Case("cloud-beyond-float32", lambda w: ["view", str(w.user / "beyond-float32.npy"), "--out",
+                                            str(w.out / "v.html"), "--no-open"],
+         r"point cloud \S+beyond-float32\.npy: coordinates up to \d\.\d+e\+39 overflow float32 \(at most "
+         r"3\.4e\+38\); rescale the cloud \(e\.g\. to metres\) and save it again", subprocess=True,
+         unchanged=lambda w: [w.user, w.out]),
+    # camera files no camera can be made of
+    Case("camera-nan-distance", rec("render.png", "--camera", "USER:cam-nan.json"),
+         r"--camera \S+cam-nan\.json: azimuth, elevation and distance_ratio must be finite numbers \(got 30, 25, "
+         r"nan\); fix the file"),
+    Case("camera-zero-distance", rec("render.png", "--camera", "USER:cam-zero-distance.json"),
+         r"--camera \S+cam-zero-distance\.json: distance_ratio 0 must be positive \(.*\); fix the file"),
+    Case("camera-object-behind", rec("render.png", "--camera", "USER:cam-behind.json"),
+         r"--camera \S+cam-behind\.json: T puts the object at depth -2, not in front of the camera .*; fix the "
+         r"file"),
+    Case("camera-not-a-rotation", rec("render.png", "--camera", "USER:cam-not-a-rotation.json"),
+         r"--camera \S+cam-not-a-rotation\.json: R is not a rotation matrix \(orthonormal, determinant \+1\); fix "
+         r"the file"),
+    # checkpoints missing a field; a refused pickle inside a training folder
+    Case("checkpoint-without-step", lambda w: rec_ckpt("x")(w)[:2] + ["--checkpoint", str(w.user / "no-step.pt"),
+                                                                     "--out", str(w.out / "o.ply")],
+         r"checkpoint \S+no-step\.pt lacks its training 'step' \(a whole number\); use a checkpoint written by pdm "
+         r"train \(or retrain\)"),
+    Case("checkpoint-normalization-without-scale", lambda w: rec_ckpt("x")(w)[:2] + [
+        "--checkpoint", str(w.user / "no-scale.pt"), "--out", str(w.out / "o.ply")],
+         r"checkpoint \S+no-scale\.pt has a 'normalization' field without a finite mean \(3 numbers\) and a "
+         r"positive scale; .*"),
+    Case("checkpoint-ema-without-shadow", lambda w: rec_ckpt("x")(w)[:2] + [
+        "--checkpoint", str(w.user / "ema-without-shadow.pt"), "--out", str(w.out / "o.ply")],
+         r"checkpoint \S+ema-without-shadow\.pt has an 'ema' field without its 'shadow' weights; .*"),
+    Case("checkpoint-folder-with-a-refused-pickle", lambda w: rec_ckpt("x")(w)[:2] + [
+        "--checkpoint", str(w.user / "refused-folder"), "--out", str(w.out / "o.ply")],
+         r"checkpoint \S+refused-folder/checkpoints/step-00000006\.pt contains pickled code or objects, which pdm "
+         r"refuses to load .*", check=no_side_effect),
+    # values echoed back: bounded
+    Case("yaml-alias-bomb", lambda w: ["train", "--run", str(w.run), "--config", str(w.user / "bomb.yaml")],
+         r"config key 'train\.steps' must be an integer, got \[\[\[.{0,80}"),
+    Case("category-very-long", lambda w: rec("render.png")(w)[:1] + [str(w.img / "render.png"), "--checkpoint",
+                                                                     str(DEMO_CKPT), "--category", "c" * 100_000,
+                                                                     "--out", str(w.out / "o.ply")],
+         r"--category 'c{30,40}\.\.\.c{30,40}' is not one the model was trained on; choose one of airplane, car, chair, "
+         r"e\.g\. --category airplane"),
+    # the category of a model trained with categories: asked for before the photo is segmented
+    Case("category-missing", lambda w: ["reconstruct", str(w.img / "rgb.png"), "--checkpoint", str(DEMO_CKPT),
+                                        "--out", str(w.out / "o.ply")],
+         r"this model \(\S+100pct\.pt\) was trained with a category per object: pass the photo's category with "
+         r"--category NAME \(one of airplane, car, chair\), e\.g\. --category airplane"),
+    # pdm demo --out at a file, over a torn demo.json
+    Case("demo-out-is-a-file", lambda w: ["demo", "--out", str(w.user / "a-file")],
+         r"--out \S+a-file is a file, not a folder; pass a folder for the demo's data and run, e\.g\. --out "
+         r"runs/demo", unchanged=lambda w: [w.user]),
+    Case("demo-over-a-torn-plan", lambda w: ["demo", "--out", str(w.user / "torn-demo")],
+         r"\S+torn-demo/demo\.json is not a demo plan \(torn or edited JSON\); delete it to rerun the demo in "
+         r"\S+torn-demo \(finished steps are kept\), or choose another --out", unchanged=lambda w: [w.user]),
+    Case("run-stage-at-the-demo-folder", lambda w: ["sample", "--run", str(_demo_folder(w)), "--split", "100pct"],
+         r"--run \S+demo-folder is the folder of pdm demo, not a run; its run is \S+demo-folder/run: pass --run "
+         r"\S+demo-folder/run", unchanged=lambda w: [w.base / "demo-folder"]),
     Case("eval-folders-nothing-scored", lambda w: ["eval", "--pred", str(w.base / "bad-pred"), "--gt",
                                                    str(w.base / "good-gt"), "--json", str(w.out / "s.json")],
          r"nothing could be scored: all 1 clouds matched between --pred \S+bad-pred and --gt \S+good-gt failed "
@@ -485,8 +621,24 @@ def _hold_lock(run: Path) -> None:
 
 
 def _resolve(argv: list[str], w) -> list[str]:
-    """``MASK:``/``IMG:`` placeholders -> files of the image folder."""
-    return [str(w.img / a.split(":", 1)[1]) if a.startswith(("MASK:", "IMG:")) else a for a in argv]
+    """``MASK:``/``IMG:`` placeholders -> files of the image folder, ``USER:`` -> files of the user folder."""
+    return [str(w.img / a.split(":", 1)[1]) if a.startswith(("MASK:", "IMG:"))
+            else str(w.user / a.split(":", 1)[1]) if a.startswith("USER:") else a for a in argv]
+
+
+#: The shipped demo model (3 categories): the rows about a model that needs --category.
+DEMO_CKPT = REPO / "pdmcli" / "assets" / "demo" / "100pct.pt"
+
+
+def _demo_folder(w) -> Path:
+    """A folder laid out as ``pdm demo --out`` leaves it: demo.json and the run in ``run/`` (the trained run's
+    config and manifest, enough to be told apart from a run)."""
+    d = w.base / "demo-folder"
+    if not d.exists():
+        (d / "run").mkdir(parents=True)
+        (d / "demo.json").write_text('{"plan": {}}')
+        shutil.copy(w.run / "manifest.json", d / "run" / "manifest.json")
+    return d
 
 
 def run_row(case: Case, w, capsys) -> tuple[int, str]:

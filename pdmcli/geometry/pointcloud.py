@@ -152,7 +152,7 @@ def read_ply(path: str | os.PathLike) -> Cloud:
         raise _bad(path, "not a PLY file (no 'ply' magic or no end_header)")
     nl = raw.find(b"\n", end)
     body = raw[nl + 1:] if nl >= 0 else b""
-    lines = raw[:end].decode("ascii", errors="replace").splitlines()
+    lines = raw[:end].decode("ascii", errors="backslashreplace").splitlines()
     fmt = None
     elements: list[tuple[str, int, list[tuple[str, str]]]] = []
     for line in lines[1:]:
