@@ -117,8 +117,14 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
 def _flags_as_flags(cmd) -> None:
     """Show on/off options as bare flags in ``--help`` (``--train``, ``--dws/--no-dws``), not with a value type
     (``--train <bool>``): Typer's rich help prints a type for every option unless it has a metavar."""
+    from types import SimpleNamespace
+
     params = list(getattr(cmd, "params", []))
-    for param in params:
+    try:  # Typer builds the help option on first use and keeps it; build it now to show it as a flag too
+        helper = cmd.get_help_option(SimpleNamespace(help_option_names=["-h", "--help"]))
+    except (AttributeError, TypeError):
+        helper = None
+    for param in params + ([helper] if helper is not None else []):
         if getattr(param, "is_flag", False) and getattr(param, "metavar", None) is None:
             param.metavar = ""
     for sub in getattr(cmd, "commands", {}).values():

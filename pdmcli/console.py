@@ -138,7 +138,7 @@ def fit_table(obj: Any, console: Console | None = None, width: int | None = None
         else:
             groups.append([i])
     groups = _balanced(groups, widths, width - key_w)
-    parts = [_subtable(obj, list(range(keys)) + g, k, len(groups)) for k, g in enumerate(groups)]
+    parts = [_subtable(obj, list(range(keys)) + g, k, len(groups), widths) for k, g in enumerate(groups)]
     if any(_least_width(console, p) > width for p in parts):
         return _records(obj, console, keys)
     return Group(*parts)
@@ -196,9 +196,10 @@ def _key_count(table: Any, console: Console, width: int) -> int:
     return max(1, min(n, len(table.columns) - 1))
 
 
-def _subtable(table: Any, cols: list[int], part: int, parts: int) -> Any:
-    """A copy of ``table`` with only the columns ``cols`` (same cells, styles, row sections); the title
-    says which part of how many it is."""
+def _subtable(table: Any, cols: list[int], part: int, parts: int, widths: list[int]) -> Any:
+    """A copy of ``table`` with only the columns ``cols`` (same cells, styles, row sections), each at least
+    its ``widths`` entry wide (so rich wraps headers at spaces rather than cutting a word); the title says
+    which part of how many it is."""
     from rich.table import Table
 
     title = table.title if table.title is None or parts == 1 else f"{table.title} ({part + 1}/{parts})"
@@ -208,7 +209,7 @@ def _subtable(table: Any, cols: list[int], part: int, parts: int) -> Any:
     for i in cols:
         c = table.columns[i]
         t.add_column(c.header, justify=c.justify, style=c.style, header_style=c.header_style,
-                     no_wrap=c.no_wrap, overflow=c.overflow, vertical=c.vertical)
+                     no_wrap=c.no_wrap, overflow=c.overflow, vertical=c.vertical, min_width=widths[i])
     columns = [table.columns[i]._cells for i in cols]
     for r, row in enumerate(table.rows):
         t.add_row(*(cells[r] if r < len(cells) else "" for cells in columns), style=row.style,

@@ -75,7 +75,7 @@ class EvalStage:
                                        "side (needs open3d).")] = False,
                     mesh_method: Annotated[Optional[str], typer.Option(
                         "--mesh-method", help="Meshing method of --mesh (implies it): poisson (default), "
-                                              "ball-pivoting or alpha (docs/meshing.md).")] = None,
+                                              "ball-pivoting or alpha (pdm mesh --help).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
             from pdmcli.atomic import check_writable

@@ -347,6 +347,9 @@ class ReconstructCommand:
         if replaced:
             ui.line(f"replaced {len(replaced)} files of an earlier run (e.g. {replaced[0]})")
         ui.print(_summary_table(results, with_category=rec.needs_category))
+        written = [Path(r.outputs["ply"]) for r in results if r.ok]
+        if written:
+            ui.line(f"outputs in {_display(_common_folder(written))} (the output column is relative to it)")
         return results
 
 
@@ -441,20 +444,17 @@ def _failure_line(ui, result) -> None:
 
 def _summary_table(results: list[Any], *, with_category: bool = False) -> Any:
     """The rich table ending a batch: image, (category,) status, points, seconds, output (the .ply below the
-    outputs' common folder, which the title names; "-" for a failed image)."""
-    import os
-
+    outputs' common folder, named in the line after the table; "-" for a failed image)."""
     from rich.table import Table
 
     ok = sum(r.ok for r in results)
     outs = [Path(r.outputs["ply"]) for r in results if r.ok]
-    root = Path(os.path.commonpath([str(p.absolute().parent) for p in outs])) if outs else None
+    root = _common_folder(outs) if outs else None
 
     def short(p: Path) -> str:
         return Path(p).absolute().relative_to(root).as_posix()
 
-    where = f" into {_display(root)}" if root is not None else ""
-    table = Table(title=f"pdm reconstruct: {ok} of {len(results)} images reconstructed{where}")
+    table = Table(title=f"pdm reconstruct: {ok} of {len(results)} images reconstructed")
     cols = [("image", "left")] + ([("category", "left")] if with_category else []) + [
         ("status", "left"), ("points", "right"), ("seconds", "right"), ("output", "left")]
     for col, justify in cols:
@@ -464,6 +464,13 @@ def _summary_table(results: list[Any], *, with_category: bool = False) -> Any:
         table.add_row(r.job.name, *cat, "ok" if r.ok else "[red]failed[/red]", str(r.points) if r.ok else "-",
                       f"{r.seconds:.2f}", short(r.outputs["ply"]) if r.ok else "-")
     return table
+
+
+def _common_folder(paths: list[Path]) -> Path:
+    """The deepest folder holding every one of ``paths`` (absolute)."""
+    import os
+
+    return Path(os.path.commonpath([str(Path(p).absolute().parent) for p in paths]))
 
 
 def _display(path: Path) -> str:
