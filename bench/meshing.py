@@ -36,6 +36,7 @@ SETTINGS = [
     ("alpha (smallest watertight)", "alpha", {}),
     ("alpha 1.5 h", "alpha", {"alpha_h": 1.5}),
     ("alpha 2 h", "alpha", {"alpha_h": 2.0}),
+    ("alpha 2.5 h", "alpha", {"alpha_h": 2.5}),
     ("alpha 3 h", "alpha", {"alpha_h": 3.0}),
     ("alpha 4 h", "alpha", {"alpha_h": 4.0}),
     ("alpha 6 h", "alpha", {"alpha_h": 6.0}),

@@ -20,14 +20,20 @@ from pdmcli.errors import UserError
 from pdmcli.stage import get_ui
 
 DEFAULT_POINTS = 4096
+#: pdmcli.geometry.meshing.DEFAULT_METHOD, spelt out so that the CLI starts without numpy (tests check they agree).
+DEFAULT_METHOD = "alpha"
 
 
 class MeshCommand:
     """The one-shot ``pdm mesh`` (a :class:`pdmcli.stage.Command`: no ``run``, no config hash)."""
 
     name = "mesh"
-    help = "Mesh a point cloud (.ply/.npy/.npz/.xyz) into a .ply/.obj/.glb surface (Poisson, ball pivoting, alpha)."
-    example = "pdm mesh chair.ply --out chair.mesh.glb --method poisson"
+    help = ("Mesh a point cloud (.ply/.npy/.npz/.xyz) into a .ply/.obj/.glb surface. Methods: alpha (the default: "
+            "alpha shape at 2 point spacings, keeps thin parts such as chair legs; --alpha watertight for a closed "
+            "shape), ball-pivoting (only the cloud's points as vertices, holes where it is sparse), poisson (a "
+            "smooth closed surface; melts thin parts of hazy clouds). All defaults scale with the point spacing.")
+    example = ("pdm mesh chair.ply --out chair.mesh.glb\n\n"
+               "pdm mesh scan.ply --out scan.obj --method poisson   (a smooth, closed, evenly sampled surface)")
     reads = ("CLOUD (.ply, .npy, .npz, .xyz)",)
     writes = ("MESH (.ply, .obj, .glb)",)
 
@@ -40,7 +46,7 @@ class MeshCommand:
                  out: Annotated[Optional[Path], typer.Option(
                      "--out", "-o", help="Output mesh .ply, .obj or .glb (default: <cloud stem>.mesh.ply).")] = None,
                  method: Annotated[str, typer.Option(
-                     "--method", "-m", help="poisson (closed, smooth), ball-pivoting or alpha.")] = "poisson",
+                     "--method", "-m", help="alpha (default), ball-pivoting or poisson.")] = DEFAULT_METHOD,
                  points: Annotated[int, typer.Option(
                      "--points", "-n", help="Mesh at most this many points (farthest point sampling); 0 = all.")
                  ] = DEFAULT_POINTS,
@@ -55,9 +61,9 @@ class MeshCommand:
                  radius: Annotated[Optional[str], typer.Option(
                      "--radius", help="Ball pivoting: ball radii, comma-separated (default 1.5,3,6 spacings).")
                  ] = None,
-                 alpha: Annotated[Optional[float], typer.Option(
-                     "--alpha", help="Alpha shape: alpha (default: the smallest watertight one from 3 spacings).")
-                 ] = None) -> None:
+                 alpha: Annotated[Optional[str], typer.Option(
+                     "--alpha", help="Alpha shape: alpha in the cloud's units (default: 2 point spacings), or "
+                     "'watertight': the smallest closed one from 3 spacings.")] = None) -> None:
             ui = get_ui(ctx)
             res = stage.mesh(cloud, out=out, method=method, points=points, depth=depth, trim=trim,
                              density_quantile=density_quantile, radius=radius, alpha=alpha)
@@ -70,7 +76,7 @@ class MeshCommand:
 
     def mesh(self, cloud: Path, *, out: Path | None = None, method: str = "poisson", points: int = DEFAULT_POINTS,
              depth: int | None = None, trim: float | None = None, density_quantile: float = 0.0,
-             radius: str | None = None, alpha: float | None = None) -> dict[str, Any]:
+             radius: str | None = None, alpha: float | str | None = None) -> dict[str, Any]:
         """The work of ``pdm mesh`` (see the module docstring); returns {"out": path, "result": MeshResult}."""
         import numpy as np
 
@@ -89,8 +95,7 @@ class MeshCommand:
             raise UserError(f"--trim {trim:g} must be >= 0 (0 keeps every Poisson vertex), e.g. --trim 6")
         if not 0.0 <= density_quantile < 1.0:
             raise UserError(f"--density-quantile {density_quantile:g} must be in [0, 1), e.g. --density-quantile 0.02")
-        if alpha is not None and not alpha > 0:
-            raise UserError(f"--alpha {alpha:g} must be positive, e.g. --alpha 0.05")
+        alpha = _alpha_value(alpha)
         radii = None
         if radius is not None:
             try:
@@ -118,6 +123,25 @@ class MeshCommand:
                                  density_quantile=density_quantile, radii=radii, alpha=alpha)
         write_mesh(dest, result)
         return {"out": dest, "result": result}
+
+
+def _alpha_value(text: float | str | None) -> float | str | None:
+    """``--alpha``: None, ``watertight``, or a positive finite number; UserError (one line) otherwise."""
+    import math
+
+    from pdmcli.errors import clip
+    from pdmcli.geometry.meshing import WATERTIGHT
+
+    if text is None or text == WATERTIGHT:
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise UserError(f"--alpha {clip(text)} must be a positive number (in the cloud's units) or {WATERTIGHT}, "
+                        "e.g. --alpha 0.05")
+    return value
 
 
 STAGE = MeshCommand()

@@ -107,7 +107,7 @@ def test_density_quantile_opens_a_closed_surface():
 @pytest.mark.parametrize("method", ["ball-pivoting", "alpha"])
 def test_interpolating_methods_on_the_sphere(method):
     p = sphere(2048)
-    r = mesh_from_cloud(p, method)
+    r = mesh_from_cloud(p, method, **({"alpha": "watertight"} if method == "alpha" else {}))
     assert len(r.faces) > 0 and np.isfinite(r.vertices).all()
     # Both only connect input points: every vertex is one (qhull moves alpha's by ~1e-8), and every face a chord,
     # inside the unit ball.
@@ -118,19 +118,22 @@ def test_interpolating_methods_on_the_sphere(method):
     assert np.abs(np.linalg.norm(s, axis=1) - 1.0).mean() < 0.004
     g = sphere(M, 1)
     assert cd(s, g) < cd(sphere(M, 2), g) + 0.004
-    if method == "alpha":  # the default alpha is the smallest watertight one; the sphere needs alpha ~ its radius
+    if method == "alpha":  # "watertight": the smallest watertight alpha; the sphere needs alpha ~ its radius
         assert r.watertight and r.params["alpha"] > 1.0
 
 
-@pytest.mark.parametrize("method,factor", [("poisson", 3.0), ("ball-pivoting", 1.6), ("alpha", 1.6)])
-def test_synthetic_chair(method, factor):
-    """A procedural chair (thin legs and slats): CD to its true surface within ``factor`` x the floor of two
-    true-surface samples (floor 0.0153; measured Poisson 0.038, which rounds thin parts, the others 0.021)."""
+@pytest.mark.parametrize("method,factor,options", [("poisson", 3.0, {}), ("ball-pivoting", 1.6, {}),
+                                                   ("alpha", 1.6, {"alpha": "watertight"}), ("alpha", 2.0, {})])
+def test_synthetic_chair(method, factor, options):
+    """A procedural chair (thin legs and slats), a clean even sample: CD to its true surface within ``factor`` x
+    the floor of two true-surface samples (floor 0.0153; measured Poisson 0.038, which rounds thin parts, ball
+    pivoting and the watertight alpha 0.021, the default alpha of 2 h 0.029: on a clean sample it leaves holes
+    the watertight one fills, on the hazy clouds of a reconstruction it is the best, docs/meshing.md)."""
     from pdmcli.data.synth.shapes import make_object
     from pdmcli.geometry.pointcloud import sample_mesh
 
     chair = make_object("chair", np.random.default_rng(0))
-    r = mesh_from_cloud(sample_mesh(chair, 2048, 0), method)
+    r = mesh_from_cloud(sample_mesh(chair, 2048, 0), method, **options)
     g = sample_mesh(chair, M, 1)
     floor = cd(sample_mesh(chair, M, 2), g)
     assert len(r.faces) > 0 and np.isfinite(r.vertices).all()
@@ -251,7 +254,9 @@ def test_cli_round_trip(cloud_ply, tmp_path, suffix, capsys):
     assert f"{len(expected.faces)} faces" in capsys.readouterr().out
 
 
-def test_cli_default_poisson_and_points(tmp_path):
+def test_cli_default_alpha_and_points(tmp_path):
+    """The default method (alpha at 2 h) on a smooth sphere falls back to the closed shape; --points 800 meshed
+    the 800 farthest points (the library's mesh of exactly those)."""
     from pdmcli.cli import run_cli
 
     path = tmp_path / "big.npy"
@@ -259,9 +264,11 @@ def test_cli_default_poisson_and_points(tmp_path):
     assert run_cli(["mesh", str(path), "--points", "800"]) == 0
     out = tmp_path / "big.mesh.ply"  # the default --out
     back = trimesh.load(str(out), force="mesh", process=False)
-    assert back.is_watertight and back.volume == pytest.approx(BALL_VOLUME, rel=0.02)
-    # --points 800 meshed 800 farthest points: the Poisson depth of 800 points, not of 3000.
-    assert len(back.faces) == len(mesh_from_cloud(_fps(sphere(3000), 800), "poisson").faces)
+    assert back.is_watertight and back.volume == pytest.approx(BALL_VOLUME, rel=0.03)
+    assert len(back.faces) == len(mesh_from_cloud(_fps(sphere(3000), 800)).faces)
+    assert run_cli(["mesh", str(path), "--points", "800", "--method", "poisson", "--out", str(tmp_path / "p.ply")]) == 0
+    poisson = trimesh.load(str(tmp_path / "p.ply"), force="mesh", process=False)
+    assert poisson.is_watertight and poisson.volume == pytest.approx(BALL_VOLUME, rel=0.02)
 
 
 def _fps(points, k):
@@ -325,3 +332,21 @@ def test_cli_exit_code_2_through_the_console_script(tmp_path, pdm_exe):
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "on a line" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "m.ply").exists()
+
+
+def test_pdm_mesh_uses_the_library_default_method():
+    from pdmcli.geometry.meshing import DEFAULT_METHOD
+    from pdmcli.stages.mesh import DEFAULT_METHOD as CLI_DEFAULT
+
+    assert CLI_DEFAULT == DEFAULT_METHOD == "alpha"
+
+
+def test_a_cloud_of_any_size_meshes_as_its_scaled_copy():
+    """Meshing is done in a unit frame: a cloud scaled by 2**k gives exactly the mesh scaled by 2**k (k = 100:
+    coordinates near 1e30, where open3d's Poisson octree overflowed), for every method."""
+    p = sphere(512)
+    for method in ("poisson", "ball-pivoting", "alpha"):
+        base = mesh_from_cloud(p, method)
+        big = mesh_from_cloud(p * 2.0 ** 100, method)
+        assert np.array_equal(big.faces, base.faces), method
+        assert np.allclose(big.vertices / 2.0 ** 100, base.vertices, rtol=0, atol=1e-9), method

@@ -74,9 +74,10 @@ def _run(argv, capsys):
 
 
 def test_render_with_alpha_gives_a_cloud_and_a_mesh(trained_run, photos, tmp_path, capsys):
-    """(1) Alpha render -> cloud + mesh; the mesh is the library's mesh of that very cloud, its surface lies on
-    the cloud (CD of 2048 surface samples to the cloud: 3.72 measured, bound 4.5; to the cloud of another seed:
-    5.42), and no automatic mask is written (the alpha is the mask)."""
+    """(1) Alpha render -> cloud + mesh; the mesh is the library's mesh (default method) of that very cloud, its
+    surface lies on the cloud (CD of 2048 surface samples to the cloud: 6.19 measured, bound 6.9; to the cloud of
+    another seed: 7.58; the 6-step model's cloud is a blob, so the alpha shape falls back to its closed hull),
+    and no automatic mask is written (the alpha is the mask)."""
     import trimesh
 
     from pdmcli.geometry.meshing import mesh_from_cloud, sample_mesh_surface
@@ -91,11 +92,11 @@ def test_render_with_alpha_gives_a_cloud_and_a_mesh(trained_run, photos, tmp_pat
     cloud = read_cloud(out)
     mesh = trimesh.load(out.with_suffix(".mesh.ply"), process=False)
     assert len(mesh.faces) > 0 and np.isfinite(mesh.vertices).all()
-    again = mesh_from_cloud(cloud, "poisson")                         # deterministic: one thread
+    again = mesh_from_cloud(cloud)                                    # the default method, deterministic
     assert np.allclose(mesh.vertices, again.vertices, atol=1e-5) and np.array_equal(mesh.faces, again.faces)
     surface = sample_mesh_surface(mesh, 2048, 0)
     other = _cloud_of_seed(trained_run, render, 4)
-    assert _cd(surface, cloud) < 4.5 < _cd(surface, other), (_cd(surface, cloud), _cd(surface, other))
+    assert _cd(surface, cloud) < 6.9 < _cd(surface, other), (_cd(surface, cloud), _cd(surface, other))
 
 
 def _cloud_of_seed(run, image, seed):

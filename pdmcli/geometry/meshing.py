@@ -13,9 +13,14 @@
 - ``"ball-pivoting"``: a ball of radii ``radii`` (default 1.5, 3 and 6 spacings) rolled over the oriented points;
   it only connects input points (no smoothing, no invented surface) and leaves holes where the sampling is
   sparser than the largest ball.
-- ``"alpha"``: the alpha shape (the boundary of the Delaunay tetrahedra whose circumsphere is smaller than
-  ``alpha``), no normals needed; concavities narrower than alpha are filled. Default alpha: the smallest of 3, 6,
-  12, ... spacings (up to the cloud's extent) whose shape is watertight.
+- ``"alpha"`` (:data:`DEFAULT_METHOD`): the alpha shape (the boundary of the Delaunay tetrahedra whose
+  circumsphere is smaller than ``alpha``), no normals needed; concavities narrower than alpha are filled.
+  Default alpha: 2 spacings, the setting that keeps thin parts on reconstructed clouds (chair legs, slats: on the
+  demo's chairs the mesh surface scores CD 77 against the ground truth, the cloud itself 81, Poisson 287,
+  docs/meshing.md), unless that shape uses fewer than half of the points (a smooth, evenly sampled surface:
+  on a sphere it is empty), then the watertight search; ``alpha="watertight"``: the smallest of 3, 6, 12, ...
+  spacings (up to the cloud's extent) whose shape is watertight (closed, evenly sampled surfaces; on a hazy
+  reconstruction it is a wedge).
 
 All defaults scale with the cloud's mean nearest-neighbour spacing, so the result does not depend on the units
 (a cloud scaled by s gives the mesh scaled by s). The Poisson octree depth follows from the same spacing: the
@@ -45,18 +50,22 @@ import numpy as np
 
 from ..errors import DataError, UserError
 
-__all__ = ["METHODS", "DEFAULT_METHOD", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
+__all__ = ["METHODS", "DEFAULT_METHOD", "WATERTIGHT", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
            "poisson_depth", "write_mesh", "sample_mesh_surface"]
 
 METHODS = ("poisson", "ball-pivoting", "alpha")
-#: What ``pdm mesh``, ``pdm reconstruct --mesh`` and ``pdm eval --mesh`` use without ``--method``.
-DEFAULT_METHOD = "poisson"
+#: What ``pdm mesh`` and ``pdm reconstruct --mesh`` use without ``--method`` (measured: docs/meshing.md).
+DEFAULT_METHOD = "alpha"
+#: ``alpha="watertight"``: search the smallest watertight alpha instead of the fixed default.
+WATERTIGHT = "watertight"
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
 MIN_POINTS = 10
 #: Default parameters, in units of the mean nearest-neighbour spacing (see the module docstring).
 TRIM_SPACINGS = 6.0
 BALL_SPACINGS = (1.5, 3.0, 6.0)
-ALPHA_SPACINGS = 3.0
+ALPHA_SPACINGS = 2.0
+ALPHA_SEARCH_START = 3.0   # the watertight search: 3h, 6h, 12h, ...
+MIN_COVERED = 0.5          # the default alpha falls back to the search when its shape uses fewer of the points
 NORMAL_K = 30          # neighbours for the normal of each point (PCA of the neighbourhood)
 ORIENT_K = 15          # neighbours of the graph the orientation propagates over
 DEPTH_RANGE = (5, 9)
@@ -222,18 +231,23 @@ def _watertight(faces: np.ndarray) -> bool:
     return bool((counts == 2).all())
 
 
-def _alpha_shape(o3d, pts: np.ndarray, alpha: float | None, h: float):
-    """(mesh, alpha used). Without ``alpha``: the smallest of 3h, 6h, 12h, ... (doubling up to the cloud's
-    extent) whose shape is watertight, else the last tried. Why a search: the Delaunay tetrahedra of points
+def _alpha_shape(o3d, pts: np.ndarray, alpha: float | str | None, h: float):
+    """(mesh, alpha used). ``alpha``: absolute, None for ALPHA_SPACINGS x h, or ``"watertight"``: the smallest of
+    3h, 6h, 12h, ... (doubling up to the cloud's extent) whose shape is watertight, else the last tried. Why a
+    search for watertightness: the Delaunay tetrahedra of points
     sampled on a surface are slivers whose circumradius is set by the surface's curvature, not by the spacing
     (on a sphere every one has the sphere's radius), so no fixed multiple of h suits a chair (5h) and a cube (20h)."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     tetra, pt_map = o3d.geometry.TetraMesh.create_from_point_cloud(pcd)  # once, reused by every alpha
-    if alpha is not None:
-        return o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, float(alpha), tetra, pt_map), \
-            float(alpha)
+    if alpha != WATERTIGHT:
+        a = ALPHA_SPACINGS * h if alpha is None else float(alpha)
+        mesh = _clean(o3d, o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, a, tetra, pt_map))
+        # The default's fallback: on a smooth, evenly sampled surface every tetrahedron is a sliver as wide as
+        # the curvature (a sphere's: its radius), so 2 h keeps (almost) nothing; then search a closed shape.
+        if alpha is not None or len(mesh.vertices) >= MIN_COVERED * len(pts):
+            return mesh, a
     limit = float(np.ptp(pts, axis=0).max())
-    a = ALPHA_SPACINGS * h
+    a = ALPHA_SEARCH_START * h
     while True:
         mesh = _clean(o3d, o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, a, tetra, pt_map))
         if a >= limit or _watertight(np.asarray(mesh.triangles)):
@@ -241,9 +255,9 @@ def _alpha_shape(o3d, pts: np.ndarray, alpha: float | None, h: float):
         a = min(2.0 * a, limit)
 
 
-def mesh_from_cloud(points: Any, method: str = "poisson", *, depth: int | None = None,
+def mesh_from_cloud(points: Any, method: str = DEFAULT_METHOD, *, depth: int | None = None,
                     trim: float = TRIM_SPACINGS, density_quantile: float = 0.0,
-                    radii: Sequence[float] | None = None, alpha: float | None = None,
+                    radii: Sequence[float] | None = None, alpha: float | str | None = None,
                     normal_k: int = NORMAL_K) -> MeshResult:
     """Mesh a cloud ``points (N, 3)`` (array-like, any units) with ``method`` (see the module docstring).
 
@@ -252,7 +266,7 @@ def mesh_from_cloud(points: Any, method: str = "poisson", *, depth: int | None =
                       trim x h from the cloud, default 6; 0 = off), density_quantile (also drop the vertices
                       below this quantile of Poisson density, default 0 = off; cuts holes in closed surfaces).
       ball-pivoting:  radii (absolute ball radii, default (1.5, 3, 6) x h).
-      alpha:          alpha (absolute; default: the smallest of 3h, 6h, 12h, ... that is watertight).
+      alpha:          alpha (absolute; default 2 h; "watertight": the smallest of 3h, 6h, 12h, ... that is).
       all with normals: normal_k (neighbours per normal, default 30).
     Raises DataError (one line) for an unmeshable cloud or a method that produced no triangles; ValueError for an
     unknown method or an option out of range."""
@@ -265,13 +279,13 @@ def mesh_from_cloud(points: Any, method: str = "poisson", *, depth: int | None =
                          f"{density_quantile}")
     if radii is not None and (len(radii) == 0 or min(radii) <= 0):
         raise ValueError(f"mesh_from_cloud: radii must be positive, got {list(radii)}")
-    if alpha is not None and alpha <= 0:
-        raise ValueError(f"mesh_from_cloud: alpha must be positive, got {alpha}")
+    if alpha is not None and alpha != WATERTIGHT and not float(alpha) > 0:
+        raise ValueError(f"mesh_from_cloud: alpha must be positive or {WATERTIGHT!r}, got {alpha}")
     t0 = time.perf_counter()
     pts, offset, size = _unit_frame(_checked(points))
     if radii is not None:
         radii = [float(r) / size for r in radii]
-    if alpha is not None:
+    if alpha is not None and alpha != WATERTIGHT:
         alpha = float(alpha) / size
     collinear, planar = _flatness(pts)
     if collinear:
