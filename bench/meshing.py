@@ -33,7 +33,8 @@ SETTINGS = [
     ("ball-pivoting 1, 2, 4 h", "ball-pivoting", {"radii_h": (1.0, 2.0, 4.0)}),
     ("ball-pivoting 2, 4, 8 h", "ball-pivoting", {"radii_h": (2.0, 4.0, 8.0)}),
     ("ball-pivoting 3, 6, 12 h", "ball-pivoting", {"radii_h": (3.0, 6.0, 12.0)}),
-    ("alpha (smallest watertight)", "alpha", {}),
+    ("alpha default (2 h, fallback)", "alpha", {}),
+    ("alpha watertight (old default)", "alpha", {"watertight": True}),
     ("alpha 1.5 h", "alpha", {"alpha_h": 1.5}),
     ("alpha 2 h", "alpha", {"alpha_h": 2.0}),
     ("alpha 2.5 h", "alpha", {"alpha_h": 2.5}),
@@ -55,6 +56,8 @@ def mesh_with(points, method: str, opts: dict):
         kw["radii"] = [f * h for f in opts["radii_h"]]
     if "alpha_h" in opts:
         kw["alpha"] = opts["alpha_h"] * h
+    if opts.get("watertight"):
+        kw["alpha"] = "watertight"
     return mesh_from_cloud(points, method, **kw)
 
 

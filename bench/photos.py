@@ -6,12 +6,15 @@ automatic mask say?
 Needs the demo's output folder (``make demo`` = ``pdm demo --out runs/demo``). For each test chair of the demo
 (the first ``--limit``) the script takes its R2N2 render (137 px RGBA), scales it 3x and places it in a 480 px
 square on (a) black, the background of the training renders (alpha dropped: transparent pixels are 0), and
-(b) a procedural brick wall (mortar lines, per-brick colour, sensor noise; saved as a JPEG like a photo). The
-perfect mask (the render's alpha > 0) and the render's own R2N2 camera row go with both. Each photo is
-reconstructed through the real CLI (``pdm reconstruct PHOTO --run DEMO --mask ... --camera ...``, seed 0), and
-once more on brick without ``--mask`` (the automatic GrabCut mask); each cloud is scored against the object's
-ground truth (``RUN/data``, the eval's convention: CD x1000 after centring, F1 at 0.01). Printed: CD per chair
-and arm, the means, and the warning lines the automatic mask printed. The figures are in docs/results.md.
+(b) a procedural brick wall (mortar lines, per-brick colour, sensor noise), saved as a JPEG like a photo and as
+a PNG (lossless: the object's pixels are exactly those on black, so the cloud must be too). The perfect mask
+(the render's alpha > 0) and the render's own R2N2 camera row go with each. Each photo is reconstructed through
+the real CLI (``pdm reconstruct PHOTO --run DEMO --mask ... --camera ... --category chair``, seed 0), and once
+more on brick without ``--mask`` (the automatic GrabCut mask); each cloud is scored against the object's ground
+truth (``RUN/data``, the eval's convention: CD x1000 after centring). Printed: CD per chair and arm, the means,
+the warning lines the automatic masks printed, and which of a few made-up scenes the automatic segmentation
+flags as doubtful (a close-up, two objects, one from edge to edge, a centred one). The figures are in the
+README's reconstruct section.
 """
 
 from __future__ import annotations
@@ -108,14 +111,17 @@ def main() -> None:
                                        "distance_ratio": float(meta[3])}))
             on_black, mask = place(rgba, black)
             on_brick, _ = place(rgba, wall)
-            files = {"black": tmp / f"{o['uid']}-black.png", "brick": tmp / f"{o['uid']}-brick.jpg"}
+            files = {"black": tmp / f"{o['uid']}-black.png", "brick": tmp / f"{o['uid']}-brick.jpg",
+                     "brick-png": tmp / f"{o['uid']}-brick.png"}
             Image.fromarray(on_black).save(files["black"])
             Image.fromarray(on_brick).save(files["brick"], quality=92)
+            Image.fromarray(np.where(mask[..., None], on_black, on_brick)).save(files["brick-png"])
             mfile = tmp / f"{o['uid']}-mask.png"
             Image.fromarray(mask.astype(np.uint8) * 255).save(mfile)
             gt = read_record(rd.data.entry_path(o), ("points",))["points"]
             row = {"uid": o["uid"]}
             for arm, photo, extra in (("black+mask", files["black"], ["--mask", str(mfile)]),
+                                      ("brick png+mask", files["brick-png"], ["--mask", str(mfile)]),
                                       ("brick+mask", files["brick"], ["--mask", str(mfile)]),
                                       ("brick+auto", files["brick"], [])):
                 out = tmp / f"{o['uid']}-{arm}.ply"
@@ -131,15 +137,43 @@ def main() -> None:
                 warnings += [f"{o['uid']} {arm}: {ln}" for ln in err.getvalue().splitlines() if "warning" in ln]
                 row[arm] = score_clouds(read_cloud(out), gt).cd
             rows.append(row)
-    arms = ("black+mask", "brick+mask", "brick+auto")
+    arms = ("black+mask", "brick png+mask", "brick+mask", "brick+auto")
     print(f"\nCD x1000 against the ground truth, split {args.split}, {len(rows)} test chairs of {run}")
-    print(f"{'chair':<52} " + " ".join(f"{a:>11}" for a in arms))
+    print(f"{'chair':<46} " + " ".join(f"{a:>14}" for a in arms))
     for r in rows:
-        print(f"{r['uid']:<52} " + " ".join(f"{r[a]:>11.1f}" for a in arms))
-    print(f"{'mean':<52} " + " ".join(f"{np.mean([r[a] for r in rows]):>11.1f}" for a in arms))
+        print(f"{r['uid']:<46} " + " ".join(f"{r[a]:>14.1f}" for a in arms))
+    print(f"{'mean':<46} " + " ".join(f"{np.mean([r[a] for r in rows]):>14.1f}" for a in arms))
     print(f"\nwarnings printed: {len(warnings)}")
     for w in warnings:
         print("  " + w)
+    doubts()
+
+
+def doubts() -> None:
+    """Which made-up scenes the automatic segmentation flags (Segmentation.warnings), and its share of the frame."""
+    import numpy as np
+
+    from pdmcli.errors import UserError
+    from pdmcli.segmentation import segment_object
+
+    def scene(*boxes):
+        img = np.full((300, 400, 3), (200, 205, 210), np.uint8)
+        img += np.random.default_rng(0).integers(0, 6, img.shape, dtype=np.uint8)
+        for y0, y1, x0, x1 in boxes:
+            img[y0:y1, x0:x1] = (160, 40, 30)
+        return img
+
+    print("\nautomatic masks of made-up scenes (a red object on a grey wall):")
+    for name, img in (("centred object, 8 % of the frame", scene((100, 200, 150, 250))),
+                      ("close-up, 80 % of the frame (a coffee cup held to the lens)", scene((20, 285, 20, 380))),
+                      ("two objects side by side", scene((100, 200, 40, 140), (100, 200, 260, 360))),
+                      ("one object from edge to edge", scene((120, 180, 10, 390)))):
+        try:
+            seg = segment_object(img)
+            print(f"  {name}: {100 * seg.foreground_fraction:.1f} % segmented; "
+                  f"{'warning: ' + seg.doubt() if seg.doubt() else 'no warning'}")
+        except UserError as err:
+            print(f"  {name}: refused: {err}")
 
 
 if __name__ == "__main__":
