@@ -107,6 +107,10 @@ class ProgressTask:
 
 
 # ------------------------------------------------------------------------------------------------ tables
+#: A column narrower than this (and than its content) reads badly: one or two words a line.
+WRAP_WIDTH = 24
+
+
 def set_key_columns(table: Any, n: int) -> Any:
     """Mark the first ``n`` columns of a rich Table as its keys (repeated in every stacked part, see the module
     docstring); returns the table. Without it the keys are its leading left-aligned columns (at most 2)."""
@@ -126,8 +130,12 @@ def fit_table(obj: Any, console: Console | None = None, width: int | None = None
     width = int(width or console.width)
     if _natural_width(console, obj) <= width:
         return obj
-    keys = _key_count(obj, console, width)
     widths = [_column_width(console, c) for c in obj.columns]
+    # Wide enough that every column keeps WRAP_WIDTH characters (or all it needs): rich wraps the long cells
+    # at spaces, and the table stays one table.
+    if sum(min(w, WRAP_WIDTH) for w in widths) + 3 * len(widths) + 1 <= width and _least_width(console, obj) <= width:
+        return obj
+    keys = _key_count(obj, console, width)
     key_w = sum(widths[:keys]) + 3 * keys + 1
     groups: list[list[int]] = []
     for i in range(keys, len(obj.columns)):
