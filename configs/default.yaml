@@ -25,6 +25,7 @@ data:
   workers: 1
   val_fraction: 0.0
   mesh_views: 4
+  up_axis: +y
   seed: 0
 model:
   preset: B

@@ -13,7 +13,8 @@ run built by the CLI holds exactly the files these accessors name)::
                                              entry_path(index entry)): one record per sample (data/records.py)
         datacard.json, datacard.md           DataDir.datacard_json / datacard_md
         .preprocess_state.json, .work/       DataDir.state_path / work_dir: preprocessing's resume state
-    RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split>
+    RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split> (trained_splits():
+                                           the splits with a finished one)
     RUN/prior/                             prior (a ModelDir): pdm train --prior (model(split, prior): either)
         checkpoints/step-XXXXXXXX.pt         ModelDir.checkpoints (pdmcli/checkpoint.py names the files)
         metrics.jsonl                        ModelDir.metrics: the training log
@@ -37,7 +38,7 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/eval/                              eval_summary_dir
         summary.md, summary.json             run_summary_md / run_summary_json: every split side by side
     RUN/viz/                               viz_dir: pdm visualize (the files: pdmcli/viz/visualize.py)
-        index.html                           viz_report
+        index.html                           viz_report (its heading: the run's title)
         <split>/                             viz_split_dir(split)
         viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 

@@ -6,8 +6,8 @@ a mesh), writes one self-contained HTML page (three.js and the viewer inlined, t
 offline, from a ``file://`` URL, and can be mailed as one file) and opens it with :mod:`webbrowser` unless
 ``--no-open``. All the work is :func:`pdmcli.viz.viewer.file_viewer` and :func:`pdmcli.viz.viewer.write_viewer_page`.
 A missing, unsupported or malformed FILE, an unwritable ``--out`` or one not ending in ``.html``, is one line,
-exit 2, nothing written. The page shows the object centred and scaled to unit size (it looks the same; no
-coordinate overflows the GPU's float32).
+exit 2, nothing written. A cloud with coordinates beyond 1e12 is shown centred and scaled to unit size (it
+looks the same; no coordinate overflows the GPU's float32).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class ViewCommand:
 
             ui = get_ui(ctx)
             out = Path(out) if out is not None else file.with_name(file.name + ".html")
-            if out.suffix.lower() not in (".html", ".htm"):
+            if out.suffix.lower() not in (".html", ".htm") and not out.is_dir():   # a folder: check_writable
                 raise UserError(f"--out {out}: pdm view writes an HTML page; pass a name ending in .html, e.g. "
                                 f"--out {out.with_suffix('.html')}")
             check_not_input([(out, "--out")], [(file, "FILE")])

@@ -213,11 +213,18 @@ def _ply_face_count(path: Path) -> int:
     return 0
 
 
+#: Beyond this magnitude the page's float32 GPU arithmetic overflows (squared distances, projections).
+DISPLAY_LIMIT = 1e12
+
+
 def _display_frame(points: Any) -> np.ndarray:
-    """(N, 3) float32 ``points`` centred on their bounding box and scaled to a largest extent of 1, in float64
-    first: the page looks the same (the viewer frames the object's bounding sphere), and no coordinate
-    overflows the GPU's float32 arithmetic (a cloud in units of 1e30 would otherwise draw nothing)."""
+    """(N, 3) float32 ``points`` as the page embeds them: as they are, unless some coordinate exceeds
+    DISPLAY_LIMIT; then centred on their bounding box and scaled to a largest extent of 1, in float64 first
+    (the page looks the same: the viewer frames the object's bounding sphere; a cloud in units of 1e30 would
+    otherwise draw nothing)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not len(pts) or float(np.abs(pts).max()) <= DISPLAY_LIMIT:
+        return pts.astype(np.float32)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     extent = float((hi - lo).max())
     return ((pts - (lo + hi) / 2.0) / (extent if extent > 0 else 1.0)).astype(np.float32)
