@@ -13,7 +13,8 @@ run built by the CLI holds exactly the files these accessors name)::
                                              entry_path(index entry)): one record per sample (data/records.py)
         datacard.json, datacard.md           DataDir.datacard_json / datacard_md
         .preprocess_state.json, .work/       DataDir.state_path / work_dir: preprocessing's resume state
-    RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split>
+    RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split> (trained_splits():
+                                           the splits with a finished one)
     RUN/<split>/prior/                     prior(split) (a ModelDir): pdm train --prior --split <split>, the
                                            split's own unconditional prior (model(split, prior): either)
         checkpoints/step-XXXXXXXX.pt         ModelDir.checkpoints (pdmcli/checkpoint.py names the files)
@@ -38,7 +39,7 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/eval/                              eval_summary_dir
         summary.md, summary.json             run_summary_md / run_summary_json: every split side by side
     RUN/viz/                               viz_dir: pdm visualize (the files: pdmcli/viz/visualize.py)
-        index.html                           viz_report
+        index.html                           viz_report (its heading: the run's title)
         <split>/                             viz_split_dir(split)
         viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 
@@ -76,6 +77,29 @@ from typing import Any, Iterator
 
 from .atomic import write_json, write_text
 from .errors import RunDirError
+
+
+#: ``pdm demo --out OUT`` writes its run to ``OUT/<DEMO_RUN>`` and its plan to ``OUT/<DEMO_PLAN>`` (its data to OUT/data).
+DEMO_RUN, DEMO_PLAN = "run", "demo.json"
+
+
+def demo_run(path: str | os.PathLike) -> Path | None:
+    """The run directory inside a ``pdm demo --out`` folder ``path`` (``path/run``), when ``path`` is one (it
+    holds demo.json and a run with a manifest or config) and is not itself a run directory; else None. Lets a
+    command read ``--run runs/demo`` as the demo's run ``runs/demo/run``."""
+    p = Path(path)
+    inner = RunDir(p / DEMO_RUN)
+    if not (p / DEMO_PLAN).is_file() or RunDir(p).manifest_path.is_file() or RunDir(p).config_path.is_file():
+        return None
+    return inner.path if inner.manifest_path.is_file() or inner.config_path.is_file() else None
+
+
+def refuse_demo_folder(path: str | os.PathLike) -> None:
+    """RunDirError (one line) when ``path`` is the folder of ``pdm demo --out`` rather than a run: a stage run
+    there would start a second run beside the demo's. Names the run to pass instead."""
+    inner = demo_run(path)
+    if inner is not None:
+        raise RunDirError(f"--run {path} is the folder of pdm demo, not a run; its run is {inner}: pass --run {inner}")
 
 
 def now_iso() -> str:
@@ -195,6 +219,16 @@ class RunDir:
     def lock_path(self) -> Path:
         return self.path / ".lock"
 
+    @property
+    def title(self) -> str:
+        """How a report names the run: ``pdm demo`` for the run of a ``pdm demo --out`` folder, else ``pdm run
+        NAME`` with its folder's name (and its parent's when the name alone says nothing: ``run``)."""
+        parent = self.path.resolve().parent
+        if self.path.name == DEMO_RUN and (parent / DEMO_PLAN).is_file():
+            return f"pdm demo ({parent.name})" if parent.name != "demo" else "pdm demo"
+        name = self.path.resolve().name
+        return f"pdm run {parent.name}/{name}" if name == DEMO_RUN else f"pdm run {name}"
+
     def __truediv__(self, other: str) -> Path:
         return self.path / other
 
@@ -221,6 +255,26 @@ class RunDir:
         """``RUN/prior``: where pdm before per-split priors kept one prior for every split (read-only: detected
         to tell the user which split prior to train, never sampled with)."""
         return ModelDir(self.path / "prior")
+
+    def trained_splits(self) -> list[str]:
+        """The splits (``Npct`` folders) holding a finished reconstruction model, smallest fraction first: a
+        checkpoint in ``RUN/<split>/recon``, and no unfinished ``train:<split>:recon`` entry in the manifest
+        (installed weights, e.g. the demo's, have no entry and count as finished)."""
+        from .checkpoint import list_checkpoints
+        from .data.splits import parse_fraction
+        from .errors import UserError
+
+        stages = self.manifest()["stages"] if self.manifest_path.is_file() else {}
+        found = []
+        for d in self.path.glob("*pct"):
+            try:
+                fraction = parse_fraction(d.name)
+            except UserError:
+                continue
+            entry = stages.get(f"train:{d.name}:recon")
+            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or entry.get("status") == "done"):
+                found.append((fraction, d.name))
+        return [name for _, name in sorted(found)]
 
     def model(self, split: str, prior: bool = False) -> ModelDir:
         """The output folder of ``pdm train --split <split>`` (``--prior``: the split's prior)."""

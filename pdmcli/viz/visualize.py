@@ -183,6 +183,6 @@ def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: 
     rd = RunDir(run_dir)
     viz = rd.viz_dir
     sections = [visualize_split(run_dir, s, cfg, name=(sets or {}).get(s), log=log) for s in splits]
-    page = write_report(rd.viz_report, f"pdm run {run_dir.name}", sections)
+    page = write_report(rd.viz_report, rd.title, sections)
     files = sorted(str(p.relative_to(viz)) for p in viz.rglob("*") if p.is_file())
     return {"index": str(page), "files": files}
