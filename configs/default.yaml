@@ -144,6 +144,7 @@ viz:
 demo:
   categories: [chair, airplane, car]
   per_category: 30
+  test_per_category: 0
   views: 1
   splits: [10pct, 100pct]
   recon_steps: [300]

@@ -23,7 +23,8 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/<split>/samples/                   samples_root(split): the split's sample sets (sample_sets(split),
                                            newest_sample_set(split); splits_with_samples() of the run)
     RUN/<split>/samples/<NAME>/            samples_dir(split, name): pdm sample, one named sample set
-        index.json                           sample_index_path(split, name) (pdmcli/sampleindex.py)
+        index.json                           sample_index_path(split, name) (pdmcli/sampleindex.py); what the
+                                             set was conditioned on: sample_set_condition(split, name)
         <uid>.ply                            the clouds, named by the index's ``file`` fields
     RUN/<split>/eval/<NAME>/               eval_files(split, name) (an EvalFiles; eval_dir(split, name) the
                                            folder): pdm eval of one set
