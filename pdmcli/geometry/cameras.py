@@ -160,12 +160,13 @@ class Camera:
         """
         cam = self.to_camera_frame(points, elementwise=elementwise)
         z = cam[..., 2]
-        z_safe = torch.where(z.abs() > eps, z, torch.full_like(z, eps))
+        z_safe = torch.where(z.abs() > eps, z, eps)
         xy = cam[..., :2] / z_safe[..., None]
         K = self.K.to(points.dtype)
-        u = K[:, None, 0, 0] * xy[..., 0] + K[:, None, 0, 1] * xy[..., 1] + K[:, None, 0, 2]
-        v = K[:, None, 1, 1] * xy[..., 1] + K[:, None, 1, 2]
-        return Projection(torch.stack([u, v], dim=-1), z)
+        # u = K00 x + K01 y + K02, v = K11 y + K12 (K10 is not used: triu zeroes it, and 0 x + K11 y is K11 y
+        # exactly): both rows at once, in a few ops (this runs at every network call).
+        uv = (xy[..., None, :] * torch.triu(K[:, :2, :2])[:, None]).sum(-1) + K[:, None, :2, 2]
+        return Projection(uv, z)
 
     def unproject(self, uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`project`: uv (B, N, 2), depth (B, N) -> object points (B, N, 3)."""

@@ -36,6 +36,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ..ops.sync import avoid_syncs
 from .cameras import Camera
 
 __all__ = ["ProjectedFeatures", "project_features", "project_features_naive", "splat_radius_px",
@@ -93,10 +94,12 @@ def _sample(features: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor, ima
         out = torch.gather(features.reshape(B, C, Hf * Wf), 2, flat[:, None, :].expand(B, C, flat.shape[1]))
         out = out.transpose(1, 2)
         return out * visible[..., None].to(out.dtype)
-    grid = torch.stack([uv[..., 0] * (2.0 / W) - 1.0, uv[..., 1] * (2.0 / H) - 1.0], dim=-1)
+    # grid_sample's [-1, 1] coordinates (one op pair for a square image, the same numbers).
+    grid = (uv * (2.0 / W) - 1.0 if H == W else
+            torch.stack([uv[..., 0] * (2.0 / W) - 1.0, uv[..., 1] * (2.0 / H) - 1.0], dim=-1))
     # Invisible points may have huge uv (behind the camera); park them at the centre so nothing non-finite
     # enters grid_sample or its backward, then zero their features.
-    grid = torch.where(visible[..., None], grid, torch.zeros_like(grid))
+    grid = torch.where(visible[..., None], grid, 0.0)
     out = F.grid_sample(features, grid[:, None].to(features.dtype), mode=mode, padding_mode="border",
                         align_corners=False)  # (B, C, 1, N)
     out = out[:, :, 0].transpose(1, 2)
@@ -121,13 +124,14 @@ def project_features(points: torch.Tensor, camera: Camera, features: torch.Tenso
     # ~4e-3 against the 1e-4 depth tolerance), and a large share of the points flips visibility.
     dtype = geometry_dtype(points.dtype)
     with autocast_disabled(points.device.type):
-        # Off the CPU the 3x3 transform is formed element-wise: `pdm train` enables TF32 on CUDA, under which
+        # Off the CPU (the accelerator path of pdmcli.ops.sync) the 3x3 transform is formed element-wise: `pdm train` enables TF32 on CUDA, under which
         # a float32 matmul keeps only 10 mantissa bits, as unfit for the z-test as bf16.
-        proj = camera.to(dtype=dtype).project(points.to(dtype), elementwise=points.device.type != "cpu")
+        proj = camera.to(dtype=dtype).project(points.to(dtype), elementwise=avoid_syncs(points.device))
         uv, depth = proj.uv, proj.depth
-        with torch.no_grad():
-            visible = _visibility(uv.detach(), depth.detach(), (H, W), splat_radius_px(radius_ndc, (H, W)),
-                                  depth_tol, z_near)
+        with torch.no_grad():   # (detach only what carries a graph: a detach is an op too)
+            visible = _visibility(uv.detach() if uv.requires_grad else uv,
+                                  depth.detach() if depth.requires_grad else depth, (H, W),
+                                  splat_radius_px(radius_ndc, (H, W)), depth_tol, z_near)
         # Half-precision feature maps are sampled in float32 too: grid_sample casts the grid to the features'
         # dtype, and a bf16 grid is off by up to ~0.9 px at 224 px.
         feats = _sample(features.to(torch.promote_types(features.dtype, torch.float32)), uv, visible, (H, W), mode)
@@ -154,29 +158,27 @@ def _visibility(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, in
     H, W = image_size
     u, v = uv[..., 0], uv[..., 1]
     inside = (depth > z_near) & (u >= 0) & (u < W) & (v >= 0) & (v < H)  # NaN compares False: excluded
-    px0 = torch.where(inside, u, torch.zeros_like(u)).floor().long()
-    py0 = torch.where(inside, v, torch.zeros_like(v)).floor().long()
+    px0 = torch.where(inside, u, 0.0).floor().long()
+    py0 = torch.where(inside, v, 0.0).floor().long()
     # Offsets that can hold a pixel centre within radius: |j + 0.5 - u| <= r with j - floor(u) in
     # (-0.5 - r, 0.5 + r), i.e. |offset| <= ceil(r + 0.5) - 1.
     R = max(0, math.ceil(radius_px + 0.5) - 1)
     r2 = radius_px * radius_px
     dump = B * H * W  # an extra z-buffer slot where uncovered entries go, instead of boolean indexing
     base = torch.arange(B, device=depth.device)[:, None] * (H * W)
-    pix_list, cov_list = [], []
-    for dy in range(-R, R + 1):
-        for dx in range(-R, R + 1):
-            px, py = px0 + dx, py0 + dy
-            if dx == 0 and dy == 0:
-                cov = inside  # a point always covers its own pixel
-            else:
-                du = (px.to(u.dtype) + 0.5) - u
-                dv = (py.to(v.dtype) + 0.5) - v
-                cov = inside & (px >= 0) & (px < W) & (py >= 0) & (py < H) & (du * du + dv * dv <= r2)
-            pix_list.append(torch.where(cov, base + py * W + px, torch.full_like(px, dump)))
-            cov_list.append(cov)
-    pix = torch.stack(pix_list)  # (O, B, N)
-    cov = torch.stack(cov_list)
-    z = torch.where(cov, depth.expand_as(cov), torch.full_like(cov, float("inf"), dtype=depth.dtype))
+    # Every offset (dy, dx) of the (2R + 1)^2 window at once: dy along a first axis, dx along a second, against
+    # the (B, N) points (broadcast to (2R + 1, 2R + 1, B, N)): a fixed handful of ops whatever R is.
+    side = torch.arange(-R, R + 1, device=depth.device)
+    dy, dx = side.view(-1, 1, 1, 1), side.view(1, -1, 1, 1)
+    px, py = px0 + dx, py0 + dy                                          # (1, 2R + 1, B, N), (2R + 1, 1, B, N)
+    du = (px.to(u.dtype) + 0.5) - u
+    dv = (py.to(v.dtype) + 0.5) - v
+    near = (px >= 0) & (px < W) & (py >= 0) & (py < H) & (du * du + dv * dv <= r2)
+    # A point always covers its own pixel (offset (0, 0)), whatever the radius.
+    cov = inside & (near | ((dx == 0) & (dy == 0)))
+    pix = torch.where(cov, base + py * W + px, dump).flatten(0, 1)             # (O, B, N), dy major
+    cov = cov.flatten(0, 1)
+    z = torch.where(cov, depth, float("inf"))                                  # (O, B, N)
     zbuf = torch.full((dump + 1,), float("inf"), dtype=depth.dtype, device=depth.device)
     zbuf.scatter_reduce_(0, pix.reshape(-1), z.reshape(-1), reduce="amin", include_self=True)
     nearest = zbuf[pix]

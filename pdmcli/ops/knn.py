@@ -86,6 +86,17 @@ def _sqdist_exact(q: torch.Tensor, p: torch.Tensor, p_planes: torch.Tensor | Non
     return out
 
 
+def _sqdist_exact_broadcast(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """:func:`_sqdist_exact`'s values (the same float operations, so the same bits) from one (B, M, N, C)
+    difference tensor: a few ops instead of five per coordinate, C times the memory. The accelerator path,
+    where the launches cost more than the memory; no autograd."""
+    parts = (q[:, :, None, :] - p[:, None, :, :]).square_().unbind(-1)
+    out = parts[0]
+    for t in parts[1:]:
+        out = out + t if out is parts[0] else out.add_(t)
+    return out
+
+
 def _sqdist_expanded_unclamped(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """q: (B, M, C), p: (B, N, C) -> (B, M, N) via ``|q|^2 + |p|^2 - 2 q.p`` (may be slightly negative)."""
     qn = q.square().sum(-1)
@@ -152,20 +163,23 @@ _SIGN_MASK = {torch.float32: (torch.int32, 0x7FFFFFFF), torch.float16: (torch.in
               torch.bfloat16: (torch.int16, 0x7FFF)}
 
 
-def _topk_keyed(d: torch.Tensor, k: int) -> torch.Tensor:
+def _topk_keyed(d: torch.Tensor, k: int, nonnegative_zero: bool = False) -> torch.Tensor:
     """:func:`_topk_stable` without a host sync (the CUDA path): the same indices, sorted by (d, index).
 
     d (R, N) must be >= 0 (squared distances). The bit pattern of a non-negative float orders like its value,
     so ``bits << 32 | index`` is an int64 key whose order is (distance, index): one ``topk`` on distinct keys,
     no tie repair to decide on the host. The sign bit is masked off so that -0.0 orders as 0 (and a NaN of
     either sign after every number, as ``topk`` orders NaN). float64 (no room beside the index) falls back to
-    a stable full sort, also sync-free."""
+    a stable full sort, also sync-free. nonnegative_zero: d has no -0.0 (sums of squares: (-0)^2 = +0), so the
+    mask is not needed."""
     R, N = d.shape
     spec = _SIGN_MASK.get(d.dtype)
     if spec is None:
         return d.sort(dim=-1, stable=True).indices[:, :k]
     int_dtype, mask = spec
-    bits = d.contiguous().view(int_dtype).to(torch.int64) & mask
+    bits = d.contiguous().view(int_dtype).to(torch.int64)
+    if not nonnegative_zero:
+        bits = bits & mask
     key = (bits << 32) | torch.arange(N, device=d.device)
     return key.topk(k, dim=-1, largest=False, sorted=True).indices
 
@@ -194,14 +208,18 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, *, chunk: int | None 
     if chunk < 1:
         raise ValueError(f"knn: chunk must be >= 1, got {chunk}")
     idx_parts, dist_parts = [], []
-    p_planes = points.detach().transpose(1, 2).contiguous() if exact else None
+    single_block = chunk >= M
+    p_planes = points.detach().transpose(1, 2).contiguous() if exact and not sync_free else None
     for s in range(0, M, chunk):
-        q = query[:, s:s + chunk]
+        q = query[:, s:s + chunk] if not single_block else query
         m = q.shape[1]
         if exact:
             with torch.no_grad():
-                d = _sqdist_exact(q.detach(), points.detach(), p_planes)  # (B, m, N)
-                idx_parts.append(topk(d.reshape(B * m, N), k).reshape(B, m, k))
+                d = (_sqdist_exact_broadcast(q, points) if sync_free
+                     else _sqdist_exact(q.detach(), points.detach(), p_planes))  # (B, m, N)
+                flat = d.reshape(B * m, N)
+                idx_parts.append((_topk_keyed(flat, k, nonnegative_zero=True) if sync_free else topk(flat, k))
+                                 .reshape(B, m, k))
         else:
             # Keep the matrix product in the graph (its backward needs only q and points, not the (m, N)
             # block) and gather the k selected entries from it; clamp after the gather.
@@ -211,11 +229,15 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, *, chunk: int | None 
             idx_parts.append(i)
             dist_parts.append(d.gather(-1, i).clamp_min(0.0))
     idx = idx_parts[0] if len(idx_parts) == 1 else torch.cat(idx_parts, dim=1)
-    if exact:
+    if exact and single_block and not (torch.is_grad_enabled() and (query.requires_grad or points.requires_grad)):
+        dists = d.reshape(B, M, N).gather(-1, idx)         # the searched values themselves: no graph needed
+    elif exact:
         dists = _gathered_sqdist(query, points, idx)
     else:
         dists = dist_parts[0] if len(dist_parts) == 1 else torch.cat(dist_parts, dim=1)
-    dists, idx = _sort_by_dist_then_index(dists, idx)
+    if not sync_free:
+        # _topk_stable's k are unordered; _topk_keyed's come sorted by (distance, index) already.
+        dists, idx = _sort_by_dist_then_index(dists, idx)
     return KNN(dists, idx)
 
 
