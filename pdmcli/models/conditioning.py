@@ -18,7 +18,7 @@ from pdmcli.geometry.cameras import Camera
 from pdmcli.geometry.projection import geometry_dtype, project_features
 
 from .config import ModelConfig
-from .encoders import imagenet_normalize
+from .encoders import ImageNetNormalize
 
 
 class Condition(NamedTuple):
@@ -46,15 +46,18 @@ def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:
     return 3 + encoder_channels + int(cfg.use_mask) + int(cfg.use_distance_transform)
 
 
-def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor | None) -> torch.Tensor:
-    """The (B, F, H, W) stack of image channels described in the module docstring."""
+def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor | None,
+                       normalize: ImageNetNormalize | None = None) -> torch.Tensor:
+    """The (B, F, H, W) stack of image channels described in the module docstring. normalize: the model's
+    :class:`~pdmcli.models.encoders.ImageNetNormalize` (its constants already on the device; a new one,
+    uploaded at this call, when None)."""
     if cond.images is None or cond.camera is None:
         raise ValueError("conditioning: an image-conditioned model needs Condition.images and Condition.camera")
     images = cond.images
     if images.ndim != 4 or images.shape[1] != 3:
         raise ValueError(f"conditioning: images must be (B, 3, H, W), got {tuple(images.shape)}")
     size = tuple(images.shape[-2:])
-    channels = [imagenet_normalize(images)]
+    channels = [(normalize or ImageNetNormalize().to(images.device))(images)]
     if features is not None:
         if features.shape[0] != images.shape[0] or tuple(features.shape[-2:]) != size:
             raise ValueError(f"conditioning: features must be (B, C, {size[0]}, {size[1]}), got "

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 
 from .attention import SelfAttention
-from .mamba import MambaMixer
+from .mamba import MambaMixer, paired_forward, paired_ssm
 from .selective_scan import ScanImpl
 
 #: What eta sees (module docstring). "channel" is the former name of "channel-input" (ModelConfig maps it).
@@ -68,6 +68,9 @@ class DDSM(nn.Module):
             return h + self.forward_branch(h)
         if self.reverse == "reference":
             return h + self.reference_mix(h)
+        if self.reverse == "sequence":      # both branches in one computation where they can be (mamba.py)
+            zeta, eta = paired_forward(self.forward_branch, self.backward_branch, h, h.flip(1))
+            return h + zeta + eta.flip(1)
         return h + self.forward_branch(h) + self.backward_output(h)
 
     def backward_output(self, h: torch.Tensor) -> torch.Tensor:
@@ -85,5 +88,6 @@ class DDSM(nn.Module):
         xz = zeta.project_in(h)                                           # (B, 2 * d_inner, L): [u; z]
         u, z = xz.chunk(2, dim=1)
         u_b, z_b = xz.flip(1).chunk(2, dim=1)                             # flip(z), flip(u)
-        y = zeta.ssm(u, z) + eta.ssm(u_b, z_b).flip(1)                    # (B, d_inner, L)
+        y_zeta, y_eta = paired_ssm(zeta, eta, u, z, u_b, z_b)
+        y = y_zeta + y_eta.flip(1)                                        # (B, d_inner, L)
         return zeta.out_proj(y.transpose(1, 2))

@@ -38,18 +38,32 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def imagenet_normalize(images: torch.Tensor) -> torch.Tensor:
-    """(B, 3, H, W) in [0, 1] -> ImageNet-normalised."""
-    mean = images.new_tensor(IMAGENET_MEAN)[:, None, None]
-    std = images.new_tensor(IMAGENET_STD)[:, None, None]
-    return (images - mean) / std
+class ImageNetNormalize(nn.Module):
+    """(B, 3, H, W) in [0, 1] -> ImageNet-normalised, ``(images - mean) / std``.
+
+    mean and std are non-persistent buffers: they move with the module (``.to(device)``) and stay out of its
+    state dict, so a forward on a GPU uploads nothing (a tensor built from Python numbers there would be a
+    blocking host-to-device copy at every call)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
 
 
 class ImageEncoder(nn.Module):
-    """Base class. ``out_channels``: C of the map (0 for no encoder); ``frozen``: weights fixed."""
+    """Base class. ``out_channels``: C of the map (0 for no encoder); ``frozen``: weights fixed; ``normalize``:
+    the ImageNet normalisation (its constants on the encoder's device; the conditioning uses it too)."""
 
     out_channels: int = 0
     frozen: bool = False
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.normalize = ImageNetNormalize()
 
     def _freeze(self) -> None:
         self.frozen = True
@@ -109,7 +123,7 @@ class SmallCNNEncoder(ImageEncoder):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         self._check(images)
-        return _upsample(self.net(imagenet_normalize(images)), images.shape[-2:])
+        return _upsample(self.net(self.normalize(images)), images.shape[-2:])
 
 
 #: ``model.encoder_weights: random``: build a frozen encoder with untrained weights (timing, parameter counts,
@@ -200,7 +214,7 @@ class ViTEncoder(ImageEncoder):
         p = self.spec.patch_size
         H, W = images.shape[-2:]
         h, w = max(1, round(H / p)), max(1, round(W / p))
-        x = imagenet_normalize(_upsample(images, (h * p, w * p)))
+        x = self.normalize(_upsample(images, (h * p, w * p)))
         tokens = self.backbone.forward_features(x)[:, self.backbone.num_prefix_tokens:]   # (B, h*w, C)
         return (tokens.transpose(1, 2).reshape(tokens.shape[0], -1, h, w),)
 
@@ -245,7 +259,7 @@ class TimmViTEncoder(ImageEncoder):
 
     def encode_compact(self, images: torch.Tensor) -> tuple[torch.Tensor]:
         self._check(images)
-        x = imagenet_normalize(_upsample(images, self.input_size))
+        x = self.normalize(_upsample(images, self.input_size))
         tokens = self.backbone.forward_features(x)                                 # (B, prefix + h*w, C)
         tokens = tokens[:, getattr(self.backbone, "num_prefix_tokens", 1):]
         h, w = self.backbone.patch_embed.grid_size
@@ -297,7 +311,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
 
     def encode_compact(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         self._check(images)
-        x = self.stem(imagenet_normalize(images))
+        x = self.stem(self.normalize(images))
         maps = []
         for i, block in enumerate(self.blocks):
             x = block(x)  # drop_connect is off in eval mode

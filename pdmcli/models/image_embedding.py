@@ -16,7 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .encoders import imagenet_normalize
+from .encoders import ImageNetNormalize
 
 
 class GlobalImageEmbedding(nn.Module):
@@ -32,6 +32,7 @@ class GlobalImageEmbedding(nn.Module):
         for c_in, c_out in zip(widths[:-1], widths[1:]):
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(min(8, c_out), c_out), nn.SiLU()]
         self.convs = nn.Sequential(*layers)
+        self.normalize = ImageNetNormalize()
         self.out = nn.Linear(4 * width * 16, dim)
         nn.init.normal_(self.out.weight, std=0.02)
         nn.init.zeros_(self.out.bias)
@@ -39,7 +40,7 @@ class GlobalImageEmbedding(nn.Module):
     def forward(self, images: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"GlobalImageEmbedding: images must be (B, 3, H, W), got {tuple(images.shape)}")
-        x = imagenet_normalize(images)
+        x = self.normalize(images)
         if self.in_channels == 4:
             if mask is None or mask.shape != (images.shape[0], 1, *images.shape[-2:]):
                 raise ValueError("GlobalImageEmbedding: a mask (B, 1, H, W) is needed with in_channels=4")

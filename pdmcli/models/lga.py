@@ -22,6 +22,8 @@ import torch.nn as nn
 
 from pdmcli.ops import gather_points
 
+from .frozen import mlp_rows
+
 
 class LGA(nn.Module):
     """tokens (B, S, d), neighbour_idx (B, S, n) -> H (B, S, d).
@@ -40,7 +42,8 @@ class LGA(nn.Module):
             nn.init.zeros_(self.phi[-1].bias)
 
     def forward(self, tokens: torch.Tensor, neighbour_idx: torch.Tensor) -> torch.Tensor:
-        return self.phi(k_norm_pool(tokens, neighbour_idx, self.eps))
+        # phi as self.phi(...) computes it, in fewer ops (pdmcli.models.frozen.mlp_rows)
+        return mlp_rows(self.phi, k_norm_pool(tokens, neighbour_idx, self.eps))
 
 
 def k_norm_pool(tokens: torch.Tensor, neighbour_idx: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
@@ -50,8 +53,9 @@ def k_norm_pool(tokens: torch.Tensor, neighbour_idx: torch.Tensor, eps: float = 
                          f"and {tuple(neighbour_idx.shape)}")
     neighbours = gather_points(tokens, neighbour_idx)                   # (B, S, n, d)
     mu = neighbours.mean(dim=2, keepdim=True)
-    var = (neighbours - mu).square().mean(dim=2, keepdim=True)
+    centred = neighbours - mu
+    var = centred.square().mean(dim=2, keepdim=True)
     sigma = var.clamp_min(eps * eps).sqrt()
-    normalised = (neighbours - mu) / (sigma + eps)
+    normalised = centred / (sigma + eps)
     G = torch.cat([normalised, tokens[:, :, None].expand_as(normalised)], dim=-1)   # (B, S, n, 2d)
     return G.amax(dim=2) + G.mean(dim=2)

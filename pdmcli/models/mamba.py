@@ -8,11 +8,15 @@ y = selective_scan(u, dt, A = -exp(A_log), B, C, D, z) (y * SiLU(z) inside) -> o
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from pdmcli.ops.sync import avoid_syncs
+
+from .frozen import derived
 from .selective_scan import ScanImpl, selective_scan
 
 
@@ -72,7 +76,88 @@ class MambaMixer(nn.Module):
         u = F.silu(self.conv1d(u)[..., :length])                            # causal: drop the right padding
         dt, B, C = self.x_proj(u.transpose(1, 2)).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = (dt @ self.dt_proj.weight.T).transpose(1, 2)                   # (B, d_inner, L), bias in the scan
-        A = -torch.exp(self.A_log.float())
-        y = selective_scan(u, dt, A, B.transpose(1, 2).contiguous(), C.transpose(1, 2).contiguous(), self.D.float(),
+        A = derived(self, "A", lambda: -torch.exp(self.A_log.float()))  # once per sampling call (frozen.py)
+        # B, C as (B, d_state, L) views: the pure scan reads them strided, the fused kernel makes them contiguous.
+        y = selective_scan(u, dt, A, B.transpose(1, 2), C.transpose(1, 2), self.D.float(),
                            z, delta_bias=self.dt_proj.bias.float(), delta_softplus=True, impl=self.scan_impl)
         return y
+
+
+def pairable(first: nn.Module, second: nn.Module | None, device: torch.device) -> bool:
+    """Whether two branches run as one (:func:`paired_ssm`): both Mamba mixers of the same shape and scan, on
+    the accelerator path (:func:`pdmcli.ops.sync.avoid_syncs`), where kernel launches, not arithmetic, bound
+    a network call. On the CPU the branches run one after the other, as they always did (same numbers)."""
+    if not (isinstance(first, MambaMixer) and isinstance(second, MambaMixer) and avoid_syncs(device)):
+        return False
+    shape = lambda m: (m.d_inner, m.d_state, m.d_conv, m.dt_rank, m.scan_impl)  # noqa: E731
+    return shape(first) == shape(second)
+
+
+class _PairWeights(NamedTuple):
+    """Two branches' SSM weights side by side (first's channels, then second's)."""
+
+    conv_w: torch.Tensor        # (2 d_inner, 1, d_conv)
+    conv_b: torch.Tensor        # (2 d_inner,)
+    x_dt_w: torch.Tensor        # (2 r, d_inner, 1): x_proj's dt rows as a 1x1 convolution with two groups
+    x_bc_w: torch.Tensor        # (2 (2N), d_inner, 1): its B and C rows likewise
+    dt_w: torch.Tensor          # (2 d_inner, r, 1): dt_proj likewise
+    dt_b: torch.Tensor          # (2 d_inner, 1) float32 (columns: the scan broadcasts them without a view)
+    A: torch.Tensor             # (2 d_inner, N) float32, -exp(A_log)
+    D: torch.Tensor             # (2 d_inner, 1) float32
+
+
+def _pair_weights(first: MambaMixer, second: MambaMixer) -> _PairWeights:
+    both = lambda get: torch.cat([get(first), get(second)])  # noqa: E731
+    r = first.dt_rank
+    return _PairWeights(both(lambda m: m.conv1d.weight), both(lambda m: m.conv1d.bias),
+                        both(lambda m: m.x_proj.weight[:r])[:, :, None], both(lambda m: m.x_proj.weight[r:])[:, :, None],
+                        both(lambda m: m.dt_proj.weight)[:, :, None], both(lambda m: m.dt_proj.bias).float()[:, None],
+                        -torch.exp(both(lambda m: m.A_log).float()), both(lambda m: m.D).float()[:, None])
+
+
+def paired_ssm(first: MambaMixer, second: MambaMixer, u1: torch.Tensor, z1: torch.Tensor, u2: torch.Tensor,
+               z2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(first.ssm(u1, z1), second.ssm(u2, z2))``, all (B, d_inner, L), as one computation where
+    :func:`pairable`: the two branches' channels concatenated (2 d_inner), their depthwise convolutions as
+    one, their x_proj and dt_proj as 1x1 convolutions with two groups, one selective scan with B and C grouped
+    by branch. The same arithmetic as the two calls up to float rounding, in about half the kernel launches
+    (the scan's log2 L doubling steps are shared). Elsewhere the two calls."""
+    if not pairable(first, second, u1.device):
+        return first.ssm(u1, z1), second.ssm(u2, z2)
+    y = _paired_ssm(first, second, torch.cat([u1, u2], dim=1), torch.cat([z1, z2], dim=1))
+    return y[:, :first.d_inner], y[:, first.d_inner:]
+
+
+def _paired_ssm(first: MambaMixer, second: MambaMixer, u: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """:func:`paired_ssm` on the concatenated channels: u, z (B, 2 d_inner, L) -> y (B, 2 d_inner, L)."""
+    # The concatenated weights: once per sampling call (pdmcli.models.frozen), else at every call. The pair is
+    # fixed (DDSM's two branches), so the first branch keys it.
+    w = derived(first, "pair_ssm", lambda: _pair_weights(first, second))
+    length = u.shape[-1]
+    u = F.conv1d(u, w.conv_w, w.conv_b, padding=first.d_conv - 1, groups=u.shape[1])
+    u = F.silu(u[..., :length])                                                  # (B, 2 d_inner, L), causal
+    B, C = F.conv1d(u, w.x_bc_w, groups=2).unflatten(1, (2, -1)).chunk(2, dim=2)   # (B, 2, N, L) each
+    dt = F.conv1d(F.conv1d(u, w.x_dt_w, groups=2), w.dt_w, groups=2)            # (B, 2 d_inner, L)
+    # The step bias is added inside the scan, in float32 (under autocast the convolution's output is bf16).
+    return selective_scan(u, dt, w.A, B, C, w.D, z, delta_bias=w.dt_b, delta_softplus=True, impl=first.scan_impl)
+
+
+def paired_forward(first: nn.Module, second: nn.Module, x1: torch.Tensor,
+                   x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(first(x1), second(x2))`` for two mixer branches, x (B, L, dim) -> (B, L, dim) each. Where
+    :func:`pairable` (and both have their own projections), the two in_proj and the two out_proj run as
+    one batched matmul each around one :func:`paired_ssm`."""
+    if not (pairable(first, second, x1.device) and first.in_proj is not None and second.in_proj is not None):
+        return first(x1), second(x2)
+    batch, length, dim = x1.shape
+    d_inner = first.d_inner
+    w_in = derived(first, "pair_in", lambda: torch.stack([first.in_proj.weight, second.in_proj.weight]).mT)
+    xz = torch.bmm(torch.stack([x1, x2]).flatten(1, 2), w_in)                     # (2, B L, 2 d_inner)
+    # -> (B, [u | z], [first | second] d_inner, L): u and z with both branches' channels side by side
+    u, z = xz.view(2, batch, length, 2, d_inner).permute(1, 3, 0, 4, 2).reshape(
+        batch, 2, 2 * d_inner, length).unbind(1)
+    y = _paired_ssm(first, second, u, z)                                         # (B, 2 d_inner, L)
+    w_out = derived(first, "pair_out", lambda: torch.stack([first.out_proj.weight, second.out_proj.weight]).mT)
+    out = torch.bmm(y.view(batch, 2, d_inner, length).permute(1, 0, 3, 2).reshape(2, batch * length, d_inner),
+                    w_out)                                                       # (2, B L, dim)
+    return out.view(2, batch, length, dim).unbind(0)

@@ -98,7 +98,8 @@ class PDM(nn.Module):
             features = cond.features
             if features is None and self.encoder.out_channels > 0:
                 features = self.encode_image(cond.images)
-            x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features), cond.camera)
+            x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features, self.encoder.normalize),
+                               cond.camera)
         else:
             x_f = x_t
 

@@ -13,10 +13,13 @@ from typing import Literal, NamedTuple, Sequence
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from pdmcli.ops import farthest_point_sample, gather_points, knn
+from pdmcli.ops.sync import avoid_syncs
 
 from .curves import curve_order
+from .frozen import mlp_rows
 from .hfinet import point_norm
 
 
@@ -70,8 +73,11 @@ class MiniPointNet(nn.Module):
         per_patch = pooled @ weight[:, :c2].T                                # (BS, c3)
         if conv.bias is not None:
             per_patch = per_patch + conv.bias
-        # einsum, not conv1d with the sliced weight: PDM-B's patch encoder (B 2, 256 patches of 32, c2 256)
-        # forward + backward 2549 -> 1796 ms with it (1.42x) vs 0.96x with conv1d, measured side by side.
+        # On the CPU einsum, not conv1d with the sliced weight: PDM-B's patch encoder (B 2, 256 patches of 32,
+        # c2 256) forward + backward 2549 -> 1796 ms with it (1.42x) vs 0.96x with conv1d, measured side by
+        # side. On the accelerator path conv1d: one kernel instead of einsum's dozen permutes, views and bmm.
+        if avoid_syncs(x.device):
+            return F.conv1d(x, conv.weight[:, c2:]) + per_patch[:, :, None]
         return torch.einsum("oc,bck->bok", weight[:, c2:], x) + per_patch[:, :, None]
 
 
@@ -110,4 +116,4 @@ class PointTokenizer(nn.Module):
         patch_idx = knn(centers, points, self.group_size).idx                # (B, S, k)
         rel_xyz = gather_points(points, patch_idx) - centers[:, :, None]
         patches = rel_xyz if features is None else torch.cat([rel_xyz, gather_points(features, patch_idx)], -1)
-        return Tokens(self.patch_embed(patches), self.pos_embed(centers), centers, patch_idx)
+        return Tokens(self.patch_embed(patches), mlp_rows(self.pos_embed, centers), centers, patch_idx)
