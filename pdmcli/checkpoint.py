@@ -59,14 +59,31 @@ def capture_rng() -> dict[str, Any]:
 
 
 def restore_rng(state: Mapping[str, Any]) -> None:
-    """Inverse of :func:`capture_rng`."""
+    """Inverse of :func:`capture_rng`. The generator states are host tensors (torch's setters take CPU byte
+    tensors only): states that were mapped to a device on loading are copied back first."""
     py = state["python"]
-    random.setstate((py["version"], tuple(int(v) for v in py["state"].tolist()), py["gauss"]))
+    random.setstate((py["version"], tuple(int(v) for v in _host(py["state"]).tolist()), py["gauss"]))
     n = state["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
-    torch.set_rng_state(state["torch"])
+    np.random.set_state((n["kind"], _host(n["keys"]).numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached"]))
+    torch.set_rng_state(_host(state["torch"]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([_host(t) for t in state["cuda"]])
+
+
+def _host(t: torch.Tensor) -> torch.Tensor:
+    return t if t.device.type == "cpu" else t.cpu()
+
+
+def _to_device(obj: Any, device: str | torch.device) -> Any:
+    """Every tensor in plain containers moved to ``device``."""
+    if isinstance(obj, torch.Tensor):
+        return obj.to(device)
+    if isinstance(obj, dict):
+        return {k: _to_device(v, device) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_device(v, device) for v in obj)
+    return obj
 
 
 # ------------------------------------------------------------------------------------------------ save / load
@@ -85,7 +102,8 @@ def save_checkpoint(directory: str | Path, step: int, state: Mapping[str, Any], 
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load one checkpoint safely (``weights_only=True``). CheckpointError on a missing, corrupt or unsafe file."""
+    """Load one checkpoint safely (``weights_only=True``). CheckpointError on a missing, corrupt or unsafe file.
+    Every tensor goes to ``map_location`` except the RNG states (``rng``), which stay on the CPU."""
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"checkpoint {p} not found; pass an existing file or train first (pdm train)")
@@ -97,7 +115,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         with warnings.catch_warnings():
             # A hand-made pickle (protocol > 2) makes torch warn before it refuses it; the refusal is the message.
             warnings.filterwarnings("ignore", message="Detected pickle protocol")
-            data = torch.load(p, map_location=map_location, weights_only=True)
+            # Read on the host, then everything but the RNG states to map_location: the states must stay host
+            # tensors (restore_rng), whatever device the weights go to.
+            data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # unpickling errors, zip errors, truncation
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         if "weights_only" in str(err) or "Unsupported global" in str(err) or "GLOBAL" in str(err):
@@ -108,6 +128,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                               "delete it to fall back to an older one") from None
     if not isinstance(data, dict) or data.get("format") != "pdm-checkpoint-1":
         raise CheckpointError(f"checkpoint {p} is not a pdm checkpoint; pass a file written by pdm train")
+    if torch.device(map_location).type != "cpu":
+        data = {k: (v if k == "rng" else _to_device(v, map_location)) for k, v in data.items()}
     return data
 
 

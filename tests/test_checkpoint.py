@@ -29,6 +29,33 @@ def test_rng_states_round_trip_through_a_checkpoint(tmp_path):
     assert _draws() == expected
 
 
+def test_a_checkpoint_mapped_to_a_device_keeps_its_rng_states_on_the_host(tmp_path, monkeypatch):
+    """A CUDA run resumes with ``map_location=device``: the weights go there, the RNG states must not
+    (``torch.set_rng_state`` takes CPU byte tensors only). ``meta`` stands in for the GPU; the checkpoint also
+    holds the CUDA generators' states as a CUDA run writes them, restored through a stand-in of
+    ``torch.cuda.set_rng_state_all`` that, like the real one, wants host byte tensors."""
+    torch.manual_seed(3)
+    model = torch.nn.Linear(4, 3)
+    rng = capture_rng()
+    rng["cuda"] = [torch.get_rng_state().clone()]
+    save_checkpoint(tmp_path, 1, {"model": model.state_dict(), "rng": rng})
+    expected = _draws()
+    data = load_checkpoint(list_checkpoints(tmp_path)[-1], map_location="meta")
+    assert {t.device.type for t in data["model"].values()} == {"meta"}
+    assert data["rng"]["torch"].device.type == "cpu" and data["rng"]["cuda"][0].device.type == "cpu"
+    restored = []
+
+    def set_rng_state_all(states):
+        assert all(s.device.type == "cpu" and s.dtype == torch.uint8 for s in states)
+        restored.extend(states)
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", set_rng_state_all)
+    _draws()
+    restore_rng(data["rng"])
+    assert _draws() == expected and len(restored) == 1
+
+
 def test_model_and_optimizer_round_trip(tmp_path):
     torch.manual_seed(0)
     model = torch.nn.Linear(4, 3)

@@ -1,19 +1,19 @@
 """No host-device syncs in the hot paths on CUDA, checked on the CPU.
 
-:func:`pdmcli.ops.sync.forced` makes the CPU take the CUDA code paths; a stub then counts every Python-level
-read-back a CUDA tensor would pay a sync for (``item``, ``tolist``, ``bool``/``float``/``int``/``index``,
-``cpu``, ``numpy``, ``nonzero``, ``masked_select``, boolean-mask indexing) during one training step's forward
-and backward and during each op. The same code on CPU paths (not forced) does sync, which shows the stub sees
-them. With CUDA, ``torch.cuda.set_sync_debug_mode("error")`` checks the real thing.
+:func:`pdmcli.ops.sync.forced` makes the CPU take the CUDA code paths; ``builders.syncs.count_syncs`` then
+counts every Python-level read-back a CUDA tensor would pay a sync for (``item``, ``tolist``,
+``bool``/``float``/``int``/``index``, ``cpu``, ``numpy``, ``nonzero``, ``masked_select``, boolean-mask indexing)
+and every host-to-device copy (a tensor made from Python numbers, a blocking copy to another device: the
+``meta`` device stands in for the GPU) during one training step's forward and backward, each op, and the
+trainer's per-step copies. The same code on CPU paths (not forced) does sync, and planted copies are caught,
+which shows the counter sees them. With CUDA, ``torch.cuda.set_sync_debug_mode("error")`` checks the real thing.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections import Counter
-
 import pytest
 import torch
+from builders.syncs import count_syncs
 
 from pdmcli.diffusion.schedulers import DDPMScheduler
 from pdmcli.geometry.cameras import Camera, camera_from_r2n2
@@ -23,41 +23,6 @@ from pdmcli.models.selective_scan import selective_scan_parallel
 from pdmcli.ops import farthest_point_sample, knn, three_nn_interpolate
 from pdmcli.ops.sync import avoid_syncs, forced
 from pdmcli.train.trainer import DenoisingObjective
-
-_READBACKS = ("item", "tolist", "__bool__", "__float__", "__int__", "__index__", "cpu", "numpy", "nonzero",
-              "masked_select")
-
-
-@contextlib.contextmanager
-def count_syncs():
-    """Counter of the read-backs made inside the block, by name."""
-    seen: Counter = Counter()
-    patched = pytest.MonkeyPatch()
-
-    def wrap(name, original):
-        def stub(self, *args, **kwargs):
-            seen[name] += 1
-            return original(self, *args, **kwargs)
-        return stub
-
-    def mask_index(original, name):
-        def stub(self, index, *args):
-            parts = index if isinstance(index, tuple) else (index,)
-            if any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts):
-                seen[name] += 1
-            return original(self, index, *args)
-        return stub
-
-    for name in _READBACKS:
-        patched.setattr(torch.Tensor, name, wrap(name, getattr(torch.Tensor, name)))
-    patched.setattr(torch, "nonzero", wrap("torch.nonzero", torch.nonzero))
-    patched.setattr(torch.Tensor, "__getitem__", mask_index(torch.Tensor.__getitem__, "bool-mask getitem"))
-    patched.setattr(torch.Tensor, "__setitem__", mask_index(torch.Tensor.__setitem__, "bool-mask setitem"))
-    try:
-        yield seen
-    finally:
-        patched.undo()
-
 
 def _tiny_step_inputs(B=2, n=256, img=32):
     cfg = ModelConfig(preset="custom", dim=32, depth=3, num_groups=16, group_size=8, num_points=n, lga_k=4,
@@ -119,14 +84,14 @@ def test_ops_are_sync_free_on_the_device_path(op):
     pts = torch.randint(0, 5, (2, 300, 3), generator=g).float()      # many exact ties
     feats = torch.randn(2, 50, 16, generator=g)
     sched = DDPMScheduler()
+    steps = torch.tensor([3, 900])                    # made outside the counted block
     calls = {
         "scan": lambda: _scan(_scan_inputs()),
         "knn_exact": lambda: knn(pts[:, :40], pts, 8),
         "knn_expanded": lambda: knn(feats, feats, 5),
         "fps": lambda: farthest_point_sample(pts, 32),
         "interpolate": lambda: three_nn_interpolate(pts, pts[:, :20], torch.randn(2, 20, 4, generator=g)),
-        "scheduler": lambda: (sched.add_noise(pts, pts, torch.tensor([3, 900])),
-                              sched.training_target(pts, pts, torch.tensor([3, 900]))),
+        "scheduler": lambda: (sched.add_noise(pts, pts, steps), sched.training_target(pts, pts, steps)),
     }
     with forced():
         calls[op]()                                  # warm-up (lazy imports, caches)
@@ -209,3 +174,50 @@ def test_training_loop_reads_the_loss_back_only_when_it_logs(tmp_path, log_every
         assert reads >= 2 * 8
     else:
         assert reads <= 3
+
+
+def test_the_counter_catches_planted_host_to_device_copies():
+    """A tensor from Python numbers inside a step (the old ``imagenet_normalize``), a blocking copy to a device
+    (``meta`` standing in), a blocking ``copy_`` into one: each counted; the queued (non_blocking) copy not."""
+    x = torch.rand(2, 3, 4, 4)
+    on_device = torch.zeros(3, device="meta")
+    planted = {
+        "new_tensor": (lambda: x - x.new_tensor([0.485, 0.456, 0.406])[:, None, None], "host data"),
+        "to": (lambda: torch.ones(3).to("meta"), "blocking h2d copy"),
+        "copy_": (lambda: on_device.copy_(torch.ones(3)), "blocking h2d copy"),
+    }
+    for name, (fn, kind) in planted.items():
+        with count_syncs() as seen:
+            fn()
+        assert dict(seen) == {kind: 1}, name
+    with count_syncs() as seen:
+        torch.ones(3).to("meta", non_blocking=True)
+        on_device.copy_(torch.ones(3), non_blocking=True)
+    assert dict(seen) == {}
+
+
+def test_the_trainers_per_step_copies_are_queued():
+    """``batch_to`` (tensors and the camera) and the training noise reach the device (``meta`` here) with
+    queued copies only; the camera copied the old way (blocking) is caught."""
+    from pdmcli.train.batches import batch_to, draw_training_noise
+
+    _, (_, _, _, batch) = _tiny_step_inputs()
+    batch = {**batch, "points": torch.randn(2, 300, 3), "category": torch.tensor([0, 1])}
+    meta = torch.device("meta")
+    with count_syncs() as seen:
+        moved = batch_to(batch, meta)
+        nb = draw_training_noise(moved["points"], [0, 1], 7, 0, 1000, 256)
+    assert dict(seen) == {}
+    assert moved["camera"].R.device == meta and nb.x0.device == nb.t.device == nb.noise.device == meta
+    with count_syncs() as seen:
+        batch["camera"].to(meta)
+    assert seen["blocking h2d copy"] == 3                                        # R, T, K
+
+
+def test_the_model_forward_makes_no_tensor_from_host_data():
+    """The ImageNet constants are buffers: an encoder's and the conditioning's normalisation upload nothing."""
+    objective, (x0, t, noise, batch) = _tiny_step_inputs()
+    objective.eval()
+    with torch.no_grad(), forced(), count_syncs() as seen:
+        objective(x0, t, noise, batch)
+    assert dict(seen) == {}

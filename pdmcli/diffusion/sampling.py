@@ -3,7 +3,10 @@
 ``sample`` runs the reverse process of ``scheduler`` (whose grid was chosen with ``set_timesteps``) with the
 ε-predicting ``model``, optionally fusing a generative ``prior`` into the trajectory with DWS
 (:mod:`pdmcli.diffusion.dws`). Image features are computed once, before the loop, with
-``model.encode_image``; the steps reuse them.
+``model.encode_image``; the steps reuse them. During the loop the weights are frozen
+(:func:`pdmcli.models.frozen.frozen_weights`: what a layer derives from its weights is derived once), and on
+CUDA each network's call is replayed from a CUDA graph (:class:`pdmcli.diffusion.graphs.GraphedCall`,
+``graphs="auto"``), so a step costs one launch per network instead of hundreds.
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ from typing import Any, Callable, NamedTuple
 import torch
 
 from .dws import DWS, dws_fuse
+from .graphs import GraphedCall
+from ..models.frozen import frozen_weights
 from .schedulers import GeneratorLike, randn
 
 ProgressFn = Callable[[int, int], None]
@@ -52,7 +57,7 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, dws: DWS | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None,
-           progress: ProgressFn | None = None) -> SampleResult:
+           progress: ProgressFn | None = None, graphs: str = "auto") -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -63,6 +68,8 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     unconditional prior); used only with ``dws``. generator: one generator or one per sample (then each
     sample's result does not depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from
     ``generator`` when None. progress: called as ``progress(done_steps, total_steps)`` after each grid step.
+    graphs: how each network call runs (:class:`~pdmcli.diffusion.graphs.GraphedCall`): ``auto`` (a CUDA graph
+    per network on CUDA, plain calls elsewhere), ``cuda``, ``eager`` or ``off``; the samples are the same.
     """
     if (prior is None) != (dws is None):
         raise ValueError("sample: DWS needs both a prior model and a DWS plan (or neither)")
@@ -83,39 +90,43 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     windows = dws.windows(timesteps, scheduler.num_train_steps) if dws is not None else []
     starts = {w.start: w.length for w in windows}
 
+    calls = {id(m): GraphedCall(m, device, mode=graphs) for m in (model, prior) if m is not None}
+
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
         tt = torch.full((B,), t, dtype=torch.long, device=device)
-        return scheduler.epsilon(net(xt, tt, c).float(), t, xt)
+        return scheduler.epsilon(calls[id(net)](xt, tt, c).float(), t, xt)
 
     modes = [(m, m.training) for m in (model, prior) if m is not None]
     for m, _ in modes:
         m.eval()
     nfe = 0
-    try:
-        i = 0
-        while i < n:
-            if i in starts:
-                # Both branches start from the same x_t, so their points correspond by index at the fusion.
-                x_r, x_g = x, x.clone()
-                for j in range(i, i + starts[i]):
-                    t = int(timesteps[j])
-                    x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
-                    x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
-                    nfe += 2
+    # The weights stay fixed for the whole loop: layers derive what they need from them once.
+    with frozen_weights():
+        try:
+            i = 0
+            while i < n:
+                if i in starts:
+                    # Both branches start from the same x_t, so their points correspond by index at the fusion.
+                    x_r, x_g = x, x.clone()
+                    for j in range(i, i + starts[i]):
+                        t = int(timesteps[j])
+                        x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
+                        x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
+                        nfe += 2
+                        if progress is not None:
+                            progress(j + 1, n)
+                    x = dws_fuse(x_g, x_r, dws.delta)
+                    i += starts[i]
+                else:
+                    t = int(timesteps[i])
+                    x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
+                    nfe += 1
+                    i += 1
                     if progress is not None:
-                        progress(j + 1, n)
-                x = dws_fuse(x_g, x_r, dws.delta)
-                i += starts[i]
-            else:
-                t = int(timesteps[i])
-                x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
-                nfe += 1
-                i += 1
-                if progress is not None:
-                    progress(i, n)
-    finally:
-        for m, was_training in modes:
-            m.train(was_training)
+                        progress(i, n)
+        finally:
+            for m, was_training in modes:
+                m.train(was_training)
     return SampleResult(x, nfe)
 
 

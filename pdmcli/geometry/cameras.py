@@ -129,9 +129,16 @@ class Camera:
     def batch_size(self) -> int:
         return self.R.shape[0]
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Camera":
-        return Camera(self.R.to(device=device, dtype=dtype), self.T.to(device=device, dtype=dtype),
-                      self.K.to(device=device, dtype=dtype), self.image_size)
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None, *,
+           non_blocking: bool = False) -> "Camera":
+        """The cameras on ``device`` / in ``dtype``; ``non_blocking`` as for ``Tensor.to`` (from pinned memory,
+        :meth:`pin_memory`, a host-to-GPU copy is then queued instead of waited for)."""
+        return Camera(*(t.to(device=device, dtype=dtype, non_blocking=non_blocking) for t in (self.R, self.T, self.K)),
+                      self.image_size)
+
+    def pin_memory(self) -> "Camera":
+        """The cameras in page-locked host memory (what a DataLoader with ``pin_memory=True`` calls)."""
+        return Camera(self.R.pin_memory(), self.T.pin_memory(), self.K.pin_memory(), self.image_size)
 
     def __getitem__(self, idx: Any) -> "Camera":
         """Select cameras along the batch axis (an int keeps the batch dimension)."""

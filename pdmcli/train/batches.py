@@ -54,21 +54,33 @@ def draw_training_noise(points: torch.Tensor, positions: Sequence[int], step: in
         eps.append(torch.randn(num_points, 3, generator=g))
     dev = points.device
     if idx:
-        gather = torch.stack(idx).to(dev)
+        gather = upload(torch.stack(idx), dev)
         x0 = torch.gather(points, 1, gather[..., None].expand(-1, -1, 3))
     else:
         x0 = points
-    return NoisedBatch(x0.float(), torch.cat(ts).to(dev), torch.stack(eps).to(dev))
+    return NoisedBatch(x0.float(), upload(torch.cat(ts), dev), upload(torch.stack(eps), dev))
+
+
+def upload(t: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host tensor on ``device`` without waiting: pinned first when the target is CUDA, so that the copy is
+    queued behind the running step instead of stopping the host until the GPU is idle (a blocking copy from
+    pageable memory does). Unchanged on the CPU."""
+    if device.type == "cpu":
+        return t
+    if device.type == "cuda" and not t.is_pinned():
+        t = t.pin_memory()
+    return t.to(device, non_blocking=True)
 
 
 def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    """Move a collated batch's tensors (and its Camera) to ``device``."""
+    """Move a collated batch's tensors (and its Camera) to ``device``, queued (``non_blocking``): the trainer's
+    DataLoader pins its batches on CUDA (``pin_memory=True``; the Camera has ``pin_memory`` too)."""
     out: dict[str, Any] = {}
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
             out[k] = v.to(device, non_blocking=True)
         elif hasattr(v, "to") and k == "camera":
-            out[k] = v.to(device)
+            out[k] = v.to(device, non_blocking=True)
         else:
             out[k] = v
     return out

@@ -143,8 +143,11 @@ class FeatureCache:
         self.misses += len(todo)
         self.hits += len(full) - len(todo)
         if todo:
+            rows = list(todo.values())
+            # The rows by slicing, never a Python-list index (an index tensor uploaded to the device, a sync).
+            subset = images if rows == list(range(images.shape[0])) else torch.stack([images[i] for i in rows])
             with torch.no_grad():
-                compact = encoder.encode_compact(images[list(todo.values())])
+                compact = encoder.encode_compact(subset)
             for row, key in enumerate(todo):
                 value = tuple(part[row].clone() for part in compact)
                 found[key] = value
