@@ -190,3 +190,37 @@ def test_three_nn_interpolate_grad_and_errors():
         mod._DENSE_LIMIT = limit
     with pytest.raises(ValueError, match="k <= S"):
         three_nn_interpolate(torch.rand(1, 4, 3), torch.rand(1, 2, 3), torch.rand(1, 2, 1))
+
+
+# ---------------------------------------------------------------------------------------------- accelerator path
+def test_fps_and_knn_on_the_accelerator_path_equal_the_naive_twins_exactly():
+    """The all-pairs FPS (the shipped demo weights' scores depend on these indices) and the one-tensor KNN of
+    the sync-free path give the CPU path's indices and distances bit for bit: random clouds, exact ties,
+    duplicates; and past the matrix budget the FPS loop takes over with the same result."""
+    from pdmcli.ops import fps as fps_mod
+    from pdmcli.ops.sync import forced
+
+    g = _gen(7)
+    clouds = [torch.randn(2, 400, 3, generator=g), torch.randint(0, 4, (3, 120, 3), generator=g).float(),
+              torch.zeros(1, 40, 3), torch.randn(1, 4096, 3, generator=g)]
+    for pts in clouds:
+        k = min(32, pts.shape[1])
+        naive = farthest_point_sample_naive(pts, k) if pts.shape[1] <= 400 else farthest_point_sample(pts, k)
+        with forced():
+            assert torch.equal(farthest_point_sample(pts, k), naive)
+            start = farthest_point_sample(pts, k, start="random", generator=_gen(3))
+        assert torch.equal(start, farthest_point_sample_naive(pts, k, start="random", generator=_gen(3))
+                           if pts.shape[1] <= 400 else farthest_point_sample(pts, k, start="random", generator=_gen(3)))
+    pts = clouds[0]
+    old = fps_mod._MATRIX_ELEMENTS
+    try:
+        fps_mod._MATRIX_ELEMENTS = 0
+        with forced():
+            assert torch.equal(farthest_point_sample(pts, 20), farthest_point_sample_naive(pts, 20))
+    finally:
+        fps_mod._MATRIX_ELEMENTS = old
+    q, p = clouds[1][:, :30], clouds[1]
+    ref = knn_naive(q, p, 9)
+    with forced():
+        fast = knn(q, p, 9)
+    assert torch.equal(fast.idx, ref.idx) and torch.equal(fast.dists, ref.dists)

@@ -175,3 +175,19 @@ def test_elementwise_camera_transform_matches_matmul():
     a, b = cams.project(pts), cams.project(pts, elementwise=True)
     torch.testing.assert_close(b.uv, a.uv, rtol=1e-6, atol=1e-4)
     torch.testing.assert_close(b.depth, a.depth, rtol=1e-6, atol=1e-6)
+
+
+def test_the_accelerator_path_gives_the_same_visibility_and_features():
+    """The element-wise camera transform of the accelerator path (forced here) against the naive twin."""
+    from pdmcli.ops.sync import forced
+
+    g = torch.Generator().manual_seed(5)
+    cams = Camera.stack([camera_from_r2n2(40.0 * i, 30.0, 0.9, image_size=48) for i in range(2)])
+    pts = 0.3 * torch.randn(2, 900, 3, generator=g)
+    feats = torch.rand(2, 4, 24, 24, generator=g)
+    ref = project_features_naive(pts, cams, feats)
+    with forced():
+        out = project_features(pts, cams, feats)
+    assert 0.05 < ref.visible.float().mean() < 0.95
+    assert torch.equal(out.visible, ref.visible)
+    torch.testing.assert_close(out.features, ref.features, rtol=1e-5, atol=1e-6)

@@ -112,3 +112,23 @@ def test_old_channel_name_is_read_as_channel_input():
         ModelConfig(preset="custom", dim=32, depth=2, reverse="reference", mixer="attention")
     with pytest.raises(ValueError, match="reverse"):
         DDSM(DIM, reverse="channel")
+
+
+@pytest.mark.parametrize("reverse", ["sequence", "reference"])
+def test_paired_branches_on_the_accelerator_path_equal_two_calls(reverse):
+    """On the accelerator path DDSM's two Mamba branches run as one (mamba.paired_forward / paired_ssm): the
+    output and every gradient equal the two separate calls of the CPU path up to float rounding."""
+    from pdmcli.ops.sync import forced
+
+    torch.manual_seed(0)
+    ddsm = DDSM(24, reverse=reverse, d_state=4)
+    x = torch.randn(3, 17, 24, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    runs = []
+    for sync_free in (False, True):
+        with forced(sync_free):
+            y = ddsm(x)
+            runs.append((y, torch.autograd.grad(y.square().sum(), [x, *ddsm.parameters()])))
+    (y0, g0), (y1, g1) = runs
+    torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -135,6 +135,7 @@ def test_impl_dispatch_and_errors():
         selective_scan(args[0], args[1], args[2][:-1], args[3], args[4])
 
 
+@pytest.mark.cuda
 def test_fused_kernel_agrees_with_reference():
     pytest.importorskip("mamba_ssm")
     if not torch.cuda.is_available():
@@ -146,3 +147,97 @@ def test_fused_kernel_agrees_with_reference():
     torch.testing.assert_close(y_fused, y_ref, rtol=1e-3, atol=1e-3)
     for a, b in zip(g_fused, g_ref):
         torch.testing.assert_close(a, b, rtol=1e-2, atol=1e-2)
+
+
+@pytest.mark.parametrize("form", ["doubling", "chunked"])
+def test_sync_free_forms_equal_reference_float64(form, monkeypatch):
+    """The two fixed-shape forms of the accelerator path (forced here) against the sequential reference, with
+    decays strong enough that one unchunked cumsum would overflow (neither form exponentiates a sum)."""
+    from pdmcli.ops.sync import forced
+
+    if form == "chunked":
+        monkeypatch.setattr(ss, "_DOUBLING_ELEMENTS", 0)
+    inputs = _inputs(batch=2, channels=4, length=45, states=3, a_scale=60.0)
+    with torch.no_grad():
+        inputs["delta"].abs_().add_(0.5)
+    with forced():
+        y_par, g_par = _grads(selective_scan_parallel, inputs, True)
+    y_ref, g_ref = _grads(selective_scan_ref, inputs, True)
+    torch.testing.assert_close(y_par, y_ref, rtol=0, atol=1e-9)
+    for a, b in zip(g_par, g_ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
+
+
+def test_doubling_scan_by_hand():
+    """h = [x0, a1 x0 + x1, a2 (a1 x0 + x1) + x2, ...] for three steps, one channel, one state."""
+    a = torch.tensor([0.5, 0.25, 0.125], dtype=torch.float64).view(1, 1, 3, 1)
+    x = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64).view(1, 1, 3, 1)
+    h1 = 0.25 * 1.0 + 2.0
+    expected = torch.tensor([1.0, h1, 0.125 * h1 + 3.0], dtype=torch.float64).view(1, 1, 3, 1)
+    torch.testing.assert_close(ss._doubling_scan(a, x), expected, rtol=0, atol=1e-15)
+    torch.testing.assert_close(ss._chunked_recurrence(a, x), expected, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_grouped_b_and_c_equal_one_scan_per_group(sync_free, monkeypatch):
+    """B, C (B, G, N, L): channel d reads group d // (D / G), exactly as G separate scans; also with the
+    (batch, channel) tiling in blocks of whole groups."""
+    from pdmcli.ops.sync import forced
+
+    g = torch.Generator().manual_seed(4)
+    batch, per_group, length, states, groups = 2, 3, 19, 4, 2
+    D = groups * per_group
+    rnd = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64).requires_grad_()  # noqa: E731
+    u, delta, z = rnd(batch, D, length), rnd(batch, D, length), rnd(batch, D, length)
+    A = (-torch.rand(D, states, generator=g, dtype=torch.float64) * 5).requires_grad_()
+    B, C, Dv, bias = rnd(batch, groups, states, length), rnd(batch, groups, states, length), rnd(D), rnd(D)
+    wrt = [u, delta, A, B, C, Dv, z, bias]
+    monkeypatch.setitem(ss._BLOCK_ELEMENTS, "cpu", per_group * length * states)     # one group per block
+    with forced(sync_free):
+        y = selective_scan_parallel(u, delta, A, B, C, Dv, z, bias, True)
+        grads = torch.autograd.grad(y.square().sum(), wrt)
+    parts = [slice(k * per_group, (k + 1) * per_group) for k in range(groups)]
+    y_sep = torch.cat([selective_scan_ref(u[:, p], delta[:, p], A[p], B[:, k], C[:, k], Dv[p], z[:, p], bias[p], True)
+                       for k, p in enumerate(parts)], dim=1)
+    grads_sep = torch.autograd.grad(y_sep.square().sum(), wrt)
+    torch.testing.assert_close(y, y_sep, rtol=0, atol=1e-10)
+    for a, b in zip(grads, grads_sep):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="grouped"):
+        selective_scan(u, delta, A, B[:, :, :, :-1], C)
+
+
+@pytest.mark.parametrize("sync_free", [False, True])
+def test_bf16_autocast_does_not_reach_the_scan(sync_free):
+    """Under CPU bf16 autocast the scan's products and sums stay float32: the same y as without autocast
+    (before, the einsum contraction ran in bf16: 2e-3 relative)."""
+    from pdmcli.ops.sync import forced
+
+    inputs = {k: (None if v is None else v.detach().float()) for k, v in _inputs(channels=16, length=64).items()}
+    args = [inputs[k] for k in NAMES]
+    with forced(sync_free):
+        plain = selective_scan_parallel(*args, delta_softplus=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            auto = selective_scan_parallel(*args, delta_softplus=True)
+    assert auto.dtype == torch.float32
+    torch.testing.assert_close(auto, plain, rtol=0, atol=0)
+
+
+def test_fused_unavailable_reason_tells_not_installed_from_a_broken_import(monkeypatch):
+    import importlib.util
+    import sys
+    import types
+
+    ss.fused_scan_unavailable_reason.cache_clear()
+    try:
+        monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None)
+        assert "not installed" in ss.fused_scan_unavailable_reason()
+        ss.fused_scan_unavailable_reason.cache_clear()
+        broken = types.ModuleType("mamba_ssm")
+        monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
+        monkeypatch.setitem(sys.modules, "mamba_ssm", broken)
+        monkeypatch.setitem(sys.modules, "mamba_ssm.ops", None)        # importing it raises ImportError
+        reason = ss.fused_scan_unavailable_reason()
+        assert reason.startswith("mamba_ssm is installed but does not import: ")
+    finally:
+        ss.fused_scan_unavailable_reason.cache_clear()
