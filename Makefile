@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-quick test-reversed bench gpu-check clean-venv
+.PHONY: setup demo test test-quick test-reversed bench gpu-check gpu-wheels clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -36,14 +36,19 @@ test-reversed: $(STAMP)
 # One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
 	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
-	for script in ops data model flops train cpu_step sampling bench_eval_viz learn; do \
+	for script in ops opcount data model flops train cpu_step sampling bench_eval_viz learn; do \
 	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
 	done
 
-# The one prepared GPU check (CUDA tests, fused vs pure scan, PDM-B step, DDPM-1000 + DWS / DDIM-50), <= 8 min on
-# one CUDA GPU; without CUDA the same code at tiny sizes (< 1 min). Report: runs/gpu-check/gpu-check.{json,md}.
-gpu-check: $(STAMP)
-	$(BIN)/python bench/gpu.py
+# The one prepared GPU check, on the GPU machine (no venv, no registry: its python with a CUDA torch): CUDA tests,
+# timm's ViT, fused vs pure scan, PDM-B step, DDPM-1000 + DWS / DDIM-50, pdm train killed + resumed -> sample ->
+# eval; <= 8 min; refuses without CUDA (exit 2). Report: runs/gpu-check/gpu-check.{json,md}.
+# First, where the registry is reachable: `make gpu-wheels` (the few wheels it lacks, into gpu-wheels/).
+gpu-check:
+	bash bench/gpu_machine.sh
+
+gpu-wheels:
+	bash bench/gpu_wheels.sh
 
 clean-venv:
 	rm -rf $(VENV)

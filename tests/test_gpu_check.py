@@ -35,27 +35,31 @@ def _parts(rec):
 
 
 @pytest.mark.slow  # the whole GPU-check script at CPU sizes
-def test_cpu_run_succeeds_in_order_and_within_a_minute(cpu_run):
+def test_cpu_run_succeeds_in_order_and_within_its_budget(cpu_run):
     rc, rec, _ = cpu_run
     assert rc == 0
-    assert [p["name"] for p in rec["parts"]] == list(gpu.PARTS) == ["cuda_tests", "scan", "train", "sampling"]
+    assert [p["name"] for p in rec["parts"]] == list(gpu.PARTS) == ["cuda_tests", "timm", "scan", "train",
+                                                                    "sampling", "pipeline"]
     assert rec["mode"] == "tiny" and rec["device"]["type"] == "cpu"
     assert rec["machine"].startswith("machine: ") and "device cpu" in rec["machine"]
-    assert 0 < rec["wall_s"] < 60
+    assert rec["fused_scan"].startswith("not used: ") and "CUDA" in rec["fused_scan"]
+    assert 0 < rec["wall_s"] < 150
     for p in rec["parts"]:
         assert p["status"] in STATUSES
         assert p["status"] != "failed", p
         assert (p["reason"] is None) == (p["status"] == "ok"), p       # every part not ok says why
-        assert 0 < p["wall_s"] <= p["cap_s"] + 5                         # the caps hold (one call of slack)
+        assert 0 <= p["wall_s"] <= p["cap_s"] + 5                        # the caps hold (one call of slack)
+        assert p["wall_s"] > 0 or p["status"] == "skipped"
 
 
 @pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_cuda_tests_part_collects_the_marked_tests_and_skips_them_on_cpu(cpu_run):
     p = _parts(cpu_run[1])["cuda_tests"]
-    n_marked = len(re.findall(r"^def test_", (REPO / "tests" / "test_cuda.py").read_text(), re.M))
+    n_tests = len(re.findall(r"^def test_", (REPO / "tests" / "test_cuda.py").read_text(), re.M))
     f = p["figures"]
     assert p["status"] == "skipped" and "no CUDA" in p["reason"]
-    assert f["collected"] == f["skipped"] == n_marked >= 5
+    # every test has its cuda-marked variant (one more for the scan's two forms): only those are collected
+    assert f["collected"] == f["skipped"] == n_tests + 1 >= 6
     assert f["passed"] == f["failed"] == f["errors"] == 0 and f["returncode"] == 0
 
 
@@ -76,7 +80,8 @@ def test_train_part_figures(cpu_run):
     assert p["status"] == "ok"
     assert f["seconds_per_step"] > 0 and f["steps_per_second"] == pytest.approx(1 / f["seconds_per_step"])
     assert 1 <= f["timed_steps"] <= gpu.tiny_sizes().train_iters and f["warmup_steps"] >= 1
-    assert f["peak_memory_gb"] is None and f["resident_gb"] is None          # CUDA-only figures: null on CPU
+    assert f["peak_memory_gib"] is None and f["resident_gib"] is None        # CUDA-only figures: null on CPU
+    assert f["peak_above_resident_gib"] is None and f["tf32"] is None
     assert f["autocast"] == "float32"                                         # bf16 autocast is CUDA-only here
     assert 0 < f["parameters_m"] < 5 and f["losses_finite"] is True
     assert f["hours_per_100k_steps"] == pytest.approx(f["seconds_per_step"] * 1e5 / 3600)
@@ -101,7 +106,9 @@ def test_sampling_part_figures(cpu_run):
     # 24 evaluations (half of them also through the prior at the windows) against 5: DDPM is the slower.
     assert f["ddpm_seconds_per_sample"] > f["ddim_seconds_per_sample"] > 0
     assert f["speedup_ddim_vs_ddpm"] == pytest.approx(f["ddpm_seconds_per_sample"] / f["ddim_seconds_per_sample"])
-    assert f["ddpm_peak_memory_gb"] is None and f["ddim_peak_memory_gb"] is None
+    assert f["ddpm_peak_memory_gib"] is None and f["ddim_peak_memory_gib"] is None
+    assert f["ddpm_peak_above_weights_gib"] is None and f["weights_recon_gib"] is None
+    assert f["cuda_graphs"] == "off (CPU)"
     assert f["paper_seconds_per_sample"] == 20.73 and f["paper_peak_memory_gb"] == 0.39
     assert f["ratio_to_paper_seconds"] is None                     # tiny sizes are not the paper's
 
@@ -115,9 +122,11 @@ def test_markdown_lists_every_part_and_every_reason(cpu_run):
         assert f"| {p['status']} |" in row
         if p["reason"]:
             assert p["reason"] in row and f"**{p['name']} {p['status']}**: {p['reason']}" in md
-    figures = [line for line in md.splitlines() if re.match(r"\| (cuda_tests|scan|train|sampling) \| ", line)]
-    assert {line.split(" | ")[0][2:] for line in figures} == set(gpu.PARTS)
+    figures = [line for line in md.splitlines() if re.match(rf"\| ({'|'.join(gpu.PARTS)}) \| ", line)]
+    # every part but timm (not installed here) has figures
+    assert {line.split(" | ")[0][2:] for line in figures} == set(gpu.PARTS) - {"timm"}
     assert "DDPM-20 + DWS" in md and "DDIM-5" in md and "not measured on the CPU" in md
+    assert "GiB" in md and " GB " not in md.replace("paper 0.39 GB", "")   # binary units, named as such
 
 
 # ----------------------------------------------------------------------------------------------- the machinery
@@ -193,7 +202,7 @@ def test_an_exhausted_budget_skips_the_remaining_parts():
     import torch
 
     rec = gpu.run_check(torch.device("cpu"), gpu.tiny_sizes(), budget_s=0, caps=gpu.TINY_CAPS)
-    assert [p["status"] for p in rec["parts"]] == ["skipped"] * 4
+    assert [p["status"] for p in rec["parts"]] == ["skipped"] * len(gpu.PARTS)
     assert all("--budget" in p["reason"] for p in rec["parts"])
 
 
@@ -212,13 +221,57 @@ def test_cuda_marker_is_registered_and_carried_by_the_cuda_tests():
     markers = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]["markers"]
     assert any(m.startswith("cuda:") for m in markers)
     # Read from the source, not imported: a test module imported by another couples them (tests/builders/).
+    # The device fixture's CUDA variant carries the marker and the skip; its CPU dry run neither.
     import ast
 
     tree = ast.parse((REPO / "tests" / "test_cuda.py").read_text())
-    [value] = [n.value for n in tree.body if isinstance(n, ast.Assign)
-               and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)]
-    marks = {ast.unparse(m.func if isinstance(m, ast.Call) else m) for m in value.elts}
-    assert {"pytest.mark.cuda", "pytest.mark.skipif"} <= marks, marks
+    [fixture] = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "device"]
+    source = ast.unparse(fixture.decorator_list[0])
+    assert "pytest.mark.cuda" in source and "pytest.mark.skipif" in source and "cpu-dry-run" in source
+    for name in ("test_selective_scan.py", "test_sync_free.py"):
+        assert "@pytest.mark.cuda" in (REPO / "tests" / name).read_text()
+
+
+def test_the_pipeline_part_reports_a_failing_command(monkeypatch, tmp_path):
+    """A pdm command that fails stops the part as failed, with the command and its last line."""
+    import subprocess
+
+    import torch
+
+    def failing(args, cwd, timeout):
+        return subprocess.CompletedProcess(args, 2, "", "pdm synth: OUT is not writable; choose another folder\n")
+
+    monkeypatch.setattr(gpu, "_pdm", failing)
+    p = gpu.part_pipeline(torch.device("cpu"), gpu.tiny_sizes(), 30.0, tmp_path / "w")
+    assert p["status"] == "failed" and p["reason"].startswith("pdm synth exited 2: pdm synth: OUT is not writable")
+    assert p["figures"]["steps"] == [{"step": "synth", "seconds": p["figures"]["steps"][0]["seconds"], "exit": 2}]
+
+
+def test_require_cuda_refuses_with_one_line(capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert gpu.main(["--require-cuda"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gpu check: no CUDA device")
+
+
+def test_the_device_script_refuses_without_cuda_and_installs_nothing(tmp_path):
+    """``bash bench/gpu_machine.sh`` (make gpu-check) on a machine without CUDA: exit 2, one line on stderr,
+    nothing on stdout, nothing written (it stops before pip)."""
+    import subprocess
+
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    before = sorted(p.name for p in REPO.iterdir())
+    proc = subprocess.run(["bash", str(REPO / "bench" / "gpu_machine.sh")], capture_output=True, text=True,
+                          env={"PATH": "/usr/bin:/bin", "PYTHON": sys.executable}, timeout=120)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("gpu check: no CUDA device visible to torch")
+    assert sorted(p.name for p in REPO.iterdir()) == before
 
 
 @pytest.mark.parametrize("scale,status", [(1.0, "ok"), (1.01, "failed")])
