@@ -37,6 +37,15 @@ def _grads(fn, inputs, softplus, seed=1):
     return y, torch.autograd.grad(y, wrt, g)
 
 
+def _assert_parallel_matches_reference(inputs, softplus, *, atol_y=1e-8, atol_g=1e-8):
+    """The parallel scan's y and every gradient against the sequential reference's (float64 inputs)."""
+    y_par, g_par = _grads(selective_scan_parallel, inputs, softplus)
+    y_ref, g_ref = _grads(selective_scan_ref, inputs, softplus)
+    torch.testing.assert_close(y_par, y_ref, rtol=0, atol=atol_y)
+    for a, b in zip(g_par, g_ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=atol_g)
+
+
 @pytest.mark.parametrize("softplus", [True, False])
 @pytest.mark.parametrize("options", [dict(), dict(with_d=False, with_z=False, with_bias=False),
                                      dict(length=1), dict(states=1, channels=1)])
@@ -68,11 +77,7 @@ def test_parallel_equals_reference_with_large_decays_and_many_blocks(monkeypatch
     step = (inputs["delta"] + inputs["delta_bias"][:, None]).detach()
     assert ss._chunk_length(step, inputs["A"].detach(), ss._EXP_LIMIT[torch.float64]) < 16
     monkeypatch.setitem(ss._BLOCK_ELEMENTS, "cpu", 2 * 53 * 3)   # 2 channels per block
-    y_par, g_par = _grads(selective_scan_parallel, inputs, False)
-    y_ref, g_ref = _grads(selective_scan_ref, inputs, False)
-    torch.testing.assert_close(y_par, y_ref, rtol=0, atol=1e-8)
-    for a, b in zip(g_par, g_ref):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
+    _assert_parallel_matches_reference(inputs, False)
 
 
 def test_parallel_float32_close_to_reference():
@@ -161,11 +166,7 @@ def test_sync_free_forms_equal_reference_float64(form, monkeypatch):
     with torch.no_grad():
         inputs["delta"].abs_().add_(0.5)
     with forced():
-        y_par, g_par = _grads(selective_scan_parallel, inputs, True)
-    y_ref, g_ref = _grads(selective_scan_ref, inputs, True)
-    torch.testing.assert_close(y_par, y_ref, rtol=0, atol=1e-9)
-    for a, b in zip(g_par, g_ref):
-        torch.testing.assert_close(a, b, rtol=0, atol=1e-8)
+        _assert_parallel_matches_reference(inputs, True, atol_y=1e-9)
 
 
 def test_doubling_scan_by_hand():
