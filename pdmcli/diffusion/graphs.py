@@ -155,7 +155,9 @@ class GraphedCall:
             if self._pool is None:
                 self._pool = torch.cuda.graph_pool_handle()      # one memory pool for every recording
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, pool=self._pool):
+            # thread_local: CUDA calls of other threads (a DataLoader's pinning thread during a training run's
+            # validation samples) do not invalidate the recording.
+            with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
                 rec.output = self.fn(*rec.inputs())
             rec.graph = graph
         except Exception as err:  # noqa: BLE001 -- any recording failure: plain calls from now on
