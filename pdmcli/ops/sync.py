@@ -5,8 +5,10 @@ index of a device tensor stops the host until the GPU has caught up, so the kern
 queued in time. Ops whose fastest CPU form sizes its work from the data (the selective scan's chunk length,
 KNN's tie repair) therefore have a second, sync-free form with shapes fixed by the input shapes alone.
 :func:`avoid_syncs` picks it: on any device but the CPU, where a "sync" costs nothing and the data-sized form
-is faster. :func:`forced` makes the CPU take the sync-free form too, so tests and benchmarks can run and
-count it without a GPU.
+is faster. The same switch picks the forms with few kernel launches, which a GPU needs and a CPU does not (the
+all-pairs FPS, the doubling scan, DDSM's paired Mamba branches: host dispatch, not arithmetic, bounds a small
+network call on a GPU). :func:`forced` makes the CPU take these accelerator paths too, so tests and benchmarks
+can run and count them without a GPU (``bench/opcount.py``, tests/test_cuda.py's CPU dry run).
 """
 
 from __future__ import annotations
