@@ -77,9 +77,13 @@ class MambaMixer(nn.Module):
         dt, B, C = self.x_proj(u.transpose(1, 2)).split([self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = (dt @ self.dt_proj.weight.T).transpose(1, 2)                   # (B, d_inner, L), bias in the scan
         A = derived(self, "A", lambda: -torch.exp(self.A_log.float()))  # once per sampling call (frozen.py)
-        # B, C as (B, d_state, L) views: the pure scan reads them strided, the fused kernel makes them contiguous.
-        y = selective_scan(u, dt, A, B.transpose(1, 2), C.transpose(1, 2), self.D.float(),
-                           z, delta_bias=self.dt_proj.bias.float(), delta_softplus=True, impl=self.scan_impl)
+        B, C = B.transpose(1, 2), C.transpose(1, 2)                          # (B, d_state, L)
+        if not avoid_syncs(u.device):
+            # Contiguous on the CPU, as they always were there (its einsum's kernel, hence its rounding, may
+            # depend on the layout); the accelerator path reads the views (two copies fewer).
+            B, C = B.contiguous(), C.contiguous()
+        y = selective_scan(u, dt, A, B, C, self.D.float(), z, delta_bias=self.dt_proj.bias.float(),
+                           delta_softplus=True, impl=self.scan_impl)
         return y
 
 

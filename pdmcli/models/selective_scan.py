@@ -287,12 +287,12 @@ def _chunked_recurrence(decay: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 def _carry_across_chunks(h: torch.Tensor, through: torch.Tensor) -> torch.Tensor:
     """Chunk-local states h (B, D, c, T, N), each chunk started from zero, plus the state carried in from the
     chunks before: ``through`` (B, D, c, T, N) is the decay from a chunk's start to each step. A short loop over
-    the c chunks (one op per chunk)."""
+    the c chunks."""
     ends, end_decays = h[:, :, :, -1].unbind(2), through[:, :, :, -1].unbind(2)
     carried = [torch.zeros_like(ends[0])]                                # state entering each chunk
     for c in range(1, h.shape[2]):
-        carried.append(torch.addcmul(ends[c - 1], end_decays[c - 1], carried[-1]))
-    return torch.addcmul(h, through, torch.stack(carried, dim=2)[:, :, :, None, :])
+        carried.append(ends[c - 1] + end_decays[c - 1] * carried[-1])   # (not addcmul: the CPU's rounding)
+    return h + through * torch.stack(carried, dim=2)[:, :, :, None, :]
 
 
 def _chunk_length(delta: torch.Tensor, A: torch.Tensor, limit: float) -> int:
@@ -451,7 +451,10 @@ def _discretisation_step(delta, delta_bias, delta_softplus):
 
 def _finish(y, u, D, z):
     if D is not None:
-        y = torch.addcmul(y, D if D.ndim == 2 else D[:, None], u)
+        D = D if D.ndim == 2 else D[:, None]
+        # One fused op on the accelerator path; on the CPU the product and the sum as they always were (an
+        # addcmul may round differently there, and the CPU's numbers, the shipped weights' included, stay put).
+        y = torch.addcmul(y, D, u) if avoid_syncs(y.device) else y + D * u
     if z is not None:
         y = y * F.silu(z)
     return y
