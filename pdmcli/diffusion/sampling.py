@@ -3,7 +3,10 @@
 ``sample`` runs the reverse process of ``scheduler`` (whose grid was chosen with ``set_timesteps``) with the
 ε-predicting ``model``, optionally fusing a generative ``prior`` into the trajectory with DWS
 (:mod:`pdmcli.diffusion.dws`). Image features are computed once, before the loop, with
-``model.encode_image``; the steps reuse them.
+``model.encode_image``; the steps reuse them. During the loop the weights are frozen
+(:func:`pdmcli.models.frozen.frozen_weights`: what a layer derives from its weights is derived once), and on
+CUDA each network's call is replayed from a CUDA graph (:class:`pdmcli.diffusion.graphs.GraphedCall`,
+``graphs="auto"``), so a step costs one launch per network instead of hundreds.
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ from typing import Any, Callable, NamedTuple
 import torch
 
 from .dws import DWS, dws_fuse
+from .graphs import GraphedCall
+from ..models.frozen import frozen_weights
 from .schedulers import GeneratorLike, randn
 
 ProgressFn = Callable[[int, int], None]
@@ -52,7 +57,7 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, dws: DWS | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None,
-           progress: ProgressFn | None = None, guidance: float = 1.0) -> SampleResult:
+           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto") -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -65,6 +70,8 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     ``generator`` when None. progress: called as ``progress(done_steps, total_steps)`` after each grid step.
     guidance: image guidance scale w; != 1 makes each reconstruction step eps_u + w (eps_c - eps_u), with eps_u
     the model's prediction with the image withheld (``Condition.keep_image`` False), two calls per step.
+    graphs: how each network call runs (:class:`~pdmcli.diffusion.graphs.GraphedCall`): ``auto`` (a CUDA graph
+    per network on CUDA, plain calls elsewhere), ``cuda``, ``eager`` or ``off``; the samples are the same.
     """
     if (prior is None) != (dws is None):
         raise ValueError("sample: DWS needs both a prior model and a DWS plan (or neither)")
@@ -89,13 +96,15 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     if guided and (cond is None or getattr(cond, "images", None) is None):
         raise ValueError("sample: image guidance needs an image-conditioned model and its Condition")
     uncond = cond._replace(keep_image=torch.zeros(B, dtype=torch.bool, device=device)) if guided else None
-    calls = 2 if guided else 1  # network calls per reconstruction step
+    per_step = 2 if guided else 1  # network calls per reconstruction step
+    runners = {id(m): GraphedCall(m, device, mode=graphs) for m in (model, prior) if m is not None}
 
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
         tt = torch.full((B,), t, dtype=torch.long, device=device)
-        eps = scheduler.epsilon(net(xt, tt, c).float(), t, xt)
+        run = runners[id(net)]
+        eps = scheduler.epsilon(run(xt, tt, c).float(), t, xt)
         if guided and net is model:
-            eps_u = scheduler.epsilon(net(xt, tt, uncond).float(), t, xt)
+            eps_u = scheduler.epsilon(run(xt, tt, uncond).float(), t, xt)
             eps = eps_u + guidance * (eps - eps_u)
         return eps
 
@@ -103,31 +112,33 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     for m, _ in modes:
         m.eval()
     nfe = 0
-    try:
-        i = 0
-        while i < n:
-            if i in starts:
-                # Both branches start from the same x_t, so their points correspond by index at the fusion.
-                x_r, x_g = x, x.clone()
-                for j in range(i, i + starts[i]):
-                    t = int(timesteps[j])
-                    x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
-                    x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
-                    nfe += calls + 1
+    # The weights stay fixed for the whole loop: layers derive what they need from them once.
+    with frozen_weights():
+        try:
+            i = 0
+            while i < n:
+                if i in starts:
+                    # Both branches start from the same x_t, so their points correspond by index at the fusion.
+                    x_r, x_g = x, x.clone()
+                    for j in range(i, i + starts[i]):
+                        t = int(timesteps[j])
+                        x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
+                        x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
+                        nfe += per_step + 1
+                        if progress is not None:
+                            progress(j + 1, n)
+                    x = dws_fuse(x_g, x_r, dws.delta)
+                    i += starts[i]
+                else:
+                    t = int(timesteps[i])
+                    x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
+                    nfe += per_step
+                    i += 1
                     if progress is not None:
-                        progress(j + 1, n)
-                x = dws_fuse(x_g, x_r, dws.delta)
-                i += starts[i]
-            else:
-                t = int(timesteps[i])
-                x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
-                nfe += calls
-                i += 1
-                if progress is not None:
-                    progress(i, n)
-    finally:
-        for m, was_training in modes:
-            m.train(was_training)
+                        progress(i, n)
+        finally:
+            for m, was_training in modes:
+                m.train(was_training)
     return SampleResult(x, nfe)
 
 

@@ -129,9 +129,16 @@ class Camera:
     def batch_size(self) -> int:
         return self.R.shape[0]
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Camera":
-        return Camera(self.R.to(device=device, dtype=dtype), self.T.to(device=device, dtype=dtype),
-                      self.K.to(device=device, dtype=dtype), self.image_size)
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None, *,
+           non_blocking: bool = False) -> "Camera":
+        """The cameras on ``device`` / in ``dtype``; ``non_blocking`` as for ``Tensor.to`` (from pinned memory,
+        :meth:`pin_memory`, a host-to-GPU copy is then queued instead of waited for)."""
+        return Camera(*(t.to(device=device, dtype=dtype, non_blocking=non_blocking) for t in (self.R, self.T, self.K)),
+                      self.image_size)
+
+    def pin_memory(self) -> "Camera":
+        """The cameras in page-locked host memory (what a DataLoader with ``pin_memory=True`` calls)."""
+        return Camera(self.R.pin_memory(), self.T.pin_memory(), self.K.pin_memory(), self.image_size)
 
     def __getitem__(self, idx: Any) -> "Camera":
         """Select cameras along the batch axis (an int keeps the batch dimension)."""
@@ -160,12 +167,13 @@ class Camera:
         """
         cam = self.to_camera_frame(points, elementwise=elementwise)
         z = cam[..., 2]
-        z_safe = torch.where(z.abs() > eps, z, torch.full_like(z, eps))
+        z_safe = torch.where(z.abs() > eps, z, eps)
         xy = cam[..., :2] / z_safe[..., None]
         K = self.K.to(points.dtype)
-        u = K[:, None, 0, 0] * xy[..., 0] + K[:, None, 0, 1] * xy[..., 1] + K[:, None, 0, 2]
-        v = K[:, None, 1, 1] * xy[..., 1] + K[:, None, 1, 2]
-        return Projection(torch.stack([u, v], dim=-1), z)
+        # u = K00 x + K01 y + K02, v = K11 y + K12 (K10 is not used: triu zeroes it, and 0 x + K11 y is K11 y
+        # exactly): both rows at once, in a few ops (this runs at every network call).
+        uv = (xy[..., None, :] * torch.triu(K[:, :2, :2])[:, None]).sum(-1) + K[:, None, :2, 2]
+        return Projection(uv, z)
 
     def unproject(self, uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """Inverse of :meth:`project`: uv (B, N, 2), depth (B, N) -> object points (B, N, 3)."""

@@ -106,7 +106,8 @@ class PDM(nn.Module):
             features = cond.features
             if features is None and self.encoder.out_channels > 0:
                 features = self.encode_image(cond.images)
-            x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features), cond.camera)
+            x_f = point_inputs(self.cfg, x_t, conditioning_image(self.cfg, cond, features, self.encoder.normalize),
+                               cond.camera)
             if keep is not None:
                 # A withheld image: every projected channel zero, as if no point were visible.
                 x_f = torch.cat([x_f[..., :3], x_f[..., 3:] * keep[:, None, None].to(x_f.dtype)], dim=-1)
