@@ -96,7 +96,8 @@ def draw_condition_drops(positions: Sequence[int], step: int, seed: int, image_d
         u = torch.rand(2, generator=g)
         img.append(bool(u[0] >= image_drop))
         cat.append(bool(u[1] >= category_drop))
-    return ConditionDrops(torch.tensor(img, device=device), torch.tensor(cat, device=device))
+    dev = torch.device(device)
+    return ConditionDrops(upload(torch.tensor(img), dev), upload(torch.tensor(cat), dev))
 
 
 def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
