@@ -71,7 +71,7 @@ def sample_items(model, cfg, items: list[dict], *, seed: int = 1234, guidance: f
     for lo in range(0, len(items), batch):
         chunk = items[lo:lo + batch]
         b = collate(chunk)
-        cond = condition_from_batch(b, conditioning="image", use_category=cfg.model.num_categories > 0)
+        cond = condition_from_batch(b, conditioning="image", use_category=model.cfg.num_categories > 0)
         if withhold:
             cond = cond._replace(keep_image=torch.zeros(len(chunk), dtype=torch.bool))
         gens = [torch.Generator().manual_seed(seed + lo + k) for k in range(len(chunk))]
@@ -131,7 +131,7 @@ def loss_gap(model, cfg, items: list[dict], seed: int = 99) -> dict[int, tuple[f
                                              cfg.diffusion.num_train_steps, cfg.model.num_points,
                                              stream="gap", timesteps=[t] * len(b["uid"]))
                     cond = condition_from_batch(b, conditioning="image",
-                                                use_category=cfg.model.num_categories > 0)
+                                                use_category=model.cfg.num_categories > 0)
                     x_t = sched.add_noise(nb.x0, nb.noise, nb.t)
                     pred = model(x_t, nb.t, cond).float()
                     total += float((pred - sched.training_target(nb.x0, nb.noise, nb.t)).pow(2).mean()) * len(b["uid"])

@@ -72,7 +72,7 @@ def evaluate(model, cfg, items, samples_per_item: int, seed: int = 1234):
         chunk = reps[lo:lo + 16]
         batch = collate(chunk)
         cond = condition_from_batch(batch, conditioning=cfg.model.conditioning,
-                                    use_category=cfg.model.num_categories > 0)
+                                    use_category=model.cfg.num_categories > 0)
         gens = [torch.Generator().manual_seed(seed + lo + k) for k in range(len(chunk))]
         pts = sample(model, sched, cond, cfg.model.num_points, generator=gens).points.numpy()
         for k, (p, it) in enumerate(zip(pts, chunk)):
@@ -114,6 +114,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
 
     from pdmcli.data.dataset import collate
     from pdmcli.diffusion.schedulers import make_scheduler
+    from pdmcli.models.config import for_role
     from pdmcli.models.pdm import build_model, count_parameters
     from pdmcli.train.batches import draw_condition_drops, draw_training_noise
     from pdmcli.train.ema import EMA
@@ -121,10 +122,10 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     from pdmcli.train.trainer import DenoisingObjective
 
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model)
+    model = build_model(for_role(cfg.model, cfg.model.conditioning == "none"))
     d = cfg.diffusion
     sched = make_scheduler(d)
-    objective = DenoisingObjective(model, sched, cfg.model.conditioning, cfg.model.num_categories > 0)
+    objective = DenoisingObjective(model, sched, cfg.model.conditioning, model.cfg.num_categories > 0)
     opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
     lr_schedule = WarmupCosine(opt, cfg.train.warmup_steps, steps, cfg.train.min_lr_ratio)
     g = torch.Generator().manual_seed(cfg.seed)

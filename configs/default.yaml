@@ -66,6 +66,7 @@ model:
   use_distance_transform: false
   splat_radius_ndc: 0.0075
   num_categories: 0
+  recon_categories: true
   image_embedding: false
   image_embedding_width: 32
 diffusion:

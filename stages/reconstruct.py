@@ -378,8 +378,14 @@ def _check_category(rec: Any, category: str | None, ui) -> None:
     one is not used by a model without a category embedding."""
     if rec.needs_category:
         rec.check_category(category)
+    elif category is not None and rec.categories:    # only the prior embeds categories
+        rec.check_category(category)
+        ui.line(f"--category {category} goes to the prior only (DWS); the reconstruction model has no category "
+                "embedding: the image decides")
     elif category is not None:
         ui.line(f"--category {category} is not used: this model has no category embedding (the image decides)")
+    elif rec.categories and rec.prior is not None:
+        ui.line("no --category: the prior (which needs one) is not fused; the image alone decides")
 
 
 def _automask_path(ply: Path) -> Path:

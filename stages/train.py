@@ -12,7 +12,6 @@ interrupted ``pdm train`` with the same command resumes from its last checkpoint
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -70,6 +69,7 @@ class TrainStage:
         from pdmcli.data.splits import parse_fraction
         from pdmcli.diffusion.schedulers import make_scheduler
         from pdmcli.errors import ConfigError
+        from pdmcli.models.config import for_role
         from pdmcli.models.pdm import build_model
         from pdmcli.runner import resolve_device
         from pdmcli.train import distributed
@@ -77,7 +77,7 @@ class TrainStage:
 
         cfg = ctx.config
         split, prior = ctx.params["split"], bool(ctx.params["prior"])
-        model_cfg = dataclasses.replace(cfg.model, conditioning="none") if prior else cfg.model
+        model_cfg = for_role(cfg.model, prior)
         info = distributed.init(resolve_device(cfg.device))
         try:
             data_dir = ctx.run.data.path

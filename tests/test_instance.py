@@ -233,3 +233,34 @@ def test_eval_reports_identification_and_a_photo_blind_set_scores_zero(tmp_path)
     assert rec["instance"]["per_category"]["chair"]["identification"] == 0.0
     assert rec["instance"]["per_category"]["chair"]["ratio"] == pytest.approx(1.0)
     assert rec["instance"]["per_category"]["car"]["identification"] == 1.0
+
+
+# ------------------------------------------------------------------------------------------ the image decides
+def test_recon_categories_false_builds_the_reconstruction_model_without_a_label():
+    from pdmcli.models.config import for_role
+
+    cfg = ModelConfig(preset="custom", dim=32, depth=2, num_groups=8, group_size=8, num_points=N, d_state=4,
+                      encoder="none", num_categories=3, recon_categories=False)
+    assert for_role(cfg, prior=False).num_categories == 0
+    assert for_role(cfg, prior=True).num_categories == 3 and for_role(cfg, prior=True).conditioning == "none"
+    kept = ModelConfig(preset="custom", dim=32, depth=2, num_groups=8, group_size=8, num_points=N, d_state=4,
+                       encoder="none", num_categories=3)
+    assert for_role(kept, prior=False).num_categories == 3
+
+
+def test_only_the_prior_with_categories_needs_no_label():
+    from types import SimpleNamespace as NS
+
+    from pdmcli.errors import UserError
+    from pdmcli.inference.reconstructor import category_index
+
+    def model(n):
+        return NS(arch=NS(num_categories=n), categories=["airplane", "car", "chair"][:n] if n else [], path="m.pt")
+
+    assert category_index(None, model(0), model(3)) is None          # the photo alone; no DWS then
+    assert category_index("car", model(0), model(3)) == 1             # a label given: the prior can be fused
+    with pytest.raises(UserError, match="--category"):
+        category_index("lamp", model(0), model(3))
+    with pytest.raises(UserError, match="--category NAME"):
+        category_index(None, model(3), model(3))                      # a reconstruction model with labels
+    assert category_index("car", model(0), None) is None

@@ -58,9 +58,11 @@ class Reconstruction(NamedTuple):
 
 
 def category_index(name: str | None, recon: Any, prior: Any = None) -> int | None:
-    """Index of ``name`` in the checkpoint's category list; UserError when a model that uses categories gets
-    none (or an unknown one). None when neither model uses categories (then ``name`` is ignored). That recon
-    and prior share one list is checked when they are loaded (:func:`pdmcli.train.loading.check_prior`)."""
+    """Index of ``name`` in the checkpoint's category list; UserError when a reconstruction model that uses
+    categories gets none (or an unknown one). None when neither model uses categories (then ``name`` is
+    ignored), or when only the prior does and no name is given (the photo alone decides; the prior, which
+    cannot be fused without its category, is then left out). That recon and prior share one list is checked
+    when they are loaded (:func:`pdmcli.train.loading.check_prior`)."""
     from pdmcli.errors import UserError, shown
 
     uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
@@ -68,6 +70,8 @@ def category_index(name: str | None, recon: Any, prior: Any = None) -> int | Non
         return None
     known = list(uses[0].categories)
     example = known[0] if known else "NAME"
+    if name is None and recon.arch.num_categories == 0:
+        return None
     if name is None:
         raise UserError(f"this model ({uses[0].path}) was trained with a category per object: pass the photo's "
                         f"category with --category NAME (one of {', '.join(known) or 'none recorded'}), e.g. "
@@ -157,9 +161,9 @@ class Reconstructor:
 
     @property
     def needs_category(self) -> bool:
-        """Whether a photo needs its category (a model with a category embedding); else the image decides."""
-        return bool(self.categories) or any(m is not None and m.arch.num_categories > 0
-                                            for m in (self.recon, self.prior))
+        """Whether a photo needs its category (a reconstruction model with a category embedding); else the
+        image decides (a category given anyway lets a prior with categories be fused, DWS)."""
+        return self.recon.arch.num_categories > 0
 
     def check_category(self, name: str | None) -> int | None:
         """:func:`category_index` for these models: the index of ``name``, None for a model without categories;
@@ -251,6 +255,8 @@ class Reconstructor:
         from pdmcli.models.conditioning import Condition
 
         recon, prior, device = self.recon, self.prior, self.device
+        if prior is not None and prior.arch.num_categories > 0 and any(c is None for c in cat_indices):
+            prior = None    # a prior with categories cannot be fused without them: the photo alone (no DWS)
         norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
         cams = []
         for f in framed:

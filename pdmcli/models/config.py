@@ -93,6 +93,9 @@ class ModelConfig:
     use_distance_transform: bool = False
     splat_radius_ndc: float = 0.0075
     num_categories: int = 0         # > 0: a learned category embedding added to the time embedding
+    # false: only the prior embeds the category; the reconstruction model gets none, so the photo alone must
+    # decide the object (a label would be a shortcut past the image; a user's photo needs none)
+    recon_categories: bool = True
     image_embedding: bool = False   # a global image (+ mask) code added to the time embedding (not in the paper)
     image_embedding_width: int = 32
 
@@ -207,6 +210,19 @@ def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:
     if out.get("reverse") == "channel":       # the input-channel flip's former name
         out["reverse"] = "channel-input"
     return out
+
+
+def for_role(cfg: ModelConfig, prior: bool) -> ModelConfig:
+    """The network ``pdm train`` builds from ``cfg`` for the reconstruction model (``prior`` False) or the
+    unconditional prior: the prior with ``conditioning: none``; the reconstruction model without a category
+    embedding when ``recon_categories`` is false."""
+    import dataclasses
+
+    if prior:
+        return dataclasses.replace(cfg, conditioning="none")
+    if not cfg.recon_categories and cfg.num_categories:
+        return dataclasses.replace(cfg, num_categories=0)
+    return cfg
 
 
 def attention_head_dim(dim: int) -> int:
