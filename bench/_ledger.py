@@ -40,15 +40,16 @@ def canonical_config(resolved: Mapping[str, Any]) -> dict[str, Any]:
       (:data:`pdmcli.models.config.INTRODUCED_SWITCHES`) is dropped, and the old name of a value is mapped
       (:func:`pdmcli.models.config.complete_arch`);
     - the ViT / timm encoder's settings are dropped when the model uses neither;
-    - :data:`RESULT_NEUTRAL_TRAIN_KEYS` are dropped.
+    - :data:`RESULT_NEUTRAL_TRAIN_KEYS` are dropped;
+    - renamed keys take their former name and keys added outside ``model:`` at their old behaviour are dropped
+      (:func:`pdmcli.config.legacy_form`: e.g. ``sample.fusion: dws`` is keyed as ``sample.dws: true``).
 
     A change of a default that does change the numbers still changes the key: such a change must be pinned in
     the presets the ledger's experiments use (as the demo preset pins the pre-reference decoder)."""
-    import copy
-
+    from pdmcli.config import legacy_form
     from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
 
-    out = copy.deepcopy(dict(resolved))
+    out = legacy_form(resolved)
     model = out.get("model")
     if isinstance(model, dict):
         model = complete_arch(model)

@@ -108,7 +108,8 @@ sample:
   batch_size: 8
   seed: 42
   limit: 0
-  dws: true
+  fusion: dws
+  center_noise: false
   dws_schedule: reference
   dws_milestones: [936, 872, 128, 64, 32]
   dws_window: 16

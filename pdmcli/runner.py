@@ -116,8 +116,9 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         entry = rd.stage_entry(key)
         resumed = False
         if entry and not force:
-            if entry.get("hash") != digest and not _legacy_inputs_entry(entry, seen, params, fingerprints):
-                changed = diff_keys(entry.get("config", {}), seen)
+            if (entry.get("hash") != digest and not _legacy_inputs_entry(entry, seen, params, fingerprints)
+                    and not _same_as_upgraded(entry, seen, params, stage)):
+                changed = diff_keys(_upgraded(entry, stage), seen)
                 if entry.get("params", {}) != params:
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
                                 if entry.get("params", {}).get(k) != params.get(k)]
@@ -233,6 +234,20 @@ def _legacy_inputs_entry(entry: Mapping[str, Any], seen: Mapping[str, Any], para
         return False
     old_params.pop("inputs")
     return entry.get("config") == seen and old_params == dict(params)
+
+
+def _upgraded(entry: Mapping[str, Any], stage: Any) -> dict:
+    """An entry's recorded config as today's code would record the same settings (renamed keys, keys added
+    since at their old behaviour: :func:`pdmcli.config.upgrade_stage_config`), minus the stage's exclusions."""
+    from .config import upgrade_stage_config
+
+    return _drop_keys(upgrade_stage_config(entry.get("config", {})), getattr(stage, "hash_exclude", ()))
+
+
+def _same_as_upgraded(entry: Mapping[str, Any], seen: Mapping[str, Any], params: Mapping[str, Any],
+                      stage: Any) -> bool:
+    """An entry of an older pdm whose settings are today's under renamed or added keys: the same stage."""
+    return dict(entry.get("params", {})) == dict(params) and _upgraded(entry, stage) == seen
 
 
 def _record_failure(rd: RunDir, key: str, **fields: Any) -> None:

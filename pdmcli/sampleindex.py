@@ -3,7 +3,7 @@
 ``pdm sample`` writes it (:func:`write_sample_index`, atomically, after every batch); ``pdm eval``,
 ``pdm visualize`` and the efficiency report read it (:func:`read_sample_index`). Its shape::
 
-    {"name", "split", "sampler", "steps", "dws", "dws_schedule", "checkpoint", "prior_checkpoint",
+    {"name", "split", "sampler", "steps", "fusion", "dws", "dws_schedule", "checkpoint", "prior_checkpoint",
      "settings", "batch_size", "device", "peak_memory_bytes", "memory_kind",      <- the header
      "objects": [{"uid", "category", "seed", "sampler", "steps", "nfe", "seconds", "file"}, ...]}
 
@@ -78,7 +78,18 @@ class SampleIndex:
 
     @property
     def dws(self) -> bool:
-        return bool(self.header.get("dws"))
+        return self.fusion == "dws"
+
+    @property
+    def fusion(self) -> str:
+        """The fusion the set was sampled with: ``dws``, ``bdm`` or ``none`` (an index written before
+        ``fusion`` existed: ``dws`` when its ``dws`` field is true)."""
+        return str(self.header.get("fusion") or ("dws" if self.header.get("dws") else "none"))
+
+    @property
+    def uses_prior(self) -> bool:
+        """Whether a prior was fused in (DWS or BDM)."""
+        return self.fusion != "none"
 
     def get(self, key: str, default: Any = None) -> Any:
         """A header field."""
@@ -93,7 +104,7 @@ _BOOL = (lambda v: isinstance(v, bool), "true or false")
 _DICT = (lambda v: isinstance(v, dict), "an object")
 _ROW_FIELDS = {"category": _STR, "seed": _INT, "sampler": _STR, "steps": _INT, "nfe": _INT, "seconds": _NUM}
 _HEADER_FIELDS = {"name": _STR, "split": _STR, "sampler": _STR, "steps": _INT, "dws": _BOOL,
-                  "dws_schedule": _STR, "checkpoint": _STR, "prior_checkpoint": _STR, "settings": _DICT,
+                  "fusion": _STR, "dws_schedule": _STR, "checkpoint": _STR, "prior_checkpoint": _STR, "settings": _DICT,
                   "batch_size": _INT, "device": _STR, "peak_memory_bytes": _INT, "memory_kind": _STR}
 
 

@@ -7,11 +7,13 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
-* ``-dws`` when the prior is fused in (DWS requested and ``RUN/<split>/prior`` holds a checkpoint), ``-dws-paper`` for
-  the paper's DWS schedule instead of the reference one.
+* ``-dws`` when the split's prior is fused in by DWS (``sample.fusion: dws`` and ``RUN/<split>/prior`` holds a
+  checkpoint), ``-dws-paper`` for the paper's DWS schedule instead of the reference one; ``-bdm`` for BDM's
+  blending (``sample.fusion: bdm``); nothing for direct sampling (``none``, or no prior trained).
 
-Other settings (seed, timestep spacing, the DWS window/milestones) are not part of the name: changing one under
-the same name is refused by the runner like any changed config, and ``--name`` gives the variant its own set.
+Other settings (seed, timestep spacing, the fusion window/milestones, ``center_noise``) are not part of the
+name: changing one under the same name is refused by the runner like any changed config, and ``--name`` gives
+the variant its own set.
 
 A run written before sets existed keeps its samples directly under ``RUN/<split>/samples/`` (with its
 ``index.json``); that folder is read as one set named :data:`LEGACY_NAME`, without moving any file.
@@ -30,14 +32,23 @@ LEGACY_NAME = "default"
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
-def default_name(sample_cfg: Any, num_train_steps: int, dws: bool) -> str:
-    """The set name of a ``sample:`` config (see the module docstring). ``dws``: whether the prior is used."""
+def default_name(sample_cfg: Any, num_train_steps: int, has_prior: bool) -> str:
+    """The set name of a ``sample:`` config (see the module docstring). ``has_prior``: whether the split has a
+    prior to fuse (``sample.fusion`` says how)."""
     name = f"{sample_cfg.sampler}{sample_cfg.resolved_steps(num_train_steps)}"
     if sample_cfg.sampler == "ddim" and sample_cfg.eta:
         name += f"-eta{sample_cfg.eta:g}"
-    if dws:
+    fusion = applied_fusion(sample_cfg, has_prior)
+    if fusion == "dws":
         name += "-dws" if sample_cfg.dws_schedule == "reference" else f"-dws-{sample_cfg.dws_schedule}"
+    elif fusion == "bdm":
+        name += "-bdm"
     return name
+
+
+def applied_fusion(sample_cfg: Any, has_prior: bool) -> str:
+    """The fusion a sample config gets: its ``fusion`` when the split has a prior, else ``none``."""
+    return sample_cfg.fusion if has_prior else "none"
 
 
 def check_name(name: str) -> str:

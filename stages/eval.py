@@ -128,8 +128,8 @@ class EvalStage:
                             f"`pdm sample --run {ctx.run.path} --split {split} --name {name} --force`")
         if res.n_cached:
             ctx.ui.info(f"eval {split}: {res.n_cached} of {len(res.rows)} objects taken from the score cache")
-        dws = res.sample_index.dws
-        params, prior_params = _parameter_counts(ctx, split, dws, res.sample_index.get("prior_checkpoint"))
+        params, prior_params = _parameter_counts(ctx, split, res.sample_index.uses_prior,
+                                                 res.sample_index.get("prior_checkpoint"))
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
         metrics = metrics_record(res.rows, split=split, settings=_metric_settings(cfg),
                                  baseline_rows=res.baseline_rows,
@@ -229,9 +229,9 @@ def _count_samples(index_path: Path) -> int | None:
         return None
 
 
-def _parameter_counts(ctx, split: str, dws: bool, prior_checkpoint: str | None = None):
-    """Parameter counts of the split's trained reconstruction model (and of the prior when the samples used
-    DWS: the checkpoint their index names, run-relative, else the split's prior), from their checkpoints; None
+def _parameter_counts(ctx, split: str, uses_prior: bool, prior_checkpoint: str | None = None):
+    """Parameter counts of the split's trained reconstruction model (and of the prior when the samples fused
+    one: the checkpoint their index names, run-relative, else the split's prior), from their checkpoints; None
     with a warning where a checkpoint cannot be loaded."""
     from pdmcli.errors import UserError
     from pdmcli.eval.efficiency import ParameterCounts
@@ -240,7 +240,7 @@ def _parameter_counts(ctx, split: str, dws: bool, prior_checkpoint: str | None =
 
     out = []
     prior = ctx.run.path / prior_checkpoint if prior_checkpoint else ctx.run.prior(split).path
-    for folder in [ctx.run.recon(split).path] + ([prior] if dws else []):
+    for folder in [ctx.run.recon(split).path] + ([prior] if uses_prior else []):
         try:
             model = load_trained(folder, "cpu").model
         except UserError as err:
@@ -249,7 +249,7 @@ def _parameter_counts(ctx, split: str, dws: bool, prior_checkpoint: str | None =
             continue
         total = count_parameters(model)
         out.append(ParameterCounts(total, total - count_parameters(model, include_encoder=False)))
-    return out[0], (out[1] if dws else None)
+    return out[0], (out[1] if uses_prior else None)
 
 
 def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None,

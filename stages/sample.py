@@ -1,5 +1,6 @@
-"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the split's prior
-when ``RUN/<split>/prior/`` holds a checkpoint and ``sample.dws`` is on).
+"""``pdm sample``: one point cloud per test object with the split's trained model, with the split's prior fused
+in when ``RUN/<split>/prior/`` holds a checkpoint: ``sample.fusion`` (``--fusion``) ``dws`` (the default),
+``bdm`` (BDM's blending) or ``none`` (``--no-dws``: direct sampling); :mod:`pdmcli.diffusion.fusion`.
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
 clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
@@ -7,9 +8,9 @@ noise comes from its own generator seeded with (sample.seed, uid), so results do
 or on which objects were already done. Resumable: objects listed in index.json with their file present are
 skipped; index.json is rewritten atomically after every batch.
 
-``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``, ``ddim50``,
-the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds a set beside the others
-instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
+``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
+``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds
+a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitO
 
 class SampleStage:
     name = "sample"
-    help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
+    help = ("Sample a point cloud for every test object with the trained model (the split's prior fused in by "
+            "DWS, or BDM / none, when one exists).")
     example = "pdm sample --run runs/demo --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
     reads = ("data/", "<split>/recon/", "<split>/prior/")
@@ -39,9 +41,11 @@ class SampleStage:
                        "--sampler", help="ddpm (the reference, 1000 steps) or ddim.")] = None,
                    steps: Annotated[Optional[int], typer.Option(
                        "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
+                   fusion: Annotated[Optional[str], typer.Option(
+                       "--fusion", help="How the split's prior (RUN/<split>/prior) is fused in: dws, bdm or none "
+                                        "(sample.fusion).")] = None,
                    dws: Annotated[Optional[bool], typer.Option(
-                       "--dws/--no-dws",
-                       help="Fuse the split's prior's trajectory (DWS) when RUN/<split>/prior exists.")] = None,
+                       "--dws/--no-dws", help="Shorthands for --fusion dws / --fusion none.")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
                    name: Annotated[Optional[str], typer.Option(
@@ -49,6 +53,7 @@ class SampleStage:
                                       "settings, e.g. ddim50-dws).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
+            from pdmcli.errors import UserError
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
@@ -57,11 +62,13 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
-            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit)):
+            if fusion is not None and dws is not None:
+                raise UserError("--fusion and --dws/--no-dws say the same thing; give one of them")
+            if dws is not None:
+                fusion = "dws" if dws else "none"
+            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("fusion", fusion)):
                 if value is not None:
                     overrides.append(f"sample.{key}={value}")
-            if dws is not None:
-                overrides.append(f"sample.dws={'true' if dws else 'false'}")
             name = _set_name(run, split, name, config, overrides)
             rd = RunDir(run)
             res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
@@ -77,7 +84,7 @@ class SampleStage:
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate
-        from pdmcli.diffusion.dws import DWS
+        from pdmcli.diffusion.fusion import fusion_plan
         from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import derive_seed, generator_for
         from pdmcli.errors import UserError
@@ -94,13 +101,15 @@ class SampleStage:
         device = resolve_device(cfg.device)
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
-        prior_dir = split_prior(ctx.run, split) if sc.dws else None
+        prior_dir = split_prior(ctx.run, split) if sc.fusion != "none" else None
         recon, prior = load_for_sampling(ctx.run.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
                                          missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
-        if sc.dws and prior is None:
-            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without DWS")
+        if sc.fusion != "none" and prior is None:
+            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without "
+                        f"{sc.fusion.upper()}")
         scheduler = scheduler_for(recon.diffusion, sc)
-        dws = DWS.from_config(sc) if prior is not None else None
+        plan = fusion_plan(sc) if prior is not None else None
+        fusion = sc.fusion if prior is not None else "none"
         steps = len(scheduler.timesteps)
 
         dataset = PointCloudDataset(ctx.run.data.path, "test")
@@ -123,8 +132,9 @@ class SampleStage:
                     done = {r.uid: r for r in old.rows if old.cloud_path(r).is_file()}
         uids = dataset.uids
         todo = [i for i in todo_idx if uids[i] not in done]
-        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps, "dws": prior is not None,
-                  "dws_schedule": sc.dws_schedule if prior is not None else None,
+        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps,
+                  "fusion": fusion, "dws": fusion == "dws",
+                  "dws_schedule": sc.dws_schedule if fusion == "dws" else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None}
 
@@ -154,8 +164,8 @@ class SampleStage:
                 t0 = time.perf_counter()
                 with track_peak_memory(device) as mem:
                     res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                                 prior=prior.model if prior is not None else None, prior_cond=pcond, dws=dws,
-                                 generator=gens)
+                                 prior=prior.model if prior is not None else None, prior_cond=pcond, fusion=plan,
+                                 generator=gens, center_noise=sc.center_noise)
                 per = (time.perf_counter() - t0) / len(chunk)
                 if mem.bytes is not None:
                     header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))
@@ -172,7 +182,7 @@ class SampleStage:
         if not todo:
             write_index()
         return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
-                "dws": prior is not None, "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+                "fusion": fusion, "dws": fusion == "dws", "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
@@ -194,7 +204,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
     has_prior = bool(list_checkpoints(rd.prior(split).checkpoints))
-    return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
+    return default_name(cfg.sample, cfg.diffusion.num_train_steps, has_prior)
 
 
 STAGE = SampleStage()

@@ -220,8 +220,11 @@ def test_ledger_key_survives_added_switches_but_not_changed_numbers():
            "train": {k: v for k, v in now["train"].items() if k not in ("compile", "feature_cache_mb")}}
     old["model"]["encoder_name"] = "vit_small_patch16_224_msn"      # a former default, unused without a ViT
     old["train"]["num_workers"] = 0
+    # sample.fusion was sample.dws (true: DWS); sample.center_noise did not exist (false: not centred).
+    old["sample"] = {**{k: v for k, v in now["sample"].items() if k not in ("fusion", "center_noise")}, "dws": True}
     assert canonical_config(old) == canonical_config(now)
-    for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8)):
+    for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8),
+                        ("sample.fusion", "bdm"), ("sample.fusion", "none"), ("sample.center_noise", True)):
         section, key = path.split(".")
         changed = {**now, section: {**now[section], key: value}}
         assert canonical_config(changed) != canonical_config(now), path

@@ -44,3 +44,22 @@ def test_layering_run_config_then_file_then_set(tmp_path):
     extra.write_text("train:\n  lr: 0.5\n  batch_size: 3\n")
     cfg = resolve_config([extra], ["train.lr=0.25"], base={"train": {"batch_size": 7, "grad_clip": 1.0}})
     assert cfg.train.lr == 0.25 and cfg.train.batch_size == 3 and cfg.train.grad_clip == 1.0
+
+
+def test_the_former_sample_dws_key_reads_as_sample_fusion(tmp_path):
+    """``sample.dws: true|false`` (configs and --set of older versions, a run's saved config.yaml) is read as
+    ``sample.fusion: dws|none``; giving both in one layer, or a non-boolean, is one clear error."""
+    from pdmcli.config import resolve_config
+    from pdmcli.errors import ConfigError
+
+    assert resolve_config([], ["sample.dws=false"]).sample.fusion == "none"
+    assert resolve_config([], ["sample.dws=true"]).sample.fusion == "dws"
+    assert resolve_config([], ["sample.fusion=bdm"]).sample.fusion == "bdm"
+    assert resolve_config([], ["sample.fusion=bdm"], base={"sample": {"dws": False}}).sample.fusion == "bdm"
+    assert resolve_config([], [], base={"sample": {"dws": False}}).sample.fusion == "none"
+    f = tmp_path / "both.yaml"
+    f.write_text("sample:\n  dws: true\n  fusion: bdm\n")
+    with pytest.raises(ConfigError, match=r"both\.yaml sets both sample\.dws \(its former name\) and sample\.fusion"):
+        resolve_config([f])
+    with pytest.raises(ConfigError, match=r"sample\.dws must be one of true, false"):
+        resolve_config([], ["sample.dws=3"])

@@ -46,13 +46,17 @@ def test_fuse_hand_values_and_invariants():
         dws_weights(a, b[:, :10], 1.0)
 
 
-def test_reference_windows_on_full_ddpm_grid():
+def test_reference_windows_on_full_ddpm_grid_are_bdm_s_windows():
+    """BDM's fusion script (which the reference calls) runs milestone m's window over the scheduler's
+    timesteps[1000 - m : 1000 - m + 16] of the grid 999..0, i.e. the timesteps m - 1 down to m - 16."""
     s = DDPMScheduler()
     s.set_timesteps(1000)
     wins = DWS.reference().windows(s.timesteps, 1000)
-    assert wins == [FusionWindow(63, 16), FusionWindow(127, 16), FusionWindow(871, 16), FusionWindow(935, 16),
-                    FusionWindow(967, 16)]
-    assert [int(s.timesteps[w.start]) for w in wins] == [936, 872, 128, 64, 32]
+    assert wins == [FusionWindow(64, 16), FusionWindow(128, 16), FusionWindow(872, 16), FusionWindow(936, 16),
+                    FusionWindow(968, 16)]
+    grid = [int(t) for t in s.timesteps]
+    for w, m in zip(wins, (936, 872, 128, 64, 32)):
+        assert grid[w.start:w.start + w.length] == grid[1000 - m:1000 - m + 16] == list(range(m - 1, m - 17, -1))
     assert DWS.reference().prior_steps(s.timesteps, 1000) == 80
 
 
@@ -69,12 +73,12 @@ def test_windows_mapped_onto_ddim_grid():
     s.set_timesteps(50)                    # trailing: 999, 979, ..., 19 (stride 20)
     wins = DWS.reference().windows(s.timesteps, 1000)
     # 16 training steps -> round(16 * 50 / 1000) = 1 grid step; each milestone starts at the first grid
-    # timestep <= it: 936 -> 919 (index 4), 872 -> 859 (7), 128 -> 119 (44), 64 -> 59 (47), 32 -> 19 (49).
+    # timestep below it: 936 -> 919 (index 4), 872 -> 859 (7), 128 -> 119 (44), 64 -> 59 (47), 32 -> 19 (49).
     assert wins == [FusionWindow(4, 1), FusionWindow(7, 1), FusionWindow(44, 1), FusionWindow(47, 1),
                     FusionWindow(49, 1)]
     # Overlapping windows are pushed back, windows past the grid are dropped.
-    custom = DWS("reference", (999, 990, 5), 100, 32, 1.0)
-    s.set_timesteps(10)                    # 999, 899, ..., 99 ; window = 1 grid step
+    custom = DWS("reference", (1000, 990, 5), 100, 32, 1.0)
+    s.set_timesteps(10)                    # 999, 899, ..., 99 ; window = 1 grid step; 990 -> 899
     assert custom.windows(s.timesteps, 1000) == [FusionWindow(0, 1), FusionWindow(1, 1)]
     cfg = SampleConfig(dws_schedule="paper", dws_every=100, dws_delta=2.0)
     d = DWS.from_config(cfg)

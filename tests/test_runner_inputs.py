@@ -151,3 +151,36 @@ def test_file_fingerprint_follows_content_not_mtime(tmp_path):
     assert file_fingerprint(f) == before                          # touching is not changing
     f.write_bytes(b"abd")
     assert file_fingerprint(f) != before and file_fingerprint(tmp_path / "none") == "missing"
+
+
+class SampleCounter(Counter):
+    """A stage that sees the ``sample:`` section (as ``pdm sample`` does)."""
+
+    config_sections = ("sample",)
+
+
+def test_an_entry_recorded_under_a_renamed_or_missing_key_is_the_same_stage(tmp_path):
+    """A manifest entry of an older pdm recorded ``sample.dws: true`` and no ``fusion`` or ``center_noise``: today's
+    ``fusion: dws`` (``center_noise`` at its default) is the same config (skipped, no --force needed); ``fusion:
+    bdm`` is refused naming only the key that really changed."""
+    from pdmcli.configtools import stable_hash, to_dict
+    from pdmcli.diffusion.config import SampleConfig
+
+    run, stage = tmp_path / "run", SampleCounter()
+    run.mkdir()
+    (run / "in.txt").write_text("a")
+    ui = RecordingUI()
+    _go(stage, run, ui)
+    rd = RunDir(run)
+    entry = rd.stage_entry("counter")
+    old = {k: v for k, v in to_dict(SampleConfig()).items() if k not in ("fusion", "center_noise")}
+    old["dws"] = True
+    rd.update_stage("counter", config={"sample": old}, hash=stable_hash({"sample": old}))
+    assert _go(stage, run, ui).skipped and entry["outputs"]["n"] == 1
+    with pytest.raises(RunDirError, match=r"changed: sample\.fusion\)"):
+        _go(stage, run, ui, overrides=["sample.fusion=bdm"])
+    old["dws"] = False                                   # recorded as direct sampling: not today's default
+    rd.update_stage("counter", config={"sample": old}, hash=stable_hash({"sample": old}))
+    with pytest.raises(RunDirError, match=r"changed: sample\.fusion\)"):
+        _go(stage, run, ui)
+    assert _go(stage, run, ui, overrides=["sample.dws=false"]).skipped     # the old key, as recorded: the same

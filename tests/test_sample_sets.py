@@ -66,12 +66,17 @@ def test_default_names_follow_the_sampler_settings():
     from pdmcli.errors import UserError
     from pdmcli.samplesets import check_name, default_name
 
-    assert default_name(SampleConfig(), 1000, dws=True) == "ddpm1000-dws"
-    assert default_name(SampleConfig(sampler="ddim"), 1000, dws=False) == "ddim50"
-    assert default_name(SampleConfig(sampler="ddim", steps=100, eta=1.0), 1000, dws=True) == "ddim100-eta1-dws"
+    assert default_name(SampleConfig(), 1000, has_prior=True) == "ddpm1000-dws"
+    assert default_name(SampleConfig(sampler="ddim"), 1000, has_prior=False) == "ddim50"
+    assert default_name(SampleConfig(sampler="ddim", steps=100, eta=1.0), 1000, has_prior=True) == "ddim100-eta1-dws"
     assert default_name(SampleConfig(sampler="ddim", steps=100, eta=0.5, dws_schedule="paper"), 1000,
-                        dws=True) == "ddim100-eta0.5-dws-paper"
-    assert default_name(SampleConfig(steps=5000), 1000, dws=False) == "ddpm1000"  # capped like the sampler
+                        has_prior=True) == "ddim100-eta0.5-dws-paper"
+    assert default_name(SampleConfig(steps=5000), 1000, has_prior=False) == "ddpm1000"  # capped like the sampler
+    # The fusion rule: BDM's blending has its own name; direct sampling ("none") is named as without a prior.
+    assert default_name(SampleConfig(fusion="bdm"), 1000, has_prior=True) == "ddpm1000-bdm"
+    assert default_name(SampleConfig(fusion="bdm", dws_schedule="paper"), 1000, has_prior=True) == "ddpm1000-bdm"
+    assert default_name(SampleConfig(fusion="none"), 1000, has_prior=True) == "ddpm1000"
+    assert default_name(SampleConfig(fusion="bdm"), 1000, has_prior=False) == "ddpm1000"
     assert check_name("ddim50-dws") == "ddim50-dws"
     for bad in ("../x", ".hidden", "a/b", "", "x" * 65, "-x"):
         with pytest.raises(UserError):
@@ -160,3 +165,47 @@ def test_old_layout_run_still_evaluates_as_the_default_set(two_sets, tmp_path):
     assert json.loads((rd.eval_dir("100pct") / "metrics.json").read_text())["set"] == "default"
     # A new set beside the old one needs no --force either; the name "default" stays the old set's.
     assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--name", "default", "--quiet"]) == 2
+
+
+def test_bdm_dws_and_direct_sets_side_by_side(tmp_path):
+    """``--set sample.fusion=bdm`` writes its own set (default name ``...-bdm``) beside the DWS one and the direct
+    one; pdm eval scores all three in the split's summary; the BDM set fused the split's prior (its index, the
+    efficiency table's sampler and prior parameters, NFE = grid steps + the windows' prior steps) and its
+    clouds are neither the DWS nor the direct ones."""
+    from pdmcli.diffusion.bdm import BDM
+    from pdmcli.diffusion.config import SampleConfig
+    from pdmcli.diffusion.schedulers import DDIMScheduler
+
+    run = _copy_trained(tmp_path / "run")
+    rd = RunDir(run)
+    _pdm("sample", "--run", run, "--split", "100pct", *SAMPLER)
+    _pdm("sample", "--run", run, "--split", "100pct", "--set", "sample.fusion=bdm", *SAMPLER)
+    _pdm("sample", "--run", run, "--split", "100pct", "--fusion", "none", *SAMPLER)
+    assert rd.sample_sets("100pct") == ["ddim10-dws", "ddim10-bdm", "ddim10"]
+    bdm = json.loads(rd.sample_index_path("100pct", "ddim10-bdm").read_text())
+    assert bdm["fusion"] == "bdm" and bdm["dws"] is False and bdm["prior_checkpoint"].startswith("100pct/prior/")
+    grid = DDIMScheduler()
+    grid.set_timesteps(10)
+    assert {o["nfe"] for o in bdm["objects"]} == {10 + BDM.from_config(SampleConfig()).prior_steps(grid.timesteps,
+                                                                                                  1000)}
+    clouds = {n: _clouds(rd.samples_dir("100pct", n)) for n in rd.sample_sets("100pct")}
+    for other in ("ddim10-dws", "ddim10"):
+        assert any(np.abs(clouds["ddim10-bdm"][k] - clouds[other][k]).max() > 1e-3 for k in clouds[other]), other
+    _pdm("eval", "--run", run, "--split", "100pct", *EVAL)
+    summary = json.loads((rd.eval_dir("100pct") / "metrics.json").read_text())
+    assert set(summary["sets"]) == {"ddim10-dws", "ddim10-bdm", "ddim10"}
+    eff = json.loads(rd.eval_files("100pct", "ddim10-bdm").metrics.read_text())["efficiency"]
+    assert eff["sampler"] == "ddim + BDM" and eff["prior_parameters_m"] > 0
+    direct = json.loads(rd.eval_files("100pct", "ddim10").metrics.read_text())["efficiency"]
+    assert direct["sampler"] == "ddim" and direct["prior_parameters_m"] is None
+    table = (rd.eval_dir("100pct") / "table.md").read_text()
+    assert all(f"| {n} |" in table for n in ("ddim10-dws", "ddim10-bdm", "ddim10"))
+
+
+def test_fusion_and_dws_flags_together_are_refused(tmp_path, capsys):
+    run = _copy_trained(tmp_path / "run")
+    capsys.readouterr()
+    assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--fusion", "bdm", "--no-dws", *SAMPLER]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert err == ["error: --fusion and --dws/--no-dws say the same thing; give one of them"]
+    assert not RunDir(run).samples_root("100pct").exists()

@@ -41,7 +41,7 @@ ablations:
   input-channel flip (second forward scan): [model.reverse=channel-input]
 
 # Sampler of every run (the preset's, DDIM-25 for demo). Table 5 right: the full model at ablation_split
-# (every seed) sampled directly (sample.dws=false) and with DWS.
+# (every seed) sampled directly (sample.fusion=none) and with DWS.
 sample_overrides: []
 
 # Speed/quality curve (bench/sampling.py) on the full model at ablation_split, first seed.

@@ -53,6 +53,11 @@ class SampleConfig:
 
     steps: number of sampler steps; 0 means the full grid (num_train_steps) for ddpm and 50 for ddim.
     timestep_spacing: how a reduced grid is laid over the training steps (see schedulers.make_timesteps).
+    fusion: how the split's prior (when trained) is folded in: ``dws`` (the paper's DWS), ``bdm`` (BDM's random
+    50/50 blending at the same milestones, what the reference's fusion script runs) or ``none`` (direct
+    sampling); see diffusion/fusion.py. ``--dws`` / ``--no-dws`` stand for ``dws`` / ``none``, and the former key
+    ``sample.dws: true|false`` is read as the same (pdmcli/config.py RENAMED_KEYS).
+    center_noise: subtract each initial noise cloud's mean (BDM's blending script does; pdm's default does not).
     dws_schedule: ``reference`` (fusion windows of ``dws_window`` steps starting at ``dws_milestones``) or
     ``paper`` (the prior runs along the whole trajectory, fused every ``dws_every`` steps); milestones, window
     and period are in *training* timesteps and are mapped onto the sampler's grid (diffusion/dws.py).
@@ -67,7 +72,8 @@ class SampleConfig:
     batch_size: int = 8
     seed: int = 42
     limit: int = 0
-    dws: bool = True
+    fusion: Literal["dws", "bdm", "none"] = "dws"
+    center_noise: bool = False
     dws_schedule: Literal["reference", "paper"] = "reference"
     dws_milestones: list[int] = field(default_factory=lambda: list(REFERENCE_MILESTONES))
     dws_window: int = 16
@@ -88,6 +94,8 @@ class SampleConfig:
             raise ValueError(f"sample.batch_size must be >= 1, got {self.batch_size}")
         if self.limit < 0:
             raise ValueError(f"sample.limit must be >= 0 (0 = all), got {self.limit}")
+        if self.fusion not in ("dws", "bdm", "none"):
+            raise ValueError(f"sample.fusion must be dws, bdm or none, got {self.fusion!r}")
         if self.dws_schedule not in ("reference", "paper"):
             raise ValueError(f"sample.dws_schedule must be reference or paper, got {self.dws_schedule!r}")
         if any(m < 0 for m in self.dws_milestones):

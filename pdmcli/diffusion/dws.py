@@ -9,17 +9,20 @@ When the fusion happens is a list of :class:`FusionWindow` on the *sampler's gri
 both models take the current ``x_t``, each runs ``length`` sampler steps, and the results are fused into the
 state at grid index ``start + length``. Two schedules (:class:`DWS`):
 
-* ``reference`` (the reference code): windows of ``window`` = 16 training steps starting at the training
-  timesteps ``milestones`` = 936, 872, 128, 64, 32; between windows only the reconstruction model runs.
+* ``reference`` (the milestones of the reference code's fusion script): windows of ``window`` = 16 training
+  steps starting at the training timesteps ``milestones`` = 936, 872, 128, 64, 32; between windows only the
+  reconstruction model runs.
 * ``paper`` ("fusion every 32 steps"): the prior runs along the whole trajectory in windows of ``every`` = 32
   training steps, and the two are fused at the end of each window.
 
 Mapping onto a reduced grid (DDIM with n < T steps, or DDPM with a strided grid): a milestone ``m`` starts
-at the first grid index whose timestep is <= m (the first step taken at or below the milestone); a length
-of ``L`` training steps becomes ``max(1, round(L · n / T))`` grid steps, so a window covers about the same
-span of noise levels on every grid. Windows are clipped to the end of the grid, and a window that would
-overlap the previous one starts where that one ends (an empty one is dropped). On the full 1000-step grid
-this reproduces the reference exactly (milestone 936 = grid index 63, windows of 16 steps).
+at the first grid index whose timestep is < m (the first step taken below the milestone); a length of ``L``
+training steps becomes ``max(1, round(L · n / T))`` grid steps, so a window covers about the same span of
+noise levels on every grid. Windows are clipped to the end of the grid, and a window that would overlap the
+previous one starts where that one ends (an empty one is dropped). On the full 1000-step grid this is the
+reference's fusion script (BDM's ``main_blending.py``, which the reference calls) step for step: the window of
+milestone ``m`` runs the timesteps ``m - 1 .. m - 16`` (grid indices ``1000 - m ..``; 936 -> index 64). The
+same windows serve BDM's blending (:mod:`pdmcli.diffusion.bdm`), which differs only in how it combines.
 """
 
 from __future__ import annotations
@@ -99,36 +102,48 @@ class DWS(NamedTuple):
 
     def windows(self, timesteps: torch.Tensor | Sequence[int], num_train_steps: int) -> list[FusionWindow]:
         """The fusion windows on the grid ``timesteps`` (descending training timesteps), in order."""
-        ts = [int(t) for t in timesteps]
-        n = len(ts)
-        if n == 0:
-            return []
-
-        def grid_len(train_steps: int) -> int:
-            return max(1, round(train_steps * n / num_train_steps))
-
+        n = len(timesteps)
         if self.schedule == "paper":
-            period = grid_len(self.every)
-            starts = list(range(0, n, period))
-            return [FusionWindow(s, min(period, n - s)) for s in starts]
+            period = grid_length(self.every, n, num_train_steps)
+            return [FusionWindow(s, min(period, n - s)) for s in range(0, n, period)]
         if self.schedule != "reference":
             raise ValueError(f"unknown DWS schedule {self.schedule!r}; expected reference or paper")
-        length = grid_len(self.window)
-        starts = []
-        for m in sorted(set(self.milestones), reverse=True):          # high noise first, like the grid
-            idx = next((i for i, t in enumerate(ts) if t <= m), None)
-            if idx is not None:
-                starts.append(idx)
-        out: list[FusionWindow] = []
-        end = 0
-        for s in sorted(set(starts)):
-            s = max(s, end)
-            stop = min(s + length, n)
-            if stop > s:
-                out.append(FusionWindow(s, stop - s))
-                end = stop
-        return out
+        return milestone_windows(timesteps, num_train_steps, self.milestones, self.window)
 
     def prior_steps(self, timesteps: torch.Tensor | Sequence[int], num_train_steps: int) -> int:
         """How many grid steps the prior runs (its share of the NFE per sample)."""
         return sum(w.length for w in self.windows(timesteps, num_train_steps))
+
+    def fuse(self, x_g: torch.Tensor, x_r: torch.Tensor, generator=None) -> torch.Tensor:
+        """The fusion rule at the end of a window (:func:`dws_fuse`; deterministic, ``generator`` unused)."""
+        return dws_fuse(x_g, x_r, self.delta)
+
+
+def grid_length(train_steps: int, n: int, num_train_steps: int) -> int:
+    """``train_steps`` training steps as a number of steps of an ``n``-step grid (at least 1)."""
+    return max(1, round(train_steps * n / num_train_steps))
+
+
+def milestone_windows(timesteps: torch.Tensor | Sequence[int], num_train_steps: int, milestones: Sequence[int],
+                      window: int) -> list[FusionWindow]:
+    """Windows of ``window`` training steps starting at the training timesteps ``milestones``, laid on the grid
+    ``timesteps`` (descending) as the module docstring says: the reference's (BDM's) schedule."""
+    ts = [int(t) for t in timesteps]
+    n = len(ts)
+    if n == 0:
+        return []
+    length = grid_length(window, n, num_train_steps)
+    starts = []
+    for m in sorted(set(milestones), reverse=True):                  # high noise first, like the grid
+        idx = next((i for i, t in enumerate(ts) if t < m), None)
+        if idx is not None:
+            starts.append(idx)
+    out: list[FusionWindow] = []
+    end = 0
+    for s in sorted(set(starts)):
+        s = max(s, end)
+        stop = min(s + length, n)
+        if stop > s:
+            out.append(FusionWindow(s, stop - s))
+            end = stop
+    return out

@@ -1,8 +1,8 @@
 """The sampling loop: the one place where a denoiser and a scheduler meet.
 
 ``sample`` runs the reverse process of ``scheduler`` (whose grid was chosen with ``set_timesteps``) with the
-ε-predicting ``model``, optionally fusing a generative ``prior`` into the trajectory with DWS
-(:mod:`pdmcli.diffusion.dws`). Image features are computed once, before the loop, with
+ε-predicting ``model``, optionally fusing a generative ``prior`` into the trajectory by a fusion plan (DWS or
+BDM blending: :mod:`pdmcli.diffusion.fusion`). Image features are computed once, before the loop, with
 ``model.encode_image``; the steps reuse them.
 """
 
@@ -12,7 +12,7 @@ from typing import Any, Callable, NamedTuple
 
 import torch
 
-from .dws import DWS, dws_fuse
+from .fusion import FusionPlan
 from .schedulers import GeneratorLike, randn
 
 ProgressFn = Callable[[int, int], None]
@@ -50,9 +50,9 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 
 @torch.no_grad()
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
-           prior_cond: Any = None, dws: DWS | None = None, generator: GeneratorLike = None,
-           batch_size: int | None = None, x_T: torch.Tensor | None = None,
-           progress: ProgressFn | None = None) -> SampleResult:
+           prior_cond: Any = None, fusion: FusionPlan | None = None, generator: GeneratorLike = None,
+           batch_size: int | None = None, x_T: torch.Tensor | None = None, center_noise: bool = False,
+           progress: ProgressFn | None = None, dws: FusionPlan | None = None) -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -60,16 +60,25 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     scheduler: a DDPM/DDIM scheduler; its current grid (``set_timesteps``) is used.
     cond: the model's ``Condition`` (batch B) or None (an unconditional model; then give ``batch_size`` or a
     list of generators). prior, prior_cond: the generative prior and its condition (None for a truly
-    unconditional prior); used only with ``dws``. generator: one generator or one per sample (then each
-    sample's result does not depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from
-    ``generator`` when None. progress: called as ``progress(done_steps, total_steps)`` after each grid step.
+    unconditional prior); used only with ``fusion``, a plan of :mod:`pdmcli.diffusion.fusion` (a
+    :class:`~pdmcli.diffusion.dws.DWS` or :class:`~pdmcli.diffusion.bdm.BDM`; ``dws=`` is its former name).
+    generator: one generator or one per sample (then each sample's result, BDM's coin flips included, does not
+    depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from ``generator`` when None.
+    center_noise: subtract each drawn noise cloud's mean (BDM's script; not applied to a given ``x_T``).
+    progress: called as ``progress(done_steps, total_steps)`` after each grid step.
     """
-    if (prior is None) != (dws is None):
-        raise ValueError("sample: DWS needs both a prior model and a DWS plan (or neither)")
+    if dws is not None:
+        if fusion is not None:
+            raise ValueError("sample: give the fusion plan once (fusion=, or its former name dws=)")
+        fusion = dws
+    if (prior is None) != (fusion is None):
+        raise ValueError("sample: fusion needs both a prior model and a fusion plan (or neither)")
     device = _model_device(model)
     B = _batch_size(cond, generator, batch_size, x_T)
     if x_T is None:
         x = randn((B, num_points, 3), generator, device=device)
+        if center_noise:
+            x = x - x.mean(dim=1, keepdim=True)
     else:
         if x_T.shape != (B, num_points, 3):
             raise ValueError(f"sample: x_T must be ({B}, {num_points}, 3), got {tuple(x_T.shape)}")
@@ -80,7 +89,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
         prior_cond = prepare_condition(prior, prior_cond)
     timesteps = scheduler.timesteps
     n = len(timesteps)
-    windows = dws.windows(timesteps, scheduler.num_train_steps) if dws is not None else []
+    windows = fusion.windows(timesteps, scheduler.num_train_steps) if fusion is not None else []
     starts = {w.start: w.length for w in windows}
 
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
@@ -104,7 +113,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
                     nfe += 2
                     if progress is not None:
                         progress(j + 1, n)
-                x = dws_fuse(x_g, x_r, dws.delta)
+                x = fusion.fuse(x_g, x_r, generator)
                 i += starts[i]
             else:
                 t = int(timesteps[i])

@@ -211,7 +211,7 @@ def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
     module doc) and the models' parameter counts.
 
     Read from the index: per object ``seconds``, ``nfe``, ``steps``, ``sampler``; at the top level (when the
-    sampling stage records them) ``dws``, ``batch_size``, ``peak_memory_bytes``, ``memory_kind``, ``device``.
+    sampling stage records them) ``fusion`` (or the older ``dws``), ``batch_size``, ``peak_memory_bytes``, ``memory_kind``, ``device``.
 
     The first timed sample is dropped when there are several, since it includes one-time warm-up (kernel
     selection, allocator growth) that a per-sample figure should not carry.
@@ -228,8 +228,9 @@ def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
     nfe = _numbers(entries, "nfe")
     steps = _numbers(entries, "steps")
     samplers = sorted({str(e.sampler) for e in entries if e.sampler is not None})
-    if samplers and top.get("dws"):
-        samplers = [f"{s} + DWS" for s in samplers]
+    fusion = sample_index.fusion
+    if samplers and fusion != "none":
+        samplers = [f"{s} + {fusion.upper()}" for s in samplers]
     peak = top.get("peak_memory_bytes")
     batch = top.get("batch_size")
     return EfficiencyReport(

@@ -87,8 +87,9 @@ class Reconstructor:
     @classmethod
     def from_run(cls, run: str | Path, split: str = "10pct", *, dws: bool = True, overrides: Sequence[str] = (),
                  warn: Callable[[str], None] | None = None) -> "Reconstructor":
-        """The model of ``RUN/<split>/recon`` and, when ``dws`` and ``RUN/<split>/prior`` holds a checkpoint, the
-        split's prior; sampler settings from ``RUN/config.yaml`` (when present) + ``overrides`` (``"sample.steps=50"``, ...)."""
+        """The model of ``RUN/<split>/recon`` and, when ``dws`` (fusion on: ``sample.fusion`` says DWS or BDM) and
+        ``RUN/<split>/prior`` holds a checkpoint, the split's prior; sampler settings from ``RUN/config.yaml``
+        (when present) + ``overrides`` (``"sample.steps=50"``, ...)."""
         from pdmcli.rundir import RunDir
         from pdmcli.train.loading import load_for_sampling, split_prior
 
@@ -96,7 +97,8 @@ class Reconstructor:
         rd = RunDir(run)
         saved = rd.saved_config()                  # None when the run has no config.yaml
         cfg, device = _config(overrides, saved)
-        models = load_for_sampling(rd.recon(split).path, split_prior(rd, split) if dws else None, device=device,
+        fuse = dws and cfg.sample.fusion != "none"
+        models = load_for_sampling(rd.recon(split).path, split_prior(rd, split) if fuse else None, device=device,
                                    warn=warn,
                                    missing_fix=f"run `pdm train --run {run} --split {split}` first or pass "
                                                "--checkpoint")
@@ -169,7 +171,7 @@ class Reconstructor:
         the normalisation folded in (B), categories (B,), one generator per photo."""
         import torch
 
-        from pdmcli.diffusion.dws import DWS
+        from pdmcli.diffusion.fusion import fusion_plan
         from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import generator_for
         from pdmcli.geometry.cameras import Camera
@@ -192,8 +194,9 @@ class Reconstructor:
         t0 = time.perf_counter()
         res = sample(recon.model, scheduler, cond, recon.arch.num_points,
                      prior=prior.model if prior is not None else None, prior_cond=pcond,
-                     dws=DWS.from_config(self.sample_cfg) if prior is not None else None,
-                     generator=[generator_for("reconstruct", s) for s in seeds])
+                     fusion=fusion_plan(self.sample_cfg) if prior is not None else None,
+                     generator=[generator_for("reconstruct", s) for s in seeds],
+                     center_noise=self.sample_cfg.center_noise)
         seconds = (time.perf_counter() - t0) / len(framed)
         points = res.points.float().cpu()
         return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, prior is not None)
