@@ -1,8 +1,9 @@
 # pdm train --run runs/shapenet-chair --split 10pct --config default --set model.encoder_weights=PATH/vits16_800ep.pth.tar
-# The resolved defaults: the reference implementation's network and recipe (PDM-B with the frozen MSN ViT-S/16,
-# HFINet 1536/1024 + 1024/256 with dropout 0.5, LGA k 4, drop path 0.2; DDPM 1000 steps, AdamW 1e-3,
-# no validation hold-out). Where pdm differs from the reference or the paper: docs/fidelity.md.
-# configs/paper.yaml: the paper's text where it differs (140k steps, DWS every 32 steps).
+# The resolved defaults: the paper's method on the reference code's sizes and recipe, with the reference's defects fixed
+# (PDM-B with the frozen MSN ViT-S/16, HFINet 1536/1024 + 1024/256 with dropout 0.5, LGA k 4 in every block,
+# drop path 0.2, DWS; DDPM 1000 steps, AdamW 1e-3, each split's own prior, no validation hold-out; 63.36 M parameters).
+# configs/reference.yaml: the network and recipe as the reference code runs them (56.34 M, the paper's count);
+# configs/paper.yaml: the paper's text where it is explicit. Every difference, row by row: docs/fidelity.md.
 # Every other preset overrides some of these; tests check that this file equals the code's defaults.
 # Regenerate: python -c 'from pdmcli.config import write_default_yaml; write_default_yaml()'
 seed: 42
@@ -14,6 +15,7 @@ data:
   categories: []
   image_size: 224
   num_points: 4096
+  gt_replacement: false
   views: first
   gt_source: pc15k
   split_file: ''
@@ -37,6 +39,12 @@ model:
   patch_channels: [128, 256, 512]
   lga: true
   lga_k: 4
+  lga_form: paper
+  lga_placement: every
+  adaln_outputs: 3
+  block_init: zero
+  norm_affine: false
+  ddsm_residual: true
   mixer: mamba
   directions: 2
   reverse: sequence
@@ -51,6 +59,8 @@ model:
   hfinet_offsets: false
   hfinet_point_input: xyz
   hfinet_dropout: 0.5
+  hfinet_norm: per-level
+  point_conv_bias: false
   drop_path: 0.2
   point_norm: batch
   conditioning: image
@@ -64,6 +74,8 @@ model:
   use_mask: false
   use_distance_transform: false
   splat_radius_ndc: 0.0075
+  feature_sampling: bilinear
+  rgb_norm: imagenet
   num_categories: 0
   image_embedding: false
   image_embedding_width: 32
@@ -79,6 +91,7 @@ train:
   lr: 0.001
   betas: [0.95, 0.999]
   weight_decay: 0.05
+  no_decay: kind
   warmup_steps: 2000
   min_lr_ratio: 0.0
   grad_clip: 5.0

@@ -123,7 +123,8 @@ RENAMED_KEYS: dict[str, tuple[str, dict[Any, Any]]] = {
 
 #: Keys outside ``model:`` added since runs were first written, with the value that keeps the behaviour before
 #: them (their default). Model switches: :data:`pdmcli.models.config.INTRODUCED_SWITCHES`.
-INTRODUCED_KEYS: dict[str, Any] = {"sample.center_noise": False}
+INTRODUCED_KEYS: dict[str, Any] = {"sample.center_noise": False, "data.gt_replacement": False,
+                                   "train.no_decay": "kind"}
 
 
 def migrate_keys(layer: dict, where: str = "config") -> dict:
@@ -234,13 +235,15 @@ def dump_config(cfg: Config, header: str = "") -> str:
 
 DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config default "
                   "--set model.encoder_weights=PATH/vits16_800ep.pth.tar\n"
-                  "The resolved defaults: the reference implementation's network and recipe (PDM-B with the frozen "
-                  "MSN ViT-S/16,\nHFINet 1536/1024 + 1024/256 with dropout 0.5, LGA k 4, drop path 0.2; DDPM 1000 "
-                  "steps, AdamW 1e-3,\nno validation hold-out). Where pdm differs from the reference or the paper: "
-                  "docs/fidelity.md.\nconfigs/paper.yaml: the paper's text where it differs (140k steps, DWS every "
-                  "32 steps).\nEvery other preset overrides some of these; tests check that this file equals the "
-                  "code's defaults.\nRegenerate: python -c 'from pdmcli.config import write_default_yaml; "
-                  "write_default_yaml()'")
+                  "The resolved defaults: the paper's method on the reference code's sizes and recipe, with the "
+                  "reference's defects fixed\n(PDM-B with the frozen MSN ViT-S/16, HFINet 1536/1024 + 1024/256 with "
+                  "dropout 0.5, LGA k 4 in every block,\ndrop path 0.2, DWS; DDPM 1000 steps, AdamW 1e-3, each "
+                  "split's own prior, no validation hold-out; 63.36 M parameters).\nconfigs/reference.yaml: the "
+                  "network and recipe as the reference code runs them (56.34 M, the paper's count);\n"
+                  "configs/paper.yaml: the paper's text where it is explicit. Every difference, row by row: "
+                  "docs/fidelity.md.\nEvery other preset overrides some of these; tests check that this file "
+                  "equals the code's defaults.\nRegenerate: python -c 'from pdmcli.config import "
+                  "write_default_yaml; write_default_yaml()'")
 
 
 def write_default_yaml(path: Path | None = None) -> Path:

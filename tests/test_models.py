@@ -57,7 +57,7 @@ def activate(model: nn.Module, seed=0, scale=0.05):
     with torch.no_grad():
         for block in model.modules():
             if isinstance(block, PDMBlock):
-                layers = [block.modulation[-1]] + ([block.lga.phi[-1]] if block.lga is not None else [])
+                layers = [block.modulation[-1]] + ([block.lga.output_layer] if block.lga is not None else [])
                 for layer in layers:
                     layer.weight.copy_(torch.randn(layer.weight.shape, generator=g) * scale)
                     layer.bias.copy_(torch.randn(layer.bias.shape, generator=g) * scale)
@@ -127,6 +127,11 @@ VARIANTS = {
     "cnn_narrow": dict(cnn_width=4), "hfinet_offsets": dict(hfinet_offsets=True),
     "image_embedding": dict(image_embedding=True, image_embedding_width=4, use_mask=True),
     "group_norm": dict(point_norm="group"),
+    # configs/reference.yaml's switches (lga_placement "every" here, so that every block runs its LGA)
+    "reference_block": dict(reverse="reference", ddsm_residual=False, adaln_outputs=6, block_init="torch",
+                            norm_affine=True, lga_form="reference", hfinet_norm="shared", point_conv_bias=True,
+                            feature_sampling="zbuffer", rgb_norm="pc2"),
+    "reference_first_call": dict(adaln_outputs=6, lga_placement="first-call"),
 }
 
 
@@ -316,7 +321,7 @@ def test_overfits_one_batch():
 
 
 @pytest.mark.parametrize("name", ["default", "no_hfinet", "attention", "prior_categories", "hfinet_offsets",
-                                  "image_embedding", "group_norm"])
+                                  "image_embedding", "group_norm", "reference_block"])
 def test_gradient_reaches_every_trainable_parameter(name):
     torch.manual_seed(0)
     model = activate(build_model(tiny(**VARIANTS[name]))).train()

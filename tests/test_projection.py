@@ -18,7 +18,8 @@ def _simple_camera(size=(16, 20), f=20.0, dtype=torch.float32):
     return Camera(torch.eye(3, dtype=dtype)[None], torch.zeros(1, 3, dtype=dtype), K, size)
 
 
-@pytest.mark.parametrize("mode,radius", [("bilinear", 0.0075), ("nearest", 0.0075), ("bilinear", 0.25)])
+@pytest.mark.parametrize("mode,radius", [("bilinear", 0.0075), ("nearest", 0.0075), ("bilinear", 0.25),
+                                         ("zbuffer", 0.0075), ("zbuffer", 0.25)])
 def test_matches_naive_twin(mode, radius):
     cams = Camera.stack([camera_from_r2n2(40.0 * i, 25.0, 0.8, image_size=16) for i in range(2)])
     pts = torch.randn(2, 150, 3, generator=_gen(1)) * 0.3
@@ -144,15 +145,15 @@ def test_projection_under_bf16_autocast_equals_fp32_exactly():
 def test_without_the_guard_bf16_autocast_flips_visibility():
     """What the guard prevents: the unguarded projection under bf16 autocast (its matmul in bf16) gives
     another visibility for a real share of the points."""
-    from pdmcli.geometry.projection import _visibility
+    from pdmcli.geometry.projection import _coverage
 
     pts, cams, feats = _dense_cloud_and_camera()
     ref = project_features(pts, cams, feats).visible
     with torch.autocast("cpu", dtype=torch.bfloat16):
         proj = cams.project(pts)
     assert not torch.equal(proj.depth, cams.project(pts).depth)  # the matmul did run in bf16
-    flipped = _visibility(proj.uv.float(), proj.depth.float(), (64, 64), splat_radius_px(0.0075, (64, 64)),
-                          1e-4, 1e-6)
+    cover = _coverage(proj.uv.float(), proj.depth.float(), (64, 64), splat_radius_px(0.0075, (64, 64)), 1e-6)
+    flipped = (cover.covered & (cover.z <= cover.nearest * (1 + 1e-4))).any(dim=0)
     assert (flipped != ref).float().mean() > 0.01
 
 
@@ -175,3 +176,20 @@ def test_elementwise_camera_transform_matches_matmul():
     a, b = cams.project(pts), cams.project(pts, elementwise=True)
     torch.testing.assert_close(b.uv, a.uv, rtol=1e-6, atol=1e-4)
     torch.testing.assert_close(b.depth, a.depth, rtol=1e-6, atol=1e-6)
+
+
+def test_zbuffer_mode_takes_the_won_pixel_and_needs_a_strict_win():
+    """The reference's rule: a point is visible only where it is the nearest at a pixel (no depth tolerance),
+    and reads that pixel's feature, not a bilinear sample between pixels."""
+    cam = _simple_camera()
+    feats = torch.arange(16 * 20, dtype=torch.float32).reshape(1, 1, 16, 20)
+    front = torch.tensor([0.05, 0.02, 1.0])
+    just_behind = front * (1 + 5e-5)                          # same ray, within bilinear's 1e-4 tolerance
+    pts = torch.stack([front, just_behind])[None]
+    assert project_features(pts, cam, feats).visible.tolist() == [[True, True]]
+    res = project_features(pts, cam, feats, mode="zbuffer")
+    assert res.visible.tolist() == [[True, False]] and res.features[0, 1, 0] == 0
+    u, v = res.uv[0, 0].floor().long().tolist()
+    assert res.features[0, 0, 0] == feats[0, 0, v, u]         # its own pixel (the nearest won pixel)
+    bilinear = project_features(pts, cam, feats).features[0, 0, 0]
+    assert bilinear != res.features[0, 0, 0]                  # between pixel centres bilinear mixes neighbours

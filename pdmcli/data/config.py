@@ -22,6 +22,8 @@ class DataConfig:
     categories: category names (r2n2 also accepts synset ids); empty = every category found.
     image_size: side of the stored square images.
     num_points: ground-truth points per object.
+    gt_replacement: r2n2 pc15k: draw the ``num_points`` from the cloud with replacement (the reference's once-only
+        ``np.random.choice``, about 12 % repeats) instead of without.
     views: r2n2 / meshes: "first" = view 00 only (the reference), "all" = every view (one sample each).
     gt_source: r2n2 ground truth: "pc15k" (ShapeNetCore.v2.PC15k clouds, the reference) or "mesh" (sampled
         from ShapeNetCore meshes with trimesh).
@@ -44,6 +46,7 @@ class DataConfig:
     categories: list[str] = field(default_factory=list)
     image_size: int = 224
     num_points: int = 4096
+    gt_replacement: bool = False
     views: str = "first"
     gt_source: str = "pc15k"
     split_file: str = ""

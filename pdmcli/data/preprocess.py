@@ -207,6 +207,8 @@ def _fingerprint(cfg: DataConfig, root: Path) -> str:
     keys = ("dataset", "categories", "image_size", "num_points", "views", "gt_source", "split_file",
             "train_fraction", "norm_stats", "exclude_occluded", "exclude_truncated", "mesh_views", "seed")
     payload = {k: getattr(cfg, k) for k in keys}
+    if cfg.gt_replacement:          # a key added later: absent at its old behaviour, so old folders are kept
+        payload["gt_replacement"] = True
     payload["root"] = str(root.resolve())
     payload["format"] = FORMAT_VERSION
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -23,7 +23,8 @@ What the reference does, and this loader with it:
   composited); the mask is the alpha channel resized the same way, foreground wherever it is > 0 (any
   coverage: thin parts such as chair legs are often under half a pixel wide at 137 px).
 * Ground truth: the 15k-point v2 cloud mapped to the v1 axes, ``(x, y, z) -> (-z, y, -x)``; 4096 of its points
-  drawn once (seeded, without replacement; the reference redraws with replacement every epoch).
+  drawn once (seeded, without replacement; the reference also draws once, when it builds the dataset, but with
+  replacement: ``data.gt_replacement: true``).
 * Normalisation ("split" scope): one mean (3,) and one scalar std per (category, split), computed over the
   *full* 15k-point clouds of every object of that split, the std over all coordinates flattened with ddof 1
   (``torch.std`` on ``points.reshape(-1)``). The reference builds one dataset per (category, split), so the
@@ -199,7 +200,7 @@ def load_geometry(obj: ObjectRef, root: Path, cfg: DataConfig) -> Geometry:
             raise DataError(f"{rel}: cannot be read as a .npy array ({type(err).__name__}: {err})") from None
         cloud = check_points(cloud, rel).astype(np.float64) @ V2_TO_V1.T
         n, s, q = point_stats(cloud)  # statistics over the full cloud, as the reference
-        pts = choose_points(cloud, cfg.num_points, seed)
+        pts = choose_points(cloud, cfg.num_points, seed, replace=cfg.gt_replacement)
     else:
         path, is_v2 = _mesh_path(root, syn, oid)
         rel = path.relative_to(root).as_posix()

@@ -175,11 +175,12 @@ def check_points(points: np.ndarray, source: str) -> np.ndarray:
     return p
 
 
-def choose_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """n of the given points (M, 3), without replacement when M >= n (with replacement otherwise), seeded.
-    The reference draws with replacement each epoch; a fixed draw keeps preprocessing deterministic."""
+def choose_points(points: np.ndarray, n: int, seed: int, replace: bool = False) -> np.ndarray:
+    """n of the given points (M, 3), seeded: without replacement when M >= n (with replacement otherwise),
+    or with ``replace`` always with replacement, as the reference draws its 4096 once when it builds the
+    dataset (about 12 % of them repeats for 15k-point clouds: ``data.gt_replacement``)."""
     rng = np.random.default_rng(seed)
-    idx = rng.choice(points.shape[0], size=n, replace=points.shape[0] < n)
+    idx = rng.choice(points.shape[0], size=n, replace=replace or points.shape[0] < n)
     return np.asarray(points[np.sort(idx)], dtype=np.float64)
 
 

@@ -266,7 +266,7 @@ def _rows(rec: Mapping[str, Any]) -> list[tuple[str, str, str]]:
     rows = [("parameters (M)", _fmt(rec.get("parameters_m")), _fmt(paper.get("parameters_m"))),
             ("parameters without encoder (M)", _fmt(rec.get("parameters_m_without_encoder")), "–")]
     if rec.get("prior_parameters_m") is not None:
-        rows.append(("prior parameters, DWS (M)", _fmt(rec.get("prior_parameters_m")), "–"))
+        rows.append(("prior parameters (M)", _fmt(rec.get("prior_parameters_m")), "–"))
     return rows + [
             ("sampler", _fmt(rec.get("sampler")), "DDPM 1000 + DWS"),
             ("network evaluations per sample", _fmt(rec.get("nfe_per_sample"), 1), "–"),

@@ -18,6 +18,11 @@ same without a rasteriser:
    ``j + 0.5`` as in the camera convention; ``mode="nearest"`` takes the feature of the pixel the point falls
    in, ``floor(u * Wf / W)``. The feature map may have any resolution (Hf, Wf); it covers the same image.
    Hidden, off-image and behind-camera points get zeros.
+5. ``mode="zbuffer"`` (``model.feature_sampling: zbuffer``) is the reference's rule instead of 3-4: a point is
+   visible when it *wins* a covered pixel (its depth is that pixel's z-buffer minimum; no tolerance), and takes
+   the feature of the one pixel it wins, the nearest to its projection when it wins several (the reference
+   writes one of them, which one being unspecified: an index assignment with repeated indices). Features
+   and visibility are discrete there: no gradient to the points.
 
 Precision: projection, z-test and sampling run with autocast disabled, on float32 points and camera (float64
 stays float64), so a bf16/fp16 training step sees exactly the fp32 visibility and coordinates; on CUDA the
@@ -74,8 +79,8 @@ def _check(points: torch.Tensor, camera: Camera, features: torch.Tensor, radius_
         raise ValueError(f"project_features: camera batch {camera.batch_size} != points batch {points.shape[0]}")
     if not radius_ndc >= 0 or not depth_tol >= 0:
         raise ValueError(f"project_features: radius_ndc and depth_tol must be >= 0, got {radius_ndc}, {depth_tol}")
-    if mode not in ("bilinear", "nearest"):
-        raise ValueError(f"project_features: mode must be 'bilinear' or 'nearest', got {mode!r}")
+    if mode not in ("bilinear", "nearest", "zbuffer"):
+        raise ValueError(f"project_features: mode must be 'bilinear', 'nearest' or 'zbuffer', got {mode!r}")
 
 
 def _sample(features: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor, image_size: tuple[int, int],
@@ -110,7 +115,8 @@ def project_features(points: torch.Tensor, camera: Camera, features: torch.Tenso
 
     points: (B, N, 3) in the camera's object frame; camera: B cameras; features: (B, C, Hf, Wf) covering the
     camera's image (any resolution). radius_ndc: splat radius (0.0075 as the reference). depth_tol: relative
-    depth tolerance of the z-test. z_near: minimum depth in front of the camera. mode: "bilinear" | "nearest".
+    depth tolerance of the z-test (not used by "zbuffer"). z_near: minimum depth in front of the camera. mode:
+    "bilinear" | "nearest" | "zbuffer".
     Returns ProjectedFeatures(features (B, N, C), visible (B, N) bool or None, uv (B, N, 2) pixels).
     """
     _check(points, camera, features, radius_ndc, depth_tol, mode)
@@ -125,12 +131,17 @@ def project_features(points: torch.Tensor, camera: Camera, features: torch.Tenso
         # a float32 matmul keeps only 10 mantissa bits, as unfit for the z-test as bf16.
         proj = camera.to(dtype=dtype).project(points.to(dtype), elementwise=points.device.type != "cpu")
         uv, depth = proj.uv, proj.depth
+        features = features.to(torch.promote_types(features.dtype, torch.float32))
         with torch.no_grad():
-            visible = _visibility(uv.detach(), depth.detach(), (H, W), splat_radius_px(radius_ndc, (H, W)),
-                                  depth_tol, z_near)
-        # Half-precision feature maps are sampled in float32 too: grid_sample casts the grid to the features'
-        # dtype, and a bf16 grid is off by up to ~0.9 px at 224 px.
-        feats = _sample(features.to(torch.promote_types(features.dtype, torch.float32)), uv, visible, (H, W), mode)
+            cover = _coverage(uv.detach(), depth.detach(), (H, W), splat_radius_px(radius_ndc, (H, W)), z_near)
+        if mode == "zbuffer":
+            visible, pixel = _won_pixel(cover, W)
+            feats = _gather_pixels(features, pixel, visible, (H, W))
+        else:
+            visible = (cover.covered & (cover.z <= cover.nearest * (1.0 + depth_tol))).any(dim=0)
+            # Half-precision feature maps are sampled in float32 too: grid_sample casts the grid to the
+            # features' dtype, and a bf16 grid is off by up to ~0.9 px at 224 px.
+            feats = _sample(features, uv, visible, (H, W), mode)
     return ProjectedFeatures(feats, visible if return_mask else None, uv)
 
 
@@ -147,9 +158,23 @@ def autocast_disabled(device_type: str) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext()
 
 
-def _visibility(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int], radius_px: float,
-                depth_tol: float, z_near: float) -> torch.Tensor:
-    """The z-buffer test. uv (B, N, 2), depth (B, N) -> visible (B, N) bool."""
+class _Coverage(NamedTuple):
+    """Per splat offset o (O of them), batch b and point n: pixel (O, B, N) the flat z-buffer index (base b H W
+    + row W + col; uncovered: the dump slot B H W), covered (O, B, N) bool, z (O, B, N) the point's depth where
+    covered (inf elsewhere), nearest (O, B, N) the pixel's z-buffer minimum, d2 (O, B, N) squared distance from
+    the projection to the pixel's centre, base (B, 1) the flat index of each image's first pixel."""
+
+    pixel: torch.Tensor
+    covered: torch.Tensor
+    z: torch.Tensor
+    nearest: torch.Tensor
+    d2: torch.Tensor
+    base: torch.Tensor
+
+
+def _coverage(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int], radius_px: float,
+              z_near: float) -> _Coverage:
+    """The splat and its z-buffer. uv (B, N, 2), depth (B, N) -> :class:`_Coverage`."""
     B, N = depth.shape
     H, W = image_size
     u, v = uv[..., 0], uv[..., 1]
@@ -162,25 +187,49 @@ def _visibility(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, in
     r2 = radius_px * radius_px
     dump = B * H * W  # an extra z-buffer slot where uncovered entries go, instead of boolean indexing
     base = torch.arange(B, device=depth.device)[:, None] * (H * W)
-    pix_list, cov_list = [], []
+    pix_list, cov_list, d2_list = [], [], []
     for dy in range(-R, R + 1):
         for dx in range(-R, R + 1):
             px, py = px0 + dx, py0 + dy
+            du = (px.to(u.dtype) + 0.5) - u
+            dv = (py.to(v.dtype) + 0.5) - v
             if dx == 0 and dy == 0:
                 cov = inside  # a point always covers its own pixel
             else:
-                du = (px.to(u.dtype) + 0.5) - u
-                dv = (py.to(v.dtype) + 0.5) - v
                 cov = inside & (px >= 0) & (px < W) & (py >= 0) & (py < H) & (du * du + dv * dv <= r2)
             pix_list.append(torch.where(cov, base + py * W + px, torch.full_like(px, dump)))
             cov_list.append(cov)
+            d2_list.append(du * du + dv * dv)
     pix = torch.stack(pix_list)  # (O, B, N)
     cov = torch.stack(cov_list)
     z = torch.where(cov, depth.expand_as(cov), torch.full_like(cov, float("inf"), dtype=depth.dtype))
     zbuf = torch.full((dump + 1,), float("inf"), dtype=depth.dtype, device=depth.device)
     zbuf.scatter_reduce_(0, pix.reshape(-1), z.reshape(-1), reduce="amin", include_self=True)
-    nearest = zbuf[pix]
-    return (cov & (z <= nearest * (1.0 + depth_tol))).any(dim=0)
+    return _Coverage(pix, cov, z, zbuf[pix], torch.stack(d2_list), base)
+
+
+def _won_pixel(cover: _Coverage, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mode="zbuffer"``: visible (B, N) = the point wins a covered pixel; pixel (B, N, 2) the (row, col) of the
+    won pixel nearest to its projection (first in offset order on a tie; (0, 0) where not visible)."""
+    won = cover.covered & (cover.z <= cover.nearest)
+    visible = won.any(dim=0)
+    pick = torch.where(won, cover.d2, torch.full_like(cover.d2, float("inf"))).argmin(dim=0)     # (B, N)
+    flat = torch.gather(cover.pixel, 0, pick[None]).squeeze(0) - cover.base                       # (B, N)
+    flat = torch.where(visible, flat, torch.zeros_like(flat))
+    return visible, torch.stack([flat // W, flat % W], dim=-1)
+
+
+def _gather_pixels(features: torch.Tensor, pixel: torch.Tensor, visible: torch.Tensor,
+                   image_size: tuple[int, int]) -> torch.Tensor:
+    """features (B, C, Hf, Wf) at image pixels (B, N, 2) (row, col of ``image_size``; the feature pixel holding
+    that pixel's centre) -> (B, N, C), zeros where not visible."""
+    H, W = image_size
+    B, C, Hf, Wf = features.shape
+    row = ((2 * pixel[..., 0] + 1) * Hf) // (2 * H)
+    col = ((2 * pixel[..., 1] + 1) * Wf) // (2 * W)
+    flat = (row * Wf + col).long()
+    out = torch.gather(features.reshape(B, C, Hf * Wf), 2, flat[:, None, :].expand(B, C, flat.shape[1]))
+    return out.transpose(1, 2) * visible[..., None].to(out.dtype)
 
 
 def project_features_naive(points: torch.Tensor, camera: Camera, features: torch.Tensor, *,
@@ -217,6 +266,19 @@ def project_features_naive(points: torch.Tensor, camera: Camera, features: torch
                     zbuf[i * W + j] = min(zbuf.get(i * W + j, math.inf), z)
         for n in range(N):
             z = float(depth_all[b, n])
+            if mode == "zbuffer":
+                u, v = float(uv_all[b, n, 0]), float(uv_all[b, n, 1])
+                best = None                                  # (squared distance to the centre, pixel)
+                for p in covered[n]:
+                    i, j = divmod(p, W)
+                    d2 = (j + 0.5 - u) ** 2 + (i + 0.5 - v) ** 2
+                    if z <= zbuf[p] and (best is None or d2 < best[0]):
+                        best = (d2, p)
+                if best is not None:
+                    visible[b, n] = True
+                    i, j = divmod(best[1], W)
+                    out[b, n] = features[b, :, math.floor((i + 0.5) * Hf / H), math.floor((j + 0.5) * Wf / W)]
+                continue
             if any(z <= zbuf[p] * (1.0 + depth_tol) for p in covered[n]):
                 visible[b, n] = True
                 u, v = float(uv_all[b, n, 0]), float(uv_all[b, n, 1])

@@ -10,6 +10,19 @@ adaLN as in DiT: alpha (gate), beta (scale), gamma (shift) come from one linear 
 and bias start at zero, so a fresh block is the identity. The paper writes the LGA output as the block's
 input; we add it residually (H + LGA(H)) because LGA runs in every block here (12 to 18 of them) and a chain
 of plain replacements would cut the residual stream the adaLN gating relies on.
+
+The reference's block, as switches (configs/reference.yaml, docs/fidelity.md):
+
+* ``adaln_outputs: 6``: both branches modulated and gated, each on its own LayerNorm::
+
+      M    = LN_1(H) * (1 + beta_1(t)) + gamma_1(t)
+      H    = H + alpha_1(t) * LGA(M)        (a block that runs no LGA: H + alpha_1(t) * M, the reference's path)
+      H_mb = H + alpha_2(t) * DDSM(LN_2(H) * (1 + beta_2(t)) + gamma_2(t))
+
+* ``block_init: torch``: no zero-initialisation (PyTorch's defaults); ``norm_affine``: LayerNorms with a learned
+  scale and shift (eps 1e-5, PyTorch's default; the plain ones use 1e-6 as DiT); ``ddsm_residual: false``: DDSM
+  without its inner ``H +`` (pdmcli.models.ddsm); ``lga_placement`` (pdmcli.models.pdm) says which blocks
+  run LGA in a call.
 """
 
 from __future__ import annotations
@@ -79,24 +92,42 @@ class PDMBlock(nn.Module):
     """tokens (B, S, d), time embedding (B, d), neighbour_idx (B, S, n) | None -> tokens (B, S, d).
 
     drop_path: this block's stochastic-depth rate on both residual branches (LGA and DDSM), as the reference
-    applies it."""
+    applies it. ``forward(..., use_lga=False)``: this call runs no LGA (``lga_placement: first-call``)."""
 
     def __init__(self, cfg: ModelConfig, drop_path: float = 0.0) -> None:
         super().__init__()
         dim = cfg.dim
+        zero = cfg.block_init == "zero"
+        self.outputs = int(cfg.adaln_outputs)
         self.drop_path = DropPath(drop_path)
-        self.lga = LGA(dim) if cfg.lga else None
-        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.lga = LGA(dim, form=cfg.lga_form, zero_init_output=zero) if cfg.lga else None
+        if self.outputs == 6:
+            self.norm_lga = _layer_norm(dim, cfg.norm_affine)
+        self.norm = _layer_norm(dim, cfg.norm_affine)
         self.ddsm = DDSM(dim, directions=cfg.directions, reverse=cfg.reverse, mixer=cfg.mixer, d_state=cfg.d_state,
-                         d_conv=cfg.d_conv, expand=cfg.expand, scan_impl=cfg.scan_impl)
-        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * dim))
-        nn.init.zeros_(self.modulation[-1].weight)
-        nn.init.zeros_(self.modulation[-1].bias)
+                         d_conv=cfg.d_conv, expand=cfg.expand, scan_impl=cfg.scan_impl, residual=cfg.ddsm_residual)
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, self.outputs * dim))
+        if zero:
+            nn.init.zeros_(self.modulation[-1].weight)
+            nn.init.zeros_(self.modulation[-1].bias)
 
-    def forward(self, h: torch.Tensor, temb: torch.Tensor, neighbour_idx: torch.Tensor | None) -> torch.Tensor:
-        if self.lga is not None:
-            if neighbour_idx is None:
-                raise ValueError("PDMBlock: LGA needs neighbour_idx (B, S, n)")
-            h = h + self.drop_path(self.lga(h, neighbour_idx))
-        shift, scale, gate = self.modulation(temb)[:, None].chunk(3, dim=-1)   # (B, 1, d) each
+    def forward(self, h: torch.Tensor, temb: torch.Tensor, neighbour_idx: torch.Tensor | None,
+                use_lga: bool = True) -> torch.Tensor:
+        lga = self.lga if use_lga else None
+        if lga is not None and neighbour_idx is None:
+            raise ValueError("PDMBlock: LGA needs neighbour_idx (B, S, n)")
+        mod = self.modulation(temb)[:, None].chunk(self.outputs, dim=-1)        # (B, 1, d) each
+        if self.outputs == 6:
+            shift1, scale1, gate1 = mod[:3]
+            m = self.norm_lga(h) * (1 + scale1) + shift1
+            h = h + gate1 * (self.drop_path(lga(m, neighbour_idx)) if lga is not None else m)
+        elif lga is not None:
+            h = h + self.drop_path(lga(h, neighbour_idx))
+        shift, scale, gate = mod[-3:]
         return h + gate * self.drop_path(self.ddsm(self.norm(h) * (1 + scale) + shift))
+
+
+def _layer_norm(dim: int, affine: bool) -> nn.LayerNorm:
+    """The block's LayerNorm: plain (eps 1e-6, DiT's) or with a learned scale and shift (eps 1e-5, PyTorch's
+    default, as the reference builds it)."""
+    return nn.LayerNorm(dim, elementwise_affine=affine, eps=1e-5 if affine else 1e-6)

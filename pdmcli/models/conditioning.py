@@ -1,11 +1,12 @@
 """Conditioning: the :class:`Condition` a caller passes to the model, and the per-point input built from it.
 
 Per-point input X_f (B, N, 3 + F) = [xyz, projected image channels], the image channels being, in order:
-ImageNet-normalised RGB (3), encoder features (C, none for ``encoder: none``), the mask (1, ``use_mask``) and
+RGB (3; ImageNet-normalised, or ``rgb_norm: pc2`` (x - 0.5) / 0.5 as PC^2 and the reference), encoder features (C, none for ``encoder: none``), the mask (1, ``use_mask``) and
 the mask's distance transform (1, ``use_distance_transform``: Euclidean distance in pixels from each pixel to
 the nearest foreground pixel, divided by max(H, W); 0 on the object). They are stacked into one image and
 projected with :func:`pdmcli.geometry.projection.project_features` (PC^2's visible-point rule: hidden,
-off-image and behind-camera points get zeros). The prior (``conditioning: none``) uses xyz only.
+off-image and behind-camera points get zeros; ``feature_sampling`` picks its mode, ``bilinear`` or the
+reference's ``zbuffer``). The prior (``conditioning: none``) uses xyz only.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor
     if images.ndim != 4 or images.shape[1] != 3:
         raise ValueError(f"conditioning: images must be (B, 3, H, W), got {tuple(images.shape)}")
     size = tuple(images.shape[-2:])
-    channels = [imagenet_normalize(images)]
+    channels = [imagenet_normalize(images) if cfg.rgb_norm == "imagenet" else (images - 0.5) / 0.5]
     if features is not None:
         if features.shape[0] != images.shape[0] or tuple(features.shape[-2:]) != size:
             raise ValueError(f"conditioning: features must be (B, C, {size[0]}, {size[1]}), got "
@@ -89,7 +90,8 @@ def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | N
     # The camera stays in float32 (at least) even for half-precision points: project_features computes the
     # projection and its z-test in float32 under any autocast, and a bf16 camera would already have lost it.
     projected = project_features(points, camera.to(points.device, geometry_dtype(points.dtype)),
-                                 image.to(points.dtype), radius_ndc=cfg.splat_radius_ndc).features
+                                 image.to(points.dtype), radius_ndc=cfg.splat_radius_ndc,
+                                 mode=cfg.feature_sampling).features
     return torch.cat([points, projected.to(points.dtype)], dim=-1)
 
 

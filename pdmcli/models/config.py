@@ -55,6 +55,23 @@ class ModelConfig:
     # --- LGA (K-Norm + K-Pool over neighbouring tokens)
     lga: bool = True
     lga_k: int = 4                  # n neighbouring tokens (including the token itself); the reference: 4
+    # K-Norm / K-Pool as the paper writes them ("paper": per-token mean and std, max + mean, MLP phi) or as the
+    # reference computes them ("reference": one std over the whole tensor, an affine, exp-weighted pooling,
+    # LayerNorm, one 1x1 conv, SiLU): pdmcli.models.lga
+    lga_form: Literal["paper", "reference"] = "paper"
+    # where LGA runs: "every" block of every call (the paper's Fig. 3), or "first-call": block 0 of the model's
+    # first forward call only, every other block and call adding the gated, modulated norm output instead (the
+    # reference's flag that is set once and never reset; needs adaln_outputs: 6): pdmcli.models.blocks
+    lga_placement: Literal["every", "first-call"] = "every"
+    # --- the block (pdmcli.models.blocks)
+    # adaLN outputs: 3 (shift, scale, gate of the DDSM branch; LGA an ungated residual on the raw tokens) or 6
+    # (the reference: shift, scale, gate for the LGA branch and for the mixer branch, each on its own LayerNorm)
+    adaln_outputs: Literal[3, 6] = 3
+    # "zero": adaLN's output layer and LGA phi's last layer start at zero (a fresh block is the identity, DiT);
+    # "torch": PyTorch's default initialisation everywhere (the reference, whose _init_weights is never called)
+    block_init: Literal["zero", "torch"] = "zero"
+    norm_affine: bool = False       # the blocks' LayerNorms with a learned scale and shift (eps 1e-5; reference)
+    ddsm_residual: bool = True      # DDSM(H) = H + zeta + eta (the paper); False: zeta + eta only (the reference)
     # --- token mixer
     mixer: Literal["mamba", "attention"] = "mamba"
     directions: Literal[1, 2] = 2   # 2: DDSM forward + reversed branch; 1: forward only ("One-SSM")
@@ -76,6 +93,10 @@ class ModelConfig:
     # projected image channels, X_f of the paper's HFINet figure)
     hfinet_point_input: Literal["xyz", "all"] = "xyz"
     hfinet_dropout: float = 0.5     # dropout after phi's first layer in training (the reference's)
+    hfinet_norm: Literal["per-level", "shared"] = "per-level"  # psi: a LayerNorm per level | one for all (ref.)
+    # a bias on the 1x1 convs followed by a norm (tau's MLP, phi's hidden layers): redundant under BatchNorm,
+    # kept by the reference (it changes the parameter count, not the function)
+    point_conv_bias: bool = False
     drop_path: float = 0.2          # stochastic depth: block i drops its LGA and DDSM branches per sample with
                                     # rate drop_path * i / (depth - 1) in training (the reference's)
     # normalisation of the per-point layers (patch encoder, HFINet): batch (the reference) | group (per cloud)
@@ -92,6 +113,11 @@ class ModelConfig:
     use_mask: bool = False
     use_distance_transform: bool = False
     splat_radius_ndc: float = 0.0075
+    # how a visible point reads the image: "bilinear" at its projection (visible up to a small depth tolerance)
+    # or "zbuffer": the feature of the one pixel it wins in the z-buffer (the reference's PyTorch3D rasteriser)
+    feature_sampling: Literal["bilinear", "zbuffer"] = "bilinear"
+    # the projected RGB channels: "imagenet" mean / std, or "pc2": (x - 0.5) / 0.5 (PC^2's and the reference's)
+    rgb_norm: Literal["imagenet", "pc2"] = "imagenet"
     num_categories: int = 0         # > 0: a learned category embedding added to the time embedding
     image_embedding: bool = False   # a global image (+ mask) code added to the time embedding (not in the paper)
     image_embedding_width: int = 32
@@ -142,6 +168,9 @@ class ModelConfig:
             "conditioning": ("image", "none"), "encoder": ("none", "cnn", "vit", "timm", "efficientnet"),
             "encoder_size": ("tiny", "small", "base", "large"),
             "point_norm": ("batch", "group"), "hfinet_point_input": ("xyz", "all"),
+            "lga_form": ("paper", "reference"), "lga_placement": ("every", "first-call"),
+            "adaln_outputs": (3, 6), "block_init": ("zero", "torch"), "hfinet_norm": ("per-level", "shared"),
+            "feature_sampling": ("bilinear", "zbuffer"), "rgb_norm": ("imagenet", "pc2"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -155,6 +184,12 @@ class ModelConfig:
                 raise ConfigError(f"model.{name}: {widths!r} must be {need}; fix it in the config")
         if self.directions not in (1, 2):
             raise ConfigError(f"model.directions: {self.directions!r} must be 1 or 2; fix it in the config")
+        for name in ("norm_affine", "ddsm_residual", "point_conv_bias"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"model.{name}: {getattr(self, name)!r} must be true or false")
+        if self.lga_placement == "first-call" and self.adaln_outputs != 6:
+            raise ConfigError("model.lga_placement: 'first-call' replaces LGA by the gated, modulated norm output "
+                              "of the 6-output adaLN; set model.adaln_outputs: 6 with it")
         if self.reverse == "reference" and self.mixer != "mamba" and self.directions == 2:
             raise ConfigError("model.reverse: 'reference' flips the Mamba in_proj's output and needs "
                               "mixer: mamba; use reverse: sequence with mixer: attention")
@@ -185,9 +220,16 @@ class ModelConfig:
 
 
 #: Switches added after checkpoints were first written, with the value every checkpoint written before them
-#: was built with, where that differs from today's default. A saved architecture lacking one of these keys
-#: gets this value (not the default), so an older checkpoint still builds the network it was trained as.
-INTRODUCED_SWITCHES: dict[str, Any] = {"hfinet_point_input": "all", "hfinet_dropout": 0.0, "drop_path": 0.0}
+#: was built with. A saved architecture lacking one of these keys gets this value (not the default, where the
+#: two differ), so an older checkpoint still builds the network it was trained as; the replication ledger's
+#: canonical config (bench/_ledger.py) drops a switch at this value, so adding one keeps its job keys.
+INTRODUCED_SWITCHES: dict[str, Any] = {
+    "hfinet_point_input": "all", "hfinet_dropout": 0.0, "drop_path": 0.0,
+    # the reference's block and conditioning as switches (configs/reference.yaml), each added at pdm's behaviour
+    "lga_form": "paper", "lga_placement": "every", "adaln_outputs": 3, "block_init": "zero",
+    "norm_affine": False, "ddsm_residual": True, "hfinet_norm": "per-level", "point_conv_bias": False,
+    "feature_sampling": "bilinear", "rgb_norm": "imagenet",
+}
 
 
 def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """DDSM, the dual-directional state-space module (paper §3.3):
 
-    DDSM(H) = H + zeta(H) + eta(reverse(H))
+    DDSM(H) = H + zeta(H) + eta(reverse(H))          (``residual=False``, the reference: without the H)
 
 zeta and eta are two mixer branches (Mamba by default, self-attention for the ``mixer: attention`` ablation).
 ``directions: 1`` drops eta ("One-SSM"). ``reverse`` chooses what eta sees:
@@ -40,8 +40,9 @@ class DDSM(nn.Module):
 
     def __init__(self, dim: int, *, directions: Literal[1, 2] = 2, reverse: Reverse = "sequence",
                  mixer: Literal["mamba", "attention"] = "mamba", d_state: int = 16, d_conv: int = 4,
-                 expand: int = 2, scan_impl: ScanImpl = "auto") -> None:
+                 expand: int = 2, scan_impl: ScanImpl = "auto", residual: bool = True) -> None:
         super().__init__()
+        self.residual = residual
         if directions not in (1, 2):
             raise ValueError(f"DDSM: directions must be 1 or 2, got {directions}")
         if reverse not in REVERSE_CHOICES:
@@ -63,12 +64,14 @@ class DDSM(nn.Module):
         self.backward_branch = branch(reverse != "reference") if directions == 2 else None
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        """h: (B, L, dim) -> (B, L, dim)."""
+        """h: (B, L, dim) -> (B, L, dim): ``H + zeta + eta``, or without ``H`` for ``residual=False``."""
         if self.backward_branch is None:
-            return h + self.forward_branch(h)
-        if self.reverse == "reference":
-            return h + self.reference_mix(h)
-        return h + self.forward_branch(h) + self.backward_output(h)
+            mixed = self.forward_branch(h)
+        elif self.reverse == "reference":
+            mixed = self.reference_mix(h)
+        else:
+            mixed = self.forward_branch(h) + self.backward_output(h)
+        return h + mixed if self.residual else mixed
 
     def backward_output(self, h: torch.Tensor) -> torch.Tensor:
         """eta(reverse(H)) aligned with H's token order, for ``sequence`` and ``channel-input``: (B, L, dim)."""

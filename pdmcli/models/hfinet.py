@@ -43,10 +43,11 @@ def point_norm(channels: int, kind: str = "batch") -> nn.Module:
     raise ValueError(f"point_norm: kind must be 'batch' or 'group', got {kind!r}")
 
 
-def _shared_mlp(channels: Sequence[int], norm: str = "batch") -> nn.Sequential:
+def _shared_mlp(channels: Sequence[int], norm: str = "batch", bias: bool = False) -> nn.Sequential:
+    """1x1 conv, norm, ReLU per layer; ``bias`` on the convs (redundant before a norm: the reference's)."""
     layers: list[nn.Module] = []
     for c_in, c_out in zip(channels[:-1], channels[1:]):
-        layers += [nn.Conv1d(c_in, c_out, 1, bias=False), point_norm(c_out, norm), nn.ReLU(inplace=True)]
+        layers += [nn.Conv1d(c_in, c_out, 1, bias=bias), point_norm(c_out, norm), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
 
 
@@ -87,31 +88,35 @@ class HFINet(nn.Module):
     dim: d; num_levels: M; point_channels: C_in (xyz included); fp_channels: widths of tau's shared MLP;
     head_channels: widths of phi's hidden layers. offsets: add :class:`OffsetUpsampling` (width
     fp_channels[-1]) to tau's input. norm: :func:`point_norm`'s kind. dropout: rate after phi's first
-    layer (training only).
+    layer (training only). shared_norm: one psi LayerNorm for every level (the reference's). conv_bias: biases
+    on the convs that a norm follows (the reference's; one bias for phi's split first layer).
     """
 
     def __init__(self, dim: int, num_levels: int, point_channels: int, *,
                  fp_channels: Sequence[int] = (512, 256), head_channels: Sequence[int] = (256, 128),
-                 offsets: bool = False, norm: str = "batch", dropout: float = 0.0) -> None:
+                 offsets: bool = False, norm: str = "batch", dropout: float = 0.0, shared_norm: bool = False,
+                 conv_bias: bool = False) -> None:
         super().__init__()
         fused = dim * num_levels
-        self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(num_levels))
+        self.num_levels = num_levels
+        self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(1 if shared_norm else num_levels))
         self.offset_upsampling = OffsetUpsampling(fused, fp_channels[-1]) if offsets else None
         extra = fp_channels[-1] if offsets else 0
-        self.propagation = _shared_mlp([fused + point_channels + extra, *fp_channels], norm)
-        self.head_local = nn.Conv1d(fp_channels[-1], head_channels[0], 1, bias=False)
+        self.propagation = _shared_mlp([fused + point_channels + extra, *fp_channels], norm, conv_bias)
+        self.head_local = nn.Conv1d(fp_channels[-1], head_channels[0], 1, bias=conv_bias)
         self.head_global = nn.Linear(2 * fused, head_channels[0], bias=False)
         self.head = nn.Sequential(point_norm(head_channels[0], norm), nn.ReLU(inplace=True),
-                                  _shared_mlp(head_channels, norm), nn.Conv1d(head_channels[-1], 3, 1))
+                                  _shared_mlp(head_channels, norm, conv_bias), nn.Conv1d(head_channels[-1], 3, 1))
         # The reference's dropout sits after phi's first layer. Kept outside ``head`` so that the head's
         # parameter names (and every checkpoint) are the same with and without it.
         self.head_dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
     def forward(self, levels: Sequence[torch.Tensor], centers: torch.Tensor, points: torch.Tensor,
                 point_inputs: torch.Tensor) -> torch.Tensor:
-        if len(levels) != len(self.norms):
-            raise ValueError(f"HFINet: expected {len(self.norms)} levels, got {len(levels)}")
-        fused = torch.cat([norm(h) for norm, h in zip(self.norms, levels)], dim=-1)        # (B, S, M d)
+        if len(levels) != self.num_levels:
+            raise ValueError(f"HFINet: expected {self.num_levels} levels, got {len(levels)}")
+        norms = list(self.norms) * (self.num_levels // len(self.norms))
+        fused = torch.cat([norm(h) for norm, h in zip(norms, levels)], dim=-1)             # (B, S, M d)
         global_ctx = torch.cat([fused.amax(dim=1), fused.mean(dim=1)], dim=-1)             # (B, 2 M d)
         per_point = [point_inputs]                                                         # (B, N, C_in)
         if self.offset_upsampling is not None:
@@ -123,9 +128,10 @@ class HFINet(nn.Module):
 
     def _first_layer(self, fused: torch.Tensor, centers: torch.Tensor, points: torch.Tensor,
                      per_point: torch.Tensor) -> torch.Tensor:
-        """tau's first (bias-free) 1x1 conv over concat(interp(fused), per_point) -> (B, c, N), computed as
-        interp(W_f fused) + W_p per_point: interpolation is a convex combination, so the two are equal, and
-        W_f runs on the S tokens instead of the N points (S << N), when c < M d (PDM-B: c 512, M d 1152)."""
+        """tau's first 1x1 conv over concat(interp(fused), per_point) -> (B, c, N), computed as
+        interp(W_f fused) + W_p per_point (+ its bias): interpolation is a convex combination, so the two are
+        equal, and W_f runs on the S tokens instead of the N points (S << N), when c < M d (PDM-B: c 512, M d
+        1152)."""
         weight = self.propagation[0].weight[:, :, 0]                                       # (c, M d + C)
         width = fused.shape[-1]
         if weight.shape[0] >= width:
@@ -135,6 +141,8 @@ class HFINet(nn.Module):
             return self.propagation[0](x)
         tokens = fused @ weight[:, :width].T                                               # (B, S, c)
         out = three_nn_interpolate(points, centers, tokens) + per_point @ weight[:, width:].T
+        if self.propagation[0].bias is not None:
+            out = out + self.propagation[0].bias
         return out.transpose(1, 2)
 
 

@@ -7,7 +7,9 @@ forward(x_t (B, N, 3), t (B,), cond) -> eps (B, N, 3):
    the prior, ``conditioning: none``, which never looks at an image);
 3. tokeniser: FPS centres, KNN patches, mini-PointNet tokens + centre-position embedding;
 4. ``depth`` blocks: LGA (residual) then adaLN-gated DDSM; the token-neighbour indices for LGA (KNN over the
-   centres) are computed once per call and used by every block;
+   centres) are computed once per call and used by every block that runs LGA: all of them, or with
+   ``lga_placement: first-call`` block 0 of the model's first call only (the reference's flag, set on the
+   first call and never reset: a model built or loaded afresh runs LGA once more, in its first call);
 5. HFINet over the selected blocks' outputs (or the plain token decoder with ``hfinet: false``).
 """
 
@@ -47,6 +49,8 @@ class PDM(nn.Module):
                                         patch_channels=cfg.patch_channels, norm=cfg.point_norm)
         self.blocks = nn.ModuleList(PDMBlock(cfg, drop_path_rate(cfg.drop_path, i, cfg.depth))
                                     for i in range(cfg.depth))
+        # lga_placement "first-call": whether the next call is this instance's first (not in the state dict)
+        self.lga_first_call_pending = True
         self.hfinet_layers = cfg.resolved_hfinet_layers() if cfg.hfinet else [cfg.depth - 1]
         if cfg.hfinet:
             point_channels = 3 + (self.image_channels if cfg.hfinet_point_input == "all" else 0)
@@ -54,7 +58,8 @@ class PDM(nn.Module):
                                              fp_channels=cfg.hfinet_fp_channels,
                                              head_channels=cfg.hfinet_head_channels,
                                              offsets=cfg.hfinet_offsets, norm=cfg.point_norm,
-                                             dropout=cfg.hfinet_dropout)
+                                             dropout=cfg.hfinet_dropout, shared_norm=cfg.hfinet_norm == "shared",
+                                             conv_bias=cfg.point_conv_bias)
         else:
             self.decoder = TokenDecoder(cfg.dim)
 
@@ -104,17 +109,29 @@ class PDM(nn.Module):
 
         tok = self.tokenizer(x_t, x_f[..., 3:] if self.image_channels else None)
         h = tok.tokens + tok.pos
+        use_lga = self.lga_blocks()
         neighbour_idx = None
-        if self.cfg.lga:
+        if any(use_lga):
             neighbour_idx = knn(tok.centers, tok.centers, min(self.cfg.lga_k, tok.centers.shape[1])).idx
         levels = []
         for i, block in enumerate(self.blocks):
-            h = block(h, temb, neighbour_idx)
+            h = block(h, temb, neighbour_idx, use_lga=use_lga[i])
             if i in self.hfinet_layers:
                 levels.append(h)
         if self.cfg.hfinet:
             return self.decoder(levels, tok.centers, x_t, x_f if self.cfg.hfinet_point_input == "all" else x_t)
         return self.decoder(levels[-1], tok.centers, x_t)
+
+
+    def lga_blocks(self) -> list[bool]:
+        """Which blocks run LGA in this call (``lga_placement``); a ``first-call`` model marks its first call
+        as done here."""
+        if not self.cfg.lga:
+            return [False] * len(self.blocks)
+        if self.cfg.lga_placement == "every":
+            return [True] * len(self.blocks)
+        first, self.lga_first_call_pending = self.lga_first_call_pending, False
+        return [first and i == 0 for i in range(len(self.blocks))]
 
 
 def build_model(cfg: ModelConfig) -> PDM:

@@ -25,6 +25,9 @@ class TrainConfig:
     The ε-loss plateaus long before the clouds stop improving; this curve shows when a model is done. Only the
     image-conditioned model has it (the prior's samples have no target to compare with).
     ema_decay: 0 disables the EMA of the weights; > 0 keeps one (sampling then uses it).
+    no_decay: which parameters AdamW does not decay: ``kind`` (biases, norms, embeddings, the SSM's A_log and D:
+    pdmcli/train/optim.py) or ``name`` (the reference's rule: names containing "bias" or "LayerNorm.weight",
+    which in both codes' module names leaves only the biases undecayed).
     On CUDA, ``precision`` other than ``fp32`` also enables TF32 for the float32 matmuls left outside autocast.
     num_workers: data-loader worker processes; ``auto`` = none on CPU (measured: a tiny CPU run with 2 workers
     took 3x as long, the workers competing with the step for the cores), min(8, CPUs / 2) on CUDA, kept alive
@@ -39,6 +42,7 @@ class TrainConfig:
     lr: float = 1e-3
     betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
     weight_decay: float = 0.05
+    no_decay: Literal["kind", "name"] = "kind"
     warmup_steps: int = 2000
     min_lr_ratio: float = 0.0
     grad_clip: float = 5.0
@@ -66,6 +70,8 @@ class TrainConfig:
             raise ValueError(f"train.lr must be > 0, got {self.lr}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"train.betas must be two numbers in [0, 1), got {self.betas}")
+        if self.no_decay not in ("kind", "name"):
+            raise ValueError(f"train.no_decay must be kind or name, got {self.no_decay!r}")
         if self.weight_decay < 0:
             raise ValueError(f"train.weight_decay must be >= 0, got {self.weight_decay}")
         if not 0 <= self.min_lr_ratio <= 1:

@@ -60,13 +60,15 @@ def shutdown() -> None:
 
 
 def wrap(module: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
-    """DDP-wrap ``module`` when distributed (identity otherwise)."""
+    """DDP-wrap ``module`` when distributed (identity otherwise). A model with ``lga_placement: first-call``
+    leaves its LGA parameters unused after the first step, which DDP must be told (``find_unused_parameters``)."""
     if not info.enabled:
         return module
     from torch.nn.parallel import DistributedDataParallel
 
     ids = [info.device.index] if info.device.type == "cuda" else None
-    return DistributedDataParallel(module, device_ids=ids)
+    unused = any(getattr(getattr(m, "cfg", None), "lga_placement", "every") == "first-call" for m in module.modules())
+    return DistributedDataParallel(module, device_ids=ids, find_unused_parameters=unused)
 
 
 def all_reduce_sum(values: torch.Tensor, info: DistInfo) -> torch.Tensor:

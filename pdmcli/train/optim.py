@@ -1,5 +1,6 @@
-"""Optimiser and learning-rate schedule of the reference: AdamW without decay on biases, norms and embeddings,
-linear warm-up then cosine decay, gradient-norm clipping."""
+"""Optimiser and learning-rate schedule of the reference: AdamW without decay on biases, norms and embeddings
+(``train.no_decay: kind``; ``name``: the reference's own rule by parameter name), linear warm-up then cosine
+decay, gradient-norm clipping."""
 
 from __future__ import annotations
 
@@ -15,15 +16,25 @@ _NO_DECAY_MODULES = (nn.LayerNorm, nn.GroupNorm, nn.BatchNorm1d, nn.BatchNorm2d,
 #: Parameter names (the last dotted component) of learned tokens/embeddings not held in an nn.Embedding, and
 #: of the SSM's A_log and D (Mamba does not decay them).
 _NO_DECAY_NAMES = ("pos_embed", "cls_token", "mask_token", "A_log", "D")
+#: The reference's rule (its get_optimizer): no decay where the parameter's dotted name contains one of these.
+REFERENCE_NO_DECAY_SUBSTRINGS = ("bias", "LayerNorm.weight")
 
 
-def split_decay_parameters(model: nn.Module) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
+def split_decay_parameters(model: nn.Module, rule: str = "kind") -> tuple[list[nn.Parameter], list[nn.Parameter]]:
     """(decay, no_decay) trainable parameters.
 
-    No decay for: every parameter with ndim <= 1 (biases, norm scales, SSM D and per-channel vectors), every
-    parameter of a norm or ``nn.Embedding`` module, and names marking embeddings or the SSM's A_log/D.
+    ``rule="kind"``: no decay for every parameter with ndim <= 1 (biases, norm scales, SSM D and per-channel
+    vectors), every parameter of a norm or ``nn.Embedding`` module, and names marking embeddings or the SSM's
+    A_log/D. ``rule="name"``: the reference's, no decay where the name contains "bias" or "LayerNorm.weight"
+    (:data:`REFERENCE_NO_DECAY_SUBSTRINGS`): norms, A_log, D and embeddings are decayed.
     Frozen parameters (requires_grad False, e.g. a frozen image encoder) are left out entirely.
     """
+    if rule == "name":
+        named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        keep = [any(s in n for s in REFERENCE_NO_DECAY_SUBSTRINGS) for n, _ in named]
+        return [p for (_, p), k in zip(named, keep) if not k], [p for (_, p), k in zip(named, keep) if k]
+    if rule != "kind":
+        raise ValueError(f"split_decay_parameters: rule must be 'kind' or 'name', got {rule!r}")
     no_decay_ids: set[int] = set()
     for module in model.modules():
         if isinstance(module, _NO_DECAY_MODULES) or type(module).__name__.lower().endswith(("norm", "rmsnorm")):
@@ -39,10 +50,10 @@ def split_decay_parameters(model: nn.Module) -> tuple[list[nn.Parameter], list[n
     return decay, no_decay
 
 
-def build_optimizer(model: nn.Module, lr: float, betas: Iterable[float], weight_decay: float
-                    ) -> torch.optim.AdamW:
+def build_optimizer(model: nn.Module, lr: float, betas: Iterable[float], weight_decay: float,
+                    no_decay_rule: str = "kind") -> torch.optim.AdamW:
     """AdamW with two groups: ``weight_decay`` on matrices/kernels, 0 on the rest (see above)."""
-    decay, no_decay = split_decay_parameters(model)
+    decay, no_decay = split_decay_parameters(model, no_decay_rule)
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=lr, betas=tuple(betas))
 

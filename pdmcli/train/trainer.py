@@ -173,7 +173,7 @@ class Trainer:
         self.checkpoint_state = dict(checkpoint_state or {})
         self.objective = wrap(DenoisingObjective(self.model, scheduler, conditioning, use_category,
                                                  self.feature_cache), self.dist)
-        self.optimizer = build_optimizer(self.model, cfg.lr, cfg.betas, cfg.weight_decay)
+        self.optimizer = build_optimizer(self.model, cfg.lr, cfg.betas, cfg.weight_decay, cfg.no_decay)
         self.lr_schedule = WarmupCosine(self.optimizer, cfg.warmup_steps, self.total_steps, cfg.min_lr_ratio)
         self.ema = EMA(self.model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         self.amp_dtype = resolve_precision(cfg.precision, self.device)
