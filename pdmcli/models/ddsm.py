@@ -66,12 +66,16 @@ class DDSM(nn.Module):
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h: (B, L, dim) -> (B, L, dim): ``H + zeta + eta``, or without ``H`` for ``residual=False``."""
         if self.backward_branch is None:
-            mixed = self.forward_branch(h)
+            parts = [self.forward_branch(h)]
         elif self.reverse == "reference":
-            mixed = self.reference_mix(h)
+            parts = [self.reference_mix(h)]
         else:
-            mixed = self.forward_branch(h) + self.backward_output(h)
-        return h + mixed if self.residual else mixed
+            parts = [self.forward_branch(h), self.backward_output(h)]
+        # summed left to right from H, as before the switch existed: the same floats as older checkpoints saw
+        out = h if self.residual else parts.pop(0)
+        for part in parts:
+            out = out + part
+        return out
 
     def backward_output(self, h: torch.Tensor) -> torch.Tensor:
         """eta(reverse(H)) aligned with H's token order, for ``sequence`` and ``channel-input``: (B, L, dim)."""
