@@ -271,7 +271,8 @@ def model_card_md(card: dict, summary_md: str) -> str:
              "then `pdm preprocess --config demo`",
              f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
     for name, m in card["models"].items():
-        later = f" (code `{m['code_version']}`)" if m.get("code_version") else ""
+        later = (f" (added later by `python bench/demo_weights.py --models {name}`, code `{m['code_version']}`)"
+                 if m.get("code_version") else "")
         note = f" ({m['note']})" if m.get("note") else ""
         lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min{later}: `{m['command']}`"
                      f"{note}")
