@@ -13,6 +13,8 @@ from pdmcli.diffusion.fusion import FUSIONS, fusion_plan
 from pdmcli.diffusion.sampling import sample
 from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 
+from builders.fusion_loop import Const, hand_rolled
+
 
 def bdm_blend_naive(x_g, x_r, seeds):
     """The blending as BDM states it, one sample and one point at a time: sample b draws N fair coins
@@ -74,21 +76,6 @@ def test_plan_from_config_and_windows_shared_with_dws():
         SampleConfig(fusion="average")
 
 
-class Const(torch.nn.Module):
-    """A stub ε-predictor returning a constant, so the trajectory can be rolled by hand."""
-
-    def __init__(self, value):
-        super().__init__()
-        self.value = value
-        self.param = torch.nn.Parameter(torch.zeros(()))
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        return torch.full_like(x, self.value)
-
-
 def test_bdm_in_the_loop_matches_a_hand_rolled_trajectory():
     """DDIM (eta 0: no noise drawn) with two 2-step windows: the coins are the only draws from each sample's
     generator after its initial noise, so the hand-rolled loop with fresh generators of the same seeds must give
@@ -104,21 +91,12 @@ def test_bdm_in_the_loop_matches_a_hand_rolled_trajectory():
     gens = _gens(seeds)
     x = torch.stack([torch.randn(16, 3, generator=g) for g in gens])
     x = x - x.mean(dim=1, keepdim=True)                    # center_noise: BDM's mean-centred start
-    starts = {w.start: w.length for w in wins}
-    i = 0
-    while i < 20:
-        if i in starts:
-            xr, xg = x.clone(), x.clone()
-            for j in range(i, i + starts[i]):
-                t = int(s.timesteps[j])
-                xr = s.step(torch.full_like(xr, 0.1), t, xr)
-                xg = s.step(torch.full_like(xg, -0.3), t, xg)
-            coins = torch.stack([torch.randint(0, 2, (16,), generator=g) for g in gens])
-            x = torch.where(coins[..., None] == 1, xg, xr)
-            i += starts[i]
-        else:
-            x = s.step(torch.full_like(x, 0.1), int(s.timesteps[i]), x)
-            i += 1
+
+    def blend(xg, xr):                  # each sample's coins, from its own generator, after its noise
+        coins = torch.stack([torch.randint(0, 2, (16,), generator=g) for g in gens])
+        return torch.where(coins[..., None] == 1, xg, xr)
+
+    x = hand_rolled(s, x, wins, 0.1, -0.3, blend)
     torch.testing.assert_close(res.points, x)
     dws = sample(recon, s, None, 16, prior=prior, fusion=DWS("reference", (700, 100), 100, 32, 1.0),
                  generator=_gens(seeds), center_noise=True)

@@ -255,3 +255,38 @@ def test_cpu_step_bench_alternatives_compute_the_same():
     for (_, bn_c), (_, bn_l) in zip(conv_layers, lin_layers):
         torch.testing.assert_close(bn_l.running_mean, bn_c.running_mean)
         torch.testing.assert_close(bn_l.running_var, bn_c.running_var)
+
+
+def test_fidelity_bench_recovers_the_reference_s_camera_translation():
+    """bench/fidelity.py rebuilds the reference's T' = R m / s + T from pdm's exact fold (R s, R m + T): equal
+    to the exact one at m = 0, off by R m (1 / s - 1) otherwise."""
+    import torch
+
+    import fidelity
+
+    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
+
+    raw = camera_from_r2n2(40.0, 25.0, 0.8, image_size=64)
+    R0, T0 = raw.R[0].double(), raw.T[0].double()
+    mean, scale = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64), 0.16
+    exact = Camera(R0[None], T0[None], raw.K.double(), (64, 64)).fold_normalization(mean, scale)
+    got = fidelity.reference_translation(exact.R[0], exact.T[0], mean, scale)
+    torch.testing.assert_close(got, R0 @ mean / scale + T0)                  # the reference's formula
+    zero = Camera(R0[None], T0[None], raw.K.double(), (64, 64)).fold_normalization(torch.zeros(3), scale)
+    torch.testing.assert_close(fidelity.reference_translation(zero.R[0], zero.T[0], torch.zeros(3,
+                                                                 dtype=torch.float64), scale), zero.T[0])
+
+
+def test_fusion_bench_report_pairs_each_fusion_with_direct_by_seed():
+    import fusion
+
+    def m(cd, f1):
+        return {"cd": cd, "f1": f1}
+
+    scores = {"10pct": {"none": {0: m(90.0, 0.25), 1: m(92.0, 0.24)},
+                        "bdm": {0: m(89.0, 0.25), 1: m(93.0, 0.26)},
+                        "dws": {0: m(88.0, 0.26), 1: m(91.0, 0.25)}}}
+    md = fusion.report(scores)
+    assert "| Direct Sampling | 0.245 ± 0.005 | 91.00 ± 1.00 | 90.00, 92.00 | – |" in md
+    assert "| BDM sampling | 0.255 ± 0.005 | 91.00 ± 2.00 | 89.00, 93.00 | 1 / 1 of 2 |" in md
+    assert "| Our Sampling (DWS) | 0.255 ± 0.005 | 89.50 ± 1.50 | 88.00, 91.00 | 2 / 2 of 2 |" in md

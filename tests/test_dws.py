@@ -12,6 +12,8 @@ from pdmcli.diffusion.dws import DWS, FusionWindow, dws_fuse, dws_weights, dws_w
 from pdmcli.diffusion.sampling import sample
 from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 
+from builders.fusion_loop import Const, hand_rolled
+
 
 def test_weights_hand_values():
     x_r = torch.zeros(1, 3, 3)
@@ -86,23 +88,6 @@ def test_windows_mapped_onto_ddim_grid():
     assert d.windows(s.timesteps, 1000) == [FusionWindow(i, 1) for i in range(10)]
 
 
-class Const(torch.nn.Module):
-    """A stub ε-predictor that returns a constant (so the trajectory is computable by hand)."""
-
-    def __init__(self, value):
-        super().__init__()
-        self.value = value
-        self.calls = 0
-        self.param = torch.nn.Parameter(torch.zeros(()))
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        self.calls += 1
-        return torch.full_like(x, self.value)
-
-
 def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
     s = DDIMScheduler(eta=0.0)
     s.set_timesteps(20)
@@ -114,22 +99,11 @@ def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
     assert [w.length for w in wins] == [2, 2]
     assert res.nfe == 20 + 4 and recon.calls == 20 and prior.calls == 4
     # Hand-rolled reference of the same schedule.
-    x = xT.clone()
-    starts = {w.start: w.length for w in wins}
-    i = 0
-    while i < 20:
-        if i in starts:
-            xr, xg = x.clone(), x.clone()
-            for j in range(i, i + starts[i]):
-                t = int(s.timesteps[j])
-                xr = s.step(torch.full_like(xr, 0.1), t, xr)
-                xg = s.step(torch.full_like(xg, -0.3), t, xg)
-            w = torch.sigmoid((xg - xr).pow(2).sum(-1, keepdim=True))
-            x = w * xg + (1 - w) * xr
-            i += starts[i]
-        else:
-            x = s.step(torch.full_like(x, 0.1), int(s.timesteps[i]), x)
-            i += 1
+    def fuse(xg, xr):
+        w = torch.sigmoid((xg - xr).pow(2).sum(-1, keepdim=True))
+        return w * xg + (1 - w) * xr
+
+    x = hand_rolled(s, xT.clone(), wins, 0.1, -0.3, fuse)
     torch.testing.assert_close(res.points, x)
     without = sample(recon, s, None, 16, x_T=xT)
     assert without.nfe == 20 and not torch.allclose(without.points, res.points)

@@ -128,16 +128,21 @@ PRIOR_REFUSED = (r"error: (\S+step-\d+\.pt) samples 128 points but \S+100pct/rec
                  r"pass --no-dws")
 
 
+def _sampling_argv(command: str, run: Path, out: Path) -> list[str]:
+    """``pdm sample`` (set ``x`` of 100pct) or ``pdm reconstruct`` of one of the run's renders (to ``out``)."""
+    render = sorted((run.parent / "r2n2").rglob("00.png"))[0]
+    return {"sample": ["sample", "--run", str(run), "--split", "100pct", "--name", "x"],
+            "reconstruct": ["reconstruct", str(render), "--run", str(run), "--split", "100pct",
+                            "--out", str(out)]}[command]
+
+
 @pytest.mark.parametrize("command", ["sample", "reconstruct"])
 def test_both_clis_refuse_a_mismatched_prior_with_one_line_exit_2(trained_run, tmp_path, capsys, command):
     from pdmcli.cli import run_cli
 
     bad = _mismatched_prior(trained_run)
-    render = sorted((trained_run.parent / "r2n2").rglob("00.png"))[0]
     out = tmp_path / "out" / "r.ply"
-    argv = {"sample": ["sample", "--run", str(trained_run), "--split", "100pct", "--name", "x"],
-            "reconstruct": ["reconstruct", str(render), "--run", str(trained_run), "--split", "100pct",
-                            "--out", str(out)]}[command]
+    argv = _sampling_argv(command, trained_run, out)
     capsys.readouterr()
     code = run_cli(argv)
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
@@ -160,11 +165,8 @@ def test_a_run_with_the_old_shared_prior_gets_one_line_naming_the_split_prior_to
 
     rd = RunDir(trained_run)
     shutil.move(rd.prior("100pct").path, rd.shared_prior.path)
-    render = sorted((trained_run.parent / "r2n2").rglob("00.png"))[0]
     out = tmp_path / "out" / "r.ply"
-    argv = {"sample": ["sample", "--run", str(trained_run), "--split", "100pct", "--name", "x"],
-            "reconstruct": ["reconstruct", str(render), "--run", str(trained_run), "--split", "100pct",
-                            "--out", str(out)]}[command]
+    argv = _sampling_argv(command, trained_run, out)
     capsys.readouterr()
     assert run_cli(argv) == 2
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
