@@ -112,10 +112,14 @@ def test_reference_preset_is_the_paper_s_56_34_m(reference_model):
 
 def test_the_default_and_the_flip_alone_count_what_fidelity_md_says():
     """docs/fidelity.md's figures: the default 63.36 M, the reference's flip alone 52.74 M (its adaLN and LGA
-    are pdm's there), each block's difference from the reference's 2.23 M."""
+    are pdm's there), the paper preset 63.95 M, each block's difference from the reference's 2.23 M."""
     default = _model()
     assert round(count_parameters(default) / 1e6, 2) == 63.36
     assert round(count_parameters(_model(overrides=["model.reverse=reference"])) / 1e6, 2) == 52.74
+    # configs/paper.yaml: eta with its own projections on the channel-flipped H, tau fed the 387 image channels
+    paper = _model("paper")
+    assert (paper.cfg.reverse, paper.cfg.hfinet_point_input) == ("channel-input", "all")
+    assert count_parameters(paper) - count_parameters(default) == 387 * 1536 == 594_432
     per_block = sum(reference_count(g) for g in PER_BLOCK) // 12
     assert per_block == 2_229_888
     assert sum(p.numel() for p in default.blocks[0].parameters()) == 2_814_336
