@@ -76,7 +76,8 @@ def subset_statistics(data_dir: Path, subset: str) -> dict[str, dict[str, float]
                 out.append(np.asarray(z["points"], np.float64) * float(z["norm_scale"]) + np.asarray(z["norm_mean"]))
         return out
 
-    split, part = PointCloudDataset(Path(data_dir), "train", "100pct"), PointCloudDataset(Path(data_dir), "train", subset)
+    split = PointCloudDataset(Path(data_dir), "train", "100pct")
+    part = PointCloudDataset(Path(data_dir), "train", subset)
     res = {}
     for cat in split.categories:
         a, b = np.concatenate(clouds(split, cat)), clouds(part, cat)

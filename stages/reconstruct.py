@@ -87,7 +87,8 @@ class ReconstructCommand:
                         batch_size: Annotated[Optional[int], typer.Option(
                             "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
                         )] = None,
-                        dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Use RUN/<split>/prior (DWS).")] = True,
+                        dws: Annotated[bool, typer.Option(
+                            "--dws/--no-dws", help="Use RUN/<split>/prior (DWS).")] = True,
                         category: Annotated[Optional[str], typer.Option(
                             "--category", help="Object category (for a model trained with categories).")] = None,
                         segment: Annotated[bool, typer.Option(

@@ -44,7 +44,8 @@ def test_export_then_install_gives_the_trained_model(tmp_path):
     for (k, v), (k2, v2) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)
     # Installed where pdm train keeps its checkpoints, so pdm sample finds it.
-    assert demo_weights.destination(run, "prior-10pct", 7) == run / "10pct" / "prior" / "checkpoints" / "step-00000007.pt"
+    prior = run / "10pct" / "prior" / "checkpoints" / "step-00000007.pt"
+    assert demo_weights.destination(run, "prior-10pct", 7) == prior
     names = [demo_weights.model_name(*demo_weights.model_split(n)) for n in demo_weights.MODELS]
     assert names == list(demo_weights.MODELS)
     assert demo_weights.destination(run, "10pct", 7) == run / "10pct" / "recon" / "checkpoints" / "step-00000007.pt"

@@ -9,7 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-#: The reference code's DWS milestones (training timesteps at which a fusion window starts).
+#: The milestones of the reference code's fusion script (BDM's blending): training timesteps at which a fusion
+#: window starts; DWS's reference schedule and BDM use them.
 REFERENCE_MILESTONES = [936, 872, 128, 64, 32]
 
 

@@ -211,7 +211,8 @@ def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
     module doc) and the models' parameter counts.
 
     Read from the index: per object ``seconds``, ``nfe``, ``steps``, ``sampler``; at the top level (when the
-    sampling stage records them) ``fusion`` (or the older ``dws``), ``batch_size``, ``peak_memory_bytes``, ``memory_kind``, ``device``.
+    sampling stage records them) ``fusion`` (or the older ``dws``), ``batch_size``, ``peak_memory_bytes``,
+    ``memory_kind``, ``device``.
 
     The first timed sample is dropped when there are several, since it includes one-time warm-up (kernel
     selection, allocator growth) that a per-sample figure should not carry.

@@ -1,12 +1,13 @@
 """Conditioning: the :class:`Condition` a caller passes to the model, and the per-point input built from it.
 
 Per-point input X_f (B, N, 3 + F) = [xyz, projected image channels], the image channels being, in order:
-RGB (3; ImageNet-normalised, or ``rgb_norm: pc2`` (x - 0.5) / 0.5 as PC^2 and the reference), encoder features (C, none for ``encoder: none``), the mask (1, ``use_mask``) and
-the mask's distance transform (1, ``use_distance_transform``: Euclidean distance in pixels from each pixel to
-the nearest foreground pixel, divided by max(H, W); 0 on the object). They are stacked into one image and
-projected with :func:`pdmcli.geometry.projection.project_features` (PC^2's visible-point rule: hidden,
-off-image and behind-camera points get zeros; ``feature_sampling`` picks its mode, ``bilinear`` or the
-reference's ``zbuffer``). The prior (``conditioning: none``) uses xyz only.
+RGB (3; ImageNet-normalised, or ``rgb_norm: pc2`` (x - 0.5) / 0.5 as PC^2 and the reference), encoder features
+(C, none for ``encoder: none``), the mask (1, ``use_mask``) and the mask's distance transform (1,
+``use_distance_transform``: Euclidean distance in pixels from each pixel to the nearest foreground pixel,
+divided by max(H, W); 0 on the object). They are stacked into one image and projected with
+:func:`pdmcli.geometry.projection.project_features` (PC^2's visible-point rule: hidden, off-image and
+behind-camera points get zeros; ``feature_sampling`` picks its mode, ``bilinear`` or the reference's
+``zbuffer``). The prior (``conditioning: none``) uses xyz only.
 """
 
 from __future__ import annotations

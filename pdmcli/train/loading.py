@@ -90,7 +90,8 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
 
     ``recon_source``: a checkpoint file or a training folder (``RUN/<split>/recon``). ``prior_source``: the
     prior's training folder (``RUN/<split>/prior``, :func:`split_prior`), or None for no DWS; a folder without
-    a checkpoint means "no prior trained" (prior None), not an error. ``missing_fix``: when given, a ``recon_source`` holding no checkpoint
+    a checkpoint means "no prior trained" (prior None), not an error. ``missing_fix``: when given, a
+    ``recon_source`` holding no checkpoint
     (absent, or a folder without one) is refused as "no trained model in SOURCE; <missing_fix>"; otherwise
     :func:`load_trained`'s own message stands (e.g. for a ``--checkpoint FILE`` the user typed).
 

@@ -25,9 +25,10 @@ TINY = ["device=cpu", "model.preset=custom", "model.dim=32", "model.depth=2", "m
 @functools.lru_cache(maxsize=None)
 def build_trained_run() -> Path:
     """Once per test process: a preprocessed tiny synthetic R2N2 set (6 chairs: 4 train, 2 test; 512 points)
-    and a run with a 6-step reconstruction model on 100pct and a 6-step prior of 100pct. Returns ``ROOT/run``; removed at
-    exit. Shared by every test of the process: read it, or write into a :func:`copy_trained_run` copy (the
-    ``trained_run`` fixture of ``conftest.py``); ``trained_run_source`` fails the session if it changed."""
+    and a run with a 6-step reconstruction model on 100pct and a 6-step prior of 100pct. Returns ``ROOT/run``;
+    removed at exit. Shared by every test of the process: read it, or write into a :func:`copy_trained_run`
+    copy (the ``trained_run`` fixture of ``conftest.py``); ``trained_run_source`` fails the session if it
+    changed."""
     from pdmcli.data.config import DataConfig
     from pdmcli.data.preprocess import preprocess
     from pdmcli.data.synth import synthesize

@@ -22,7 +22,8 @@ def _cloud(category: str, rng: np.random.Generator, n: int = 2048) -> np.ndarray
 
 
 def make_run(root: Path, n_test: int = 3) -> Path:
-    """A tiny run: RUN/data, RUN/10pct/samples (GT + noise), training metrics.jsonl for the recon model and prior of 10pct."""
+    """A tiny run: RUN/data, RUN/10pct/samples (GT + noise), training metrics.jsonl for the recon model and
+    prior of 10pct."""
     from pdmcli.geometry.pointcloud import write_ply
 
     rng = np.random.default_rng(0)
