@@ -290,3 +290,25 @@ def test_fusion_bench_report_pairs_each_fusion_with_direct_by_seed():
     assert "| Direct Sampling | 0.245 ± 0.005 | 91.00 ± 1.00 | 90.00, 92.00 | – |" in md
     assert "| BDM sampling | 0.255 ± 0.005 | 91.00 ± 2.00 | 89.00, 93.00 | 1 / 1 of 2 |" in md
     assert "| Our Sampling (DWS) | 0.255 ± 0.005 | 89.50 ± 1.50 | 88.00, 91.00 | 2 / 2 of 2 |" in md
+
+
+def test_every_ledger_entry_is_keyed_as_today_s_code_keys_its_job(tmp_path):
+    """The replication ledger in the repository stays valid: the key today's code computes for each of the 18
+    jobs of configs/experiments/replication.yaml (the preset frozen now, each job's prior by its split) is the
+    key its entry was written under, so no finished job is silently stale."""
+    import json
+
+    from pdmcli.atomic import write_text
+    from pdmcli.config import dump_config, find_config_file, resolve_config
+
+    root = Path(__file__).resolve().parents[1]
+    exp = replicate.load_experiment(root / "configs" / "experiments" / "replication.yaml", False)
+    frozen = tmp_path / "preset.yaml"
+    write_text(frozen, dump_config(resolve_config([find_config_file(exp["preset"])])))
+    jobs = replicate.plan_jobs(exp)
+    keys = replicate.job_keys(exp, jobs, frozen, root=None, dataset="r2n2", common_set=["device=cpu"], sample_set=[])
+    ledger = root / "docs" / "replication" / "ledger"
+    stored = {j.name: json.loads((ledger / f"{j.name}.json").read_text())["key"] for j in jobs}
+    assert len(jobs) == 18 and stored == keys
+    assert all(json.loads((ledger / f"{j.name}.json").read_text())["prior"]["source"].endswith(f"prior-{j.split}")
+               for j in jobs if j.split == "10pct")
