@@ -115,7 +115,7 @@ class ReconstructCommand:
                             "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
                         )] = None,
                         dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Fuse the split's prior, "
-                                                          "RUN/<split>/prior (DWS).")] = True,
+                                                          "RUN/<split>/prior (DWS or sample.fusion).")] = True,
                         category: Annotated[Optional[str], typer.Option(
                             "--category", help="The object's category, for a model trained with categories "
                                                "(the demo's: chair, airplane, car); batch mode: the default of "

@@ -1,5 +1,6 @@
-"""``pdm sample``: one point cloud per test object with the split's trained model (DWS with the split's prior
-when ``RUN/<split>/prior/`` holds a checkpoint and ``sample.dws`` is on).
+"""``pdm sample``: one point cloud per test object with the split's trained model, with the split's prior fused
+in when ``RUN/<split>/prior/`` holds a checkpoint: ``sample.fusion`` (``--fusion``) ``dws`` (the default),
+``bdm`` (BDM's blending) or ``none`` (``--no-dws``: direct sampling); :mod:`pdmcli.diffusion.fusion`.
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
 clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
@@ -7,9 +8,9 @@ noise comes from its own generator seeded with (sample.seed, uid), so results do
 or on which objects were already done. Resumable: objects listed in index.json with their file present are
 skipped; index.json is rewritten atomically after every batch.
 
-``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``, ``ddim50``,
-the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds a set beside the others
-instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
+``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
+``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds
+a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from pdmcli.stage import ConfigOption, ForceOption, RunOption, SetOption, SplitO
 
 class SampleStage:
     name = "sample"
-    help = "Sample a point cloud for every test object with the trained model (DWS when a prior exists)."
+    help = ("Sample a point cloud for every test object with the trained model (the split's prior fused in by "
+            "DWS, or BDM / none, when one exists).")
     example = "pdm sample --run runs/demo/run --split 10pct --sampler ddim --steps 50"
     config_sections = ("sample",)
     reads = ("data/", "<split>/recon/", "<split>/prior/")
@@ -39,9 +41,11 @@ class SampleStage:
                        "--sampler", help="ddpm (the reference, 1000 steps) or ddim.")] = None,
                    steps: Annotated[Optional[int], typer.Option(
                        "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
+                   fusion: Annotated[Optional[str], typer.Option(
+                       "--fusion", help="How the split's prior (RUN/<split>/prior) is fused in: dws, bdm or none "
+                                        "(sample.fusion).")] = None,
                    dws: Annotated[Optional[bool], typer.Option(
-                       "--dws/--no-dws",
-                       help="Fuse the split's prior's trajectory (DWS) when RUN/<split>/prior exists.")] = None,
+                       "--dws/--no-dws", help="Shorthands for --fusion dws / --fusion none.")] = None,
                    condition: Annotated[str, typer.Option(
                        "--condition", help="image (each object's photo), swapped (each object from the next "
                                            "test object's photo of its category) or none (no photo: the "
@@ -58,6 +62,7 @@ class SampleStage:
                                       "settings, e.g. ddim50-dws).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.data.splits import parse_fraction
+            from pdmcli.errors import UserError
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
@@ -66,17 +71,17 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             overrides = list(set_ or [])
+            if fusion is not None and dws is not None:
+                raise UserError("--fusion and --dws/--no-dws say the same thing; give one of them")
+            if dws is not None:
+                fusion = "dws" if dws else "none"
             if condition not in ("image", "swapped", "none"):
-                from pdmcli.errors import UserError
-
                 raise UserError(f"--condition {condition!r} is not one of image, swapped, none; e.g. "
                                 "--condition swapped")
-            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("condition", condition),
-                               ("guidance", guidance)):
+            for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("fusion", fusion),
+                               ("condition", condition), ("guidance", guidance)):
                 if value is not None:
                     overrides.append(f"sample.{key}={value}")
-            if dws is not None:
-                overrides.append(f"sample.dws={'true' if dws else 'false'}")
             name = _set_name(run, split, name, config, overrides)
             rd = RunDir(run)
             res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
@@ -92,7 +97,7 @@ class SampleStage:
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate, swap_photos, with_photo_of
-        from pdmcli.diffusion.dws import DWS
+        from pdmcli.diffusion.fusion import fusion_plan
         from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import derive_seed, generator_for
         from pdmcli.errors import UserError
@@ -111,7 +116,7 @@ class SampleStage:
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
         alone = sc.condition == "none"     # the "prior only" reference: no photo at all
-        prior_dir = split_prior(ctx.run, split) if (sc.dws or alone) else None
+        prior_dir = split_prior(ctx.run, split) if (sc.fusion != "none" or alone) else None
         recon, prior = load_for_sampling(ctx.run.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
                                          missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
         if alone and prior is None and recon.image_drop <= 0:
@@ -121,10 +126,12 @@ class SampleStage:
         if sc.guidance != 1.0 and recon.image_drop <= 0:
             ctx.ui.warn(f"{recon.path} was trained without train.image_drop: image guidance {sc.guidance:g} uses a "
                         "withheld-image branch it never learned")
-        if sc.dws and prior is None and not alone:
-            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without DWS")
+        if sc.fusion != "none" and prior is None and not alone:
+            ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without "
+                        f"{sc.fusion.upper()}")
         scheduler = scheduler_for(recon.diffusion, sc)
-        dws = DWS.from_config(sc) if prior is not None and not alone else None
+        plan = fusion_plan(sc) if prior is not None and not alone else None
+        fusion = sc.fusion if plan is not None else "none"
         steps = len(scheduler.timesteps)
 
         dataset = PointCloudDataset(ctx.run.data.path, "test")
@@ -150,7 +157,8 @@ class SampleStage:
         photo_of = swap_photos([r["category"] for r in dataset.rows]) if sc.condition == "swapped" \
             else list(range(len(dataset)))
         header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps,
-                  "dws": dws is not None, "dws_schedule": sc.dws_schedule if dws is not None else None,
+                  "fusion": fusion, "dws": fusion == "dws",
+                  "dws_schedule": sc.dws_schedule if fusion == "dws" else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
                   "condition": sc.condition, "guidance": sc.guidance}
@@ -183,16 +191,18 @@ class SampleStage:
                 t0 = time.perf_counter()
                 with track_peak_memory(device) as mem:
                     if alone and prior is not None:
-                        res = sample(prior.model, scheduler, pcond, prior.arch.num_points, generator=gens)
+                        res = sample(prior.model, scheduler, pcond, prior.arch.num_points, generator=gens,
+                                     center_noise=sc.center_noise)
                     elif alone:   # the model with the image withheld
                         res = sample(recon.model, scheduler,
                                      cond._replace(keep_image=torch.zeros(len(chunk), dtype=torch.bool,
                                                                           device=device)),
-                                     recon.arch.num_points, generator=gens)
+                                     recon.arch.num_points, generator=gens, center_noise=sc.center_noise)
                     else:
                         res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                                     prior=prior.model if dws is not None else None, prior_cond=pcond, dws=dws,
-                                     generator=gens, guidance=sc.guidance)
+                                     prior=prior.model if plan is not None else None, prior_cond=pcond,
+                                     fusion=plan, generator=gens, center_noise=sc.center_noise,
+                                     guidance=sc.guidance)
                 per = (time.perf_counter() - t0) / len(chunk)
                 if mem.bytes is not None:
                     header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))
@@ -209,7 +219,7 @@ class SampleStage:
         if not todo:
             write_index()
         return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
-                "dws": dws is not None, "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+                "fusion": fusion, "dws": fusion == "dws", "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
@@ -231,7 +241,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
     has_prior = bool(list_checkpoints(rd.prior(split).checkpoints))
-    return default_name(cfg.sample, cfg.diffusion.num_train_steps, bool(cfg.sample.dws) and has_prior)
+    return default_name(cfg.sample, cfg.diffusion.num_train_steps, has_prior)
 
 
 STAGE = SampleStage()

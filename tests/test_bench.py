@@ -220,8 +220,11 @@ def test_ledger_key_survives_added_switches_but_not_changed_numbers():
            "train": {k: v for k, v in now["train"].items() if k not in ("compile", "feature_cache_mb")}}
     old["model"]["encoder_name"] = "vit_small_patch16_224_msn"      # a former default, unused without a ViT
     old["train"]["num_workers"] = 0
+    # sample.fusion was sample.dws (true: DWS); sample.center_noise did not exist (false: not centred).
+    old["sample"] = {**{k: v for k, v in now["sample"].items() if k not in ("fusion", "center_noise")}, "dws": True}
     assert canonical_config(old) == canonical_config(now)
-    for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8)):
+    for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8),
+                        ("sample.fusion", "bdm"), ("sample.fusion", "none"), ("sample.center_noise", True)):
         section, key = path.split(".")
         changed = {**now, section: {**now[section], key: value}}
         assert canonical_config(changed) != canonical_config(now), path
@@ -252,3 +255,60 @@ def test_cpu_step_bench_alternatives_compute_the_same():
     for (_, bn_c), (_, bn_l) in zip(conv_layers, lin_layers):
         torch.testing.assert_close(bn_l.running_mean, bn_c.running_mean)
         torch.testing.assert_close(bn_l.running_var, bn_c.running_var)
+
+
+def test_fidelity_bench_recovers_the_reference_s_camera_translation():
+    """bench/fidelity.py rebuilds the reference's T' = R m / s + T from pdm's exact fold (R s, R m + T): equal
+    to the exact one at m = 0, off by R m (1 / s - 1) otherwise."""
+    import torch
+
+    import fidelity
+
+    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
+
+    raw = camera_from_r2n2(40.0, 25.0, 0.8, image_size=64)
+    R0, T0 = raw.R[0].double(), raw.T[0].double()
+    mean, scale = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64), 0.16
+    exact = Camera(R0[None], T0[None], raw.K.double(), (64, 64)).fold_normalization(mean, scale)
+    got = fidelity.reference_translation(exact.R[0], exact.T[0], mean, scale)
+    torch.testing.assert_close(got, R0 @ mean / scale + T0)                  # the reference's formula
+    zero = Camera(R0[None], T0[None], raw.K.double(), (64, 64)).fold_normalization(torch.zeros(3), scale)
+    torch.testing.assert_close(fidelity.reference_translation(zero.R[0], zero.T[0], torch.zeros(3,
+                                                                 dtype=torch.float64), scale), zero.T[0])
+
+
+def test_fusion_bench_report_pairs_each_fusion_with_direct_by_seed():
+    import fusion
+
+    def m(cd, f1):
+        return {"cd": cd, "f1": f1}
+
+    scores = {"10pct": {"none": {0: m(90.0, 0.25), 1: m(92.0, 0.24)},
+                        "bdm": {0: m(89.0, 0.25), 1: m(93.0, 0.26)},
+                        "dws": {0: m(88.0, 0.26), 1: m(91.0, 0.25)}}}
+    md = fusion.report(scores)
+    assert "| Direct Sampling | 0.245 ± 0.005 | 91.00 ± 1.00 | 90.00, 92.00 | – |" in md
+    assert "| BDM sampling | 0.255 ± 0.005 | 91.00 ± 2.00 | 89.00, 93.00 | 1 / 1 of 2 |" in md
+    assert "| Our Sampling (DWS) | 0.255 ± 0.005 | 89.50 ± 1.50 | 88.00, 91.00 | 2 / 2 of 2 |" in md
+
+
+def test_every_ledger_entry_is_keyed_as_today_s_code_keys_its_job(tmp_path):
+    """The replication ledger in the repository stays valid: the key today's code computes for each of the 18
+    jobs of configs/experiments/replication.yaml (the preset frozen now, each job's prior by its split) is the
+    key its entry was written under, so no finished job is silently stale."""
+    import json
+
+    from pdmcli.atomic import write_text
+    from pdmcli.config import dump_config, find_config_file, resolve_config
+
+    root = Path(__file__).resolve().parents[1]
+    exp = replicate.load_experiment(root / "configs" / "experiments" / "replication.yaml", False)
+    frozen = tmp_path / "preset.yaml"
+    write_text(frozen, dump_config(resolve_config([find_config_file(exp["preset"])])))
+    jobs = replicate.plan_jobs(exp)
+    keys = replicate.job_keys(exp, jobs, frozen, root=None, dataset="r2n2", common_set=["device=cpu"], sample_set=[])
+    ledger = root / "docs" / "replication" / "ledger"
+    stored = {j.name: json.loads((ledger / f"{j.name}.json").read_text())["key"] for j in jobs}
+    assert len(jobs) == 18 and stored == keys
+    assert all(json.loads((ledger / f"{j.name}.json").read_text())["prior"]["source"].endswith(f"prior-{j.split}")
+               for j in jobs if j.split == "10pct")

@@ -12,6 +12,8 @@ from pdmcli.diffusion.dws import DWS, FusionWindow, dws_fuse, dws_weights, dws_w
 from pdmcli.diffusion.sampling import sample
 from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler
 
+from builders.fusion_loop import Const, hand_rolled
+
 
 def test_weights_hand_values():
     x_r = torch.zeros(1, 3, 3)
@@ -46,13 +48,17 @@ def test_fuse_hand_values_and_invariants():
         dws_weights(a, b[:, :10], 1.0)
 
 
-def test_reference_windows_on_full_ddpm_grid():
+def test_reference_windows_on_full_ddpm_grid_are_bdm_s_windows():
+    """BDM's fusion script (which the reference calls) runs milestone m's window over the scheduler's
+    timesteps[1000 - m : 1000 - m + 16] of the grid 999..0, i.e. the timesteps m - 1 down to m - 16."""
     s = DDPMScheduler()
     s.set_timesteps(1000)
     wins = DWS.reference().windows(s.timesteps, 1000)
-    assert wins == [FusionWindow(63, 16), FusionWindow(127, 16), FusionWindow(871, 16), FusionWindow(935, 16),
-                    FusionWindow(967, 16)]
-    assert [int(s.timesteps[w.start]) for w in wins] == [936, 872, 128, 64, 32]
+    assert wins == [FusionWindow(64, 16), FusionWindow(128, 16), FusionWindow(872, 16), FusionWindow(936, 16),
+                    FusionWindow(968, 16)]
+    grid = [int(t) for t in s.timesteps]
+    for w, m in zip(wins, (936, 872, 128, 64, 32)):
+        assert grid[w.start:w.start + w.length] == grid[1000 - m:1000 - m + 16] == list(range(m - 1, m - 17, -1))
     assert DWS.reference().prior_steps(s.timesteps, 1000) == 80
 
 
@@ -69,34 +75,17 @@ def test_windows_mapped_onto_ddim_grid():
     s.set_timesteps(50)                    # trailing: 999, 979, ..., 19 (stride 20)
     wins = DWS.reference().windows(s.timesteps, 1000)
     # 16 training steps -> round(16 * 50 / 1000) = 1 grid step; each milestone starts at the first grid
-    # timestep <= it: 936 -> 919 (index 4), 872 -> 859 (7), 128 -> 119 (44), 64 -> 59 (47), 32 -> 19 (49).
+    # timestep below it: 936 -> 919 (index 4), 872 -> 859 (7), 128 -> 119 (44), 64 -> 59 (47), 32 -> 19 (49).
     assert wins == [FusionWindow(4, 1), FusionWindow(7, 1), FusionWindow(44, 1), FusionWindow(47, 1),
                     FusionWindow(49, 1)]
     # Overlapping windows are pushed back, windows past the grid are dropped.
-    custom = DWS("reference", (999, 990, 5), 100, 32, 1.0)
-    s.set_timesteps(10)                    # 999, 899, ..., 99 ; window = 1 grid step
+    custom = DWS("reference", (1000, 990, 5), 100, 32, 1.0)
+    s.set_timesteps(10)                    # 999, 899, ..., 99 ; window = 1 grid step; 990 -> 899
     assert custom.windows(s.timesteps, 1000) == [FusionWindow(0, 1), FusionWindow(1, 1)]
     cfg = SampleConfig(dws_schedule="paper", dws_every=100, dws_delta=2.0)
     d = DWS.from_config(cfg)
     assert d.schedule == "paper" and d.delta == 2.0
     assert d.windows(s.timesteps, 1000) == [FusionWindow(i, 1) for i in range(10)]
-
-
-class Const(torch.nn.Module):
-    """A stub ε-predictor that returns a constant (so the trajectory is computable by hand)."""
-
-    def __init__(self, value):
-        super().__init__()
-        self.value = value
-        self.calls = 0
-        self.param = torch.nn.Parameter(torch.zeros(()))
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        self.calls += 1
-        return torch.full_like(x, self.value)
 
 
 def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
@@ -110,22 +99,11 @@ def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
     assert [w.length for w in wins] == [2, 2]
     assert res.nfe == 20 + 4 and recon.calls == 20 and prior.calls == 4
     # Hand-rolled reference of the same schedule.
-    x = xT.clone()
-    starts = {w.start: w.length for w in wins}
-    i = 0
-    while i < 20:
-        if i in starts:
-            xr, xg = x.clone(), x.clone()
-            for j in range(i, i + starts[i]):
-                t = int(s.timesteps[j])
-                xr = s.step(torch.full_like(xr, 0.1), t, xr)
-                xg = s.step(torch.full_like(xg, -0.3), t, xg)
-            w = torch.sigmoid((xg - xr).pow(2).sum(-1, keepdim=True))
-            x = w * xg + (1 - w) * xr
-            i += starts[i]
-        else:
-            x = s.step(torch.full_like(x, 0.1), int(s.timesteps[i]), x)
-            i += 1
+    def fuse(xg, xr):
+        w = torch.sigmoid((xg - xr).pow(2).sum(-1, keepdim=True))
+        return w * xg + (1 - w) * xr
+
+    x = hand_rolled(s, xT.clone(), wins, 0.1, -0.3, fuse)
     torch.testing.assert_close(res.points, x)
     without = sample(recon, s, None, 16, x_T=xT)
     assert without.nfe == 20 and not torch.allclose(without.points, res.points)

@@ -209,6 +209,8 @@ def _fingerprint(cfg: DataConfig, root: Path) -> str:
     if cfg.up_axis != "+y":  # a new key enters only when set, so the folders made before it keep their fingerprint
         keys = keys + ("up_axis",)
     payload = {k: getattr(cfg, k) for k in keys}
+    if cfg.gt_replacement:          # a key added later: absent at its old behaviour, so old folders are kept
+        payload["gt_replacement"] = True
     payload["root"] = str(root.resolve())
     payload["format"] = FORMAT_VERSION
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
