@@ -129,7 +129,10 @@ RENAMED_KEYS: dict[str, tuple[str, dict[Any, Any]]] = {
 #: Keys outside ``model:`` added since runs were first written, with the value that keeps the behaviour before
 #: them (their default). Model switches: :data:`pdmcli.models.config.INTRODUCED_SWITCHES`.
 INTRODUCED_KEYS: dict[str, Any] = {"sample.center_noise": False, "data.gt_replacement": False,
-                                   "train.no_decay": "kind"}
+                                   "train.no_decay": "kind", "sample.guidance": 1.0, "sample.condition": "image",
+                                   "train.image_drop": 0.0, "train.category_drop": 0.0, "eval.instance": True,
+                                   "eval.instance_max_objects": 50, "demo.test_per_category": 0,
+                                   "data.up_axis": "+y"}
 
 
 def migrate_keys(layer: dict, where: str = "config") -> dict:

@@ -232,6 +232,7 @@ INTRODUCED_SWITCHES: dict[str, Any] = {
     "lga_form": "paper", "lga_placement": "every", "adaln_outputs": 3, "block_init": "zero",
     "norm_affine": False, "ddsm_residual": True, "hfinet_norm": "per-level", "point_conv_bias": False,
     "feature_sampling": "bilinear", "rgb_norm": "imagenet",
+    "recon_categories": True,     # the reconstruction model embedded the category whenever num_categories > 0
 }
 
 
