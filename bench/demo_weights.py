@@ -127,7 +127,7 @@ def train_all(args, cfg, data: Path, run: Path, commands: dict[str, list[str]]) 
     d = cfg.demo
     t0 = time.time()
     pdm(["synth", data, "--format", "r2n2", "--categories", ",".join(d.categories), "--per-category",
-         d.per_category, "--views", d.views, "--seed", cfg.seed])
+         d.per_category, "--test-per-category", d.test_per_category, "--views", d.views, "--seed", cfg.seed])
     pdm(["preprocess", "--run", run, "--config", "demo", "--dataset", "r2n2", "--root", data])
     run_trainings(commands, args.jobs, run)
     print(f"trainings done in {time.time() - t0:.0f} s")

@@ -23,8 +23,12 @@ model:
   d_state: 8
   encoder: none
   use_mask: true
-  num_categories: 3     # recon and prior get a learned category embedding (CD 103 vs 140 at 1200 steps)
+  num_categories: 3     # the prior's category embedding (pdm sample --no-dws / the prior-only row)
+  recon_categories: false   # the reconstruction sees no label: with it, it returned one shape per category
+  image_embedding: true     # a global embedding of the photo beside the projected pixels (instance ladder:
+                            # identification 30 % vs 22 % without it, 3000 steps, 200 objects per category)
 train:
+  image_drop: 0.1         # 10 % of steps without the photo: the unconditional branch of sample.guidance
   lr: 0.002
   warmup_steps: 50
   batch_size: 8
@@ -46,7 +50,8 @@ viz:
   n_objects: 6
   turntables: 2
 demo:
-  per_category: 30
+  per_category: 220       # 200 training objects per category (10pct: 20), 20 test objects
+  test_per_category: 20
   views: 1
   recon_steps: [300, 1300]   # 10pct, 100pct (pdm demo --train; 3.6 it/s with one thread)
   prior_steps: 270

@@ -194,13 +194,16 @@ def test_conv_bias_enters_the_factored_first_layer():
 
 def test_pc2_rgb_normalisation():
     from pdmcli.models.conditioning import Condition, conditioning_image
-    from pdmcli.models.encoders import imagenet_normalize
+    from pdmcli.models.encoders import ImageNetNormalize
 
     images = torch.rand(1, 3, 8, 8, generator=_gen(1))
     cond = Condition(images=images, camera=object())
     pc2 = conditioning_image(ModelConfig(rgb_norm="pc2", encoder="none"), cond, None)
     torch.testing.assert_close(pc2, images * 2 - 1)
-    torch.testing.assert_close(conditioning_image(ModelConfig(encoder="none"), cond, None), imagenet_normalize(images))
+    torch.testing.assert_close(conditioning_image(ModelConfig(encoder="none"), cond, None),
+                               ImageNetNormalize()(images))
+    mean, std = torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225])   # by hand
+    torch.testing.assert_close(ImageNetNormalize()(images), (images - mean[:, None, None]) / std[:, None, None])
 
 
 def test_weight_decay_by_name_decays_norms_a_log_and_d():

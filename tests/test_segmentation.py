@@ -13,7 +13,10 @@ from pdmcli.segmentation import _largest_component_filled, mask_png_bytes, segme
 
 # Five synthetic objects (category, seed): one of each category, on the room-like photo background of the
 # synthetic Pix3D writer (gradient wall with wallpaper stripes, panels, a tiled or boarded floor, sensor noise).
-CASES = [("chair", 0), ("table", 1), ("sofa", 2), ("airplane", 3), ("car", 4)]
+CASES = [("chair", 0), ("table", 1), ("sofa", 2), ("airplane", 5), ("car", 4)]
+# A known failure of border mode (pinned below): a small light airplane (4 % of the photo) beside a wall panel
+# that does not touch the border; GrabCut's border model takes the panel for the object, a box fixes it.
+PANEL_CASE = ("airplane", 3)
 # Measured (OpenCV 5.1, 128 px): IoU with the border model 1.000 / 0.825 / 0.763 / 0.804 / 0.997 (mean 0.878),
 # with a box 4 px around the silhouette 1.000 / 0.825 / 0.996 / 0.804 / 0.998 (mean 0.925); the box itself as
 # the mask scores 0.40 / 0.31 / 0.46 / 0.26 / 0.62. Over 30 such photos (6 seeds x 5 categories) the border
@@ -58,6 +61,15 @@ def _one_line(err: pytest.ExceptionInfo) -> str:
 @pytest.fixture(scope="module")
 def photos():
     return [_photo(c, s) for c, s in CASES]
+
+
+def test_border_mode_takes_an_inner_wall_panel_for_the_object_and_a_box_fixes_it():
+    img, gt = _photo(*PANEL_CASE)
+    border = segment_object(img, None).mask
+    boxed = segment_object(img, _box(gt)).mask
+    panel = border & ~gt                                  # what border mode adds: the panel, not the object
+    assert _iou(border, gt) < 0.6 and panel.sum() > gt.sum() * 0.5
+    assert _iou(boxed, gt) >= 0.9
 
 
 @pytest.mark.parametrize("mode", ["border", "bbox"])
