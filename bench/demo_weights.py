@@ -237,8 +237,9 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         stages = read_json(run / "manifest.json").get("stages", {})
         config_hash.update({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)})
     d = cfg.demo
+    n_test = d.test_per_category if d.test_per_category and d.test_per_category < d.per_category else None
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
-                     "seed": cfg.seed},
+                     "seed": cfg.seed, "test_per_category": n_test},   # what pdm demo's data plan holds
             "models": models, "cpu_minutes": round(sum(m["train_cpu_minutes"] for m in models.values())),
             "code_version": git_version() if not kept else old.get("code_version", "unknown"),
             "config": "configs/demo.yaml", "run_manifest": config_hash,
@@ -252,8 +253,16 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         shutil.rmtree(check)
     pdm(["demo", "--out", check])
     summary = read_json(RunDir(check / "run").eval_summary_dir / "summary.json")
+    def instance(m: dict) -> dict | None:
+        return (m.get("instance") or {}).get("class_mean")
+
+    # Per split: the photo's set (the demo's main row) with its instance scores, and the reference sets beside
+    # it (image swapped, prior only: what a reconstruction that ignores its photo scores).
     card["scores"] = {s: {"class_mean": m["class_mean"], "per_category": m["per_category"],
-                          "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]}
+                          "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"],
+                          "instance": instance(m),
+                          "sets": {n: {"condition": r.get("condition"), "class_mean": r["class_mean"],
+                                       "instance": instance(r)} for n, r in summary["sets"][s].items()}}
                       for s, m in summary["metrics"].items()}
     write_json(ASSETS / "card.json", card)
     write_text(ASSETS / "MODEL_CARD.md", model_card_md(card, (RunDir(check / "run").eval_summary_dir
@@ -267,7 +276,10 @@ def model_card_md(card: dict, summary_md: str) -> str:
              "`pdm demo` makes; `pdm demo` uses them unless `--train` is given.", "",
              f"- code version: `{card['code_version']}`; config: `{card['config']}` (the demo preset)",
              f"- data: `pdm synth --format r2n2 --categories {','.join(card['data']['categories'])} --per-category "
-             f"{card['data']['per_category']} --views {card['data']['views']} --seed {card['data']['seed']}`, "
+             f"{card['data']['per_category']}"
+             + (f" --test-per-category {card['data']['test_per_category']}" if card['data'].get('test_per_category')
+                else "")
+             + f" --views {card['data']['views']} --seed {card['data']['seed']}`, "
              "then `pdm preprocess --config demo`",
              f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
     for name, m in card["models"].items():

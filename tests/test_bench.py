@@ -213,8 +213,8 @@ def test_ledger_key_survives_added_switches_but_not_changed_numbers():
     from pdmcli.configtools import to_dict
     from pdmcli.models.config import INTRODUCED_SWITCHES
 
-    now = to_dict(resolve_config(["demo"]))
-    assert all(now["model"][k] == v for k, v in INTRODUCED_SWITCHES.items())    # the demo pins the old behaviour
+    now = to_dict(resolve_config(["demo-labelled"]))          # the replication's preset
+    assert all(now["model"][k] == v for k, v in INTRODUCED_SWITCHES.items())    # it pins the old behaviour
     old = {**now, "model": {k: v for k, v in now["model"].items()
                             if k not in (*INTRODUCED_SWITCHES, "encoder_size", "encoder_patch_size")},
            "train": {k: v for k, v in now["train"].items() if k not in ("compile", "feature_cache_mb")}}

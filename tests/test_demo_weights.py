@@ -78,14 +78,27 @@ def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
         got = summary["metrics"][split]["class_mean"]
         assert got["cd"] == pytest.approx(want["class_mean"]["cd"], rel=0.05), split
         assert got["f1"] == pytest.approx(want["class_mean"]["f1"], rel=0.05), split
+        # Does each reconstruction follow its photo: the card's identification rate and own/other ratio.
+        inst = summary["metrics"][split]["instance"]["class_mean"]
+        assert inst["chance"] == pytest.approx(1 / 20)                  # 20 test objects per category
+        assert inst["identification"] == pytest.approx(want["instance"]["identification"], abs=0.05), split
+        assert inst["ratio"] == pytest.approx(want["instance"]["ratio"], rel=0.05), split
+        # The reference rows (image swapped, prior only) score what the card says, and worse than the photo.
+        sets = summary["sets"][split]
+        assert {r["condition"] for r in want["sets"].values()} >= {"image", "swapped", "none"}, split
+        for name, ref in want["sets"].items():
+            assert sets[name]["class_mean"]["cd"] == pytest.approx(ref["class_mean"]["cd"], rel=0.05), name
+            if ref["condition"] != "image":
+                assert sets[name]["class_mean"]["cd"] > got["cd"], (split, name)
     assert "| PDM (shipped demo weights" in (shipped_demo / "run" / "eval" / "summary.md").read_text()
 
 
 @pytest.mark.slow
 @needs_card
 def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo, tmp_path):
-    """Every test chair's, airplane's and car's render, reconstructed by the shipped 100pct model, is closer
-    (CD) to its own ground truth than to any test object of another category."""
+    """The first test chair's, airplane's and car's render, reconstructed by the shipped weights with neither
+    a category nor a split (the largest trained split, no label: the photo decides), is closer (CD) to its own
+    ground truth than to any test object of another category."""
     from pdmcli.data.dataset import PointCloudDataset
     from pdmcli.eval.metrics import score_clouds
     from pdmcli.geometry.pointcloud import read_cloud
@@ -102,7 +115,7 @@ def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo,
     assert len(renders) == 3 and all(p.is_file() for p in renders.values())
     for uid, path in renders.items():
         category, gt = gts[uid]
-        res = STAGE.reconstruct(path, run=run, split="100pct", category=category, out=tmp_path / f"{uid}.ply")
+        res = STAGE.reconstruct(path, run=shipped_demo, out=tmp_path / f"{uid}.ply")
         pred = read_cloud(res["ply"])
         own = score_clouds(pred, gt).cd
         others = [score_clouds(pred, g).cd for u, (c, g) in gts.items() if c != category]

@@ -8,9 +8,10 @@
 # per job, in the repository) and a later run does only what is missing. The ledger's tables are in
 # docs/replication/results.md; docs/results.md reads them.
 
-# The demo preset on the demo's data: the shipped demo weights' learning curve says where the model
-# passes the mean shape (about 26 CPU-minutes at 100pct).
-preset: demo
+# The demo preset of 2026-12-16 on its data (frozen as configs/demo-labelled.yaml: today's demo preset and
+# data are the instance work's): that demo's learning curve said where the model passes the mean shape
+# (about 26 CPU-minutes at 100pct).
+preset: demo-labelled
 overrides: []
 synth:
   categories: [chair, airplane, car]
@@ -18,8 +19,10 @@ synth:
   views: 1
   seed: 0
 
-# DWS's prior: the shipped demo prior (3000 steps on this very data with this preset) instead of training
-# the same prior again in every sitting; `prior: train` trains one with steps.prior.
+# DWS's prior: the demo prior shipped until 2026-12-20 (3000 steps on this very data with this preset) instead
+# of training the same prior again in every sitting; today's shipped priors were trained on other data, so
+# bench/replicate.py refuses `shipped` for this experiment now: a new sitting needs `prior: train`, which trains
+# one with steps.prior (and keys its jobs afresh).
 prior: shipped
 steps:
   recon: {100pct: 6000, 10pct: 3000}   # the shipped demo weights' 100pct model: CD 66.8 at ~7000 steps
