@@ -1,8 +1,9 @@
-# pdm demo --out runs/demo   (make demo runs exactly this: the shipped demo weights, about 1-2 minutes)
+# pdm demo --out runs/demo   (make demo runs exactly this: the shipped demo weights)
 # pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on 2 CPU cores)
-# The demo preset: a 4-block, 64-wide PDM on 512 points, pixel + mask conditioning and a learned category
-# embedding, a wide HFINet, DDIM-100 (eta 1) sampling with DWS. The shipped weights (pdmcli/assets/demo/) were
-# trained with this preset by bench/demo_weights.py; --train spends most of its budget on the 100pct model.
+# The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels + mask
+# and a global photo embedding; the category embedding is the prior's alone), a wide HFINet, DDIM-25 (eta 1)
+# with image guidance 2 and DWS. The shipped weights (pdmcli/assets/demo/) were trained with this preset by
+# bench/demo_weights.py on the demo's data (220 objects per category, 20 of them test objects).
 seed: 0
 device: cpu
 threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
@@ -40,7 +41,8 @@ train:
   log_every: 10
 sample:
   sampler: ddim
-  steps: 100          # shipped weights, DWS, 100pct: CD 71.4 at 50 steps, 65.0 at 100, 64.3 at 200
+  steps: 25           # shipped 100pct model, 60 test objects, no DWS: DDIM-25 + guidance 2 CD 76.5 / ident 33 %,
+  guidance: 2.0       # DDIM-25 w 1 82.6 / 27 %, DDIM-50 w 1 80.4 / 28 % (the same 50 network calls per object)
   eta: 1.0            # stochastic DDIM: CD 164 vs 225 for deterministic DDIM-25 on the demo model
   batch_size: 16
 eval:
@@ -53,6 +55,6 @@ demo:
   per_category: 220       # 200 training objects per category (10pct: 20), 20 test objects
   test_per_category: 20
   views: 1
-  recon_steps: [300, 1300]   # 10pct, 100pct (pdm demo --train; 3.6 it/s with one thread)
-  prior_steps: 270
+  recon_steps: [150, 800]    # 10pct, 100pct (pdm demo --train): this preset trains about 1.7x slower than the
+  prior_steps: 150           # label-conditioned one (3.6 it/s with one thread on a quiet machine)
   minutes: 10.0
