@@ -1,0 +1,113 @@
+"""The sampling pipeline gives bit-identical clouds to the sampling loop called directly, the way ``pdm sample``
+and ``pdm reconstruct`` called it before the pipeline existed: the twins below are those call sites, written out
+(the condition built by hand, the scheduler and the fusion plan from the sample config, one generator per
+object). ``torch.equal`` / ``np.array_equal``: not a tolerance, the same bits."""
+
+from __future__ import annotations
+
+import glob
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pdmcli.geometry.pointcloud import read_cloud
+from pdmcli.runner import execute
+
+from builders.trained_run import TINY
+
+
+def _direct_stage_clouds(run, extra) -> dict[str, np.ndarray]:
+    """The clouds of ``pdm sample`` on ``run`` (split 100pct) with the overrides ``extra``, computed by calling
+    :func:`pdmcli.diffusion.sampling.sample` directly as the stage did before the pipeline."""
+    from pdmcli.config import resolve_config
+    from pdmcli.data.dataset import PointCloudDataset, collate
+    from pdmcli.diffusion.fusion import fusion_plan
+    from pdmcli.diffusion.sampling import sample, scheduler_for
+    from pdmcli.diffusion.seeding import generator_for
+    from pdmcli.train.batches import batch_to, condition_from_batch
+    from pdmcli.train.loading import load_trained
+
+    sc = resolve_config([], TINY + list(extra)).sample
+    recon = load_trained(run / "100pct" / "recon")
+    alone = sc.condition == "none"
+    prior = load_trained(run / "100pct" / "prior") if (sc.fusion != "none" or alone) else None
+    scheduler = scheduler_for(recon.diffusion, sc)
+    plan = fusion_plan(sc) if prior is not None and not alone else None
+    dataset = PointCloudDataset(run / "data", "test")
+    out = {}
+    for lo in range(0, len(dataset), sc.batch_size):
+        batch = batch_to(collate([dataset[i] for i in range(lo, min(lo + sc.batch_size, len(dataset)))]), "cpu")
+        cond = condition_from_batch(batch, conditioning="image", use_category=recon.arch.num_categories > 0)
+        pcond = (condition_from_batch(batch, conditioning="none", use_category=True)
+                 if prior is not None and prior.arch.num_categories > 0 else None)
+        gens = [generator_for(sc.seed, u) for u in batch["uid"]]
+        if alone:
+            res = sample(prior.model, scheduler, pcond, prior.arch.num_points, generator=gens,
+                         center_noise=sc.center_noise)
+        else:
+            res = sample(recon.model, scheduler, cond, recon.arch.num_points,
+                         prior=prior.model if plan is not None else None, prior_cond=pcond, fusion=plan,
+                         generator=gens, center_noise=sc.center_noise, guidance=sc.guidance)
+        for b, uid in enumerate(batch["uid"]):
+            out[uid] = res.points[b].float().cpu().numpy()
+    return out
+
+
+@pytest.mark.parametrize("extra", [
+    [],                                                          # DWS, the default
+    ["sample.fusion=bdm", "sample.center_noise=true"],
+    ["sample.fusion=none", "sample.guidance=2.0"],
+    ["sample.condition=none"],                                   # the split's prior alone
+])
+def test_pdm_sample_writes_the_clouds_of_the_direct_sampling_loop(trained_run, extra):
+    from pdmcli.stages.sample import STAGE as SAMPLE
+
+    execute(SAMPLE, run=trained_run, overrides=TINY + extra, key="sample:100pct:t",
+            params={"split": "100pct", "name": "t"}, clean=["100pct/samples/t"])
+    d = trained_run / "100pct" / "samples" / "t"
+    rows = json.loads((d / "index.json").read_text())["objects"]
+    expected = _direct_stage_clouds(trained_run, extra)
+    assert sorted(r["uid"] for r in rows) == sorted(expected) and len(expected) == 2
+    for r in rows:
+        assert np.array_equal(read_cloud(d / r["file"]), expected[r["uid"]]), r["uid"]
+
+
+def _direct_reconstruct(rec, framed, seeds):
+    """``Reconstructor._sample_batch`` as it was before the pipeline: the Condition built by hand from the framed
+    photos (no categories in the tiny run), the prior fused by the sample config's plan."""
+    from pdmcli.diffusion.fusion import fusion_plan
+    from pdmcli.diffusion.sampling import sample, scheduler_for
+    from pdmcli.diffusion.seeding import generator_for
+    from pdmcli.geometry.cameras import Camera
+    from pdmcli.models.conditioning import Condition
+
+    recon, prior = rec.recon, rec.prior
+    norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
+    cams = []
+    for f in framed:
+        c = f.camera.fold_normalization(norm["mean"], norm["scale"])
+        cams.append(Camera(c.R, c.T, c.K, c.image_size))
+    images = torch.stack([torch.from_numpy(f.crop_rgb.copy()).permute(2, 0, 1).float().div(255.0) for f in framed])
+    masks = torch.stack([torch.from_numpy(f.crop_mask.astype("float32"))[None] for f in framed])
+    cond = Condition(images=images, features=None, camera=Camera.stack(cams), mask=masks, category=None)
+    res = sample(recon.model, scheduler_for(recon.diffusion, rec.sample_cfg), cond, recon.arch.num_points,
+                 prior=prior.model, prior_cond=None, fusion=fusion_plan(rec.sample_cfg),
+                 generator=[generator_for("reconstruct", s) for s in seeds],
+                 center_noise=rec.sample_cfg.center_noise, guidance=rec.sample_cfg.guidance)
+    return res.points.float().cpu()
+
+
+def test_reconstructor_gives_the_clouds_of_the_direct_sampling_loop(trained_run):
+    from pdmcli.inference.reconstructor import Reconstructor
+
+    renders = sorted(glob.glob(str(trained_run.parent / "r2n2" / "**" / "rendering" / "00.png"), recursive=True))
+    rec = Reconstructor.from_run(trained_run, "100pct", overrides=["sample.sampler=ddim", "sample.steps=5"])
+    assert rec.prior is not None
+    framed = [rec.frame(p, segment=False) for p in renders[:3]]
+    got = rec.reconstruct_many(framed, seeds=[3, 4, 5], batch_size=2)
+    want = torch.cat([_direct_reconstruct(rec, framed[:2], [3, 4]), _direct_reconstruct(rec, framed[2:], [5])])
+    assert all(r.dws for r in got)
+    for b, r in enumerate(got):
+        assert torch.equal(r.points, want[b]), b
