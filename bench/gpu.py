@@ -513,7 +513,8 @@ def nfe_done(steps_done: int, windows: Sequence) -> int:
 
 
 def build_samplers(sizes: Sizes, device):
-    """(recon model, prior, condition at batch 1, DWS plan, scheduler factory) as ``pdm sample`` builds them:
+    """(recon model, prior, condition at batch 1, DWS plan, scheduler factory) for :class:`SamplingPipeline`
+    (built per call in :func:`time_sample`, as ``pdm sample`` builds its one):
     the prior is the same network with ``conditioning: none``; the DWS plan the sample config's default."""
     import dataclasses
 
@@ -522,8 +523,8 @@ def build_samplers(sizes: Sizes, device):
     from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
     from pdmcli.diffusion.dws import DWS
     from pdmcli.diffusion.sampling import scheduler_for
+    from pdmcli.models.conditioning import condition_from_batch
     from pdmcli.models.pdm import build_model
-    from pdmcli.train.batches import condition_from_batch
 
     cfg = sizes.model_config()
     torch.manual_seed(0)
@@ -548,7 +549,7 @@ def time_sample(recon, prior, cond, dws, sched, device, cap_s: float) -> dict:
 
     from _machine import sync
 
-    from pdmcli.diffusion.sampling import sample
+    from pdmcli.inference.pipeline import SamplingPipeline
 
     import torch
 
@@ -570,8 +571,8 @@ def time_sample(recon, prior, cond, dws, sched, device, cap_s: float) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            res = sample(recon, sched, cond, recon.cfg.num_points, prior=prior if dws else None,
-                         prior_cond=None, dws=dws, generator=gen, progress=progress)
+            pipe = SamplingPipeline(recon, sched, recon.cfg.num_points, prior=prior if dws else None, fusion=dws)
+            res = pipe.sample(cond, gen, progress=progress)
             finite = bool(res.points.isfinite().all())
         except _OverCap:
             complete, finite = False, None

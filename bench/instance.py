@@ -64,7 +64,7 @@ def sample_items(model, cfg, items: list[dict], *, seed: int = 1234, guidance: f
 
     from pdmcli.data.dataset import collate
     from pdmcli.diffusion.sampling import sample, scheduler_for
-    from pdmcli.train.batches import condition_from_batch
+    from pdmcli.models.conditioning import condition_from_batch
 
     sched = scheduler_for(cfg.diffusion, cfg.sample)
     out = []
@@ -114,7 +114,8 @@ def loss_gap(model, cfg, items: list[dict], seed: int = 99) -> dict[int, tuple[f
 
     from pdmcli.data.dataset import collate
     from pdmcli.diffusion.schedulers import make_scheduler
-    from pdmcli.train.batches import condition_from_batch, draw_training_noise
+    from pdmcli.models.conditioning import condition_from_batch
+    from pdmcli.train.batches import draw_training_noise
 
     sched = make_scheduler(cfg.diffusion)
     swapped = swapped_items(items)

@@ -63,7 +63,7 @@ def evaluate(model, cfg, items, samples_per_item: int, seed: int = 1234):
     from pdmcli.data.dataset import collate
     from pdmcli.diffusion.sampling import sample, scheduler_for
     from pdmcli.eval.metrics import score_clouds
-    from pdmcli.train.batches import condition_from_batch
+    from pdmcli.models.conditioning import condition_from_batch
 
     sched = scheduler_for(cfg.diffusion, cfg.sample)
     reps = [it for it in items for _ in range(samples_per_item)]

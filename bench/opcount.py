@@ -88,8 +88,10 @@ def build_call(pkg: str, preset: Any, state: dict | None = None):
     camera = cams.Camera.stack([cams.camera_from_r2n2(30.0, 25.0, 0.8, image_size=224)])
     batch = {"image": torch.rand(1, 3, 224, 224, generator=g), "mask": torch.ones(1, 1, 224, 224),
              "camera": camera, "category": torch.zeros(1, dtype=torch.long)}
-    cond = importlib.import_module(f"{pkg}.train.batches").condition_from_batch(
-        batch, conditioning=cfg.conditioning, use_category=cfg.num_categories > 0)
+    # The Condition builder lives beside the Condition; a baseline tree older than that has it in train.batches.
+    builder = getattr(importlib.import_module(f"{pkg}.models.conditioning"), "condition_from_batch", None) \
+        or importlib.import_module(f"{pkg}.train.batches").condition_from_batch
+    cond = builder(batch, conditioning=cfg.conditioning, use_category=cfg.num_categories > 0)
     with torch.no_grad():
         cond = importlib.import_module(f"{pkg}.diffusion.sampling").prepare_condition(model, cond)
     x = torch.randn(1, cfg.num_points, 3, generator=g)

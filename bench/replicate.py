@@ -382,7 +382,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
 
     # 2. jobs
     from pdmcli.rundir import RunDir
-    from pdmcli.train.loading import load_trained
+    from pdmcli.inference.loading import load_trained
 
     ev = resolve_config([preset], common_set).eval
     for job in todo:

@@ -50,7 +50,7 @@ runner's ``clean`` paths and manifest entries take).
 
 Old layouts: a run trained before per-split priors holds one prior shared by every split in ``RUN/prior/``
 (``shared_prior``); it is never used, only detected, so that sampling names the command that trains the
-split's own (:func:`pdmcli.train.loading.split_prior`).
+split's own (:func:`pdmcli.inference.loading.split_prior`).
 A run written before named sample sets holds one set directly in
 ``RUN/<split>/samples/`` (clouds and ``index.json``; ``has_legacy_samples(split)``), read as the set
 ``default`` without moving any file; its metrics are in ``RUN/<split>/eval/`` until it is evaluated again

@@ -240,7 +240,7 @@ def _parameter_counts(ctx, split: str, uses_prior: bool, prior_checkpoint: str |
     from pdmcli.errors import UserError
     from pdmcli.eval.efficiency import ParameterCounts
     from pdmcli.models.pdm import count_parameters
-    from pdmcli.train.loading import load_trained
+    from pdmcli.inference.loading import load_trained
 
     out = []
     prior = ctx.run.path / prior_checkpoint if prior_checkpoint else ctx.run.prior(split).path

@@ -97,16 +97,14 @@ class SampleStage:
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate, swap_photos, with_photo_of
-        from pdmcli.diffusion.fusion import fusion_plan
-        from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import derive_seed, generator_for
         from pdmcli.errors import UserError
         from pdmcli.geometry.pointcloud import write_ply
+        from pdmcli.inference.pipeline import SamplingPipeline
         from pdmcli.runner import resolve_device
         from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
-        from pdmcli.train.batches import batch_to, condition_from_batch
-        from pdmcli.train.loading import load_for_sampling, split_prior
-        import torch
+        from pdmcli.train.batches import batch_to
+        from pdmcli.inference.loading import load_for_sampling, split_prior
 
         cfg = ctx.config
         sc = cfg.sample
@@ -129,10 +127,9 @@ class SampleStage:
         if sc.fusion != "none" and prior is None and not alone:
             ctx.ui.info(f"no prior in RUN/{split}/prior/ (pdm train --prior --split {split}): sampling without "
                         f"{sc.fusion.upper()}")
-        scheduler = scheduler_for(recon.diffusion, sc)
-        plan = fusion_plan(sc) if prior is not None and not alone else None
-        fusion = sc.fusion if plan is not None else "none"
-        steps = len(scheduler.timesteps)
+        pipe = SamplingPipeline.from_models(recon, prior, sc, condition="none" if alone else "image")
+        fusion = sc.fusion if pipe.fused else "none"
+        steps = pipe.steps
 
         dataset = PointCloudDataset(ctx.run.data.path, "test")
         todo_idx = list(range(len(dataset)))
@@ -172,8 +169,6 @@ class SampleStage:
 
         # Efficiency report inputs (pdm eval): the batch the timings were taken at, the device, peak memory.
         header.update(batch_size=sc.batch_size, device=device_name(device))
-        use_cat = recon.arch.num_categories > 0
-        prior_use_cat = prior is not None and prior.arch.num_categories > 0
         nfe = None
         with ctx.ui.progress(f"sample {split}", total=len(todo_idx)) as bar:
             bar.set_completed(len(todo_idx) - len(todo))
@@ -182,27 +177,13 @@ class SampleStage:
                 items = [dataset[i] if photo_of[i] == i else with_photo_of(dataset[i], dataset[photo_of[i]])
                          for i in chunk]
                 batch = batch_to(collate(items), device)
-                cond = condition_from_batch(batch, conditioning="image", use_category=use_cat)
-                pcond = (condition_from_batch(batch, conditioning="none", use_category=True)
-                         if prior_use_cat else None)
+                cond, pcond = pipe.conditions(batch)
                 names = batch["uid"]
                 seeds = [derive_seed(sc.seed, u) for u in names]
                 gens = [generator_for(sc.seed, u) for u in names]
                 t0 = time.perf_counter()
                 with track_peak_memory(device) as mem:
-                    if alone and prior is not None:
-                        res = sample(prior.model, scheduler, pcond, prior.arch.num_points, generator=gens,
-                                     center_noise=sc.center_noise)
-                    elif alone:   # the model with the image withheld
-                        res = sample(recon.model, scheduler,
-                                     cond._replace(keep_image=torch.zeros(len(chunk), dtype=torch.bool,
-                                                                          device=device)),
-                                     recon.arch.num_points, generator=gens, center_noise=sc.center_noise)
-                    else:
-                        res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                                     prior=prior.model if plan is not None else None, prior_cond=pcond,
-                                     fusion=plan, generator=gens, center_noise=sc.center_noise,
-                                     guidance=sc.guidance)
+                    res = pipe.sample(cond, gens, prior_cond=pcond)
                 per = (time.perf_counter() - t0) / len(chunk)
                 if mem.bytes is not None:
                     header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))

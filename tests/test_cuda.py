@@ -204,7 +204,8 @@ def test_ddim_sample_on_cuda_matches_cpu(device):
     """Five DDIM steps from CPU-generator noise (the same numbers on both devices) land on the same cloud."""
     from pdmcli.diffusion.sampling import sample
     from pdmcli.diffusion.schedulers import DDIMScheduler
-    from pdmcli.train.batches import batch_to, condition_from_batch
+    from pdmcli.models.conditioning import condition_from_batch
+    from pdmcli.train.batches import batch_to
 
     model, b, _, _ = _tiny_model_and_batch()
     outs = []

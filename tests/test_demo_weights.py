@@ -12,7 +12,7 @@ import torch
 
 from pdmcli import demo_weights
 from pdmcli.cli import run_cli
-from pdmcli.train.loading import load_trained
+from pdmcli.inference.loading import load_trained
 
 CARD = demo_weights.card()
 needs_card = pytest.mark.skipif(CARD is None, reason="this checkout ships no demo weights")

@@ -18,7 +18,8 @@ from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 from pdmcli.models.conditioning import Condition
 from pdmcli.models.config import ModelConfig
 from pdmcli.models.pdm import build_model
-from pdmcli.train.batches import condition_from_batch, draw_condition_drops, draw_training_noise
+from pdmcli.models.conditioning import condition_from_batch
+from pdmcli.train.batches import draw_condition_drops, draw_training_noise
 
 
 def clouds(n, pts, seed):

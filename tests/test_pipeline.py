@@ -26,8 +26,9 @@ def _direct_stage_clouds(run, extra) -> dict[str, np.ndarray]:
     from pdmcli.diffusion.fusion import fusion_plan
     from pdmcli.diffusion.sampling import sample, scheduler_for
     from pdmcli.diffusion.seeding import generator_for
-    from pdmcli.train.batches import batch_to, condition_from_batch
-    from pdmcli.train.loading import load_trained
+    from pdmcli.models.conditioning import condition_from_batch
+    from pdmcli.train.batches import batch_to
+    from pdmcli.inference.loading import load_trained
 
     sc = resolve_config([], TINY + list(extra)).sample
     recon = load_trained(run / "100pct" / "recon")
@@ -111,3 +112,56 @@ def test_reconstructor_gives_the_clouds_of_the_direct_sampling_loop(trained_run)
     assert all(r.dws for r in got)
     for b, r in enumerate(got):
         assert torch.equal(r.points, want[b]), b
+
+
+def _tiny_models():
+    """A freshly initialised tiny reconstruction model with a category embedding and its prior (the TINY network),
+    wrapped as the loader returns them; a collated batch of two random photos."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from pdmcli.config import resolve_config
+    from pdmcli.geometry.cameras import Camera, camera_from_r2n2
+    from pdmcli.models.pdm import build_model
+
+    cfg = resolve_config([], TINY + ["sample.steps=4"])
+    arch = dataclasses.replace(cfg.model, num_categories=2)
+    torch.manual_seed(0)
+    recon = build_model(arch).eval()
+    prior = build_model(dataclasses.replace(arch, conditioning="none")).eval()
+    wrap = lambda m, a: SimpleNamespace(model=m, arch=a, diffusion=cfg.diffusion)  # noqa: E731
+    g = torch.Generator().manual_seed(1)
+    batch = {"image": torch.rand(2, 3, 224, 224, generator=g), "mask": torch.ones(2, 1, 224, 224),
+             "camera": Camera.stack([camera_from_r2n2(30.0, 25.0, 0.8, image_size=224)] * 2),
+             "category": torch.tensor([0, 1])}
+    return cfg, wrap(recon, arch), wrap(prior, dataclasses.replace(arch, conditioning="none")), batch
+
+
+@pytest.mark.parametrize("condition", ["image", "none"])
+def test_pipeline_modes_match_the_direct_loop_for_a_model_with_categories(condition):
+    """The withheld-image reference (no prior) and the image mode without fusion (``fuse=False``) as the old call
+    sites wrote them, and the pipeline's own refusal of a prior without a plan."""
+    from pdmcli.diffusion.sampling import sample, scheduler_for
+    from pdmcli.inference.pipeline import SamplingPipeline
+    from pdmcli.models.conditioning import Condition
+
+    cfg, recon, prior, batch = _tiny_models()
+    gens = lambda: [torch.Generator().manual_seed(s) for s in (7, 8)]  # noqa: E731
+    sched = scheduler_for(recon.diffusion, cfg.sample)
+    cond = Condition(images=batch["image"], camera=batch["camera"], mask=batch["mask"], category=batch["category"])
+    if condition == "none":
+        pipe = SamplingPipeline.from_models(recon, None, cfg.sample, condition="none")
+        got = pipe.sample(*pipe.conditions(batch)[:1], gens())
+        want = sample(recon.model, sched, cond._replace(keep_image=torch.zeros(2, dtype=torch.bool)), 256,
+                      generator=gens())
+    else:
+        pipe = SamplingPipeline.from_models(recon, prior, cfg.sample)
+        c, pc = pipe.conditions(batch)
+        assert torch.equal(pc.category, batch["category"]) and pipe.fused
+        got = pipe.sample(c, gens(), prior_cond=pc, fuse=False)
+        want = sample(recon.model, sched, cond, 256, generator=gens(), guidance=cfg.sample.guidance)
+        fused = pipe.sample(c, gens(), prior_cond=pc)
+        assert fused.nfe > got.nfe and not torch.equal(fused.points, got.points)
+    assert torch.equal(got.points, want.points) and got.nfe == want.nfe
+    with pytest.raises(ValueError, match="both a prior network and a fusion plan"):
+        SamplingPipeline(recon.model, sched, 256, prior=prior.model)

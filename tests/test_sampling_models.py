@@ -42,7 +42,7 @@ def write_model(folder: Path, *, prior: bool = False, num_points: int = 256, cat
 
 
 def _load(recon, prior=None, **kw):
-    from pdmcli.train.loading import load_for_sampling
+    from pdmcli.inference.loading import load_for_sampling
 
     return load_for_sampling(recon, prior, **kw)
 

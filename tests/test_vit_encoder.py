@@ -431,7 +431,7 @@ def test_a_trained_checkpoint_loads_without_the_encoder_file(tmp_path):
     from pdmcli.checkpoint import save_checkpoint
     from pdmcli.models.conditioning import Condition
     from pdmcli.models.pdm import build_model
-    from pdmcli.train.loading import load_trained
+    from pdmcli.inference.loading import load_trained
 
     weights = tmp_path / "vitt.pth.tar"
     save_msn(weights, random_vit(ViTSpec.named("tiny", 16, grid=(2, 2)), scale=0.02).state_dict())

@@ -6,7 +6,7 @@
     res.points   # (N, 3) float32, in the model's normalised units
     many = rec.reconstruct_many([rec.frame(p) for p in paths], seeds=0, batch_size=8)   # one call per 8
 
-The models come from :func:`pdmcli.train.loading.load_for_sampling` (``RUN/<split>/recon`` and, with DWS on,
+The models come from :func:`pdmcli.inference.loading.load_for_sampling` (``RUN/<split>/recon`` and, with DWS on,
 ``RUN/<split>/prior``; or one checkpoint file or training folder), the sampler settings from the run's saved config
 plus ``--set``-style overrides. ``from_run`` takes a run directory or the folder of ``pdm demo --out`` (its run
 ``OUT/run``), and without a split the largest trained fraction (:func:`locate_run`). The photo is framed by
@@ -62,7 +62,7 @@ def category_index(name: str | None, recon: Any, prior: Any = None) -> int | Non
     categories gets none (or an unknown one). None when neither model uses categories (then ``name`` is
     ignored), or when only the prior does and no name is given (the photo alone decides; the prior, which
     cannot be fused without its category, is then left out). That recon and prior share one list is checked
-    when they are loaded (:func:`pdmcli.train.loading.check_prior`)."""
+    when they are loaded (:func:`pdmcli.inference.loading.check_prior`)."""
     from pdmcli.errors import UserError, shown
 
     uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
@@ -109,15 +109,19 @@ def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, li
 class Reconstructor:
     """A reconstruction model, its optional DWS prior and the sampler settings, on one device.
 
-    models: :class:`~pdmcli.train.loading.SamplingModels` (already checked against each other). sample_cfg:
+    models: :class:`~pdmcli.inference.loading.SamplingModels` (already checked against each other). sample_cfg:
     a :class:`~pdmcli.diffusion.config.SampleConfig` (sampler, steps, DWS schedule). device: where the models
     are."""
 
     def __init__(self, models: Any, sample_cfg: Any, device: Any, notes: Sequence[str] = ()) -> None:
+        from .pipeline import SamplingPipeline
+
         self.recon = models.recon
         self.prior = models.prior
         self.sample_cfg = sample_cfg
         self.device = device
+        #: The models, the scheduler and the fusion, put together once for every photo.
+        self.pipeline = SamplingPipeline.from_models(self.recon, self.prior, sample_cfg)
         #: What was chosen for the caller (the run, the split, the sampler's steps): one line each, to print.
         self.notes = list(notes)
 
@@ -130,7 +134,7 @@ class Reconstructor:
         (when present) + ``overrides`` (``"sample.steps=50"``, ...) + ``sampler`` / ``steps``
         (:func:`sampler_settings`). ``run``, ``split``: see :func:`locate_run`."""
         from pdmcli.rundir import RunDir
-        from pdmcli.train.loading import load_for_sampling, split_prior
+        from pdmcli.inference.loading import load_for_sampling, split_prior
 
         run, split, notes = locate_run(run, split)
         rd = RunDir(run)
@@ -148,7 +152,7 @@ class Reconstructor:
                         steps: int | None = None, warn: Callable[[str], None] | None = None) -> "Reconstructor":
         """The model of one checkpoint file or training folder (no prior: DWS needs a run's prior); sampler
         settings from the defaults + ``overrides`` + ``sampler`` / ``steps``."""
-        from pdmcli.train.loading import load_for_sampling
+        from pdmcli.inference.loading import load_for_sampling
 
         cfg, device, note = _config(overrides, None, sampler, steps)
         return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device,
@@ -249,15 +253,12 @@ class Reconstructor:
         the normalisation folded in (B), categories (B,), one generator per photo."""
         import torch
 
-        from pdmcli.diffusion.fusion import fusion_plan
-        from pdmcli.diffusion.sampling import sample, scheduler_for
         from pdmcli.diffusion.seeding import generator_for
         from pdmcli.geometry.cameras import Camera
-        from pdmcli.models.conditioning import Condition
 
-        recon, prior, device = self.recon, self.prior, self.device
-        if prior is not None and prior.arch.num_categories > 0 and any(c is None for c in cat_indices):
-            prior = None    # a prior with categories cannot be fused without them: the photo alone (no DWS)
+        recon, pipe, device = self.recon, self.pipeline, self.device
+        # A prior with categories cannot be fused without them: the photo alone (no DWS) for this batch.
+        fuse = pipe.fused and not (pipe.prior_use_category and any(c is None for c in cat_indices))
         norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
         cams = []
         for f in framed:
@@ -267,19 +268,13 @@ class Reconstructor:
                               for f in framed]).to(device)
         mask_t = torch.stack([torch.from_numpy(f.crop_mask.astype("float32"))[None] for f in framed]).to(device)
         cat_t = torch.tensor([c if c is not None else 0 for c in cat_indices], dtype=torch.long, device=device)
-        cond = Condition(images=images, features=None, camera=Camera.stack(cams), mask=mask_t,
-                         category=cat_t if recon.arch.num_categories > 0 else None)
-        pcond = Condition(category=cat_t) if prior is not None and prior.arch.num_categories > 0 else None
-        scheduler = scheduler_for(recon.diffusion, self.sample_cfg)
+        cond, pcond = pipe.photo_conditions(images, mask_t, Camera.stack(cams), cat_t)
         t0 = time.perf_counter()
-        res = sample(recon.model, scheduler, cond, recon.arch.num_points,
-                     prior=prior.model if prior is not None else None, prior_cond=pcond,
-                     fusion=fusion_plan(self.sample_cfg) if prior is not None else None,
-                     generator=[generator_for("reconstruct", s) for s in seeds], progress=progress,
-                     center_noise=self.sample_cfg.center_noise, guidance=self.sample_cfg.guidance)
+        res = pipe.sample(cond, [generator_for("reconstruct", s) for s in seeds], prior_cond=pcond, fuse=fuse,
+                          progress=progress)
         seconds = (time.perf_counter() - t0) / len(framed)
         points = res.points.float().cpu()
-        return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, prior is not None)
+        return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, fuse)
                 for b, f in enumerate(framed)]
 
 

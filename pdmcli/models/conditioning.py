@@ -12,7 +12,7 @@ behind-camera points get zeros; ``feature_sampling`` picks its mode, ``bilinear`
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import torch
 
@@ -43,6 +43,27 @@ class Condition(NamedTuple):
     category: torch.Tensor | None = None
     distance: torch.Tensor | None = None
     keep_image: torch.Tensor | None = None
+
+
+def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_category: bool,
+                         features: torch.Tensor | None = None, drops: Any = None) -> "Condition | None":
+    """The model's ``Condition`` for a collated batch (already on the model's device).
+
+    conditioning ``image``: images (B,3,H,W), features (from ``model.encode_image``, or None to be filled),
+    camera, mask (B,1,H,W), category (B,) when ``use_category``. ``none`` (the prior): None, or a Condition with
+    only ``category`` when ``use_category``. drops: samples whose image (``keep_image`` False) or category
+    (set to -1) is withheld (:func:`pdmcli.train.batches.draw_condition_drops`: ``keep_image``,
+    ``keep_category`` (B,) bool).
+    """
+    category = batch.get("category") if use_category else None
+    if category is not None and drops is not None:
+        category = torch.where(drops.keep_category, category, torch.full_like(category, -1))
+    if conditioning == "none" and category is None:
+        return None
+    if conditioning == "none":
+        return Condition(images=None, features=None, camera=None, mask=None, category=category)
+    return Condition(images=batch["image"], features=features, camera=batch["camera"], mask=batch.get("mask"),
+                     category=category, keep_image=None if drops is None else drops.keep_image)
 
 
 def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:

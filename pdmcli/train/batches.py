@@ -112,25 +112,3 @@ def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
         else:
             out[k] = v
     return out
-
-
-def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_category: bool,
-                         features: torch.Tensor | None = None, drops: ConditionDrops | None = None) -> Any:
-    """The model's ``Condition`` for a collated batch (already on the model's device).
-
-    conditioning ``image``: images (B,3,H,W), features (from ``model.encode_image``, or None to be filled),
-    camera, mask (B,1,H,W), category (B,) when ``use_category``. ``none`` (the prior): None, or a Condition with
-    only ``category`` when ``use_category``. drops: samples whose image (``keep_image`` False) or category
-    (set to -1) is withheld (:func:`draw_condition_drops`).
-    """
-    category = batch.get("category") if use_category else None
-    if category is not None and drops is not None:
-        category = torch.where(drops.keep_category, category, torch.full_like(category, -1))
-    if conditioning == "none" and category is None:
-        return None
-    from ..models.conditioning import Condition
-
-    if conditioning == "none":
-        return Condition(images=None, features=None, camera=None, mask=None, category=category)
-    return Condition(images=batch["image"], features=features, camera=batch["camera"], mask=batch.get("mask"),
-                     category=category, keep_image=None if drops is None else drops.keep_image)

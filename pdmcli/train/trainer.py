@@ -45,7 +45,8 @@ from ..console import UI
 from ..diffusion.schedulers import DDPMScheduler
 from ..diffusion.seeding import derive_seed
 from ..rundir import ModelDir
-from .batches import ConditionDrops, batch_to, condition_from_batch, draw_condition_drops, draw_training_noise
+from ..models.conditioning import condition_from_batch
+from .batches import ConditionDrops, batch_to, draw_condition_drops, draw_training_noise
 from .config import TrainConfig
 from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
 from .distributed import DistInfo, all_reduce_sum, wrap
@@ -421,17 +422,18 @@ class Trainer:
         object is seeded from (seed, its position), so the numbers are comparable across steps and runs.
 
         Sampling draws only from its own generators: the global RNG (and so a resumed run) is untouched."""
-        from ..diffusion.sampling import sample
         from ..diffusion.schedulers import make_scheduler
         from ..eval.metrics import score_clouds
+        from ..inference.pipeline import SamplingPipeline
 
         sched = make_scheduler(self.scheduler, "ddim", eta=1.0, timestep_spacing=self.scheduler.timestep_spacing,
                                steps=min(self.cfg.val_cd_steps, self.scheduler.num_train_steps))
+        pipe = SamplingPipeline(self.model, sched, self.num_points, use_category=self.use_category)
         idx = self.val_idx[: self.cfg.val_cd_objects]
         batch = batch_to(self.collate([self.val_dataset[i] for i in idx]), self.device)
-        cond = condition_from_batch(batch, conditioning=self.conditioning, use_category=self.use_category)
+        cond, _ = pipe.conditions(batch)
         gens = [torch.Generator().manual_seed(derive_seed("val-cd", self.seed, k)) for k in range(len(idx))]
-        points = sample(self.model, sched, cond, self.num_points, generator=gens).points.float().cpu().numpy()
+        points = pipe.sample(cond, gens).points.float().cpu().numpy()
         scores = [score_clouds(p, gt) for p, gt in zip(points, batch["points"].float().cpu().numpy())]
         return {"val_cd": float(np.mean([s.cd for s in scores])), "val_f1": float(np.mean([s.f1 for s in scores]))}
 

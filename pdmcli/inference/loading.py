@@ -1,4 +1,5 @@
-"""Loading a trained model back from ``pdm train``'s output (for sampling and single-image reconstruction)."""
+"""Loading a trained model back from ``pdm train``'s output (for sampling and single-image reconstruction), checked
+for what sampling needs: the one loader of :class:`~pdmcli.inference.pipeline.SamplingPipeline`'s models."""
 
 from __future__ import annotations
 

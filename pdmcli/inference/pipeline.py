@@ -1,0 +1,121 @@
+"""``SamplingPipeline``: the one place where the trained networks, the scheduler, the fusion of the prior and the
+Condition meet (diffusers-style: built once, then one call per batch).
+
+    pipe = SamplingPipeline.from_models(recon, prior, cfg.sample)        # TrainedModels + a SampleConfig
+    cond, prior_cond = pipe.conditions(batch)                             # a collated batch on the device
+    res = pipe.sample(cond, [generator_for(seed, uid) for uid in batch["uid"]], prior_cond=prior_cond)
+    res.points   # (B, N, 3) in the training clouds' units; res.nfe: network evaluations per sample
+
+``pdm sample`` (``stages/sample.py``), ``pdm reconstruct`` (:class:`~pdmcli.inference.reconstructor.
+Reconstructor`), the trainer's validation CD and ``bench/gpu.py`` sample through it. It holds:
+
+* the network whose trajectory is the output and its point count: the reconstruction model, or the split's
+  prior for ``condition: none`` (the "prior alone" reference);
+* the scheduler with its grid set (:func:`pdmcli.diffusion.sampling.scheduler_for`: the scheduler keeps no state
+  between calls, so one serves every batch);
+* the fusion: a prior network and its plan (DWS / BDM, :mod:`pdmcli.diffusion.fusion`), or none;
+* guidance, centred noise and the CUDA-graph mode of :func:`pdmcli.diffusion.sampling.sample`;
+* the Condition builders: from a collated data batch (:meth:`conditions`) and from framed photos
+  (:meth:`photo_conditions`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import torch
+
+from ..diffusion.fusion import FusionPlan, fusion_plan
+from ..diffusion.sampling import SampleResult, sample, scheduler_for
+from ..models.conditioning import Condition, condition_from_batch
+
+#: How the output network is conditioned: ``image`` (the photo, the reconstruction model), ``prior`` (the
+#: split's prior alone: at most a category), ``withheld`` (the reconstruction model with the image withheld).
+MODES = ("image", "prior", "withheld")
+
+
+class SamplingPipeline:
+    """model: the output network ``model(x_t (B,N,3), t (B,), cond) -> (B,N,3)``; scheduler: a DDPM/DDIM
+    scheduler with its grid set; num_points: N. prior, fusion: the prior network and its plan, both or neither.
+    mode: one of :data:`MODES`. use_category / prior_use_category: whether the model's / the prior's Condition
+    carries the category (the network embeds categories). guidance, center_noise, graphs: as
+    :func:`pdmcli.diffusion.sampling.sample`."""
+
+    def __init__(self, model: torch.nn.Module, scheduler: Any, num_points: int, *,
+                 prior: torch.nn.Module | None = None, fusion: FusionPlan | None = None, mode: str = "image",
+                 use_category: bool = False, prior_use_category: bool = False, guidance: float = 1.0,
+                 center_noise: bool = False, graphs: str = "auto") -> None:
+        if (prior is None) != (fusion is None):
+            raise ValueError("SamplingPipeline: fusion needs both a prior network and a fusion plan (or neither)")
+        if mode not in MODES:
+            raise ValueError(f"SamplingPipeline: mode must be one of {', '.join(MODES)}, got {mode!r}")
+        self.model, self.scheduler, self.num_points = model, scheduler, int(num_points)
+        self.prior, self.fusion, self.mode = prior, fusion, mode
+        self.use_category, self.prior_use_category = use_category, prior_use_category
+        self.guidance, self.center_noise, self.graphs = float(guidance), bool(center_noise), graphs
+
+    @classmethod
+    def from_models(cls, recon: Any, prior: Any, sample_cfg: Any, *, condition: str = "image",
+                    graphs: str = "auto") -> "SamplingPipeline":
+        """The pipeline of ``pdm sample`` / ``pdm reconstruct`` for loaded models (:class:`~pdmcli.inference.
+        loading.TrainedModel`; ``prior`` None: no fusion) and a :class:`~pdmcli.diffusion.config.SampleConfig`
+        (sampler, steps, fusion, guidance, center_noise). condition: ``image``, or ``none``: the prior alone
+        when there is one, else the reconstruction model with the image withheld (both without guidance;
+        ``swapped`` is ``image`` here: the photos are swapped in the data)."""
+        scheduler = scheduler_for(recon.diffusion, sample_cfg)
+        prior_cat = prior is not None and prior.arch.num_categories > 0
+        if condition == "none" and prior is not None:
+            return cls(prior.model, scheduler, prior.arch.num_points, mode="prior", use_category=prior_cat,
+                       center_noise=sample_cfg.center_noise, graphs=graphs)
+        if condition == "none":
+            return cls(recon.model, scheduler, recon.arch.num_points, mode="withheld",
+                       use_category=recon.arch.num_categories > 0, center_noise=sample_cfg.center_noise,
+                       graphs=graphs)
+        plan = fusion_plan(sample_cfg) if prior is not None else None
+        return cls(recon.model, scheduler, recon.arch.num_points, prior=prior.model if plan is not None else None,
+                   fusion=plan, use_category=recon.arch.num_categories > 0,
+                   prior_use_category=prior_cat and plan is not None, guidance=sample_cfg.guidance,
+                   center_noise=sample_cfg.center_noise, graphs=graphs)
+
+    @property
+    def fused(self) -> bool:
+        """Whether a prior is fused into the trajectory."""
+        return self.prior is not None
+
+    @property
+    def steps(self) -> int:
+        """Grid steps per sample."""
+        return len(self.scheduler.timesteps)
+
+    def conditions(self, batch: Any) -> tuple[Condition | None, Condition | None]:
+        """``(cond, prior_cond)`` of a collated batch already on the device (``image`` (B,3,H,W), ``camera``,
+        ``mask``, ``category`` (B,)): the output network's Condition and the fused prior's (its category only,
+        or None for a prior without categories)."""
+        if self.mode == "prior":
+            return condition_from_batch(batch, conditioning="none", use_category=self.use_category), None
+        cond = condition_from_batch(batch, conditioning="image", use_category=self.use_category)
+        if self.mode == "withheld":
+            images = batch["image"]
+            cond = cond._replace(keep_image=torch.zeros(images.shape[0], dtype=torch.bool, device=images.device))
+        pcond = (condition_from_batch(batch, conditioning="none", use_category=True)
+                 if self.prior_use_category else None)
+        return cond, pcond
+
+    def photo_conditions(self, images: torch.Tensor, masks: torch.Tensor, camera: Any,
+                         categories: torch.Tensor) -> tuple[Condition, Condition | None]:
+        """``(cond, prior_cond)`` of framed photos: images (B, 3, H, W) in [0, 1], masks (B, 1, H, W), camera:
+        the B crops' Camera (normalisation folded in), categories (B,) int64 (any value when unused)."""
+        cond = Condition(images=images, features=None, camera=camera, mask=masks,
+                         category=categories if self.use_category else None)
+        return cond, (Condition(category=categories) if self.prior_use_category else None)
+
+    def sample(self, cond: Condition | None, generators: Sequence[torch.Generator], *,
+               prior_cond: Condition | None = None, fuse: bool = True,
+               progress: Callable[[int, int], None] | None = None) -> SampleResult:
+        """B clouds, one per generator (each sample's noise, fusion coin flips included, from its own).
+        fuse False: this call without the prior (a photo whose category a category prior would need)."""
+        prior = self.prior if fuse else None
+        return sample(self.model, self.scheduler, cond, self.num_points, prior=prior,
+                      prior_cond=prior_cond if prior is not None else None,
+                      fusion=self.fusion if prior is not None else None, generator=list(generators),
+                      center_noise=self.center_noise, progress=progress, guidance=self.guidance, graphs=self.graphs)
