@@ -6,7 +6,9 @@ Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalise
 clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
 noise comes from its own generator seeded with (sample.seed, uid), so results do not depend on the batch size
 or on which objects were already done. Resumable: objects listed in index.json with their file present are
-skipped; index.json is rewritten atomically after every batch.
+skipped; index.json is rewritten atomically after every batch. The loop is
+:func:`pdmcli.inference.sample_set.write_sample_set`; the models meet the scheduler in
+:class:`pdmcli.inference.pipeline.SamplingPipeline`.
 
 ``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
 ``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds
@@ -15,7 +17,6 @@ a set beside the others instead of needing ``--force``. Each set is its own mani
 
 from __future__ import annotations
 
-import time
 from typing import Annotated, Any, Optional
 
 import typer
@@ -96,15 +97,12 @@ class SampleStage:
 
     def run(self, ctx) -> dict[str, Any]:
         from pdmcli.configtools import to_dict
-        from pdmcli.data.dataset import PointCloudDataset, collate, swap_photos, with_photo_of
-        from pdmcli.diffusion.seeding import derive_seed, generator_for
+        from pdmcli.data.dataset import PointCloudDataset
         from pdmcli.errors import UserError
-        from pdmcli.geometry.pointcloud import write_ply
-        from pdmcli.inference.pipeline import SamplingPipeline
-        from pdmcli.runner import resolve_device
-        from pdmcli.sampleindex import SampleRow, read_sample_index, write_sample_index
-        from pdmcli.train.batches import batch_to
         from pdmcli.inference.loading import load_for_sampling, split_prior
+        from pdmcli.inference.pipeline import SamplingPipeline
+        from pdmcli.inference.sample_set import write_sample_set
+        from pdmcli.runner import resolve_device
 
         cfg = ctx.config
         sc = cfg.sample
@@ -129,78 +127,24 @@ class SampleStage:
                         f"{sc.fusion.upper()}")
         pipe = SamplingPipeline.from_models(recon, prior, sc, condition="none" if alone else "image")
         fusion = sc.fusion if pipe.fused else "none"
-        steps = pipe.steps
-
         dataset = PointCloudDataset(ctx.run.data.path, "test")
-        todo_idx = list(range(len(dataset)))
-        if sc.limit:
-            todo_idx = todo_idx[: sc.limit]
         out_dir = ctx.run.samples_dir(split, name)
-        index_path = ctx.run.sample_index_path(split, name)
-        done: dict[str, SampleRow] = {}
         # Batch size and limit do not change an object's cloud; every other sample setting does.
         settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit")}
         settings["checkpoint"] = str(recon.path.name)
-        if index_path.is_file():
-            try:
-                old = read_sample_index(index_path, fix="sampling every object again")
-            except UserError as err:
-                ctx.ui.warn(str(err))
-            else:
-                if old.get("settings") == settings:
-                    done = {r.uid: r for r in old.rows if old.cloud_path(r).is_file()}
-        uids = dataset.uids
-        todo = [i for i in todo_idx if uids[i] not in done]
-        photo_of = swap_photos([r["category"] for r in dataset.rows]) if sc.condition == "swapped" \
-            else list(range(len(dataset)))
-        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": steps,
+        header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": pipe.steps,
                   "fusion": fusion, "dws": fusion == "dws",
                   "dws_schedule": sc.dws_schedule if fusion == "dws" else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
                   "condition": sc.condition, "guidance": sc.guidance}
-
-        def write_index() -> None:
-            order = {u: k for k, u in enumerate(uids)}
-            rows = sorted(done.values(), key=lambda r: order.get(r.uid, len(order)))
-            write_sample_index(index_path, header, rows)
-
-        from pdmcli.eval.efficiency import device_name, track_peak_memory
-
-        # Efficiency report inputs (pdm eval): the batch the timings were taken at, the device, peak memory.
-        header.update(batch_size=sc.batch_size, device=device_name(device))
-        nfe = None
-        with ctx.ui.progress(f"sample {split}", total=len(todo_idx)) as bar:
-            bar.set_completed(len(todo_idx) - len(todo))
-            for lo in range(0, len(todo), sc.batch_size):
-                chunk = todo[lo:lo + sc.batch_size]
-                items = [dataset[i] if photo_of[i] == i else with_photo_of(dataset[i], dataset[photo_of[i]])
-                         for i in chunk]
-                batch = batch_to(collate(items), device)
-                cond, pcond = pipe.conditions(batch)
-                names = batch["uid"]
-                seeds = [derive_seed(sc.seed, u) for u in names]
-                gens = [generator_for(sc.seed, u) for u in names]
-                t0 = time.perf_counter()
-                with track_peak_memory(device) as mem:
-                    res = pipe.sample(cond, gens, prior_cond=pcond)
-                per = (time.perf_counter() - t0) / len(chunk)
-                if mem.bytes is not None:
-                    header["peak_memory_bytes"] = max(int(mem.bytes), int(header.get("peak_memory_bytes") or 0))
-                    header["memory_kind"] = mem.kind
-                nfe = res.nfe
-                for b, uid in enumerate(names):
-                    fname = f"{uid}.ply"
-                    write_ply(out_dir / fname, res.points[b].float().cpu())
-                    cat = int(batch["category"][b])
-                    done[uid] = SampleRow(uid=uid, file=fname, category=dataset.categories[cat], seed=seeds[b],
-                                          sampler=sc.sampler, steps=steps, nfe=res.nfe, seconds=round(per, 4))
-                write_index()
-                bar.advance(len(chunk))
-        if not todo:
-            write_index()
-        return {"objects": len([i for i in todo_idx if uids[i] in done]), "new": len(todo), "nfe": nfe,
-                "fusion": fusion, "dws": fusion == "dws", "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+        total = min(sc.limit, len(dataset)) if sc.limit else len(dataset)
+        with ctx.ui.progress(f"sample {split}", total=total) as bar:
+            res = write_sample_set(pipe, dataset, out_dir, ctx.run.sample_index_path(split, name), header,
+                                   seed=sc.seed, sampler=sc.sampler, batch_size=sc.batch_size, device=device,
+                                   limit=sc.limit, swapped=sc.condition == "swapped", warn=ctx.ui.warn, progress=bar)
+        return {"objects": res.objects, "new": res.new, "nfe": res.nfe, "fusion": fusion, "dws": fusion == "dws",
+                "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:

@@ -165,3 +165,52 @@ def test_pipeline_modes_match_the_direct_loop_for_a_model_with_categories(condit
     assert torch.equal(got.points, want.points) and got.nfe == want.nfe
     with pytest.raises(ValueError, match="both a prior network and a fusion plan"):
         SamplingPipeline(recon.model, sched, 256, prior=prior.model)
+
+
+class _StubPipeline:
+    """A pipeline whose cloud of an object is 4 points drawn from the object's generator (what the real one's
+    noise is drawn from): the set's bookkeeping, without a network."""
+
+    steps = 3
+
+    def __init__(self):
+        self.calls = []
+
+    def conditions(self, batch):
+        return None, None
+
+    def sample(self, cond, generators, *, prior_cond=None):
+        from pdmcli.diffusion.sampling import SampleResult
+
+        self.calls.append(len(generators))
+        return SampleResult(torch.stack([torch.randn(4, 3, generator=g) for g in generators]), 7)
+
+
+def test_write_sample_set_resumes_batches_and_writes_each_objects_own_cloud(trained_run_source, tmp_path):
+    from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.diffusion.seeding import derive_seed, generator_for
+    from pdmcli.inference.sample_set import write_sample_set
+    from pdmcli.sampleindex import read_sample_index
+
+    ds = PointCloudDataset(trained_run_source / "data", "test")
+    out, index = tmp_path / "set", tmp_path / "set" / "index.json"
+    header = {"name": "t", "settings": {"seed": 5}}
+    run = lambda pipe, **kw: write_sample_set(pipe, ds, out, index, header, seed=5, sampler="ddim",  # noqa: E731
+                                              batch_size=kw.pop("batch_size", 2), device="cpu", **kw)
+    first = _StubPipeline()
+    assert run(first, limit=1) == (1, 1, 7) and first.calls == [1]
+    mtime = (out / f"{ds.uids[0]}.ply").stat().st_mtime_ns
+    rest = _StubPipeline()
+    assert run(rest) == (2, 1, 7) and rest.calls == [1]           # the finished object is kept
+    assert (out / f"{ds.uids[0]}.ply").stat().st_mtime_ns == mtime
+    idx = read_sample_index(index, fix="-")
+    assert [r.uid for r in idx.rows] == ds.uids and idx.get("batch_size") == 2 and idx.get("device")
+    for r in idx.rows:
+        assert r.seed == derive_seed(5, r.uid) and (r.nfe, r.steps, r.sampler) == (7, 3, "ddim")
+        want = torch.randn(4, 3, generator=generator_for(5, r.uid)).numpy()
+        assert np.array_equal(read_cloud(idx.cloud_path(r)), want)
+    again = _StubPipeline()
+    header["settings"] = {"seed": 6}                               # another setting: everything again
+    assert run(again, batch_size=1) == (2, 2, 7) and again.calls == [1, 1]
+    nothing = _StubPipeline()
+    assert run(nothing) == (2, 0, None) and nothing.calls == []
