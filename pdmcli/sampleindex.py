@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterable, Mapping, TypedDict
 
-from .errors import DataError
+from .errors import DataError, UserError
 
 
 class SampleHeader(TypedDict, total=False):
@@ -170,3 +170,12 @@ def write_sample_index(path: Path, header: Mapping[str, Any], rows: Iterable[Sam
     if "objects" in header:
         raise ValueError("the header must not hold 'objects'")
     write_json(path, {**header, "objects": [r.to_json() for r in rows]})
+
+
+def count_samples(index_path: Path) -> int | None:
+    """The number of samples the set lists (for a progress bar), None when its index can't be read (the reader
+    of the set then says why)."""
+    try:
+        return len(read_sample_index(index_path, fix="").rows)
+    except UserError:
+        return None

@@ -87,13 +87,17 @@ class EvalStage:
             if compare:
                 if not runs or len(runs) < 1 or pred or gt:
                     raise UserError("pdm eval --compare needs run directories, e.g. pdm eval --compare runs/a runs/b")
-                return _compare(runs, split, json_out, ui)
+                from pdmcli.eval.compare import compare_runs
+
+                return compare_runs(runs, split, json_out, ui)
             if runs:
                 raise UserError(f"unexpected argument {runs[0]}; use --run RUN, or --compare RUN_A RUN_B")
             if pred is not None or gt is not None:
                 if pred is None or gt is None:
                     raise UserError("pdm eval --pred needs --gt too (two folders of clouds matched by file name)")
-                return _folders(pred, gt, json_out, _eval_config(config, set_, None), ui)
+                from pdmcli.eval.compare import score_folders
+
+                return score_folders(pred, gt, json_out, _eval_config(config, set_, None), ui)
             if run is None:
                 raise UserError("pdm eval needs --run RUN (or --pred DIR --gt DIR, or --compare RUN_A RUN_B)")
             if name is not None:
@@ -109,14 +113,17 @@ class EvalStage:
         from pdmcli.errors import DataError
         from pdmcli.eval.efficiency import efficiency_report, efficiency_table_rich
         from pdmcli.eval.evaluate import evaluate_samples
+        from pdmcli.eval.config import metric_settings
+        from pdmcli.eval.mesh_scores import write_mesh_scores
         from pdmcli.eval.tables import category_table_rich, metrics_record, per_object_csv, split_table_md
+        from pdmcli.sampleindex import count_samples
 
         if ctx.params.get("mesh"):
-            return _run_mesh(ctx)
+            return write_mesh_scores(ctx)
         split, name = ctx.params["split"], ctx.params["name"]
         cfg = ctx.config.eval
         out = ctx.run.eval_files(split, name)
-        n_total = _count_samples(ctx.run.sample_index_path(split, name))
+        n_total = count_samples(ctx.run.sample_index_path(split, name))
         with ctx.ui.progress(f"eval {split} {name}", total=n_total) as bar:
             res = evaluate_samples(ctx.run.path, split, cfg, name=name,
                                    progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
@@ -131,7 +138,7 @@ class EvalStage:
         params, prior_params = _parameter_counts(ctx, split, res.sample_index.uses_prior,
                                                  res.sample_index.get("prior_checkpoint"))
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
-        metrics = metrics_record(res.rows, split=split, settings=_metric_settings(cfg),
+        metrics = metrics_record(res.rows, split=split, settings=metric_settings(cfg),
                                  baseline_rows=res.baseline_rows,
                                  medoids=res.medoids,
                                  extra={"set": name, "efficiency": eff,
@@ -153,12 +160,6 @@ class EvalStage:
                 "n_failed": metrics["n_failed"]}
 
 
-def _metric_settings(cfg) -> dict[str, Any]:
-    """The ``settings`` of a metrics.json: the eval config values a score depends on (and the NN backend)."""
-    return {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
-            "min_points": cfg.min_points, "backend": cfg.backend}
-
-
 def _mesh_method(mesh: bool, method: str | None, *, other_form: bool) -> str | None:
     """The meshing method of ``--mesh`` / ``--mesh-method`` (None: no mesh scores); UserError for an unknown
     method or the folder / compare forms, which score no sample sets."""
@@ -176,84 +177,14 @@ def _mesh_method(mesh: bool, method: str | None, *, other_form: bool) -> str | N
     return method
 
 
-def _run_mesh(ctx) -> dict[str, Any]:
-    """``eval:<split>:<NAME>+mesh-<METHOD>``: the set's clouds meshed, sampled and scored
-    (:mod:`pdmcli.eval.mesh_scores`) into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/``, next to the set's cloud
-    scores (which :func:`_run_splits` computes first)."""
-    from pdmcli.atomic import write_json, write_text
-    from pdmcli.errors import DataError
-    from pdmcli.eval.evaluate import load_json
-    from pdmcli.eval.mesh_scores import evaluate_meshes
-    from pdmcli.eval.tables import (mesh_table_md, mesh_vs_cloud_table, metrics_record, paper_table_rich,
-                                    per_object_csv)
-
-    split, name, method = ctx.params["split"], ctx.params["name"], ctx.params["mesh"]
-    rd = ctx.run
-    mesh_name = rd.mesh_eval_name(name, method)
-    out = rd.mesh_eval_files(split, name, method)
-    cloud = load_json(rd.eval_files(split, name).metrics, "metrics",
-                      f"run `pdm eval --run {rd.path} --split {split} --name {name}` first")
-    with ctx.ui.progress(f"eval {split} {mesh_name}", total=_count_samples(rd.sample_index_path(split, name))) as bar:
-        res = evaluate_meshes(rd.path, split, ctx.config.eval, name=name, method=method,
-                              progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
-    if not any(r.ok for r in res.rows):
-        first = res.rows[0]
-        raise DataError(f"no cloud of sample set {name} of {rd.path}/{split} could be meshed by {method} and "
-                        f"scored (first: {first.uid}: {first.status}); try another --mesh-method")
-    if res.n_cached:
-        ctx.ui.info(f"eval {split} {mesh_name}: {res.n_cached} of {len(res.rows)} objects taken from the score "
-                    "cache")
-    metrics = metrics_record(res.rows, split=split, settings=_metric_settings(ctx.config.eval),
-                             extra={"set": name, "mesh": res.summary()})
-    write_text(out.per_object, per_object_csv(res.rows))
-    write_json(out.metrics, metrics)
-    write_text(out.table, mesh_table_md(cloud, metrics, run_name=rd.path.name, split=split, cloud_name=name,
-                                        mesh_name=mesh_name))
-    ctx.ui.print(paper_table_rich(mesh_vs_cloud_table(cloud, metrics, split=split, cloud_name=name,
-                                                      mesh_name=mesh_name),
-                                  title=f"{rd.path.name} {split}: clouds vs {method} meshes, CD↓ (x1000) / F1↑"))
-    for f in metrics["failed"][:10]:
-        ctx.ui.warn(f"{f['uid']}: {f['status']}")
-    if len(metrics["failed"]) > 10:
-        ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out.per_object}")
-    mean = metrics["class_mean"]
-    return {"metrics": str(out.metrics), "cd": mean["cd"], "f1": mean["f1"], "n_failed": metrics["n_failed"],
-            "method": method}
-
-
-def _count_samples(index_path: Path) -> int | None:
-    """The number of samples the set lists (for the progress bar), None when its index can't be read (the eval
-    itself then says why)."""
-    from pdmcli.errors import UserError
-    from pdmcli.sampleindex import read_sample_index
-
-    try:
-        return len(read_sample_index(index_path, fix="").rows)
-    except UserError:
-        return None
-
-
 def _parameter_counts(ctx, split: str, uses_prior: bool, prior_checkpoint: str | None = None):
-    """Parameter counts of the split's trained reconstruction model (and of the prior when the samples fused
-    one: the checkpoint their index names, run-relative, else the split's prior), from their checkpoints; None
-    with a warning where a checkpoint cannot be loaded."""
-    from pdmcli.errors import UserError
-    from pdmcli.eval.efficiency import ParameterCounts
-    from pdmcli.models.pdm import count_parameters
-    from pdmcli.inference.loading import load_trained
+    """Parameter counts of the split's reconstruction model and of the prior when the samples fused one (the
+    checkpoint their index names, run-relative, else the split's prior); None with a warning where unloadable."""
+    from pdmcli.inference.loading import trained_parameter_counts
 
-    out = []
     prior = ctx.run.path / prior_checkpoint if prior_checkpoint else ctx.run.prior(split).path
-    for folder in [ctx.run.recon(split).path] + ([prior] if uses_prior else []):
-        try:
-            model = load_trained(folder, "cpu").model
-        except UserError as err:
-            ctx.ui.warn(f"parameter count unavailable: {err}")
-            out.append(None)
-            continue
-        total = count_parameters(model)
-        out.append(ParameterCounts(total, total - count_parameters(model, include_encoder=False)))
-    return out[0], (out[1] if uses_prior else None)
+    return (trained_parameter_counts(ctx.run.recon(split).path, ctx.ui.warn),
+            trained_parameter_counts(prior, ctx.ui.warn) if uses_prior else None)
 
 
 def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, label: str | None = None,
@@ -263,6 +194,7 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
     from pdmcli.errors import UserError
     from pdmcli.data.splits import parse_fraction
     from pdmcli.eval.evaluate import iter_splits
+    from pdmcli.eval.summary import eval_key, write_run_summary, write_split_summary
     from pdmcli.rundir import RunDir, refuse_demo_folder
     from pdmcli.runner import execute
 
@@ -294,203 +226,17 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
             # cache keeps the rest), a changed eval config is refused without --force.
             inputs = {rd.rel(rd.samples_dir(s, n)): rd.sample_index_path(s, n), rd.rel(rd.data.index_path):
                       rd.data.index_path}
-            execute(stage, run=run, config_files=config, overrides=set_, force=force, key=_key(s, n),
+            execute(stage, run=run, config_files=config, overrides=set_, force=force, key=eval_key(s, n),
                     params={"split": s, "name": n}, ui=ui, clean=[rd.rel(rd.eval_dir(s, n))], inputs=inputs)
             if mesh is not None:
                 # Its own entry (the method a parameter): with and without --mesh both stay done, no --force.
                 m = rd.mesh_eval_name(n, mesh)
-                execute(stage, run=run, config_files=config, overrides=set_, force=force, key=_key(s, m),
+                execute(stage, run=run, config_files=config, overrides=set_, force=force, key=eval_key(s, m),
                         params={"split": s, "name": n, "mesh": mesh}, ui=ui, clean=[rd.rel(rd.eval_dir(s, m))],
                         inputs=inputs)
-        _write_split_summary(rd, s, main=name, ui=ui, show=len(names) > 1)
+        write_split_summary(rd, s, main=name, ui=ui, show=len(names) > 1)
     if len(splits) > 1:
-        _write_run_summary(rd, splits, label or run.name, ui)
-
-
-def _key(split: str, name: str) -> str:
-    """The manifest key of the evaluation ``name`` (a sample set, or its meshes) of ``split``."""
-    return f"eval:{split}:{name}"
-
-
-def _mesh_records(rd, split: str, name: str, cloud: dict, ui) -> dict[str, dict]:
-    """{``<name>+mesh-<method>``: metrics.json} of set ``name``'s mesh evaluations that are current: made from
-    the same samples and ground truth (the manifest entries' input fingerprints) with the same settings as the
-    cloud record. A stale one is left out of the summary, with a note."""
-    from pdmcli.eval.evaluate import load_json
-
-    out = {}
-    cloud_entry = rd.stage_entry(_key(split, name)) or {}
-    for method in rd.mesh_evals(split, name):
-        m = rd.mesh_eval_name(name, method)
-        entry = rd.stage_entry(_key(split, m)) or {}
-        rec = load_json(rd.mesh_eval_files(split, name, method).metrics, "metrics",
-                        f"rerun `pdm eval --run {rd.path} --split {split} --name {name} --mesh-method {method}`")
-        if entry.get("status") == "done" and entry.get("inputs") == cloud_entry.get("inputs") \
-                and rec.get("settings") == cloud.get("settings"):
-            out[m] = rec
-        else:
-            ui.info(f"{split}: the {method} mesh scores of {name} are older than its samples or eval settings, "
-                    f"left out of the summary; `pdm eval --run {rd.path} --split {split} --name {name} "
-                    f"--mesh-method {method}` updates them")
-    return out
-
-
-def _set_records(rd, split: str) -> dict[str, dict]:
-    """{set name: metrics.json} of the split's evaluated sets, oldest sample set first."""
-    from pdmcli.eval.evaluate import load_json
-
-    out = {}
-    for n in rd.sample_sets(split):
-        path = rd.eval_files(split, n).metrics
-        if path.is_file():
-            out[n] = load_json(path, "metrics", f"rerun `pdm eval --run {rd.path} --split {split} --name {n}`")
-    return out
-
-
-def _write_split_summary(rd, split: str, *, main: str | None, ui, show: bool) -> None:
-    """``RUN/<split>/eval/{metrics.json, per_object.csv, table.md}``: the main set's files (``main``, else the
-    newest evaluated set), its metrics.json extended with ``sets`` (every evaluated set's record, each followed
-    by its current mesh scores, ``<set>+mesh-<method>``), and with several records a table.md holding one row
-    per record. Readers of one set keep reading these files."""
-    import json
-
-    from pdmcli.eval.tables import (instance_table, instance_table_rich, paper_table, paper_table_rich,
-                                    set_condition, set_label, sets_table_md)
-
-    records = _set_records(rd, split)
-    if not records:
-        return
-    if main not in records:   # the newest set of the model's own photos (not a reference set)
-        own = [n for n in records if set_condition(records[n]) == "image"]
-        main = (own or list(records))[-1]
-    out = rd.eval_files(split)
-    own = rd.eval_files(split, main)
-    rows: dict[str, dict] = {}
-    for n, rec in records.items():
-        rows[n] = rec
-        rows.update(_mesh_records(rd, split, n, rec, ui))
-    records = rows
-    table = own.table.read_bytes() if len(records) == 1 else \
-        sets_table_md(records, run_name=rd.path.name, split=split).encode("utf-8")
-    metrics = json.dumps({**records[main], "set": main, "sets": records}, indent=2, allow_nan=False) + "\n"
-    for path, data in ((out.per_object, own.per_object.read_bytes()), (out.table, table),
-                       (out.metrics, metrics.encode("utf-8"))):
-        _write_if_changed(path, data)
-    if show and len(records) > 1:
-        rows = [(set_label(n, m), {split: m}) for n, m in records.items()]
-        table = paper_table(rows)
-        ui.print(paper_table_rich(table, title=f"{rd.path.name} {split}: sample sets side by side, CD↓ (x1000) / F1↑"))
-        inst = instance_table([row for row, n in zip(rows, records) if not records[n].get("mesh")])
-        if inst is not None:
-            ui.print(instance_table_rich(inst, title=f"{rd.path.name} {split}: does each reconstruction follow "
-                                                     "its photo? (identified, own/other CD)"))
-
-
-def _write_if_changed(path: Path, data: bytes) -> None:
-    """Write ``path`` atomically unless it already holds ``data`` (a skipped eval leaves its files as they
-    were, mtimes included)."""
-    from pdmcli.atomic import write_bytes
-
-    if not (path.is_file() and path.read_bytes() == data):
-        write_bytes(path, data)
-
-
-def _write_run_summary(rd, splits: list[str], name: str, ui) -> None:
-    """``RUN/eval/summary.{md,json}``: every split side by side, one row per sample set (named ``NAME [SET]``
-    when a split has several); ``metrics`` holds each split's main set, ``sets`` every set."""
-    from pdmcli.atomic import write_json, write_text
-    from pdmcli.eval.evaluate import load_json
-    from pdmcli.eval.tables import (INSTANCE_NOTE, instance_table, instance_table_md, instance_table_rich,
-                                    paper_table, paper_table_md, paper_table_rich, set_rows)
-
-    by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun pdm eval --run {rd.path}")
-                for s in splits}
-    sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
-    first: dict[str, dict] = {}     # each set name's first record (its condition names its row)
-    for sets in sets_by_split.values():
-        for n, m in sets.items():
-            first.setdefault(n, m)
-    rows = [(label, {s: sets[n] for s, sets in sets_by_split.items() if n in sets})
-            for label, n in set_rows(name, first)]
-    table = paper_table(rows)
-    ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
-    text = f"# {name}: all splits\n\n" + paper_table_md(table)
-    inst = instance_table([(label, by) for (label, by), (_, n) in zip(rows, set_rows(name, first))
-                           if not first[n].get("mesh")])
-    if inst is not None:
-        ui.print(instance_table_rich(inst, title=f"{name}: does each reconstruction follow its photo? "
-                                                 "(identified, own/other CD)"))
-        text += "\n## Does each reconstruction follow its photo?\n\n" + instance_table_md(inst) + \
-            f"\n{INSTANCE_NOTE}.\n"
-    write_text(rd.run_summary_md, text)
-    keep = ("per_category", "class_mean", "mean", "baseline", "chance", "instance", "condition")
-    write_json(rd.run_summary_json, {
-        "runs": [name], "splits": splits,
-        "metrics": {s: {k: m.get(k) for k in keep} for s, m in by_split.items()},
-        "sets": {s: {n: {k: m.get(k) for k in keep} for n, m in sets.items()} for s, sets in sets_by_split.items()}})
-
-
-def _compare(runs: list[Path], split: str, json_out: Path | None, ui) -> None:
-    from pdmcli.atomic import write_json
-    from pdmcli.errors import UserError
-    from pdmcli.eval.evaluate import iter_splits, load_json
-    from pdmcli.eval.tables import paper_table, paper_table_md, paper_table_rich
-
-    from pdmcli.rundir import RunDir
-
-    entries = []
-    names = []
-    for run in runs:
-        run = Path(run)
-        rd = RunDir(run)
-        # Each split's summary: its main sample set (see _write_split_summary).
-        splits = [s for s in iter_splits(run) if rd.eval_files(s).metrics.is_file()] \
-            if split == "all" else [split]
-        if not splits:
-            raise UserError(f"run {run} has no evaluated split; run `pdm eval --run {run}` first")
-        by_split = {s: load_json(rd.eval_files(s).metrics, "metrics",
-                                 f"run `pdm eval --run {run} --split {s}` first") for s in splits}
-        name = run.name if run.name not in names else str(run)
-        names.append(name)
-        entries.append((name, by_split))
-    table = paper_table(entries)
-    ui.print(paper_table_rich(table, title="CD↓ (x1000) / F1↑"))
-    if json_out is not None:
-        write_json(json_out, {"runs": [str(r) for r in runs], "table_md": paper_table_md(table),
-                              "metrics": {n: {s: {k: m.get(k) for k in ("per_category", "class_mean", "mean",
-                                                                        "baseline", "chance", "efficiency")}
-                                              for s, m in bs.items()} for n, bs in entries}})
-        ui.info(f"wrote {json_out}")
-
-
-def _folders(pred: Path, gt: Path, json_out: Path | None, cfg, ui) -> None:
-    from pdmcli.atomic import write_json
-    from pdmcli.eval.evaluate import evaluate_folders
-    from pdmcli.eval.tables import metrics_record, category_table_rich
-
-    with ui.progress("eval", total=None) as bar:
-        res = evaluate_folders(pred, gt, cfg, progress=lambda row: bar.advance(1))
-    for name in res.only_pred:
-        ui.warn(f"{name}: in --pred {pred} but not in --gt {gt}; not scored")
-    for name in res.only_gt:
-        ui.warn(f"{name}: in --gt {gt} but not in --pred {pred}; not scored")
-    settings = {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
-                "min_points": cfg.min_points, "backend": cfg.backend}
-    rec = metrics_record(res.rows, split="folders", settings=settings)
-    if rec["n_scored"] == 0:
-        from pdmcli.errors import DataError
-
-        first = res.rows[0]
-        raise DataError(f"nothing could be scored: all {len(res.rows)} clouds matched between --pred {pred} and "
-                        f"--gt {gt} failed (first: {first.uid}: {first.status}); fix the clouds")
-    for f in rec["failed"]:
-        ui.warn(f"{f['uid']}: {f['status']}")
-    ui.print(category_table_rich(rec, title=f"{pred} vs {gt}: CD↓ (x1000) / F1↑"))
-    if json_out is not None:
-        write_json(json_out, {"pred": str(pred), "gt": str(gt), **rec,
-                              "objects": [r.to_record() for r in res.rows],
-                              "only_pred": res.only_pred, "only_gt": res.only_gt})
-        ui.info(f"wrote {json_out}")
+        write_run_summary(rd, splits, label or run.name, ui)
 
 
 STAGE = EvalStage()

@@ -8,7 +8,7 @@ distances, F1 with the threshold on the *squared* nearest-neighbour distance. ``
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 
 @dataclass
@@ -96,3 +96,9 @@ class VizConfig:
             raise ValueError(f"gif_fps must be in [1, 60], got {self.gif_fps}")
         if self.turntables < 0:
             raise ValueError(f"turntables must be >= 0, got {self.turntables}")
+
+
+def metric_settings(cfg: EvalConfig) -> dict[str, Any]:
+    """The ``settings`` of a metrics.json: the eval config values a score depends on (and the NN backend)."""
+    return {"threshold": cfg.threshold, "center": cfg.center, "cd_scale": cfg.cd_scale,
+            "min_points": cfg.min_points, "backend": cfg.backend}

@@ -31,14 +31,16 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..atomic import write_json, write_text
 from ..configtools import stable_hash
 from ..data.records import seed_for
 from ..errors import DataError
-from ..sampleindex import read_sample_index
-from .config import EvalConfig
+from ..sampleindex import count_samples, read_sample_index
+from .config import EvalConfig, metric_settings
 from .evaluate import (ScoreCache, load_gt, load_json, metric_key, objects_by_uid,
                        read_cloud_safe, sample_object)
 from .metrics import ObjectScore, cloud_problem, score_object
+from .tables import mesh_table_md, mesh_vs_cloud_table, metrics_record, paper_table_rich, per_object_csv
 
 Progress = Callable[[ObjectScore], None]
 
@@ -141,3 +143,41 @@ def evaluate_meshes(run_dir: Path, split: str, cfg: EvalConfig, *, name: str, me
         if progress is not None:
             progress(row)
     return out
+
+
+def write_mesh_scores(ctx: Any) -> dict[str, Any]:
+    """The stage run of ``eval:<split>:<NAME>+mesh-<METHOD>`` (``ctx``: its StageContext, params split, name,
+    mesh): the set's clouds meshed, sampled and scored (:func:`evaluate_meshes`) into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/``, next to the set's cloud
+    scores (which ``pdm eval`` (``stages/eval.py``) computes first)."""
+    split, name, method = ctx.params["split"], ctx.params["name"], ctx.params["mesh"]
+    rd = ctx.run
+    mesh_name = rd.mesh_eval_name(name, method)
+    out = rd.mesh_eval_files(split, name, method)
+    cloud = load_json(rd.eval_files(split, name).metrics, "metrics",
+                      f"run `pdm eval --run {rd.path} --split {split} --name {name}` first")
+    with ctx.ui.progress(f"eval {split} {mesh_name}", total=count_samples(rd.sample_index_path(split, name))) as bar:
+        res = evaluate_meshes(rd.path, split, ctx.config.eval, name=name, method=method,
+                              progress=lambda row: bar.advance(1, cd=row.cd, f1=row.f1))
+    if not any(r.ok for r in res.rows):
+        first = res.rows[0]
+        raise DataError(f"no cloud of sample set {name} of {rd.path}/{split} could be meshed by {method} and "
+                        f"scored (first: {first.uid}: {first.status}); try another --mesh-method")
+    if res.n_cached:
+        ctx.ui.info(f"eval {split} {mesh_name}: {res.n_cached} of {len(res.rows)} objects taken from the score "
+                    "cache")
+    metrics = metrics_record(res.rows, split=split, settings=metric_settings(ctx.config.eval),
+                             extra={"set": name, "mesh": res.summary()})
+    write_text(out.per_object, per_object_csv(res.rows))
+    write_json(out.metrics, metrics)
+    write_text(out.table, mesh_table_md(cloud, metrics, run_name=rd.path.name, split=split, cloud_name=name,
+                                        mesh_name=mesh_name))
+    ctx.ui.print(paper_table_rich(mesh_vs_cloud_table(cloud, metrics, split=split, cloud_name=name,
+                                                      mesh_name=mesh_name),
+                                  title=f"{rd.path.name} {split}: clouds vs {method} meshes, CD↓ (x1000) / F1↑"))
+    for f in metrics["failed"][:10]:
+        ctx.ui.warn(f"{f['uid']}: {f['status']}")
+    if len(metrics["failed"]) > 10:
+        ctx.ui.warn(f"... {len(metrics['failed']) - 10} more failed objects, see {out.per_object}")
+    mean = metrics["class_mean"]
+    return {"metrics": str(out.metrics), "cd": mean["cd"], "f1": mean["f1"], "n_failed": metrics["n_failed"],
+            "method": method}

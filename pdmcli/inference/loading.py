@@ -150,6 +150,22 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
                         image_drop, dataset)
 
 
+def trained_parameter_counts(source: str | Path, warn: Callable[[str], None]) -> Any:
+    """The :class:`~pdmcli.eval.efficiency.ParameterCounts` (all, and without the image encoder) of the model in
+    ``source`` (:func:`load_trained`), or None after passing the reason to ``warn`` when it cannot be loaded."""
+    from ..errors import UserError
+    from ..eval.efficiency import ParameterCounts
+    from ..models.pdm import count_parameters
+
+    try:
+        model = load_trained(source, "cpu").model
+    except UserError as err:
+        warn(f"parameter count unavailable: {err}")
+        return None
+    total = count_parameters(model)
+    return ParameterCounts(total, total - count_parameters(model, include_encoder=False))
+
+
 class SamplingModels(NamedTuple):
     """What sampling needs: ``recon`` (image-conditioned) and, for Dynamic Weighted Sampling, ``prior`` (the
     unconditional model, None when DWS is off or no prior was trained)."""
