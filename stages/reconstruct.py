@@ -21,7 +21,7 @@ user can fix is refused before any work (one UserError line, exit 2, nothing wri
 
 Outputs: ``OUT.ply`` (default: ``<image stem>.ply`` beside the image) and ``OUT.preview.png``: the crop the
 model saw | the reconstruction from two views (:mod:`pdmcli.viz.preview`), both written by
-:meth:`ReconstructCommand.write_outputs`; when the mask was segmented automatically, ``OUT.automask.png`` (the
+:func:`pdmcli.inference.outputs.write_outputs`; when the mask was segmented automatically, ``OUT.automask.png`` (the
 mask used, at the photo's upright size: edit it and pass ``--mask`` to override) and one line saying so, plus
 one warning line naming ``--bbox`` / ``--mask`` when the mask looks doubtful (a large share of the frame,
 reaching several edges, several large regions); a segmentation that finds no object or the whole frame is
@@ -181,6 +181,7 @@ class ReconstructCommand:
         mesh, else None), ``replaced`` (outputs of an earlier run now overwritten) and stats."""
         from pdmcli.atomic import check_not_input, check_writable
         from pdmcli.console import UI
+        from pdmcli.inference.outputs import output_paths, write_outputs
         from pdmcli.stage import check_count
 
         ui = ui or UI()
@@ -190,7 +191,7 @@ class ReconstructCommand:
         ply = _cloud_path(Path(out) if out is not None else Path(image).with_suffix(CLOUD_SUFFIX), out is not None)
         # The automatic mask's path is checked whenever segmentation may happen (no --mask): whether it will is
         # known only once the photo is read, and nothing is written or loaded before these checks.
-        outputs = self.output_paths(ply, automask=segment and mask is None, mesh_suffix=suffix)
+        outputs = output_paths(ply, automask=segment and mask is None, mesh_suffix=suffix)
         check_not_input(outputs, [(image, "IMAGE"), (mask, "--mask"), (camera, "--camera")])
         for path, option in outputs:
             check_writable(path, option)
@@ -204,87 +205,13 @@ class ReconstructCommand:
             res = rec.reconstruct_framed(framed, category=category, seed=seed,
                                          progress=lambda done: bar.set_completed(done * rec.steps))
 
-        written = self.write_outputs(res, ply, mesh_method=method, mesh_suffix=suffix, ui=ui,
+        written = write_outputs(res, ply, mesh_method=method, mesh_suffix=suffix, ui=ui,
                                      inputs=[mask] if mask is not None else [])
         if written["replaced"]:
             ui.line(f"replaced the earlier {', '.join(str(p) for p in written['replaced'])}")
         if written["mesh_error"]:
             ui.warn_line(f"no mesh for {ply} (the cloud and its preview are written): {written['mesh_error']}")
         return {**written, "nfe": res.nfe, "seconds": res.seconds, "dws": res.dws}
-
-    @staticmethod
-    def output_paths(ply: Path, *, automask: bool = False, mesh_suffix: str | None = None
-                     ) -> list[tuple[Path, str]]:
-        """Every file :meth:`write_outputs` may write for the cloud ``ply``, with the option that named it
-        (checked writable before any work): the cloud, its preview, with ``automask`` the automatic mask
-        ``<stem>.automask.png``, with ``mesh_suffix`` (``".ply"``, ...) the mesh ``<stem>.mesh<suffix>``."""
-        paths = [(ply, "--out"), (ply.with_suffix(".preview.png"), "--out (its preview)")]
-        if automask:
-            paths.append((_automask_path(ply), "--out (its automatic mask)"))
-        if mesh_suffix is not None:
-            paths.append((_mesh_path(ply, mesh_suffix), "--out (its mesh)"))
-        return paths
-
-    @staticmethod
-    def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str = ".ply",
-                      ui=None, name: str | None = None, inputs: list[Path] = ()) -> dict[str, Any]:
-        """The per-image "write outputs" step of both modes, each file atomically: the cloud ``ply``, its
-        preview beside it; when the mask was segmented automatically (``res.framed.segmentation``) the mask
-        as ``<stem>.automask.png``, one line saying so and, for a doubtful mask, one warning line naming
-        ``--bbox`` / ``--mask``; with ``mesh_method`` the mesh ``<stem>.mesh<mesh_suffix>``. A cloud that
-        cannot be meshed (a one-line DataError from the mesher) leaves the other files written and its reason
-        is returned as ``mesh_error`` (the caller reports it: a warning line, or batch mode's failure line).
-        An earlier ``<stem>.automask.png`` this run does not rewrite (and is not one of ``inputs``) is named in
-        one line as stale. name: batch mode's image name (prefixes the lines; the override hint names the
-        ``<stem>_mask.png`` batch mode reads). Returns ``{"ply", "preview", "automask", "mesh", "mesh_error",
-        "replaced"}`` (None where not written or no error; ``replaced``: the files that existed before)."""
-        from pdmcli.atomic import same_file, write_bytes
-        from pdmcli.console import UI
-        from pdmcli.geometry.pointcloud import write_ply
-        from pdmcli.viz.preview import write_preview
-
-        ui = ui or UI()
-        prefix = f"{name}: " if name else ""
-        preview = ply.with_suffix(".preview.png")
-        seg = getattr(res.framed, "segmentation", None)
-        automask = _automask_path(ply)
-        planned = [ply, preview] + ([automask] if seg is not None else [])
-        replaced = [p for p in planned if p.is_file()]
-        write_ply(ply, res.points)
-        write_preview(preview, res.crop_rgb, res.points.numpy())
-        written: dict[str, Any] = {"ply": ply, "preview": preview, "automask": None, "mesh": None,
-                                   "mesh_error": None, "replaced": replaced}
-        if seg is not None:
-            from pdmcli.segmentation import mask_png_bytes
-
-            written["automask"] = automask
-            write_bytes(automask, mask_png_bytes(seg.mask))
-            how = (f"rename it to {Path(name).stem}_mask.png beside the photo" if name
-                   else "edit it and pass --mask")
-            ui.line(f"{prefix}{seg.describe()}; mask saved to {automask} ({how} to override)")
-            doubt = seg.doubt()
-            if doubt:
-                fix = (f"reconstruct it alone with --bbox X0,Y0,X1,Y1 around the object or --mask FILE, or put "
-                       f"{Path(name).stem}_mask.png beside it" if name
-                       else "pass --bbox X0,Y0,X1,Y1 around the object or --mask FILE")
-                ui.warn_line(f"{prefix}the automatic mask looks wrong ({doubt}): check {automask}; {fix}")
-        elif automask.is_file() and not any(same_file(automask, p) for p in inputs):
-            ui.line(f"{prefix}{automask} is from an earlier run and was not used (this photo's mask came from "
-                    "its --mask, mask file or alpha); delete it if it is stale")
-        if mesh_method is not None:
-            from pdmcli.errors import DataError
-            from pdmcli.geometry.meshing import mesh_from_cloud, write_mesh
-
-            try:
-                result = mesh_from_cloud(res.points.numpy(), mesh_method)
-            except DataError as err:
-                written["mesh_error"] = str(err)
-            else:
-                written["mesh"] = _mesh_path(ply, mesh_suffix)
-                if written["mesh"].is_file():
-                    replaced.append(written["mesh"])
-                write_mesh(written["mesh"], result)
-        return written
 
     def reconstruct_batch(self, images: list[str | Path], *, run: Path | None = None, split: str | None = None,
                           checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
@@ -299,6 +226,8 @@ class ReconstructCommand:
         from pdmcli.atomic import check_not_input, check_writable
         from pdmcli.console import UI
         from pdmcli.inference.batch import assign_categories, find_images, plan_jobs, reconstruct_jobs
+        from pdmcli.inference.batch_report import common_folder, display_path, failure_line, summary_table
+        from pdmcli.inference.outputs import output_paths, write_outputs
         from pdmcli.stage import check_count
 
         ui = ui or UI()
@@ -317,7 +246,7 @@ class ReconstructCommand:
                             "folder path")
         jobs = plan_jobs(found, out)
         inputs = [(p, "image") for j in jobs for p in (j.image, j.mask, j.camera) if p is not None]
-        check_not_input([p for j in jobs for p in self.output_paths(j.out, automask=segment and j.mask is None,
+        check_not_input([p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
                                                                      mesh_suffix=suffix)], inputs)
         if out is not None:
             check_writable(out / "probe.ply", "--out")
@@ -329,7 +258,7 @@ class ReconstructCommand:
         replaced: list[Path] = []
 
         def write(res, job):
-            written = self.write_outputs(res, job.out, mesh_method=method, mesh_suffix=suffix, ui=ui,
+            written = write_outputs(res, job.out, mesh_method=method, mesh_suffix=suffix, ui=ui,
                                          name=job.name, inputs=[job.mask] if job.mask is not None else [])
             replaced.extend(written["replaced"])
             if written["mesh_error"]:
@@ -343,13 +272,13 @@ class ReconstructCommand:
                                       segment=segment, on_framed=fb.set_completed, on_sampled=sb.set_completed):
                 results.append(r)
                 if not r.ok:
-                    _failure_line(ui, r)
+                    failure_line(ui, r)
         if replaced:
             ui.line(f"replaced {len(replaced)} files of an earlier run (e.g. {replaced[0]})")
-        ui.print(_summary_table(results, with_category=rec.needs_category))
+        ui.print(summary_table(results, with_category=rec.needs_category))
         written = [Path(r.outputs["ply"]) for r in results if r.ok]
         if written:
-            ui.line(f"outputs in {_display(_common_folder(written))} (the output column is relative to it)")
+            ui.line(f"outputs in {display_path(common_folder(written))} (the output column is relative to it)")
         return results
 
 
@@ -386,18 +315,6 @@ def _check_category(rec: Any, category: str | None, ui) -> None:
         ui.line(f"--category {category} is not used: this model has no category embedding (the image decides)")
     elif rec.categories and rec.prior is not None:
         ui.line("no --category: the prior (which needs one) is not fused; the image alone decides")
-
-
-def _automask_path(ply: Path) -> Path:
-    """``<stem>.automask.png`` beside the cloud ``ply`` (batch mode never reads it as a photo or a mask)."""
-    from pdmcli.inference.batch import AUTOMASK_SUFFIX
-
-    return ply.with_suffix(AUTOMASK_SUFFIX)
-
-
-def _mesh_path(ply: Path, suffix: str) -> Path:
-    """``<stem>.mesh<suffix>`` beside the cloud ``ply`` (``suffix``: ``".ply"``, ``".obj"`` or ``".glb"``)."""
-    return ply.with_suffix(".mesh" + suffix)
 
 
 def _mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str | None, str | None]:
@@ -439,52 +356,6 @@ def _load(run: Path | None, split: str | None, checkpoint: Path | None, dws: boo
     for note in rec.notes:
         ui.line(note)
     return rec
-
-
-def _failure_line(ui, result) -> None:
-    """One stderr line: ``failed NAME: REASON`` (never wrapped, so one failure is one line)."""
-    from rich.text import Text
-
-    ui.err_console.print(Text.assemble(("failed ", "red"), f"{result.job.name}: {result.reason}"), soft_wrap=True)
-
-
-def _summary_table(results: list[Any], *, with_category: bool = False) -> Any:
-    """The rich table ending a batch: image, (category,) status, points, seconds, output (the .ply below the
-    outputs' common folder, named in the line after the table; "-" for a failed image)."""
-    from rich.table import Table
-
-    ok = sum(r.ok for r in results)
-    outs = [Path(r.outputs["ply"]) for r in results if r.ok]
-    root = _common_folder(outs) if outs else None
-
-    def short(p: Path) -> str:
-        return Path(p).absolute().relative_to(root).as_posix()
-
-    table = Table(title=f"pdm reconstruct: {ok} of {len(results)} images reconstructed")
-    cols = [("image", "left")] + ([("category", "left")] if with_category else []) + [
-        ("status", "left"), ("points", "right"), ("seconds", "right"), ("output", "left")]
-    for col, justify in cols:
-        table.add_column(col, justify=justify)
-    for r in results:
-        cat = [str(r.job.category) if r.job.category is not None else "-"] if with_category else []
-        table.add_row(r.job.name, *cat, "ok" if r.ok else "[red]failed[/red]", str(r.points) if r.ok else "-",
-                      f"{r.seconds:.2f}", short(r.outputs["ply"]) if r.ok else "-")
-    return table
-
-
-def _common_folder(paths: list[Path]) -> Path:
-    """The deepest folder holding every one of ``paths`` (absolute)."""
-    import os
-
-    return Path(os.path.commonpath([str(Path(p).absolute().parent) for p in paths]))
-
-
-def _display(path: Path) -> str:
-    """``path`` relative to the working folder when it lies below it, else absolute."""
-    try:
-        return Path(path).relative_to(Path.cwd()).as_posix() or "."
-    except ValueError:
-        return str(path)
 
 
 STAGE = ReconstructCommand()

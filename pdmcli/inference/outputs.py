@@ -1,0 +1,95 @@
+"""The files of one reconstructed photo (what ``pdm reconstruct`` writes, one photo or many): the cloud
+``OUT.ply``, its preview ``OUT.preview.png`` (:mod:`pdmcli.viz.preview`), the automatic mask
+``OUT.automask.png`` when the photo was segmented, and with a meshing method the mesh ``OUT.mesh<suffix>``; each
+written atomically. ``ui``: the console the lines about them go to. The preview, the segmentation and the mesher
+are imported where used: they pull in matplotlib, OpenCV and the optional open3d."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ..atomic import same_file, write_bytes
+from ..console import UI
+from ..errors import DataError
+from ..geometry.pointcloud import write_ply
+from .batch import AUTOMASK_SUFFIX
+
+
+def automask_path(ply: Path) -> Path:
+    """``<stem>.automask.png`` beside the cloud ``ply`` (batch mode never reads it as a photo or a mask)."""
+    return ply.with_suffix(AUTOMASK_SUFFIX)
+
+
+def mesh_path(ply: Path, suffix: str) -> Path:
+    """``<stem>.mesh<suffix>`` beside the cloud ``ply`` (``suffix``: ``".ply"``, ``".obj"`` or ``".glb"``)."""
+    return ply.with_suffix(".mesh" + suffix)
+
+
+def output_paths(ply: Path, *, automask: bool = False, mesh_suffix: str | None = None
+                 ) -> list[tuple[Path, str]]:
+    """Every file :func:`write_outputs` may write for the cloud ``ply``, with the option that named it
+    (checked writable before any work): the cloud, its preview, with ``automask`` the automatic mask
+    ``<stem>.automask.png``, with ``mesh_suffix`` (``".ply"``, ...) the mesh ``<stem>.mesh<suffix>``."""
+    paths = [(ply, "--out"), (ply.with_suffix(".preview.png"), "--out (its preview)")]
+    if automask:
+        paths.append((automask_path(ply), "--out (its automatic mask)"))
+    if mesh_suffix is not None:
+        paths.append((mesh_path(ply, mesh_suffix), "--out (its mesh)"))
+    return paths
+
+def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str = ".ply",
+                  ui: Any = None, name: str | None = None, inputs: list[Path] = ()) -> dict[str, Any]:
+    """The per-image "write outputs" step of both modes, each file atomically: the cloud ``ply``, its
+    preview beside it; when the mask was segmented automatically (``res.framed.segmentation``) the mask
+    as ``<stem>.automask.png``, one line saying so and, for a doubtful mask, one warning line naming
+    ``--bbox`` / ``--mask``; with ``mesh_method`` the mesh ``<stem>.mesh<mesh_suffix>``. A cloud that
+    cannot be meshed (a one-line DataError from the mesher) leaves the other files written and its reason
+    is returned as ``mesh_error`` (the caller reports it: a warning line, or batch mode's failure line).
+    An earlier ``<stem>.automask.png`` this run does not rewrite (and is not one of ``inputs``) is named in
+    one line as stale. name: batch mode's image name (prefixes the lines; the override hint names the
+    ``<stem>_mask.png`` batch mode reads). Returns ``{"ply", "preview", "automask", "mesh", "mesh_error",
+    "replaced"}`` (None where not written or no error; ``replaced``: the files that existed before)."""
+    from ..viz.preview import write_preview
+
+    ui = ui or UI()
+    prefix = f"{name}: " if name else ""
+    preview = ply.with_suffix(".preview.png")
+    seg = getattr(res.framed, "segmentation", None)
+    automask = automask_path(ply)
+    planned = [ply, preview] + ([automask] if seg is not None else [])
+    replaced = [p for p in planned if p.is_file()]
+    write_ply(ply, res.points)
+    write_preview(preview, res.crop_rgb, res.points.numpy())
+    written: dict[str, Any] = {"ply": ply, "preview": preview, "automask": None, "mesh": None,
+                               "mesh_error": None, "replaced": replaced}
+    if seg is not None:
+        from ..segmentation import mask_png_bytes
+
+        written["automask"] = automask
+        write_bytes(automask, mask_png_bytes(seg.mask))
+        how = (f"rename it to {Path(name).stem}_mask.png beside the photo" if name
+               else "edit it and pass --mask")
+        ui.line(f"{prefix}{seg.describe()}; mask saved to {automask} ({how} to override)")
+        doubt = seg.doubt()
+        if doubt:
+            fix = (f"reconstruct it alone with --bbox X0,Y0,X1,Y1 around the object or --mask FILE, or put "
+                   f"{Path(name).stem}_mask.png beside it" if name
+                   else "pass --bbox X0,Y0,X1,Y1 around the object or --mask FILE")
+            ui.warn_line(f"{prefix}the automatic mask looks wrong ({doubt}): check {automask}; {fix}")
+    elif automask.is_file() and not any(same_file(automask, p) for p in inputs):
+        ui.line(f"{prefix}{automask} is from an earlier run and was not used (this photo's mask came from "
+                "its --mask, mask file or alpha); delete it if it is stale")
+    if mesh_method is not None:
+        from ..geometry.meshing import mesh_from_cloud, write_mesh
+
+        try:
+            result = mesh_from_cloud(res.points.numpy(), mesh_method)
+        except DataError as err:
+            written["mesh_error"] = str(err)
+        else:
+            written["mesh"] = mesh_path(ply, mesh_suffix)
+            if written["mesh"].is_file():
+                replaced.append(written["mesh"])
+            write_mesh(written["mesh"], result)
+    return written
