@@ -407,7 +407,7 @@ def random_batch(batch: int, num_points: int, image_size: int, device) -> dict:
     b = {"points": 0.3 * torch.randn(batch, num_points, 3, generator=g),
          "image": torch.rand(batch, 3, image_size, image_size, generator=g),
          "mask": torch.ones(batch, 1, image_size, image_size), "camera": cam}
-    from pdmcli.train.batches import batch_to
+    from pdmcli.data.dataset import batch_to
 
     return batch_to(b, device)
 

@@ -36,7 +36,7 @@ from .atomic import remove_orphans
 from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
-from .errors import ConfigError, RunDirError, UserError
+from .errors import RunDirError, UserError
 from .rundir import RunDir, now_iso, refuse_demo_folder
 
 
@@ -345,15 +345,3 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
     return str(obj)
-
-
-def resolve_device(name: str) -> "Any":
-    """``auto`` -> cuda when available, else cpu. Returns a torch.device."""
-    import torch
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {name!r} requested but CUDA is not available; use --set device=cpu")
-    return dev

@@ -102,7 +102,7 @@ class SampleStage:
         from pdmcli.inference.loading import load_for_sampling, split_prior
         from pdmcli.inference.pipeline import SamplingPipeline
         from pdmcli.inference.sample_set import write_sample_set
-        from pdmcli.runner import resolve_device
+        from pdmcli.device import resolve_device
 
         cfg = ctx.config
         sc = cfg.sample

@@ -71,7 +71,7 @@ class TrainStage:
         from pdmcli.errors import ConfigError
         from pdmcli.models.config import for_role
         from pdmcli.models.pdm import build_model
-        from pdmcli.runner import resolve_device
+        from pdmcli.device import resolve_device
         from pdmcli.train import distributed
         from pdmcli.train.trainer import Trainer
 

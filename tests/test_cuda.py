@@ -171,7 +171,7 @@ def test_training_step_on_cuda_matches_cpu(device):
     """One fp32 forward+backward of the trainer's objective from the same weights and inputs: the loss and
     every parameter's gradient agree with the CPU's."""
     from pdmcli.diffusion.schedulers import DDPMScheduler
-    from pdmcli.train.batches import batch_to
+    from pdmcli.data.dataset import batch_to
     from pdmcli.train.trainer import DenoisingObjective
 
     model, b, x0, noise = _tiny_model_and_batch()
@@ -205,7 +205,7 @@ def test_ddim_sample_on_cuda_matches_cpu(device):
     from pdmcli.diffusion.sampling import sample
     from pdmcli.diffusion.schedulers import DDIMScheduler
     from pdmcli.models.conditioning import condition_from_batch
-    from pdmcli.train.batches import batch_to
+    from pdmcli.data.dataset import batch_to
 
     model, b, _, _ = _tiny_model_and_batch()
     outs = []

@@ -27,7 +27,7 @@ def _direct_stage_clouds(run, extra) -> dict[str, np.ndarray]:
     from pdmcli.diffusion.sampling import sample, scheduler_for
     from pdmcli.diffusion.seeding import generator_for
     from pdmcli.models.conditioning import condition_from_batch
-    from pdmcli.train.batches import batch_to
+    from pdmcli.data.dataset import batch_to
     from pdmcli.inference.loading import load_trained
 
     sc = resolve_config([], TINY + list(extra)).sample

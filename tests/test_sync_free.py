@@ -199,7 +199,8 @@ def test_the_counter_catches_planted_host_to_device_copies():
 def test_the_trainers_per_step_copies_are_queued():
     """``batch_to`` (tensors and the camera) and the training noise reach the device (``meta`` here) with
     queued copies only; the camera copied the old way (blocking) is caught."""
-    from pdmcli.train.batches import batch_to, draw_training_noise
+    from pdmcli.data.dataset import batch_to
+    from pdmcli.train.batches import draw_training_noise
 
     _, (_, _, _, batch) = _tiny_step_inputs()
     batch = {**batch, "points": torch.randn(2, 300, 3), "category": torch.tensor([0, 1])}

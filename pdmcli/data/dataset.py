@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch.utils.data import Dataset
@@ -165,3 +165,17 @@ def with_photo_of(item: dict, other: dict) -> dict:
     if other is item:
         return item
     return {**item, **{k: other[k] for k in PHOTO_KEYS if k in other}}
+
+
+def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
+    """Move a collated batch's tensors (and its Camera) to ``device``, queued (``non_blocking``): the trainer's
+    DataLoader pins its batches on CUDA (``pin_memory=True``; the Camera has ``pin_memory`` too)."""
+    out: dict[str, Any] = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v.to(device, non_blocking=True)
+        elif hasattr(v, "to") and k == "camera":
+            out[k] = v.to(device, non_blocking=True)
+        else:
+            out[k] = v
+    return out

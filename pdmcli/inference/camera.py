@@ -16,7 +16,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-from .framing import IMAGE_SIZE
+#: Side in pixels of the crop the model sees (and the image size of its camera).
+IMAGE_SIZE = 224
 
 #: The camera used when none is given (an R2N2 metadata row).
 CANONICAL_VIEW = {"azimuth": 0.0, "elevation": 30.0, "distance_ratio": 0.8}

@@ -27,10 +27,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
+from .camera import IMAGE_SIZE, crop_camera
+
 #: Share of the crop's side the object's bounding box spans (see step 3).
 FILL = 0.7
-#: Side in pixels of the crop the model sees.
-IMAGE_SIZE = 224
 #: What fills the pixels outside the mask (step 3): ``black`` (the R2N2 / meshes training renders) or ``photo``.
 FILLS = ("black", "photo")
 
@@ -177,7 +177,6 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     from pdmcli.data.pix3d import crop_square
     from pdmcli.images import load_photo
 
-    from .camera import crop_camera
 
     if isinstance(image, (str, Path)):
         rgba = load_photo(image).rgba

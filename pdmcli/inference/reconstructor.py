@@ -307,7 +307,7 @@ def _config(overrides: Sequence[str], saved: dict | None, sampler: str | None = 
             steps: int | None = None) -> tuple[Any, Any, str | None]:
     """(the resolved Config, its torch device, the note of :func:`sampler_settings`)."""
     from pdmcli.config import resolve_config
-    from pdmcli.runner import resolve_device
+    from pdmcli.device import resolve_device
 
     cfg = resolve_config([], list(overrides), base=saved)
     extra, note = sampler_settings(cfg, sampler, steps)

@@ -15,13 +15,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple
 
-from ..data.dataset import collate, swap_photos, with_photo_of
+from ..data.dataset import batch_to, collate, swap_photos, with_photo_of
 from ..diffusion.seeding import derive_seed, generator_for
 from ..errors import UserError
 from ..eval.efficiency import device_name, track_peak_memory
 from ..geometry.pointcloud import write_ply
 from ..sampleindex import SampleRow, read_sample_index, write_sample_index
-from ..train.batches import batch_to
 
 
 class SampleSetResult(NamedTuple):

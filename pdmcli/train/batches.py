@@ -11,7 +11,7 @@ would also break the camera that maps the normalised cloud onto the image.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 
@@ -98,17 +98,3 @@ def draw_condition_drops(positions: Sequence[int], step: int, seed: int, image_d
         cat.append(bool(u[1] >= category_drop))
     dev = torch.device(device)
     return ConditionDrops(upload(torch.tensor(img), dev), upload(torch.tensor(cat), dev))
-
-
-def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    """Move a collated batch's tensors (and its Camera) to ``device``, queued (``non_blocking``): the trainer's
-    DataLoader pins its batches on CUDA (``pin_memory=True``; the Camera has ``pin_memory`` too)."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            out[k] = v.to(device, non_blocking=True)
-        elif hasattr(v, "to") and k == "camera":
-            out[k] = v.to(device, non_blocking=True)
-        else:
-            out[k] = v
-    return out

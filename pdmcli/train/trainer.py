@@ -46,7 +46,8 @@ from ..diffusion.schedulers import DDPMScheduler
 from ..diffusion.seeding import derive_seed
 from ..rundir import ModelDir
 from ..models.conditioning import condition_from_batch
-from .batches import ConditionDrops, batch_to, draw_condition_drops, draw_training_noise
+from ..data.dataset import batch_to
+from .batches import ConditionDrops, draw_condition_drops, draw_training_noise
 from .config import TrainConfig
 from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
 from .distributed import DistInfo, all_reduce_sum, wrap
