@@ -79,3 +79,137 @@ def test_design_sections_cited_exist():
             cited.setdefault(sec, path.relative_to(ROOT).as_posix())
     unknown = {sec: where for sec, where in cited.items() if sec not in headings}
     assert not unknown, f"cited sections missing from docs/design.md (section: first file citing it): {unknown}"
+
+
+# ------------------------------------------------------------------------------------------ who may import whom
+_LAYER_ROW = re.compile(r"^\| (\d+) \| (.+) \|$")
+_EXCEPTION = re.compile(r"^- `(pdmcli/[\w/]+\.py)` -> `(pdmcli/[\w/]+\.py)`:")
+
+
+def _import_rules(text: str) -> tuple[dict[str, int], set[tuple[str, str]]]:
+    """({unit: layer}, {(importer path, imported path)} exceptions) of the page's "Who may import whom"."""
+    section = text.split("## Who may import whom", 1)[1].split("\n## ", 1)[0]
+    layers, exceptions = {}, set()
+    for line in section.splitlines():
+        row = _LAYER_ROW.match(line)
+        if row:
+            for unit in re.findall(r"`([^`]+)`", row.group(2)):
+                layers[unit] = int(row.group(1))
+        exc = _EXCEPTION.match(line)
+        if exc:
+            exceptions.add((exc.group(1), exc.group(2)))
+    return layers, exceptions
+
+
+def _unit(path: str) -> str:
+    """The unit of a module path under pdmcli/: ``*/config.py`` (a subpackage's config section), ``name/`` (a
+    subpackage) or the root module's name."""
+    parts = path.split("/")[1:]
+    if len(parts) == 1:
+        return parts[0][: -len(".py")]
+    return "*/config.py" if parts[1:] == ["config.py"] else parts[0] + "/"
+
+
+def _package_imports(root: Path) -> set[tuple[str, str]]:
+    """Every (importer, imported) pair of module paths under ``root/pdmcli`` (imports inside functions too; an
+    ``from X import name`` names the submodule ``X.name`` when there is one, else ``X``)."""
+    import ast
+
+    files = {p.relative_to(root).as_posix(): p for p in (root / "pdmcli").rglob("*.py") if "__pycache__" not in p.parts}
+
+    def path_of(dotted: str) -> str | None:
+        parts = dotted.split(".")
+        while parts and parts[0] == "pdmcli":
+            for cand in ("/".join(parts) + ".py", "/".join(parts) + "/__init__.py"):
+                if cand in files:
+                    return cand
+            parts = parts[:-1]
+        return None
+
+    pairs = set()
+    for path, file in files.items():
+        here = path[: -len(".py")].split("/")
+        package = here[:-1]
+        for node in ast.walk(ast.parse(file.read_text(encoding="utf-8"))):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package[: len(package) - (node.level - 1)]
+                    base = ".".join(up + ([base] if base else []))
+                names = [f"{base}.{a.name}" for a in node.names]
+            for dotted in names:
+                target = path_of(dotted)
+                if target is not None and target != path:
+                    pairs.add((path, target))
+    return pairs
+
+
+def _violations(pairs: set[tuple[str, str]], layers: dict[str, int], exceptions: set[tuple[str, str]]) -> list[str]:
+    """Each import that does not go down the table (and is no listed exception), and each module of no unit."""
+    out = []
+    for a, b in sorted(pairs):
+        ua, ub = _unit(a), _unit(b)
+        for path, unit in ((a, ua), (b, ub)):
+            if unit not in layers:
+                out.append(f"{path}: unit {unit} is in no layer")
+        if ua == ub or ua not in layers or ub not in layers or (a, b) in exceptions:
+            continue
+        if layers[ub] >= layers[ua]:
+            out.append(f"{a} ({ua}, layer {layers[ua]}) imports {b} ({ub}, layer {layers[ub]})")
+    return sorted(set(out))
+
+
+def test_imports_follow_the_layer_table():
+    layers, exceptions = _import_rules(ARCHITECTURE.read_text(encoding="utf-8"))
+    assert layers and exceptions, "docs/architecture.md lost its 'Who may import whom' table"
+    pairs = _package_imports(ROOT)
+    bad = _violations(pairs, layers, exceptions)
+    assert not bad, ("imports against docs/architecture.md's 'Who may import whom' (import downwards, or move "
+                     f"the code): {bad}")
+    stale = sorted(exceptions - pairs)
+    assert not stale, f"exceptions in 'Who may import whom' that no longer occur; delete their lines: {stale}"
+
+
+def test_the_layer_check_catches_an_upward_a_sideways_and_an_unplaced_import():
+    layers = {"errors": 0, "*/config.py": 1, "geometry/": 2, "data/": 2}
+    pairs = {("pdmcli/geometry/cameras.py", "pdmcli/errors.py"),          # down: fine
+             ("pdmcli/errors.py", "pdmcli/geometry/cameras.py"),          # up
+             ("pdmcli/data/meshes.py", "pdmcli/geometry/pointcloud.py"),  # sideways
+             ("pdmcli/data/config.py", "pdmcli/errors.py"),               # a config section: fine
+             ("pdmcli/viz/grid.py", "pdmcli/errors.py")}                  # viz/ is in no layer
+    bad = _violations(pairs, layers, set())
+    assert bad == ["pdmcli/data/meshes.py (data/, layer 2) imports pdmcli/geometry/pointcloud.py (geometry/, layer 2)",
+                   "pdmcli/errors.py (errors, layer 0) imports pdmcli/geometry/cameras.py (geometry/, layer 2)",
+                   "pdmcli/viz/grid.py: unit viz/ is in no layer"]
+    assert _violations(pairs - {("pdmcli/viz/grid.py", "pdmcli/errors.py")}, layers,
+                       {("pdmcli/errors.py", "pdmcli/geometry/cameras.py"),
+                        ("pdmcli/data/meshes.py", "pdmcli/geometry/pointcloud.py")}) == []
+
+
+def _circles(pairs: set[tuple[str, str]]) -> list[list[str]]:
+    """The import circles among modules: the strongly connected components of more than one module."""
+    graph: dict[str, set[str]] = {}
+    for a, b in pairs:
+        graph.setdefault(a, set()).add(b)
+        graph.setdefault(b, set())
+    reach = {}
+    for start in graph:                       # a few hundred modules: a plain search from each is enough
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph[todo.pop()]:
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        reach[start] = seen
+    comps = {frozenset([a] + [b for b in reach[a] if a in reach[b]]) for a in graph if a in reach[a]}
+    return sorted(sorted(c) for c in comps if len(c) > 1)
+
+
+def test_no_import_circle_between_modules():
+    assert _circles({("a.py", "b.py"), ("b.py", "c.py"), ("c.py", "a.py"), ("c.py", "d.py")}) == [
+        ["a.py", "b.py", "c.py"]]
+    circles = _circles(_package_imports(ROOT))
+    assert not circles, f"modules that import each other (directly or around a circle): {circles}"
