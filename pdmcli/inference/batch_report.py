@@ -1,5 +1,8 @@
-"""What batch mode of ``pdm reconstruct`` prints about its photos: one line per failed photo, the summary table
-ending the run (image, category, status, points, seconds, output below the outputs' common folder)."""
+"""Batch mode of ``pdm reconstruct`` planned, run and reported: the photos found and their outputs checked before
+any work (:func:`plan_batch`), the loop over the planned photos with its two progress rows
+(framed, sampled), each photo's files (:func:`pdmcli.inference.outputs.write_outputs`), one line per failed
+photo, the summary table ending the run (image, category, status, points, seconds, output below the outputs'
+common folder)."""
 
 from __future__ import annotations
 
@@ -9,6 +12,60 @@ from typing import Any
 
 from rich.table import Table
 from rich.text import Text
+
+from ..atomic import check_not_input, check_writable
+from ..errors import UserError
+from .batch import find_images, plan_jobs, reconstruct_jobs
+from .outputs import CLOUD_SUFFIX, output_paths, write_outputs
+
+
+def plan_batch(images: list[Any], out: Path | None, *, segment: bool, mesh_suffix: str | None) -> list[Any]:
+    """The :class:`~pdmcli.inference.batch.ImageJob` of every photo ``images`` name (files, folders, globs), each
+    output checked: ``out`` must be a folder, no output may be one of the inputs (a photo, its mask or camera
+    file), ``out`` must be writable. UserError (one line) before any work."""
+    found = find_images(images)
+    if out is not None and (out.is_file() or out.suffix.lower() == CLOUD_SUFFIX):
+        raise UserError(f"--out {out}: with a folder or a glob of images --out is an output folder; pass a "
+                        "folder path")
+    jobs = plan_jobs(found, out)
+    inputs = [(p, "image") for j in jobs for p in (j.image, j.mask, j.camera) if p is not None]
+    check_not_input([p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
+                                                           mesh_suffix=mesh_suffix)], inputs)
+    if out is not None:
+        check_writable(out / "probe.ply", "--out")
+    return jobs
+
+
+def run_batch(rec: Any, jobs: list[Any], *, mesh_method: str | None, mesh_suffix: str | None, seed: int,
+              batch_size: int | None, segment: bool, ui: Any) -> list[Any]:
+    """Reconstruct the planned ``jobs`` (:func:`~pdmcli.inference.batch.plan_jobs`, categories assigned) with the
+    Reconstructor ``rec`` and write each photo's files; a photo whose ``--mesh`` failed counts as failed (its
+    cloud and preview stay written). Returns one :class:`~pdmcli.inference.batch.JobResult` per job, in order,
+    after the failure lines, the note on replaced files, the summary table and the outputs' folder."""
+    replaced: list[Path] = []
+
+    def write(res, job):
+        written = write_outputs(res, job.out, mesh_method=mesh_method, mesh_suffix=mesh_suffix, ui=ui,
+                                name=job.name, inputs=[job.mask] if job.mask is not None else [])
+        replaced.extend(written["replaced"])
+        if written["mesh_error"]:
+            raise UserError(f"cloud written to {job.out}, but no mesh: {written['mesh_error']}")
+        return written
+
+    results = []
+    with ui.progress_rows([("framed", len(jobs), "images"), ("sampled", len(jobs), "images")]) as (fb, sb):
+        for r in reconstruct_jobs(rec, jobs, write, seed=seed, batch_size=batch_size, warn=ui.warn,
+                                  segment=segment, on_framed=fb.set_completed, on_sampled=sb.set_completed):
+            results.append(r)
+            if not r.ok:
+                failure_line(ui, r)
+    if replaced:
+        ui.line(f"replaced {len(replaced)} files of an earlier run (e.g. {replaced[0]})")
+    ui.print(summary_table(results, with_category=rec.needs_category))
+    written = [Path(r.outputs["ply"]) for r in results if r.ok]
+    if written:
+        ui.line(f"outputs in {display_path(common_folder(written))} (the output column is relative to it)")
+    return results
 
 
 def failure_line(ui: Any, result: Any) -> None:

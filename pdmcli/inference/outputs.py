@@ -11,9 +11,49 @@ from typing import Any
 
 from ..atomic import same_file, write_bytes
 from ..console import UI
-from ..errors import DataError
+from ..errors import DataError, UserError, clip, shown
 from ..geometry.pointcloud import write_ply
 from .batch import AUTOMASK_SUFFIX
+
+#: The one output format of a point cloud (``--out``); meshes: ``--mesh --mesh-format``.
+CLOUD_SUFFIX = ".ply"
+
+
+def cloud_path(ply: Path, given: bool) -> Path:
+    """``--out``'s cloud path, refused (one line) unless it ends in ``.ply``: a point cloud is written as PLY,
+    and a name that promises another format (``chair.obj``) would hold a PLY."""
+    if ply.suffix.lower() == CLOUD_SUFFIX or ply.is_dir():   # a folder: check_writable names that
+        return ply
+    if not given:
+        return ply.with_suffix(CLOUD_SUFFIX)
+    hint = (f"; for an {ply.suffix.lstrip('.').upper()} mesh add --mesh --mesh-format {ply.suffix.lower().lstrip('.')}"
+            if ply.suffix.lower() in (".obj", ".glb") else "")
+    given_suffix = ply.suffix or "no extension"
+    raise UserError(f"--out {ply}: a point cloud is written as .ply, not {given_suffix}; pass --out "
+                    f"{ply.with_suffix(CLOUD_SUFFIX)}{hint}")
+
+
+def mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str | None, str | None]:
+    """``(method, ".suffix")`` for ``--mesh [--mesh-method M] [--mesh-format F]``, ``(None, None)`` without
+    ``--mesh``; UserError for an unknown method or format, for either option without ``--mesh``, or when
+    open3d (the mesher) is missing: all before any work."""
+    from ..geometry.meshing import DEFAULT_METHOD, MESH_SUFFIXES, METHODS, check_mesher
+
+    if not mesh:
+        for option, value in (("--mesh-method", method), ("--mesh-format", fmt)):
+            if value is not None:
+                raise UserError(f"{option} {clip(value)} needs --mesh; e.g. --mesh {option} {clip(value)}")
+        return None, None
+    method = method if method is not None else DEFAULT_METHOD
+    if method not in METHODS:
+        raise UserError(f"--mesh-method {shown(method)} is not one of {', '.join(METHODS)}; e.g. --mesh-method "
+                        f"{DEFAULT_METHOD}")
+    fmt = (fmt if fmt is not None else "ply").lower().lstrip(".")
+    formats = [s.lstrip(".") for s in MESH_SUFFIXES]
+    if fmt not in formats:
+        raise UserError(f"--mesh-format {shown(fmt)} is not one of {', '.join(formats)}; e.g. --mesh-format glb")
+    check_mesher()                   # open3d missing or broken: refused before any work
+    return method, "." + fmt
 
 
 def automask_path(ply: Path) -> Path:
@@ -38,7 +78,7 @@ def output_paths(ply: Path, *, automask: bool = False, mesh_suffix: str | None =
         paths.append((mesh_path(ply, mesh_suffix), "--out (its mesh)"))
     return paths
 
-def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str = ".ply",
+def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str | None = ".ply",
                   ui: Any = None, name: str | None = None, inputs: list[Path] = ()) -> dict[str, Any]:
     """The per-image "write outputs" step of both modes, each file atomically: the cloud ``ply``, its
     preview beside it; when the mask was segmented automatically (``res.framed.segmentation``) the mask
@@ -93,3 +133,20 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
                 replaced.append(written["mesh"])
             write_mesh(written["mesh"], result)
     return written
+
+
+def reconstruct_to_files(rec: Any, framed: Any, ply: Path, *, category: str | None, seed: int,
+                         mesh_method: str | None, mesh_suffix: str | None, inputs: list[Path], ui: Any
+                         ) -> dict[str, Any]:
+    """One framed photo sampled by the Reconstructor ``rec`` (a progress bar over the sampler's steps) and its
+    files written (:func:`write_outputs`), the replaced files and a failed mesh said in one line each. Returns
+    :func:`write_outputs`' paths with ``nfe``, ``seconds`` and ``dws``."""
+    with ui.progress("sampling", total=rec.steps, unit="steps") as bar:
+        res = rec.reconstruct_framed(framed, category=category, seed=seed,
+                                     progress=lambda done: bar.set_completed(done * rec.steps))
+    written = write_outputs(res, ply, mesh_method=mesh_method, mesh_suffix=mesh_suffix, ui=ui, inputs=inputs)
+    if written["replaced"]:
+        ui.line(f"replaced the earlier {', '.join(str(p) for p in written['replaced'])}")
+    if written["mesh_error"]:
+        ui.warn_line(f"no mesh for {ply} (the cloud and its preview are written): {written['mesh_error']}")
+    return {**written, "nfe": res.nfe, "seconds": res.seconds, "dws": res.dws}

@@ -158,6 +158,15 @@ class Reconstructor:
         return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device,
                    [note] if note else [])
 
+    @classmethod
+    def load(cls, run: str | Path | None = None, split: str | None = None, checkpoint: str | Path | None = None, *,
+             dws: bool = True, overrides: Sequence[str] = (), sampler: str | None = None, steps: int | None = None,
+             warn: Callable[[str], None] | None = None) -> "Reconstructor":
+        """:meth:`from_run` when ``run`` is given (``dws``: fuse the split's prior), else :meth:`from_checkpoint`."""
+        if run is not None:
+            return cls.from_run(run, split, dws=dws, overrides=overrides, sampler=sampler, steps=steps, warn=warn)
+        return cls.from_checkpoint(checkpoint, overrides=overrides, sampler=sampler, steps=steps, warn=warn)
+
     @property
     def categories(self) -> list[str]:
         """The category names ``reconstruct(category=...)`` accepts (empty when the models use none)."""
@@ -175,6 +184,21 @@ class Reconstructor:
         UserError (one line saying how to pass it) for a missing or unknown one. Cheap: call it before any
         work on the photo."""
         return category_index(name, self.recon, self.prior)
+
+    def category_note(self, category: str | None) -> str | None:
+        """:meth:`check_category` for a model that needs a category (UserError for a missing or unknown one),
+        and the line to tell the user how a given or missing one is used, None when there is nothing to say."""
+        if self.needs_category:
+            self.check_category(category)
+        elif category is not None and self.categories:    # only the prior embeds categories
+            self.check_category(category)
+            return (f"--category {category} goes to the prior only (DWS); the reconstruction model has no category "
+                    "embedding: the image decides")
+        elif category is not None:
+            return f"--category {category} is not used: this model has no category embedding (the image decides)"
+        elif self.categories and self.prior is not None:
+            return "no --category: the prior (which needs one) is not fused; the image alone decides"
+        return None
 
     @property
     def fill(self) -> str:
