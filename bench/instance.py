@@ -63,10 +63,12 @@ def sample_items(model, cfg, items: list[dict], *, seed: int = 1234, guidance: f
     import torch
 
     from pdmcli.data.dataset import collate
-    from pdmcli.diffusion.sampling import sample, scheduler_for
+    from pdmcli.diffusion.sampling import scheduler_for
+    from pdmcli.inference.pipeline import SamplingPipeline
     from pdmcli.models.conditioning import condition_from_batch
 
-    sched = scheduler_for(cfg.diffusion, cfg.sample)
+    pipe = SamplingPipeline(model, scheduler_for(cfg.diffusion, cfg.sample), cfg.model.num_points,
+                            guidance=guidance)
     out = []
     for lo in range(0, len(items), batch):
         chunk = items[lo:lo + batch]
@@ -75,7 +77,7 @@ def sample_items(model, cfg, items: list[dict], *, seed: int = 1234, guidance: f
         if withhold:
             cond = cond._replace(keep_image=torch.zeros(len(chunk), dtype=torch.bool))
         gens = [torch.Generator().manual_seed(seed + lo + k) for k in range(len(chunk))]
-        out.append(sample(model, sched, cond, cfg.model.num_points, generator=gens, guidance=guidance).points.numpy())
+        out.append(pipe.sample(cond, gens).points.numpy())
     return np.concatenate(out)
 
 

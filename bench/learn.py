@@ -61,11 +61,12 @@ def evaluate(model, cfg, items, samples_per_item: int, seed: int = 1234):
     import torch
 
     from pdmcli.data.dataset import collate
-    from pdmcli.diffusion.sampling import sample, scheduler_for
+    from pdmcli.diffusion.sampling import scheduler_for
     from pdmcli.eval.metrics import score_clouds
+    from pdmcli.inference.pipeline import SamplingPipeline
     from pdmcli.models.conditioning import condition_from_batch
 
-    sched = scheduler_for(cfg.diffusion, cfg.sample)
+    pipe = SamplingPipeline(model, scheduler_for(cfg.diffusion, cfg.sample), cfg.model.num_points)
     reps = [it for it in items for _ in range(samples_per_item)]
     cds, f1s, clouds = [], [], []
     for lo in range(0, len(reps), 16):
@@ -74,7 +75,7 @@ def evaluate(model, cfg, items, samples_per_item: int, seed: int = 1234):
         cond = condition_from_batch(batch, conditioning=cfg.model.conditioning,
                                     use_category=model.cfg.num_categories > 0)
         gens = [torch.Generator().manual_seed(seed + lo + k) for k in range(len(chunk))]
-        pts = sample(model, sched, cond, cfg.model.num_points, generator=gens).points.numpy()
+        pts = pipe.sample(cond, gens).points.numpy()
         for k, (p, it) in enumerate(zip(pts, chunk)):
             s = score_clouds(p, it["points"].numpy())
             cds.append(s.cd)
