@@ -350,3 +350,16 @@ def test_a_cloud_of_any_size_meshes_as_its_scaled_copy():
         big = mesh_from_cloud(p * 2.0 ** 100, method)
         assert np.array_equal(big.faces, base.faces), method
         assert np.allclose(big.vertices / 2.0 ** 100, base.vertices, rtol=0, atol=1e-9), method
+
+
+def test_a_mesh_surface_is_sampled_as_the_mesh_loaders_sample_it():
+    """``sample_mesh_surface`` and the dataset loaders' ``sample_surface`` draw the same points, bit for bit: one
+    sampler (the float32 draw of ``sample_mesh``, widened), from a MeshResult or a trimesh alike."""
+    from pdmcli.data.meshes import sample_surface
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 0.5))
+    got = sample_mesh_surface(box, 300, 7)
+    assert got.dtype == np.float64 and np.array_equal(got, sample_surface(box, 300, 7))
+    r = mesh_from_cloud(sphere(2000), method="alpha")
+    assert np.array_equal(sample_mesh_surface(r, 200, 3), sample_surface(r.to_trimesh(), 200, 3))
+    assert not np.array_equal(got, sample_mesh_surface(box, 300, 8))

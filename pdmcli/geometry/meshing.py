@@ -32,7 +32,7 @@ than 10 distinct points, all points on a line, or (Poisson, alpha) all points in
 
 :func:`write_mesh` writes ``.ply`` / ``.obj`` / ``.glb`` atomically (trimesh's exporters);
 :func:`sample_mesh_surface` draws seeded area-weighted points on a mesh with the project's one sampler
-(:func:`pdmcli.data.meshes.sample_surface`), e.g. to score a mesh against a ground-truth cloud.
+(:func:`pdmcli.geometry.pointcloud.sample_mesh`), e.g. to score a mesh against a ground-truth cloud.
 
 open3d and trimesh are imported inside the functions (no work at import time); open3d's log is set to errors only.
 """
@@ -363,7 +363,9 @@ def write_mesh(path: str | os.PathLike, result: MeshResult) -> None:
 
 def sample_mesh_surface(mesh: Any, n: int, seed: int) -> np.ndarray:
     """n points (n, 3) float64 drawn uniformly (area-weighted, seeded) on ``mesh``: a :class:`MeshResult` or a
-    ``trimesh.Trimesh``. The same seed gives the same points (:func:`pdmcli.data.meshes.sample_surface`)."""
-    from ..data.meshes import sample_surface
+    ``trimesh.Trimesh``. The same seed gives the same points: the project's one surface sampler,
+    :func:`pdmcli.geometry.pointcloud.sample_mesh` (float32 points, as the dataset loaders keep, widened)."""
+    from .pointcloud import sample_mesh
 
-    return sample_surface(mesh.to_trimesh() if isinstance(mesh, MeshResult) else mesh, int(n), int(seed))
+    tri = mesh.to_trimesh() if isinstance(mesh, MeshResult) else mesh
+    return np.asarray(sample_mesh(tri, int(n), int(seed)), dtype=np.float64)
