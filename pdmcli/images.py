@@ -24,6 +24,7 @@ EXIF block counts as no orientation) and reports whether the file has an alpha c
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -236,3 +237,24 @@ def load_mask(path: str | os.PathLike, size: tuple[int, int] | None = None, *, t
     if not mask.any():
         raise DataError(f"mask {path}: empty (no pixel >= {threshold}); use a mask that covers the object")
     return mask
+
+
+def crop_square(channels: np.ndarray, crop: Any, fill: int = 0) -> np.ndarray:
+    """Crop the square ``crop`` (sub-pixel corner and side, may leave the image: padded with ``fill``) out of
+    an (H, W) or (H, W, C) uint8 array and resize it to (out, out) with Pillow's antialiased bilinear filter.
+    crop: a :class:`~pdmcli.geometry.cameras.SquareCrop` (x0, y0, side, out_size).
+    Output pixel j covers input [x0 + j s, x0 + (j + 1) s), s = side / out, matching ``Camera.crop_resize``."""
+    H, W = channels.shape[:2]
+    ix0, iy0 = math.floor(crop.x0), math.floor(crop.y0)
+    ix1, iy1 = math.ceil(crop.x0 + crop.side), math.ceil(crop.y0 + crop.side)
+    canvas = np.full((iy1 - iy0, ix1 - ix0) + channels.shape[2:], fill, dtype=np.uint8)
+    # overlap of the canvas with the image, in image coordinates
+    sx0, sy0, sx1, sy1 = max(ix0, 0), max(iy0, 0), min(ix1, W), min(iy1, H)
+    if sx1 > sx0 and sy1 > sy0:
+        canvas[sy0 - iy0:sy1 - iy0, sx0 - ix0:sx1 - ix0] = channels[sy0:sy1, sx0:sx1]
+    from PIL import Image
+
+    im = Image.fromarray(canvas)
+    box = (crop.x0 - ix0, crop.y0 - iy0, crop.x0 - ix0 + crop.side, crop.y0 - iy0 + crop.side)
+    out = im.resize((crop.out_size, crop.out_size), Image.BILINEAR, box=box)
+    return np.asarray(out)

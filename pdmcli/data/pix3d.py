@@ -31,11 +31,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from ..errors import DataError
-from ..geometry.cameras import SquareCrop, camera_from_pix3d, pix3d_square_crop
-from ..images import load_image, load_mask
+from ..geometry.cameras import camera_from_pix3d, pix3d_square_crop
+from ..images import crop_square, load_image, load_mask
 from .config import DataConfig
 from .meshes import load_mesh, sample_surface
 from .records import (EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats,
@@ -154,24 +153,6 @@ def load_geometry(obj: ObjectRef, root: Path, cfg: DataConfig) -> Geometry:
     pts = check_points(sample_surface(mesh, cfg.num_points, seed_for(cfg.seed, "points", obj.key)), rel)
     n, s, q = point_stats(pts)
     return Geometry(pts, n, s, q, PIX3D_V2_TO_V1)
-
-
-def crop_square(channels: np.ndarray, crop: SquareCrop, fill: int = 0) -> np.ndarray:
-    """Crop the square ``crop`` (sub-pixel corner and side, may leave the image: padded with ``fill``) out of
-    an (H, W) or (H, W, C) uint8 array and resize it to (out, out) with Pillow's antialiased bilinear filter.
-    Output pixel j covers input [x0 + j s, x0 + (j + 1) s), s = side / out, matching ``Camera.crop_resize``."""
-    H, W = channels.shape[:2]
-    ix0, iy0 = math.floor(crop.x0), math.floor(crop.y0)
-    ix1, iy1 = math.ceil(crop.x0 + crop.side), math.ceil(crop.y0 + crop.side)
-    canvas = np.full((iy1 - iy0, ix1 - ix0) + channels.shape[2:], fill, dtype=np.uint8)
-    # overlap of the canvas with the image, in image coordinates
-    sx0, sy0, sx1, sy1 = max(ix0, 0), max(iy0, 0), min(ix1, W), min(iy1, H)
-    if sx1 > sx0 and sy1 > sy0:
-        canvas[sy0 - iy0:sy1 - iy0, sx0 - ix0:sx1 - ix0] = channels[sy0:sy1, sx0:sx1]
-    im = Image.fromarray(canvas)
-    box = (crop.x0 - ix0, crop.y0 - iy0, crop.x0 - ix0 + crop.side, crop.y0 - iy0 + crop.side)
-    out = im.resize((crop.out_size, crop.out_size), Image.BILINEAR, box=box)
-    return np.asarray(out)
 
 
 def load_view(entry: EntryRef, root: Path, cfg: DataConfig) -> View:

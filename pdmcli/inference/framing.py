@@ -174,8 +174,7 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     :class:`~pdmcli.geometry.cameras.Camera` of the upright image, or None for the canonical view)."""
     import numpy as np
 
-    from pdmcli.data.pix3d import crop_square
-    from pdmcli.images import load_photo
+    from pdmcli.images import crop_square, load_photo
 
 
     if isinstance(image, (str, Path)):
