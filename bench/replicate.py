@@ -194,7 +194,7 @@ def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | N
     import torch
 
     from pdmcli.data.dataset import PointCloudDataset
-    from pdmcli.data.splits import parse_fraction
+    from pdmcli.rundir import parse_fraction
     from pdmcli.eval.baseline import points_like
     from pdmcli.eval.metrics import score_clouds
 

@@ -69,6 +69,7 @@ import errno
 import fcntl
 import json
 import os
+import re
 import socket
 import sys
 import time
@@ -77,7 +78,35 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .atomic import write_json, write_text
-from .errors import RunDirError
+from .errors import RunDirError, UserError
+
+
+#: A split's name (``--split``, a run's split folder): a training fraction written ``<percent>pct``.
+_FRACTION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*pct\s*$")
+
+
+def parse_fraction(text: str | float, option: str | None = None) -> float:
+    """``"10pct"`` -> 0.1 (also ``"2.5pct"``; a float in (0, 1] passes through). UserError for anything else,
+    e.g. ``"150pct"``, ``"0pct"``, ``"abc"``, ``"10PCT"`` or ``"1e1pct"``.
+
+    The one rule for a training fraction (``--split``, the dataset subsets, a run's split folders): decimal digits,
+    an optional decimal part, then lower-case ``pct``; blanks around the number are ignored. Split names are also
+    folder names, so no other spellings (case, exponents, signs) are accepted. ``option`` names the option the
+    text came from in the error (e.g. ``"--split"``); without it the error says ``fraction``.
+    """
+    what = f"{option} {text!r}" if option else f"fraction {text!r}"
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        value = float(text)
+        if 0.0 < value <= 1.0:
+            return value
+        raise UserError(f"{what}: must be in (0, 1] or written like '10pct'")
+    m = _FRACTION.match(str(text))
+    if not m:
+        raise UserError(f"{what}: not understood; write it like '10pct', '50pct' or '100pct'")
+    value = float(m.group(1)) / 100.0
+    if not 0.0 < value <= 1.0:
+        raise UserError(f"{what}: must be between 0pct (exclusive) and 100pct")
+    return value
 
 
 #: ``pdm demo --out OUT`` writes its run to ``OUT/<DEMO_RUN>`` and its plan to ``OUT/<DEMO_PLAN>`` (its data to OUT/data).
@@ -262,8 +291,6 @@ class RunDir:
         checkpoint in ``RUN/<split>/recon``, and no unfinished ``train:<split>:recon`` entry in the manifest
         (installed weights, e.g. the demo's, have no entry and count as finished)."""
         from .checkpoint import list_checkpoints
-        from .data.splits import parse_fraction
-        from .errors import UserError
 
         stages = self.manifest()["stages"] if self.manifest_path.is_file() else {}
         found = []

@@ -192,7 +192,7 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
     """Score the sample sets of each split (``name``, or every set), with ``mesh`` (a meshing method) their
     meshes too, write each split's summary, and for several splits the all-splits summary."""
     from pdmcli.errors import UserError
-    from pdmcli.data.splits import parse_fraction
+    from pdmcli.rundir import parse_fraction
     from pdmcli.eval.evaluate import iter_splits
     from pdmcli.eval.summary import eval_key, write_run_summary, write_split_summary
     from pdmcli.rundir import RunDir, refuse_demo_folder

@@ -62,7 +62,7 @@ class SampleStage:
                        "--name", help="Sample set to write, RUN/<split>/samples/NAME/ (default: from the sampler "
                                       "settings, e.g. ddim50-dws).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
-            from pdmcli.data.splits import parse_fraction
+            from pdmcli.rundir import parse_fraction
             from pdmcli.errors import UserError
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute

@@ -43,7 +43,7 @@ class TrainStage:
                   prior: Annotated[bool, typer.Option("--prior", help="Train the split's unconditional generative "
                                                                       "prior (for DWS / BDM) instead.")] = False,
                   config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
-            from pdmcli.data.splits import parse_fraction
+            from pdmcli.rundir import parse_fraction
             from pdmcli.rundir import RunDir
             from pdmcli.runner import execute
 
@@ -66,7 +66,7 @@ class TrainStage:
 
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset, collate
-        from pdmcli.data.splits import parse_fraction
+        from pdmcli.rundir import parse_fraction
         from pdmcli.diffusion.schedulers import make_scheduler
         from pdmcli.errors import ConfigError
         from pdmcli.models.config import for_role

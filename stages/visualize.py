@@ -36,7 +36,7 @@ class VisualizeStage:
                         "--name", help="Sample set to draw (default: the newest of each split).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.errors import UserError
-            from pdmcli.data.splits import parse_fraction
+            from pdmcli.rundir import parse_fraction
             from pdmcli.eval.evaluate import iter_splits
             from pdmcli.rundir import RunDir, refuse_demo_folder
             from pdmcli.runner import execute

@@ -164,7 +164,7 @@ def _violations(pairs: set[tuple[str, str]], layers: dict[str, int], exceptions:
 
 def test_imports_follow_the_layer_table():
     layers, exceptions = _import_rules(ARCHITECTURE.read_text(encoding="utf-8"))
-    assert layers and exceptions, "docs/architecture.md lost its 'Who may import whom' table"
+    assert len(layers) > 20, "docs/architecture.md lost its 'Who may import whom' table"
     pairs = _package_imports(ROOT)
     bad = _violations(pairs, layers, exceptions)
     assert not bad, ("imports against docs/architecture.md's 'Who may import whom' (import downwards, or move "

@@ -17,7 +17,8 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import DataError
-from .splits import parse_fraction, subset_count
+from ..rundir import parse_fraction
+from .splits import subset_count
 
 SPLITS = ("train", "val", "test")
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
-from ..data.splits import parse_fraction
+from ..rundir import parse_fraction
 from ..errors import DataError, UserError
 from ..sampleindex import SampleIndex, read_sample_index
 from .config import EvalConfig
