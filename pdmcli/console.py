@@ -15,7 +15,6 @@ at 80 columns this way (tests/test_terminal.py checks every line <= 80 and no to
 from __future__ import annotations
 
 import contextlib
-import sys
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
@@ -257,7 +256,3 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return str(v)
-
-
-def is_interactive() -> bool:
-    return sys.stdout.isatty()

@@ -63,10 +63,6 @@ class StageContext:
     #: the ``inputs`` given to :func:`execute`, as {label: path or value}
     inputs: dict[str, Any] = field(default_factory=dict)
 
-    @property
-    def is_main_process(self) -> bool:
-        return dist_rank() == 0
-
     def path(self, *parts: str) -> Path:
         return self.run.path.joinpath(*parts)
 

@@ -19,27 +19,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Mapping, TypedDict
+from typing import Any, Iterable, Mapping
 
 from .errors import DataError, UserError
-
-
-class SampleHeader(TypedDict, total=False):
-    """The index's top-level fields (all optional when reading)."""
-
-    name: str
-    split: str
-    sampler: str
-    steps: int
-    dws: bool
-    dws_schedule: str | None
-    checkpoint: str
-    prior_checkpoint: str | None
-    settings: dict
-    batch_size: int
-    device: str
-    peak_memory_bytes: int
-    memory_kind: str
 
 
 @dataclass(frozen=True)

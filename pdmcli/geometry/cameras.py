@@ -175,15 +175,6 @@ class Camera:
         uv = (xy[..., None, :] * torch.triu(K[:, :2, :2])[:, None]).sum(-1) + K[:, None, :2, 2]
         return Projection(uv, z)
 
-    def unproject(self, uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        """Inverse of :meth:`project`: uv (B, N, 2), depth (B, N) -> object points (B, N, 3)."""
-        K = self.K.to(uv.dtype)
-        y = (uv[..., 1] - K[:, None, 1, 2]) / K[:, None, 1, 1]
-        x = (uv[..., 0] - K[:, None, 0, 2] - K[:, None, 0, 1] * y) / K[:, None, 0, 0]
-        cam = torch.stack([x * depth, y * depth, depth], dim=-1)
-        R = self.R.to(uv.dtype)
-        return torch.linalg.solve(R[:, None], (cam - self.T[:, None, :].to(uv.dtype))[..., None])[..., 0]
-
     def fold_normalization(self, mean: torch.Tensor | np.ndarray | Sequence[float],
                            scale: torch.Tensor | np.ndarray | float) -> "Camera":
         """Return the camera that sees *normalised* points ``p_n = (p - mean) / scale`` where this one saw p.

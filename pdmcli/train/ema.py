@@ -30,10 +30,6 @@ class EMA:
             else:
                 s.copy_(v)
 
-    def copy_to(self, model: nn.Module) -> None:
-        """Load the averaged weights into ``model``."""
-        model.load_state_dict(self.shadow)
-
     def state_dict(self) -> dict:
         return {"decay": self.decay, "num_updates": self.num_updates, "shadow": self.shadow}
 
