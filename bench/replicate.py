@@ -194,7 +194,7 @@ def retrieval_baseline(data_dir: Path, split: str, eval_cfg: Any, model: Any | N
     import torch
 
     from pdmcli.data.dataset import PointCloudDataset
-    from pdmcli.data.splits import parse_fraction
+    from pdmcli.rundir import parse_fraction
     from pdmcli.eval.baseline import points_like
     from pdmcli.eval.metrics import score_clouds
 
@@ -382,7 +382,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
 
     # 2. jobs
     from pdmcli.rundir import RunDir
-    from pdmcli.train.loading import load_trained
+    from pdmcli.inference.loading import load_trained
 
     ev = resolve_config([preset], common_set).eval
     for job in todo:

@@ -19,27 +19,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Iterable, Mapping, TypedDict
+from typing import Any, Iterable, Mapping
 
-from .errors import DataError
-
-
-class SampleHeader(TypedDict, total=False):
-    """The index's top-level fields (all optional when reading)."""
-
-    name: str
-    split: str
-    sampler: str
-    steps: int
-    dws: bool
-    dws_schedule: str | None
-    checkpoint: str
-    prior_checkpoint: str | None
-    settings: dict
-    batch_size: int
-    device: str
-    peak_memory_bytes: int
-    memory_kind: str
+from .errors import DataError, UserError
 
 
 @dataclass(frozen=True)
@@ -170,3 +152,12 @@ def write_sample_index(path: Path, header: Mapping[str, Any], rows: Iterable[Sam
     if "objects" in header:
         raise ValueError("the header must not hold 'objects'")
     write_json(path, {**header, "objects": [r.to_json() for r in rows]})
+
+
+def count_samples(index_path: Path) -> int | None:
+    """The number of samples the set lists (for a progress bar), None when its index can't be read (the reader
+    of the set then says why)."""
+    try:
+        return len(read_sample_index(index_path, fix="").rows)
+    except UserError:
+        return None

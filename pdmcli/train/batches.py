@@ -11,7 +11,7 @@ would also break the camera that maps the normalised cloud onto the image.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 
@@ -98,39 +98,3 @@ def draw_condition_drops(positions: Sequence[int], step: int, seed: int, image_d
         cat.append(bool(u[1] >= category_drop))
     dev = torch.device(device)
     return ConditionDrops(upload(torch.tensor(img), dev), upload(torch.tensor(cat), dev))
-
-
-def batch_to(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    """Move a collated batch's tensors (and its Camera) to ``device``, queued (``non_blocking``): the trainer's
-    DataLoader pins its batches on CUDA (``pin_memory=True``; the Camera has ``pin_memory`` too)."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            out[k] = v.to(device, non_blocking=True)
-        elif hasattr(v, "to") and k == "camera":
-            out[k] = v.to(device, non_blocking=True)
-        else:
-            out[k] = v
-    return out
-
-
-def condition_from_batch(batch: Mapping[str, Any], *, conditioning: str, use_category: bool,
-                         features: torch.Tensor | None = None, drops: ConditionDrops | None = None) -> Any:
-    """The model's ``Condition`` for a collated batch (already on the model's device).
-
-    conditioning ``image``: images (B,3,H,W), features (from ``model.encode_image``, or None to be filled),
-    camera, mask (B,1,H,W), category (B,) when ``use_category``. ``none`` (the prior): None, or a Condition with
-    only ``category`` when ``use_category``. drops: samples whose image (``keep_image`` False) or category
-    (set to -1) is withheld (:func:`draw_condition_drops`).
-    """
-    category = batch.get("category") if use_category else None
-    if category is not None and drops is not None:
-        category = torch.where(drops.keep_category, category, torch.full_like(category, -1))
-    if conditioning == "none" and category is None:
-        return None
-    from ..models.conditioning import Condition
-
-    if conditioning == "none":
-        return Condition(images=None, features=None, camera=None, mask=None, category=category)
-    return Condition(images=batch["image"], features=features, camera=batch["camera"], mask=batch.get("mask"),
-                     category=category, keep_image=None if drops is None else drops.keep_image)

@@ -1,4 +1,5 @@
-"""Loading a trained model back from ``pdm train``'s output (for sampling and single-image reconstruction)."""
+"""Loading a trained model back from ``pdm train``'s output (for sampling and single-image reconstruction), checked
+for what sampling needs: the one loader of :class:`~pdmcli.inference.pipeline.SamplingPipeline`'s models."""
 
 from __future__ import annotations
 
@@ -147,6 +148,22 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
                         int(state["step"]), Path(path), state.get("normalization"), state.get("split"),
                         image_drop, dataset)
+
+
+def trained_parameter_counts(source: str | Path, warn: Callable[[str], None]) -> Any:
+    """The :class:`~pdmcli.eval.efficiency.ParameterCounts` (all, and without the image encoder) of the model in
+    ``source`` (:func:`load_trained`), or None after passing the reason to ``warn`` when it cannot be loaded."""
+    from ..errors import UserError
+    from ..eval.efficiency import ParameterCounts
+    from ..models.pdm import count_parameters
+
+    try:
+        model = load_trained(source, "cpu").model
+    except UserError as err:
+        warn(f"parameter count unavailable: {err}")
+        return None
+    total = count_parameters(model)
+    return ParameterCounts(total, total - count_parameters(model, include_encoder=False))
 
 
 class SamplingModels(NamedTuple):
