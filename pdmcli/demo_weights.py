@@ -115,7 +115,8 @@ def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RET
 
 def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/demo_weights.py``): the model (its
-    EMA weights when it kept one), architecture, diffusion, categories and normalisation, plus ``origin``."""
+    EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training config's
+    ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch
 
     from .atomic import atomic_open
@@ -128,6 +129,11 @@ def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     payload["model"] = state["ema"]["shadow"] if state.get("ema") else state["model"]
     payload["ema"] = None
     payload["origin"] = dict(origin)
+    # What loading reads from the training config: the image-drop rate (a model that knows a withheld photo
+    # can be guided) and the dataset it was trained on.
+    config = state.get("config") or {}
+    payload["config"] = {"train": {"image_drop": (config.get("train") or {}).get("image_drop", 0.0)},
+                         "data": {"dataset": (config.get("data") or {}).get("dataset")}}
     dest.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(dest, "wb") as fh:
         torch.save(payload, fh)

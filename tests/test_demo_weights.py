@@ -39,8 +39,10 @@ def test_export_then_install_gives_the_trained_model(tmp_path):
     dest = demo_weights.export(ckpt, tmp_path / "assets" / "100pct.pt", {"trained_by": "test"})
     raw = torch.load(dest, weights_only=True)
     assert "optimizer" not in raw and "rng" not in raw and raw["origin"] == {"trained_by": "test"}
+    assert set(raw["config"]) == {"train", "data"}                 # only what loading reads of the config
     a, b = load_trained(ckpt), load_trained(dest)
     assert a.step == b.step == 4 and a.categories == b.categories
+    assert (b.image_drop, b.dataset) == (a.image_drop, a.dataset) == (0.0, "r2n2")
     for (k, v), (k2, v2) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)
     # Installed where pdm train keeps its checkpoints, so pdm sample finds it.
