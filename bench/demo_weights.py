@@ -222,6 +222,9 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     for name, run in runs.items():
         folder = RunDir(run).model(*demo_weights.model_split(name)).path
         last = list_checkpoints(folder / "checkpoints")[-1]
+        if int(last.stem.split("-")[1]) != steps[name]:     # the card's command must be the one that ran
+            raise SystemExit(f"{name}: its last checkpoint is {last.name}, but --steps-* say {steps[name]}; pass "
+                             "the --steps-* it was trained with")
         seconds = cpu_seconds_by_step(read_jsonl(folder / "metrics.jsonl"))
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
         origin = {"command": command, "trained_by": "bench/demo_weights.py",
