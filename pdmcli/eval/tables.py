@@ -266,14 +266,19 @@ def instance_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], 
 
 def instance_table_md(table: InstanceTable) -> str:
     """Markdown: ``method | chair 10% identified↑ | chair 10% own/other↓ | ...``."""
-    head = ["method"] + [f"{c} {split_label(s)} {m}" for c, s in table.columns
-                         for m in ("identified↑", "own/other↓")]
+    return _pair_table_md(table, ("identified↑", "own/other↓"), (fmt_pct, fmt_ratio))
+
+
+def _pair_table_md(table: "PaperTable | InstanceTable", heads: tuple[str, str], fmts) -> str:
+    """Markdown of a table whose cells are pairs of numbers: two columns per (category, split), named
+    ``<category> <split> <head>``, each value written by its ``fmts`` function (a missing cell: NaN)."""
+    head = ["method"] + [f"{c} {split_label(s)} {m}" for c, s in table.columns for m in heads]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
     for name, cells in table.rows:
         vals = []
         for col in table.columns:
-            ident, ratio = cells.get(col, (math.nan, math.nan))
-            vals += [fmt_pct(ident), fmt_ratio(ratio)]
+            pair = cells.get(col, (math.nan, math.nan))
+            vals += [fmts[0](pair[0]), fmts[1](pair[1])]
         lines.append("| " + " | ".join([_md_escape(name)] + vals) + " |")
     return "\n".join(lines) + "\n"
 
@@ -307,15 +312,7 @@ INSTANCE_NOTE = ("identified: share of test objects whose own reconstruction is 
 
 def paper_table_md(table: PaperTable) -> str:
     """Markdown: a header row ``method | chair 10% CD↓ | chair 10% F1↑ | ...``."""
-    head = ["method"] + [f"{c} {split_label(s)} {m}" for c, s in table.columns for m in ("CD↓", "F1↑")]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
-    for name, cells in table.rows:
-        vals = []
-        for col in table.columns:
-            cd, f1 = cells.get(col, (math.nan, math.nan))
-            vals += [fmt_cd(cd), fmt_f1(f1)]
-        lines.append("| " + " | ".join([_md_escape(name)] + vals) + " |")
-    return "\n".join(lines) + "\n"
+    return _pair_table_md(table, ("CD↓", "F1↑"), (fmt_cd, fmt_f1))
 
 
 def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
