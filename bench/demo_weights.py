@@ -127,7 +127,8 @@ def train_all(args, cfg, data: Path, run: Path, commands: dict[str, list[str]]) 
     d = cfg.demo
     t0 = time.time()
     pdm(["synth", data, "--format", "r2n2", "--categories", ",".join(d.categories), "--per-category",
-         d.per_category, "--test-per-category", d.test_per_category, "--views", d.views, "--seed", cfg.seed])
+         d.per_category, *(["--test-per-category", d.test_objects()] if d.test_objects() else []), "--views", d.views,
+         "--seed", cfg.seed])
     pdm(["preprocess", "--run", run, "--config", "demo", "--dataset", "r2n2", "--root", data])
     run_trainings(commands, args.jobs, run)
     print(f"trainings done in {time.time() - t0:.0f} s")
@@ -240,7 +241,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         stages = read_json(run / "manifest.json").get("stages", {})
         config_hash.update({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)})
     d = cfg.demo
-    n_test = d.test_per_category if d.test_per_category and d.test_per_category < d.per_category else None
+    n_test = d.test_objects()
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
                      "seed": cfg.seed, "test_per_category": n_test},   # what pdm demo's data plan holds
             "models": models, "cpu_minutes": round(sum(m["train_cpu_minutes"] for m in models.values())),
@@ -256,6 +257,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         shutil.rmtree(check)
     pdm(["demo", "--out", check])
     summary = read_json(RunDir(check / "run").eval_summary_dir / "summary.json")
+
     def instance(m: dict) -> dict | None:
         return (m.get("instance") or {}).get("class_mean")
 

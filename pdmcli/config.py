@@ -59,6 +59,12 @@ class DemoConfig:
         if self.minutes <= 0:
             raise ValueError(f"demo.minutes must be > 0, got {self.minutes}")
 
+    def test_objects(self, per_category: int | None = None) -> int | None:
+        """``pdm synth --test-per-category`` for ``per_category`` objects per category (default
+        ``self.per_category``): ``test_per_category``, or None (the 80/20 rule) when it is 0 or does not fit."""
+        n = self.per_category if per_category is None else per_category
+        return self.test_per_category if 0 < self.test_per_category < n else None
+
     def split_steps(self) -> dict[str, int]:
         """{split: reconstruction training steps} before the --minutes scaling."""
         steps = self.recon_steps * len(self.splits) if len(self.recon_steps) == 1 else self.recon_steps

@@ -92,7 +92,7 @@ class DemoCommand:
         out = Path(out)
         _check_out(out)
         data_dir, run_dir = out / "data", out / DEMO_RUN
-        n_test = d.test_per_category if d.test_per_category and d.test_per_category < n_obj else None
+        n_test = d.test_objects(n_obj)
         data_plan = {"categories": list(d.categories), "per_category": n_obj, "views": views, "seed": cfg.seed,
                      "test_per_category": n_test}
         shipped = not train and preset_path.stem == "demo" and demo_weights.available(data_plan)

@@ -63,3 +63,12 @@ def test_the_former_sample_dws_key_reads_as_sample_fusion(tmp_path):
         resolve_config([f])
     with pytest.raises(ConfigError, match=r"sample\.dws must be one of true, false"):
         resolve_config([], ["sample.dws=3"])
+
+
+def test_demo_test_objects_is_the_synth_option_or_the_80_20_rule():
+    from pdmcli.config import DemoConfig
+
+    d = DemoConfig(per_category=220, test_per_category=20)
+    assert d.test_objects() == 20 and d.test_objects(30) == 20
+    assert d.test_objects(20) is None and d.test_objects(8) is None        # does not fit: the 80/20 rule
+    assert DemoConfig(per_category=30).test_objects() is None               # 0: the 80/20 rule
