@@ -557,12 +557,12 @@ REFUSED = [
     Case("yaml-alias-bomb", lambda w: ["train", "--run", str(w.run), "--config", str(w.user / "bomb.yaml")],
          r"config key 'train\.steps' must be an integer, got \[\[\[.{0,80}"),
     Case("category-very-long", lambda w: rec("render.png")(w)[:1] + [str(w.img / "render.png"), "--checkpoint",
-                                                                     str(DEMO_CKPT), "--category", "c" * 100_000,
+                                                                     str(_labelled_ckpt()), "--category", "c" * 100_000,
                                                                      "--out", str(w.out / "o.ply")],
          r"--category 'c{30,40}\.\.\.c{30,40}' is not one the model was trained on; choose one of airplane, car, chair, "
          r"e\.g\. --category airplane"),
     # the category of a model trained with categories: asked for before the photo is segmented
-    Case("category-missing", lambda w: ["reconstruct", str(w.img / "rgb.png"), "--checkpoint", str(DEMO_CKPT),
+    Case("category-missing", lambda w: ["reconstruct", str(w.img / "rgb.png"), "--checkpoint", str(_labelled_ckpt()),
                                         "--out", str(w.out / "o.ply")],
          r"this model \(\S+100pct\.pt\) was trained with a category per object: pass the photo's category with "
          r"--category NAME \(one of airplane, car, chair\), e\.g\. --category airplane"),
@@ -626,8 +626,12 @@ def _resolve(argv: list[str], w) -> list[str]:
             else str(w.user / a.split(":", 1)[1]) if a.startswith("USER:") else a for a in argv]
 
 
-#: The shipped demo model (3 categories): the rows about a model that needs --category.
-DEMO_CKPT = REPO / "pdmcli" / "assets" / "demo" / "100pct.pt"
+def _labelled_ckpt() -> Path:
+    """A tiny model that embeds the category (airplane, car, chair; built once): the rows about a model that
+    needs --category (the shipped demo weights let the photo decide)."""
+    from builders.trained_run import build_labelled_checkpoint
+
+    return build_labelled_checkpoint()
 
 
 def _demo_folder(w) -> Path:

@@ -26,8 +26,16 @@ from pdmcli.cli import run_cli
 from pdmcli.errors import UserError
 
 REPO = Path(__file__).resolve().parent.parent
-#: The shipped demo model (chair, airplane, car; a category embedding): the rows about --category.
-DEMO_CKPT = REPO / "pdmcli" / "assets" / "demo" / "100pct.pt"
+
+
+@pytest.fixture(scope="module")
+def labelled_ckpt() -> Path:
+    """A tiny model that embeds the category (airplane, car, chair): the rows about --category (the shipped
+    demo weights let the photo decide and take none)."""
+    from builders.trained_run import build_labelled_checkpoint
+
+    return build_labelled_checkpoint()
+
 FAST = ["--sampler", "ddim", "--steps", "3"]
 
 
@@ -75,14 +83,15 @@ def test_the_background_does_not_reach_the_model(trained_run_source):
 
 
 # ----------------------------------------------------------------------------------------- categories
-def test_the_category_is_asked_before_the_photo_is_segmented(trained_run_source, capsys, monkeypatch, tmp_path):
+def test_the_category_is_asked_before_the_photo_is_segmented(trained_run_source, labelled_ckpt, capsys, monkeypatch,
+                                                               tmp_path):
     import pdmcli.segmentation as segmentation
 
     calls = []
     monkeypatch.setattr(segmentation, "segment_object", lambda *a, **k: calls.append(1) or 1 / 0)
     photo = tmp_path / "opaque.png"
     Image.fromarray(np.asarray(Image.open(_render(trained_run_source)).convert("RGB"))).save(photo)
-    code, out, err = _run(["reconstruct", str(photo), "--checkpoint", str(DEMO_CKPT), "--out",
+    code, out, err = _run(["reconstruct", str(photo), "--checkpoint", str(labelled_ckpt), "--out",
                            str(tmp_path / "o.ply")], capsys)
     assert code == 2 and len(err) == 1 and "--category NAME (one of airplane, car, chair)" in err[0], err
     assert calls == [] and not (tmp_path / "o.ply").exists()
@@ -96,8 +105,8 @@ def test_a_model_without_categories_takes_none(trained_run_source, capsys, tmp_p
     assert "--category chair is not used: this model has no category embedding (the image decides)" in lines
 
 
-def test_batch_categories_per_image(capsys, tmp_path):
-    """With the demo model: a.png in photos/chair/ takes "chair" from its folder, b.png takes "car" from b.json,
+def test_batch_categories_per_image(labelled_ckpt, capsys, tmp_path):
+    """With a model that embeds the category: a.png in photos/chair/ takes "chair" from its folder, b.png takes "car" from b.json,
     c.png has none and fails alone; a's cloud is the one `--category chair` gives it alone, b's differs from
     its cloud as a chair (the category reached the model)."""
     from pdmcli.inference.reconstructor import Reconstructor
@@ -109,12 +118,12 @@ def test_batch_categories_per_image(capsys, tmp_path):
         Image.fromarray(src).save(path)
     (root / "b.json").write_text(json.dumps({"category": "car"}))
     out = tmp_path / "clouds"
-    code, lines, err = _run(["reconstruct", f"{root}/**/*.png", "--checkpoint", str(DEMO_CKPT), *FAST, "--seed", "2",
+    code, lines, err = _run(["reconstruct", f"{root}/**/*.png", "--checkpoint", str(labelled_ckpt), *FAST, "--seed", "2",
                              "--out", str(out)], capsys)
     assert code == 2, err
     failed = [ln for ln in err if ln.startswith("failed ")]
     assert len(failed) == 1 and failed[0].startswith("failed c.png: no category (the model needs one)"), err
-    rec = Reconstructor.from_checkpoint(DEMO_CKPT, overrides=["sample.sampler=ddim", "sample.steps=3"])
+    rec = Reconstructor.from_checkpoint(labelled_ckpt, overrides=["sample.sampler=ddim", "sample.steps=3"])
     from pdmcli.geometry.pointcloud import read_cloud
 
     alone = rec.reconstruct(root / "chair" / "a.png", category="chair", seed=2).points.numpy()
@@ -122,12 +131,14 @@ def test_batch_categories_per_image(capsys, tmp_path):
     as_chair = rec.reconstruct(root / "b.png", category="chair", seed=2).points.numpy()
     as_car = rec.reconstruct(root / "b.png", category="car", seed=2).points.numpy()
     got_b = read_cloud(out / "b.ply")
-    assert np.allclose(got_b, as_car, atol=1e-5) and not np.allclose(got_b, as_chair, atol=1e-3)
+    # The tiny model barely moved from its initialisation: the label shifts its cloud by ~5e-4, 40x more than
+    # batching does (float rounding, < 1e-5).
+    assert np.abs(got_b - as_car).max() < 1e-5 and np.abs(got_b - as_chair).max() > 1e-4
     # No category anywhere: the whole batch is refused before any work, in one line.
     shutil.rmtree(out)
     (root / "b.json").unlink()
     shutil.move(root / "chair" / "a.png", root / "a.png")
-    code, lines, err = _run(["reconstruct", str(root), "--checkpoint", str(DEMO_CKPT), "--out", str(out)], capsys)
+    code, lines, err = _run(["reconstruct", str(root), "--checkpoint", str(labelled_ckpt), "--out", str(out)], capsys)
     assert code == 2 and len(err) == 1 and "none of the 3 images has one: pass --category NAME" in err[0], err
     assert not out.exists()
 
@@ -265,10 +276,10 @@ def test_the_batch_bars_advance_within_one_sampler_call(trained_run_source, tmp_
     assert 2 in sampled and any(2 < v < 3 for v in sampled)
 
 
-def test_library_refuses_a_missing_category_without_touching_the_photo():
+def test_library_refuses_a_missing_category_without_touching_the_photo(labelled_ckpt):
     from pdmcli.inference.reconstructor import Reconstructor
 
-    rec = Reconstructor.from_checkpoint(DEMO_CKPT)
+    rec = Reconstructor.from_checkpoint(labelled_ckpt)
     assert rec.needs_category and rec.categories == ["airplane", "car", "chair"]
     with pytest.raises(UserError, match="pass the photo's category with --category NAME"):
         rec.reconstruct(Path("/no/such/photo.png"))          # refused before the (missing) file is read

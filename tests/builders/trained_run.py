@@ -60,3 +60,29 @@ def tree_state(root: Path) -> dict[str, tuple[int, int]]:
     nothing was written (a rewrite with the same bytes still moves the mtime; a new file, its folder's)."""
     return {p.relative_to(root).as_posix(): (p.stat().st_size if p.is_file() else 0, p.stat().st_mtime_ns)
             for p in sorted(root.rglob("*"))}
+
+
+@functools.lru_cache(maxsize=None)
+def build_labelled_checkpoint() -> Path:
+    """Once per test process: a weights-only ``100pct.pt`` (the shipped files' format) of a tiny model that
+    embeds the category in the reconstruction (airplane, car, chair; 2 training steps on 2 objects each), for
+    the rows about a model that needs ``--category``. The shipped demo weights no longer embed one (the photo
+    decides), so these rows cannot use them. Removed at exit."""
+    from pdmcli.checkpoint import list_checkpoints
+    from pdmcli.data.config import DataConfig
+    from pdmcli.data.preprocess import preprocess
+    from pdmcli.data.synth import synthesize
+    from pdmcli.demo_weights import export
+    from pdmcli.runner import execute
+    from pdmcli.stages.train import STAGE as TRAIN
+
+    root = Path(tempfile.mkdtemp(prefix="pdm-test-labelled-"))
+    atexit.register(shutil.rmtree, root, True)
+    synthesize(root / "r2n2", "r2n2", categories=("airplane", "car", "chair"), per_category=2, seed=0, views=1)
+    preprocess("r2n2", root / "r2n2", root / "run" / "data", cfg=DataConfig(num_points=512))
+    overrides = [*TINY, "train.steps=2", "train.checkpoint_every=2", "train.val_every=2", "model.num_categories=3",
+                 "model.recon_categories=true"]
+    execute(TRAIN, run=root / "run", overrides=overrides, key="train:100pct:recon",
+            params={"split": "100pct", "prior": False})
+    last = list_checkpoints(root / "run" / "100pct" / "recon" / "checkpoints")[-1]
+    return export(last, root / "labelled" / "100pct.pt", {"built_by": "tests/builders/trained_run.py"})
