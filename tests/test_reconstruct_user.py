@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from pdmcli.cli import run_cli
@@ -283,3 +284,37 @@ def test_library_refuses_a_missing_category_without_touching_the_photo(labelled_
     assert rec.needs_category and rec.categories == ["airplane", "car", "chair"]
     with pytest.raises(UserError, match="pass the photo's category with --category NAME"):
         rec.reconstruct(Path("/no/such/photo.png"))          # refused before the (missing) file is read
+
+
+# ----------------------------------------------------------------------------------------- an R2N2 row's camera
+def test_a_render_with_its_r2n2_row_is_shown_whole_with_the_training_camera(trained_run_source):
+    """Invariant: a render framed with its own metadata row (``--camera`` azimuth/elevation/distance_ratio) is
+    shown whole (not reframed, FILL), with the row's camera at 224 (the intrinsics the model was trained
+    with), and the object's ground-truth points project onto the object in the crop. The twin: the reframed
+    crop with the row taken as its camera (the old framing) misses."""
+    from pdmcli.data.dataset import PointCloudDataset
+    from pdmcli.data.r2n2 import read_metadata_row
+    from pdmcli.geometry.cameras import camera_from_r2n2
+    from pdmcli.inference.framing import frame_image
+    from builders.pix3d_files import points_in_mask
+
+    ds = PointCloudDataset(trained_run_source / "data", "test")
+    row = ds.rows[0]
+    _, synset, obj, view = row["source_id"].split("/")
+    rdir = trained_run_source.parent / "r2n2" / "ShapeNetRendering" / synset / obj / "rendering"
+    az, el, ratio = read_metadata_row(rdir, int(view), row["source_id"])
+    framed = frame_image(rdir / f"{view}.png", camera={"azimuth": az, "elevation": el, "distance_ratio": ratio})
+    assert tuple(framed.crop) == (0.0, 0.0, 137.0, 224)              # the whole render
+    trained = camera_from_r2n2(az, el, ratio, image_size=224)
+    assert torch.allclose(framed.camera.K, trained.K) and torch.allclose(framed.camera.R, trained.R)
+    z = np.load(trained_run_source / "data" / row["file"])       # normalised points: back to the object's frame
+    points = z["points"].astype(np.float64) * z["norm_scale"] + z["norm_mean"]
+
+    def share(cam, mask):
+        return points_in_mask(points, cam.R[0].numpy(), cam.T[0].numpy(), cam.K[0].numpy(), mask)
+
+    got = share(framed.camera, framed.crop_mask)
+    assert got >= 0.95
+    reframed = frame_image(rdir / f"{view}.png")                   # FILL crop (no camera: the canonical one)
+    assert abs(reframed.crop.side - 137) > 5
+    assert share(trained, reframed.crop_mask) < 0.9 * got

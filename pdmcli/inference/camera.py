@@ -2,7 +2,7 @@
 
 Given as a JSON file (or its dict) with ``R``, ``T``, ``K`` for the *original* image (OpenCV convention, as in
 :mod:`pdmcli.geometry.cameras`), or an R2N2 metadata row ``{"azimuth", "elevation", "distance_ratio"}`` for an
-R2N2-style render (taken as given for the cropped frame), or a :class:`~pdmcli.geometry.cameras.Camera` of the
+R2N2-style render (the camera of the original image, a square render; cropped like the image), or a :class:`~pdmcli.geometry.cameras.Camera` of the
 original image; else a canonical R2N2 camera (azimuth 0, elevation 30°, distance ratio 0.8). A photo's azimuth
 is unknown, so with the canonical camera the reconstruction is expressed in that camera's object frame: its
 pose relative to the camera is what the model inferred, the absolute orientation is the canonical camera's.
@@ -71,6 +71,35 @@ def _check_matrices(R, T, K, label: str) -> None:
                         "positive: the distance along the camera's axis); fix the file")
 
 
+def is_r2n2_row(camera: str | Path | dict | Any | None) -> bool:
+    """Whether ``camera`` (as :func:`crop_camera` takes it) is an R2N2 metadata row: azimuth, elevation and
+    distance_ratio, no R/T/K. False for a file that cannot be read (:func:`crop_camera` refuses it)."""
+    from pdmcli.errors import DataError
+
+    data = camera
+    if isinstance(camera, (str, Path)):
+        try:
+            data = read_camera_file(camera)
+        except DataError:
+            return False
+    return (isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data)
+            and not {"R", "T", "K"} <= set(data))
+
+
+def _row_camera(azimuth: float, elevation: float, ratio: float, crop, image_hw: tuple[int, int]):
+    """The crop's camera for an R2N2 row of the *original* image: the row's camera for a square frame of side
+    max(H, W) centred on the image (the image itself for a render, which is square), then cropped and resized
+    like the image (framing shows such a render whole, so this is the row's camera at 224). Taking the row as
+    the crop's own camera would be right only for the whole render: a reframed object would be projected at
+    the render's scale, its cloud shrunk or grown."""
+    from pdmcli.geometry.cameras import camera_from_r2n2
+
+    H, W = image_hw
+    side = max(H, W)
+    cam = camera_from_r2n2(azimuth, elevation, ratio, image_size=side)
+    return cam.crop_resize(crop.x0 - (side - W) / 2.0, crop.y0 - (side - H) / 2.0, crop.side, IMAGE_SIZE)
+
+
 def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[int, int]):
     """The :class:`~pdmcli.geometry.cameras.Camera` (batch 1) of the 224 crop ``crop`` (a SquareCrop of an image
     of ``image_hw`` = (H, W) pixels), before folding the normalisation in. ``camera``: None (canonical view), a
@@ -97,7 +126,7 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
         if isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data):
             az, el, ratio = (float(data[k]) for k in ("azimuth", "elevation", "distance_ratio"))
             _check_row(az, el, ratio, label)
-            return camera_from_r2n2(az, el, ratio, image_size=IMAGE_SIZE)
+            return _row_camera(az, el, ratio, crop, image_hw)
     except (TypeError, ValueError, OverflowError) as err:
         raise DataError(f"{label}: bad values ({clip(str(err).splitlines()[0] if str(err) else type(err).__name__)}); "
                         "R and K must be 3x3, T 3 numbers, azimuth / elevation / distance_ratio numbers") from None

@@ -17,7 +17,10 @@
    keeps the photo's pixels (a model trained on Pix3D photos saw their backgrounds);
 4. a square crop centred on the mask's bounding box, of side ``max(w, h) / FILL`` (FILL = 0.7: in the R2N2
    renders the object spans about 0.5-0.8 of the frame, so the crop shows it at the size the model was trained
-   on), padded with black where it leaves the image, resized to 224 (as preprocessing does for Pix3D).
+   on), padded with black where it leaves the image, resized to 224 (as preprocessing does for Pix3D); a
+   render given with its R2N2 row (``--camera`` azimuth/elevation/distance_ratio) is not reframed: the whole
+   image (padded to a square) is resized to 224, as the R2N2 loader does, so the model sees the intrinsics it
+   was trained with.
 
 Bad input is a one-line :class:`~pdmcli.errors.UserError` (the messages name ``pdm reconstruct``'s options).
 """
@@ -27,7 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
-from .camera import IMAGE_SIZE, crop_camera
+from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row
 
 #: Share of the crop's side the object's bounding box spans (see step 3).
 FILL = 0.7
@@ -161,6 +164,16 @@ def square_crop(mask) -> Any:
     return SquareCrop(float(cx - side / 2), float(cy - side / 2), float(side), IMAGE_SIZE)
 
 
+def whole_square(image_hw: tuple[int, int]) -> Any:
+    """The :class:`~pdmcli.geometry.cameras.SquareCrop` of the whole image: a square of side max(H, W) centred on
+    it (padded on the short side; a square render is itself), output size 224."""
+    from pdmcli.geometry.cameras import SquareCrop
+
+    H, W = image_hw
+    side = float(max(H, W))
+    return SquareCrop((W - side) / 2.0, (H - side) / 2.0, side, IMAGE_SIZE)
+
+
 def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None,
                 bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
                 warn: Callable[[str], None] | None = None, segment: bool = True,
@@ -188,7 +201,9 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
     m, seg = object_mask(rgba, mask, bbox, warn, segment=segment)
-    crop = square_crop(m)
+    # A render with its R2N2 row is shown whole, as in training: the model learned the R2N2 intrinsics, and a
+    # reframed crop (step 4) changes them (the first demo airplane: CD 116 whole, 495 reframed).
+    crop = whole_square(rgba.shape[:2]) if is_r2n2_row(camera) else square_crop(m)
     cam = crop_camera(camera, crop, rgba.shape[:2])
     # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no
     # trace of the background (step 3).
