@@ -37,6 +37,8 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/<split>/eval/                      eval_files(split): the split's summary: the main set's record
         metrics.json, per_object.csv,        (the one evaluated last by name, else the newest) with every
         table.md                             evaluated set side by side under ``sets``
+        reference-scores.jsonl               EvalFiles.reference_scores: the reference rows' score cache
+                                             (mean shape, chance, between instances), shared by the sets
     RUN/eval/                              eval_summary_dir
         summary.md, summary.json             run_summary_md / run_summary_json: every split side by side
     RUN/viz/                               viz_dir: pdm visualize (the files: pdmcli/viz/visualize.py)
@@ -224,6 +226,12 @@ class EvalFiles:
     def scores(self) -> Path:
         """The per-object score cache (a set's folder only)."""
         return self.path / "scores.jsonl"
+
+    @property
+    def reference_scores(self) -> Path:
+        """The reference rows' score cache (the split's folder only: mean shape, chance and between-instances
+        scores depend on the split's data, not on a set, so its sets share them)."""
+        return self.path / "reference-scores.jsonl"
 
 
 _SAMPLES, _INDEX, _EVAL = "samples", "index.json", "eval"

@@ -289,6 +289,44 @@ def test_reference_rows_use_the_samples_point_count_and_chance_is_the_candidate_
     assert names == ["run", "mean shape (train medoid)", "chance (random train shape)"]
 
 
+def test_the_sets_of_a_split_share_its_reference_rows(tmp_path, monkeypatch):
+    """Two sample sets of one split: the second takes the mean-shape, chance and between-instances scores
+    from the split's reference cache (none recomputed) and gets exactly what it gets evaluated alone."""
+    import shutil
+
+    import pdmcli.eval.evaluate as evaluate
+    import pdmcli.eval.instance as instance
+
+    run = make_run(tmp_path / "shared")
+    samples = run / "10pct" / "samples"
+    for name in ("a", "b"):
+        (samples / name).mkdir()
+        for f in samples.glob("*.*"):
+            shutil.copy(f, samples / name / f.name)
+    for f in samples.glob("*.*"):
+        f.unlink()
+    (samples / "b" / "car_test_0.ply").write_bytes((samples / "b" / "car_test_1.ply").read_bytes())  # b differs
+    alone_run = tmp_path / "alone" / "run"
+    shutil.copytree(run, alone_run)
+    cfg = EvalConfig(baseline_max_shapes=4, baseline_points=64)
+    alone = evaluate.evaluate_samples(alone_run, "10pct", cfg, name="b")
+    evaluate.evaluate_samples(run, "10pct", cfg, name="a")
+    assert (run / "10pct" / "eval" / "reference-scores.jsonl").is_file()
+    calls = []
+    real_chance, real_between = evaluate.chance_score, instance.between_instances
+    monkeypatch.setattr(evaluate, "chance_score", lambda *a, **k: calls.append("chance") or real_chance(*a, **k))
+    monkeypatch.setattr(instance, "between_instances",
+                        lambda *a, **k: calls.append("between") or real_between(*a, **k))
+    shared = evaluate.evaluate_samples(run, "10pct", cfg, name="b")
+    assert calls == []
+    assert [r.cd for r in shared.rows] == [r.cd for r in alone.rows]
+    assert shared.rows[0].cd != evaluate.evaluate_samples(run, "10pct", cfg, name="a").rows[0].cd
+    for got, want in ((shared.baseline_rows, alone.baseline_rows), (shared.chance_rows, alone.chance_rows)):
+        assert [(r.uid, r.cd, r.f1, r.n_pred) for r in got] == [(r.uid, r.cd, r.f1, r.n_pred) for r in want]
+    assert shared.instance == alone.instance and shared.baseline_instance == alone.baseline_instance
+    assert shared.instance is not None
+
+
 def test_evaluate_samples_resumes_and_rescores_changed_files(tmp_path):
     from pdmcli.eval.evaluate import evaluate_samples
     from pdmcli.geometry.pointcloud import write_ply

@@ -59,7 +59,8 @@ def test_the_built_run_holds_exactly_the_files_the_accessors_name(built):
     assert rd.sample_sets("100pct") == ["s"] and index.dir == rd.samples_dir("100pct", "s")
     named |= {index.path} | {index.cloud_path(r) for r in index.rows}
     own, summary = rd.eval_files("100pct", "s"), rd.eval_files("100pct")
-    named |= {own.metrics, own.per_object, own.table, own.scores, summary.metrics, summary.per_object, summary.table}
+    named |= {own.metrics, own.per_object, own.table, own.scores, summary.metrics, summary.per_object, summary.table,
+              summary.reference_scores}
     # RUN/viz is pdm visualize's (its pictures are named in pdmcli/viz/visualize.py): the report and the split's
     # folder are where the accessors say.
     named |= {rd.viz_report, rd.viz_split_dir("100pct") / "grid.png"} | _files_under(rd.viz_dir)

@@ -188,6 +188,14 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
         raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample --run "
                         f"{run_dir} --split {split}`")
     cache = ScoreCache.open(rd.eval_files(split, name).scores, metric_key(cfg))
+    # The reference rows (mean shape, chance, between instances) depend on the split's data and the point count
+    # only: scored once per split, shared by its sets (the demo's three sets per split scored them three times,
+    # two thirds of its evaluation).
+    refs = ScoreCache.open(rd.eval_files(split).reference_scores, metric_key(cfg))
+
+    def put_reference(kind: str, row: ObjectScore, signature: Any) -> None:
+        refs.live = refs.live or cache.live        # written once the set's own cache is (a refused set: nothing)
+        refs.put(kind, row, signature)
     kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
               min_points=cfg.min_points)
 
@@ -232,9 +240,9 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
             n_pts = row.n_pred or None
             med = medoids.get(category)
             bsig = [med.uid, n_pts] if med is not None else None
-            brow = cache.get("baseline", uid, bsig)
+            brow = refs.get("baseline", uid, bsig)
             csig = [chance_ids, n_pts]
-            crow = cache.get("chance", uid, csig)
+            crow = refs.get("chance", uid, csig)
             if brow is None or crow is None:
                 if gt is None and gt_problem is None:
                     gt, gt_problem = (load_gt(data_dir, data_entry) if data_entry is not None
@@ -243,28 +251,30 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
                 problem = gt_problem or (None if med is not None else f"no training shapes of {category}")
                 brow = score_object(uid, category, reference_shapes(n_pts)[0].get(category), gt, problem=problem,
                                     **kw)
-                cache.put("baseline", brow, bsig)
+                put_reference("baseline", brow, bsig)
             if crow is None:
                 crow = (score_object(uid, category, None, None, problem=gt_problem) if gt_problem else
                         chance_score(uid, category, reference_shapes(n_pts)[1], gt, **kw))
-                cache.put("chance", crow, csig)
+                put_reference("chance", crow, csig)
             base_rows.append(brow)
             chance_rows.append(crow)
     instance = baseline_instance = None
     if cfg.instance:
         instance, baseline_instance = _instance_sections(
             rows, {e.uid: sample_index.cloud_path(e) for e in entries}, data_by_uid, data_dir, cfg,
-            {c: m.points for c, m in (medoids or {}).items()})
+            {c: m.points for c, m in (medoids or {}).items()}, refs, put_reference)
     return SplitEval(rows, base_rows, sample_index, n_cached,
                      {c: m.uid for c, m in (medoids or {}).items()}, chance_rows, instance, baseline_instance)
 
 
 def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data_by_uid: Mapping[str, Mapping],
-                       data_dir: Path, cfg: EvalConfig, medoids: Mapping[str, np.ndarray]):
+                       data_dir: Path, cfg: EvalConfig, medoids: Mapping[str, np.ndarray], refs: ScoreCache,
+                       put_reference: Callable[[str, ObjectScore, Any], None]):
     """The ``instance`` sections (:mod:`pdmcli.eval.instance`) of the model's clouds and of the mean shape,
     over the first ``cfg.instance_max_objects`` scored objects of each category (both None when no category
     has two). The between-instances CD cuts each ground truth to the model's point count, as the reference
-    rows are cut."""
+    rows are cut; it is kept in the split's reference cache ``refs`` (kind ``between``, one row per category
+    whose ``cd`` is the value), keyed by the objects and the point count."""
     from .instance import between_instances, cross_cd, instance_scores, pick_objects, summarize_instances
 
     ok: dict[str, list[ObjectScore]] = {}
@@ -286,7 +296,12 @@ def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data
             gts.append(gt)
         model[cat] = instance_scores(cross_cd(preds, gts, **kw))
         n = int(np.median([n_pred[u] for u in uids])) or None
-        between[cat] = between_instances(gts, n, **kw)
+        bsig = [stable_hash(uids), n]
+        cached = refs.get("between", cat, bsig)
+        if cached is None:
+            cached = ObjectScore(uid=cat, category=cat, cd=between_instances(gts, n, **kw))
+            put_reference("between", cached, bsig)
+        between[cat] = cached.cd
         if cat in medoids:
             same = points_like(medoids[cat], n)
             # one prediction for every object: one column, repeated
