@@ -18,6 +18,7 @@ demo preset, 1 for tiny; the default is the preset's own; recorded in
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -128,8 +129,12 @@ class DemoCommand:
                                 f"pdm demo --out {out} to resume")
 
         common = ["--run", str(run_dir), "--config", str(preset_path)]
+        # The renders do not depend on the worker count (tests/test_synth.py): one process per core, up to 4.
+        workers = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                             else os.cpu_count() or 1))
         step("synth", ["synth", str(data_dir), "--format", "r2n2", "--categories", categories,
-                       "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed)]
+                       "--per-category", str(n_obj), "--views", str(views), "--seed", str(cfg.seed),
+                       "--workers", str(workers)]
              + (["--test-per-category", str(n_test)] if n_test else []))
         step("preprocess", ["preprocess", *common, "--dataset", "r2n2", "--root", str(data_dir)])
         if shipped:
