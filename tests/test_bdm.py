@@ -101,8 +101,6 @@ def test_bdm_in_the_loop_matches_a_hand_rolled_trajectory():
     dws = sample(recon, s, None, 16, prior=prior, fusion=DWS("reference", (700, 100), 100, 32, 1.0),
                  generator=_gens(seeds), center_noise=True)
     assert not torch.allclose(dws.points, res.points)
-    with pytest.raises(ValueError, match="fusion"):
-        sample(recon, s, None, 16, prior=prior, fusion=plan, dws=plan, generator=_gens(seeds))
 
 
 def test_center_noise_centres_the_start_only():

@@ -594,16 +594,15 @@ def test_drop_path_and_dropout_act_in_training_only_and_keep_parameter_names():
 
 def test_complete_arch_builds_older_checkpoints_as_they_were_trained():
     """A saved architecture from before hfinet_point_input / hfinet_dropout / drop_path existed gets their
-    old values (not today's defaults), other missing keys the default, and the old reverse name is mapped."""
+    old values (not today's defaults), other missing keys the default."""
     import dataclasses
 
     from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
 
     cfg = ModelConfig(preset="custom", dim=32, depth=2, hfinet_point_input="xyz", drop_path=0.1)
     saved = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in INTRODUCED_SWITCHES}
-    saved["reverse"] = "channel"
     done = complete_arch(saved)
     assert done["hfinet_point_input"] == "all" and done["hfinet_dropout"] == 0.0 and done["drop_path"] == 0.0
-    assert done["reverse"] == "channel-input" and done["dim"] == 32
+    assert done["dim"] == 32
     assert set(done) == {f.name for f in dataclasses.fields(ModelConfig)}
     assert complete_arch(dataclasses.asdict(cfg)) == dataclasses.asdict(cfg)     # a complete one is kept

@@ -105,9 +105,10 @@ def test_channel_input_is_a_reparameterised_forward_scan_and_reference_is_not():
         assert (grad is not None and grad.abs().max() > 1e-6) == coupled, reverse
 
 
-def test_old_channel_name_is_read_as_channel_input():
-    cfg = ModelConfig(preset="custom", dim=32, depth=2, reverse="channel")
-    assert cfg.reverse == "channel-input"
+def test_unknown_reverse_names_are_refused():
+    """"channel" (the input-channel flip's name before 0.1.0) is not an alias: it is refused like any other."""
+    with pytest.raises(ConfigError, match="reverse"):
+        ModelConfig(preset="custom", dim=32, depth=2, reverse="channel")
     with pytest.raises(ConfigError, match="mixer: mamba"):
         ModelConfig(preset="custom", dim=32, depth=2, reverse="reference", mixer="attention")
     with pytest.raises(ValueError, match="reverse"):

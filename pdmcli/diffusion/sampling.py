@@ -57,8 +57,7 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, fusion: FusionPlan | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None, center_noise: bool = False,
-           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto",
-           dws: FusionPlan | None = None) -> SampleResult:
+           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto") -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -67,7 +66,7 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     cond: the model's ``Condition`` (batch B) or None (an unconditional model; then give ``batch_size`` or a
     list of generators). prior, prior_cond: the generative prior and its condition (None for a truly
     unconditional prior); used only with ``fusion``, a plan of :mod:`pdmcli.diffusion.fusion` (a
-    :class:`~pdmcli.diffusion.dws.DWS` or :class:`~pdmcli.diffusion.bdm.BDM`; ``dws=`` is its former name).
+    :class:`~pdmcli.diffusion.dws.DWS` or :class:`~pdmcli.diffusion.bdm.BDM`).
     generator: one generator or one per sample (then each sample's result, BDM's coin flips included, does not
     depend on its batch-mates). x_T: (B, N, 3) initial noise, drawn from ``generator`` when None.
     center_noise: subtract each drawn noise cloud's mean (BDM's script; not applied to a given ``x_T``).
@@ -77,10 +76,6 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     graphs: how each network call runs (:class:`~pdmcli.diffusion.graphs.GraphedCall`): ``auto`` (a CUDA graph
     per network on CUDA, plain calls elsewhere), ``cuda``, ``eager`` or ``off``; the samples are the same.
     """
-    if dws is not None:
-        if fusion is not None:
-            raise ValueError("sample: give the fusion plan once (fusion=, or its former name dws=)")
-        fusion = dws
     if (prior is None) != (fusion is None):
         raise ValueError("sample: fusion needs both a prior model and a fusion plan (or neither)")
     device = _model_device(model)

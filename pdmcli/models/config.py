@@ -77,8 +77,8 @@ class ModelConfig:
     directions: Literal[1, 2] = 2   # 2: DDSM forward + reversed branch; 1: forward only ("One-SSM")
     # what DDSM's eta sees: "sequence" (ours) the reversed token order; "reference" the reference code's flip
     # (shared in_proj, eta scans zeta's gate: pdmcli.models.ddsm); "channel-input" flipped input channels
-    # before eta's own in_proj (a second forward scan). "channel", its former name, is read as "channel-input".
-    reverse: Literal["sequence", "reference", "channel-input", "channel"] = "sequence"
+    # before eta's own in_proj (a second forward scan).
+    reverse: Literal["sequence", "reference", "channel-input"] = "sequence"
     d_state: int = 16
     d_conv: int = 4
     expand: int = 2
@@ -152,11 +152,6 @@ class ModelConfig:
 
     # ------------------------------------------------------------------ validation
     def _validate(self) -> None:
-        if self.reverse == "channel":
-            # The former name of the input-channel flip (configs and checkpoints written before the
-            # reference's flip existed): same computation, same parameters, so those checkpoints still load.
-            self.reverse = "channel-input"
-
         def positive(name: str) -> None:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
@@ -250,8 +245,6 @@ def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:
             out[f.name] = f.default_factory()
     out.update(INTRODUCED_SWITCHES)
     out.update(saved)
-    if out.get("reverse") == "channel":       # the input-channel flip's former name
-        out["reverse"] = "channel-input"
     return out
 
 

@@ -15,8 +15,7 @@ zeta and eta are two mixer branches (Mamba by default, self-attention for the ``
   ``out_proj(ssm_zeta(u, z) + flip(ssm_eta(flip(z), flip(u))))``. Both branches scan the sequence forward
   (causal); eta differs from zeta by what it scans (the gate projection), not by direction. Mamba only.
 * ``channel-input``: eta has its own parameters and sees H with its channel axis flipped. Its own in_proj
-  absorbs that permutation, so this is a second, independently parameterised forward scan. It is what
-  ``reverse: channel`` computed before the reference's flip was implemented (kept so its checkpoints load).
+  absorbs that permutation, so this is a second, independently parameterised forward scan.
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ from .attention import SelfAttention
 from .mamba import MambaMixer, paired_forward, paired_ssm
 from .selective_scan import ScanImpl
 
-#: What eta sees (module docstring). "channel" is the former name of "channel-input" (ModelConfig maps it).
+#: What eta sees (module docstring).
 REVERSE_CHOICES = ("sequence", "reference", "channel-input")
 Reverse = Literal["sequence", "reference", "channel-input"]
 
