@@ -20,12 +20,15 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/pdm demo --out runs/demo
 
+# The whole suite, one pytest-xdist worker per core (TEST_WORKERS=0: one process); each test file runs in one
+# worker (--dist loadfile), so a file's module fixtures are built once.
+TEST_WORKERS ?= auto
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # The quick lane: everything but the tests marked slow (whole pipelines, worker processes, the wheel).
 test-quick: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not slow"
 
 # The whole suite last test first (tests/conftest.py's --reverse-order): a test that passes only after
 # another has run fails here. Add `-m "not slow"` through PYTEST_ARGS for the quick lane reversed.

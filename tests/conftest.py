@@ -18,11 +18,14 @@ REPO = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(autouse=True, scope="session")
 def _threads():
-    # Two cores, several test processes: keep torch from oversubscribing.
+    # Two cores, several test processes (pytest-xdist workers, `make test`): keep torch from oversubscribing:
+    # the cores shared among the workers, at most 2 threads each.
     try:
         import torch
 
-        torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+        torch.set_num_threads(max(1, min(2, cores // max(1, workers))))
     except ImportError:
         pass
     yield

@@ -172,7 +172,9 @@ def test_config_builds_the_named_size_and_names_the_size_a_file_holds(tmp_path):
     assert isinstance(enc, ViTEncoder) and enc.out_channels == 192 and enc.spec.num_heads == 3
     x = images(B=2, seed=2)
     with torch.no_grad():
-        assert torch.allclose(enc(x).double(), naive_features(tiny.state_dict(), x, ViTSpec.named("tiny")), atol=1e-5)
+        # float32 through 12 blocks against the float64 twin: features up to ~4, errors up to ~2e-5 (the
+        # BLAS kernel, so the CPU, decides the last bits)
+        assert torch.allclose(enc(x).double(), naive_features(tiny.state_dict(), x, ViTSpec.named("tiny")), atol=1e-4)
     with pytest.raises(CheckpointError, match="set model.encoder_size: tiny") as err:
         build_encoder(ModelConfig(encoder="vit", encoder_size="small", encoder_weights=str(path)))
     assert "\n" not in str(err.value) and str(path) in str(err.value)
