@@ -53,10 +53,8 @@ runner's ``clean`` paths and manifest entries take).
 Old layouts: a run trained before per-split priors holds one prior shared by every split in ``RUN/prior/``
 (``shared_prior``); it is never used, only detected, so that sampling names the command that trains the
 split's own (:func:`pdmcli.inference.loading.split_prior`).
-A run written before named sample sets holds one set directly in
-``RUN/<split>/samples/`` (clouds and ``index.json``; ``has_legacy_samples(split)``), read as the set
-``default`` without moving any file; its metrics are in ``RUN/<split>/eval/`` until it is evaluated again
-(``set_eval_files(split, name)`` finds them).
+A run written before named sample sets held one set directly in ``RUN/<split>/samples/`` (clouds and
+``index.json``); :meth:`RunDir.sample_sets` refuses it in one line that says how to move it into a set's folder.
 
 The manifest: one entry per stage key (status running/done/failed/interrupted, the config hash it used, the
 config sections it saw, its parameters, the fingerprints of its input files, start/end time, outputs).
@@ -321,20 +319,8 @@ class RunDir:
         """``RUN/<split>/samples``: the folder holding the split's sample sets."""
         return self.path / split / _SAMPLES
 
-    def _legacy_index(self, split: str) -> Path:
-        return self.samples_root(split) / _INDEX
-
-    def has_legacy_samples(self, split: str) -> bool:
-        """Whether the split holds samples in the layout before named sets (``samples/index.json``)."""
-        return self._legacy_index(split).is_file()
-
     def samples_dir(self, split: str, name: str) -> Path:
-        """The folder of sample set ``name``: ``samples/<name>/``, or ``samples/`` itself for the legacy set of
-        a run written before named sets."""
-        from .samplesets import LEGACY_NAME
-
-        if name == LEGACY_NAME and self.has_legacy_samples(split):
-            return self.samples_root(split)
+        """The folder of sample set ``name``: ``samples/<name>/``."""
         return self.samples_root(split) / name
 
     def sample_index_path(self, split: str, name: str) -> Path:
@@ -342,17 +328,16 @@ class RunDir:
         return self.samples_dir(split, name) / _INDEX
 
     def sample_sets(self, split: str) -> list[str]:
-        """Names of the split's sample sets (those with an ``index.json``), oldest index first."""
-        from .samplesets import LEGACY_NAME
+        """Names of the split's sample sets (those with an ``index.json``), oldest index first. A split holding
+        samples in the layout before named sets (``samples/index.json``) is refused (UserError, one line)."""
+        from .errors import UserError
 
         root = self.samples_root(split)
-        found: list[tuple[int, str]] = []
-        if self.has_legacy_samples(split):
-            found.append((self._legacy_index(split).stat().st_mtime_ns, LEGACY_NAME))
-        if root.is_dir():
-            for index in root.glob(f"*/{_INDEX}"):
-                if index.parent.name != LEGACY_NAME or not self.has_legacy_samples(split):
-                    found.append((index.stat().st_mtime_ns, index.parent.name))
+        if (root / _INDEX).is_file():
+            raise UserError(f"{root} holds samples in the layout before named sample sets (its own index.json); "
+                            f"move its files into {root / 'default'}/ to keep them as the set 'default', or "
+                            "delete them and sample again")
+        found = [(index.stat().st_mtime_ns, index.parent.name) for index in root.glob(f"*/{_INDEX}")]
         return [name for _, name in sorted(found)]
 
     def newest_sample_set(self, split: str) -> str | None:
@@ -376,9 +361,7 @@ class RunDir:
 
     def splits_with_samples(self) -> list[str]:
         """Names of the folders ``RUN/<split>`` that hold at least one sample set (unsorted, no duplicates)."""
-        found = {p.parent.parent.name for p in self.path.glob(f"*/{_SAMPLES}/{_INDEX}")}
-        found |= {p.parent.parent.parent.name for p in self.path.glob(f"*/{_SAMPLES}/*/{_INDEX}")}
-        return sorted(found)
+        return sorted({p.parent.parent.parent.name for p in self.path.glob(f"*/{_SAMPLES}/*/{_INDEX}")})
 
     def eval_dir(self, split: str, name: str | None = None) -> Path:
         """``RUN/<split>/eval`` (the split's summary), or ``RUN/<split>/eval/<name>`` (one set's files)."""
@@ -388,16 +371,6 @@ class RunDir:
     def eval_files(self, split: str, name: str | None = None) -> EvalFiles:
         """The files of :meth:`eval_dir` (``metrics``, ``per_object``, ``table``, ``scores``)."""
         return EvalFiles(self.eval_dir(split, name))
-
-    def set_eval_files(self, split: str, name: str) -> EvalFiles:
-        """Where set ``name``'s metrics.json / per_object.csv are read from: its own eval folder, or for the
-        legacy set of an old run never evaluated since, the split's eval folder the old version wrote."""
-        from .samplesets import LEGACY_NAME
-
-        own = self.eval_files(split, name)
-        if name == LEGACY_NAME and not own.metrics.is_file() and self.has_legacy_samples(split):
-            return self.eval_files(split)
-        return own
 
     @staticmethod
     def mesh_eval_name(name: str, method: str) -> str:

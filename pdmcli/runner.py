@@ -116,8 +116,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         entry = rd.stage_entry(key)
         resumed = False
         if entry and not force:
-            if (entry.get("hash") != digest and not _legacy_inputs_entry(entry, seen, params, fingerprints)
-                    and not _same_as_upgraded(entry, seen, params, stage)):
+            if entry.get("hash") != digest and not _same_as_upgraded(entry, seen, params, stage):
                 changed = diff_keys(_upgraded(entry, stage), seen)
                 if entry.get("params", {}) != params:
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
@@ -221,19 +220,8 @@ def _changed_inputs(entry: Mapping[str, Any], fingerprints: Mapping[str, str] | 
         return []
     old = entry.get("inputs")
     if not isinstance(old, Mapping):
-        return ["recorded by an older pdm"] if "inputs" in entry.get("params", {}) else sorted(fingerprints)
+        return sorted(fingerprints)
     return sorted(k for k in set(old) | set(fingerprints) if old.get(k) != fingerprints.get(k))
-
-
-def _legacy_inputs_entry(entry: Mapping[str, Any], seen: Mapping[str, Any], params: Mapping[str, Any],
-                         fingerprints: Mapping[str, str] | None) -> bool:
-    """An entry of an older pdm kept its input fingerprint as the parameter ``inputs`` (so in its hash): the same
-    config and other parameters are the same stage, whose inputs are then taken as changed."""
-    old_params = dict(entry.get("params", {}))
-    if fingerprints is None or "inputs" not in old_params or "inputs" in entry:
-        return False
-    old_params.pop("inputs")
-    return entry.get("config") == seen and old_params == dict(params)
 
 
 def _upgraded(entry: Mapping[str, Any], stage: Any) -> dict:

@@ -17,9 +17,6 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 Other settings (seed, timestep spacing, the fusion window/milestones, ``center_noise``) are not part of the
 name: changing one under the same name is refused by the runner like any changed config, and ``--name`` gives
 the variant its own set.
-
-A run written before sets existed keeps its samples directly under ``RUN/<split>/samples/`` (with its
-``index.json``); that folder is read as one set named :data:`LEGACY_NAME`, without moving any file.
 """
 
 from __future__ import annotations
@@ -28,9 +25,6 @@ import re
 from typing import Any
 
 from .errors import UserError
-
-#: The name of the set stored directly in ``RUN/<split>/samples/`` by versions without named sets.
-LEGACY_NAME = "default"
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 

@@ -14,7 +14,7 @@ user can fix is refused before any work (one UserError line, exit 2, nothing wri
 4. the photo (:func:`pdmcli.inference.framing.frame_image`: upright by EXIF; ``--mask FILE``, else real alpha
    (``--bbox`` there: a rectangle), else GrabCut segmentation (:mod:`pdmcli.segmentation`, from ``--bbox`` when
    given; ``--no-segment``: the ``--bbox`` rectangle or the whole image); only the masked object reaches the
-   model; the square crop; ``--camera FILE`` or the canonical camera);
+   model; the square crop; ``--camera FILE``, a ShapeNet render's own row, or the canonical camera);
 5. sampling (a progress bar over the sampler's steps), then the files
    (:func:`pdmcli.inference.outputs.reconstruct_to_files`).
 
@@ -183,6 +183,8 @@ class ReconstructCommand:
         # need is known only from it), the category, then the photo (a few seconds when it is segmented).
         rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui, category=category)
         framed = rec.frame(image, mask=mask, bbox=bbox, camera=camera, warn=ui.warn, segment=segment)
+        if framed.camera_note:
+            ui.info(framed.camera_note)
         return reconstruct_to_files(rec, framed, ply, category=category, seed=seed, mesh_method=method,
                                     mesh_suffix=suffix, inputs=[mask] if mask is not None else [], ui=ui)
 

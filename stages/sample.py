@@ -152,16 +152,13 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
     config and whether ``RUN/<split>/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
-    from pdmcli.errors import UserError
     from pdmcli.rundir import RunDir
-    from pdmcli.samplesets import LEGACY_NAME, check_name, default_name
+    from pdmcli.samplesets import check_name, default_name
 
     rd = RunDir(run)
+    rd.sample_sets(split)                      # refuses a split in the layout before named sets (one line)
     if name is not None:
         check_name(name)
-        if name == LEGACY_NAME and rd.has_legacy_samples(split):
-            raise UserError(f"--name {LEGACY_NAME} is the set already stored directly in {rd.samples_root(split)} "
-                            "(written by an older pdm); choose another --name")
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)

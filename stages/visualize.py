@@ -70,7 +70,7 @@ class VisualizeStage:
                                     f"{run_dir} --split {s}` first")
             files = [rd.data.index_path]
             for s in splits:
-                files += [rd.sample_index_path(s, sets[s]), rd.set_eval_files(s, sets[s]).metrics,
+                files += [rd.sample_index_path(s, sets[s]), rd.eval_files(s, sets[s]).metrics,
                           rd.eval_files(s).metrics, rd.recon(s).metrics, rd.prior(s).metrics]
             # The drawn sets are inputs too: drawing another set redraws, it is not "another config".
             inputs = {**{rd.rel(f): f for f in files}, "sets": sets}

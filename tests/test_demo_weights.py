@@ -100,7 +100,7 @@ def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
 @pytest.mark.parametrize("category", ["airplane", "car", "chair"])
 def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo, tmp_path, category):
     """The first test object's render of ``category``, reconstructed by the shipped weights with its own camera
-    (the R2N2 row, so the cloud is in the object's frame, as the ground truth) and neither a category nor a
+    (the R2N2 row beside it, so the cloud is in the object's frame, as the ground truth) and neither a category nor a
     split (the largest trained split, no label: the photo decides), is closer (CD) to its own ground truth
     than to any test object of another category. (Reframed as a photo with the row, the first airplane
     scored 495 against 89 to a car: the model knows only the R2N2 intrinsics, so a render is shown whole.)"""
@@ -116,12 +116,7 @@ def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo,
     _, synset, obj, view = r["source_id"].split("/")
     path = shipped_demo / "data" / "ShapeNetRendering" / synset / obj / "rendering" / f"{view}.png"
     assert path.is_file()
-    from pdmcli.data.r2n2 import read_metadata_row
-
-    az, el, ratio = read_metadata_row(path.parent, int(view), r["source_id"])
-    camera = tmp_path / "camera.json"
-    camera.write_text(json.dumps({"azimuth": az, "elevation": el, "distance_ratio": ratio}))
-    res = STAGE.reconstruct(path, run=shipped_demo, camera=camera, out=tmp_path / f"{r['uid']}.ply")
+    res = STAGE.reconstruct(path, run=shipped_demo, out=tmp_path / f"{r['uid']}.ply")   # its row found beside it
     pred = read_cloud(res["ply"])
     assert np.isfinite(pred).all()
     own = score_clouds(pred, gts[r["uid"]][1]).cd

@@ -94,7 +94,7 @@ def test_dws_in_loop_matches_hand_rolled_trajectory_and_counts_nfe():
     recon, prior = Const(0.1), Const(-0.3)
     dws = DWS("reference", (700, 100), 100, 32, 1.0)     # window = 2 grid steps
     xT = torch.randn(2, 16, 3, generator=torch.Generator().manual_seed(0))
-    res = sample(recon, s, None, 16, prior=prior, dws=dws, x_T=xT)
+    res = sample(recon, s, None, 16, prior=prior, fusion=dws, x_T=xT)
     wins = dws.windows(s.timesteps, 1000)
     assert [w.length for w in wins] == [2, 2]
     assert res.nfe == 20 + 4 and recon.calls == 20 and prior.calls == 4

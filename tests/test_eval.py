@@ -250,7 +250,7 @@ def test_evaluate_samples_matches_direct_scores(tmp_path):
     res = evaluate_samples(run, "10pct", EvalConfig(baseline_max_shapes=4, baseline_points=64))
     assert len(res.rows) == 6 and all(r.ok for r in res.rows) and res.n_cached == 0
     for r in res.rows:
-        pred = read_cloud(run / "10pct" / "samples" / f"{r.uid}.ply")
+        pred = read_cloud(run / "10pct" / "samples" / "default" / f"{r.uid}.ply")
         gt = np.load(run / "data" / "objects" / f"{r.uid}.npz")["points"]
         assert r.cd == pytest.approx(score_clouds_naive(pred, gt).cd, rel=1e-6)
     # The baseline predicts one training shape per category: worse than a 2 %-noise reconstruction.
@@ -265,7 +265,7 @@ def test_reference_rows_use_the_samples_point_count_and_chance_is_the_candidate_
     from pdmcli.geometry.pointcloud import read_cloud, write_ply
 
     run = make_run(tmp_path)
-    for ply in (run / "10pct" / "samples").glob("*.ply"):      # the model predicts a third of the points
+    for ply in (run / "10pct" / "samples" / "default").glob("*.ply"):      # the model predicts a third of the points
         pts = read_cloud(ply)
         write_ply(ply, pts[: len(pts) // 3])
     res = evaluate_samples(run, "10pct", EvalConfig(baseline_max_shapes=4, baseline_points=64))
@@ -300,11 +300,8 @@ def test_the_sets_of_a_split_share_its_reference_rows(tmp_path, monkeypatch):
     run = make_run(tmp_path / "shared")
     samples = run / "10pct" / "samples"
     for name in ("a", "b"):
-        (samples / name).mkdir()
-        for f in samples.glob("*.*"):
-            shutil.copy(f, samples / name / f.name)
-    for f in samples.glob("*.*"):
-        f.unlink()
+        shutil.copytree(samples / "default", samples / name)
+    shutil.rmtree(samples / "default")
     (samples / "b" / "car_test_0.ply").write_bytes((samples / "b" / "car_test_1.ply").read_bytes())  # b differs
     alone_run = tmp_path / "alone" / "run"
     shutil.copytree(run, alone_run)
@@ -348,7 +345,7 @@ def test_evaluate_samples_resumes_and_rescores_changed_files(tmp_path):
     assert full.n_cached == 6
     assert [r.cd for r in full.rows] == [r.cd for r in again.rows]
     # A resampled object is rescored (the cache is keyed by the file's size and mtime) ...
-    write_ply(run / "10pct" / "samples" / "car_test_0.ply", np.full((10, 3), np.nan, np.float32))
+    write_ply(run / "10pct" / "samples" / "default" / "car_test_0.ply", np.full((10, 3), np.nan, np.float32))
     third = evaluate_samples(run, "10pct", cfg)
     assert third.n_cached == 5
     bad = next(r for r in third.rows if r.uid == "car_test_0")
@@ -361,7 +358,7 @@ def test_evaluate_samples_reports_missing_sample(tmp_path):
     from pdmcli.eval.evaluate import evaluate_samples
 
     run = make_run(tmp_path)
-    (run / "10pct" / "samples" / "chair_test_1.ply").unlink()
+    (run / "10pct" / "samples" / "default" / "chair_test_1.ply").unlink()
     res = evaluate_samples(run, "10pct", EvalConfig(baseline=False))
     bad = [r for r in res.rows if not r.ok]
     assert [(r.uid, r.status) for r in bad] == [("chair_test_1", "sample chair_test_1.ply missing")]
@@ -425,10 +422,10 @@ def test_eval_stage_writes_outputs_skips_and_redoes_after_resampling(tmp_path):
              "--set", "eval.baseline_points=64"])
     assert (out / "metrics.json").stat().st_mtime_ns == mtime
     # Resampled: a new cloud and a new index -> redone without --force, the new score appears.
-    write_ply(run / "10pct" / "samples" / "car_test_0.ply", np.zeros((8, 3), np.float32))
-    index = json.loads((run / "10pct" / "samples" / "index.json").read_text())
+    write_ply(run / "10pct" / "samples" / "default" / "car_test_0.ply", np.zeros((8, 3), np.float32))
+    index = json.loads((run / "10pct" / "samples" / "default" / "index.json").read_text())
     index["objects"][0]["seconds"] = 0.7
-    (run / "10pct" / "samples" / "index.json").write_text(json.dumps(index))
+    (run / "10pct" / "samples" / "default" / "index.json").write_text(json.dumps(index))
     invoke_eval(["--run", str(run), "--split", "10pct", "--set", "eval.baseline_max_shapes=3",
              "--set", "eval.baseline_points=64"])
     rows2 = {r["uid"]: r for r in csv.DictReader(open(out / "per_object.csv"))}

@@ -130,7 +130,7 @@ def test_evaluate_meshes_direct_missing_sample_and_cache(tmp_path):
     from pdmcli.eval.mesh_scores import evaluate_meshes
 
     run = make_run(tmp_path, n_test=1)
-    (run / "10pct" / "samples" / "car_test_0.ply").unlink()
+    (run / "10pct" / "samples" / "default" / "car_test_0.ply").unlink()
     res = evaluate_meshes(run, SPLIT, EvalConfig(baseline=False), name=SET, method="ball-pivoting")
     by_uid = {r.uid: r for r in res.rows}
     assert by_uid["car_test_0"].status == "sample car_test_0.ply missing"

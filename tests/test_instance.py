@@ -226,9 +226,9 @@ def test_eval_reports_identification_and_a_photo_blind_set_scores_zero(tmp_path)
     assert "identified↑" in table and "100%" in table
 
     # the same cloud for every chair (a reconstruction that ignores the photo): identification 0, ratio 1
-    same = read_cloud(run / "10pct" / "samples" / "chair_test_0.ply")
+    same = read_cloud(run / "10pct" / "samples" / "default" / "chair_test_0.ply")
     for i in range(1, 4):
-        write_ply(run / "10pct" / "samples" / f"chair_test_{i}.ply", same)
+        write_ply(run / "10pct" / "samples" / "default" / f"chair_test_{i}.ply", same)
     invoke_eval(["--run", str(run), "--force"])
     rec = json.loads((run / "10pct" / "eval" / "metrics.json").read_text())
     assert rec["instance"]["per_category"]["chair"]["identification"] == 0.0

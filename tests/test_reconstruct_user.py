@@ -315,6 +315,27 @@ def test_a_render_with_its_r2n2_row_is_shown_whole_with_the_training_camera(trai
 
     got = share(framed.camera, framed.crop_mask)
     assert got >= 0.95
-    reframed = frame_image(rdir / f"{view}.png")                   # FILL crop (no camera: the canonical one)
+    pixels = np.asarray(Image.open(rdir / f"{view}.png").convert("RGBA"))   # an array: no row found beside it
+    reframed = frame_image(pixels)                                  # FILL crop (no camera: the canonical one)
     assert abs(reframed.crop.side - 137) > 5
     assert share(trained, reframed.crop_mask) < 0.9 * got
+
+
+def test_a_shapenet_render_given_without_a_camera_takes_its_own_row(trained_run_source, tmp_path):
+    """``.../rendering/00.png`` with rendering_metadata.txt beside it: its row 0 is the camera (said in one
+    line), exactly as if given with --camera; the same pixels elsewhere get the canonical camera."""
+    from pdmcli.data.r2n2 import read_metadata_row
+    from pdmcli.inference.framing import frame_image
+
+    render = _render(trained_run_source)
+    az, el, ratio = read_metadata_row(render.parent, 0, "render")
+    found = frame_image(render)
+    given = frame_image(render, camera={"azimuth": az, "elevation": el, "distance_ratio": ratio})
+    assert torch.equal(found.camera.K, given.camera.K) and torch.equal(found.camera.T, given.camera.T)
+    assert found.crop == given.crop and found.camera_note.startswith("camera: the render's own R2N2 row (")
+    assert f"row 0: azimuth {az:g}" in found.camera_note and given.camera_note is None
+    elsewhere = tmp_path / "00.png"
+    shutil.copy(render, elsewhere)
+    canonical = frame_image(elsewhere)
+    assert canonical.camera_note is None and canonical.crop != found.crop
+    assert not torch.equal(canonical.camera.T, found.camera.T)

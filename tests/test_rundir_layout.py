@@ -93,21 +93,26 @@ def test_every_accessor_is_in_the_layout_docstring():
                 assert re.search(rf"\b{name}\b", doc), f"{cls.__name__}.{name} is not in rundir's docstring"
 
 
-def test_the_old_layout_is_read_as_the_set_default(tmp_path):
-    """A run written before named sets: clouds and index.json directly in <split>/samples/, metrics in
-    <split>/eval/. The accessors find them there; nothing is moved."""
+def test_the_old_layout_is_refused_in_one_line_that_says_how_to_keep_it(tmp_path):
+    """A run written before named sets: clouds and index.json directly in <split>/samples/. Listing the sets
+    refuses it (UserError) naming the folder to move the files into; nothing is moved. Moved there, it is
+    the set ``default``."""
+    import shutil
+
+    from pdmcli.errors import UserError
+
     run = tmp_path / "run"
     old = run / "10pct" / "samples"
     old.mkdir(parents=True)
     (old / "index.json").write_text(json.dumps({"objects": [{"uid": "a", "file": "a.ply"}]}))
-    (run / "10pct" / "eval").mkdir()
-    (run / "10pct" / "eval" / "metrics.json").write_text("{}")
+    (old / "a.ply").write_text("ply\n")
     rd = RunDir(run)
+    with pytest.raises(UserError, match=r"layout before named sample sets .* move its files into \S+default/"):
+        rd.sample_sets("10pct")
+    assert sorted(p.name for p in old.iterdir()) == ["a.ply", "index.json"]
+    assert rd.splits_with_samples() == []
+    (old / "default").mkdir()
+    for f in ("index.json", "a.ply"):
+        shutil.move(old / f, old / "default" / f)
     assert rd.sample_sets("10pct") == ["default"] and rd.splits_with_samples() == ["10pct"]
-    assert rd.samples_dir("10pct", "default") == old and rd.sample_index_path("10pct", "default") == old / "index.json"
-    assert rd.set_eval_files("10pct", "default").metrics == run / "10pct" / "eval" / "metrics.json"
-    # A new-layout set beside it keeps its own folder; once "default" is evaluated by name, its own files win.
-    assert rd.samples_dir("10pct", "ddim50") == old / "ddim50"
-    (run / "10pct" / "eval" / "default").mkdir()
-    (run / "10pct" / "eval" / "default" / "metrics.json").write_text("{}")
-    assert rd.set_eval_files("10pct", "default").path == run / "10pct" / "eval" / "default"
+    assert rd.samples_dir("10pct", "default") == old / "default"

@@ -1,7 +1,7 @@
 """The runner's "redo when only the inputs changed" policy (``execute(..., inputs=...)``): an unchanged input is
 skipped, a changed one reruns the stage without --force (keeping its outputs) and says which input changed, a
-changed config is still refused, and an entry written by an older pdm (the fingerprint as a parameter) is
-redone once rather than refused."""
+changed config is still refused, and so is an entry written by an older pdm (the fingerprint as a
+parameter)."""
 
 from __future__ import annotations
 
@@ -114,9 +114,10 @@ def test_named_values_and_missing_files_are_inputs_too(tmp_path):
     assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (extra), counting again"]
 
 
-def test_an_entry_of_an_older_pdm_is_redone_once_not_refused(tmp_path):
-    """Older versions put the fingerprint into the parameters (so into the hash): the same config and other
-    parameters must not read as "run with another config"."""
+def test_an_entry_of_an_older_pdm_is_refused_naming_force(tmp_path):
+    """Versions before 0.1.0 put the fingerprint into the parameters (so into the hash): such an entry is
+    another stage, refused in one line that names --force (no compatibility path); --force redoes it in the
+    new form."""
     from pdmcli.configtools import stable_hash
 
     run, stage = tmp_path / "run", Counter()
@@ -130,12 +131,10 @@ def test_an_entry_of_an_older_pdm_is_redone_once_not_refused(tmp_path):
     entry["params"] = {"inputs": "0123456789abcdef"}
     entry["hash"] = stable_hash({**entry["config"], "_params": entry["params"]})
     (run / "manifest.json").write_text(json.dumps(man))
-    with pytest.raises(RunDirError, match="changed: seed"):       # another config is still another config
-        _go(stage, run, ui, overrides=["seed=5"])
-    ui.lines.clear()
-    res = _go(stage, run, ui)
-    assert not res.skipped and res.outputs["n"] == 2
-    assert ui.lines == ["[cyan]redo[/cyan] counter: inputs changed (recorded by an older pdm), counting again"]
+    with pytest.raises(RunDirError, match=r"changed: param inputs\); rerun with --force"):
+        _go(stage, run, ui)
+    res = _go(stage, run, ui, force=True)
+    assert not res.skipped and res.outputs["n"] == 1                # afresh: --force cleans its outputs
     assert "inputs" not in RunDir(run).stage_entry("counter")["params"]  # rewritten in the new form
     ui.lines.clear()
     assert _go(stage, run, ui).skipped

@@ -144,9 +144,10 @@ def test_visualize_draws_the_newest_set_or_the_named_one(two_sets):
     assert f"split 100pct · samples {older}</h2>" in (run / "viz" / "index.html").read_text()
 
 
-def test_old_layout_run_still_evaluates_as_the_default_set(two_sets, tmp_path):
-    """A run written before named sets: clouds and index.json directly in <split>/samples/. It is scored as
-    the set ``default`` without moving a file, with the numbers of the same clouds in a named set."""
+def test_an_old_layout_run_is_refused_by_eval_and_sample_naming_the_move(two_sets, tmp_path, capsys):
+    """A run written before named sets (clouds and index.json directly in <split>/samples/): pdm eval and pdm
+    sample refuse it in one line (exit 2) that names the folder to move the files into; nothing is moved or
+    written. Moved there, it scores as the set ``default`` with the numbers of the same clouds."""
     run = _copy_trained(tmp_path / "old" / "run")
     src = two_sets.rd.samples_dir("100pct", "ddim10")
     shutil.copytree(src, run / "100pct" / "samples")
@@ -154,17 +155,24 @@ def test_old_layout_run_still_evaluates_as_the_default_set(two_sets, tmp_path):
     legacy.pop("name")  # the old index had no name
     (run / "100pct" / "samples" / "index.json").write_text(json.dumps(legacy))
     files = sorted(p.name for p in (run / "100pct" / "samples").iterdir())
-    rd = RunDir(run)
-    assert rd.sample_sets("100pct") == ["default"] and rd.samples_dir("100pct", "default") == run / "100pct" / "samples"
+    for argv in (["eval", "--run", str(run), "--split", "100pct", *EVAL],
+                 ["sample", "--run", str(run), "--split", "100pct", *SAMPLER]):
+        capsys.readouterr()
+        assert run_cli(argv + ["--quiet"]) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and "layout before named sample sets" in err[0] and "samples/default/" in err[0], err
+    assert sorted(p.name for p in (run / "100pct" / "samples").iterdir()) == files   # nothing moved or added
+    assert not (run / "100pct" / "eval").exists()
+    dest = run / "100pct" / "samples" / "default"
+    dest.mkdir()
+    for name in files:
+        shutil.move(run / "100pct" / "samples" / name, dest / name)
     _pdm("eval", "--run", run, "--split", "100pct", *EVAL)
-    assert sorted(p.name for p in (run / "100pct" / "samples").iterdir()) == files  # nothing moved
+    rd = RunDir(run)
     got = json.loads((rd.eval_dir("100pct", "default") / "metrics.json").read_text())
     want = json.loads((two_sets.rd.eval_dir("100pct", "ddim10") / "metrics.json").read_text())
     assert got["n_scored"] == want["n_scored"] > 0
     assert got["class_mean"]["cd"] == pytest.approx(want["class_mean"]["cd"], rel=1e-9)
-    assert json.loads((rd.eval_dir("100pct") / "metrics.json").read_text())["set"] == "default"
-    # A new set beside the old one needs no --force either; the name "default" stays the old set's.
-    assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--name", "default", "--quiet"]) == 2
 
 
 def test_bdm_dws_and_direct_sets_side_by_side(tmp_path):

@@ -84,7 +84,7 @@ def test_pdm_eval_of_an_index_with_a_wrong_field_exits_2_with_one_line(tmp_path,
     from pdmcli.cli import run_cli
 
     run = make_run(tmp_path, n_test=1, n_train=1)
-    index = run / "10pct" / "samples" / "index.json"
+    index = run / "10pct" / "samples" / "default" / "index.json"
     data = json.loads(index.read_text())
     data["objects"][0]["nfe"] = "fifty"
     index.write_text(json.dumps(data))

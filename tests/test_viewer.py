@@ -122,7 +122,7 @@ def test_visualize_run_embeds_the_grid_objects_clouds(tmp_path):
     visualize_run(run, ["10pct"], VizConfig(n_objects=3, image_size=64, turntables=0, azimuths=[75.0], elevation=10))
     (data,) = payloads((run / "viz" / "index.html").read_text())
     assert data["view"] == {"azimuth": 75.0, "elevation": 10.0}
-    samples = json.loads((run / "10pct" / "samples" / "index.json").read_text())["objects"]
+    samples = json.loads((run / "10pct" / "samples" / "default" / "index.json").read_text())["objects"]
     objects = {o["uid"]: o for o in json.loads((run / "data" / "index.json").read_text())["objects"]}
     # The grid's pick: one per category in turn, in sample order (car_0, chair_0, car_1).
     picked = [samples[0], samples[3], samples[1]]
@@ -130,7 +130,7 @@ def test_visualize_run_embeds_the_grid_objects_clouds(tmp_path):
     for item, s in zip(data["items"], picked):
         pred, gt = item["panels"]
         assert (pred["title"], gt["title"]) == ("reconstruction", "ground truth")
-        assert np.array_equal(decoded(pred), read_cloud(run / "10pct" / "samples" / s["file"]))
+        assert np.array_equal(decoded(pred), read_cloud(run / "10pct" / "samples" / "default" / s["file"]))
         truth = read_record(run / "data" / objects[s["uid"]]["file"], ("points",))["points"]
         assert gt["n"] == len(truth) and np.array_equal(decoded(gt), truth)
 

@@ -112,8 +112,8 @@ def test_visualize_run_writes_readable_outputs(tmp_path):
 
     run = make_run(tmp_path)
     res = evaluate_samples(run, "10pct", EvalConfig(baseline_max_shapes=3, baseline_points=128))
-    (run / "10pct" / "eval" / "per_object.csv").write_text(per_object_csv(res.rows, res.baseline_rows))
-    (run / "10pct" / "eval" / "metrics.json").write_text(json.dumps(metrics_record(
+    (run / "10pct" / "eval" / "default" / "per_object.csv").write_text(per_object_csv(res.rows, res.baseline_rows))
+    (run / "10pct" / "eval" / "default" / "metrics.json").write_text(json.dumps(metrics_record(
         res.rows, split="10pct", settings={}, baseline_rows=res.baseline_rows, medoids=res.medoids)))
     cfg = VizConfig(n_objects=4, image_size=96, gif_frames=6, turntables=2)
     out = visualize_run(run, ["10pct"], cfg)
@@ -238,8 +238,8 @@ def test_visualize_stage_redraws_when_inputs_change(tmp_path):
     from pdmcli.eval.tables import metrics_record, per_object_csv
 
     res = evaluate_samples(run, "10pct", EvalConfig(baseline=False))
-    (run / "10pct" / "eval" / "per_object.csv").write_text(per_object_csv(res.rows))
-    (run / "10pct" / "eval" / "metrics.json").write_text(json.dumps(metrics_record(res.rows, split="10pct",
+    (run / "10pct" / "eval" / "default" / "per_object.csv").write_text(per_object_csv(res.rows))
+    (run / "10pct" / "eval" / "default" / "metrics.json").write_text(json.dumps(metrics_record(res.rows, split="10pct",
                                                                                    settings={})))
     invoke("--run", str(run), "--split", "10pct", "--n", "2", "--set", "viz.gif_frames=4",
            "--set", "viz.image_size=64", "--set", "viz.turntables=1")

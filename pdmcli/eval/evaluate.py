@@ -175,9 +175,10 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
         sets = rd.sample_sets(split)
         if len(sets) > 1:
             raise UserError(f"{rd.samples_root(split)} holds several sample sets ({', '.join(sets)}); name one")
-        from ..samplesets import LEGACY_NAME
-
-        name = sets[0] if sets else LEGACY_NAME
+        if not sets:
+            raise UserError(f"{rd.samples_root(split)} holds no sample set; run `pdm sample --run {run_dir} "
+                            f"--split {split}` first")
+        name = sets[0]
     data_dir = rd.data.path
     sample_index = read_sample_index(rd.sample_index_path(split, name),
                                      fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")

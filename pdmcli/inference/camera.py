@@ -71,6 +71,25 @@ def _check_matrices(R, T, K, label: str) -> None:
                         "positive: the distance along the camera's axis); fix the file")
 
 
+def render_row(image: str | Path) -> dict | None:
+    """The camera of a ShapeNet-R2N2 render ``.../rendering/NN.png`` given without one: row NN of the
+    ``rendering_metadata.txt`` beside it, as an R2N2 row dict (azimuth, elevation, distance_ratio); None for
+    any other image (no such file beside it, a stem that is not a view number, a row that cannot be read).
+    With it the cloud is in the object's frame (the canonical camera's azimuth 0 is not the render's), and the
+    render is shown whole (:func:`is_r2n2_row`)."""
+    from pdmcli.data.r2n2 import read_metadata_row
+    from pdmcli.errors import DataError
+
+    path = Path(image)
+    if not path.stem.isdigit() or not (path.parent / "rendering_metadata.txt").is_file():
+        return None
+    try:
+        az, el, ratio = read_metadata_row(path.parent, int(path.stem), str(path.parent))
+    except DataError:
+        return None
+    return {"azimuth": az, "elevation": el, "distance_ratio": ratio}
+
+
 def is_r2n2_row(camera: str | Path | dict | Any | None) -> bool:
     """Whether ``camera`` (as :func:`crop_camera` takes it) is an R2N2 metadata row: azimuth, elevation and
     distance_ratio, no R/T/K. False for a file that cannot be read (:func:`crop_camera` refuses it)."""

@@ -30,7 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
-from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row
+from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row, render_row
 
 #: Share of the crop's side the object's bounding box spans (see step 3).
 FILL = 0.7
@@ -46,7 +46,8 @@ class FramedImage(NamedTuple):
     crop the model sees (outside the mask filled, step 3), and crop_mask: (224, 224) bool, the crop of the mask. camera: the camera of the 224 crop
     (batch 1), before the model's normalisation is folded in (:mod:`pdmcli.inference.camera`). segmentation:
     the :class:`~pdmcli.segmentation.Segmentation` the mask came from when it was segmented automatically
-    (step 2), else None. fill: what filled the pixels outside the mask (:data:`FILLS`)."""
+    (step 2), else None. fill: what filled the pixels outside the mask (:data:`FILLS`). camera_note: a line for the
+    user when the camera was not given but found (a render's own R2N2 row), else None."""
 
     rgba: Any
     mask: Any
@@ -56,6 +57,7 @@ class FramedImage(NamedTuple):
     camera: Any
     segmentation: Any = None
     fill: str = "black"
+    camera_note: str | None = None
 
 
 def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
@@ -184,7 +186,8 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     array (taken as upright). mask, bbox, segment: see :func:`object_mask`. fill: what the model sees outside
     the mask (:func:`fill_background`; the Reconstructor passes its model's). camera: see
     :func:`pdmcli.inference.camera.crop_camera` (a JSON file, its dict, a
-    :class:`~pdmcli.geometry.cameras.Camera` of the upright image, or None for the canonical view)."""
+    :class:`~pdmcli.geometry.cameras.Camera` of the upright image, or None: a ShapeNet render's own row
+    (:func:`~pdmcli.inference.camera.render_row`), else the canonical view)."""
     import numpy as np
 
     from pdmcli.images import crop_square, load_photo
@@ -201,6 +204,11 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
     m, seg = object_mask(rgba, mask, bbox, warn, segment=segment)
+    note = None
+    if camera is None and isinstance(image, (str, Path)) and (camera := render_row(image)) is not None:
+        note = (f"camera: the render's own R2N2 row ({Path(image).parent / 'rendering_metadata.txt'} row "
+                f"{int(Path(image).stem)}: azimuth {camera['azimuth']:g}, elevation {camera['elevation']:g}, "
+                f"distance ratio {camera['distance_ratio']:g}); --camera to give another")
     # A render with its R2N2 row is shown whole, as in training: the model learned the R2N2 intrinsics, and a
     # reframed crop (step 4) changes them (the first demo airplane: CD 116 whole, 495 reframed).
     crop = whole_square(rgba.shape[:2]) if is_r2n2_row(camera) else square_crop(m)
@@ -208,4 +216,4 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no
     # trace of the background (step 3).
     shown = crop_square(fill_background(rgba[..., :3], m, fill), crop)
-    return FramedImage(rgba, m, crop, shown, crop_square(m * 255, crop) >= 128, cam, seg, fill)
+    return FramedImage(rgba, m, crop, shown, crop_square(m * 255, crop) >= 128, cam, seg, fill, note)

@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from ..atomic import read_jsonl
-from ..errors import DataError
+from ..errors import DataError, UserError
 from ..eval.config import VizConfig
 from .report import Figure, Section, write_report
 
@@ -94,12 +94,14 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
     from .viewer import Panel, Viewer, ViewerItem
 
     from ..rundir import RunDir
-    from ..samplesets import LEGACY_NAME
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
     out = rd.viz_split_dir(split)
-    name = name or rd.newest_sample_set(split) or LEGACY_NAME
+    name = name or rd.newest_sample_set(split)
+    if name is None:
+        raise UserError(f"{rd.samples_root(split)} holds no sample set; run `pdm sample --run {run_dir} --split "
+                        f"{split}` first")
     sample_index = read_sample_index(rd.sample_index_path(split, name),
                                      fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
     data_index = load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first")
@@ -107,7 +109,7 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
     entries = sample_index.rows
     if not entries:
         raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample`")
-    eval_files = rd.set_eval_files(split, name)
+    eval_files = rd.eval_files(split, name)
     scores = _read_per_object(eval_files.per_object)
     metrics = json.loads(eval_files.metrics.read_text(encoding="utf-8")) if eval_files.metrics.is_file() else None
     summary = rd.eval_files(split).metrics

@@ -1,5 +1,5 @@
 """A run to evaluate, made without a model: ``RUN/data`` (boxes for chairs, spheres for cars) and
-``RUN/10pct/samples`` (the ground truth plus noise), for the evaluation tests."""
+``RUN/10pct/samples/default`` (the ground truth plus noise), for the evaluation tests."""
 
 from __future__ import annotations
 
@@ -20,9 +20,14 @@ def _shape(category: str, rng: np.random.Generator, n: int = 256) -> np.ndarray:
     return (v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0.6, 1.0)).astype(np.float32)
 
 
+def samples_of(run: Path, split: str = "10pct", name: str = "default") -> Path:
+    """The folder of the sample set :func:`make_run` writes (``RUN/<split>/samples/<name>``)."""
+    return run / split / "samples" / name
+
+
 def make_run(root: Path, *, n_test: int = 3, n_train: int = 4, noise: float = 0.02, seed: int = 0) -> Path:
-    """RUN/data (index.json, objects/*.npz) and RUN/10pct/samples (*.ply, index.json): samples are the ground
-    truth plus Gaussian noise."""
+    """RUN/data (index.json, objects/*.npz) and the sample set ``default`` of RUN/10pct (:func:`samples_of`:
+    *.ply, index.json): samples are the ground truth plus Gaussian noise."""
     from pdmcli.geometry.pointcloud import write_ply
 
     rng = np.random.default_rng(seed)
@@ -39,13 +44,13 @@ def make_run(root: Path, *, n_test: int = 3, n_train: int = 4, noise: float = 0.
                 objs.append({"uid": uid, "category": cat, "split": split, "order": i,
                              "file": f"objects/{uid}.npz"})
                 if split == "test":
-                    write_ply(run / "10pct" / "samples" / f"{uid}.ply",
+                    write_ply(samples_of(run) / f"{uid}.ply",
                               pts + rng.normal(scale=noise, size=pts.shape).astype(np.float32))
                     samples.append({"uid": uid, "category": cat, "seed": i, "sampler": "ddim", "steps": 50,
                                     "nfe": 50, "seconds": 0.5 + i})
     (run / "data" / "index.json").write_text(json.dumps({"dataset": "synth", "categories": ["car", "chair"],
                                                           "objects": objs}))
-    (run / "10pct" / "samples" / "index.json").write_text(json.dumps({"objects": samples}))
+    (samples_of(run) / "index.json").write_text(json.dumps({"objects": samples}))
     return run
 
 

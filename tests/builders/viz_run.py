@@ -1,5 +1,5 @@
 """A run to draw, made without a model: ``RUN/data`` (box chairs, ellipsoid cars, each with a splatted image),
-``RUN/10pct/samples`` (the ground truth plus noise) and torn-ended training ``metrics.jsonl`` files."""
+``RUN/10pct/samples/default`` (the ground truth plus noise) and torn-ended training ``metrics.jsonl`` files."""
 
 from __future__ import annotations
 
@@ -40,12 +40,12 @@ def make_run(root: Path, n_test: int = 3) -> Path:
                 np.savez(run / "data" / fname, points=pts, image=image)
                 objs.append({"uid": uid, "category": cat, "split": split, "order": i, "file": fname})
                 if split == "test":
-                    write_ply(run / "10pct" / "samples" / f"{cat}_{split}_{i}.ply",
+                    write_ply(run / "10pct" / "samples" / "default" / f"{cat}_{split}_{i}.ply",
                               pts + rng.normal(scale=0.03, size=pts.shape).astype(np.float32))
                     samples.append({"uid": uid, "category": cat, "file": f"{cat}_{split}_{i}.ply", "seed": i,
                                     "sampler": "ddim", "steps": 50, "nfe": 50, "seconds": 0.5})
     (run / "data" / "index.json").write_text(json.dumps({"dataset": "synth", "objects": objs}))
-    (run / "10pct" / "samples" / "index.json").write_text(json.dumps({"objects": samples}))
+    (run / "10pct" / "samples" / "default" / "index.json").write_text(json.dumps({"objects": samples}))
     for sub in ("10pct/recon", "10pct/prior"):
         (run / sub).mkdir(parents=True, exist_ok=True)
         lines = [json.dumps({"step": s, "loss": 1.0 / (1 + s / 10) + 0.01 * rng.random(), "lr": 1e-3 * min(1, s / 20),
