@@ -17,7 +17,7 @@ from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 from pdmcli.models.blocks import PDMBlock
 from pdmcli.models.conditioning import Condition, distance_transform, point_inputs
 from pdmcli.models.config import ModelConfig
-from pdmcli.models.curves import curve_order, hilbert_code, morton_code, quantize
+from pdmcli.models.space_filling import curve_order, hilbert_code, morton_code, quantize
 from pdmcli.models.ddsm import DDSM
 from pdmcli.models.encoders import EfficientNetLiteEncoder, build_encoder
 from pdmcli.models.hfinet import HFINet

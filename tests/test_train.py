@@ -21,7 +21,7 @@ from pdmcli.train.batches import draw_training_noise
 from pdmcli.train.config import TrainConfig
 from pdmcli.train.ema import EMA
 from pdmcli.train.optim import WarmupCosine, build_optimizer, split_decay_parameters, warmup_cosine
-from pdmcli.train.sampler import ResumableBatchSampler
+from pdmcli.train.batch_order import ResumableBatchSampler
 from pdmcli.train.trainer import Trainer, split_validation
 
 from builders.stub_trainer import CloudSet, StubDenoiser, collate, make_trainer

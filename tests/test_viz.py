@@ -186,7 +186,7 @@ def test_metrics_table_shows_model_mean_shape_and_chance_columns():
 
 
 def test_training_curves_need_values():
-    from pdmcli.viz.curves import training_curves_png
+    from pdmcli.viz.plots import training_curves_png
 
     with pytest.raises(ValueError):
         training_curves_png([{"step": 1}])

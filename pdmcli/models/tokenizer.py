@@ -4,7 +4,7 @@ points X_t (B, N, 3) with per-point features (B, N, F) -> centres C (B, S, 3) = 
 ``group_size`` nearest points of each centre, each patch embedded from [xyz - centre, features] by Point-BERT's
 mini-PointNet (shared conv1d 1x1 + BN + ReLU, max-pool, the pooled vector concatenated back to every point,
 a second shared MLP, max-pool; the concatenation's first layer is split so that its pooled half runs once per patch) -> tokens F (B, S, dim), plus MLP(C) as the position embedding. The token
-order is FPS's or a space-filling curve over the centres (:mod:`pdmcli.models.curves`).
+order is FPS's or a space-filling curve over the centres (:mod:`pdmcli.models.space_filling`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from pdmcli.ops import farthest_point_sample, gather_points, knn
 from pdmcli.ops.sync import avoid_syncs
 
-from .curves import curve_order
+from .space_filling import curve_order
 from .frozen import mlp_rows
 from .hfinet import point_norm
 

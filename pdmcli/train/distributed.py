@@ -2,7 +2,7 @@
 
 ``torchrun --nproc_per_node=K -m pdmcli train ...`` sets RANK / WORLD_SIZE / LOCAL_RANK; :func:`init` joins
 the process group and picks this rank's device. The global batch stays ``train.batch_size`` (each rank takes
-``batch_size / K``, see :mod:`pdmcli.train.sampler`), and only rank 0 writes (checkpoints, metrics, the
+``batch_size / K``, see :mod:`pdmcli.train.batch_order`), and only rank 0 writes (checkpoints, metrics, the
 manifest). Without those variables everything here is a no-op and the world has size 1.
 """
 

@@ -2,7 +2,7 @@
 
 What a :class:`Trainer` owns, and why it resumes exactly
 ---------------------------------------------------------
-* Data order: :class:`~pdmcli.train.sampler.ResumableBatchSampler` — batch ``k`` is a pure function of
+* Data order: :class:`~pdmcli.train.batch_order.ResumableBatchSampler` — batch ``k`` is a pure function of
   ``(seed, k)``. Noise, timesteps and point subsets: :func:`~pdmcli.train.batches.draw_training_noise`, a pure
   function of ``(seed, k, position)``. The DataLoader gets its own generator, so creating it draws nothing
   from the global RNG.
@@ -53,7 +53,7 @@ from .feature_cache import FeatureCache, build_feature_cache, encode_batch_image
 from .distributed import DistInfo, all_reduce_sum, wrap
 from .ema import EMA
 from .optim import WarmupCosine, build_optimizer, clip_grad_norm
-from .sampler import ResumableBatchSampler
+from .batch_order import ResumableBatchSampler
 
 
 class TrainResult(NamedTuple):

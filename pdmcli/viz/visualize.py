@@ -87,7 +87,7 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
     report (paths relative to ``RUN/viz``)."""
     from ..eval.evaluate import load_json, read_cloud_safe
     from ..sampleindex import read_sample_index
-    from . import curves
+    from . import plots
     from .grid import GridItem, render_grid, save_png
     from .splat import BLUE, ORANGE
     from .turntable import save_turntable
@@ -159,7 +159,7 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
         base = (metrics or {}).get("baseline") or {}
         base_mean = {c: g.get("cd") for c, g in base.get("per_category", {}).items() if g.get("cd") is not None}
         try:
-            curves.save(out / "cd_hist.png", curves.cd_histogram_png(by_cat, base_mean, title=f"CD per object, {split}"))
+            plots.save(out / "cd_hist.png", plots.cd_histogram_png(by_cat, base_mean, title=f"CD per object, {split}"))
             sec.figures.append(Figure(f"{split}/cd_hist.png", "per-object CD; dashed: the mean-shape baseline"))
         except ValueError:  # every object failed: nothing to draw
             pass
@@ -168,7 +168,7 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
         recs = read_jsonl(model.metrics)
         if recs:
             try:
-                curves.save(out / f"curves_{kind}.png", curves.training_curves_png(recs, title=f"{kind} {split}"))
+                plots.save(out / f"curves_{kind}.png", plots.training_curves_png(recs, title=f"{kind} {split}"))
                 sec.figures.append(Figure(f"{split}/curves_{kind}.png", f"training curves, {what} {split}"))
             except ValueError:
                 pass
