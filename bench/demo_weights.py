@@ -158,9 +158,9 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
     from pdmcli.checkpoint import list_checkpoints
     from replicate import retrieval_baseline
 
-    recon = run / "100pct" / "recon"
-    seconds = cpu_seconds_by_step(read_jsonl(recon / "metrics.jsonl"))
-    ckpts = {int(p.stem.split("-")[1]): p for p in list_checkpoints(recon / "checkpoints")}
+    recon = RunDir(run).recon("100pct")
+    seconds = cpu_seconds_by_step(read_jsonl(recon.metrics))
+    ckpts = {int(p.stem.split("-")[1]): p for p in list_checkpoints(recon.checkpoints)}
     logged = sorted(s for s in ckpts if s in seconds)
     picks = []
     for m in minutes:
@@ -172,7 +172,7 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
     rows = []
     for step in picks:
         r = out / "curve" / f"step-{step:08d}"
-        dest = r / "100pct" / "recon" / "checkpoints" / ckpts[step].name
+        dest = RunDir(r).recon("100pct").checkpoints / ckpts[step].name
         if not dest.is_file():
             # the weights-only copy (the same file format the demo ships), readable by today's code
             demo_weights.export(ckpts[step], dest, {"curve_point_of": str(ckpts[step])})
@@ -221,12 +221,12 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     kept = {n: m for n, m in (old.get("models") or {}).items() if n in demo_weights.MODELS and n not in runs}
     models = dict(kept)
     for name, run in runs.items():
-        folder = RunDir(run).model(*demo_weights.model_split(name)).path
-        last = list_checkpoints(folder / "checkpoints")[-1]
+        folder = RunDir(run).model(*demo_weights.model_split(name))
+        last = list_checkpoints(folder.checkpoints)[-1]
         if int(last.stem.split("-")[1]) != steps[name]:     # the card's command must be the one that ran
             raise SystemExit(f"{name}: its last checkpoint is {last.name}, but --steps-* say {steps[name]}; pass "
                              "the --steps-* it was trained with")
-        seconds = cpu_seconds_by_step(read_jsonl(folder / "metrics.jsonl"))
+        seconds = cpu_seconds_by_step(read_jsonl(folder.metrics))
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
         origin = {"command": command, "trained_by": "bench/demo_weights.py",
                   "code_version": git_version()}

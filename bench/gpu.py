@@ -646,9 +646,10 @@ def part_pipeline(device, sizes: Sizes, cap_s: float, work: Path) -> dict:
     train (the default preset on CUDA, tiny on the CPU; a few steps, a checkpoint every 2) SIGKILLed once its
     first checkpoint exists, then rerun (it must say it resumed, and finish) -> sample (DDIM-10) -> eval (a
     finite CD)."""
+    import shutil
     import signal
 
-    import shutil
+    from pdmcli.rundir import RunDir
 
     t0 = time.perf_counter()
     left = lambda: cap_s - (time.perf_counter() - t0)  # noqa: E731
@@ -677,7 +678,7 @@ def part_pipeline(device, sizes: Sizes, cap_s: float, work: Path) -> dict:
         step("preprocess", ["preprocess", "--run", run, "--dataset", "r2n2", "--root", data, "--categories",
                             "chair,airplane", *common, "--quiet"])
         train = ["train", "--run", run, "--split", "100pct", *common]
-        ckpts = run / "100pct" / "recon" / "checkpoints"
+        ckpts = RunDir(run).recon("100pct").checkpoints
         s0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "pdmcli", *map(str, train)], cwd=work,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -703,7 +704,7 @@ def part_pipeline(device, sizes: Sizes, cap_s: float, work: Path) -> dict:
                      steps=log)
     except RuntimeError as err:
         return _part("pipeline", "failed", cap_s, str(err), steps=log)
-    metrics_files = sorted((run / "100pct" / "eval").rglob("metrics.json"))
+    metrics_files = sorted(RunDir(run).eval_dir("100pct").rglob("metrics.json"))
     cd = None
     if metrics_files:
         cd = _find_number(json.loads(metrics_files[0].read_text(encoding="utf-8")), "cd")
