@@ -107,9 +107,9 @@ def test_a_model_without_categories_takes_none(trained_run_source, capsys, tmp_p
 
 
 def test_batch_categories_per_image(labelled_ckpt, capsys, tmp_path):
-    """With a model that embeds the category: a.png in photos/chair/ takes "chair" from its folder, b.png takes "car" from b.json,
-    c.png has none and fails alone; a's cloud is the one `--category chair` gives it alone, b's differs from
-    its cloud as a chair (the category reached the model)."""
+    """With a model that embeds the category: a.png in photos/chair/ takes "chair" from its folder, b.png takes
+    "car" from b.json, c.png has none and fails alone; a's cloud is the one `--category chair` gives it alone,
+    b's differs from its cloud as a chair (the category reached the model)."""
     from pdmcli.inference.reconstructor import Reconstructor
 
     src = _synthetic_rgba()
@@ -119,8 +119,8 @@ def test_batch_categories_per_image(labelled_ckpt, capsys, tmp_path):
         Image.fromarray(src).save(path)
     (root / "b.json").write_text(json.dumps({"category": "car"}))
     out = tmp_path / "clouds"
-    code, lines, err = _run(["reconstruct", f"{root}/**/*.png", "--checkpoint", str(labelled_ckpt), *FAST, "--seed", "2",
-                             "--out", str(out)], capsys)
+    code, lines, err = _run(["reconstruct", f"{root}/**/*.png", "--checkpoint", str(labelled_ckpt), *FAST,
+                             "--seed", "2", "--out", str(out)], capsys)
     assert code == 2, err
     failed = [ln for ln in err if ln.startswith("failed ")]
     assert len(failed) == 1 and failed[0].startswith("failed c.png: no category (the model needs one)"), err

@@ -23,8 +23,9 @@ image's alpha channel (when real: some pixel below 255), else the object segment
 :func:`pdmcli.segmentation.segment_object`; a photo where it finds nothing or the whole frame fails alone),
 or with ``segment=False`` the whole image (a warning). A saved ``<stem>.automask.png`` is never read back as a
 mask: rename an edited one to ``<stem>_mask.png`` to use it. Per-image cameras: ``<stem>.json`` (the ``--camera``
-format), else a ShapeNet render's own row (``rendering_metadata.txt`` beside it), else the canonical camera. Every image gets the same seed, so a photo's cloud is the one
-``pdm reconstruct PHOTO --seed S`` gives (up to float rounding). Nothing here prints: the caller reports
+format), else a ShapeNet render's own row (``rendering_metadata.txt`` beside it), else the canonical camera.
+Every image gets the same seed, so a photo's cloud is the one ``pdm reconstruct PHOTO --seed S`` gives (up to
+float rounding). Nothing here prints: the caller reports
 failures and progress.
 """
 

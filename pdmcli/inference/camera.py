@@ -2,8 +2,9 @@
 
 Given as a JSON file (or its dict) with ``R``, ``T``, ``K`` for the *original* image (OpenCV convention, as in
 :mod:`pdmcli.geometry.cameras`), or an R2N2 metadata row ``{"azimuth", "elevation", "distance_ratio"}`` for an
-R2N2-style render (the camera of the original image, a square render; cropped like the image), or a :class:`~pdmcli.geometry.cameras.Camera` of the
-original image; else a canonical R2N2 camera (azimuth 0, elevation 30°, distance ratio 0.8). A photo's azimuth
+R2N2-style render (the camera of the original image, a square render; cropped like the image), or a
+:class:`~pdmcli.geometry.cameras.Camera` of the original image; else (a ShapeNet render's own row aside:
+:func:`render_row`) a canonical R2N2 camera (azimuth 0, elevation 30°, distance ratio 0.8). A photo's azimuth
 is unknown, so with the canonical camera the reconstruction is expressed in that camera's object frame: its
 pose relative to the camera is what the model inferred, the absolute orientation is the canonical camera's.
 The model's normalisation is folded in later, by the reconstructor (it lives in the checkpoint).
