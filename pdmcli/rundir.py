@@ -330,8 +330,6 @@ class RunDir:
     def sample_sets(self, split: str) -> list[str]:
         """Names of the split's sample sets (those with an ``index.json``), oldest index first. A split holding
         samples in the layout before named sets (``samples/index.json``) is refused (UserError, one line)."""
-        from .errors import UserError
-
         root = self.samples_root(split)
         if (root / _INDEX).is_file():
             raise UserError(f"{root} holds samples in the layout before named sample sets (its own index.json); "

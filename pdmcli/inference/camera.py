@@ -91,19 +91,11 @@ def render_row(image: str | Path) -> dict | None:
     return {"azimuth": az, "elevation": el, "distance_ratio": ratio}
 
 
-def is_r2n2_row(camera: str | Path | dict | Any | None) -> bool:
-    """Whether ``camera`` (as :func:`crop_camera` takes it) is an R2N2 metadata row: azimuth, elevation and
-    distance_ratio, no R/T/K. False for a file that cannot be read (:func:`crop_camera` refuses it)."""
-    from pdmcli.errors import DataError
-
-    data = camera
-    if isinstance(camera, (str, Path)):
-        try:
-            data = read_camera_file(camera)
-        except DataError:
-            return False
-    return (isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data)
-            and not {"R", "T", "K"} <= set(data))
+def is_r2n2_row(camera: dict | Any | None) -> bool:
+    """Whether ``camera`` (a camera file's parsed JSON, a Camera or None) is an R2N2 metadata row: azimuth,
+    elevation and distance_ratio, no R/T/K."""
+    return (isinstance(camera, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(camera)
+            and not {"R", "T", "K"} <= set(camera))
 
 
 def _row_camera(azimuth: float, elevation: float, ratio: float, crop, image_hw: tuple[int, int]):
@@ -120,10 +112,12 @@ def _row_camera(azimuth: float, elevation: float, ratio: float, crop, image_hw: 
     return cam.crop_resize(crop.x0 - (side - W) / 2.0, crop.y0 - (side - H) / 2.0, crop.side, IMAGE_SIZE)
 
 
-def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[int, int]):
+def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[int, int], *,
+                label: str | None = None):
     """The :class:`~pdmcli.geometry.cameras.Camera` (batch 1) of the 224 crop ``crop`` (a SquareCrop of an image
     of ``image_hw`` = (H, W) pixels), before folding the normalisation in. ``camera``: None (canonical view), a
-    JSON file, its dict, or a Camera of the original image. DataError (one line) for a bad file or values."""
+    JSON file, its dict, or a Camera of the original image; label: how errors name it (default: the file).
+    DataError (one line) for a bad file or values."""
     import numpy as np
 
     from pdmcli.errors import DataError, clip
@@ -134,7 +128,7 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
         return camera_from_r2n2(v["azimuth"], v["elevation"], v["distance_ratio"], image_size=IMAGE_SIZE)
     if isinstance(camera, Camera):
         return camera.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
-    label = f"--camera {camera}" if isinstance(camera, (str, Path)) else "camera"
+    label = label or (f"--camera {camera}" if isinstance(camera, (str, Path)) else "camera")
     data = read_camera_file(camera) if isinstance(camera, (str, Path)) else camera
     try:
         if isinstance(data, dict) and {"R", "T", "K"} <= set(data):

@@ -30,7 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
-from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row, render_row
+from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row, read_camera_file, render_row
 
 #: Share of the crop's side the object's bounding box spans (see step 3).
 FILL = 0.7
@@ -211,8 +211,11 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
                 f"distance ratio {camera['distance_ratio']:g}); --camera to give another")
     # A render with its R2N2 row is shown whole, as in training: the model learned the R2N2 intrinsics, and a
     # reframed crop (step 4) changes them (the first demo airplane: CD 116 whole, 495 reframed).
+    label = None
+    if isinstance(camera, (str, Path)):        # read once: its kind decides the crop, its values the camera
+        label, camera = f"--camera {camera}", read_camera_file(camera)
     crop = whole_square(rgba.shape[:2]) if is_r2n2_row(camera) else square_crop(m)
-    cam = crop_camera(camera, crop, rgba.shape[:2])
+    cam = crop_camera(camera, crop, rgba.shape[:2], label=label)
     # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no
     # trace of the background (step 3).
     shown = crop_square(fill_background(rgba[..., :3], m, fill), crop)
