@@ -3,7 +3,7 @@
 # The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels + mask
 # and a global photo embedding; the category embedding is the prior's alone), a wide HFINet, DDIM-25 (eta 1)
 # with image guidance 2 and DWS. The shipped weights (pdmcli/assets/demo/) were trained with this preset by
-# bench/demo_weights.py on the demo's data (220 objects per category, 20 of them test objects).
+# bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test objects).
 seed: 0
 device: cpu
 threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)

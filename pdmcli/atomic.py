@@ -20,7 +20,7 @@ import secrets
 from pathlib import Path
 from typing import IO, Any, Iterable, Iterator
 
-from .errors import UserError
+from .errors import UserError, option
 
 
 @contextlib.contextmanager
@@ -81,7 +81,7 @@ def remove_orphans(directory: str | os.PathLike) -> list[Path]:
     return found
 
 
-def check_writable(path: str | os.PathLike, option: str = "--out") -> None:
+def check_writable(path: str | os.PathLike, option: str = option("out")) -> None:
     """Refuse an output path that cannot be written, with a one-line UserError naming ``option``, before any
     work is done: ``path`` is a directory, or its folder (or the nearest existing ancestor, where the missing
     folders would be created) is not a directory or not writable. Leaves nothing behind."""
@@ -136,7 +136,7 @@ def _as_user_error(err: OSError, path: Path) -> Exception:
                          "(the previous version of the file is intact)")
     if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
         return UserError(f"cannot write {path}: {err.strerror}; make the run directory writable or choose "
-                         "another --run")
+                         f"another {option('run')}")
     if err.errno in (errno.ENOENT, errno.ENOTDIR, errno.EISDIR):
         return UserError(f"cannot write {path}: {err.strerror}; choose a path in an existing, writable folder")
     return err

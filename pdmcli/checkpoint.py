@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_open
-from .errors import CheckpointError
+from .errors import CheckpointError, Worded, option
 
 _NAME = re.compile(r"^step-(\d{8,})\.pt$")
 
@@ -157,7 +157,8 @@ def load_latest(directory: str | Path, *, warn: Callable[[str], None] | None = N
         except CheckpointError as err:
             older = files[-i - 2] if len(files) > i + 1 else None
             if warn:
-                warn(f"{err}; " + (f"falling back to {older.name}" if older else "no older checkpoint left"))
+                warn(Worded(f"{err.message}; "
+                            + (f"falling back to {older.name}" if older else "no older checkpoint left")))
     return None
 
 
@@ -169,7 +170,7 @@ def check_architecture(saved: Mapping[str, Any], requested: Mapping[str, Any], s
     if diffs:
         more = f" (+{len(diffs) - 4} more)" if len(diffs) > 4 else ""
         raise CheckpointError(f"{source} was trained with another architecture: {'; '.join(diffs[:4])}{more}; "
-                              "use the matching --config or another checkpoint")
+                              f"use the matching {option('config')} or another checkpoint")
 
 
 def export_safetensors(state_dict: Mapping[str, torch.Tensor], path: str | Path,

@@ -184,7 +184,7 @@ def run_cli(argv: list[str]) -> int:
         if flags["debug"]:
             traceback.print_exc()
         ui.err_console.print("[red]error:[/red] ", end="")
-        ui.err_console.print(str(err), markup=False, highlight=False, soft_wrap=True)
+        ui.err_console.print(err.cli_message, markup=False, highlight=False, soft_wrap=True)
         return err.exit_code
     except typer.Exit as err:
         return err.exit_code

@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 from .configtools import deep_merge, from_dict, load_yaml, parse_override, to_dict
 from .data.config import DataConfig
 from .diffusion.config import DiffusionConfig, SampleConfig
-from .errors import ConfigError
+from .errors import ConfigError, option
 from .eval.config import EvalConfig, VizConfig
 from .models.config import ModelConfig
 from .train.config import TrainConfig
@@ -195,7 +195,7 @@ def resolve_config(files: Sequence[str | Path] = (), overrides: Sequence[str] = 
         path = find_config_file(f)
         merged = deep_merge(merged, migrate_keys(load_yaml(str(path)), str(path)))
     for text in overrides:
-        merged = deep_merge(merged, migrate_keys(parse_override(text), f"--set {text}"))
+        merged = deep_merge(merged, migrate_keys(parse_override(text), f"{option('set')} {text}"))
     return from_dict(Config, merged)
 
 

@@ -23,7 +23,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
-from .errors import ConfigError, shown
+from .errors import ConfigError, option, shown
 
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
@@ -155,11 +155,13 @@ def parse_override(text: str) -> dict:
     """``'train.lr=3e-4'`` -> ``{'train': {'lr': 0.0003}}``. The value is parsed as YAML (so ``true``,
     ``[3, 7, 11]`` and ``null`` work); YAML's ``3e-4`` (no dot) is read as a number, not a string."""
     if "=" not in text:
-        raise ConfigError(f"--set {shown(text)} must look like section.key=value, e.g. --set train.lr=3e-4")
+        raise ConfigError(f"{option('set')} {shown(text)} must look like section.key=value, e.g. {option('set')} "
+                          "train.lr=3e-4")
     key, raw = text.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
-        raise ConfigError(f"--set {shown(text)} has an empty key; write it like --set train.lr=3e-4")
+        raise ConfigError(f"{option('set')} {shown(text)} has an empty key; write it like {option('set')} "
+                          "train.lr=3e-4")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
@@ -181,7 +183,7 @@ def load_yaml(path: str) -> dict:
 
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"config file {p} not found; pass an existing YAML file to --config")
+        raise ConfigError(f"config file {p} not found; pass an existing YAML file to {option('config')}")
     try:
         data = yaml.safe_load(p.read_text(encoding="utf-8"))
     except yaml.YAMLError as err:

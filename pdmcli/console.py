@@ -22,10 +22,13 @@ from rich.console import Console, Group, RenderableType
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn,
                            TimeElapsedColumn, TimeRemainingColumn)
 
+from .errors import cli_wording
+
 
 @dataclass
 class UI:
-    """Verbosity-aware printing. quiet: only warnings/errors; verbose: extra detail."""
+    """Verbosity-aware printing. quiet: only warnings/errors; verbose: extra detail. The CLI's console: the
+    library's marked option names (:func:`pdmcli.errors.option`) are worded as its options (``--mask``)."""
 
     quiet: bool = False
     verbose: bool = False
@@ -34,14 +37,14 @@ class UI:
 
     def info(self, msg: str) -> None:
         if not self.quiet:
-            self.console.print(msg)
+            self.console.print(cli_wording(msg))
 
     def detail(self, msg: str) -> None:
         if self.verbose and not self.quiet:
-            self.console.print(f"[dim]{msg}[/dim]")
+            self.console.print(f"[dim]{cli_wording(msg)}[/dim]")
 
     def warn(self, msg: str) -> None:
-        self.err_console.print(f"[yellow]warning:[/yellow] {msg}")
+        self.err_console.print(f"[yellow]warning:[/yellow] {cli_wording(msg)}")
 
     def print(self, obj: Any) -> None:
         """Print a rich renderable unless quiet; a Table is fitted to the console's width (:func:`fit_table`)."""
@@ -51,13 +54,13 @@ class UI:
     def line(self, text: str) -> None:
         """One stdout line, never wrapped nor read as markup (it may hold paths), unless ``--quiet``."""
         if not self.quiet:
-            self.console.print(text, soft_wrap=True, markup=False, highlight=False)
+            self.console.print(cli_wording(text), soft_wrap=True, markup=False, highlight=False)
 
     def warn_line(self, text: str) -> None:
         """One ``warning:`` line on stderr, never wrapped nor read as markup (even under ``--quiet``)."""
         from rich.text import Text
 
-        self.err_console.print(Text.assemble(("warning: ", "yellow"), text), soft_wrap=True)
+        self.err_console.print(Text.assemble(("warning: ", "yellow"), cli_wording(text)), soft_wrap=True)
 
     @contextlib.contextmanager
     def progress(self, description: str, total: int | None, *, unit: str = "it",

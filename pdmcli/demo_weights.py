@@ -1,4 +1,4 @@
-"""The weights ``pdm demo`` ships: trained once by ``bench/demo_weights.py`` (the project's own ``pdm``
+"""The weights ``pdm demo`` ships: trained once by ``bench/make_demo_weights.py`` (the project's own ``pdm``
 commands on exactly the demo's synthetic data) and stored as package data under ``pdmcli/assets/demo/``:
 
     card.json        what they are: the data plan they were trained on, the command, config hash, code
@@ -114,7 +114,7 @@ def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RET
 
 
 def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
-    """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/demo_weights.py``): the model (its
+    """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/make_demo_weights.py``): the model (its
     EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training config's
     ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .errors import ConfigError
+from .errors import ConfigError, option
 
 
 def resolve_device(name: str) -> Any:
@@ -17,5 +17,5 @@ def resolve_device(name: str) -> Any:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     dev = torch.device(name)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {name!r} requested but CUDA is not available; use --set device=cpu")
+        raise ConfigError(f"device {name!r} requested but CUDA is not available; use {option('set')} device=cpu")
     return dev

@@ -78,7 +78,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .atomic import write_json, write_text
-from .errors import RunDirError, UserError
+from .errors import RunDirError, UserError, option
 
 
 #: A split's name (``--split``, a run's split folder): a training fraction written ``<percent>pct``.
@@ -129,7 +129,8 @@ def refuse_demo_folder(path: str | os.PathLike) -> None:
     there would start a second run beside the demo's. Names the run to pass instead."""
     inner = demo_run(path)
     if inner is not None:
-        raise RunDirError(f"--run {path} is the folder of pdm demo, not a run; its run is {inner}: pass --run {inner}")
+        raise RunDirError(f"{option('run')} {path} is the folder of pdm demo, not a run; its run is {inner}: pass "
+                          f"{option('run')} {inner}")
 
 
 def now_iso() -> str:
@@ -305,10 +306,15 @@ class RunDir:
                 fraction = parse_fraction(d.name)
             except UserError:
                 continue
-            entry = stages.get(f"train:{d.name}:recon")
+            entry = stages.get(self.train_key(d.name))
             if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or entry.get("status") == "done"):
                 found.append((fraction, d.name))
         return [name for _, name in sorted(found)]
+
+    @staticmethod
+    def train_key(split: str, prior: bool = False) -> str:
+        """The manifest key of ``pdm train --split <split>`` (``--prior``: of the split's prior)."""
+        return f"train:prior:{split}" if prior else f"train:{split}:recon"
 
     def model(self, split: str, prior: bool = False) -> ModelDir:
         """The output folder of ``pdm train --split <split>`` (``--prior``: the split's prior)."""
@@ -417,11 +423,12 @@ class RunDir:
     def ensure(self) -> None:
         """Create the directory; a clear RunDirError if it can't be."""
         if self.path.exists() and not self.path.is_dir():
-            raise RunDirError(f"--run {self.path} is a file, not a directory; choose another --run")
+            raise RunDirError(f"{option('run')} {self.path} is a file, not a directory; choose another {option('run')}")
         try:
             self.path.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise RunDirError(f"cannot create run directory {self.path}: {err.strerror}; choose another --run") from None
+            raise RunDirError(f"cannot create run directory {self.path}: {err.strerror}; choose another "
+                              f"{option('run')}") from None
 
     # config
     def saved_config(self) -> dict | None:
@@ -443,7 +450,8 @@ class RunDir:
         try:
             data = json.loads(self.manifest_path.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError):
-            raise RunDirError(f"{self.manifest_path} is not valid JSON; restore it or start another --run") from None
+            raise RunDirError(f"{self.manifest_path} is not valid JSON; restore it or start another "
+                              f"{option('run')}") from None
         data.setdefault("stages", {})
         return data
 
@@ -471,7 +479,7 @@ class RunDir:
         except OSError as err:
             if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
                 raise RunDirError(f"run directory {self.path} is not writable ({err.strerror}); make it "
-                                  "writable or choose another --run") from None
+                                  f"writable or choose another {option('run')}") from None
             raise
         try:
             try:
@@ -480,7 +488,7 @@ class RunDir:
                 holder = _read_holder(fd)
                 raise RunDirError(f"run directory {self.path} is in use by pid {holder.get('pid', '?')} "
                                   f"({holder.get('what') or 'another pdm command'}); wait for it to finish "
-                                  "or use another --run") from None
+                                  f"or use another {option('run')}") from None
             previous = _read_holder(fd)
             note = None
             if previous.get("pid") and not _pid_alive(int(previous["pid"]), previous.get("host")):

@@ -8,6 +8,9 @@
    * done, same hash, other inputs      -> redo, naming the inputs that changed (see below);
    * another hash (done or not)         -> refuse, listing the changed keys, unless ``--force``;
    * running/failed/interrupted, same   -> resume (the stage's ``run`` picks up its own partial state);
+   * only a key the stage lists in ``extendable`` grew (``pdm train``'s ``train.steps``) -> resume, done or
+     not: the stage continues from its own partial state to the larger value; the entry's ``extended`` lists
+     each such growth (key, from, to), so what ran is on record;
 3. hold the run directory's lock while the stage runs; record running/done/failed in the manifest.
    A first attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
    config.yaml and manifest.json are put back, so the corrected command needs no --force.
@@ -36,7 +39,7 @@ from .atomic import remove_orphans
 from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
-from .errors import RunDirError, UserError
+from .errors import RunDirError, UserError, option
 from .rundir import RunDir, now_iso, refuse_demo_folder
 
 
@@ -115,20 +118,29 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
             ui.warn(note)
         entry = rd.stage_entry(key)
         resumed = False
+        extended: list[dict] = []
         if entry and not force:
             if entry.get("hash") != digest and not _same_as_upgraded(entry, seen, params, stage):
                 changed = diff_keys(_upgraded(entry, stage), seen)
                 if entry.get("params", {}) != params:
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
                                 if entry.get("params", {}).get(k) != params.get(k)]
-                what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
-                raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
-                                  "rerun with --force to start it afresh, or use another --run")
+                extended = _growth(_upgraded(entry, stage), seen, changed, getattr(stage, "extendable", ()))
+                if not extended:
+                    what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
+                    raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
+                                      f"rerun with {option('force')} to start it afresh, or use another "
+                                      f"{option('run')}")
             changed_inputs = _changed_inputs(entry, fingerprints)
             what = ", ".join(changed_inputs[:4]) + (" ..." if len(changed_inputs) > 4 else "")
-            if entry.get("status") == "done" and not changed_inputs:
+            if extended:
+                resumed = True
+                ui.info(f"[cyan]extend[/cyan] {key}: "
+                        + ", ".join(f"{g['key']} {g['from']} -> {g['to']}" for g in extended)
+                        + f", continuing its earlier {entry.get('status', 'run')}")
+            elif entry.get("status") == "done" and not changed_inputs:
                 ui.info(f"[green]skip[/green] {key}: already done with this config (hash {digest}); "
-                        "--force reruns it")
+                        f"{option('force')} reruns it")
                 return StageResult(key, True, entry.get("outputs", {}))
             if entry.get("status") == "done":
                 # Not a resume and not --force: the stage runs again over its own outputs (caches included).
@@ -148,13 +160,15 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                 target = (rd.path / rel).resolve()
                 if rd.path.resolve() in target.parents and target.exists():
                     shutil.rmtree(target) if target.is_dir() else target.unlink()
-            ui.info(f"[yellow]fresh[/yellow] {key}: --force, starting afresh")
+            ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh")
         # A first attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping).
         before = _Bookkeeping.capture(rd, clean) if entry is None else None
         rd.write_config(dump_config(cfg, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
+        history = ({"extended": [*(entry or {}).get("extended", []), *extended]} if extended
+                   else {"extended": []} if force else {})
         rd.update_stage(key, stage=stage.name, status="running", hash=digest, config=seen, params=params,
-                        started=now_iso(), ended=None, pid=os.getpid(), error=None,
+                        started=now_iso(), ended=None, pid=os.getpid(), error=None, **history,
                         **({"inputs": fingerprints} if fingerprints is not None else {}))
         ctx = StageContext(rd, cfg, key, params, ui, force, resumed, inputs=named_inputs)
         t0 = time.time()
@@ -291,6 +305,20 @@ def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]
             out[str(p.relative_to(rd.path))] = (st.st_size, st.st_mtime_ns)
         if root.is_dir():
             out.setdefault(f"{rel}/", (0, 0))  # an empty output folder counts as written
+    return out
+
+
+def _growth(old: Mapping[str, Any], new: Mapping[str, Any], changed: Sequence[str],
+            extendable: Sequence[str]) -> list[dict]:
+    """[{key, from, to}] when every changed key is in ``extendable`` and grew (numbers only), else []."""
+    if not changed or not set(changed) <= set(extendable):
+        return []
+    out = []
+    for k in changed:
+        a, b = _dotted(dict(old), k), _dotted(dict(new), k)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b)) or b <= a:
+            return []
+        out.append({"key": k, "from": a, "to": b, "at": now_iso()})
     return out
 
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterable, Mapping
 
-from .errors import DataError, UserError
+from .errors import DataError, UserError, option
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ def _bad(path: Path | None, where: str, value: Any, expected: str, fix: str) -> 
     return DataError(f"sample index {path or '(in memory)'}: {where} is {shown}, expected {expected}; {fix}")
 
 
-def parse_sample_index(data: Any, path: Path | None = None, *, fix: str = "resample this set with --force"
+def parse_sample_index(data: Any, path: Path | None = None, *, fix: str = f"resample this set with {option('force')}"
                        ) -> SampleIndex:
     """A :class:`SampleIndex` from the parsed JSON ``data``, validated (see the module doc)."""
     if not isinstance(data, Mapping):

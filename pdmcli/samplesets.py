@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from .errors import UserError
+from .errors import UserError, option
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
@@ -59,6 +59,6 @@ def check_name(name: str) -> str:
     """``name`` when it is a valid set name (one folder name: letters, digits, ``.``, ``_``, ``-``, at most 64
     characters, not starting with a dot or dash); a UserError otherwise."""
     if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise UserError(f"--name {name!r} is not a sample-set name; use letters, digits, '.', '_' or '-' "
-                        "(at most 64, starting with a letter or digit), e.g. --name ddim50-dws")
+        raise UserError(f"{option('name')} {name!r} is not a sample-set name; use letters, digits, '.', '_' or '-' "
+                        f"(at most 64, starting with a letter or digit), e.g. {option('name')} ddim50-dws")
     return name

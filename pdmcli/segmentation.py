@@ -41,6 +41,8 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple, Sequence
 
+from .errors import option
+
 #: Width of the border band (share of the shorter side) the border model takes as background.
 BORDER = 0.03
 #: Largest side, in pixels, GrabCut works at (step 1): about 2-4 s on one shared CPU core at 384 x 384.
@@ -73,7 +75,7 @@ class Segmentation(NamedTuple):
 
     def describe(self) -> str:
         """One line for the user: what was segmented, from what, how much of the frame."""
-        init = "the given --bbox" if self.method == "grabcut-bbox" else "a border background model"
+        init = f"the given {option('bbox')}" if self.method == "grabcut-bbox" else "a border background model"
         x0, y0, x1, y1 = self.bbox
         return (f"no mask given and no transparency: segmented the object with GrabCut from {init} "
                 f"({100 * self.foreground_fraction:.1f} % of the frame, box {x0},{y0},{x1},{y1})")
@@ -157,8 +159,8 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
         X0, Y0 = max(0, int(round(x0))), max(0, int(round(y0)))
         X1, Y1 = min(W, int(round(x1))), min(H, int(round(y1)))
         if X1 <= X0 or Y1 <= Y0:
-            raise UserError(f"--bbox {x0:g},{y0:g},{x1:g},{y1:g}: empty inside the {W}x{H} image; give x0 < x1 "
-                            "and y0 < y1 within the image")
+            raise UserError(f"{option('bbox')} {x0:g},{y0:g},{x1:g},{y1:g}: empty inside the {W}x{H} image; give x0 < "
+                            "x1 and y0 < y1 within the image")
         c0, r0 = int(np.floor(X0 * sx)), int(np.floor(Y0 * sy))
         c1, r1 = max(c0 + 1, int(np.ceil(X1 * sx))), max(r0 + 1, int(np.ceil(Y1 * sy)))
         init[r0:r1, c0:c1] = cv2.GC_PR_FGD
@@ -179,8 +181,8 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
     except cv2.error as err:
         # e.g. too few distinct colours for the GMMs' k-means: no object GrabCut could separate.
         detail = " ".join(str(err).split())[-120:]
-        raise UserError(f"automatic segmentation failed (GrabCut: {detail}); pass --mask FILE or --bbox "
-                        "x0,y0,x1,y1") from None
+        raise UserError(f"automatic segmentation failed (GrabCut: {detail}); pass {option('mask')} FILE or "
+                        f"{option('bbox')} x0,y0,x1,y1") from None
     fg = (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
     dropped = _large_others(fg)
 
@@ -195,13 +197,13 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
     if frac < min_fraction:
         raise UserError(f"automatic segmentation found no object (foreground {100 * frac:.2f} % of the frame: a "
                         "blank image, an object indistinguishable from its background, or one that runs off the "
-                        "frame's edges); pass --mask FILE or --bbox x0,y0,x1,y1")
+                        f"frame's edges); pass {option('mask')} FILE or {option('bbox')} x0,y0,x1,y1")
     B = _band(H, W, border)
     inside = (H - 2 * B) * (W - 2 * B)
     if fg.sum() >= max_fraction * inside:
         raise UserError(f"automatic segmentation covers the whole frame ({100 * frac:.1f} % of it: the object "
-                        "fills the photo or its background is not at the edges); pass --mask FILE or --bbox "
-                        "x0,y0,x1,y1")
+                        f"fills the photo or its background is not at the edges); pass {option('mask')} FILE or "
+                        f"{option('bbox')} x0,y0,x1,y1")
     ys, xs = np.nonzero(fg)
     box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
     # Reaching the band: within a pixel of it at the working resolution (scaled back to the photo's).

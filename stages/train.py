@@ -6,7 +6,8 @@ shapes, as the reference trains its prior on the same subset as the reconstructi
 shapes would hand a 10pct model ten times the shapes the split allows), with ``model.conditioning`` forced to
 ``none``. Both default to ``--split 10pct``. Steps default to 1000 x the split's percentage (10k / 50k / 100k
 for 10 / 50 / 100 %, the prior's as the reconstruction model's, as in the reference). Rerunning an
-interrupted ``pdm train`` with the same command resumes from its last checkpoint; under
+interrupted ``pdm train`` with the same command resumes from its last checkpoint, and a larger
+``--set train.steps=N`` continues a finished one (recorded under ``extended`` in the manifest entry); under
 ``torchrun --nproc_per_node=K -m pdmcli train ...`` it trains data-parallel with the same global batch.
 """
 
@@ -29,6 +30,9 @@ class TrainStage:
     config_sections = ("seed", "data", "model", "diffusion", "train")
     # how, not what: worker counts and the preprocess error policy never change the trained weights
     hash_exclude = ("data.workers", "data.on_error", "train.num_workers", "train.feature_cache_mb")
+    # More steps continue a run from its last checkpoint (the cosine stretched to the new end, as a resumed
+    # run rebuilds it from the config); fewer, or any other change, still needs --force.
+    extendable = ("train.steps",)
     reads = ("data/",)
     writes = ("<split>/recon/", "<split>/prior/")
 
@@ -50,7 +54,7 @@ class TrainStage:
             ui = get_ui(ctx)
             split_name = split or DEFAULT_SPLIT
             parse_fraction(split_name, "--split")            # a bad --split is a UserError before any work
-            key = f"train:prior:{split_name}" if prior else f"train:{split_name}:recon"
+            key = RunDir.train_key(split_name, prior)
             res = execute(stage, run=run, config_files=config, overrides=set_, force=force, key=key,
                           params={"split": split_name, "prior": prior}, ui=ui,
                           clean=[RunDir(run).rel(RunDir(run).model(split_name, prior).path)])

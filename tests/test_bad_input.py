@@ -857,3 +857,61 @@ def test_dataset_errors_found_while_preprocessing(world, capsys, name, dataset, 
     assert run_cli(argv + ["--set", "data.on_error=fail"]) == 0  # same command, dataset fixed: resumes
     out = " ".join(capsys.readouterr().out.split())
     assert "resume preprocess" in out and "0 skipped" in out
+
+
+#: The CLI's own modules (its options are theirs to name: None) and, per module, the starts of the strings that
+#: land in a file as a command line (config.yaml's header).
+CLI_TEXT = {"pdmcli/cli.py": None, "pdmcli/stage.py": None,
+            "pdmcli/config.py": ('"pdm train --run runs/shapenet-chair', '"--set model.encoder_weights'),
+            "pdmcli/runner.py": ('f"{stage.name}.\\nEdit with --set/--config',)}
+
+
+def _option_texts(path: Path) -> list[tuple[int, str]]:
+    """(line, string) of each string literal of ``path`` (not a docstring) naming a ``--option`` outside a
+    backtick command (```pdm train --run R``` is a command, the same for every caller)."""
+    import io
+    import tokenize
+
+    found, tick = [], False
+    for tok in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+        if tok.type == tokenize.NEWLINE:
+            tick = False
+        if tok.type != tokenize.STRING:
+            continue
+        quote = re.match(r"[rRbBfFuU]*('''|\"\"\"|'|\")", tok.string)
+        if len(quote.group(1)) == 3:
+            continue
+        for k, part in enumerate(tok.string[quote.end():-len(quote.group(1))].split("`")):
+            tick = tick != (k > 0)
+            if not tick and re.search(r"(?<![\w-])--[a-z]", part):
+                found.append((tok.start[0], tok.string))
+    return found
+
+
+def test_library_messages_name_arguments_and_the_cli_words_them_as_options(capsys):
+    """A library error names what the caller gives as its argument (``str(err)``: ``bbox``, ``mesh_format``),
+    the CLI as its option (``--bbox``, ``--mesh-format``): the error line, a wrapping error and the UI's
+    warnings; and no library message spells a CLI option itself (the CLI's own modules aside)."""
+    from pdmcli.console import UI
+    from pdmcli.errors import DataError, UserError, Worded, marked, option
+    from pdmcli.inference.framing import parse_bbox
+
+    with pytest.raises(UserError) as caught:
+        parse_bbox("abc", 100, 80)
+    assert str(caught.value).startswith("bbox 'abc': expected four numbers") and "e.g. bbox 10,20" in str(caught.value)
+    assert caught.value.cli_message.startswith("--bbox 'abc': expected four numbers")
+    err = DataError(f"no mask; pass {option('mask')} or {option('mesh_format')}")
+    assert str(err) == "no mask; pass mask or mesh_format"
+    assert UserError(f"{err.message} (first photo)").cli_message == "no mask; pass --mask or --mesh-format (first photo)"
+    note = Worded(err)                             # a note or warning the library hands its caller
+    assert note == "no mask; pass mask or mesh_format" and isinstance(note, str)
+    UI().warn(note)
+    assert capsys.readouterr().err.strip() == "warning: no mask; pass --mask or --mesh-format"
+    assert UserError(f"{marked(note)} (first photo)").cli_message.endswith("--mesh-format (first photo)")
+    with pytest.raises(ValueError):
+        option("--mask")
+    root = Path(__file__).resolve().parent.parent
+    spelled = [f"{p.relative_to(root)}:{line}: {text[:80]}" for p in sorted((root / "pdmcli").rglob("*.py"))
+               if CLI_TEXT.get(p.relative_to(root).as_posix(), ()) is not None
+               for line, text in _option_texts(p) if not text.startswith(CLI_TEXT.get(p.relative_to(root).as_posix(), ()))]
+    assert not spelled, "library messages that spell a CLI option (use errors.option):\n" + "\n".join(spelled)

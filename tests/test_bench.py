@@ -139,11 +139,30 @@ def test_learning_ladder_quick(tmp_path):
 def test_cpu_seconds_by_step_sums_steps_over_rates():
     """The learning curve's time axis: (steps since the last record) / it_s, summed; records without it_s
     (a validation-only row) add nothing."""
-    import demo_weights
+    import make_demo_weights
 
     recs = [{"step": 10, "it_s": 5.0}, {"step": 20, "it_s": 2.0}, {"step": 20, "val_cd": 80.0},
             {"step": 30, "it_s": 10.0}]
-    assert demo_weights.cpu_seconds_by_step(recs) == pytest.approx({10: 2.0, 20: 7.0, 30: 8.0})
+    assert make_demo_weights.cpu_seconds_by_step(recs) == pytest.approx({10: 2.0, 20: 7.0, 30: 8.0})
+
+
+def test_model_card_names_a_continued_training_and_the_curve_s_identification():
+    """The card of a model trained to 4000 steps and continued to 7000 says so beside its command, and the
+    learning curve shows identification and own/other (blank for a row scored before they existed)."""
+    import make_demo_weights
+
+    row = {"cpu_minutes": 20.0, "cd": 80.0, "f1": 0.3, "mean_shape": {"cd": 180.0, "f1": 0.2},
+           "retrieval": {"cd": 97.0, "f1": 0.25}, "chance": {"cd": 700.0, "f1": 0.1}}
+    card = {"code_version": "abc", "config": "configs/demo.yaml", "cpu_minutes": 10, "sampler": "DDIM-25 (eta 1)",
+            "data": {"categories": ["chair"], "per_category": 10, "views": 1, "seed": 0},
+            "models": {"100pct": {"step": 7000, "train_cpu_minutes": 10.0, "command": "pdm train --split 100pct",
+                                  "note": "continued from train.steps=4000 to 7000"}},
+            "curve": [{**row, "step": 4000, "identification": 0.4, "own_other": 0.39}, {**row, "step": 1000}]}
+    md = make_demo_weights.model_card_md(card, "(summary)")
+    assert "`100pct`: 7000 steps, 10.0 CPU-min: `pdm train --split 100pct` (continued from train.steps=4000 " \
+           "to 7000)" in md
+    assert "| 4000 | 20.0 | 80.00 | 0.300 | 40 % | 0.39 | 180.00 / 0.200 |" in md
+    assert "| 1000 | 20.0 | 80.00 | 0.300 |  |  | 180.00 / 0.200 |" in md
 
 
 def test_plan_jobs_all_seeds_orders_seed_by_seed_and_shards_split_them():

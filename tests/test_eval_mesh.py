@@ -118,8 +118,9 @@ def test_eval_mesh_option_errors(tmp_path):
     from pdmcli.errors import UserError
 
     run = make_run(tmp_path)
-    with pytest.raises(UserError, match="--mesh-method 'cubes' is not one of poisson, ball-pivoting, alpha"):
+    with pytest.raises(UserError) as caught:          # the command's line (the library's says mesh_method)
         invoke_eval(["--run", str(run), "--split", SPLIT, "--mesh-method", "cubes"])
+    assert "--mesh-method 'cubes' is not one of poisson, ball-pivoting, alpha" in caught.value.cli_message
     with pytest.raises(UserError, match="with --run RUN"):
         invoke_eval(["--mesh", "--pred", str(tmp_path), "--gt", str(tmp_path)])
     assert not (run / "manifest.json").exists()  # refused before anything ran

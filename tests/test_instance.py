@@ -260,8 +260,8 @@ def test_only_the_prior_with_categories_needs_no_label():
 
     assert category_index(None, model(0), model(3)) is None          # the photo alone; no DWS then
     assert category_index("car", model(0), model(3)) == 1             # a label given: the prior can be fused
-    with pytest.raises(UserError, match="--category"):
+    with pytest.raises(UserError, match="category"):
         category_index("lamp", model(0), model(3))
-    with pytest.raises(UserError, match="--category NAME"):
+    with pytest.raises(UserError, match="category NAME"):
         category_index(None, model(3), model(3))                      # a reconstruction model with labels
     assert category_index("car", model(0), None) is None

@@ -93,7 +93,7 @@ def test_a_z_up_mesh_preprocessed_with_up_axis_z_is_the_y_up_mesh(tmp_path):
 
 
 @pytest.mark.parametrize("value,pattern", [
-    ("w", r"data\.up_axis: 'w' is not one of y, z, x with an optional sign .* e\.g\. --set data\.up_axis=z"),
+    ("w", r"data\.up_axis: 'w' is not one of y, z, x with an optional sign .* e\.g\. set data\.up_axis=z"),
     ("++z", r"data\.up_axis: '\+\+z' is not one of"),
 ])
 def test_a_bad_up_axis_is_one_line(value, pattern):
@@ -104,5 +104,5 @@ def test_a_bad_up_axis_is_one_line(value, pattern):
 def test_up_axis_spellings_and_other_datasets():
     assert DataConfig(up_axis="z").up_axis == "+z" and DataConfig(up_axis="Y").up_axis == "+y"
     DataConfig(dataset="meshes", up_axis="-z").validate()
-    with pytest.raises(ConfigError, match=r"data\.up_axis: \+z applies to --dataset meshes only"):
+    with pytest.raises(ConfigError, match=r"data\.up_axis: \+z applies to dataset meshes only"):
         DataConfig(dataset="r2n2", up_axis="z").validate()

@@ -298,7 +298,7 @@ def test_missing_root_and_unknown_layout(tmp_path):
     with pytest.raises(DataError, match="dataset root .*nope: not found"):
         preprocess("r2n2", tmp_path / "nope", tmp_path / "d", cfg=DataConfig())
     (tmp_path / "empty").mkdir()
-    with pytest.raises(DataError, match=r"ShapeNetRendering/ not found under .*; --dataset r2n2 expects "
+    with pytest.raises(DataError, match=r"ShapeNetRendering/ not found under .*; dataset r2n2 expects "
                                         r"ROOT/ShapeNetRendering/<synset>/<id>/rendering/"):
         preprocess("r2n2", tmp_path / "empty", tmp_path / "d", cfg=DataConfig())
     with pytest.raises(DataError, match="pix3d.json not found"):

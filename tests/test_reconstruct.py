@@ -170,7 +170,7 @@ def test_category_comes_from_the_user_not_a_constant():
     assert category_index("chair", recon) == 1 and category_index("car", recon, model(2, ["car", "chair"])) == 0
     assert category_index("chair", plain, model(2, ["car", "chair"], "prior.pt")) == 1      # only the prior uses it
     # (that recon and prior share one list is checked when they are loaded: tests/test_sampling_models.py)
-    for name, prior, match in ((None, None, r"pass the photo's category with --category NAME \(one of car, chair\)"),
+    for name, prior, match in ((None, None, r"pass the photo's category with category NAME \(one of car, chair\)"),
                                ("plane", None, "not one the model was trained on")):
         with pytest.raises(UserError, match=match):
             category_index(name, recon, prior)

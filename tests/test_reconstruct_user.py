@@ -189,13 +189,15 @@ def test_the_demo_folder_and_the_largest_trained_split(trained_run_source, tmp_p
 
 
 def test_ddpm_without_steps_runs_its_own_1000(trained_run_source):
+    from pdmcli.errors import cli_wording
     from pdmcli.inference.reconstructor import Reconstructor
 
     base = Reconstructor.from_run(trained_run_source, "100pct")          # the run's config: ddim, 10 steps
-    assert base.steps == 10 and not any("--sampler" in n for n in base.notes)
+    assert base.steps == 10 and not any("sampler" in n for n in base.notes)
     ddpm = Reconstructor.from_run(trained_run_source, "100pct", sampler="ddpm")
     assert ddpm.sample_cfg.sampler == "ddpm" and ddpm.steps == 1000
-    assert any(n.startswith("--sampler ddpm without --steps: 1000 steps, DDPM's default") for n in ddpm.notes)
+    assert any(n.startswith("sampler ddpm without steps: 1000 steps, DDPM's default") for n in ddpm.notes)
+    assert any(cli_wording(n).startswith("--sampler ddpm without --steps: 1000 steps") for n in ddpm.notes)
     assert Reconstructor.from_run(trained_run_source, "100pct", sampler="ddpm", steps=7).steps == 7
     assert Reconstructor.from_run(trained_run_source, "100pct", sampler="ddim").steps == 10   # its own config
 
@@ -282,7 +284,7 @@ def test_library_refuses_a_missing_category_without_touching_the_photo(labelled_
 
     rec = Reconstructor.from_checkpoint(labelled_ckpt)
     assert rec.needs_category and rec.categories == ["airplane", "car", "chair"]
-    with pytest.raises(UserError, match="pass the photo's category with --category NAME"):
+    with pytest.raises(UserError, match="pass the photo's category with category NAME"):
         rec.reconstruct(Path("/no/such/photo.png"))          # refused before the (missing) file is read
 
 

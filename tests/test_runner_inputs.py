@@ -10,21 +10,23 @@ import json
 import pytest
 
 from pdmcli.console import UI
-from pdmcli.errors import RunDirError
+from pdmcli.errors import RunDirError, cli_wording
 from pdmcli.rundir import RunDir
 from pdmcli.runner import execute, file_fingerprint
 
 
 class RecordingUI(UI):
+    """The lines a user would read (the CLI's wording of the options)."""
+
     def __init__(self):
         super().__init__()
         self.lines: list[str] = []
 
     def info(self, msg: str) -> None:
-        self.lines.append(msg)
+        self.lines.append(cli_wording(msg))
 
     def warn(self, msg: str) -> None:
-        self.lines.append(msg)
+        self.lines.append(cli_wording(msg))
 
 
 class Counter:
@@ -131,7 +133,7 @@ def test_an_entry_of_an_older_pdm_is_refused_naming_force(tmp_path):
     entry["params"] = {"inputs": "0123456789abcdef"}
     entry["hash"] = stable_hash({**entry["config"], "_params": entry["params"]})
     (run / "manifest.json").write_text(json.dumps(man))
-    with pytest.raises(RunDirError, match=r"changed: param inputs\); rerun with --force"):
+    with pytest.raises(RunDirError, match=r"changed: param inputs\); rerun with force"):
         _go(stage, run, ui)
     res = _go(stage, run, ui, force=True)
     assert not res.skipped and res.outputs["n"] == 1                # afresh: --force cleans its outputs

@@ -202,7 +202,7 @@ def test_r2n2_test_per_category_fixes_the_test_split(tmp_path):
     with pytest.raises(UserError, match="test_per_category"):             # same directory, other split
         synthesize(tmp_path / "s", fmt="r2n2", categories=["car"], per_category=7, seed=0, views=1)
     for n in (0, 7):
-        with pytest.raises(UserError, match="--test-per-category"):
+        with pytest.raises(UserError, match="^test_per_category"):
             synthesize(tmp_path / "bad", fmt="r2n2", categories=["car"], per_category=7, test_per_category=n)
 
 

@@ -347,3 +347,38 @@ def test_the_prior_of_a_split_trains_on_that_split_s_shapes_into_its_own_folder(
     assert [p.name for p in rd.prior("50pct").checkpoints.iterdir()] == ["step-00000002.pt"]
     assert not rd.shared_prior.path.exists()
     assert {p.name: p.read_bytes() for p in rd.prior("100pct").checkpoints.iterdir()} == before
+
+
+def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_run):
+    """``pdm train ... --set train.steps=9`` on a finished 6-step run continues from its step-6 checkpoint: the
+    first six records stay as they were, steps 7-9 follow the cosine stretched to 9 (the multiplier of
+    ``warmup_cosine(step, 2, 9)`` on the same base rate), the manifest records the growth; fewer steps or
+    another changed key still need --force, and leave the run as it was."""
+    from pdmcli.cli import run_cli
+    from pdmcli.rundir import RunDir
+
+    rd = RunDir(trained_run)
+    model = rd.model("100pct", False)
+    before = read_jsonl(model.path / "metrics.jsonl")
+    assert [r["step"] for r in before] == list(range(1, 7))
+    args = [a for s in TINY for a in ("--set", s)]
+
+    def train(*extra):
+        return run_cli(["train", "--run", str(trained_run), "--split", "100pct", *args,
+                        *[a for s in extra for a in ("--set", s)], "--quiet"])
+
+    assert train("train.steps=4") == 2 and train("train.steps=9", "train.lr=0.5") == 2
+    assert read_jsonl(model.path / "metrics.jsonl") == before
+    assert train("train.steps=9") == 0
+    after = read_jsonl(model.path / "metrics.jsonl")
+    assert [r["step"] for r in after] == list(range(1, 10)) and after[:6] == before
+    base = before[0]["lr"] / warmup_cosine(0, 2, 6)
+    for r in after[6:]:
+        assert r["lr"] == pytest.approx(base * warmup_cosine(r["step"] - 1, 2, 9), rel=1e-6)
+    assert after[6]["lr"] > before[5]["lr"]                          # the stretched cosine rose again
+    entry = rd.stage_entry("train:100pct:recon")
+    assert entry["status"] == "done" and entry["outputs"]["step"] == 9
+    assert [(g["key"], g["from"], g["to"]) for g in entry["extended"]] == [("train.steps", 6, 9)]
+    assert [p.name for p in list_checkpoints(model.checkpoints)][-1] == "step-00000009.pt"
+    assert train("train.steps=9") == 0                               # now the same config: a skip
+    assert read_jsonl(model.path / "metrics.jsonl") == after

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..errors import ConfigError
+from ..errors import ConfigError, option
 
 DATASETS = ("r2n2", "pix3d", "meshes")
 VIEWS = ("first", "all")
@@ -95,9 +95,9 @@ class DataConfig:
             from ..errors import clip
 
             raise ConfigError(f"data.up_axis: {clip(self.up_axis)!r} is not one of y, z, x with an optional sign "
-                              f"({', '.join(UP_AXES)}), e.g. --set data.up_axis=z for z-up meshes")
+                              f"({', '.join(UP_AXES)}), e.g. {option('set')} data.up_axis=z for z-up meshes")
         if self.up_axis != "+y" and self.dataset != "meshes":
-            raise ConfigError(f"data.up_axis: {self.up_axis} applies to --dataset meshes only ({self.dataset} "
-                              "has its own axes); remove the setting")
+            raise ConfigError(f"data.up_axis: {self.up_axis} applies to {option('dataset')} meshes only "
+                              f"({self.dataset} has its own axes); remove the setting")
         if not all(isinstance(c, str) and c for c in self.categories):
             raise ConfigError(f"data.categories: {self.categories!r} must be a list of non-empty names")

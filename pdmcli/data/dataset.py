@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import DataError
+from ..errors import DataError, option
 from ..rundir import parse_fraction
 from .splits import subset_count
 
@@ -51,7 +51,7 @@ def select_rows(index: dict, split: str, fraction: float, categories: Sequence[s
         unknown = [c for c in categories if c not in index["categories"]]
         if unknown:
             raise DataError(f"categories {unknown} are not in the preprocessed data (it has "
-                            f"{index['categories']}); preprocess them or drop them from --categories")
+                            f"{index['categories']}); preprocess them or drop them from {option('categories')}")
         wanted = set(categories)
         rows = [r for r in rows if r["category"] in wanted]
     if split == "test":

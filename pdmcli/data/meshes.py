@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, option
 from ..geometry.cameras import camera_from_r2n2
 from .config import DataConfig
 from .records import EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats, seed_for
@@ -98,12 +98,12 @@ def _find_meshes(root: Path) -> list[Path]:
 
 def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
     if not root.is_dir():
-        raise DataError(f"dataset root {root}: not a folder; --dataset meshes expects a folder of "
+        raise DataError(f"dataset root {root}: not a folder; {option('dataset')} meshes expects a folder of "
                         f"{'/'.join(s.lstrip('.') for s in MESH_SUFFIXES)} files")
     found = _find_meshes(root)
     if not found:
-        raise DataError(f"no meshes under {root}; --dataset meshes expects ROOT/**/*.obj (or .ply, .glb, .off, "
-                        ".stl) files")
+        raise DataError(f"no meshes under {root}; {option('dataset')} meshes expects ROOT/**/*.obj (or .ply, .glb, "
+                        ".off, .stl) files")
     root_r = root.resolve()
     skipped: list[Skip] = []
     by_cat: dict[str, list[tuple[str, Path]]] = {}

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, option
 from ..geometry.cameras import camera_from_pix3d, pix3d_square_crop
 from ..images import crop_square, load_image, load_mask
 from .config import DataConfig
@@ -83,8 +83,8 @@ def _check_entry(e: Any, root: Path) -> dict[str, Any]:
 def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
     path = root / JSON_NAME
     if not path.is_file():
-        raise DataError(f"{JSON_NAME} not found under {root}; --dataset pix3d expects ROOT/{JSON_NAME} with the "
-                        "img/, mask/ and model/ folders it names")
+        raise DataError(f"{JSON_NAME} not found under {root}; {option('dataset')} pix3d expects ROOT/{JSON_NAME} with "
+                        "the img/, mask/ and model/ folders it names")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -104,7 +104,7 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
         missing = [c for c in cfg.categories if c not in by_cat]
         if missing:
             raise DataError(f"categories {missing} not in {path} (found: {sorted(by_cat)}); pass one of those "
-                            "to --categories")
+                            f"to {option('categories')}")
         categories = list(cfg.categories)
     else:
         categories = sorted(by_cat)

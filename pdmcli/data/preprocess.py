@@ -36,7 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..atomic import write_json, write_text
-from ..errors import DataError
+from ..errors import DataError, option
 from ..rundir import DataDir
 from .config import DataConfig
 from .records import (RECORD_KEYS, EntryRef, Geometry, LoaderIndex, NormStats, ObjectRef, Skip, combine_stats,
@@ -304,9 +304,9 @@ def preprocess(dataset: str, root: str | Path, out_dir: str | Path, *, cfg: Data
                               categories=list((cfg or DataConfig()).categories))
     cfg.validate()
     if not root.exists():
-        raise DataError(f"dataset root {root}: not found; pass --root pointing at the {dataset} folder")
+        raise DataError(f"dataset root {root}: not found; pass {option('root')} pointing at the {dataset} folder")
     if not root.is_dir():
-        raise DataError(f"dataset root {root}: not a folder; pass --root pointing at the {dataset} folder")
+        raise DataError(f"dataset root {root}: not a folder; pass {option('root')} pointing at the {dataset} folder")
     loader = _loader(dataset)
     index: LoaderIndex = loader.build_index(root, cfg)
     if len({e.uid for e in index.entries}) != len(index.entries):
@@ -318,7 +318,8 @@ def preprocess(dataset: str, root: str | Path, out_dir: str | Path, *, cfg: Data
             raise DataError(_fail_message(bad[0]))
     if not index.entries:
         raise DataError(f"{root}: no usable {dataset} entries (skipped {len(skipped)}"
-                        f"{': ' + skipped[0].reason if skipped else ''}); check --root and --categories")
+                        f"{': ' + skipped[0].reason if skipped else ''}); check {option('root')} and "
+                        f"{option('categories')}")
 
     _prepare_dir(data_dir, _fingerprint(cfg, root))
     tick = progress or (lambda phase, done, total: None)

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ..errors import DataError
+from ..errors import DataError, option
 from ..geometry.cameras import camera_from_r2n2
 from ..images import load_image
 from .config import DataConfig
@@ -84,7 +84,7 @@ def _resolve_categories(requested: list[str], present: list[str], root: Path) ->
         if syn not in present:
             found = ", ".join(f"{category_name(s)} ({s})" for s in present) or "none"
             raise DataError(f"category {c!r} not found under {root / RENDERINGS}/ (found: {found}); pass one of "
-                            "those to --categories")
+                            f"those to {option('categories')}")
         out.append(syn)
     return out
 
@@ -112,7 +112,7 @@ def _split_ids(section: dict, synset: str) -> list[str]:
 def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
     renders = root / RENDERINGS
     if not renders.is_dir():
-        raise DataError(f"{RENDERINGS}/ not found under {root}; --dataset r2n2 expects "
+        raise DataError(f"{RENDERINGS}/ not found under {root}; {option('dataset')} r2n2 expects "
                         f"ROOT/{RENDERINGS}/<synset>/<id>/rendering/")
     if cfg.gt_source == "pc15k" and not (root / PC15K).is_dir():
         raise DataError(f"{PC15K}/ not found under {root}; gt_source=pc15k expects ROOT/{PC15K}/<synset>/"

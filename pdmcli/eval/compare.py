@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import write_json
-from ..errors import DataError, UserError
+from ..errors import DataError, UserError, option
 from ..rundir import RunDir
 from .config import metric_settings
 from .evaluate import evaluate_folders, iter_splits, load_json
@@ -48,14 +48,14 @@ def score_folders(pred: Path, gt: Path, json_out: Path | None, cfg: Any, ui: Any
     with ui.progress("eval", total=None) as bar:
         res = evaluate_folders(pred, gt, cfg, progress=lambda row: bar.advance(1))
     for name in res.only_pred:
-        ui.warn(f"{name}: in --pred {pred} but not in --gt {gt}; not scored")
+        ui.warn(f"{name}: in {option('pred')} {pred} but not in {option('gt')} {gt}; not scored")
     for name in res.only_gt:
-        ui.warn(f"{name}: in --gt {gt} but not in --pred {pred}; not scored")
+        ui.warn(f"{name}: in {option('gt')} {gt} but not in {option('pred')} {pred}; not scored")
     rec = metrics_record(res.rows, split="folders", settings=metric_settings(cfg))
     if rec["n_scored"] == 0:
         first = res.rows[0]
-        raise DataError(f"nothing could be scored: all {len(res.rows)} clouds matched between --pred {pred} and "
-                        f"--gt {gt} failed (first: {first.uid}: {first.status}); fix the clouds")
+        raise DataError(f"nothing could be scored: all {len(res.rows)} clouds matched between {option('pred')} {pred} "
+                        f"and {option('gt')} {gt} failed (first: {first.uid}: {first.status}); fix the clouds")
     for f in rec["failed"]:
         ui.warn(f"{f['uid']}: {f['status']}")
     ui.print(category_table_rich(rec, title=f"{pred} vs {gt}: CD↓ (x1000) / F1↑"))

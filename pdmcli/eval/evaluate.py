@@ -23,7 +23,7 @@ import numpy as np
 from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
 from ..rundir import parse_fraction
-from ..errors import DataError, UserError
+from ..errors import DataError, UserError, option
 from ..sampleindex import SampleIndex, read_sample_index
 from .config import EvalConfig
 from .baseline import chance_score, points_like
@@ -357,8 +357,8 @@ def evaluate_folders(pred_dir: Path, gt_dir: Path, cfg: EvalConfig, *,
     gts = _cloud_files(Path(gt_dir), "gt")
     common = sorted(set(preds) & set(gts))
     if not common:
-        raise UserError(f"--pred {pred_dir} and --gt {gt_dir} share no file names; name each prediction like "
-                        "its ground truth (e.g. chair_001.ply and chair_001.npy)")
+        raise UserError(f"{option('pred')} {pred_dir} and {option('gt')} {gt_dir} share no file names; name each "
+                        "prediction like its ground truth (e.g. chair_001.ply and chair_001.npy)")
     kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
               min_points=cfg.min_points)
     rows = []

@@ -34,7 +34,7 @@ import numpy as np
 from ..atomic import write_json, write_text
 from ..configtools import stable_hash
 from ..data.records import seed_for
-from ..errors import DataError
+from ..errors import DataError, option
 from ..sampleindex import count_samples, read_sample_index
 from .config import EvalConfig, metric_settings
 from .evaluate import (ScoreCache, load_gt, load_json, metric_key, objects_by_uid,
@@ -161,7 +161,7 @@ def write_mesh_scores(ctx: Any) -> dict[str, Any]:
     if not any(r.ok for r in res.rows):
         first = res.rows[0]
         raise DataError(f"no cloud of sample set {name} of {rd.path}/{split} could be meshed by {method} and "
-                        f"scored (first: {first.uid}: {first.status}); try another --mesh-method")
+                        f"scored (first: {first.uid}: {first.status}); try another {option('mesh_method')}")
     if res.n_cached:
         ctx.ui.info(f"eval {split} {mesh_name}: {res.n_cached} of {len(res.rows)} objects taken from the score "
                     "cache")

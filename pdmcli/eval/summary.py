@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import write_bytes, write_json, write_text
+from ..errors import option
 from .evaluate import load_json
 from .tables import (INSTANCE_NOTE, instance_table, instance_table_md, instance_table_rich, paper_table,
                      paper_table_md, paper_table_rich, set_condition, set_label, set_rows, sets_table_md)
@@ -95,7 +96,7 @@ def write_if_changed(path: Path, data: bytes) -> None:
 def write_run_summary(rd, splits: list[str], name: str, ui) -> None:
     """``RUN/eval/summary.{md,json}``: every split side by side, one row per sample set (named ``NAME [SET]``
     when a split has several); ``metrics`` holds each split's main set, ``sets`` every set."""
-    by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun pdm eval --run {rd.path}")
+    by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun `pdm eval --run {rd.path}`")
                 for s in splits}
     sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
     first: dict[str, dict] = {}     # each set name's first record (its condition names its row)

@@ -48,7 +48,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import DataError, UserError
+from ..errors import DataError, UserError, option
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "WATERTIGHT", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
            "poisson_depth", "write_mesh", "sample_mesh_surface"]
@@ -291,8 +291,8 @@ def mesh_from_cloud(points: Any, method: str = DEFAULT_METHOD, *, depth: int | N
     if collinear:
         raise DataError(f"cloud: all {len(pts)} points lie on a line, which bounds no surface; pass a 3-D cloud")
     if planar and method != "ball-pivoting":
-        raise DataError(f"cloud: all {len(pts)} points lie in a plane, which bounds no volume for --method "
-                        f"{method}; use --method ball-pivoting for a flat patch")
+        raise DataError(f"cloud: all {len(pts)} points lie in a plane, which bounds no volume for {option('method')} "
+                        f"{method}; use {option('method')} ball-pivoting for a flat patch")
     o3d = _o3d()
     h = mean_spacing(pts)
     params: dict[str, Any] = {}
@@ -325,17 +325,19 @@ def mesh_from_cloud(points: Any, method: str = DEFAULT_METHOD, *, depth: int | N
                 if trimmed:
                     mesh.remove_vertices_by_mask(drop)
     except RuntimeError as err:  # open3d reports qhull and octree failures as RuntimeError
-        raise DataError(f"cloud: --method {method} failed ({' '.join(str(err).split())[:160]}); try another "
-                        "--method") from None
+        raise DataError(f"cloud: {option('method')} {method} failed ({' '.join(str(err).split())[:160]}); try another "
+                        f"{option('method')}") from None
     mesh = _clean(o3d, mesh)
     vertices = np.asarray(mesh.vertices, dtype=np.float64).copy()
     faces = np.asarray(mesh.triangles, dtype=np.int64).copy()
     if len(faces) == 0:
-        hint = {"poisson": "a smaller --trim or another --method", "ball-pivoting": "a larger --radius",
-                "alpha": "a larger --alpha"}[method]
-        raise DataError(f"cloud: --method {method} produced no triangles from {len(pts)} points; try {hint}")
+        hint = {"poisson": f"a smaller {option('trim')} or another "
+                           f"{option('method')}", "ball-pivoting": f"a larger {option('radius')}",
+                "alpha": f"a larger {option('alpha')}"}[method]
+        raise DataError(f"cloud: {option('method')} {method} produced no triangles from {len(pts)} points; try {hint}")
     if not np.isfinite(vertices).all():
-        raise DataError(f"cloud: --method {method} produced non-finite vertices; try another --method")
+        raise DataError(f"cloud: {option('method')} {method} produced non-finite vertices; try another "
+                        f"{option('method')}")
     # Back from the unit frame: vertices, the spacing and the absolute parameters in the cloud's own units.
     vertices = vertices * size + offset
     h *= size

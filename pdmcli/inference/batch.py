@@ -37,6 +37,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
+from ..errors import Worded, option
+
 #: File name endings (lower case) read as images.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Endings of a per-image mask beside ``<stem>.<ext>``, in the order they are looked for.
@@ -65,7 +67,8 @@ class ImageJob(NamedTuple):
 
 
 class JobResult(NamedTuple):
-    """The outcome of one job. ok: reconstructed and written. reason: the one-line error when not ok.
+    """The outcome of one job. ok: reconstructed and written. reason: the one-line error when not ok (a
+    :class:`~pdmcli.errors.Worded`: the CLI words it as its options).
     points: the cloud's point count (0 on failure). seconds: framing + its share of the batch's sampling +
     writing. outputs: what ``write`` returned (e.g. ``{"ply": Path, "preview": Path}``)."""
 
@@ -177,12 +180,12 @@ def assign_categories(jobs: Sequence[ImageJob], known: Sequence[str], default: s
         elif job.image.parent.name in known:
             out.append(job._replace(category=job.image.parent.name, category_from=f"folder {job.image.parent.name}/"))
         elif default is not None:
-            out.append(job._replace(category=default, category_from="--category"))
+            out.append(job._replace(category=default, category_from=Worded(option("category"))))
         else:
             out.append(job._replace(category=None, category_from=None))
     if all(j.category_from is None for j in out):
         raise UserError(f"this model was trained with a category per object and none of the {len(out)} images "
-                        f"has one: pass --category NAME for all (one of {', '.join(known)}), or per image "
+                        f"has one: pass {option('category')} NAME for all (one of {', '.join(known)}), or per image "
                         f'{{"category": "{known[0]}"}} in <stem>.json beside it or a sub-folder named by its '
                         f"category (photos/{known[0]}/a.jpg)")
     return out
@@ -197,7 +200,7 @@ def category_problem(job: ImageJob, known: Sequence[str]) -> str | None:
     if job.category_from is None:
         return (f"no category (the model needs one): put {{\"category\": \"{known[0]}\"}} in "
                 f"{job.image.with_suffix('.json').name} beside it, move it into a sub-folder named by its "
-                "category, or pass --category")
+                f"category, or pass {option('category')}")
     if not isinstance(job.category, str) or job.category not in known:
         return (f"category {shown(job.category)} from {job.category_from} is not one the model was trained on; "
                 f"use one of {', '.join(known)}")
@@ -257,7 +260,7 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
                 framed.append(frame_job(job, warn, segment=segment, fill=rec.fill))
                 where.append(k)
             except UserError as err:
-                results[k] = JobResult(job, False, str(err), 0, time.perf_counter() - t0, {})
+                results[k] = JobResult(job, False, Worded(err), 0, time.perf_counter() - t0, {})
             spent[k] = time.perf_counter() - t0
             if on_framed is not None:
                 on_framed(lo + k + 1)
@@ -274,7 +277,7 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
             try:
                 outputs = write(res, job)
             except UserError as err:
-                results[k] = JobResult(job, False, str(err), 0, spent[k] + res.seconds + time.perf_counter() - t0, {})
+                results[k] = JobResult(job, False, Worded(err), 0, spent[k] + res.seconds + time.perf_counter() - t0, {})
             else:
                 results[k] = JobResult(job, True, None, int(res.points.shape[0]),
                                        spent[k] + res.seconds + time.perf_counter() - t0, outputs)

@@ -14,7 +14,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ..atomic import check_not_input, check_writable
-from ..errors import UserError
+from ..errors import UserError, cli_wording, marked, option
 from .batch import find_images, plan_jobs, reconstruct_jobs
 from .outputs import CLOUD_SUFFIX, output_paths, write_outputs
 
@@ -25,14 +25,14 @@ def plan_batch(images: list[Any], out: Path | None, *, segment: bool, mesh_suffi
     file), ``out`` must be writable. UserError (one line) before any work."""
     found = find_images(images)
     if out is not None and (out.is_file() or out.suffix.lower() == CLOUD_SUFFIX):
-        raise UserError(f"--out {out}: with a folder or a glob of images --out is an output folder; pass a "
-                        "folder path")
+        raise UserError(f"{option('out')} {out}: with a folder or a glob of images {option('out')} is an output "
+                        "folder; pass a folder path")
     jobs = plan_jobs(found, out)
     inputs = [(p, "image") for j in jobs for p in (j.image, j.mask, j.camera) if p is not None]
     check_not_input([p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
                                                            mesh_suffix=mesh_suffix)], inputs)
     if out is not None:
-        check_writable(out / "probe.ply", "--out")
+        check_writable(out / "probe.ply", option("out"))
     return jobs
 
 
@@ -49,7 +49,7 @@ def run_batch(rec: Any, jobs: list[Any], *, mesh_method: str | None, mesh_suffix
                                 name=job.name, inputs=[job.mask] if job.mask is not None else [])
         replaced.extend(written["replaced"])
         if written["mesh_error"]:
-            raise UserError(f"cloud written to {job.out}, but no mesh: {written['mesh_error']}")
+            raise UserError(f"cloud written to {job.out}, but no mesh: {marked(written['mesh_error'])}")
         return written
 
     results = []
@@ -70,7 +70,7 @@ def run_batch(rec: Any, jobs: list[Any], *, mesh_method: str | None, mesh_suffix
 
 def failure_line(ui: Any, result: Any) -> None:
     """One stderr line: ``failed NAME: REASON`` (never wrapped, so one failure is one line)."""
-    ui.err_console.print(Text.assemble(("failed ", "red"), f"{result.job.name}: {result.reason}"), soft_wrap=True)
+    ui.err_console.print(Text.assemble(("failed ", "red"), f"{result.job.name}: {cli_wording(result.reason)}"), soft_wrap=True)
 
 
 def summary_table(results: list[Any], *, with_category: bool = False) -> Any:

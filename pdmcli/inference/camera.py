@@ -17,6 +17,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from ..errors import option
+
 #: Side in pixels of the crop the model sees (and the image size of its camera).
 IMAGE_SIZE = 224
 
@@ -33,10 +35,10 @@ def read_camera_file(path: str | Path) -> Any:
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise DataError(f"--camera {path}: not found; pass a JSON file with R, T, K or azimuth/elevation/"
+        raise DataError(f"{option('camera')} {path}: not found; pass a JSON file with R, T, K or azimuth/elevation/"
                         "distance_ratio") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DataError(f"--camera {path}: not valid JSON ({type(err).__name__}); fix the file") from None
+        raise DataError(f"{option('camera')} {path}: not valid JSON ({type(err).__name__}); fix the file") from None
 
 
 def _check_row(azimuth: float, elevation: float, ratio: float, label: str) -> None:
@@ -128,7 +130,7 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
         return camera_from_r2n2(v["azimuth"], v["elevation"], v["distance_ratio"], image_size=IMAGE_SIZE)
     if isinstance(camera, Camera):
         return camera.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
-    label = label or (f"--camera {camera}" if isinstance(camera, (str, Path)) else "camera")
+    label = label or (f"{option('camera')} {camera}" if isinstance(camera, (str, Path)) else "camera")
     data = read_camera_file(camera) if isinstance(camera, (str, Path)) else camera
     try:
         if isinstance(data, dict) and {"R", "T", "K"} <= set(data):

@@ -30,6 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
+from ..errors import Worded, option
 from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row, read_camera_file, render_row
 
 #: Share of the crop's side the object's bounding box spans (see step 3).
@@ -70,11 +71,12 @@ def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
     except ValueError:
         vals = []
     if len(vals) != 4:
-        raise UserError(f"--bbox {text!r}: expected four numbers x0,y0,x1,y1 in pixels, e.g. --bbox 10,20,200,220")
+        raise UserError(f"{option('bbox')} {text!r}: expected four numbers x0,y0,x1,y1 in pixels, e.g. "
+                        f"{option('bbox')} 10,20,200,220")
     x0, y0 = max(0, int(round(vals[0]))), max(0, int(round(vals[1])))
     x1, y1 = min(width, int(round(vals[2]))), min(height, int(round(vals[3])))
     if x1 <= x0 or y1 <= y0:
-        raise UserError(f"--bbox {text!r}: empty inside the {width}x{height} image; give x0 < x1 and y0 < y1 "
+        raise UserError(f"{option('bbox')} {text!r}: empty inside the {width}x{height} image; give x0 < x1 and y0 < y1 "
                         "within the image")
     return x0, y0, x1, y1
 
@@ -118,7 +120,8 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
     if has_alpha:
         m = (alpha > 0).astype(np.uint8)
         if not m.any():
-            raise DataError("the image's alpha channel is empty (fully transparent); pass --mask or --bbox")
+            raise DataError(f"the image's alpha channel is empty (fully transparent); pass {option('mask')} or "
+                            f"{option('bbox')}")
         return m, None
     if segment:
         from pdmcli.segmentation import segment_object
@@ -130,12 +133,12 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
         try:
             seg = segment_object(np.ascontiguousarray(rgba[..., :3]), bbox=box)
         except UserError as err:
-            old = "the --bbox rectangle" if box is not None else "the whole image"
-            raise UserError(f"{err} (or --no-segment to frame {old})") from None
+            old = f"the {option('bbox')} rectangle" if box is not None else "the whole image"
+            raise UserError(f"{err.message} (or {option('no_segment')} to frame {old})") from None
         return seg.mask.astype(np.uint8), seg
     if warn is not None:
-        warn("no mask (no --mask, no --bbox, no transparency, --no-segment): using the whole image as the "
-             "object's box")
+        warn(Worded(f"no mask (no {option('mask')}, no {option('bbox')}, no transparency, {option('no_segment')}): "
+                    "using the whole image as the object's box"))
     return np.ones((H, W), dtype=np.uint8), None
 
 
@@ -206,14 +209,14 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     m, seg = object_mask(rgba, mask, bbox, warn, segment=segment)
     note = None
     if camera is None and isinstance(image, (str, Path)) and (camera := render_row(image)) is not None:
-        note = (f"camera: the render's own R2N2 row ({Path(image).parent / 'rendering_metadata.txt'} row "
+        note = Worded(f"camera: the render's own R2N2 row ({Path(image).parent / 'rendering_metadata.txt'} row "
                 f"{int(Path(image).stem)}: azimuth {camera['azimuth']:g}, elevation {camera['elevation']:g}, "
-                f"distance ratio {camera['distance_ratio']:g}); --camera to give another")
+                f"distance ratio {camera['distance_ratio']:g}); {option('camera')} to give another")
     # A render with its R2N2 row is shown whole, as in training: the model learned the R2N2 intrinsics, and a
     # reframed crop (step 4) changes them (the first demo airplane: CD 116 whole, 495 reframed).
     label = None
     if isinstance(camera, (str, Path)):        # read once: its kind decides the crop, its values the camera
-        label, camera = f"--camera {camera}", read_camera_file(camera)
+        label, camera = f"{option('camera')} {camera}", read_camera_file(camera)
     crop = whole_square(rgba.shape[:2]) if is_r2n2_row(camera) else square_crop(m)
     cam = crop_camera(camera, crop, rgba.shape[:2], label=label)
     # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no

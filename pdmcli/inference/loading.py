@@ -9,7 +9,7 @@ from typing import Any, Callable, NamedTuple
 import torch
 
 from ..checkpoint import load_checkpoint, load_latest
-from ..errors import CheckpointError
+from ..errors import CheckpointError, option
 
 
 class TrainedModel(NamedTuple):
@@ -88,7 +88,8 @@ def _latest(src: Path, warn: Callable[[str], None] | None) -> tuple[dict, Path]:
     found = load_latest(_checkpoint_dir(src), warn=problems.append, map_location="cpu")
     if found is None:
         if not list_checkpoints(_checkpoint_dir(src)):
-            raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass --checkpoint FILE")
+            raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass {option('checkpoint')} "
+                                  "FILE")
         first = problems[0].rsplit("; no older checkpoint left", 1)[0].rsplit("; falling back to ", 1)[0]
         others = f" (and {len(problems) - 1} older checkpoint{'s' if len(problems) > 2 else ''} failed too)" \
             if len(problems) > 1 else ""
@@ -199,8 +200,8 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
         raise CheckpointError(f"no trained model in {src}; {missing_fix}")
     recon = load_trained(src, device, warn=warn)
     if recon.arch.conditioning != "image":
-        raise CheckpointError(f"{recon.path} is the unconditional prior (pdm train --prior), not a reconstruction "
-                              "model; pass a checkpoint of pdm train without --prior")
+        raise CheckpointError(f"{recon.path} is the unconditional prior (`pdm train --prior`), not a reconstruction "
+                              "model; pass a checkpoint of `pdm train` without `--prior`")
     prior = None
     if prior_source is not None and list_checkpoints(_checkpoint_dir(Path(prior_source))):
         prior = load_trained(prior_source, device, warn=warn)
@@ -220,7 +221,7 @@ def split_prior(run: Any, split: str) -> Path:
     if not list_checkpoints(_checkpoint_dir(own)) and list_checkpoints(_checkpoint_dir(run.shared_prior.path)):
         raise CheckpointError(f"{run.shared_prior.path} is one prior shared by every split (an older pdm); the "
                               f"split's own prior is used now: run `pdm train --run {run.path} --prior --split "
-                              f"{split}` (or sample without fusion, --no-dws)")
+                              f"{split}` (or sample without fusion, {option('no_dws')})")
     return own
 
 
@@ -229,8 +230,8 @@ def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
     ``recon`` by DWS: an unconditional model with the same point count N (the two trajectories are (B, N, 3)
     tensors averaged point by point), the same prediction target (eps / x0 / v outputs are not comparable),
     and, when both embed categories, the same category list (a category id means the same object class)."""
-    fix = (f"retrain the prior (pdm train --prior --split {recon.split or 'SPLIT'}) on the same data and model "
-           "settings, or pass --no-dws")
+    fix = (f"retrain the prior (`pdm train --prior --split {recon.split or 'SPLIT'}`) on the same data and model "
+           f"settings, or pass {option('no_dws')}")
     if prior.arch.conditioning != "none":
         raise CheckpointError(f"{prior.path} is an image-conditioned model, not the unconditional prior; {fix}")
     if prior.arch.num_points != recon.arch.num_points:

@@ -11,7 +11,7 @@ from typing import Any
 
 from ..atomic import same_file, write_bytes
 from ..console import UI
-from ..errors import DataError, UserError, clip, shown
+from ..errors import DataError, UserError, Worded, clip, option, shown
 from ..geometry.pointcloud import write_ply
 from .batch import AUTOMASK_SUFFIX
 
@@ -26,11 +26,12 @@ def cloud_path(ply: Path, given: bool) -> Path:
         return ply
     if not given:
         return ply.with_suffix(CLOUD_SUFFIX)
-    hint = (f"; for an {ply.suffix.lstrip('.').upper()} mesh add --mesh --mesh-format {ply.suffix.lower().lstrip('.')}"
+    hint = (f"; for an {ply.suffix.lstrip('.').upper()} mesh add {option('mesh')} {option('mesh_format')} "
+            f"{ply.suffix.lower().lstrip('.')}"
             if ply.suffix.lower() in (".obj", ".glb") else "")
     given_suffix = ply.suffix or "no extension"
-    raise UserError(f"--out {ply}: a point cloud is written as .ply, not {given_suffix}; pass --out "
-                    f"{ply.with_suffix(CLOUD_SUFFIX)}{hint}")
+    raise UserError(f"{option('out')} {ply}: a point cloud is written as .ply, not {given_suffix}; pass "
+                    f"{option('out')} {ply.with_suffix(CLOUD_SUFFIX)}{hint}")
 
 
 def mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str | None, str | None]:
@@ -40,18 +41,20 @@ def mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str |
     from ..geometry.meshing import DEFAULT_METHOD, MESH_SUFFIXES, METHODS, check_mesher
 
     if not mesh:
-        for option, value in (("--mesh-method", method), ("--mesh-format", fmt)):
+        for flag, value in ((option("mesh_method"), method), (option("mesh_format"), fmt)):
             if value is not None:
-                raise UserError(f"{option} {clip(value)} needs --mesh; e.g. --mesh {option} {clip(value)}")
+                raise UserError(f"{flag} {clip(value)} needs {option('mesh')}; e.g. {option('mesh')} {flag} "
+                                f"{clip(value)}")
         return None, None
     method = method if method is not None else DEFAULT_METHOD
     if method not in METHODS:
-        raise UserError(f"--mesh-method {shown(method)} is not one of {', '.join(METHODS)}; e.g. --mesh-method "
-                        f"{DEFAULT_METHOD}")
+        raise UserError(f"{option('mesh_method')} {shown(method)} is not one of {', '.join(METHODS)}; e.g. "
+                        f"{option('mesh_method')} {DEFAULT_METHOD}")
     fmt = (fmt if fmt is not None else "ply").lower().lstrip(".")
     formats = [s.lstrip(".") for s in MESH_SUFFIXES]
     if fmt not in formats:
-        raise UserError(f"--mesh-format {shown(fmt)} is not one of {', '.join(formats)}; e.g. --mesh-format glb")
+        raise UserError(f"{option('mesh_format')} {shown(fmt)} is not one of {', '.join(formats)}; e.g. "
+                        f"{option('mesh_format')} glb")
     check_mesher()                   # open3d missing or broken: refused before any work
     return method, "." + fmt
 
@@ -71,11 +74,11 @@ def output_paths(ply: Path, *, automask: bool = False, mesh_suffix: str | None =
     """Every file :func:`write_outputs` may write for the cloud ``ply``, with the option that named it
     (checked writable before any work): the cloud, its preview, with ``automask`` the automatic mask
     ``<stem>.automask.png``, with ``mesh_suffix`` (``".ply"``, ...) the mesh ``<stem>.mesh<suffix>``."""
-    paths = [(ply, "--out"), (ply.with_suffix(".preview.png"), "--out (its preview)")]
+    paths = [(ply, option("out")), (ply.with_suffix(".preview.png"), f"{option('out')} (its preview)")]
     if automask:
-        paths.append((automask_path(ply), "--out (its automatic mask)"))
+        paths.append((automask_path(ply), f"{option('out')} (its automatic mask)"))
     if mesh_suffix is not None:
-        paths.append((mesh_path(ply, mesh_suffix), "--out (its mesh)"))
+        paths.append((mesh_path(ply, mesh_suffix), f"{option('out')} (its mesh)"))
     return paths
 
 def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_suffix: str | None = ".ply",
@@ -109,24 +112,24 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
         written["automask"] = automask
         write_bytes(automask, mask_png_bytes(seg.mask))
         how = (f"rename it to {Path(name).stem}_mask.png beside the photo" if name
-               else "edit it and pass --mask")
+               else f"edit it and pass {option('mask')}")
         ui.line(f"{prefix}{seg.describe()}; mask saved to {automask} ({how} to override)")
         doubt = seg.doubt()
         if doubt:
-            fix = (f"reconstruct it alone with --bbox X0,Y0,X1,Y1 around the object or --mask FILE, or put "
-                   f"{Path(name).stem}_mask.png beside it" if name
-                   else "pass --bbox X0,Y0,X1,Y1 around the object or --mask FILE")
+            fix = (f"reconstruct it alone with {option('bbox')} X0,Y0,X1,Y1 around the object or {option('mask')} "
+                   f"FILE, or put {Path(name).stem}_mask.png beside it" if name
+                   else f"pass {option('bbox')} X0,Y0,X1,Y1 around the object or {option('mask')} FILE")
             ui.warn_line(f"{prefix}the automatic mask looks wrong ({doubt}): check {automask}; {fix}")
     elif automask.is_file() and not any(same_file(automask, p) for p in inputs):
         ui.line(f"{prefix}{automask} is from an earlier run and was not used (this photo's mask came from "
-                "its --mask, mask file or alpha); delete it if it is stale")
+                f"its {option('mask')}, mask file or alpha); delete it if it is stale")
     if mesh_method is not None:
         from ..geometry.meshing import mesh_from_cloud, write_mesh
 
         try:
             result = mesh_from_cloud(res.points.numpy(), mesh_method)
         except DataError as err:
-            written["mesh_error"] = str(err)
+            written["mesh_error"] = Worded(err)
         else:
             written["mesh"] = mesh_path(ply, mesh_suffix)
             if written["mesh"].is_file():

@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
+from ..errors import Worded, option
+
 
 class Reconstruction(NamedTuple):
     """points: (N, 3) float32 CPU tensor in the model's normalised units (those of the training clouds).
@@ -74,11 +76,11 @@ def category_index(name: str | None, recon: Any, prior: Any = None) -> int | Non
         return None
     if name is None:
         raise UserError(f"this model ({uses[0].path}) was trained with a category per object: pass the photo's "
-                        f"category with --category NAME (one of {', '.join(known) or 'none recorded'}), e.g. "
-                        f"--category {example}")
+                        f"category with {option('category')} NAME (one of {', '.join(known) or 'none recorded'}), e.g. "
+                        f"{option('category')} {example}")
     if name not in known:
-        raise UserError(f"--category {shown(name)} is not one the model was trained on; choose one of "
-                        f"{', '.join(known)}, e.g. --category {example}")
+        raise UserError(f"{option('category')} {shown(name)} is not one the model was trained on; choose one of "
+                        f"{', '.join(known)}, e.g. {option('category')} {example}")
     return known.index(name)
 
 
@@ -100,7 +102,7 @@ def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, li
         split = trained[-1] if trained else "10pct"
         if len(trained) > 1:
             notes.append(f"using split {split}, the largest trained fraction of {run} (also trained: "
-                         f"{', '.join(trained[:-1])}; --split to choose)")
+                         f"{', '.join(trained[:-1])}; {option('split')} to choose)")
         elif trained:
             notes.append(f"using split {split}, the one trained in {run}")
     return run, split, notes
@@ -144,7 +146,7 @@ class Reconstructor:
         models = load_for_sampling(rd.recon(split).path, split_prior(rd, split) if fuse else None, device=device,
                                    warn=warn,
                                    missing_fix=f"run `pdm train --run {run} --split {split}` first or pass "
-                                               "--checkpoint")
+                                               f"{option('checkpoint')}")
         return cls(models, cfg.sample, device, notes + ([note] if note else []))
 
     @classmethod
@@ -192,12 +194,13 @@ class Reconstructor:
             self.check_category(category)
         elif category is not None and self.categories:    # only the prior embeds categories
             self.check_category(category)
-            return (f"--category {category} goes to the prior only (DWS); the reconstruction model has no category "
-                    "embedding: the image decides")
+            return Worded(f"{option('category')} {category} goes to the prior only (DWS); the reconstruction model "
+                          "has no category embedding: the image decides")
         elif category is not None:
-            return f"--category {category} is not used: this model has no category embedding (the image decides)"
+            return Worded(f"{option('category')} {category} is not used: this model has no category embedding (the "
+                          "image decides)")
         elif self.categories and self.prior is not None:
-            return "no --category: the prior (which needs one) is not fused; the image alone decides"
+            return Worded(f"no {option('category')}: the prior (which needs one) is not fused; the image alone decides")
         return None
 
     @property
@@ -319,9 +322,9 @@ def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[
                 from pdmcli.diffusion.config import SampleConfig
 
                 n = SampleConfig(sampler=sampler).resolved_steps(cfg.diffusion.num_train_steps)
-            note = (f"--sampler {sampler} without --steps: {n} steps, {sampler.upper()}'s default (the config's "
-                    f"{cfg.sample.resolved_steps(cfg.diffusion.num_train_steps)} were for "
-                    f"{cfg.sample.sampler}; --steps N to choose)")
+            note = Worded(f"{option('sampler')} {sampler} without {option('steps')}: {n} steps, {sampler.upper()}'s "
+                          f"default (the config's {cfg.sample.resolved_steps(cfg.diffusion.num_train_steps)} were for "
+                          f"{cfg.sample.sampler}; {option('steps')} N to choose)")
     if steps is not None:
         out.append(f"sample.steps={steps}")
     return out, note

@@ -17,7 +17,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 
 from ..data.dataset import batch_to, collate, swap_photos, with_photo_of
 from ..diffusion.seeding import derive_seed, generator_for
-from ..errors import UserError
+from ..errors import UserError, Worded
 from ..eval.efficiency import device_name, track_peak_memory
 from ..geometry.pointcloud import write_ply
 from ..sampleindex import SampleRow, read_sample_index, write_sample_index
@@ -43,7 +43,7 @@ def finished_rows(index_path: Path, settings: Mapping[str, Any],
         old = read_sample_index(index_path, fix="sampling every object again")
     except UserError as err:
         if warn is not None:
-            warn(str(err))
+            warn(Worded(err))
         return {}
     if old.get("settings") != settings:
         return {}

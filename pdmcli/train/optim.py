@@ -88,8 +88,10 @@ class WarmupCosine(torch.optim.lr_scheduler.LambdaLR):
     def load_state_dict(self, state: dict) -> None:
         self.last_epoch = int(state["last_epoch"])
         self.base_lrs = list(state["base_lrs"])
-        self._last_lr = list(state["_last_lr"])
         self._step_count = int(state.get("_step_count", self.last_epoch + 1))
+        # The rate from this schedule's own curve, not the stored one: equal for a plain resume, and the
+        # stretched curve's for a run continued to more steps (train.steps grown).
+        self._last_lr = [base * self._factor(self.last_epoch) for base in self.base_lrs]
         for group, lr in zip(self.optimizer.param_groups, self._last_lr):
             group["lr"] = lr
 

@@ -21,7 +21,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 
 from ... import atomic
-from ...errors import DataError, UserError
+from ...errors import DataError, UserError, option
 
 FORMATS = ("r2n2", "pix3d")
 MANIFEST = "synth.json"
@@ -111,20 +111,20 @@ def _check_args(fmt: str, categories: Sequence[str], per_category: int, seed: in
     from .shapes import CATEGORY_SYNSETS
 
     if fmt not in FORMATS:
-        raise UserError(f"--format {fmt!r}: unknown dataset format; use one of {', '.join(FORMATS)}")
+        raise UserError(f"{option('format')} {fmt!r}: unknown dataset format; use one of {', '.join(FORMATS)}")
     cats = tuple(dict.fromkeys(c.strip() for c in categories if c.strip()))
     unknown = [c for c in cats if c not in CATEGORY_SYNSETS]
     if not cats or unknown:
-        raise UserError(f"--categories {','.join(categories)!s}: unknown or empty; choose from "
+        raise UserError(f"{option('categories')} {','.join(categories)!s}: unknown or empty; choose from "
                         f"{','.join(CATEGORY_SYNSETS)}")
     if per_category < 1:
-        raise UserError(f"--per-category {per_category}: must be at least 1")
+        raise UserError(f"{option('per_category')} {per_category}: must be at least 1")
     if seed < 0:
-        raise UserError(f"--seed {seed}: must be a non-negative integer")
+        raise UserError(f"{option('seed')} {seed}: must be a non-negative integer")
     if not 1 <= views <= 24:
-        raise UserError(f"--views {views}: R2N2 has 1 to 24 views per object; pick a value in that range")
+        raise UserError(f"{option('views')} {views}: R2N2 has 1 to 24 views per object; pick a value in that range")
     if workers < 1:
-        raise UserError(f"--workers {workers}: must be at least 1")
+        raise UserError(f"{option('workers')} {workers}: must be at least 1")
     return cats
 
 
@@ -186,10 +186,11 @@ def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequen
     cats = _check_args(fmt, categories, per_category, seed, views, workers)
     if test_per_category is not None:
         if fmt != "r2n2":
-            raise UserError("--test-per-category sets the R2N2 split; Pix3D's split is the 80/20 rule in json order")
+            raise UserError(f"{option('test_per_category')} sets the R2N2 split; Pix3D's split is the 80/20 rule in "
+                            "json order")
         if not 1 <= test_per_category < per_category:
-            raise UserError(f"--test-per-category {test_per_category}: must be at least 1 and below "
-                            f"--per-category {per_category}")
+            raise UserError(f"{option('test_per_category')} {test_per_category}: must be at least 1 and below "
+                            f"{option('per_category')} {per_category}")
     out = Path(out_dir)
     params = {"format": fmt, "categories": list(cats), "per_category": per_category, "seed": seed,
               "views": views if fmt == "r2n2" else None}

@@ -1,8 +1,8 @@
 """Train the weights that ``pdm demo`` ships, with the project's own commands, and write their model card.
 
-    python bench/demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
-    python bench/demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, the rest in another
-    python bench/demo_weights.py --out runs/demo-weights --models prior-10pct   # only these; the others shipped
+    python bench/make_demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
+    python bench/make_demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, the rest in another
+    python bench/make_demo_weights.py --out runs/demo-weights --models prior-10pct   # only these; the others shipped
 
 Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
 
@@ -180,11 +180,13 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
         pdm(["sample", "--run", r, "--config", "demo", "--split", "100pct", "--no-dws"])
         pdm(["eval", "--run", r, "--split", "100pct"])
         m = read_json(RunDir(r).eval_dir("100pct") / "metrics.json")  # the split's (only) sample set
+        inst = (m.get("instance") or {}).get("class_mean") or {}
         rows.append({"step": step, "cpu_minutes": round(seconds[step] / 60, 1),
                      "cd": m["class_mean"]["cd"], "f1": m["class_mean"]["f1"],
+                     "identification": inst.get("identification"), "own_other": inst.get("ratio"),
                      "mean_shape": m["baseline"]["class_mean"], "chance": m["chance"]["class_mean"]})
         print(f"curve: step {step} ({seconds[step] / 60:.1f} CPU-min) CD {m['class_mean']['cd']:.2f} "
-              f"F1 {m['class_mean']['f1']:.3f}")
+              f"F1 {m['class_mean']['f1']:.3f} identified {100 * (inst.get('identification') or 0):.0f} %")
     from pdmcli.config import resolve_config
 
     retrieval, _ = retrieval_baseline(run / "data", "100pct", resolve_config(["demo"]).eval,
@@ -228,11 +230,16 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
                              "the --steps-* it was trained with")
         seconds = cpu_seconds_by_step(read_jsonl(folder.metrics))
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
-        origin = {"command": command, "trained_by": "bench/demo_weights.py",
+        origin = {"command": command, "trained_by": "bench/make_demo_weights.py",
                   "code_version": git_version()}
         demo_weights.export(last, ASSETS / f"{name}.pt", origin)
         models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
                         "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
+        grown = read_json(run / "manifest.json")["stages"][RunDir(run).train_key(*demo_weights.model_split(name))]
+        if grown.get("extended"):
+            # what ran: a finished shorter training continued with a larger train.steps (the cosine stretched)
+            models[name]["note"] = "continued from " + ", then ".join(
+                f"{g['key']}={g['from']}" for g in grown["extended"]) + f" to {steps[name]}"
         if kept:
             models[name]["code_version"] = origin["code_version"]
     models = {n: models[n] for n in demo_weights.MODELS if n in models}
@@ -277,7 +284,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
 
 def model_card_md(card: dict, summary_md: str) -> str:
     lines = ["# The demo weights", "",
-             "Trained by `python bench/demo_weights.py --jobs 2` with the project's own commands on exactly the data "
+             "Trained by `python bench/make_demo_weights.py --jobs 2` with the project's own commands on exactly the data "
              "`pdm demo` makes; `pdm demo` uses them unless `--train` is given.", "",
              f"- code version: `{card['code_version']}`; config: `{card['config']}` (the demo preset)",
              f"- data: `pdm synth --format r2n2 --categories {','.join(card['data']['categories'])} --per-category "
@@ -288,7 +295,7 @@ def model_card_md(card: dict, summary_md: str) -> str:
              "then `pdm preprocess --config demo`",
              f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
     for name, m in card["models"].items():
-        later = (f" (added later by `python bench/demo_weights.py --models {name}`, code `{m['code_version']}`)"
+        later = (f" (added later by `python bench/make_demo_weights.py --models {name}`, code `{m['code_version']}`)"
                  if m.get("code_version") else "")
         note = f" ({m['note']})" if m.get("note") else ""
         lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min{later}: `{m['command']}`"
@@ -299,10 +306,17 @@ def model_card_md(card: dict, summary_md: str) -> str:
     lines += ["", "## What `pdm demo` scores with them (test objects, CD x1000 / F1)", "", summary_md, "",
               f"## Learning curve of the 100pct model (test objects, {card['sampler']} without DWS, class means)",
               "",
-              "| step | CPU-min | CD↓ | F1↑ | mean shape CD / F1 | retrieval CD / F1 | chance CD / F1 |",
-              "|--:|--:|--:|--:|--:|--:|--:|"]
+              "| step | CPU-min | CD↓ | F1↑ | identified↑ | own/other↓ | mean shape CD / F1 | retrieval CD / F1 | "
+              "chance CD / F1 |",
+              "|--:|--:|--:|--:|--:|--:|--:|--:|--:|"]
+
+    def pct(v):
+        return "" if v is None else f"{100 * v:.0f} %"
+
     for r in card["curve"]:
+        ratio = "" if r.get("own_other") is None else f"{r['own_other']:.2f}"
         lines.append(f"| {r['step']} | {r['cpu_minutes']} | {r['cd']:.2f} | {r['f1']:.3f} | "
+                     f"{pct(r.get('identification'))} | {ratio} | "
                      f"{r['mean_shape']['cd']:.2f} / {r['mean_shape']['f1']:.3f} | "
                      f"{r['retrieval']['cd']:.2f} / {r['retrieval']['f1']:.3f} | "
                      f"{r['chance']['cd']:.2f} / {r['chance']['f1']:.3f} |")
