@@ -17,6 +17,7 @@ from __future__ import annotations
 import random
 import re
 import warnings
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -137,7 +138,6 @@ def _failed_crc_record(path: Path) -> str | None:
     """The first record of a zip checkpoint whose CRC-32 does not match, else None. torch.load does not check
     the CRCs, so a checkpoint damaged inside its tensor data would load with wrong weights. A file that is not
     a readable zip is left to torch.load to judge (and refuse)."""
-    import zipfile
 
     try:
         with zipfile.ZipFile(path) as zf:

@@ -14,6 +14,7 @@ import os
 import sys
 import traceback
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Annotated, Optional
 
 import typer
@@ -117,7 +118,6 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
 def _flags_as_flags(cmd) -> None:
     """Show on/off options as bare flags in ``--help`` (``--train``, ``--dws/--no-dws``), not with a value type
     (``--train <bool>``): Typer's rich help prints a type for every option unless it has a metavar."""
-    from types import SimpleNamespace
 
     params = list(getattr(cmd, "params", []))
     try:  # Typer builds the help option on first use and keeps it; build it now to show it as a flag too

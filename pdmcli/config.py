@@ -10,7 +10,9 @@ repository's ``configs/``, installed as the package data of ``pdmcli.presets`` (
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -21,6 +23,7 @@ from .errors import ConfigError, option
 from .eval.config import EvalConfig, VizConfig
 from .models.config import ModelConfig
 from .train.config import TrainConfig
+from .atomic import write_text
 
 #: The package whose data files are the YAML presets: the repository's top-level ``configs/``, mapped to this
 #: name by ``package-dir`` in pyproject.toml.
@@ -98,7 +101,6 @@ class Config:
 def presets_dir() -> Path:
     """The folder of the installed presets, found with :mod:`importlib.resources`: the checkout's ``configs/``
     in an editable install, ``pdmcli/presets/`` in site-packages in a wheel install."""
-    from importlib import resources
 
     try:
         root = resources.files(PRESETS_PACKAGE)
@@ -167,7 +169,6 @@ def legacy_form(tree: Mapping[str, Any]) -> dict[str, Any]:
     it, where that form exists: a renamed key back under its old name (when its value has an old form), an
     introduced key at its old behaviour dropped. For canonical forms that must not change when only keys were
     added or renamed (the replication ledger's job keys, bench/_ledger.py)."""
-    import copy
 
     out = copy.deepcopy(dict(tree))
     for old, (new, values) in RENAMED_KEYS.items():
@@ -263,7 +264,6 @@ DEFAULT_HEADER = ("pdm train --run runs/shapenet-chair --split 10pct --config de
 def write_default_yaml(path: Path | None = None) -> Path:
     """Write ``configs/default.yaml`` from the dataclass defaults (the preset folder of :func:`presets_dir`,
     which is the checkout's ``configs/`` in the editable install ``make setup`` makes), or ``path``."""
-    from .atomic import write_text
 
     target = path or presets_dir() / "default.yaml"
     write_text(target, dump_config(Config(), header=DEFAULT_HEADER))

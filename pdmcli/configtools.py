@@ -19,6 +19,7 @@ import hashlib
 import json
 import re
 import types
+from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
@@ -179,7 +180,6 @@ def parse_override(text: str) -> dict:
 
 def load_yaml(path: str) -> dict:
     """Read a YAML mapping with the safe loader; one-line ConfigError on a missing or malformed file."""
-    from pathlib import Path
 
     p = Path(path)
     if not p.is_file():

@@ -16,10 +16,13 @@ commands on exactly the demo's synthetic data) and stored as package data under 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from .atomic import atomic_open
 
 CARD = "card.json"
 MODELS = ("10pct", "100pct", "prior-10pct", "prior-100pct")
@@ -73,7 +76,6 @@ def destination(run_dir: Path, name: str, step: int) -> Path:
 def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:
     """Copy the shipped checkpoints ``names`` (default all of :data:`MODELS`) into ``run_dir`` (atomically;
     an identical file already there is kept). Returns {model name: installed path}."""
-    from .atomic import atomic_open
 
     unknown = set(names) - set(MODELS)
     if unknown:
@@ -101,7 +103,6 @@ RETIRED_SWITCHES: dict[str, tuple[str, ...]] = {"point_knn": ("point_knn_channel
 def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RETIRED_SWITCHES) -> dict[str, Any]:
     """``arch`` without the keys of ``retired`` switches that are off (0 / False) in it. A retired switch that
     is on, or any other key this code does not know, would change the network: ValueError."""
-    import dataclasses
 
     from .models.config import ModelConfig
 
@@ -119,7 +120,6 @@ def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch
 
-    from .atomic import atomic_open
     from .checkpoint import load_checkpoint
 
     state = load_checkpoint(checkpoint)

@@ -15,6 +15,7 @@ the stages are what writes a run directory.
 from __future__ import annotations
 
 import re
+import reprlib
 from typing import Any
 
 #: The longest a value the user gave is shown in a message (:func:`shown`), and the longest a message gets.
@@ -26,7 +27,6 @@ def shown(value: Any, limit: int = SHOWN_CHARS) -> str:
     """``repr(value)`` for an error message, bounded: nested containers are abbreviated (:mod:`reprlib`, whose
     cost does not grow with the value: a 700-byte YAML alias bomb expands to gigabytes in a plain repr) and
     the text is cut to ``limit`` characters with ``...``."""
-    import reprlib
 
     r = reprlib.Repr()
     r.maxlevel, r.maxlist, r.maxtuple, r.maxdict, r.maxset = 3, 4, 4, 4, 4

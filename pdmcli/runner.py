@@ -27,6 +27,7 @@ Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other 
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 import shutil
@@ -35,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence, Union
 
-from .atomic import remove_orphans
+from .atomic import remove_orphans, write_bytes
 from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
@@ -279,7 +280,6 @@ class _Bookkeeping:
 
     def restore_if_untouched(self, rd: RunDir, clean: Sequence[str]) -> bool:
         """Put config.yaml and manifest.json back when no output changed; True when done."""
-        from .atomic import write_bytes
 
         try:
             if _output_files(rd, clean) != self.outputs:
@@ -332,7 +332,6 @@ def _dotted(tree: dict, key: str) -> Any:
 
 def _drop_keys(tree: dict, dotted: Sequence[str]) -> dict:
     """A copy of ``tree`` without the given dotted keys (e.g. ``data.workers``)."""
-    import copy
 
     out = copy.deepcopy(tree)
     for key in dotted:

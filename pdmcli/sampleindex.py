@@ -22,6 +22,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Iterable, Mapping
 
 from .errors import DataError, UserError, option
+from .atomic import write_json
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,6 @@ def read_sample_index(path: Path, *, fix: str) -> SampleIndex:
 
 def write_sample_index(path: Path, header: Mapping[str, Any], rows: Iterable[SampleRow]) -> None:
     """Write the index ``path`` atomically: ``header`` fields, then ``objects`` (the rows in the given order)."""
-    from .atomic import write_json
 
     if "objects" in header:
         raise ValueError("the header must not hold 'objects'")

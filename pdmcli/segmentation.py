@@ -39,9 +39,10 @@ inside :func:`segment_object`.
 
 from __future__ import annotations
 
+import io
 from typing import Any, NamedTuple, Sequence
 
-from .errors import option
+from .errors import UserError, option
 
 #: Width of the border band (share of the shorter side) the border model takes as background.
 BORDER = 0.03
@@ -127,8 +128,6 @@ def segment_object(image, bbox: Sequence[float] | None = None, *, iterations: in
     or argument.
     """
     import numpy as np
-
-    from .errors import UserError
 
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -244,7 +243,6 @@ def _doubts(fg, fraction: float, reach: int | None, dropped: int) -> tuple[str, 
 
 def mask_png_bytes(mask) -> bytes:
     """(H, W) bool / {0, 1} mask -> an 8-bit grey PNG (object 255, background 0) that ``--mask`` reads back."""
-    import io
 
     import numpy as np
     from PIL import Image

@@ -32,10 +32,13 @@ project's ``pyproject.toml`` exactly like a third-party package would declare it
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Callable, Optional, Protocol, Sequence, runtime_checkable
 
 import typer
+
+from .errors import UserError
 
 if TYPE_CHECKING:
     from .runner import StageContext
@@ -124,7 +127,6 @@ def discover_stages(group: str = ENTRY_POINT_GROUP) -> tuple[list[DiscoveredStag
     whose import fails, or that provides neither protocol, is reported in ``broken`` (the rest still load); two
     plug-ins with the same name produce a conflict message naming both distributions.
     """
-    from importlib.metadata import entry_points
 
     found: list[DiscoveredStage] = []
     broken: list[BrokenStage] = []
@@ -184,7 +186,6 @@ def get_ui(ctx: typer.Context):
 def check_count(option: str, value: int | float | None, *, minimum: int = 1, example: str = "") -> None:
     """Refuse a numeric CLI option below ``minimum`` with a one-line UserError (instead of letting a config
     default silently stand in for it: ``--steps 0`` would otherwise mean "the sampler's default")."""
-    from .errors import UserError
 
     if value is not None and value < minimum:
         what = "a positive number" if minimum == 1 else f">= {minimum}"

@@ -235,3 +235,15 @@ def test_threads_config_sets_torch_threads_and_stays_out_of_the_hash(tmp_path):
         assert stage.seen == [1] and res.skipped
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["sample", "--help"], ["reconstruct", "--help"]])
+def test_help_loads_no_heavy_library(argv):
+    """``pdm --help`` (every stage's module loaded) and a command's ``--help`` import none of the heavy libraries
+    (docs/design.md section 8: they stay inside the functions that need them), in a fresh interpreter."""
+    code = ("import contextlib, io, sys\nfrom pdmcli.cli import run_cli\n"
+            f"with contextlib.redirect_stdout(io.StringIO()):\n    assert run_cli({argv!r}) == 0\n"
+            "print(','.join(m for m in ('torch', 'numpy', 'PIL', 'scipy', 'trimesh', 'open3d', 'cv2') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert out.stdout.strip() == ""

@@ -53,8 +53,9 @@ def _box(gt, pad=4):
 
 
 def _one_line(err: pytest.ExceptionInfo) -> str:
-    msg = str(err.value)
-    assert "\n" not in msg and "--mask" in msg and "--bbox" in msg
+    msg = str(err.value)                           # the library's wording; the CLI's names the options
+    assert "\n" not in msg and "pass mask FILE or bbox" in msg
+    assert "--mask FILE or --bbox" in err.value.cli_message
     return msg
 
 

@@ -31,6 +31,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from ..errors import DataError
+from ..atomic import write_bytes
 
 #: Normalisation scopes: "split" = one mean / std per (category, split) (R2N2), "shape" = per object.
 SCOPES = ("split", "shape")
@@ -214,7 +215,6 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 def write_record(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` as the npz ``path``, atomically and byte-reproducibly (:func:`npz_bytes`)."""
-    from ..atomic import write_bytes
 
     write_bytes(path, npz_bytes(arrays))
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import platform
 import sys
 import time
@@ -165,7 +166,6 @@ def device_name(device: Any = "cpu") -> str:
                     break
     except OSError:
         pass
-    import os
 
     return f"CPU {model} ({os.cpu_count()} cores)"
 

@@ -49,6 +49,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import DataError, UserError, option
+from ..atomic import write_bytes
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "WATERTIGHT", "MESH_SUFFIXES", "MIN_POINTS", "MeshResult", "mesh_from_cloud", "mean_spacing",
            "poisson_depth", "write_mesh", "sample_mesh_surface"]
@@ -353,7 +354,6 @@ def mesh_from_cloud(points: Any, method: str = DEFAULT_METHOD, *, depth: int | N
 def write_mesh(path: str | os.PathLike, result: MeshResult) -> None:
     """Write ``result`` as ``.ply`` (binary), ``.obj`` or ``.glb`` (by the suffix), atomically. UserError for
     another suffix (checked before anything is written) or an unwritable path."""
-    from ..atomic import write_bytes
 
     path = Path(path)
     suffix = path.suffix.lower()

@@ -32,12 +32,13 @@ failures and progress.
 from __future__ import annotations
 
 import glob
+import json
 import os
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
-from ..errors import Worded, option
+from ..errors import UserError, Worded, option, shown
 
 #: File name endings (lower case) read as images.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -99,7 +100,6 @@ def find_images(inputs: Sequence[str | Path]) -> list[Path]:
     """The image files ``inputs`` name, sorted, each once. An input is a file (taken as given: the image loader
     judges it), a folder (its images, not its sub-folders) or a glob (``**`` recurses; quote it so the shell
     does not expand it). UserError (one line) when nothing matches."""
-    from pdmcli.errors import UserError
 
     found: set[Path] = set()
     for item in inputs:
@@ -147,7 +147,6 @@ def _file_category(camera: Path | None) -> tuple[Any, bool]:
     """``(value, found)``: the ``"category"`` field of an image's ``<stem>.json``. A missing or unreadable
     file, or one without the field, is ``(None, False)`` (an unreadable one fails the image when it is framed,
     with the camera's message)."""
-    import json
 
     if camera is None:
         return None, False
@@ -168,7 +167,6 @@ def assign_categories(jobs: Sequence[ImageJob], known: Sequence[str], default: s
     A job whose category is missing, not a string, or not in ``known`` keeps ``category`` as found and
     ``category_from`` saying why (:func:`category_problem` then fails it alone). UserError (one line, before
     any work) when the model needs categories and not one job has any."""
-    from pdmcli.errors import UserError
 
     if not known:
         return list(jobs)
@@ -193,7 +191,6 @@ def assign_categories(jobs: Sequence[ImageJob], known: Sequence[str], default: s
 
 def category_problem(job: ImageJob, known: Sequence[str]) -> str | None:
     """Why ``job`` cannot be reconstructed by a model with categories ``known`` (one line), or None."""
-    from pdmcli.errors import shown
 
     if not known:
         return None
@@ -211,7 +208,6 @@ def plan_jobs(images: Sequence[Path], out_dir: Path | None) -> list[ImageJob]:
     """One job per image. With ``out_dir``: ``out_dir/<path below the common folder>.ply`` (for one folder:
     ``out_dir/<stem>.ply``); without: ``<image stem>.ply`` beside the image. UserError when two images would
     write one file (e.g. ``a.png`` and ``a.jpg``)."""
-    from pdmcli.errors import UserError
 
     images = [Path(p) for p in images]
     root = Path(os.path.commonpath([str(p.absolute().parent) for p in images])) if images else Path(".")
@@ -241,7 +237,6 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
     segment photos without mask file or real alpha automatically (:func:`frame_job`). on_framed(n): called
     after each image is framed (or failed), with the images framed so far; on_sampled(done): the images
     sampled so far, fractions included (progress bars)."""
-    from pdmcli.errors import UserError
 
     bs = int(batch_size if batch_size is not None else rec.sample_cfg.batch_size)
     if bs < 1:

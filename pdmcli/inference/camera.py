@@ -17,7 +17,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ..errors import option
+from ..errors import DataError, clip, option
 
 #: Side in pixels of the crop the model sees (and the image size of its camera).
 IMAGE_SIZE = 224
@@ -30,7 +30,6 @@ NON_CAMERA_KEYS = frozenset({"category"})
 
 def read_camera_file(path: str | Path) -> Any:
     """The parsed JSON of a ``--camera`` file; DataError (one line) when missing or not JSON."""
-    from pdmcli.errors import DataError
 
     try:
         return json.loads(Path(path).read_text(encoding="utf-8"))
@@ -44,7 +43,6 @@ def read_camera_file(path: str | Path) -> Any:
 def _check_row(azimuth: float, elevation: float, ratio: float, label: str) -> None:
     """DataError unless an R2N2 row is usable: finite angles, elevation within +-90 degrees, and a positive
     finite distance ratio (the camera in front of the object)."""
-    from pdmcli.errors import DataError
 
     if not all(math.isfinite(v) for v in (azimuth, elevation, ratio)):
         raise DataError(f"{label}: azimuth, elevation and distance_ratio must be finite numbers (got "
@@ -60,8 +58,6 @@ def _check_matrices(R, T, K, label: str) -> None:
     """DataError unless R, T, K make a camera that sees the object: finite, R a rotation, K with positive
     focal lengths and last row (0, 0, 1), and the object's centre at a positive depth (T_z > 0)."""
     import numpy as np
-
-    from pdmcli.errors import DataError
 
     if not (np.isfinite(R).all() and np.isfinite(T).all() and np.isfinite(K).all()):
         raise DataError(f"{label}: R, T and K must hold finite numbers (no NaN or inf); fix the file")
@@ -81,7 +77,6 @@ def render_row(image: str | Path) -> dict | None:
     With it the cloud is in the object's frame (the canonical camera's azimuth 0 is not the render's), and the
     render is shown whole (:func:`is_r2n2_row`)."""
     from pdmcli.data.r2n2 import read_metadata_row
-    from pdmcli.errors import DataError
 
     path = Path(image)
     if not path.stem.isdigit() or not (path.parent / "rendering_metadata.txt").is_file():
@@ -122,7 +117,6 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
     DataError (one line) for a bad file or values."""
     import numpy as np
 
-    from pdmcli.errors import DataError, clip
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 
     if camera is None:

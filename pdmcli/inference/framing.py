@@ -30,7 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
-from ..errors import Worded, option
+from ..errors import DataError, UserError, Worded, option
 from .camera import IMAGE_SIZE, crop_camera, is_r2n2_row, read_camera_file, render_row
 
 #: Share of the crop's side the object's bounding box spans (see step 3).
@@ -64,7 +64,6 @@ class FramedImage(NamedTuple):
 def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
     """``"x0,y0,x1,y1"`` (pixels, x1/y1 exclusive) -> ints clipped to the image; UserError when malformed or
     empty."""
-    from pdmcli.errors import UserError
 
     try:
         vals = [float(v) for v in text.split(",")]
@@ -92,7 +91,6 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
     rectangle, else the whole image)."""
     import numpy as np
 
-    from pdmcli.errors import DataError
     from pdmcli.images import load_mask
 
     H, W = rgba.shape[:2]
@@ -194,7 +192,6 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     import numpy as np
 
     from pdmcli.images import crop_square, load_photo
-
 
     if isinstance(image, (str, Path)):
         rgba = load_photo(image).rgba

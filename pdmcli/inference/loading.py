@@ -3,13 +3,15 @@ for what sampling needs: the one loader of :class:`~pdmcli.inference.pipeline.Sa
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import torch
 
 from ..checkpoint import load_checkpoint, load_latest
-from ..errors import CheckpointError, option
+from ..errors import CheckpointError, ConfigError, UserError, option
 
 
 class TrainedModel(NamedTuple):
@@ -44,7 +46,6 @@ class TrainedModel(NamedTuple):
 def _checked_state(state: dict, path: Path) -> None:
     """CheckpointError (one line naming the file and the field) unless ``state`` has what loading reads: a
     model, its architecture, a step, and well-formed optional fields (EMA, categories, normalisation)."""
-    import math
 
     fix = "use a checkpoint written by pdm train (or retrain)"
 
@@ -106,13 +107,10 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     loadable checkpoint). CheckpointError (one line) when there is none or it is not a pdm model checkpoint."""
     from ..configtools import from_dict
     from ..diffusion.config import DiffusionConfig
-    import dataclasses
 
     from ..models.config import ModelConfig, complete_arch
     from ..models.encoders import RANDOM_WEIGHTS
     from ..models.pdm import build_model
-
-    from ..errors import ConfigError
 
     src = Path(source)
     if src.is_dir():
@@ -154,7 +152,6 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
 def trained_parameter_counts(source: str | Path, warn: Callable[[str], None]) -> Any:
     """The :class:`~pdmcli.eval.efficiency.ParameterCounts` (all, and without the image encoder) of the model in
     ``source`` (:func:`load_trained`), or None after passing the reason to ``warn`` when it cannot be loaded."""
-    from ..errors import UserError
     from ..eval.efficiency import ParameterCounts
     from ..models.pdm import count_parameters
 

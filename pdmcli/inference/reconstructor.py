@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
-from ..errors import Worded, option
+from ..errors import UserError, Worded, option, shown
 
 
 class Reconstruction(NamedTuple):
@@ -65,7 +65,6 @@ def category_index(name: str | None, recon: Any, prior: Any = None) -> int | Non
     ignored), or when only the prior does and no name is given (the photo alone decides; the prior, which
     cannot be fused without its category, is then left out). That recon and prior share one list is checked
     when they are loaded (:func:`pdmcli.inference.loading.check_prior`)."""
-    from pdmcli.errors import UserError, shown
 
     uses = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
     if not uses:

@@ -21,6 +21,7 @@ to the same network.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal, Mapping
 
@@ -235,7 +236,6 @@ def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:
     """A checkpoint's saved ``model:`` mapping with every field this code knows: missing keys take their
     :data:`INTRODUCED_SWITCHES` value, else the field's default (a switch added with its old behaviour as the
     default). Unknown keys are kept, so that comparing or building still reports them."""
-    import dataclasses
 
     out: dict[str, Any] = {}
     for f in dataclasses.fields(ModelConfig):
@@ -252,7 +252,6 @@ def for_role(cfg: ModelConfig, prior: bool) -> ModelConfig:
     """The network ``pdm train`` builds from ``cfg`` for the reconstruction model (``prior`` False) or the
     unconditional prior: the prior with ``conditioning: none``; the reconstruction model without a category
     embedding when ``recon_categories`` is false."""
-    import dataclasses
 
     if prior:
         return dataclasses.replace(cfg, conditioning="none")

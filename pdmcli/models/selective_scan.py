@@ -39,7 +39,9 @@ autocast disabled, so a bf16 training step does not round the states or their co
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
+import warnings
 from typing import Literal
 
 import torch
@@ -146,7 +148,6 @@ def fused_scan_unavailable_reason() -> str | None:
     """Why mamba_ssm's fused scan cannot be imported in this process (None when it can): "not installed", or
     the import error's text for an installed package that fails (an ABI mismatch, a missing CUDA library).
     Tried once per process (a failed import is not cached by Python, and ``auto`` asks at every scan)."""
-    import importlib.util
 
     try:
         if importlib.util.find_spec("mamba_ssm") is None:
@@ -163,8 +164,6 @@ def fused_scan_unavailable_reason() -> str | None:
 
 @functools.lru_cache(maxsize=1)
 def _warn_broken_fused_once(reason: str) -> None:
-    import warnings
-
     warnings.warn(f"{reason}; using the pure-PyTorch selective scan", RuntimeWarning, stacklevel=3)
 
 

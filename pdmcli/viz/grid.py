@@ -15,6 +15,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from .splat import BACKGROUND, BLUE, ORANGE, framing, splat
+from ..atomic import write_bytes
 
 HEADER_PX = 22
 CAPTION_PX = 18
@@ -106,7 +107,6 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 def save_png(path: str | Path, image: np.ndarray) -> Path:
     """Write an (H, W, 3) uint8 image as PNG, atomically."""
-    from ..atomic import write_bytes
 
     write_bytes(path, png_bytes(image))
     return Path(path)

@@ -13,6 +13,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..atomic import write_bytes
+
 
 def _figure(width: float, height: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -137,7 +139,6 @@ def cd_histogram_png(cd_by_category: Mapping[str, Sequence[float]],
 
 def save(path: str | Path, png: bytes) -> Path:
     """Write PNG bytes atomically."""
-    from ..atomic import write_bytes
 
     write_bytes(path, png)
     return Path(path)

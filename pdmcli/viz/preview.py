@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
+
+from ..atomic import write_bytes
 
 #: Azimuths (degrees) of the two views of the cloud, at 20 degrees elevation.
 VIEWS = (30.0, 120.0)
@@ -26,11 +29,8 @@ def preview_image(crop_rgb, points) -> Any:
 
 def write_preview(path: str | Path, crop_rgb, points) -> None:
     """:func:`preview_image` as a PNG at ``path`` (atomic write)."""
-    import io
 
     from PIL import Image
-
-    from pdmcli.atomic import write_bytes
 
     buf = io.BytesIO()
     Image.fromarray(preview_image(crop_rgb, points)).save(buf, format="PNG")

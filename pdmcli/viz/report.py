@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 from urllib.parse import quote
 
+from ..atomic import write_text
+
 _STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em; color: #222; max-width: 1400px; }
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ddd; }
@@ -169,7 +171,6 @@ def write_report(path: str | Path, title: str, sections: Sequence[Section]) -> P
     """Write the page atomically (and the viewer's scripts into ``VIEWER_DIR`` next to it when a section has a
     viewer). Figures must exist relative to the page's folder (ValueError otherwise, so a broken link is caught
     when it is made)."""
-    from ..atomic import write_text
     from .viewer import copy_assets
 
     path = Path(path)

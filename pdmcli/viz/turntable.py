@@ -12,6 +12,7 @@ import numpy as np
 
 from .grid import TEXT, font
 from .splat import BACKGROUND, BLUE, ORANGE, framing, splat
+from ..atomic import write_bytes
 
 
 def turntable_frames(pred: np.ndarray | None, gt: np.ndarray | None, *, n_frames: int = 36,
@@ -64,7 +65,6 @@ def gif_bytes(frames: list[np.ndarray], fps: int = 12) -> bytes:
 def save_turntable(path: str | Path, pred: np.ndarray | None, gt: np.ndarray | None, *, fps: int = 12,
                    **kwargs) -> Path:
     """Render and write a turntable GIF atomically (kwargs go to :func:`turntable_frames`)."""
-    from ..atomic import write_bytes
 
     write_bytes(path, gif_bytes(turntable_frames(pred, gt, **kwargs), fps=fps))
     return Path(path)

@@ -26,6 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import DataError
+from ..atomic import write_bytes, write_text
+
 #: the shipped browser files, in load order (three.js first: viewer.js reads ``window.THREE``).
 ASSETS = ("three.min.js", "viewer.js")
 THREE_VERSION = "0.149.0"
@@ -162,7 +165,6 @@ def inline_scripts() -> str:
 
 def copy_assets(folder: str | Path) -> list[Path]:
     """Write the assets into ``folder`` (atomically, created if missing); returns their paths."""
-    from ..atomic import write_bytes
 
     folder = Path(folder)
     out = []
@@ -184,7 +186,6 @@ def viewer_page(title: str, viewer: Viewer, *, note: str = "", max_points: int =
 
 def write_viewer_page(path: str | Path, title: str, viewer: Viewer, *, note: str = "") -> Path:
     """Write :func:`viewer_page` atomically."""
-    from ..atomic import write_text
 
     path = Path(path)
     write_text(path, viewer_page(title, viewer, note=note))
@@ -199,7 +200,6 @@ VIEW_SUFFIXES = (".ply", ".npy", ".npz", ".xyz", ".obj", ".glb", ".gltf", ".off"
 
 def _ply_face_count(path: Path) -> int:
     """The face count a PLY header declares (0 without a face element); DataError for a file that is not PLY."""
-    from ..errors import DataError
 
     with open(path, "rb") as fh:
         head = fh.read(1 << 16)
@@ -233,7 +233,6 @@ def _display_frame(points: Any) -> np.ndarray:
 def file_viewer(path: str | Path, *, azimuth: float = 30.0, elevation: float = 20.0) -> tuple[Viewer, str]:
     """A one-item viewer of a cloud or mesh file and a one-line description ("2048 points", "V vertices, F
     faces"). DataError (one line) for a missing, unsupported or malformed file."""
-    from ..errors import DataError
     from .splat import BLUE
 
     path = Path(path)
