@@ -97,7 +97,13 @@ def build_app() -> tuple[typer.Typer, list[str], list]:
         for key, e in man["stages"].items():
             st = e.get("status", "?")
             outs = e.get("outputs") or {}
-            table.add_row(key, f"[{colors.get(st, 'white')}]{st}[/]", str(e.get("hash", "")),
+            # a training continued to more steps: "train.steps 4000 -> 16000" (each growth on record)
+            grown = {}
+            for g in e.get("extended") or []:
+                grown.setdefault(g["key"], [g["from"]]).append(g["to"])
+            st_text = f"[{colors.get(st, 'white')}]{st}[/]" + "".join(
+                f", extended {k} {' -> '.join(map(str, v))}" for k, v in grown.items())
+            table.add_row(key, st_text, str(e.get("hash", "")),
                           str(e.get("started") or ""), str(e.get("ended") or ""), str(e.get("seconds", "")),
                           ", ".join(f"{k}={v}" for k, v in list(outs.items())[:3]) if isinstance(outs, dict) else "")
         ui.console.print(fit_table(table, ui.console))

@@ -349,7 +349,7 @@ def test_the_prior_of_a_split_trains_on_that_split_s_shapes_into_its_own_folder(
     assert {p.name: p.read_bytes() for p in rd.prior("100pct").checkpoints.iterdir()} == before
 
 
-def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_run):
+def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_run, capsys):
     """``pdm train ... --set train.steps=9`` on a finished 6-step run continues from its step-6 checkpoint: the
     first six records stay as they were, steps 7-9 follow the cosine stretched to 9 (the multiplier of
     ``warmup_cosine(step, 2, 9)`` on the same base rate), the manifest records the growth; fewer steps or
@@ -382,3 +382,6 @@ def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_r
     assert [p.name for p in list_checkpoints(model.checkpoints)][-1] == "step-00000009.pt"
     assert train("train.steps=9") == 0                               # now the same config: a skip
     assert read_jsonl(model.path / "metrics.jsonl") == after
+    capsys.readouterr()
+    assert run_cli(["status", "--run", str(trained_run)]) == 0
+    assert "extended train.steps 6 -> 9" in " ".join(capsys.readouterr().out.split())
