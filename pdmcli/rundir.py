@@ -5,7 +5,8 @@ the code builds no run-directory path from a literal elsewhere (``tests/test_run
 run built by the CLI holds exactly the files these accessors name)::
 
     RUN/config.yaml                        config_path: the latest resolved config
-    RUN/manifest.json                      manifest_path: one entry per stage key (below)
+    RUN/manifest.json                      manifest_path: one entry per stage key (below; a training's key:
+                                           train_key(split, prior))
     RUN/.lock                              lock_path: the fcntl lock
     RUN/data/                              data (a DataDir): pdm preprocess
         index.json                           DataDir.index_path: the objects, their split and order

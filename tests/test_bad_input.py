@@ -868,7 +868,8 @@ CLI_TEXT = {"pdmcli/cli.py": None, "pdmcli/stage.py": None,
 
 def _option_texts(path: Path) -> list[tuple[int, str]]:
     """(line, string) of each string literal of ``path`` (not a docstring) naming a ``--option`` outside a
-    backtick command (```pdm train --run R``` is a command, the same for every caller)."""
+    command (```pdm train --run R``` or ``pdm train --prior`` up to a ``;`` or ``)``: a command is the same
+    for every caller)."""
     import io
     import tokenize
 
@@ -883,7 +884,7 @@ def _option_texts(path: Path) -> list[tuple[int, str]]:
             continue
         for k, part in enumerate(tok.string[quote.end():-len(quote.group(1))].split("`")):
             tick = tick != (k > 0)
-            if not tick and re.search(r"(?<![\w-])--[a-z]", part):
+            if not tick and re.search(r"(?<![\w-])--[a-z]", re.sub(r"\bpdm [a-z]+[^;)]*", "", part)):
                 found.append((tok.start[0], tok.string))
     return found
 

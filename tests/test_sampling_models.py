@@ -48,8 +48,9 @@ def _load(recon, prior=None, **kw):
 
 
 def _one_line(err: pytest.ExceptionInfo) -> str:
-    msg = str(err.value)
-    assert "\n" not in msg and isinstance(err.value, UserError)
+    """The line the CLI prints for ``err`` (its options worded ``--no-dws``; ``str(err)`` names them neutrally)."""
+    msg = err.value.cli_message
+    assert "\n" not in msg and "\n" not in str(err.value) and isinstance(err.value, UserError)
     return msg
 
 

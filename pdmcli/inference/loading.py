@@ -197,8 +197,8 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
         raise CheckpointError(f"no trained model in {src}; {missing_fix}")
     recon = load_trained(src, device, warn=warn)
     if recon.arch.conditioning != "image":
-        raise CheckpointError(f"{recon.path} is the unconditional prior (`pdm train --prior`), not a reconstruction "
-                              "model; pass a checkpoint of `pdm train` without `--prior`")
+        raise CheckpointError(f"{recon.path} is the unconditional prior (pdm train --prior), not a reconstruction "
+                              "model; pass a checkpoint of pdm train without --prior")
     prior = None
     if prior_source is not None and list_checkpoints(_checkpoint_dir(Path(prior_source))):
         prior = load_trained(prior_source, device, warn=warn)
@@ -227,7 +227,7 @@ def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
     ``recon`` by DWS: an unconditional model with the same point count N (the two trajectories are (B, N, 3)
     tensors averaged point by point), the same prediction target (eps / x0 / v outputs are not comparable),
     and, when both embed categories, the same category list (a category id means the same object class)."""
-    fix = (f"retrain the prior (`pdm train --prior --split {recon.split or 'SPLIT'}`) on the same data and model "
+    fix = (f"retrain the prior (pdm train --prior --split {recon.split or 'SPLIT'}) on the same data and model "
            f"settings, or pass {option('no_dws')}")
     if prior.arch.conditioning != "none":
         raise CheckpointError(f"{prior.path} is an image-conditioned model, not the unconditional prior; {fix}")
