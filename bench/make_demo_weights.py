@@ -201,7 +201,9 @@ def git_version() -> str:
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "pdmcli", "stages", "configs"], cwd=ROOT,
+        # the assets this script writes do not make the code dirty
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "pdmcli", "stages", "configs",
+                                ":!pdmcli/assets"], cwd=ROOT,
                                capture_output=True, text=True, check=True).stdout.strip()
         return rev + ("+uncommitted changes" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
@@ -238,8 +240,9 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         grown = read_json(run / "manifest.json")["stages"][RunDir(run).train_key(*demo_weights.model_split(name))]
         if grown.get("extended"):
             # what ran: a finished shorter training continued with a larger train.steps (the cosine stretched)
-            models[name]["note"] = "continued from " + ", then ".join(
-                f"{g['key']}={g['from']}" for g in grown["extended"]) + f" to {steps[name]}"
+            chain = [grown["extended"][0]["from"], *(g["to"] for g in grown["extended"])]
+            models[name]["note"] = (f"continued: train.steps {' -> '.join(map(str, chain))}, each a finished or "
+                                    "interrupted run given more steps, resumed from its last checkpoint")
         if kept:
             models[name]["code_version"] = origin["code_version"]
     models = {n: models[n] for n in demo_weights.MODELS if n in models}

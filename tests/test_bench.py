@@ -156,11 +156,11 @@ def test_model_card_names_a_continued_training_and_the_curve_s_identification():
     card = {"code_version": "abc", "config": "configs/demo.yaml", "cpu_minutes": 10, "sampler": "DDIM-25 (eta 1)",
             "data": {"categories": ["chair"], "per_category": 10, "views": 1, "seed": 0},
             "models": {"100pct": {"step": 7000, "train_cpu_minutes": 10.0, "command": "pdm train --split 100pct",
-                                  "note": "continued from train.steps=4000 to 7000"}},
+                                  "note": "continued: train.steps 4000 -> 7000"}},
             "curve": [{**row, "step": 4000, "identification": 0.4, "own_other": 0.39}, {**row, "step": 1000}]}
     md = make_demo_weights.model_card_md(card, "(summary)")
-    assert "`100pct`: 7000 steps, 10.0 CPU-min: `pdm train --split 100pct` (continued from train.steps=4000 " \
-           "to 7000)" in md
+    assert "`100pct`: 7000 steps, 10.0 CPU-min: `pdm train --split 100pct` (continued: train.steps 4000 -> " \
+           "7000)" in md
     assert "| 4000 | 20.0 | 80.00 | 0.300 | 40 % | 0.39 | 180.00 / 0.200 |" in md
     assert "| 1000 | 20.0 | 80.00 | 0.300 |  |  | 180.00 / 0.200 |" in md
 
