@@ -10,7 +10,8 @@ Steps (each a ``pdm`` command, as a user would type it; the run directory resume
    category, views and seed), so the demo's test objects are the ones the card scores;
 2. ``pdm train`` for each split of the demo and ``pdm train --prior`` for each split (its own prior, on the
    split's shapes), with ``--steps-*`` of this script (checkpoints kept every ``--checkpoint-every`` steps, for
-   the learning curve);
+   the learning curve); a larger ``--steps-*`` than a finished training's continues it (``pdm train``'s
+   ``train.steps`` grows), and the card names each such continuation;
 3. the learning curve: for the kept 100pct checkpoints nearest to ``--curve-minutes`` CPU-minutes of training,
    ``pdm sample`` + ``pdm eval`` of the demo's test objects (the same sampler as the demo);
 4. export: each final model as weights-only ``pdmcli/assets/demo/<name>.pt`` (no optimiser state; read with
@@ -81,9 +82,10 @@ def run_trainings(commands: dict[str, list[str]], jobs: int, run: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/demo-weights"))
-    ap.add_argument("--steps-10pct", type=int, default=3000)
-    ap.add_argument("--steps-100pct", type=int, default=10000)
-    ap.add_argument("--steps-prior", type=int, default=3000, help="each split's prior")
+    # the shipped weights' final steps (they were reached by continuing shorter runs: the card lists the chain)
+    ap.add_argument("--steps-10pct", type=int, default=6000)
+    ap.add_argument("--steps-100pct", type=int, default=16000)
+    ap.add_argument("--steps-prior", type=int, default=1500, help="each split's prior")
     ap.add_argument("--checkpoint-every", type=int, default=500)
     ap.add_argument("--jobs", type=int, choices=(1, 2), default=1)
     ap.add_argument("--train-only", action="store_true")
