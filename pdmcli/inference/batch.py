@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
-from ..errors import UserError, Worded, option, shown
+from ..errors import UserError, Worded, marked, option, shown
 
 #: File name endings (lower case) read as images.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -195,12 +195,12 @@ def category_problem(job: ImageJob, known: Sequence[str]) -> str | None:
     if not known:
         return None
     if job.category_from is None:
-        return (f"no category (the model needs one): put {{\"category\": \"{known[0]}\"}} in "
-                f"{job.image.with_suffix('.json').name} beside it, move it into a sub-folder named by its "
-                f"category, or pass {option('category')}")
+        return Worded(f"no category (the model needs one): put {{\"category\": \"{known[0]}\"}} in "
+                      f"{job.image.with_suffix('.json').name} beside it, move it into a sub-folder named by its "
+                      f"category, or pass {option('category')}")
     if not isinstance(job.category, str) or job.category not in known:
-        return (f"category {shown(job.category)} from {job.category_from} is not one the model was trained on; "
-                f"use one of {', '.join(known)}")
+        return Worded(f"category {shown(job.category)} from {marked(job.category_from)} is not one the model was "
+                      f"trained on; use one of {', '.join(known)}")
     return None
 
 
