@@ -21,7 +21,7 @@ from .data.config import DataConfig
 from .diffusion.config import DiffusionConfig, SampleConfig
 from .errors import ConfigError, option
 from .eval.config import EvalConfig, VizConfig
-from .models.config import ModelConfig
+from .models.config import ModelConfig, complete_arch
 from .train.config import TrainConfig
 from .atomic import write_text
 
@@ -206,7 +206,6 @@ def upgrade_stage_config(seen: Mapping[str, Any]) -> dict[str, Any]:
     keeps the old behaviour (model switches: :func:`pdmcli.models.config.complete_arch`; other keys: their
     default, which a key added later keeps equal to the behaviour before it). The runner treats an entry whose
     upgraded config equals today's as made with today's config."""
-    from .models.config import complete_arch
 
     old = migrate_keys(dict(seen), "a manifest entry")
     defaults = to_dict(Config())

@@ -23,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from .atomic import atomic_open
+from .rundir import RunDir
+from .models.config import ModelConfig
 
 CARD = "card.json"
 MODELS = ("10pct", "100pct", "prior-10pct", "prior-100pct")
@@ -67,7 +69,6 @@ def available(plan: dict[str, Any]) -> bool:
 def destination(run_dir: Path, name: str, step: int) -> Path:
     """Where ``pdm train`` keeps model ``name``'s checkpoint of ``step`` in ``run_dir``."""
     from .checkpoint import checkpoint_path
-    from .rundir import RunDir
 
     split, prior = model_split(name)
     return checkpoint_path(RunDir(run_dir).model(split, prior=prior).checkpoints, step)
@@ -103,8 +104,6 @@ RETIRED_SWITCHES: dict[str, tuple[str, ...]] = {"point_knn": ("point_knn_channel
 def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RETIRED_SWITCHES) -> dict[str, Any]:
     """``arch`` without the keys of ``retired`` switches that are off (0 / False) in it. A retired switch that
     is on, or any other key this code does not know, would change the network: ValueError."""
-
-    from .models.config import ModelConfig
 
     known = {f.name for f in dataclasses.fields(ModelConfig)}
     drop = {k for switch, settings in retired.items() if not arch.get(switch) for k in (switch, *settings)}

@@ -80,6 +80,7 @@ from typing import Any, Iterator
 
 from .atomic import write_json, write_text
 from .errors import RunDirError, UserError, option
+from .configtools import load_yaml
 
 
 #: A split's name (``--split``, a run's split folder): a training fraction written ``<percent>pct``.
@@ -436,7 +437,6 @@ class RunDir:
         """The run's config.yaml as a dict, or None."""
         if not self.config_path.is_file():
             return None
-        from .configtools import load_yaml
 
         return load_yaml(str(self.config_path))
 

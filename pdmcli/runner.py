@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence, Union
 
 from .atomic import remove_orphans, write_bytes
-from .config import Config, diff_keys, dump_config, resolve_config
+from .config import Config, diff_keys, dump_config, resolve_config, upgrade_stage_config
 from .configtools import stable_hash, to_dict
 from .console import UI
 from .errors import RunDirError, UserError, option
@@ -242,7 +242,6 @@ def _changed_inputs(entry: Mapping[str, Any], fingerprints: Mapping[str, str] | 
 def _upgraded(entry: Mapping[str, Any], stage: Any) -> dict:
     """An entry's recorded config as today's code would record the same settings (renamed keys, keys added
     since at their old behaviour: :func:`pdmcli.config.upgrade_stage_config`), minus the stage's exclusions."""
-    from .config import upgrade_stage_config
 
     return _drop_keys(upgrade_stage_config(entry.get("config", {})), getattr(stage, "hash_exclude", ()))
 

@@ -17,8 +17,9 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import DataError, option
-from ..rundir import parse_fraction
+from ..rundir import DataDir, parse_fraction
 from .splits import subset_count
+from ..geometry.cameras import Camera
 
 SPLITS = ("train", "val", "test")
 
@@ -27,7 +28,6 @@ __all__ = ["PointCloudDataset", "collate", "parse_fraction", "load_index"]
 
 def load_index(data_dir: str | Path) -> dict:
     """``DATA/index.json``; DataError if the folder was not (completely) preprocessed."""
-    from ..rundir import DataDir
 
     path = DataDir(Path(data_dir)).index_path
     if not path.is_file():
@@ -97,7 +97,6 @@ class PointCloudDataset(Dataset):
         return [r["uid"] for r in self.rows]
 
     def _load(self, i: int) -> dict[str, Any]:
-        from ..rundir import DataDir
         from .records import read_record
 
         row = self.rows[i]
@@ -130,7 +129,6 @@ class PointCloudDataset(Dataset):
 def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Stack a list of items: tensors -> (B, ...), "uid" -> list[str], plus ``"camera"``: a batched
     :class:`~pdmcli.geometry.cameras.Camera` built from R (B,3,3), T (B,3), K (B,3,3) and the image size."""
-    from ..geometry.cameras import Camera
 
     if not items:
         raise ValueError("collate needs at least one item")

@@ -27,6 +27,7 @@ from ..geometry.cameras import camera_from_r2n2
 from .config import DataConfig
 from .records import EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats, seed_for
 from .splits import safe_name, split_head_tail
+from ..geometry.pointcloud import sample_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")
 #: R2N2-style camera ranges (degrees, degrees, distance ratio).
@@ -60,7 +61,6 @@ def load_mesh(path: Path, source: str):
 def sample_surface(mesh, n: int, seed: int) -> np.ndarray:
     """n points (n, 3) float64 uniformly on the surface (area-weighted), seeded
     (:func:`pdmcli.geometry.pointcloud.sample_mesh`)."""
-    from ..geometry.pointcloud import sample_mesh
 
     return np.asarray(sample_mesh(mesh, int(n), int(seed)), dtype=np.float64)
 

@@ -27,6 +27,8 @@ from typing import Any, Callable, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
+from ..sampleindex import SampleIndex, parse_sample_index
+
 #: The paper's Table 3 row of PDM (RTX 3090, batch 1), printed next to ours for context.
 PAPER_PDM = {"parameters_m": 56.34, "seconds_per_sample": 20.73, "peak_memory_gb": 0.39, "device": "RTX 3090"}
 
@@ -217,7 +219,6 @@ def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
     The first timed sample is dropped when there are several, since it includes one-time warm-up (kernel
     selection, allocator growth) that a per-sample figure should not carry.
     """
-    from ..sampleindex import SampleIndex, parse_sample_index
 
     if not isinstance(sample_index, SampleIndex):
         sample_index = parse_sample_index(sample_index)

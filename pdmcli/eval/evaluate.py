@@ -22,12 +22,13 @@ import numpy as np
 
 from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
-from ..rundir import parse_fraction
+from ..rundir import DataDir, RunDir, parse_fraction
 from ..errors import DataError, UserError, option
 from ..sampleindex import SampleIndex, read_sample_index
 from .config import EvalConfig
 from .baseline import chance_score, points_like
 from .metrics import ObjectScore, score_object
+from ..data.records import RecordError, read_record
 
 #: Cloud file types accepted by ``--pred/--gt`` (those :func:`pdmcli.geometry.pointcloud.read_cloud` reads).
 CLOUD_SUFFIXES = (".ply", ".npy", ".xyz", ".npz")
@@ -64,8 +65,6 @@ def load_json(path: Path, what: str, fix: str) -> Any:
 
 def load_gt(data_dir: Path, entry: Mapping) -> tuple[np.ndarray | None, str | None]:
     """Ground-truth points of one data-index entry from its record, or (None, reason)."""
-    from ..data.records import RecordError, read_record
-    from ..rundir import DataDir
 
     path = DataDir(Path(data_dir)).entry_path(entry)
     try:
@@ -167,7 +166,6 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
                      progress: Progress | None = None) -> SplitEval:
     """Score every sample of the set ``name`` of ``RUN/<split>`` against ``RUN/data`` (resumable, see module
     doc). ``name`` None: the split's only set (a UserError when it has several)."""
-    from ..rundir import RunDir
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
@@ -375,7 +373,6 @@ def evaluate_folders(pred_dir: Path, gt_dir: Path, cfg: EvalConfig, *,
 
 def iter_splits(run_dir: Path) -> Iterable[str]:
     """Splits of a run that have at least one sample set, sorted by fraction."""
-    from ..rundir import RunDir
 
     found = []
     for name in RunDir(run_dir).splits_with_samples():

@@ -41,6 +41,8 @@ from .evaluate import (ScoreCache, load_gt, load_json, metric_key, objects_by_ui
                        read_cloud_safe, sample_object)
 from .metrics import ObjectScore, cloud_problem, score_object
 from .tables import mesh_table_md, mesh_vs_cloud_table, metrics_record, paper_table_rich, per_object_csv
+from ..geometry.meshing import METHODS, mesh_from_cloud, sample_mesh_surface
+from ..rundir import RunDir
 
 Progress = Callable[[ObjectScore], None]
 
@@ -83,7 +85,6 @@ def score_mesh_of_cloud(uid: str, category: str, pred: np.ndarray, gt: np.ndarra
     """(score, mesh facts) of one cloud ``pred (N, 3)`` meshed by ``method`` against ``gt (M, 3)``: its surface
     sampled with M points (seed :func:`mesh_seed`), scored as the clouds are. An unmeshable cloud: a failed row
     ``mesh: <reason>`` and None."""
-    from ..geometry.meshing import mesh_from_cloud, sample_mesh_surface
 
     kw = dict(threshold=cfg.threshold, center=cfg.center, cd_scale=cfg.cd_scale, backend=cfg.backend,
               min_points=cfg.min_points)
@@ -105,8 +106,6 @@ def evaluate_meshes(run_dir: Path, split: str, cfg: EvalConfig, *, name: str, me
                     progress: Progress | None = None) -> MeshEval:
     """Mesh, sample and score every cloud of sample set ``name`` of ``RUN/<split>`` (see the module doc).
     UserError when open3d is missing, DataError for a missing or empty sample index or data index."""
-    from ..geometry.meshing import METHODS
-    from ..rundir import RunDir
 
     if method not in METHODS:
         raise ValueError(f"evaluate_meshes: method must be one of {METHODS}, got {method!r}")

@@ -10,8 +10,15 @@ from typing import Any, Callable, NamedTuple
 
 import torch
 
-from ..checkpoint import load_checkpoint, load_latest
+from ..checkpoint import list_checkpoints, load_checkpoint, load_latest
 from ..errors import CheckpointError, ConfigError, UserError, option
+from ..configtools import from_dict
+from ..diffusion.config import DiffusionConfig
+from ..models.config import ModelConfig, complete_arch
+from ..models.encoders import RANDOM_WEIGHTS
+from ..models.pdm import build_model, count_parameters
+from ..eval.efficiency import ParameterCounts
+from ..rundir import ModelDir
 
 
 class TrainedModel(NamedTuple):
@@ -83,7 +90,6 @@ def _latest(src: Path, warn: Callable[[str], None] | None) -> tuple[dict, Path]:
     """The newest loadable checkpoint of the training folder ``src``. When none loads, the newest file's own
     reason is the error (a refused pickle is reported as such, not as a missing checkpoint); a fallback to an
     older file is passed to ``warn``."""
-    from ..checkpoint import list_checkpoints
 
     problems: list[str] = []
     found = load_latest(_checkpoint_dir(src), warn=problems.append, map_location="cpu")
@@ -105,12 +111,6 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
                  warn: Callable[[str], None] | None = None) -> TrainedModel:
     """From a checkpoint file, or a training output folder (``RUN/10pct/recon``, ``RUN/10pct/prior``: its newest
     loadable checkpoint). CheckpointError (one line) when there is none or it is not a pdm model checkpoint."""
-    from ..configtools import from_dict
-    from ..diffusion.config import DiffusionConfig
-
-    from ..models.config import ModelConfig, complete_arch
-    from ..models.encoders import RANDOM_WEIGHTS
-    from ..models.pdm import build_model
 
     src = Path(source)
     if src.is_dir():
@@ -152,8 +152,6 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
 def trained_parameter_counts(source: str | Path, warn: Callable[[str], None]) -> Any:
     """The :class:`~pdmcli.eval.efficiency.ParameterCounts` (all, and without the image encoder) of the model in
     ``source`` (:func:`load_trained`), or None after passing the reason to ``warn`` when it cannot be loaded."""
-    from ..eval.efficiency import ParameterCounts
-    from ..models.pdm import count_parameters
 
     try:
         model = load_trained(source, "cpu").model
@@ -190,7 +188,6 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
     that cannot be fused with the reconstruction model (not unconditional, another point count, another
     prediction target, another category list).
     """
-    from ..checkpoint import list_checkpoints
 
     src = Path(recon_source)
     if missing_fix is not None and not (src.is_file() or list_checkpoints(_checkpoint_dir(src))):
@@ -212,7 +209,6 @@ def split_prior(run: Any, split: str) -> Path:
     :func:`load_for_sampling`). A run trained before per-split priors, whose only prior is the shared
     ``RUN/prior``, is refused with one line naming the command that trains the split's own: that prior saw
     every split's shapes, so fusing it into a 10pct model would not test what the split allows."""
-    from ..checkpoint import list_checkpoints
 
     own = run.prior(split).path
     if not list_checkpoints(_checkpoint_dir(own)) and list_checkpoints(_checkpoint_dir(run.shared_prior.path)):
@@ -245,7 +241,6 @@ def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
 
 def _checkpoint_dir(src: Path) -> Path:
     """Where a training folder keeps its checkpoints (``src/checkpoints``, or ``src`` itself), as load_trained."""
-    from ..rundir import ModelDir
 
     ckpts = ModelDir(src).checkpoints
     return ckpts if ckpts.is_dir() else src

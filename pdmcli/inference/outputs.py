@@ -14,6 +14,8 @@ from ..console import UI
 from ..errors import DataError, UserError, Worded, clip, option, shown
 from ..geometry.pointcloud import write_ply
 from .batch import AUTOMASK_SUFFIX
+from ..geometry.meshing import DEFAULT_METHOD, MESH_SUFFIXES, METHODS, check_mesher
+from ..viz.preview import write_preview
 
 #: The one output format of a point cloud (``--out``); meshes: ``--mesh --mesh-format``.
 CLOUD_SUFFIX = ".ply"
@@ -38,7 +40,6 @@ def mesh_options(mesh: bool, method: str | None, fmt: str | None) -> tuple[str |
     """``(method, ".suffix")`` for ``--mesh [--mesh-method M] [--mesh-format F]``, ``(None, None)`` without
     ``--mesh``; UserError for an unknown method or format, for either option without ``--mesh``, or when
     open3d (the mesher) is missing: all before any work."""
-    from ..geometry.meshing import DEFAULT_METHOD, MESH_SUFFIXES, METHODS, check_mesher
 
     if not mesh:
         for flag, value in ((option("mesh_method"), method), (option("mesh_format"), fmt)):
@@ -93,7 +94,6 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
     one line as stale. name: batch mode's image name (prefixes the lines; the override hint names the
     ``<stem>_mask.png`` batch mode reads). Returns ``{"ply", "preview", "automask", "mesh", "mesh_error",
     "replaced"}`` (None where not written or no error; ``replaced``: the files that existed before)."""
-    from ..viz.preview import write_preview
 
     ui = ui or UI()
     prefix = f"{name}: " if name else ""

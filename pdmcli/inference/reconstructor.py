@@ -27,6 +27,9 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
 from ..errors import UserError, Worded, option, shown
+from ..rundir import RunDir, demo_run
+from ..config import resolve_config
+from ..device import resolve_device
 
 
 class Reconstruction(NamedTuple):
@@ -88,7 +91,6 @@ def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, li
     --out`` (its run is ``RUN/run``); without ``split`` the largest training fraction with a finished
     reconstruction model (:meth:`pdmcli.rundir.RunDir.trained_splits`; ``10pct`` when none is trained, so the
     loader's "no trained model" message names it). ``notes``: one line per choice made for the user."""
-    from pdmcli.rundir import RunDir, demo_run
 
     run = Path(run)
     notes = []
@@ -134,7 +136,6 @@ class Reconstructor:
         ``RUN/<split>/prior`` holds a checkpoint, the split's prior; sampler settings from ``RUN/config.yaml``
         (when present) + ``overrides`` (``"sample.steps=50"``, ...) + ``sampler`` / ``steps``
         (:func:`sampler_settings`). ``run``, ``split``: see :func:`locate_run`."""
-        from pdmcli.rundir import RunDir
         from pdmcli.inference.loading import load_for_sampling, split_prior
 
         run, split, notes = locate_run(run, split)
@@ -332,8 +333,6 @@ def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[
 def _config(overrides: Sequence[str], saved: dict | None, sampler: str | None = None,
             steps: int | None = None) -> tuple[Any, Any, str | None]:
     """(the resolved Config, its torch device, the note of :func:`sampler_settings`)."""
-    from pdmcli.config import resolve_config
-    from pdmcli.device import resolve_device
 
     cfg = resolve_config([], list(overrides), base=saved)
     extra, note = sampler_settings(cfg, sampler, steps)

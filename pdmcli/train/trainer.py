@@ -42,7 +42,7 @@ from ..atomic import read_jsonl, write_text, append_jsonl
 from ..checkpoint import (capture_rng, check_architecture, export_safetensors, list_checkpoints, load_latest,
                           restore_rng, save_checkpoint)
 from ..console import UI
-from ..diffusion.schedulers import DDPMScheduler
+from ..diffusion.schedulers import DDPMScheduler, make_scheduler
 from ..diffusion.seeding import derive_seed
 from ..rundir import ModelDir
 from ..models.conditioning import condition_from_batch
@@ -54,6 +54,8 @@ from .distributed import DistInfo, all_reduce_sum, wrap
 from .ema import EMA
 from .optim import WarmupCosine, build_optimizer, clip_grad_norm
 from .batch_order import ResumableBatchSampler
+from ..eval.metrics import score_clouds
+from ..inference.pipeline import SamplingPipeline
 
 
 class TrainResult(NamedTuple):
@@ -423,9 +425,6 @@ class Trainer:
         object is seeded from (seed, its position), so the numbers are comparable across steps and runs.
 
         Sampling draws only from its own generators: the global RNG (and so a resumed run) is untouched."""
-        from ..diffusion.schedulers import make_scheduler
-        from ..eval.metrics import score_clouds
-        from ..inference.pipeline import SamplingPipeline
 
         sched = make_scheduler(self.scheduler, "ddim", eta=1.0, timestep_spacing=self.scheduler.timestep_spacing,
                                steps=min(self.cfg.val_cd_steps, self.scheduler.num_train_steps))

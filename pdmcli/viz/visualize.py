@@ -27,6 +27,10 @@ from ..atomic import read_jsonl
 from ..errors import DataError, UserError
 from ..eval.config import VizConfig
 from .report import Figure, Section, write_report
+from ..data.records import RecordError, read_record
+from ..eval.evaluate import load_json, read_cloud_safe
+from ..sampleindex import read_sample_index
+from ..rundir import RunDir
 
 Log = Callable[[str], None]
 
@@ -72,7 +76,6 @@ def _read_per_object(path: Path) -> dict[str, dict[str, float]]:
 
 def _load_record(path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(image, points) of a data record, each None when absent; both None when it cannot be read."""
-    from ..data.records import RecordError, read_record
 
     try:
         z = read_record(path, (), optional=("image", "points"))
@@ -85,15 +88,11 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
                     log: Log | None = None) -> Section:
     """Draw one split's pictures from sample set ``name`` (default: the newest); returns its section of the
     report (paths relative to ``RUN/viz``)."""
-    from ..eval.evaluate import load_json, read_cloud_safe
-    from ..sampleindex import read_sample_index
     from . import plots
     from .grid import GridItem, render_grid, save_png
     from .splat import BLUE, ORANGE
     from .turntable import save_turntable
     from .viewer import Panel, Viewer, ViewerItem
-
-    from ..rundir import RunDir
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
@@ -179,7 +178,6 @@ def visualize_run(run_dir: Path, splits: Sequence[str], cfg: VizConfig, *, log: 
                   sets: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Draw every split in ``splits`` (the sample set ``sets[split]``, default the newest), then write
     ``RUN/viz/index.html``."""
-    from ..rundir import RunDir
 
     run_dir = Path(run_dir)
     rd = RunDir(run_dir)
