@@ -309,13 +309,15 @@ def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]
 
 def _growth(old: Mapping[str, Any], new: Mapping[str, Any], changed: Sequence[str],
             extendable: Sequence[str]) -> list[dict]:
-    """[{key, from, to}] when every changed key is in ``extendable`` and grew (numbers only), else []."""
+    """[{key, from, to}] when every changed key is in ``extendable`` and grew (numbers only), else []. An old
+    value of 0 or less is a stage's "default" (``train.steps: 0`` = 1000 x the split's percentage), whose real
+    value the runner cannot compare: not a growth."""
     if not changed or not set(changed) <= set(extendable):
         return []
     out = []
     for k in changed:
         a, b = _dotted(dict(old), k), _dotted(dict(new), k)
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b)) or b <= a:
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b)) or not 0 < a < b:
             return []
         out.append({"key": k, "from": a, "to": b, "at": now_iso()})
     return out

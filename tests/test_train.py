@@ -381,6 +381,9 @@ def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_r
     assert [(g["key"], g["from"], g["to"]) for g in entry["extended"]] == [("train.steps", 6, 9)]
     assert [p.name for p in list_checkpoints(model.checkpoints)][-1] == "step-00000009.pt"
     assert train("train.steps=9") == 0                               # now the same config: a skip
+    from pdmcli.runner import _growth            # 0 = the split's default steps: not comparable, not a growth
+    assert _growth({"train": {"steps": 0}}, {"train": {"steps": 9}}, ["train.steps"], ("train.steps",)) == []
+    assert _growth({"train": {"steps": 6}}, {"train": {"steps": 9}}, ["train.steps"], ("train.steps",))
     assert read_jsonl(model.path / "metrics.jsonl") == after
     capsys.readouterr()
     assert run_cli(["status", "--run", str(trained_run)]) == 0
