@@ -9,12 +9,18 @@ from the job's current key is stale (the experiment or the preset changed since)
 into a table. The code version is recorded but not part of the key: a later session's code is meant to
 produce the same numbers (the tests hold it to that), and the report lists the versions an entry set spans.
 
+A config key added to pdm changes every job's key (the frozen preset holds every key). When the new key's
+default keeps the numbers as they were (the bit-identical tests say so), ``bench/replicate.py --rekey``
+records the current keys in the existing entries (each keeps the keys it had under ``rekeyed``); otherwise the
+entries are stale and the jobs rerun.
+
 Each entry is written atomically by the process that ran the job, and no two jobs share a file, so several
 processes (``bench/replicate.py --shard i/n``) can fill one ledger at the same time.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 from pathlib import Path
@@ -33,34 +39,15 @@ RESULT_NEUTRAL_TRAIN_KEYS = ("feature_cache_mb", "num_workers", "compile")
 
 
 def canonical_config(resolved: Mapping[str, Any]) -> dict[str, Any]:
-    """A resolved config (the parsed frozen preset) in the form the key is computed from, so that code which
-    only *added* switches (with their old behaviour as the value) keys the same run the same way:
+    """A resolved config (the parsed frozen preset) in the form the key is computed from: without the keys that
+    cannot change the numbers - the ViT / timm encoder's settings when the model uses neither, and
+    :data:`RESULT_NEUTRAL_TRAIN_KEYS`."""
 
-    - a model switch at the value every checkpoint before it was built with
-      (:data:`pdmcli.models.config.INTRODUCED_SWITCHES`) is dropped, and the old name of a value is mapped
-      (:func:`pdmcli.models.config.complete_arch`);
-    - the ViT / timm encoder's settings are dropped when the model uses neither;
-    - :data:`RESULT_NEUTRAL_TRAIN_KEYS` are dropped;
-    - renamed keys take their former name and keys added outside ``model:`` at their old behaviour are dropped
-      (:func:`pdmcli.config.legacy_form`: e.g. ``sample.fusion: dws`` is keyed as ``sample.dws: true``).
-
-    A change of a default that does change the numbers still changes the key: such a change must be pinned in
-    the presets the ledger's experiments use (as the demo preset pins the pre-reference decoder)."""
-    from pdmcli.config import legacy_form
-    from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
-
-    out = legacy_form(resolved)
+    out = copy.deepcopy(dict(resolved))
     model = out.get("model")
-    if isinstance(model, dict):
-        model = complete_arch(model)
-        for key, legacy in INTRODUCED_SWITCHES.items():
-            if model.get(key) == legacy:
-                model.pop(key, None)
-        if model.get("encoder") not in ("vit", "timm"):
-            for key in ("encoder_size", "encoder_patch_size", "encoder_name", "encoder_weights"):
-                model.pop(key, None)
-        known = set(resolved.get("model", {})) | set(INTRODUCED_SWITCHES)
-        out["model"] = {k: v for k, v in model.items() if k in known}   # no defaults added for absent keys
+    if isinstance(model, dict) and model.get("encoder") not in ("vit", "timm"):
+        for key in ("encoder_size", "encoder_patch_size", "encoder_name", "encoder_weights"):
+            model.pop(key, None)
     train = out.get("train")
     if isinstance(train, dict):
         for key in RESULT_NEUTRAL_TRAIN_KEYS:
@@ -124,6 +111,25 @@ def stale_entries(ledger: Path | None, current: Mapping[str, str]) -> list[str]:
         if current.get(path.stem) != key:
             out.append(path.stem)
     return out
+
+
+def rekey_entries(ledger: Path, current: Mapping[str, str], version: str) -> list[str]:
+    """Give each existing entry of a current job ({name: key}) its current key, keeping the key it had under
+    ``rekeyed`` ([{"from": key, "code_version": version}, ...]). Returns the names re-keyed."""
+    done = []
+    for name, key in current.items():
+        path = entry_path(ledger, name)
+        try:
+            entry = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if not isinstance(entry, dict) or entry.get("key") == key:
+            continue
+        entry["rekeyed"] = [*entry.get("rekeyed", []), {"from": entry.get("key"), "code_version": version}]
+        entry["key"] = key
+        write_entry(ledger, name, entry)
+        done.append(name)
+    return done
 
 
 def code_version(repo: Path) -> str:

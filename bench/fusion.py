@@ -27,7 +27,7 @@ def run(out: Path, seeds: list[int], splits: list[str], limit: int = 0, device: 
     """Sample and score every (split, fusion, seed); returns {split: {fusion: {seed: class-mean metrics}}}."""
     from _pipeline import pdm, read_json
 
-    from pdmcli import demo_weights
+    from pdmcli.inference import demo_weights
     from pdmcli.config import resolve_config
     from pdmcli.rundir import RunDir
 

@@ -44,8 +44,8 @@ ASSETS = ROOT / "pdmcli" / "assets" / "demo"
 
 
 def train_commands(run: Path, steps: dict[str, int], checkpoint_every: int) -> dict[str, list[str]]:
-    """{name: pdm argv} of the trainings (names: the splits and ``prior-<split>``, pdmcli.demo_weights)."""
-    from pdmcli.demo_weights import model_split
+    """{name: pdm argv} of the trainings (names: the splits and ``prior-<split>``, pdmcli.inference.demo_weights)."""
+    from pdmcli.inference.demo_weights import model_split
 
     common = ["--run", str(run), "--config", "demo", "--set", f"train.checkpoint_every={checkpoint_every}",
               "--set", "train.keep_last=0"]
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--curve-minutes", default="5,10,20,40", help="CPU-minutes of the learning curve's points")
     args = ap.parse_args(argv)
 
-    from pdmcli import demo_weights
+    from pdmcli.inference import demo_weights
     from pdmcli.config import resolve_config
 
     cfg = resolve_config(["demo"])
@@ -155,7 +155,7 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
     """Test-set CD/F1 of the 100pct model's kept checkpoints nearest to each of ``minutes`` CPU-minutes (and
     of the last one), with the demo preset's sampler but without DWS (the model alone), and the mean-shape,
     retrieval and chance rows on the same objects."""
-    from pdmcli import demo_weights
+    from pdmcli.inference import demo_weights
     from pdmcli.atomic import read_jsonl
     from pdmcli.checkpoint import list_checkpoints
     from replicate import retrieval_baseline
@@ -217,7 +217,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     """Weights-only checkpoints of the models in ``runs`` + card.json into the package's assets (the card's
     entries of the other shipped models kept, and its curve when ``curve`` is None), then ``pdm demo`` with
     them (its scores go into the card), then MODEL_CARD.md."""
-    from pdmcli import demo_weights
+    from pdmcli.inference import demo_weights
     from pdmcli.atomic import read_jsonl, write_json, write_text
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config

@@ -78,7 +78,7 @@ def main() -> None:
     from pdmcli.geometry.meshing import sample_mesh_surface
     from pdmcli.geometry.pointcloud import read_cloud
     from pdmcli.rundir import RunDir
-    from pdmcli.sampleindex import read_sample_index
+    from pdmcli.samplesets.index import read_sample_index
 
     print(describe())
     rd = RunDir(args.demo / "run")

@@ -154,7 +154,7 @@ def doubts() -> None:
     import numpy as np
 
     from pdmcli.errors import UserError
-    from pdmcli.segmentation import segment_object
+    from pdmcli.imaging.segmentation import segment_object
 
     def scene(*boxes):
         img = np.full((300, 400, 3), (200, 205, 210), np.uint8)

@@ -265,7 +265,7 @@ def _priors(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log
     records of its prior}."""
     from _pipeline import pdm
 
-    from pdmcli import demo_weights
+    from pdmcli.inference import demo_weights
 
     out: dict[str, dict[str, Any]] = {}
     if exp.get("prior") == "shipped":
@@ -294,11 +294,6 @@ def _priors(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log
     return out
 
 
-#: The split every job's prior was trained on before per-split priors: a job of that split keys as before
-#: (its prior is the same), a job of any other split gets its prior's split in the key (bench/_ledger.py).
-LEGACY_PRIOR_SPLIT = "100pct"
-
-
 def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root: Path | None, dataset: str,
              common_set: Sequence[str], sample_set: Sequence[str]) -> dict[str, str]:
     """{job name: ledger key}: a hash of what decides the job's numbers (see ``bench/_ledger.py``): the frozen
@@ -311,12 +306,37 @@ def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root:
               "overrides": list(common_set), "sample_overrides": list(sample_set), "prior": exp.get("prior", "train"),
               "prior_steps": exp["steps"].get("prior"), "speed_quality": exp["speed_quality"]}
     def spec(j: Job) -> dict[str, Any]:
-        out = {**common, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split)}
-        if j.split != LEGACY_PRIOR_SPLIT:
-            out["prior_split"] = j.split
-        return out
+        return {**common, "job": j._asdict(), "steps": recon_steps_for(exp["steps"], j.split), "prior_split": j.split}
 
     return {j.name: job_key(spec(j)) for j in jobs}
+
+
+def freeze_preset(exp: Mapping[str, Any], out: Path) -> Path:
+    """``OUT/preset.yaml``, written once: every run of the experiment uses this one resolved copy of its preset,
+    so an edit of the preset file while the experiment runs (or between a run and its resume) cannot mix two
+    architectures."""
+    from pdmcli.atomic import write_text
+    from pdmcli.config import dump_config, find_config_file, resolve_config
+
+    frozen = Path(out).resolve() / "preset.yaml"
+    if not frozen.is_file():
+        src = find_config_file(exp["preset"])
+        write_text(frozen, dump_config(resolve_config([src]), header=f"frozen copy of {src} (bench/replicate.py)"))
+    return frozen
+
+
+def rekey(exp: Mapping[str, Any], out: Path, ledger: Path, *, device: str, dataset: str,
+          root: Path | None) -> list[str]:
+    """Record each job's current key in its existing ledger entry (``--rekey``): for a change of the code that
+    changed the keys but not the numbers (a config key added at its former behaviour). Returns the names of
+    the entries re-keyed."""
+    from _ledger import code_version, rekey_entries
+
+    jobs = plan_jobs(exp)
+    keys = job_keys(exp, jobs, freeze_preset(exp, out), root=root, dataset=dataset,
+                    common_set=[f"device={device}", *exp.get("overrides", [])],
+                    sample_set=list(exp.get("sample_overrides", [])))
+    return rekey_entries(ledger, keys, code_version(Path(__file__).resolve().parent.parent))
 
 
 def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None, log: list,
@@ -328,17 +348,11 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     from _ledger import code_version, json_safe, read_entry, stale_entries, write_entry
     from _pipeline import link, pdm, read_json, set_args
 
-    from pdmcli.atomic import write_text
-    from pdmcli.config import dump_config, find_config_file, resolve_config
+    from pdmcli.config import resolve_config
 
     out = Path(out).resolve()
     base = out / "base"
-    # Freeze the preset: every run of the experiment uses this one resolved copy, so an edit of the preset
-    # file while the experiment runs (or between a run and its resume) cannot mix two architectures.
-    frozen = out / "preset.yaml"
-    if not frozen.is_file():
-        src = find_config_file(exp["preset"])
-        write_text(frozen, dump_config(resolve_config([src]), header=f"frozen copy of {src} (bench/replicate.py)"))
+    frozen = freeze_preset(exp, out)
     preset = str(frozen)
     common_set = [f"device={device}", *exp.get("overrides", [])]
     sample_set = list(exp.get("sample_overrides", []))
@@ -568,7 +582,12 @@ def main() -> None:
     ap.add_argument("--shard", default=None, help="i/n: run only every n-th unfinished job (n processes, one ledger)")
     ap.add_argument("--max-minutes", type=float, default=None,
                     help="start no new job after this many minutes (the report marks the rest as not run yet)")
+    ap.add_argument("--rekey", action="store_true",
+                    help="with --ledger: record today's keys in the existing entries and stop (after a change "
+                         "that changed the keys, not the numbers: a config key added at its former behaviour)")
     args = ap.parse_args()
+    if args.rekey and not args.ledger:
+        ap.error("--rekey needs --ledger")
     if args.shard:
         shard([], args.shard)  # validates i/n before any work
 
@@ -588,6 +607,10 @@ def main() -> None:
         exp["steps"]["recon"] = args.recon_steps
     if args.prior_steps is not None:
         exp["steps"]["prior"] = args.prior_steps
+    if args.rekey:
+        done = rekey(exp, args.out, args.ledger.resolve(), device=args.device, dataset=args.dataset, root=args.root)
+        print(f"[replicate] re-keyed {len(done)} entries: {', '.join(done) or 'none'}", flush=True)
+        return
     machine = describe(args.device)
     print(machine, flush=True)
     log: list = []

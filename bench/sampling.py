@@ -56,7 +56,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     from _pipeline import link, pdm, read_json, set_args
 
     from pdmcli.rundir import RunDir
-    from pdmcli.sampleindex import read_sample_index
+    from pdmcli.samplesets.index import read_sample_index
 
     run, scratch = Path(run).resolve(), Path(scratch)
     src = RunDir(run)

@@ -14,6 +14,7 @@ newest one is corrupt or truncated, and says so. Final weights can be exported a
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import re
 import warnings
@@ -25,7 +26,9 @@ import numpy as np
 import torch
 
 from .atomic import atomic_open
-from .errors import CheckpointError, Worded, option
+from .configtools import from_dict
+from .errors import CheckpointError, ConfigError, Worded, option
+from .models.config import ModelConfig
 
 _NAME = re.compile(r"^step-(\d{8,})\.pt$")
 
@@ -160,6 +163,19 @@ def load_latest(directory: str | Path, *, warn: Callable[[str], None] | None = N
                 warn(Worded(f"{err.message}; "
                             + (f"falling back to {older.name}" if older else "no older checkpoint left")))
     return None
+
+
+def saved_arch(saved: Mapping[str, Any]) -> ModelConfig:
+    """The :class:`ModelConfig` of a checkpoint's saved ``model:`` mapping. The mapping must name every field:
+    one that lacks a field was written by an older pdm, and today's default for that switch need not be the
+    network it trained. ConfigError (one line) naming the missing or unknown keys."""
+
+    missing = sorted(f.name for f in dataclasses.fields(ModelConfig) if f.name not in saved)
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
+        raise ConfigError(f"its architecture lacks model.{shown.replace(', ', ', model.')}: it was written by an "
+                          "older pdm")
+    return from_dict(ModelConfig, dict(saved), "model")
 
 
 def check_architecture(saved: Mapping[str, Any], requested: Mapping[str, Any], source: str = "checkpoint") -> None:

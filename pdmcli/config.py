@@ -10,18 +10,17 @@ repository's ``configs/``, installed as the package data of ``pdmcli.presets`` (
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Sequence
 
 from .configtools import deep_merge, from_dict, load_yaml, parse_override, to_dict
 from .data.config import DataConfig
 from .diffusion.config import DiffusionConfig, SampleConfig
-from .errors import ConfigError, option
+from .errors import ConfigError
 from .eval.config import EvalConfig, VizConfig
-from .models.config import ModelConfig, complete_arch
+from .models.config import ModelConfig
 from .train.config import TrainConfig
 from .atomic import write_text
 
@@ -128,96 +127,34 @@ def find_config_file(name: str | Path) -> Path:
                       f"{', '.join(presets) or '(none installed)'}")
 
 
-#: Config keys renamed since runs were first written: {old dotted key: (new key in the same section, {old value:
-#: new value})}. A saved config.yaml, a preset or a ``--set`` with the old key still reads.
-RENAMED_KEYS: dict[str, tuple[str, dict[Any, Any]]] = {
-    "sample.dws": ("fusion", {True: "dws", False: "none"}),              # sample.fusion: dws | bdm | none
-}
-
-#: Keys outside ``model:`` added since runs were first written, with the value that keeps the behaviour before
-#: them (their default). Model switches: :data:`pdmcli.models.config.INTRODUCED_SWITCHES`.
-INTRODUCED_KEYS: dict[str, Any] = {"sample.center_noise": False, "data.gt_replacement": False,
-                                   "train.no_decay": "kind", "sample.guidance": 1.0, "sample.condition": "image",
-                                   "train.image_drop": 0.0, "train.category_drop": 0.0, "eval.instance": True,
-                                   "eval.instance_max_objects": 50, "demo.test_per_category": 0,
-                                   "data.up_axis": "+y"}
-
-
-def migrate_keys(layer: dict, where: str = "config") -> dict:
-    """One config layer (a YAML file, a saved config, one ``--set``) with :data:`RENAMED_KEYS` in their current
-    form. A layer giving both the old and the new key is a ConfigError naming ``where``."""
-    out = dict(layer)
-    for old, (new, values) in RENAMED_KEYS.items():
-        section, key = old.split(".")
-        sub = out.get(section)
-        if not isinstance(sub, dict) or key not in sub:
-            continue
-        sub = dict(sub)
-        value = sub.pop(key)
-        if new in sub:
-            raise ConfigError(f"{where} sets both {old} (its former name) and {section}.{new}; keep {section}.{new}")
-        if isinstance(value, bool) is not all(isinstance(v, bool) for v in values) or value not in values:
-            raise ConfigError(f"{where}: {old} must be one of {', '.join(str(v).lower() for v in values)}, got "
-                              f"{value!r}; or set {section}.{new}")
-        sub[new] = values[value]
-        out[section] = sub
-    return out
-
-
-def legacy_form(tree: Mapping[str, Any]) -> dict[str, Any]:
-    """A resolved config mapping in the form code before :data:`RENAMED_KEYS` / :data:`INTRODUCED_KEYS` wrote
-    it, where that form exists: a renamed key back under its old name (when its value has an old form), an
-    introduced key at its old behaviour dropped. For canonical forms that must not change when only keys were
-    added or renamed (the replication ledger's job keys, bench/_ledger.py)."""
-
-    out = copy.deepcopy(dict(tree))
-    for old, (new, values) in RENAMED_KEYS.items():
-        section, key = old.split(".")
-        sub = out.get(section)
-        back = {v: k for k, v in values.items()}
-        if isinstance(sub, dict) and new in sub and sub[new] in back:
-            sub[key] = back[sub.pop(new)]
-    for dotted, value in INTRODUCED_KEYS.items():
-        section, key = dotted.split(".")
-        sub = out.get(section)
-        if isinstance(sub, dict) and key in sub and sub[key] == value:
-            sub.pop(key)
-    return out
-
-
 def resolve_config(files: Sequence[str | Path] = (), overrides: Sequence[str] = (),
                    base: dict | None = None) -> Config:
-    """Defaults <- ``base`` (a run's saved config) <- files <- ``--set`` overrides, validated (each layer's
-    renamed keys read in their current form first: :func:`migrate_keys`)."""
-    merged = to_dict(Config())
-    if base:
-        merged = deep_merge(merged, migrate_keys(base, "the run's config.yaml"))
+    """Defaults <- ``base`` (a run's saved config) <- files <- ``--set`` overrides, validated. A key of
+    ``base`` this version does not know (a run directory of another pdm version) is a ConfigError that names
+    the run's config.yaml."""
+    defaults = to_dict(Config())
+    merged = deep_merge(defaults, base or {})
     for f in files:
         path = find_config_file(f)
-        merged = deep_merge(merged, migrate_keys(load_yaml(str(path)), str(path)))
+        merged = deep_merge(merged, load_yaml(str(path)))
     for text in overrides:
-        merged = deep_merge(merged, migrate_keys(parse_override(text), f"{option('set')} {text}"))
-    return from_dict(Config, merged)
+        merged = deep_merge(merged, parse_override(text))
+    try:
+        return from_dict(Config, merged)
+    except ConfigError as err:
+        if base and _problem(deep_merge(defaults, base)) == str(err):
+            raise ConfigError(f"the run's config.yaml: {err}; the run was made by another version of pdm or "
+                              "edited by hand: correct that key there, or start a new run directory") from None
+        raise
 
 
-def upgrade_stage_config(seen: Mapping[str, Any]) -> dict[str, Any]:
-    """The config sections a manifest entry of an older pdm recorded (``{"sample": {...}, "seed": 0}``) as
-    today's code records the same settings: renamed keys migrated, keys added since filled with the value that
-    keeps the old behaviour (model switches: :func:`pdmcli.models.config.complete_arch`; other keys: their
-    default, which a key added later keeps equal to the behaviour before it). The runner treats an entry whose
-    upgraded config equals today's as made with today's config."""
-
-    old = migrate_keys(dict(seen), "a manifest entry")
-    defaults = to_dict(Config())
-    out: dict[str, Any] = {}
-    for section, value in old.items():
-        if section == "model" and isinstance(value, dict):
-            out[section] = complete_arch(value)
-        elif isinstance(value, dict) and isinstance(defaults.get(section), dict):
-            out[section] = deep_merge(defaults[section], value)
-        else:
-            out[section] = value
-    return out
+def _problem(tree: dict) -> str | None:
+    """The ConfigError message of validating ``tree`` as a Config, or None when it is valid."""
+    try:
+        from_dict(Config, tree)
+    except ConfigError as err:
+        return str(err)
+    return None
 
 
 def diff_keys(old: dict, new: dict, prefix: str = "") -> list[str]:

@@ -24,7 +24,7 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/<split>/samples/                   samples_root(split): the split's sample sets (sample_sets(split),
                                            newest_sample_set(split); splits_with_samples() of the run)
     RUN/<split>/samples/<NAME>/            samples_dir(split, name): pdm sample, one named sample set
-        index.json                           sample_index_path(split, name) (pdmcli/sampleindex.py); what the
+        index.json                           sample_index_path(split, name) (pdmcli/samplesets/index.py); what the
                                              set was conditioned on: sample_set_condition(split, name)
         <uid>.ply                            the clouds, named by the index's ``file`` fields
     RUN/<split>/eval/<NAME>/               eval_files(split, name) (an EvalFiles; eval_dir(split, name) the
@@ -48,7 +48,7 @@ run built by the CLI holds exactly the files these accessors name)::
         viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 
 ``<split>`` is a training fraction (``10pct``, any ``Npct``); ``<NAME>`` a sample-set name
-(:mod:`pdmcli.samplesets`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
+(:mod:`pdmcli.samplesets.names`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
 runner's ``clean`` paths and manifest entries take).
 
 Old layouts: a run trained before per-split priors holds one prior shared by every split in ``RUN/prior/``
@@ -332,7 +332,7 @@ class RunDir:
         return self.samples_root(split) / name
 
     def sample_index_path(self, split: str, name: str) -> Path:
-        """The set's index (:mod:`pdmcli.sampleindex` reads and writes it)."""
+        """The set's index (:mod:`pdmcli.samplesets.index` reads and writes it)."""
         return self.samples_dir(split, name) / _INDEX
 
     def sample_sets(self, split: str) -> list[str]:

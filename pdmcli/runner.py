@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence, Union
 
 from .atomic import remove_orphans, write_bytes
-from .config import Config, diff_keys, dump_config, resolve_config, upgrade_stage_config
+from .config import Config, diff_keys, dump_config, resolve_config
 from .configtools import stable_hash, to_dict
 from .console import UI
 from .errors import RunDirError, UserError, option
@@ -105,9 +105,6 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     # Operational knobs (worker counts, error policy) don't change a stage's results: a stage lists them in
     # ``hash_exclude`` (dotted keys) so changing them doesn't block a resume.
     seen = _drop_keys({s: to_dict(getattr(cfg, s)) for s in sections}, getattr(stage, "hash_exclude", ()))
-    # Keys added to a section after runs were made leave the hash while at the value that reproduces those
-    # runs (a stage's ``hash_defaults``), so a finished stage of such a run is still the same stage.
-    seen = _drop_keys(seen, [k for k, v in getattr(stage, "hash_defaults", {}).items() if _dotted(seen, k) == v])
     digest = stable_hash({**seen, "_params": params} if params else seen)
     if dist_rank() != 0:
         ctx = StageContext(rd, cfg, key, params, ui, force, inputs=named_inputs)
@@ -121,12 +118,13 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         resumed = False
         extended: list[dict] = []
         if entry and not force:
-            if entry.get("hash") != digest and not _same_as_upgraded(entry, seen, params, stage):
-                changed = diff_keys(_upgraded(entry, stage), seen)
+            if entry.get("hash") != digest:
+                recorded = _drop_keys(entry.get("config", {}), getattr(stage, "hash_exclude", ()))
+                changed = diff_keys(recorded, seen)
                 if entry.get("params", {}) != params:
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
                                 if entry.get("params", {}).get(k) != params.get(k)]
-                extended = _growth(_upgraded(entry, stage), seen, changed, getattr(stage, "extendable", ()))
+                extended = _growth(recorded, seen, changed, getattr(stage, "extendable", ()))
                 if not extended:
                     what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
                     raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
@@ -237,19 +235,6 @@ def _changed_inputs(entry: Mapping[str, Any], fingerprints: Mapping[str, str] | 
     if not isinstance(old, Mapping):
         return sorted(fingerprints)
     return sorted(k for k in set(old) | set(fingerprints) if old.get(k) != fingerprints.get(k))
-
-
-def _upgraded(entry: Mapping[str, Any], stage: Any) -> dict:
-    """An entry's recorded config as today's code would record the same settings (renamed keys, keys added
-    since at their old behaviour: :func:`pdmcli.config.upgrade_stage_config`), minus the stage's exclusions."""
-
-    return _drop_keys(upgrade_stage_config(entry.get("config", {})), getattr(stage, "hash_exclude", ()))
-
-
-def _same_as_upgraded(entry: Mapping[str, Any], seen: Mapping[str, Any], params: Mapping[str, Any],
-                      stage: Any) -> bool:
-    """An entry of an older pdm whose settings are today's under renamed or added keys: the same stage."""
-    return dict(entry.get("params", {})) == dict(params) and _upgraded(entry, stage) == seen
 
 
 def _record_failure(rd: RunDir, key: str, **fields: Any) -> None:

@@ -18,8 +18,6 @@ resume / refuse / ``--force``, a manifest entry); it adds:
     config_sections  the config sections whose values enter the stage's hash (a change reruns it)
     reads / writes   run-directory paths it reads and writes (required)
     hash_exclude     (optional) dotted config keys left out of the hash: how, not what (e.g. data.workers)
-    hash_defaults    (optional) {dotted key: value}: a key added after runs were made, left out of the hash
-                     while it has the value those runs had (their finished stages stay finished)
     redo_message     (optional) what the runner says it does when only the stage's ``inputs`` changed
                      (e.g. "re-scoring what changed"; default "rerunning")
     run(ctx)         the work, given a :class:`pdmcli.runner.StageContext`; returns a dict of outputs

@@ -3,7 +3,7 @@
 synth -> preprocess -> train (10pct, 100pct) -> train --prior (each split's own) -> sample (DDIM + DWS; and the
 reference sets: each object from another object's photo, and the prior alone) -> eval -> visualize.
 
-By default the four trainings are replaced by the weights shipped with the package (:mod:`pdmcli.demo_weights`:
+By default the four trainings are replaced by the weights shipped with the package (:mod:`pdmcli.inference.demo_weights`:
 trained by ``bench/make_demo_weights.py`` with these same commands on exactly this data, for longer than a demo
 can wait), so the demo shows in about a minute what the model does when trained; ``--train`` trains from
 scratch within ``--minutes`` instead. The results table's model row says which of the two ran.
@@ -65,7 +65,7 @@ class DemoCommand:
     # ----------------------------------------------------------------------------------------------------------
     def run_demo(self, out: Path, *, minutes: float | None, preset: str, per_category: int | None, ui: Any,
                  train: bool = False) -> dict:
-        from pdmcli import demo_weights
+        from pdmcli.inference import demo_weights
         from pdmcli.atomic import write_json
         from pdmcli.checkpoint import list_checkpoints
         from pdmcli.cli import run_cli

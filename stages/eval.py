@@ -101,7 +101,7 @@ class EvalStage:
             if run is None:
                 raise UserError("pdm eval needs --run RUN (or --pred DIR --gt DIR, or --compare RUN_A RUN_B)")
             if name is not None:
-                from pdmcli.samplesets import check_name
+                from pdmcli.samplesets.names import check_name
 
                 check_name(name)
             _run_splits(self, run, split, config, set_, force, ui, label=label, name=name, mesh=method)
@@ -116,7 +116,7 @@ class EvalStage:
         from pdmcli.eval.config import metric_settings
         from pdmcli.eval.mesh_scores import write_mesh_scores
         from pdmcli.eval.tables import category_table_rich, metrics_record, per_object_csv, split_table_md
-        from pdmcli.sampleindex import count_samples
+        from pdmcli.samplesets.index import count_samples
 
         if ctx.params.get("mesh"):
             return write_mesh_scores(ctx)

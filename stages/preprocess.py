@@ -22,7 +22,6 @@ class PreprocessStage:
     example = "pdm preprocess --run runs/chair --dataset r2n2 --root data/ShapeNet --categories chair"
     config_sections = ("data",)
     hash_exclude = ("data.workers", "data.on_error")  # how, not what: changing them still resumes
-    hash_defaults = {"data.up_axis": "+y"}             # added later: runs made before it are y-up
     reads = ("data.root (the dataset folder)",)
     writes = ("data/index.json", "data/objects/", "data/datacard.json", "data/datacard.md")
 

@@ -12,7 +12,7 @@ user can fix is refused before any work (one UserError line, exit 2, nothing wri
 3. the category: a model trained with a category embedding needs ``--category NAME`` (refused before the photo
    is segmented, saying how); a model without one needs none (the image decides);
 4. the photo (:func:`pdmcli.inference.framing.frame_image`: upright by EXIF; ``--mask FILE``, else real alpha
-   (``--bbox`` there: a rectangle), else GrabCut segmentation (:mod:`pdmcli.segmentation`, from ``--bbox`` when
+   (``--bbox`` there: a rectangle), else GrabCut segmentation (:mod:`pdmcli.imaging.segmentation`, from ``--bbox`` when
    given; ``--no-segment``: the ``--bbox`` rectangle or the whole image); only the masked object reaches the
    model; the square crop; ``--camera FILE``, a ShapeNet render's own row, or the canonical camera);
 5. sampling (a progress bar over the sampler's steps), then the files

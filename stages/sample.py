@@ -3,7 +3,7 @@ in when ``RUN/<split>/prior/`` holds a checkpoint: ``sample.fusion`` (``--fusion
 ``bdm`` (BDM's blending) or ``none`` (``--no-dws``: direct sampling); :mod:`pdmcli.diffusion.fusion`.
 
 Outputs the sample set ``RUN/<split>/samples/<NAME>/``: ``<uid>.ply`` (normalised units, as the training
-clouds) and ``index.json`` (its fields: :mod:`pdmcli.sampleindex`, which writes and reads it). Each object's
+clouds) and ``index.json`` (its fields: :mod:`pdmcli.samplesets.index`, which writes and reads it). Each object's
 noise comes from its own generator seeded with (sample.seed, uid), so results do not depend on the batch size
 or on which objects were already done. Resumable: objects listed in index.json with their file present are
 skipped; index.json is rewritten atomically after every batch. The loop is
@@ -11,7 +11,7 @@ skipped; index.json is rewritten atomically after every batch. The loop is
 :class:`pdmcli.inference.pipeline.SamplingPipeline`.
 
 ``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
-``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets`), so sampling another configuration adds
+``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets.names`), so sampling another configuration adds
 a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 """
 
@@ -153,7 +153,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
     from pdmcli.rundir import RunDir
-    from pdmcli.samplesets import check_name, default_name
+    from pdmcli.samplesets.names import check_name, default_name
 
     rd = RunDir(run)
     rd.sample_sets(split)                      # refuses a split in the layout before named sets (one line)

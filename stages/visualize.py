@@ -40,7 +40,7 @@ class VisualizeStage:
             from pdmcli.eval.evaluate import iter_splits
             from pdmcli.rundir import RunDir, refuse_demo_folder
             from pdmcli.runner import execute
-            from pdmcli.samplesets import check_name
+            from pdmcli.samplesets.names import check_name
             from pdmcli.stage import check_count
 
             ui = get_ui(ctx)

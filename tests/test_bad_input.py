@@ -218,7 +218,9 @@ def _prepare_user_path(w, checkpoint: Path) -> None:
     state = torch.load(checkpoint, weights_only=True)
     for name, change in (("no-step.pt", lambda s: s.pop("step")),
                          ("no-scale.pt", lambda s: s.__setitem__("normalization", {"mean": [0.0, 0.0, 0.0]})),
-                         ("ema-without-shadow.pt", lambda s: s.__setitem__("ema", {"decay": 0.999}))):
+                         ("ema-without-shadow.pt", lambda s: s.__setitem__("ema", {"decay": 0.999})),
+                         ("older-arch.pt", lambda s: s.__setitem__("arch", {k: v for k, v in s["arch"].items()
+                                                                             if k != "drop_path"}))):
         broken = dict(state)
         change(broken)
         torch.save(broken, u / name)
@@ -549,6 +551,11 @@ REFUSED = [
     Case("checkpoint-ema-without-shadow", lambda w: rec_ckpt("x")(w)[:2] + [
         "--checkpoint", str(w.user / "ema-without-shadow.pt"), "--out", str(w.out / "o.ply")],
          r"checkpoint \S+ema-without-shadow\.pt has an 'ema' field without its 'shadow' weights; .*"),
+    Case("checkpoint-of-an-older-pdm", lambda w: rec_ckpt("x")(w)[:2] + [
+        "--checkpoint", str(w.user / "older-arch.pt"), "--out", str(w.out / "o.ply")],
+         r"checkpoint \S+older-arch\.pt holds settings this version of pdm cannot build \(its architecture lacks "
+         r"model\.drop_path: it was written by an older pdm\); use a checkpoint written by this version's pdm "
+         r"train"),
     Case("checkpoint-folder-with-a-refused-pickle", lambda w: rec_ckpt("x")(w)[:2] + [
         "--checkpoint", str(w.user / "refused-folder"), "--out", str(w.out / "o.ply")],
          r"checkpoint \S+refused-folder/checkpoints/step-00000006\.pt contains pickled code or objects, which pdm "

@@ -222,31 +222,46 @@ def test_ledger_completes_an_experiment_over_several_runs(tmp_path):
     assert "Not run yet (2 jobs)" in replicate.report(res4, changed, "h")
 
 
-def test_ledger_key_survives_added_switches_but_not_changed_numbers():
-    """The ledger's canonical config: a preset resolved by code that lacked the switches added since (or with
-    them at their old behaviour, or with speed-only train keys) keys the same; a switch that changes the numbers
-    does not."""
+def test_ledger_key_ignores_speed_only_keys_but_not_changed_numbers():
+    """The ledger's canonical config: speed-only train keys and the settings of an encoder the model does not
+    use leave the key as it was; a model, sample or data value that changes the numbers changes it."""
     from _ledger import canonical_config
 
     from pdmcli.config import resolve_config
     from pdmcli.configtools import to_dict
-    from pdmcli.models.config import INTRODUCED_SWITCHES
 
     now = to_dict(resolve_config(["demo-labelled"]))          # the replication's preset
-    assert all(now["model"][k] == v for k, v in INTRODUCED_SWITCHES.items())    # it pins the old behaviour
-    old = {**now, "model": {k: v for k, v in now["model"].items()
-                            if k not in (*INTRODUCED_SWITCHES, "encoder_size", "encoder_patch_size")},
-           "train": {k: v for k, v in now["train"].items() if k not in ("compile", "feature_cache_mb")}}
-    old["model"]["encoder_name"] = "vit_small_patch16_224_msn"      # a former default, unused without a ViT
-    old["train"]["num_workers"] = 0
-    # sample.fusion was sample.dws (true: DWS); sample.center_noise did not exist (false: not centred).
-    old["sample"] = {**{k: v for k, v in now["sample"].items() if k not in ("fusion", "center_noise")}, "dws": True}
-    assert canonical_config(old) == canonical_config(now)
+    assert now["model"]["encoder"] not in ("vit", "timm")
+    same = {**now, "model": {**now["model"], "encoder_name": "vit_small_patch16_224_msn", "encoder_patch_size": 8},
+            "train": {**now["train"], "num_workers": 3, "compile": True, "feature_cache_mb": 1}}
+    assert canonical_config(same) == canonical_config(now)
+    assert "encoder_name" not in canonical_config(now)["model"] and "compile" not in canonical_config(now)["train"]
     for path, value in (("model.drop_path", 0.2), ("model.hfinet_point_input", "xyz"), ("model.lga_k", 8),
-                        ("sample.fusion", "bdm"), ("sample.fusion", "none"), ("sample.center_noise", True)):
+                        ("sample.fusion", "bdm"), ("sample.fusion", "none"), ("sample.center_noise", True),
+                        ("train.lr", 0.01), ("data.up_axis", "+z")):
         section, key = path.split(".")
         changed = {**now, section: {**now[section], key: value}}
         assert canonical_config(changed) != canonical_config(now), path
+
+
+def test_rekey_records_the_current_key_and_keeps_the_old_one(tmp_path):
+    """bench/replicate.py --rekey: an entry under another key gets the current one (the key it had is kept
+    under ``rekeyed``) and is then read as finished; an entry already current and a job without an entry are
+    left alone."""
+    import json
+
+    from _ledger import read_entry, rekey_entries, write_entry
+
+    write_entry(tmp_path, "a", {"key": "old-a", "metrics": {"cd": 1.0}})
+    write_entry(tmp_path, "b", {"key": "new-b", "metrics": {"cd": 2.0}})
+    before_b = (tmp_path / "b.json").read_bytes()
+    assert read_entry(tmp_path, "a", "new-a") is None
+    assert rekey_entries(tmp_path, {"a": "new-a", "b": "new-b", "c": "new-c"}, "v1") == ["a"]
+    assert read_entry(tmp_path, "a", "new-a") == {"key": "new-a", "metrics": {"cd": 1.0},
+                                                  "rekeyed": [{"from": "old-a", "code_version": "v1"}]}
+    assert (tmp_path / "b.json").read_bytes() == before_b and not (tmp_path / "c.json").exists()
+    assert rekey_entries(tmp_path, {"a": "newer-a"}, "v2") == ["a"]
+    assert [r["from"] for r in json.loads((tmp_path / "a.json").read_text())["rekeyed"]] == ["old-a", "new-a"]
 
 
 def test_cpu_step_bench_alternatives_compute_the_same():

@@ -46,23 +46,21 @@ def test_layering_run_config_then_file_then_set(tmp_path):
     assert cfg.train.lr == 0.25 and cfg.train.batch_size == 3 and cfg.train.grad_clip == 1.0
 
 
-def test_the_former_sample_dws_key_reads_as_sample_fusion(tmp_path):
-    """``sample.dws: true|false`` (configs and --set of older versions, a run's saved config.yaml) is read as
-    ``sample.fusion: dws|none``; giving both in one layer, or a non-boolean, is one clear error."""
+def test_a_run_config_with_a_key_this_version_lacks_is_one_line_naming_it():
+    """A run's saved config.yaml holding a key this version does not know (another pdm version wrote it, e.g. the
+    former ``sample.dws``) is one ConfigError naming the run's config.yaml, the key and what to do; a --set of a
+    valid key does not hide it, and the same key given by --set is the plain unknown-key error."""
     from pdmcli.config import resolve_config
     from pdmcli.errors import ConfigError
 
-    assert resolve_config([], ["sample.dws=false"]).sample.fusion == "none"
-    assert resolve_config([], ["sample.dws=true"]).sample.fusion == "dws"
-    assert resolve_config([], ["sample.fusion=bdm"]).sample.fusion == "bdm"
-    assert resolve_config([], ["sample.fusion=bdm"], base={"sample": {"dws": False}}).sample.fusion == "bdm"
-    assert resolve_config([], [], base={"sample": {"dws": False}}).sample.fusion == "none"
-    f = tmp_path / "both.yaml"
-    f.write_text("sample:\n  dws: true\n  fusion: bdm\n")
-    with pytest.raises(ConfigError, match=r"both\.yaml sets both sample\.dws \(its former name\) and sample\.fusion"):
-        resolve_config([f])
-    with pytest.raises(ConfigError, match=r"sample\.dws must be one of true, false"):
-        resolve_config([], ["sample.dws=3"])
+    with pytest.raises(ConfigError, match=r"^the run's config\.yaml: config key 'sample\.dws' is unknown.*correct "
+                                          r"that key there, or start a new run directory$"):
+        resolve_config([], ["sample.fusion=bdm"], base={"sample": {"dws": False}})
+    with pytest.raises(ConfigError, match=r"^config key 'sample\.dws' is unknown"):
+        resolve_config([], ["sample.dws=false"], base={"sample": {"fusion": "none"}})
+    assert resolve_config([], [], base={"sample": {"fusion": "none"}}).sample.fusion == "none"
+    # an invalid value that a later layer corrects is not the run's problem
+    assert resolve_config([], ["train.lr=0.1"], base={"train": {"lr": "fast"}}).train.lr == 0.1
 
 
 def test_demo_test_objects_is_the_synth_option_or_the_80_20_rule():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pdmcli import demo_weights
+from pdmcli.inference import demo_weights
 from pdmcli.cli import run_cli
 from pdmcli.inference.loading import load_trained
 

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from pdmcli.errors import DataError
-from pdmcli.images import image_size, load_image, load_mask
+from pdmcli.imaging.images import image_size, load_image, load_mask
 
 
 def _rgb(h=16, w=20, seed=0):

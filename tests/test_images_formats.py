@@ -1,5 +1,5 @@
 """Every photo format `pdm reconstruct` meets, written with Pillow from one known RGB image and read back with
-:func:`pdmcli.images.load_photo`: exact for lossless files, a stated tolerance for JPEG; alpha reported where the
+:func:`pdmcli.imaging.images.load_photo`: exact for lossless files, a stated tolerance for JPEG; alpha reported where the
 file has one; EXIF orientation applied (and *not* by :func:`load_image`, whose dataset callers need the stored
 grid)."""
 
@@ -13,7 +13,7 @@ import pytest
 from PIL import Image
 
 from pdmcli.errors import DataError
-from pdmcli.images import load_image, load_photo
+from pdmcli.imaging.images import load_image, load_photo
 
 H, W = 48, 64  # not square: a rotation shows in the shape
 

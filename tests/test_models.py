@@ -592,17 +592,20 @@ def test_drop_path_and_dropout_act_in_training_only_and_keep_parameter_names():
         ModelConfig(**base, hfinet_dropout=-0.1)
 
 
-def test_complete_arch_builds_older_checkpoints_as_they_were_trained():
-    """A saved architecture from before hfinet_point_input / hfinet_dropout / drop_path existed gets their
-    old values (not today's defaults), other missing keys the default."""
+def test_a_saved_architecture_must_name_every_switch():
+    """A checkpoint's saved ``model:`` mapping builds its ModelConfig exactly; one that lacks a switch (written
+    by an older pdm: today's default need not be the network it trained) or has an unknown key is one
+    ConfigError naming the keys."""
     import dataclasses
 
-    from pdmcli.models.config import INTRODUCED_SWITCHES, complete_arch
+    from pdmcli.checkpoint import saved_arch
 
     cfg = ModelConfig(preset="custom", dim=32, depth=2, hfinet_point_input="xyz", drop_path=0.1)
-    saved = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in INTRODUCED_SWITCHES}
-    done = complete_arch(saved)
-    assert done["hfinet_point_input"] == "all" and done["hfinet_dropout"] == 0.0 and done["drop_path"] == 0.0
-    assert done["dim"] == 32
-    assert set(done) == {f.name for f in dataclasses.fields(ModelConfig)}
-    assert complete_arch(dataclasses.asdict(cfg)) == dataclasses.asdict(cfg)     # a complete one is kept
+    saved = dataclasses.asdict(cfg)
+    assert saved_arch(saved) == cfg
+    older = {k: v for k, v in saved.items() if k not in ("hfinet_dropout", "drop_path")}
+    with pytest.raises(ConfigError, match=r"lacks model\.drop_path, model\.hfinet_dropout: it was written by an "
+                                          r"older pdm$"):
+        saved_arch(older)
+    with pytest.raises(ConfigError, match=r"'model\.dims' is unknown"):
+        saved_arch({**saved, "dims": 3})

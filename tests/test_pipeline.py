@@ -190,7 +190,7 @@ def test_write_sample_set_resumes_batches_and_writes_each_objects_own_cloud(trai
     from pdmcli.data.dataset import PointCloudDataset
     from pdmcli.diffusion.seeding import derive_seed, generator_for
     from pdmcli.inference.sample_set import write_sample_set
-    from pdmcli.sampleindex import read_sample_index
+    from pdmcli.samplesets.index import read_sample_index
 
     ds = PointCloudDataset(trained_run_source / "data", "test")
     out, index = tmp_path / "set", tmp_path / "set" / "index.json"

@@ -113,7 +113,7 @@ def test_photo_without_alpha_is_segmented_and_meshed(trained_run, photos, tmp_pa
     alpha render with another seed. (With the 6-step tiny model the cloud barely depends on the image, so the
     crop and the mask carry the check; the seed is what moves the cloud.)"""
     from pdmcli.inference.framing import square_crop
-    from pdmcli.segmentation import segment_object
+    from pdmcli.imaging.segmentation import segment_object
 
     render, photo, truth = photos
     out = tmp_path / "o" / "photo.ply"
@@ -145,7 +145,7 @@ def test_photo_without_alpha_is_segmented_and_meshed(trained_run, photos, tmp_pa
     mesh_text = out.with_suffix(".mesh.obj").read_text()
     assert mesh_text.count("\nf ") > 0 and mesh_text.count("\nv ") > 0
     # Deterministic segmentation (OpenCV's RNG seeded): the library on the decoded photo gives the same mask.
-    from pdmcli.images import load_photo
+    from pdmcli.imaging.images import load_photo
 
     assert np.array_equal(segment_object(load_photo(photo).rgb).mask, mask == 255)
 
@@ -155,7 +155,7 @@ def test_formats_and_exif_orientation_are_segmented(photos, tmp_path, kind):
     """Every photo kind frames with an automatic mask close to the silhouette; a JPEG stored rotated with EXIF
     orientation 6 is segmented upright (the naive reading, without the orientation, is the rotated photo and
     its mask misses the silhouette)."""
-    from pdmcli.images import load_image
+    from pdmcli.imaging.images import load_image
     from pdmcli.inference.framing import frame_image
 
     _, photo, truth = photos

@@ -86,7 +86,7 @@ def test_the_background_does_not_reach_the_model(trained_run_source):
 # ----------------------------------------------------------------------------------------- categories
 def test_the_category_is_asked_before_the_photo_is_segmented(trained_run_source, labelled_ckpt, capsys, monkeypatch,
                                                                tmp_path):
-    import pdmcli.segmentation as segmentation
+    import pdmcli.imaging.segmentation as segmentation
 
     calls = []
     monkeypatch.setattr(segmentation, "segment_object", lambda *a, **k: calls.append(1) or 1 / 0)
@@ -220,7 +220,7 @@ def _scene(draw) -> np.ndarray:
      "it reaches 2 edges of the frame"),
 ], ids=["centred", "close-up", "two-objects", "edge-to-edge"])
 def test_doubtful_automatic_masks_are_flagged(name, draw, reason):
-    from pdmcli.segmentation import segment_object
+    from pdmcli.imaging.segmentation import segment_object
 
     seg = segment_object(_scene(draw))
     if reason is None:

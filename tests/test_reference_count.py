@@ -127,7 +127,7 @@ def test_the_default_and_the_flip_alone_count_what_fidelity_md_says():
 
 def test_pdm_eval_s_efficiency_table_shows_56_34(reference_model):
     from pdmcli.eval.efficiency import ParameterCounts, efficiency_report, efficiency_table_md
-    from pdmcli.sampleindex import parse_sample_index
+    from pdmcli.samplesets.index import parse_sample_index
 
     total = count_parameters(reference_model)
     counts = ParameterCounts(total, total - count_parameters(reference_model, include_encoder=False))

@@ -14,7 +14,7 @@ import torch.nn as nn
 
 from pdmcli.config import resolve_config
 from pdmcli.models.blocks import PDMBlock
-from pdmcli.models.config import INTRODUCED_SWITCHES, ModelConfig, complete_arch
+from pdmcli.models.config import ModelConfig
 from pdmcli.models.ddsm import DDSM
 from pdmcli.models.hfinet import HFINet
 from pdmcli.models.lga import LGA, k_norm_pool_reference
@@ -33,12 +33,9 @@ def test_the_reference_preset_sets_these_switches_and_the_default_none():
     ref, default = resolve_config(["reference"]), resolve_config([])
     for key, value in REFERENCE_SWITCHES.items():
         assert getattr(ref.model, key) == value, key
-        assert getattr(default.model, key) == INTRODUCED_SWITCHES.get(key, getattr(ModelConfig(), key)), key
+        assert getattr(default.model, key) == getattr(ModelConfig(), key) != value, key
     assert (ref.train.precision, ref.train.no_decay, ref.data.gt_replacement) == ("fp32", "name", True)
     assert (ref.sample.fusion, ref.sample.center_noise) == ("bdm", True)
-    # a checkpoint written before the switches existed builds pdm's network, not the reference's
-    old = {k: v for k, v in vars(ModelConfig()).items() if k not in REFERENCE_SWITCHES}
-    assert all(complete_arch(old)[k] == getattr(ModelConfig(), k) for k in REFERENCE_SWITCHES if k != "reverse")
 
 
 def test_reference_k_norm_pool_matches_a_loop_twin():

@@ -45,7 +45,7 @@ def _files_under(folder: Path) -> set[Path]:
 
 def test_the_built_run_holds_exactly_the_files_the_accessors_name(built):
     rd = built
-    from pdmcli.sampleindex import read_sample_index
+    from pdmcli.samplesets.index import read_sample_index
 
     data = json.loads(rd.data.index_path.read_text())
     named: set[Path] = {rd.config_path, rd.manifest_path, rd.lock_path, rd.data.index_path,

@@ -160,10 +160,10 @@ class SampleCounter(Counter):
     config_sections = ("sample",)
 
 
-def test_an_entry_recorded_under_a_renamed_or_missing_key_is_the_same_stage(tmp_path):
-    """A manifest entry of an older pdm recorded ``sample.dws: true`` and no ``fusion`` or ``center_noise``: today's
-    ``fusion: dws`` (``center_noise`` at its default) is the same config (skipped, no --force needed); ``fusion:
-    bdm`` is refused naming only the key that really changed."""
+def test_an_entry_of_an_older_pdm_is_refused_naming_the_keys_it_lacks(tmp_path):
+    """A manifest entry of an older pdm recorded ``sample.dws: true`` and no ``fusion`` or ``center_noise``:
+    refused with one line naming those keys and --force (no silent upgrade of what the finished stage used);
+    --force reruns it and records today's config, after which it is skipped again."""
     from pdmcli.configtools import stable_hash, to_dict
     from pdmcli.diffusion.config import SampleConfig
 
@@ -173,15 +173,10 @@ def test_an_entry_recorded_under_a_renamed_or_missing_key_is_the_same_stage(tmp_
     ui = RecordingUI()
     _go(stage, run, ui)
     rd = RunDir(run)
-    entry = rd.stage_entry("counter")
     old = {k: v for k, v in to_dict(SampleConfig()).items() if k not in ("fusion", "center_noise")}
     old["dws"] = True
     rd.update_stage("counter", config={"sample": old}, hash=stable_hash({"sample": old}))
-    assert _go(stage, run, ui).skipped and entry["outputs"]["n"] == 1
-    with pytest.raises(RunDirError, match=r"changed: sample\.fusion\)"):
-        _go(stage, run, ui, overrides=["sample.fusion=bdm"])
-    old["dws"] = False                                   # recorded as direct sampling: not today's default
-    rd.update_stage("counter", config={"sample": old}, hash=stable_hash({"sample": old}))
-    with pytest.raises(RunDirError, match=r"changed: sample\.fusion\)"):
+    with pytest.raises(RunDirError, match=r"changed: sample\.center_noise, sample\.dws, sample\.fusion\)"):
         _go(stage, run, ui)
-    assert _go(stage, run, ui, overrides=["sample.dws=false"]).skipped     # the old key, as recorded: the same
+    assert not _go(stage, run, ui, force=True).skipped and len(stage.contexts) == 2
+    assert _go(stage, run, ui).skipped and rd.stage_entry("counter")["config"]["sample"] == to_dict(SampleConfig())

@@ -76,9 +76,9 @@ def test_sample_resumes_and_skips_finished_objects(trained_run):
 
 
 def test_no_dws_and_ddpm_nfe(trained_run):
-    res = _sample(trained_run, "sample.dws=false", force=True)
+    res = _sample(trained_run, "sample.fusion=none", force=True)
     assert res.outputs["nfe"] == 10 and res.outputs["dws"] is False
-    res = _sample(trained_run, "sample.sampler=ddpm", "sample.steps=20", "sample.limit=1", "sample.dws=true",
+    res = _sample(trained_run, "sample.sampler=ddpm", "sample.steps=20", "sample.limit=1", "sample.fusion=dws",
                   force=True)
     # ddpm on a 20-step grid (stride 50): windows of round(16 * 20 / 1000) = 0 -> 1 step at 936, 872, 128, 64
     # (grid 949..49: 899, 849, 99, 49), and 32 lies below the grid: 20 + 4 prior steps.

@@ -64,7 +64,7 @@ def two_sets(two_sets_source, tmp_path) -> SimpleNamespace:
 def test_default_names_follow_the_sampler_settings():
     from pdmcli.diffusion.config import SampleConfig
     from pdmcli.errors import UserError
-    from pdmcli.samplesets import check_name, default_name
+    from pdmcli.samplesets.names import check_name, default_name
 
     assert default_name(SampleConfig(), 1000, has_prior=True) == "ddpm1000-dws"
     assert default_name(SampleConfig(sampler="ddim"), 1000, has_prior=False) == "ddim50"

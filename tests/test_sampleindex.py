@@ -1,4 +1,4 @@
-"""The sample index (``pdmcli/sampleindex.py``) and the stored npz records (``pdmcli/data/records.py``): the
+"""The sample index (``pdmcli/samplesets/index.py``) and the stored npz records (``pdmcli/data/records.py``): the
 one writer and reader of each, round trips against hand-built files, one-line errors naming the file."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pdmcli.errors import DataError
-from pdmcli.sampleindex import SampleRow, parse_sample_index, read_sample_index, write_sample_index
+from pdmcli.samplesets.index import SampleRow, parse_sample_index, read_sample_index, write_sample_index
 
 HEADER = {"name": "ddim10", "split": "10pct", "sampler": "ddim", "steps": 10, "dws": False, "checkpoint": "x.pt",
           "prior_checkpoint": None, "settings": {"seed": 0}, "batch_size": 2, "device": "cpu"}

@@ -1,4 +1,4 @@
-"""GrabCut segmentation of photos without a mask (pdmcli/segmentation.py): the silhouette of a rendered object on a
+"""GrabCut segmentation of photos without a mask (pdmcli/imaging/segmentation.py): the silhouette of a rendered object on a
 photo-like background, the one-line refusals, determinism, the clean-up of the mask. OpenCV is a core dependency:
 no skip when it is missing (a broken install should fail here)."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pdmcli.errors import UserError
-from pdmcli.images import load_mask
-from pdmcli.segmentation import _largest_component_filled, mask_png_bytes, segment_object
+from pdmcli.imaging.images import load_mask
+from pdmcli.imaging.segmentation import _largest_component_filled, mask_png_bytes, segment_object
 
 # Five synthetic objects (category, seed): one of each category, on the room-like photo background of the
 # synthetic Pix3D writer (gradient wall with wallpaper stripes, panels, a tiled or boarded floor, sensor noise).

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..errors import DataError, option
 from ..geometry.cameras import camera_from_pix3d, pix3d_square_crop
-from ..images import crop_square, load_image, load_mask
+from ..imaging.images import crop_square, load_image, load_mask
 from .config import DataConfig
 from .meshes import load_mesh, sample_surface
 from .records import (EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats,

@@ -45,7 +45,7 @@ from PIL import Image
 
 from ..errors import DataError, option
 from ..geometry.cameras import camera_from_r2n2
-from ..images import load_image
+from ..imaging.images import load_image
 from .config import DataConfig
 from .meshes import load_mesh, sample_surface
 from .records import (EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, choose_points,

@@ -56,8 +56,7 @@ class SampleConfig:
     timestep_spacing: how a reduced grid is laid over the training steps (see schedulers.make_timesteps).
     fusion: how the split's prior (when trained) is folded in: ``dws`` (the paper's DWS), ``bdm`` (BDM's random
     50/50 blending at the same milestones, what the reference's fusion script runs) or ``none`` (direct
-    sampling); see diffusion/fusion.py. ``--dws`` / ``--no-dws`` stand for ``dws`` / ``none``, and the former key
-    ``sample.dws: true|false`` is read as the same (pdmcli/config.py RENAMED_KEYS).
+    sampling); see diffusion/fusion.py. ``--dws`` / ``--no-dws`` stand for ``dws`` / ``none``.
     center_noise: subtract each initial noise cloud's mean (BDM's blending script does; pdm's default does not).
     dws_schedule: ``reference`` (fusion windows of ``dws_window`` steps starting at ``dws_milestones``) or
     ``paper`` (the prior runs along the whole trajectory, fused every ``dws_every`` steps); milestones, window

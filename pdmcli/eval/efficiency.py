@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from ..sampleindex import SampleIndex, parse_sample_index
+from ..samplesets.index import SampleIndex, parse_sample_index
 
 #: The paper's Table 3 row of PDM (RTX 3090, batch 1), printed next to ours for context.
 PAPER_PDM = {"parameters_m": 56.34, "seconds_per_sample": 20.73, "peak_memory_gb": 0.39, "device": "RTX 3090"}
@@ -209,7 +209,7 @@ def _numbers(entries: Sequence[Any], key: str) -> np.ndarray:
 
 def efficiency_report(sample_index: Any, params: ParameterCounts | None = None,
                       prior_params: ParameterCounts | None = None) -> EfficiencyReport:
-    """Table 3 from a sample index (a :class:`~pdmcli.sampleindex.SampleIndex`, or its parsed JSON: see the
+    """Table 3 from a sample index (a :class:`~pdmcli.samplesets.index.SampleIndex`, or its parsed JSON: see the
     module doc) and the models' parameter counts.
 
     Read from the index: per object ``seconds``, ``nfe``, ``steps``, ``sampler``; at the top level (when the

@@ -1,7 +1,7 @@
 """Scoring whole sets of clouds: a run's samples against its ground truth, or any two folders.
 
 * :func:`evaluate_samples` scores one sample set, ``RUN/<split>/samples/<NAME>/<uid>.ply`` (listed in its
-  ``index.json``, read by :mod:`pdmcli.sampleindex`; paths from :class:`~pdmcli.rundir.RunDir`), against the
+  ``index.json``, read by :mod:`pdmcli.samplesets.index`; paths from :class:`~pdmcli.rundir.RunDir`), against the
   ``points`` of the records ``RUN/data/objects/<uid>.npz`` (read by :mod:`pdmcli.data.records`). It is
   resumable: each object's score is appended to ``eval/<NAME>/scores.jsonl`` as soon as it is computed, keyed
   by the metric settings and the sample file's size and mtime, so a killed eval continues where it stopped and
@@ -24,7 +24,7 @@ from ..atomic import append_jsonl, read_jsonl
 from ..configtools import stable_hash
 from ..rundir import DataDir, RunDir, parse_fraction
 from ..errors import DataError, UserError, option
-from ..sampleindex import SampleIndex, read_sample_index
+from ..samplesets.index import SampleIndex, read_sample_index
 from .config import EvalConfig
 from .baseline import chance_score, points_like
 from .metrics import ObjectScore, score_object

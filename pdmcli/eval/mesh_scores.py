@@ -35,7 +35,7 @@ from ..atomic import write_json, write_text
 from ..configtools import stable_hash
 from ..data.records import seed_for
 from ..errors import DataError, option
-from ..sampleindex import count_samples, read_sample_index
+from ..samplesets.index import count_samples, read_sample_index
 from .config import EvalConfig, metric_settings
 from .evaluate import (ScoreCache, load_gt, load_json, metric_key, objects_by_uid,
                        read_cloud_safe, sample_object)

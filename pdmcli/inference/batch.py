@@ -20,7 +20,7 @@ work, with one line saying how to give them. A model without a category embeddin
 
 Per-image masks: ``<stem>_mask.png``, else ``<stem>.mask.png`` (foreground where gray >= 128), else the
 image's alpha channel (when real: some pixel below 255), else the object segmented automatically (GrabCut,
-:func:`pdmcli.segmentation.segment_object`; a photo where it finds nothing or the whole frame fails alone),
+:func:`pdmcli.imaging.segmentation.segment_object`; a photo where it finds nothing or the whole frame fails alone),
 or with ``segment=False`` the whole image (a warning). A saved ``<stem>.automask.png`` is never read back as a
 mask: rename an edited one to ``<stem>_mask.png`` to use it. Per-image cameras: ``<stem>.json`` (the ``--camera``
 format), else a ShapeNet render's own row (``rendering_metadata.txt`` beside it), else the canonical camera.

@@ -1,12 +1,12 @@
 """Framing one photo for the model: the object's mask and the square crop around it.
 
-1. the image (PNG/JPEG/..., RGB, RGBA, grey, 16-bit, CMYK, any size) via :func:`pdmcli.images.load_photo`:
+1. the image (PNG/JPEG/..., RGB, RGBA, grey, 16-bit, CMYK, any size) via :func:`pdmcli.imaging.images.load_photo`:
    upright (its EXIF orientation applied, so a ``--mask`` must match the photo as a viewer shows it), with its
    alpha channel if the file has one;
 2. the object's mask, the first that applies: a mask (file or array); the alpha channel (foreground where
    alpha > 0) when it is *real* (some pixel below 255; an all-opaque alpha counts as none), or a box
    ``x0,y0,x1,y1`` as a rectangle on such a photo; for a photo without real alpha, the object segmented
-   automatically (:func:`pdmcli.segmentation.segment_object`: GrabCut from the box when one is given, else from
+   automatically (:func:`pdmcli.imaging.segmentation.segment_object`: GrabCut from the box when one is given, else from
    a border background model; a one-line refusal when it finds nothing or the whole frame), kept in
    :attr:`FramedImage.segmentation` so the caller can say so and save the mask; with ``segment=False``
    (``--no-segment``) the box as a rectangle, else the whole image (with a warning);
@@ -46,7 +46,7 @@ class FramedImage(NamedTuple):
     :class:`~pdmcli.geometry.cameras.SquareCrop` of the image the model sees. crop_rgb: (224, 224, 3) uint8, the
     crop the model sees (outside the mask filled, step 3), and crop_mask: (224, 224) bool, the crop of the mask. camera: the camera of the 224 crop
     (batch 1), before the model's normalisation is folded in (:mod:`pdmcli.inference.camera`). segmentation:
-    the :class:`~pdmcli.segmentation.Segmentation` the mask came from when it was segmented automatically
+    the :class:`~pdmcli.imaging.segmentation.Segmentation` the mask came from when it was segmented automatically
     (step 2), else None. fill: what filled the pixels outside the mask (:data:`FILLS`). camera_note: a line for the
     user when the camera was not given but found (a render's own R2N2 row), else None."""
 
@@ -83,7 +83,7 @@ def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
 def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence[float] | None = None,
                 warn: Callable[[str], None] | None = None, *, segment: bool = True) -> tuple[Any, Any]:
     """``(mask, segmentation)``: the (H, W) uint8 {0, 1} mask of the object (step 2 of the module docstring)
-    and the :class:`~pdmcli.segmentation.Segmentation` it came from (None unless segmented automatically).
+    and the :class:`~pdmcli.imaging.segmentation.Segmentation` it came from (None unless segmented automatically).
 
     rgba: (H, W, 4) uint8 (alpha 255 everywhere = no transparency). mask: a mask image file (foreground where
     gray >= 128) or an (H, W) array (foreground where non-zero). bbox: ``"x0,y0,x1,y1"`` or four numbers, in
@@ -91,7 +91,7 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
     rectangle, else the whole image)."""
     import numpy as np
 
-    from pdmcli.images import load_mask
+    from pdmcli.imaging.images import load_mask
 
     H, W = rgba.shape[:2]
     if isinstance(mask, (str, Path)):
@@ -122,7 +122,7 @@ def object_mask(rgba, mask: str | Path | Any | None = None, bbox: str | Sequence
                             f"{option('bbox')}")
         return m, None
     if segment:
-        from pdmcli.segmentation import segment_object
+        from pdmcli.imaging.segmentation import segment_object
 
         from pdmcli.errors import UserError
 
@@ -191,7 +191,7 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     (:func:`~pdmcli.inference.camera.render_row`), else the canonical view)."""
     import numpy as np
 
-    from pdmcli.images import crop_square, load_photo
+    from pdmcli.imaging.images import crop_square, load_photo
 
     if isinstance(image, (str, Path)):
         rgba = load_photo(image).rgba

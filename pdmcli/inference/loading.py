@@ -10,11 +10,10 @@ from typing import Any, Callable, NamedTuple
 
 import torch
 
-from ..checkpoint import list_checkpoints, load_checkpoint, load_latest
+from ..checkpoint import list_checkpoints, load_checkpoint, load_latest, saved_arch
 from ..errors import CheckpointError, ConfigError, UserError, option
 from ..configtools import from_dict
 from ..diffusion.config import DiffusionConfig
-from ..models.config import ModelConfig, complete_arch
 from ..models.encoders import RANDOM_WEIGHTS
 from ..models.pdm import build_model, count_parameters
 from ..eval.efficiency import ParameterCounts
@@ -119,7 +118,7 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
         state, path = load_checkpoint(src, map_location="cpu"), src
     _checked_state(state, Path(path))
     try:
-        arch = from_dict(ModelConfig, complete_arch(state["arch"]), "model")
+        arch = saved_arch(state["arch"])
         diffusion = from_dict(DiffusionConfig, dict(state.get("diffusion") or {}), "diffusion")
     except ConfigError as err:
         raise CheckpointError(f"checkpoint {path} holds settings this version of pdm cannot build ({err}); "

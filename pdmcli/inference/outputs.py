@@ -107,7 +107,7 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
     written: dict[str, Any] = {"ply": ply, "preview": preview, "automask": None, "mesh": None,
                                "mesh_error": None, "replaced": replaced}
     if seg is not None:
-        from ..segmentation import mask_png_bytes
+        from ..imaging.segmentation import mask_png_bytes
 
         written["automask"] = automask
         write_bytes(automask, mask_png_bytes(seg.mask))

@@ -3,7 +3,7 @@ clouds and the index.
 
 ``write_sample_set`` samples one cloud per object of a :class:`~pdmcli.data.dataset.PointCloudDataset` with a
 :class:`~pdmcli.inference.pipeline.SamplingPipeline`: ``<uid>.ply`` in ``out_dir`` and ``index.json``
-(:mod:`pdmcli.sampleindex`), rewritten atomically after every batch. Each object's noise comes from its own
+(:mod:`pdmcli.samplesets.index`), rewritten atomically after every batch. Each object's noise comes from its own
 generator seeded with ``(seed, uid)``, so a cloud depends neither on the batch size nor on which objects were
 already done. Resumable: the objects of an existing index with the same ``settings`` and their file present are
 kept, not sampled again.
@@ -20,7 +20,7 @@ from ..diffusion.seeding import derive_seed, generator_for
 from ..errors import UserError, Worded
 from ..eval.efficiency import device_name, track_peak_memory
 from ..geometry.pointcloud import write_ply
-from ..sampleindex import SampleRow, read_sample_index, write_sample_index
+from ..samplesets.index import SampleRow, read_sample_index, write_sample_index
 
 
 class SampleSetResult(NamedTuple):

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping
+from typing import Literal
 
 from pdmcli.errors import ConfigError
 
@@ -216,36 +216,6 @@ class ModelConfig:
         if self.conditioning == "image" and self.encoder == "timm" and not self.encoder_weights:
             raise ConfigError("model.encoder_weights: the frozen timm encoder needs a local weights file; "
                               "set its path or use encoder: cnn / efficientnet / none")
-
-
-#: Switches added after checkpoints were first written, with the value every checkpoint written before them
-#: was built with. A saved architecture lacking one of these keys gets this value (not the default, where the
-#: two differ), so an older checkpoint still builds the network it was trained as; the replication ledger's
-#: canonical config (bench/_ledger.py) drops a switch at this value, so adding one keeps its job keys.
-INTRODUCED_SWITCHES: dict[str, Any] = {
-    "hfinet_point_input": "all", "hfinet_dropout": 0.0, "drop_path": 0.0,
-    # the reference's block and conditioning as switches (configs/reference.yaml), each added at pdm's behaviour
-    "lga_form": "paper", "lga_placement": "every", "adaln_outputs": 3, "block_init": "zero",
-    "norm_affine": False, "ddsm_residual": True, "hfinet_norm": "per-level", "point_conv_bias": False,
-    "feature_sampling": "bilinear", "rgb_norm": "imagenet",
-    "recon_categories": True,     # the reconstruction model embedded the category whenever num_categories > 0
-}
-
-
-def complete_arch(saved: Mapping[str, Any]) -> dict[str, Any]:
-    """A checkpoint's saved ``model:`` mapping with every field this code knows: missing keys take their
-    :data:`INTRODUCED_SWITCHES` value, else the field's default (a switch added with its old behaviour as the
-    default). Unknown keys are kept, so that comparing or building still reports them."""
-
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(ModelConfig):
-        if f.default is not dataclasses.MISSING:
-            out[f.name] = f.default
-        elif f.default_factory is not dataclasses.MISSING:
-            out[f.name] = f.default_factory()
-    out.update(INTRODUCED_SWITCHES)
-    out.update(saved)
-    return out
 
 
 def for_role(cfg: ModelConfig, prior: bool) -> ModelConfig:

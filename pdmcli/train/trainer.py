@@ -232,10 +232,7 @@ class Trainer:
             return 0
         state, path = found
         if "arch" in self.checkpoint_state and "arch" in state:
-            from ..models.config import complete_arch
-
-            check_architecture(complete_arch(state["arch"]), complete_arch(self.checkpoint_state["arch"]),
-                               source=str(path))
+            check_architecture(state["arch"], self.checkpoint_state["arch"], source=str(path))
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.lr_schedule.load_state_dict(state["lr_schedule"])

@@ -29,7 +29,7 @@ from ..eval.config import VizConfig
 from .report import Figure, Section, write_report
 from ..data.records import RecordError, read_record
 from ..eval.evaluate import load_json, read_cloud_safe
-from ..sampleindex import read_sample_index
+from ..samplesets.index import read_sample_index
 from ..rundir import RunDir
 
 Log = Callable[[str], None]

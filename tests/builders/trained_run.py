@@ -72,7 +72,7 @@ def build_labelled_checkpoint() -> Path:
     from pdmcli.data.config import DataConfig
     from pdmcli.data.preprocess import preprocess
     from pdmcli.data.synth import synthesize
-    from pdmcli.demo_weights import export
+    from pdmcli.inference.demo_weights import export
     from pdmcli.runner import execute
     from pdmcli.stages.train import STAGE as TRAIN
 

@@ -22,9 +22,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_open
-from .rundir import RunDir
-from .models.config import ModelConfig
+from ..atomic import atomic_open
+from ..rundir import RunDir
+from ..models.config import ModelConfig
 
 CARD = "card.json"
 MODELS = ("10pct", "100pct", "prior-10pct", "prior-100pct")
@@ -68,7 +68,7 @@ def available(plan: dict[str, Any]) -> bool:
 
 def destination(run_dir: Path, name: str, step: int) -> Path:
     """Where ``pdm train`` keeps model ``name``'s checkpoint of ``step`` in ``run_dir``."""
-    from .checkpoint import checkpoint_path
+    from ..checkpoint import checkpoint_path
 
     split, prior = model_split(name)
     return checkpoint_path(RunDir(run_dir).model(split, prior=prior).checkpoints, step)
@@ -119,7 +119,7 @@ def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch
 
-    from .checkpoint import load_checkpoint
+    from ..checkpoint import load_checkpoint
 
     state = load_checkpoint(checkpoint)
     keep = ("format", "step", "kind", "split", "diffusion", "categories", "normalization")

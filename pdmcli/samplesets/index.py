@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Iterable, Mapping
 
-from .errors import DataError, UserError, option
-from .atomic import write_json
+from ..errors import DataError, UserError, option
+from ..atomic import write_json
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 #: Default per-call limit on width x height (64 megapixels: larger than any dataset photo, far below what a
 #: crafted PNG can claim).

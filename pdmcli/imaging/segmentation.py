@@ -42,7 +42,7 @@ from __future__ import annotations
 import io
 from typing import Any, NamedTuple, Sequence
 
-from .errors import UserError, option
+from ..errors import UserError, option
 
 #: Width of the border band (share of the shorter side) the border model takes as background.
 BORDER = 0.03

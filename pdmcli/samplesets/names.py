@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from .errors import UserError, option
+from ..errors import UserError, option
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
