@@ -57,7 +57,6 @@ model:
   hfinet_layers: []
   hfinet_fp_channels: [1536, 1024]
   hfinet_head_channels: [1024, 256]
-  hfinet_offsets: false
   hfinet_point_input: xyz
   hfinet_dropout: 0.5
   hfinet_norm: per-level

@@ -9,8 +9,8 @@ Three forms:
   (``sets`` in metrics.json, one table row per set). For several splits, also ``RUN/eval/summary.{md,json}``.
   Resumable: scores are cached per object in ``RUN/<split>/eval/<NAME>/scores.jsonl``; a rerun after resampling
   rescores what changed. A set in which no object could be scored is refused (exit 2), leaving no file.
-  A run written before named sets (samples directly in ``RUN/<split>/samples/``) is scored as the set
-  ``default``.
+  A run written before named sets (samples directly in ``RUN/<split>/samples/``) is refused in one line that
+  names the folder to move them into (``samples/default/``).
   ``--mesh [--mesh-method poisson|ball-pivoting|alpha]`` also meshes every cloud of each scored set, samples the
   mesh's surface with as many points as the ground truth (seeded per object) and scores those points with the
   clouds' metric settings (:mod:`pdmcli.eval.mesh_scores`), into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/`` (the

@@ -124,7 +124,7 @@ VARIANTS = {
     "mask_dt": dict(use_mask=True, use_distance_transform=True), "categories": dict(num_categories=2),
     "prior": dict(conditioning="none"), "prior_categories": dict(conditioning="none", num_categories=2),
     "sequential_scan": dict(scan_impl="sequential"), "hfinet_layers": dict(hfinet_layers=[0, 2]),
-    "cnn_narrow": dict(cnn_width=4), "hfinet_offsets": dict(hfinet_offsets=True),
+    "cnn_narrow": dict(cnn_width=4),
     "image_embedding": dict(image_embedding=True, image_embedding_width=4, use_mask=True),
     "group_norm": dict(point_norm="group"),
     # configs/reference.yaml's switches (lga_placement "every" here, so that every block runs its LGA)
@@ -320,8 +320,7 @@ def test_overfits_one_batch():
     assert min(losses[-10:]) < losses[0] / 10, (losses[0], losses[-10:])
 
 
-@pytest.mark.parametrize("name", ["default", "no_hfinet", "attention", "prior_categories", "hfinet_offsets",
-                                  "image_embedding", "group_norm", "reference_block"])
+@pytest.mark.parametrize("name", ["default", "no_hfinet", "attention", "prior_categories", "image_embedding", "group_norm", "reference_block"])
 def test_gradient_reaches_every_trainable_parameter(name):
     torch.manual_seed(0)
     model = activate(build_model(tiny(**VARIANTS[name]))).train()
@@ -347,21 +346,19 @@ def test_k_norm_pool_matches_paper_equations():
         torch.testing.assert_close(out[b, i], G.max(0).values + G.mean(0), rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("offsets,first_width", [(False, 12), (True, 12), (False, 20)])
-def test_hfinet_split_head_equals_conv_over_concatenation(offsets, first_width):
+@pytest.mark.parametrize("first_width", [12, 20])
+def test_hfinet_split_head_equals_conv_over_concatenation(first_width):
     """The factored layers (tau's first layer on the tokens before the interpolation, the head's global half
     once per cloud) against the paper's form: interpolate, concatenate, convolve."""
     torch.manual_seed(0)
     # first_width 12 < M d = 16: tau's first layer runs on the tokens; 20 >= 16: in the plain order
-    net = HFINet(8, 2, 5, fp_channels=(first_width, 10), head_channels=(6, 4), offsets=offsets).eval()
+    net = HFINet(8, 2, 5, fp_channels=(first_width, 10), head_channels=(6, 4)).eval()
     levels = [torch.randn(2, 7, 8) for _ in range(2)]
     centers, points, inputs = torch.randn(2, 7, 3), torch.randn(2, 20, 3), torch.randn(2, 20, 5)
     out = net(levels, centers, points, inputs)
     fused = torch.cat([n(h) for n, h in zip(net.norms, levels)], -1)
     from pdmcli.ops import three_nn_interpolate
     parts = [three_nn_interpolate(points, centers, fused), inputs]
-    if offsets:
-        parts.append(net.offset_upsampling(fused, centers, points))
     local = net.propagation(torch.cat(parts, -1).transpose(1, 2))
     glob = torch.cat([fused.amax(1), fused.mean(1)], -1)[:, :, None].expand(-1, -1, 20)
     conv = nn.Conv1d(10 + 32, 6, 1, bias=False)
@@ -483,30 +480,6 @@ def test_sampling_computes_the_distance_transform_once(monkeypatch):
             xt = sched.step(model(xt, torch.full((2,), int(t)), cond), int(t), xt)
     assert len(calls) == 1 + 4
     torch.testing.assert_close(once, xt)
-
-
-def test_offset_upsampling_matches_a_loop_over_points_and_neighbours():
-    from pdmcli.models.hfinet import OffsetUpsampling
-
-    torch.manual_seed(0)
-    up = OffsetUpsampling(6, 5)
-    tokens, centers, points = torch.randn(2, 7, 6), torch.randn(2, 7, 3), torch.randn(2, 11, 3)
-    out = up(tokens, centers, points)
-    want = torch.zeros(2, 11, 5)
-    for b in range(2):
-        for i in range(11):
-            d = ((centers[b] - points[b, i]) ** 2).sum(-1)
-            near = torch.argsort(d)[:3]
-            w = 1.0 / (d[near] + 1e-8)
-            w = w / w.sum()
-            for wj, j in zip(w, near):
-                z = up.mlp(up.token_proj(tokens[b, j]) + up.offset_proj(points[b, i] - centers[b, j]))
-                want[b, i] += wj * z
-    torch.testing.assert_close(out, want, rtol=1e-5, atol=1e-6)
-    # The offsets matter: moving a point (keeping its nearest centres) changes its feature.
-    moved = points.clone()
-    moved[0, 0] += 1e-3
-    assert (up(tokens, centers, moved)[0, 0] - out[0, 0]).abs().max() > 0
 
 
 def test_image_embedding_makes_the_output_depend_on_the_silhouette():

@@ -98,7 +98,7 @@ def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:
 
 #: Model switches tried and removed since the shipped weights' training began: {switch: its settings}. A
 #: checkpoint that has the switch off builds the same network without these keys.
-RETIRED_SWITCHES: dict[str, tuple[str, ...]] = {"point_knn": ("point_knn_channels",)}
+RETIRED_SWITCHES: dict[str, tuple[str, ...]] = {"point_knn": ("point_knn_channels",), "hfinet_offsets": ()}
 
 
 def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RETIRED_SWITCHES) -> dict[str, Any]:

@@ -89,7 +89,6 @@ class ModelConfig:
     hfinet_layers: list[int] = field(default_factory=list)  # empty: scaled reference choice (3, 7, 11 at 12)
     hfinet_fp_channels: list[int] = field(default_factory=lambda: [1536, 1024])  # tau: feature propagation MLP
     hfinet_head_channels: list[int] = field(default_factory=lambda: [1024, 256])  # phi: the noise head
-    hfinet_offsets: bool = False    # tau also sees each point's offsets to its 3 nearest centres (not in the paper)
     # tau's per-point input next to the interpolated tokens: "xyz" (the reference) or "all" (xyz and the
     # projected image channels, X_f of the paper's HFINet figure)
     hfinet_point_input: Literal["xyz", "all"] = "xyz"

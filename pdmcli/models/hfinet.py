@@ -51,58 +51,24 @@ def _shared_mlp(channels: Sequence[int], norm: str = "batch", bias: bool = False
     return nn.Sequential(*layers)
 
 
-class OffsetUpsampling(nn.Module):
-    """Token features to points *with* each point's offsets to its k nearest centres (``hfinet_offsets``).
-
-    tokens (B, S, C_t), centers (B, S, 3), points (B, N, 3) -> (B, N, width):
-
-        z_ij = MLP(P h_j + R (x_i - c_j))     for the k nearest centres j of point i
-        out_i = sum_j w_ij z_ij               w: inverse squared distances, normalised (as three_nn_interpolate)
-
-    Plain inverse-distance interpolation gives every point near a centre almost the same feature, so the
-    per-point MLP has to rebuild "where am I relative to this patch's surface" from absolute xyz; here the
-    offset enters before a non-linearity, next to the token that describes the patch in its own frame.
-    P is applied per token (S rows), not per (point, neighbour) pair.
-    """
-
-    def __init__(self, token_channels: int, width: int, k: int = 3, eps: float = 1e-8) -> None:
-        super().__init__()
-        self.k, self.eps = k, eps
-        self.token_proj = nn.Linear(token_channels, width)
-        self.offset_proj = nn.Linear(3, width, bias=False)
-        self.mlp = nn.Sequential(nn.GELU(), nn.Linear(width, width), nn.GELU())
-
-    def forward(self, tokens: torch.Tensor, centers: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        k = min(self.k, centers.shape[1])
-        nn_ = knn(points, centers, k)                                               # (B, N, k)
-        w = 1.0 / (nn_.dists + self.eps)
-        w = w / w.sum(dim=-1, keepdim=True)
-        offsets = points[:, :, None] - gather_points(centers, nn_.idx)              # (B, N, k, 3)
-        z = self.mlp(gather_points(self.token_proj(tokens), nn_.idx) + self.offset_proj(offsets))
-        return (w[..., None] * z).sum(dim=2)
-
-
 class HFINet(nn.Module):
     """levels [(B, S, d)] * M, centers (B, S, 3), points (B, N, 3), point_inputs (B, N, C_in) -> (B, N, 3).
 
     dim: d; num_levels: M; point_channels: C_in (xyz included); fp_channels: widths of tau's shared MLP;
-    head_channels: widths of phi's hidden layers. offsets: add :class:`OffsetUpsampling` (width
-    fp_channels[-1]) to tau's input. norm: :func:`point_norm`'s kind. dropout: rate after phi's first
+    head_channels: widths of phi's hidden layers. norm: :func:`point_norm`'s kind. dropout: rate after phi's first
     layer (training only). shared_norm: one psi LayerNorm for every level (the reference's). conv_bias: biases
     on the convs that a norm follows (the reference's; one bias for phi's split first layer).
     """
 
     def __init__(self, dim: int, num_levels: int, point_channels: int, *,
                  fp_channels: Sequence[int] = (512, 256), head_channels: Sequence[int] = (256, 128),
-                 offsets: bool = False, norm: str = "batch", dropout: float = 0.0, shared_norm: bool = False,
+                 norm: str = "batch", dropout: float = 0.0, shared_norm: bool = False,
                  conv_bias: bool = False) -> None:
         super().__init__()
         fused = dim * num_levels
         self.num_levels = num_levels
         self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(1 if shared_norm else num_levels))
-        self.offset_upsampling = OffsetUpsampling(fused, fp_channels[-1]) if offsets else None
-        extra = fp_channels[-1] if offsets else 0
-        self.propagation = _shared_mlp([fused + point_channels + extra, *fp_channels], norm, conv_bias)
+        self.propagation = _shared_mlp([fused + point_channels, *fp_channels], norm, conv_bias)
         self.head_local = nn.Conv1d(fp_channels[-1], head_channels[0], 1, bias=conv_bias)
         self.head_global = nn.Linear(2 * fused, head_channels[0], bias=False)
         self.head = nn.Sequential(point_norm(head_channels[0], norm), nn.ReLU(inplace=True),
@@ -118,10 +84,7 @@ class HFINet(nn.Module):
         norms = list(self.norms) * (self.num_levels // len(self.norms))
         fused = torch.cat([norm(h) for norm, h in zip(norms, levels)], dim=-1)             # (B, S, M d)
         global_ctx = torch.cat([fused.amax(dim=1), fused.mean(dim=1)], dim=-1)             # (B, 2 M d)
-        per_point = [point_inputs]                                                         # (B, N, C_in)
-        if self.offset_upsampling is not None:
-            per_point.append(self.offset_upsampling(fused, centers, points))
-        local = self.propagation[1:](self._first_layer(fused, centers, points, torch.cat(per_point, dim=-1)))
+        local = self.propagation[1:](self._first_layer(fused, centers, points, point_inputs))
         x = self.head_local(local) + self.head_global(global_ctx)[:, :, None]
         x = self.head_dropout(self.head[1](self.head[0](x)))
         return self.head[2:](x).transpose(1, 2)

@@ -57,7 +57,7 @@ class PDM(nn.Module):
             self.decoder: nn.Module = HFINet(cfg.dim, len(self.hfinet_layers), point_channels,
                                              fp_channels=cfg.hfinet_fp_channels,
                                              head_channels=cfg.hfinet_head_channels,
-                                             offsets=cfg.hfinet_offsets, norm=cfg.point_norm,
+                                             norm=cfg.point_norm,
                                              dropout=cfg.hfinet_dropout, shared_norm=cfg.hfinet_norm == "shared",
                                              conv_bias=cfg.point_conv_bias)
         else:
