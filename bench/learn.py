@@ -34,12 +34,14 @@ from _pipeline import pdm  # noqa: E402
 
 def make_data(out: Path, preset: str, per_category: int, seed: int = 0) -> Path:
     """Synthesize + preprocess the demo's categories once into ``out`` (reused when present)."""
+    from pdmcli.rundir import RunDir
+
     run = out / "run"
-    if not (run / "data" / "index.json").is_file():
+    if not RunDir(run).data.index_path.is_file():
         pdm(["synth", out / "synth", "--format", "r2n2", "--categories", "chair,airplane,car", "--per-category",
              per_category, "--views", 1, "--seed", seed])
         pdm(["preprocess", "--run", run, "--config", preset, "--dataset", "r2n2", "--root", out / "synth"])
-    return run / "data"
+    return RunDir(run).data.path
 
 
 def floor_score(gt, num_points: int, seeds=(0, 1, 2, 3)):

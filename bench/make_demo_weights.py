@@ -239,7 +239,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         demo_weights.export(last, ASSETS / f"{name}.pt", origin)
         models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
                         "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
-        grown = read_json(run / "manifest.json")["stages"][RunDir(run).train_key(*demo_weights.model_split(name))]
+        grown = RunDir(run).manifest()["stages"][RunDir(run).train_key(*demo_weights.model_split(name))]
         if grown.get("extended"):
             # what ran: a finished shorter training continued with a larger train.steps (the cosine stretched)
             chain = [grown["extended"][0]["from"], *(g["to"] for g in grown["extended"])]
@@ -250,7 +250,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     models = {n: models[n] for n in demo_weights.MODELS if n in models}
     config_hash = dict(old.get("run_manifest") or {}) if kept else {}
     for run in dict.fromkeys(runs.values()):
-        stages = read_json(run / "manifest.json").get("stages", {})
+        stages = RunDir(run).manifest().get("stages", {})
         config_hash.update({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)})
     d = cfg.demo
     n_test = d.test_objects()

@@ -349,6 +349,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     from _pipeline import link, pdm, read_json, set_args
 
     from pdmcli.config import resolve_config
+    from pdmcli.rundir import RunDir
 
     out = Path(out).resolve()
     base = out / "base"
@@ -390,12 +391,11 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         pdm(["preprocess", "--run", base, "--dataset", "r2n2", "--root", root_dir, *cfg_args()], log=log)
     else:
         pdm(["preprocess", "--run", base, "--dataset", dataset, "--root", root, *cats, *cfg_args()], log=log)
-    results["categories"] = read_json(base / "data" / "index.json")["categories"]
-    results["data"] = read_json(base / "manifest.json")["stages"]["preprocess"]["outputs"].get("counts")
+    results["categories"] = read_json(RunDir(base).data.index_path)["categories"]
+    results["data"] = RunDir(base).manifest()["stages"]["preprocess"]["outputs"].get("counts")
     priors = _priors(exp, base, root, cfg_args, log, sorted({j.split for j in todo})) if todo else {}
 
     # 2. jobs
-    from pdmcli.rundir import RunDir
     from pdmcli.inference.loading import load_trained
 
     ev = resolve_config([preset], common_set).eval
@@ -420,14 +420,14 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         if job.variant == FULL and job.split == ab_split:      # Table 5 right: direct sampling
             dd = out / "runs" / f"{job.name}-direct"
             link(base / "data", dd / "data")
-            link(d / job.split / "recon", dd / job.split / "recon")
+            link(RunDir(d).recon(job.split).path, RunDir(dd).recon(job.split).path)
             pdm(["sample", "--run", dd, "--split", job.split, "--no-dws", *args], log=log)
             pdm(["eval", "--run", dd, "--split", job.split, *args], log=log)
             entry["metrics_direct"] = _slim(read_json(RunDir(dd).eval_dir(job.split) / "metrics.json"))
         if job.variant == FULL and job.seed == seeds[0]:
             # Baselines that need this model's checkpoint are computed now, while it exists: a later run
             # that reads the entry from the ledger may not have it.
-            model = load_trained(d / job.split / "recon", "cpu").model.eval()
+            model = load_trained(RunDir(d).recon(job.split).path, "cpu").model.eval()
             # as many points of the retrieved shape as the model predicts: F1's recall grows with the point
             # count, so handing over the whole 4096-point cloud would favour retrieval
             entry["retrieval"], entry["retrieval_features"] = retrieval_baseline(

@@ -19,7 +19,8 @@ from .configtools import deep_merge, from_dict, load_yaml, parse_override, to_di
 from .data.config import DataConfig
 from .diffusion.config import DiffusionConfig, SampleConfig
 from .errors import ConfigError
-from .eval.config import EvalConfig, VizConfig
+from .eval.config import EvalConfig
+from .viz.config import VizConfig
 from .models.config import ModelConfig
 from .train.config import TrainConfig
 from .atomic import write_text

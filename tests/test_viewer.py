@@ -114,7 +114,7 @@ def test_visualize_run_embeds_the_grid_objects_clouds(tmp_path):
     from builders.viz_run import make_run
 
     from pdmcli.data.records import read_record
-    from pdmcli.eval.config import VizConfig
+    from pdmcli.viz.config import VizConfig
     from pdmcli.geometry.pointcloud import read_cloud
     from pdmcli.viz.visualize import visualize_run
 

@@ -104,7 +104,8 @@ def _object_fraction(img: np.ndarray) -> float:
 def test_visualize_run_writes_readable_outputs(tmp_path):
     from PIL import Image
 
-    from pdmcli.eval.config import EvalConfig, VizConfig
+    from pdmcli.eval.config import EvalConfig
+    from pdmcli.viz.config import VizConfig
     from pdmcli.eval.evaluate import evaluate_samples
     from pdmcli.eval.tables import metrics_record, per_object_csv
     from pdmcli.viz.grid import CAPTION_PX, GAP_PX, HEADER_PX

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..atomic import read_jsonl
 from ..errors import DataError, UserError
-from ..eval.config import VizConfig
+from .config import VizConfig
 from .report import Figure, Section, write_report
 from ..data.records import RecordError, read_record
 from ..eval.evaluate import load_json, read_cloud_safe
