@@ -198,19 +198,3 @@ def export_safetensors(state_dict: Mapping[str, torch.Tensor], path: str | Path,
     data = save(tensors, metadata=dict(metadata or {}))
     with atomic_open(path, "wb") as fh:
         fh.write(data)
-
-
-def load_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Read weights and metadata from a safetensors file."""
-    from safetensors import safe_open
-
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"weights file {p} not found; pass an existing .safetensors file")
-    try:
-        with safe_open(str(p), framework="pt") as fh:
-            meta = fh.metadata() or {}
-            return {k: fh.get_tensor(k) for k in fh.keys()}, meta
-    except Exception as err:
-        raise CheckpointError(f"weights file {p} is not valid safetensors ({type(err).__name__}); "
-                              "pass a file written by pdm") from None

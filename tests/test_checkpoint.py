@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from pdmcli.checkpoint import (capture_rng, check_architecture, export_safetensors, list_checkpoints,
-                               load_checkpoint, load_latest, load_safetensors, restore_rng, save_checkpoint)
+                               load_checkpoint, load_latest, restore_rng, save_checkpoint)
 from pdmcli.errors import CheckpointError
 
 
@@ -131,5 +131,8 @@ def test_architecture_mismatch_lists_the_keys():
 def test_safetensors_export_round_trip(tmp_path):
     sd = {"a": torch.randn(3, 2), "b": torch.arange(4)}
     export_safetensors(sd, tmp_path / "model.safetensors", {"arch": "tiny"})
-    back, meta = load_safetensors(tmp_path / "model.safetensors")
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "model.safetensors"), framework="pt") as fh:   # what any reader of it runs
+        back, meta = {k: fh.get_tensor(k) for k in fh.keys()}, fh.metadata()
     assert torch.equal(back["a"], sd["a"]) and torch.equal(back["b"], sd["b"]) and meta == {"arch": "tiny"}

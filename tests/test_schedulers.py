@@ -9,8 +9,7 @@ import torch
 
 from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
 from pdmcli.diffusion.sampling import sample
-from pdmcli.diffusion.schedulers import (DDIMScheduler, DDPMScheduler, make_scheduler, make_timesteps, randn,
-                                         scheduler_from_config)
+from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, make_timesteps, randn
 
 
 def test_alphas_cumprod_closed_form():
@@ -92,14 +91,18 @@ def test_timestep_grids():
         s.previous_timestep(998)        # not on the 50-step grid
 
 
-def test_config_round_trip():
+def _rebuilt(s):
+    """A scheduler of the same class built from ``s.to_config()``'s constructor arguments."""
+    return type(s)(**{k: v for k, v in s.to_config().items() if k != "type"})
+
+
+def test_to_config_holds_the_constructor_arguments():
     for s in (DDPMScheduler(schedule="cosine", variance="fixed_large", clip_sample=1.5),
               DDIMScheduler(eta=0.3, timestep_spacing="leading", beta_end=0.02)):
-        r = scheduler_from_config(s.to_config())
-        assert type(r) is type(s) and r.to_config() == s.to_config()
+        r = _rebuilt(s)
+        assert s.to_config()["type"] == type(s).__name__ and r.to_config() == s.to_config()
         torch.testing.assert_close(r.alphas_cumprod, s.alphas_cumprod)
-    with pytest.raises(ValueError):
-        DDPMScheduler.from_config(DDIMScheduler().to_config())
+        assert repr(r) == repr(s) and "eta=0.3" in repr(DDIMScheduler(eta=0.3))
 
 
 def _same_scheduler(a, b):
@@ -290,4 +293,4 @@ def test_prediction_types_round_trip_to_the_noise(prediction):
                                rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="prediction"):
         DDIMScheduler(prediction_type="x0")
-    assert DDIMScheduler.from_config(sched.to_config()).prediction_type == prediction
+    assert _rebuilt(sched).prediction_type == prediction

@@ -125,20 +125,13 @@ class _Scheduler:
         self.alphas_cumprod = torch.cumprod(self.alphas, dim=0)                              # ᾱ_t, (T,)
         self.set_timesteps(self.num_train_steps)
 
-    # ------------------------------------------------------------------ config round trip
+    # ------------------------------------------------------------------ its settings
     def to_config(self) -> dict[str, Any]:
-        """Constructor arguments as a plain dict (``type(self).from_config(d)`` rebuilds an equal scheduler)."""
+        """The constructor arguments as a plain dict, with the class name under ``type`` (its repr; two
+        schedulers with equal configs step alike)."""
         keys = ("num_train_steps", "beta_start", "beta_end", "schedule", "timestep_spacing", "clip_sample",
                 "prediction_type")
         return {"type": type(self).__name__, **{k: getattr(self, k) for k in keys + self._extra_keys}}
-
-    @classmethod
-    def from_config(cls, config: dict[str, Any]) -> "_Scheduler":
-        config = dict(config)
-        kind = config.pop("type", cls.__name__)
-        if kind != cls.__name__:
-            raise ValueError(f"{cls.__name__}.from_config got a config of type {kind!r}")
-        return cls(**config)
 
     # ------------------------------------------------------------------ forward process
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -339,11 +332,3 @@ def make_scheduler(diffusion: Any, kind: str = "ddpm", *, eta: float = 0.0, time
         sched.set_timesteps(steps)
     return sched
 
-
-def scheduler_from_config(config: dict[str, Any]) -> _Scheduler:
-    """Rebuild a scheduler from :meth:`to_config` output (dispatching on its ``type``)."""
-    kind = config.get("type")
-    for cls in SCHEDULERS.values():
-        if cls.__name__ == kind:
-            return cls.from_config(config)
-    raise ValueError(f"unknown scheduler type {kind!r}")
