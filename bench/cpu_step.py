@@ -9,6 +9,8 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
               weights applied with ``F.linear`` on channels-last tensors and BatchNorm over (B*N, C).
 * ``step``    the demo preset's whole training step (forward, backward, AdamW): float32 vs bfloat16 autocast on
               the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU).
+* ``encoder`` the same step with the photo read by the small CNN (``model.encoder: cnn``, widths 32 and 16)
+              instead of the raw pixels (the demo preset's ``encoder: none``): what the CNN costs per step.
 
     python bench/cpu_step.py [--repeats 5] [--quick]
 
@@ -101,9 +103,10 @@ def run_linear(layers, x):
     return x.transpose(1, 2)
 
 
-def demo_step(batch: int, bf16: bool, seed: int = 0):
+def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] = ()):
     """A closure running one training step of the demo preset (random images, masks, R2N2 cameras, clouds):
-    the trainer's objective, backward, clipping and AdamW step; ``bf16``: under CPU bfloat16 autocast."""
+    the trainer's objective, backward, clipping and AdamW step; ``bf16``: under CPU bfloat16 autocast;
+    ``overrides``: ``--set`` values on top of the preset."""
     import torch
 
     from pdmcli.config import resolve_config
@@ -113,7 +116,7 @@ def demo_step(batch: int, bf16: bool, seed: int = 0):
     from pdmcli.train.optim import build_optimizer, clip_grad_norm
     from pdmcli.train.trainer import DenoisingObjective
 
-    cfg = resolve_config(["demo"])
+    cfg = resolve_config(["demo"], list(overrides))
     torch.manual_seed(seed)
     model = build_model(cfg.model)
     objective = DenoisingObjective(model, make_scheduler(cfg.diffusion), "image", cfg.model.num_categories > 0)
@@ -183,6 +186,14 @@ def main() -> None:
     parts = [f"{k} {v:.0f} ms/step = {v / int(k.split('B')[1]):.1f} ms/sample ({base / (v / int(k.split('B')[1])):.2f}x "
              f"the B{sizes[0]} fp32 throughput)" for k, v in t.items()]
     print("demo-preset training step (fwd + bwd + AdamW): " + "; ".join(parts))
+
+    encoders = {"pixels (encoder none)": (), "cnn w32": ("model.encoder=cnn",),
+                "cnn w16": ("model.encoder=cnn", "model.cnn_width=16")}
+    t = side_by_side({k: demo_step(sizes[0], False, overrides=v) for k, v in encoders.items()}, repeats,
+                     1 if args.quick else 3)
+    base = t["pixels (encoder none)"]
+    print(f"demo-preset training step at B{sizes[0]} by image encoder: "
+          + "; ".join(f"{k} {v:.0f} ms ({v / base:.2f}x)" for k, v in t.items()))
 
 
 if __name__ == "__main__":
