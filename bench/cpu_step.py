@@ -10,7 +10,8 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
 * ``step``    the demo preset's whole training step (forward, backward, AdamW): float32 vs bfloat16 autocast on
               the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU).
 * ``encoder`` the same step with the photo read by the small CNN (``model.encoder: cnn``, widths 32 and 16)
-              instead of the raw pixels (the demo preset's ``encoder: none``): what the CNN costs per step.
+              instead of the raw pixels (the demo preset's ``encoder: none``): what the CNN costs per step, and
+              the CNN alone: its convolutions vs the whole encoder (its maps upsampled to the image).
 
     python bench/cpu_step.py [--repeats 5] [--quick]
 
@@ -194,6 +195,14 @@ def main() -> None:
     base = t["pixels (encoder none)"]
     print(f"demo-preset training step at B{sizes[0]} by image encoder: "
           + "; ".join(f"{k} {v:.0f} ms ({v / base:.2f}x)" for k, v in t.items()))
+
+    from pdmcli.models.encoders import SmallCNNEncoder
+
+    cnn, images = SmallCNNEncoder(64, 32), torch.rand(sizes[0], 3, 224, 224)
+    t = side_by_side({"convolutions": lambda: cnn.net(cnn.normalize(images)).square().mean().backward(),
+                      "with the upsampling to 224": lambda: cnn(images).square().mean().backward()},
+                     repeats, 1 if args.quick else 3)
+    print(f"the small CNN alone at B{sizes[0]} (fwd + bwd): " + "; ".join(f"{k} {v:.0f} ms" for k, v in t.items()))
 
 
 if __name__ == "__main__":
