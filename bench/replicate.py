@@ -325,6 +325,12 @@ def freeze_preset(exp: Mapping[str, Any], out: Path) -> Path:
     return frozen
 
 
+def run_overrides(exp: Mapping[str, Any], device: str) -> tuple[list[str], list[str]]:
+    """The ``--set`` values of every command of the experiment (device + the experiment's overrides) and the
+    extra ones of its sampling commands: part of each job's key, so the run and ``--rekey`` take them here."""
+    return [f"device={device}", *exp.get("overrides", [])], list(exp.get("sample_overrides", []))
+
+
 def rekey(exp: Mapping[str, Any], out: Path, ledger: Path, *, device: str, dataset: str,
           root: Path | None) -> list[str]:
     """Record each job's current key in its existing ledger entry (``--rekey``): for a change of the code that
@@ -333,9 +339,9 @@ def rekey(exp: Mapping[str, Any], out: Path, ledger: Path, *, device: str, datas
     from _ledger import code_version, rekey_entries
 
     jobs = plan_jobs(exp)
-    keys = job_keys(exp, jobs, freeze_preset(exp, out), root=root, dataset=dataset,
-                    common_set=[f"device={device}", *exp.get("overrides", [])],
-                    sample_set=list(exp.get("sample_overrides", [])))
+    common_set, sample_set = run_overrides(exp, device)
+    keys = job_keys(exp, jobs, freeze_preset(exp, out), root=root, dataset=dataset, common_set=common_set,
+                    sample_set=sample_set)
     return rekey_entries(ledger, keys, code_version(Path(__file__).resolve().parent.parent))
 
 
@@ -355,8 +361,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     base = out / "base"
     frozen = freeze_preset(exp, out)
     preset = str(frozen)
-    common_set = [f"device={device}", *exp.get("overrides", [])]
-    sample_set = list(exp.get("sample_overrides", []))
+    common_set, sample_set = run_overrides(exp, device)
 
     def cfg_args(extra: Sequence[str] = ()) -> list[str]:
         return ["--config", preset, *set_args([*common_set, *extra])]

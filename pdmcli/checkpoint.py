@@ -172,9 +172,8 @@ def saved_arch(saved: Mapping[str, Any]) -> ModelConfig:
 
     missing = sorted(f.name for f in dataclasses.fields(ModelConfig) if f.name not in saved)
     if missing:
-        shown = ", ".join(missing[:5]) + (f" (+{len(missing) - 5} more)" if len(missing) > 5 else "")
-        raise ConfigError(f"its architecture lacks model.{shown.replace(', ', ', model.')}: it was written by an "
-                          "older pdm")
+        names = ", ".join(f"model.{k}" for k in missing[:5]) + (f" (+{len(missing) - 5} more)" if missing[5:] else "")
+        raise ConfigError(f"its architecture lacks {names}: it was written by an older pdm")
     return from_dict(ModelConfig, dict(saved), "model")
 
 
