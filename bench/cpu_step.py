@@ -9,9 +9,10 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
               weights applied with ``F.linear`` on channels-last tensors and BatchNorm over (B*N, C).
 * ``step``    the demo preset's whole training step (forward, backward, AdamW): float32 vs bfloat16 autocast on
               the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU).
-* ``encoder`` the same step with the photo read by the small CNN (``model.encoder: cnn``, widths 32 and 16)
-              instead of the raw pixels (the demo preset's ``encoder: none``): what the CNN costs per step, and
-              the CNN alone: its convolutions vs the whole encoder (its maps upsampled to the image).
+* ``encoder`` the same step with the photo read by the small CNN (``model.encoder: cnn``, widths 32 and 16, and
+              width 32 sampled at its own resolution, ``model.feature_resolution: native``) instead of the raw
+              pixels (``encoder: none``): what the CNN costs per step, and the CNN alone: its convolutions vs
+              the whole encoder (its maps upsampled to the image).
 
     python bench/cpu_step.py [--repeats 5] [--quick]
 
@@ -189,7 +190,8 @@ def main() -> None:
     print("demo-preset training step (fwd + bwd + AdamW): " + "; ".join(parts))
 
     encoders = {"pixels (encoder none)": (), "cnn w32": ("model.encoder=cnn",),
-                "cnn w16": ("model.encoder=cnn", "model.cnn_width=16")}
+                "cnn w16": ("model.encoder=cnn", "model.cnn_width=16"),
+                "cnn w32 native": ("model.encoder=cnn", "model.feature_resolution=native")}
     t = side_by_side({k: demo_step(sizes[0], False, overrides=v) for k, v in encoders.items()}, repeats,
                      1 if args.quick else 3)
     base = t["pixels (encoder none)"]

@@ -75,6 +75,7 @@ model:
   use_distance_transform: false
   splat_radius_ndc: 0.0075
   feature_sampling: bilinear
+  feature_resolution: image
   rgb_norm: imagenet
   num_categories: 0
   recon_categories: true

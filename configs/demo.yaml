@@ -1,9 +1,10 @@
 # pdm demo --out runs/demo   (make demo runs exactly this: the shipped demo weights)
 # pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on 2 CPU cores)
-# The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels + mask
-# and a global photo embedding; the category embedding is the prior's alone), a wide HFINet, DDIM-25 (eta 1)
-# with image guidance 2 and DWS. The shipped weights (pdmcli/assets/demo/) were trained with this preset by
-# bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test objects).
+# The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels, mask
+# and small-CNN features, and a global photo embedding; the category embedding is the prior's alone), a wide
+# HFINet, DDIM-25 (eta 1) with image guidance 2 and DWS. The shipped weights (pdmcli/assets/demo/) were trained
+# with this preset by bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test
+# objects).
 seed: 0
 device: cpu
 threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
@@ -22,7 +23,9 @@ model:
   hfinet_dropout: 0.0               # no dropout or drop path: a 0.45 M model that is short of steps, not of data
   drop_path: 0.0
   d_state: 8
-  encoder: none
+  encoder: cnn                      # a small trainable CNN reads the photo (instance ladder: identification
+                                    # 43 % vs 23 % for the raw pixels, 3000 steps, 200 objects per category)
+  feature_resolution: native        # its 28 x 28 maps sampled where they are, not upsampled: 0.53x the step
   use_mask: true
   num_categories: 3     # the prior's category embedding (pdm sample --no-dws / the prior-only row)
   recon_categories: false   # the reconstruction sees no label: with it, it returned one shape per category
@@ -55,6 +58,6 @@ demo:
   per_category: 220       # 200 training objects per category (10pct: 20), 20 test objects
   test_per_category: 20
   views: 1
-  recon_steps: [150, 800]    # 10pct, 100pct (pdm demo --train): this preset trains about 1.7x slower than the
-  prior_steps: 150           # label-conditioned one (3.6 it/s with one thread on a quiet machine)
+  recon_steps: [80, 430]     # 10pct, 100pct (pdm demo --train): the CNN's step is 1.9x the pixels' alone (about
+  prior_steps: 150           # 1.9 it/s with one thread on a quiet machine), so 0.53x the steps in the same time
   minutes: 10.0

@@ -195,9 +195,9 @@ def test_pc2_rgb_normalisation():
 
     images = torch.rand(1, 3, 8, 8, generator=_gen(1))
     cond = Condition(images=images, camera=object())
-    pc2 = conditioning_image(ModelConfig(rgb_norm="pc2", encoder="none"), cond, None)
+    (pc2,) = conditioning_image(ModelConfig(rgb_norm="pc2", encoder="none"), cond, None)
     torch.testing.assert_close(pc2, images * 2 - 1)
-    torch.testing.assert_close(conditioning_image(ModelConfig(encoder="none"), cond, None),
+    torch.testing.assert_close(conditioning_image(ModelConfig(encoder="none"), cond, None)[0],
                                ImageNetNormalize()(images))
     mean, std = torch.tensor([0.485, 0.456, 0.406]), torch.tensor([0.229, 0.224, 0.225])   # by hand
     torch.testing.assert_close(ImageNetNormalize()(images), (images - mean[:, None, None]) / std[:, None, None])

@@ -17,7 +17,8 @@ same without a rasteriser:
    (default) uses ``grid_sample`` with ``align_corners=False`` and border padding, so pixel centres are at
    ``j + 0.5`` as in the camera convention; ``mode="nearest"`` takes the feature of the pixel the point falls
    in, ``floor(u * Wf / W)``. The feature map may have any resolution (Hf, Wf); it covers the same image.
-   Hidden, off-image and behind-camera points get zeros.
+   Several maps of different resolutions (a sequence) are each sampled so, with the one visibility test, and
+   their features concatenated in order. Hidden, off-image and behind-camera points get zeros.
 5. ``mode="zbuffer"`` (``model.feature_sampling: zbuffer``) is the reference's rule instead of 3-4: a point is
    visible when it *wins* a covered pixel (its depth is that pixel's z-buffer minimum; no tolerance), and takes
    the feature of the one pixel it wins, the nearest to its projection when it wins several (the reference
@@ -36,7 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -69,13 +70,16 @@ def splat_radius_px(radius_ndc: float, image_size: tuple[int, int]) -> float:
     return float(radius_ndc) * min(image_size) / 2.0
 
 
-def _check(points: torch.Tensor, camera: Camera, features: torch.Tensor, radius_ndc: float, depth_tol: float,
-           mode: str) -> None:
+def _check(points: torch.Tensor, camera: Camera, features: Sequence[torch.Tensor], radius_ndc: float,
+           depth_tol: float, mode: str) -> None:
     if points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"project_features: points must be (B, N, 3), got {tuple(points.shape)}")
-    if features.ndim != 4 or features.shape[0] != points.shape[0]:
-        raise ValueError(f"project_features: features must be (B, C, H, W) with B={points.shape[0]}, got "
-                         f"{tuple(features.shape)}")
+    if not features:
+        raise ValueError("project_features: features must be a (B, C, H, W) map or a non-empty sequence of them")
+    for f in features:
+        if f.ndim != 4 or f.shape[0] != points.shape[0]:
+            raise ValueError(f"project_features: features must be (B, C, H, W) with B={points.shape[0]}, got "
+                             f"{tuple(f.shape)}")
     if camera.batch_size != points.shape[0]:
         raise ValueError(f"project_features: camera batch {camera.batch_size} != points batch {points.shape[0]}")
     if not radius_ndc >= 0 or not depth_tol >= 0:
@@ -111,18 +115,20 @@ def _sample(features: torch.Tensor, uv: torch.Tensor, visible: torch.Tensor, ima
     return out * visible[..., None].to(out.dtype)
 
 
-def project_features(points: torch.Tensor, camera: Camera, features: torch.Tensor, *,
+def project_features(points: torch.Tensor, camera: Camera, features: torch.Tensor | Sequence[torch.Tensor], *,
                      radius_ndc: float = REFERENCE_RADIUS_NDC, depth_tol: float = 1e-4, z_near: float = 1e-6,
                      mode: str = "bilinear", return_mask: bool = True) -> ProjectedFeatures:
     """Image features of the points visible from the camera (module docstring for the exact rules).
 
     points: (B, N, 3) in the camera's object frame; camera: B cameras; features: (B, C, Hf, Wf) covering the
-    camera's image (any resolution). radius_ndc: splat radius (0.0075 as the reference). depth_tol: relative
-    depth tolerance of the z-test (not used by "zbuffer"). z_near: minimum depth in front of the camera. mode:
-    "bilinear" | "nearest" | "zbuffer".
+    camera's image (any resolution), or a sequence of such maps (each its own C and resolution; C = their
+    sum). radius_ndc: splat radius (0.0075 as the reference). depth_tol: relative depth tolerance of the z-test
+    (not used by "zbuffer"). z_near: minimum depth in front of the camera. mode: "bilinear" | "nearest" |
+    "zbuffer".
     Returns ProjectedFeatures(features (B, N, C), visible (B, N) bool or None, uv (B, N, 2) pixels).
     """
-    _check(points, camera, features, radius_ndc, depth_tol, mode)
+    maps = [features] if isinstance(features, torch.Tensor) else list(features)
+    _check(points, camera, maps, radius_ndc, depth_tol, mode)
     B, N, _ = points.shape
     H, W = camera.image_size
     # The projection's matmul and the z-test run in float32 (float64 stays float64) whatever autocast is
@@ -135,19 +141,20 @@ def project_features(points: torch.Tensor, camera: Camera, features: torch.Tenso
         # z-test as bf16.
         proj = camera.to(dtype=dtype).project(points.to(dtype), elementwise=avoid_syncs(points.device))
         uv, depth = proj.uv, proj.depth
-        features = features.to(torch.promote_types(features.dtype, torch.float32))
+        maps = [f.to(torch.promote_types(f.dtype, torch.float32)) for f in maps]
         with torch.no_grad():   # (detach only what carries a graph: a detach is an op too)
             cover = _coverage(uv.detach() if uv.requires_grad else uv,
                               depth.detach() if depth.requires_grad else depth, (H, W),
                               splat_radius_px(radius_ndc, (H, W)), z_near)
         if mode == "zbuffer":
             visible, pixel = _won_pixel(cover, W)
-            feats = _gather_pixels(features, pixel, visible, (H, W))
+            parts = [_gather_pixels(f, pixel, visible, (H, W)) for f in maps]
         else:
             visible = (cover.covered & (cover.z <= cover.nearest * (1.0 + depth_tol))).any(dim=0)
             # Half-precision feature maps are sampled in float32 too: grid_sample casts the grid to the
             # features' dtype, and a bf16 grid is off by up to ~0.9 px at 224 px.
-            feats = _sample(features, uv, visible, (H, W), mode)
+            parts = [_sample(f, uv, visible, (H, W), mode) for f in maps]
+        feats = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
     return ProjectedFeatures(feats, visible if return_mask else None, uv)
 
 
@@ -241,7 +248,7 @@ def project_features_naive(points: torch.Tensor, camera: Camera, features: torch
                            z_near: float = 1e-6, mode: str = "bilinear") -> ProjectedFeatures:
     """Reference twin of :func:`project_features`: Python loops over cameras, points and pixels, a dict z-buffer
     and hand-written bilinear / nearest sampling (border padding, pixel centres at j + 0.5). For tests."""
-    _check(points, camera, features, radius_ndc, depth_tol, mode)
+    _check(points, camera, [features], radius_ndc, depth_tol, mode)
     B, N, _ = points.shape
     H, W = camera.image_size
     C, Hf, Wf = features.shape[1:]

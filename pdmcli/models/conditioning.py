@@ -7,12 +7,14 @@ RGB (3; ImageNet-normalised, or ``rgb_norm: pc2`` (x - 0.5) / 0.5 as PC^2 and th
 divided by max(H, W); 0 on the object). They are stacked into one image and projected with
 :func:`pdmcli.geometry.projection.project_features` (PC^2's visible-point rule: hidden, off-image and
 behind-camera points get zeros; ``feature_sampling`` picks its mode, ``bilinear`` or the reference's
-``zbuffer``). The prior (``conditioning: none``) uses xyz only.
+``zbuffer``). With ``feature_resolution: native`` the encoder's features keep their own resolution: the
+image channels are then three maps (RGB, features, mask channels), projected with one visibility test and
+concatenated in the same order. The prior (``conditioning: none``) uses xyz only.
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import torch
 
@@ -26,8 +28,9 @@ from .encoders import ImageNetNormalize
 class Condition(NamedTuple):
     """What the denoiser is conditioned on.
 
-    images: (B, 3, H, W) in [0, 1]. features: (B, C, H, W) from ``PDM.encode_image`` or None (then the model
-    encodes ``images`` itself). camera: B cameras of the (H, W) image. mask: (B, 1, H, W) in {0, 1} or None.
+    images: (B, 3, H, W) in [0, 1]. features: (B, C, H, W) from ``PDM.encode_image`` ((B, C, h, w) with
+    ``feature_resolution: native``) or None (then the model encodes ``images`` itself). camera: B cameras of
+    the (H, W) image. mask: (B, 1, H, W) in {0, 1} or None.
     category: (B,) int64 or None; a value of -1 withholds the category of that sample (its embedding is zero,
     as in training with ``train.category_drop``). distance: (B, 1, H, W) the mask's normalised distance
     transform from :func:`mask_distance`, or None (then it is computed from ``mask`` on every call; a sampler
@@ -74,10 +77,12 @@ def image_channels(cfg: ModelConfig, encoder_channels: int) -> int:
 
 
 def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor | None,
-                       normalize: ImageNetNormalize | None = None) -> torch.Tensor:
-    """The (B, F, H, W) stack of image channels described in the module docstring. normalize: the model's
-    :class:`~pdmcli.models.encoders.ImageNetNormalize` (its constants already on the device; a new one,
-    uploaded at this call, when None)."""
+                       normalize: ImageNetNormalize | None = None) -> tuple[torch.Tensor, ...]:
+    """The image channels described in the module docstring, as maps that each cover the image: one (B, F, H, W)
+    stack, or with ``feature_resolution: native`` and features (B, C, h, w) three maps, RGB (B, 3, H, W), the
+    features, the mask channels (B, F - 3 - C, H, W; absent without them), F channels in all. normalize: the
+    model's :class:`~pdmcli.models.encoders.ImageNetNormalize` (its constants already on the device; a new
+    one, uploaded at this call, when None)."""
     if cond.images is None or cond.camera is None:
         raise ValueError("conditioning: an image-conditioned model needs Condition.images and Condition.camera")
     images = cond.images
@@ -86,10 +91,12 @@ def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor
     size = tuple(images.shape[-2:])
     channels = [(normalize or ImageNetNormalize().to(images.device))(images) if cfg.rgb_norm == "imagenet"
                 else (images - 0.5) / 0.5]
+    native = cfg.feature_resolution == "native"
     if features is not None:
-        if features.shape[0] != images.shape[0] or tuple(features.shape[-2:]) != size:
-            raise ValueError(f"conditioning: features must be (B, C, {size[0]}, {size[1]}), got "
-                             f"{tuple(features.shape)}")
+        if features.ndim != 4 or features.shape[0] != images.shape[0] or (
+                not native and tuple(features.shape[-2:]) != size):
+            want = "h, w" if native else f"{size[0]}, {size[1]}"
+            raise ValueError(f"conditioning: features must be (B, C, {want}), got {tuple(features.shape)}")
         channels.append(features.to(images.dtype))
     if cfg.use_mask or cfg.use_distance_transform:
         if cond.mask is None or cond.mask.shape != (images.shape[0], 1, *size):
@@ -100,7 +107,11 @@ def conditioning_image(cfg: ModelConfig, cond: Condition, features: torch.Tensor
             channels.append(mask)
         if cfg.use_distance_transform:
             channels.append(cond.distance.to(images.dtype) if cond.distance is not None else mask_distance(mask))
-    return torch.cat(channels, dim=1)
+    if native and features is not None:
+        # The features alone at their resolution; the full-size channels beside them (no (B, C, H, W) map).
+        rest = channels[2:]
+        return (channels[0], channels[1], *([torch.cat(rest, dim=1)] if rest else []))
+    return (torch.cat(channels, dim=1),)
 
 
 def mask_distance(mask: torch.Tensor) -> torch.Tensor:
@@ -109,18 +120,20 @@ def mask_distance(mask: torch.Tensor) -> torch.Tensor:
     return distance_transform(mask[:, 0] > 0.5)[:, None] / max(mask.shape[-2:])
 
 
-def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | None,
+def point_inputs(cfg: ModelConfig, points: torch.Tensor, image: torch.Tensor | Sequence[torch.Tensor] | None,
                  camera: Camera | None) -> torch.Tensor:
-    """points (B, N, 3), the conditioning image (B, F, H, W) | None -> X_f (B, N, 3 + F)."""
+    """points (B, N, 3), the conditioning image (B, F, H, W) or the maps of :func:`conditioning_image` (the
+    first at the camera's (H, W); F channels in all) | None -> X_f (B, N, 3 + F)."""
     if image is None:
         return points
-    if camera is None or tuple(camera.image_size) != tuple(image.shape[-2:]):
+    maps = [image] if isinstance(image, torch.Tensor) else list(image)
+    if camera is None or tuple(camera.image_size) != tuple(maps[0].shape[-2:]):
         raise ValueError(f"conditioning: camera image_size {None if camera is None else camera.image_size} "
-                         f"must match the image {tuple(image.shape[-2:])}")
+                         f"must match the image {tuple(maps[0].shape[-2:])}")
     # The camera stays in float32 (at least) even for half-precision points: project_features computes the
     # projection and its z-test in float32 under any autocast, and a bf16 camera would already have lost it.
     projected = project_features(points, camera.to(points.device, geometry_dtype(points.dtype)),
-                                 image.to(points.dtype), radius_ndc=cfg.splat_radius_ndc,
+                                 [m.to(points.dtype) for m in maps], radius_ndc=cfg.splat_radius_ndc,
                                  mode=cfg.feature_sampling).features
     return torch.cat([points, projected.to(points.dtype)], dim=-1)
 

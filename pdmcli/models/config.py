@@ -116,6 +116,11 @@ class ModelConfig:
     # how a visible point reads the image: "bilinear" at its projection (visible up to a small depth tolerance)
     # or "zbuffer": the feature of the one pixel it wins in the z-buffer (the reference's PyTorch3D rasteriser)
     feature_sampling: Literal["bilinear", "zbuffer"] = "bilinear"
+    # where a point reads the encoder's map: "image" upsamples it to the photo's size first (PC^2 and the
+    # reference); "native" samples it at its own resolution (28 x 28 for the CNN, 14 x 14 for ViT-S/16): the
+    # same bilinear value at the image's pixel centres, without an upsampled (B, C, H, W) map (the demo
+    # preset's CNN step 0.53x on the CPU, bench/cpu_step.py; for the ViT a 256x smaller map)
+    feature_resolution: Literal["image", "native"] = "image"
     # the projected RGB channels: "imagenet" mean / std, or "pc2": (x - 0.5) / 0.5 (PC^2's and the reference's)
     rgb_norm: Literal["imagenet", "pc2"] = "imagenet"
     num_categories: int = 0         # > 0: a learned category embedding added to the time embedding
@@ -169,6 +174,7 @@ class ModelConfig:
             "lga_form": ("paper", "reference"), "lga_placement": ("every", "first-call"),
             "adaln_outputs": (3, 6), "block_init": ("zero", "torch"), "hfinet_norm": ("per-level", "shared"),
             "feature_sampling": ("bilinear", "zbuffer"), "rgb_norm": ("imagenet", "pc2"),
+            "feature_resolution": ("image", "native"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -212,6 +218,9 @@ class ModelConfig:
         if not isinstance(self.num_categories, int) or self.num_categories < 0:
             raise ConfigError(f"model.num_categories: {self.num_categories!r} must be >= 0 (0 = no category "
                               f"embedding)")
+        if self.feature_resolution == "native" and self.encoder == "efficientnet":
+            raise ConfigError("model.feature_resolution: 'native' samples one feature map and EfficientNet's "
+                              "maps differ in resolution; use feature_resolution: image with it")
         if self.conditioning == "image" and self.encoder == "timm" and not self.encoder_weights:
             raise ConfigError("model.encoder_weights: the frozen timm encoder needs a local weights file; "
                               "set its path or use encoder: cnn / efficientnet / none")

@@ -11,9 +11,11 @@
 ``efficientnet``  a frozen ImageNet EfficientNet-Lite0 (the ``effnet`` extra ships its weights inside the wheel);
                   stride-8, -16 and -32 stage outputs concatenated (40 + 112 + 320 channels).
 
-Every map is bilinearly upsampled to the input image size. Frozen encoders keep ``requires_grad=False`` and
-stay in eval mode whatever ``.train()`` says (their BatchNorm statistics must not drift); the model runs them
-under ``no_grad`` once per image (:meth:`pdmcli.models.pdm.PDM.encode_image`), never per denoising step.
+``forward`` upsamples every map bilinearly to the input image size; ``native`` returns the one map at its own
+resolution (``model.feature_resolution: native``: the projection samples it there). Frozen encoders keep
+``requires_grad=False`` and stay in eval mode whatever ``.train()`` says (their BatchNorm statistics must not
+drift); the model runs them under ``no_grad`` once per image (:meth:`pdmcli.models.pdm.PDM.encode_image`), never
+per denoising step.
 A frozen encoder's ``forward`` is ``expand(encode_compact(images), (H, W))``: the compact form (the maps
 before upsampling, a few hundred KB per image) is what the training feature cache stores
 (:mod:`pdmcli.train.feature_cache`), and expanding a cached one gives exactly the uncached map.
@@ -78,6 +80,14 @@ class ImageEncoder(nn.Module):
         """images (B, 3, H, W) in [0, 1] -> features (B, C, H, W)."""
         return self.expand(self.encode_compact(images), tuple(images.shape[-2:]))
 
+    def native(self, images: torch.Tensor) -> torch.Tensor | None:
+        """images (B, 3, H, W) in [0, 1] -> the feature map at the encoder's own resolution (B, C, h, w), covering
+        the same image; None without an encoder. Only for encoders with one map."""
+        compact = self.encode_compact(images)
+        if len(compact) != 1:
+            raise ValueError(f"{type(self).__name__} has {len(compact)} maps of different resolutions, no native one")
+        return compact[0]
+
     def encode_compact(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """images (B, 3, H, W) -> the maps before upsampling, each (B, C_i, h_i, w_i) (frozen encoders)."""
         raise NotImplementedError(f"{type(self).__name__} has no compact form")
@@ -104,6 +114,9 @@ class NoImageEncoder(ImageEncoder):
         self._check(images)
         return None
 
+    def native(self, images: torch.Tensor) -> None:
+        return self(images)
+
 
 class SmallCNNEncoder(ImageEncoder):
     """``encoder: cnn``: four 3x3 conv/BN/ReLU layers (strides 2, 1, 2, 2; widths w, w, 2w, 4w) and a 1x1
@@ -121,9 +134,13 @@ class SmallCNNEncoder(ImageEncoder):
         self.net = nn.Sequential(*conv(3, w, 2), *conv(w, w, 1), *conv(w, 2 * w, 2), *conv(2 * w, 4 * w, 2),
                                  nn.Conv2d(4 * w, out_channels, 1))
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def native(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, H, W) -> (B, C, ceil(H / 8), ceil(W / 8))."""
         self._check(images)
-        return _upsample(self.net(self.normalize(images)), images.shape[-2:])
+        return self.net(self.normalize(images))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return _upsample(self.native(images), images.shape[-2:])
 
 
 #: ``model.encoder_weights: random``: build a frozen encoder with untrained weights (timing, parameter counts,

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn as nn
 
-from pdmcli.ops import gather_points, knn, three_nn_interpolate
+from pdmcli.ops import three_nn_interpolate
 
 
 def point_norm(channels: int, kind: str = "batch") -> nn.Module:

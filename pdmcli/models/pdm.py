@@ -68,14 +68,16 @@ class PDM(nn.Module):
         return self.cfg.conditioning == "image"
 
     def encode_image(self, images: torch.Tensor) -> torch.Tensor | None:
-        """images (B, 3, H, W) in [0, 1] -> encoder features (B, C, H, W), or None without an encoder (or for
-        the prior). A frozen encoder runs under no_grad: call this once per image, not per denoising step."""
+        """images (B, 3, H, W) in [0, 1] -> encoder features (B, C, H, W), with ``feature_resolution: native``
+        (B, C, h, w) at the encoder's resolution; None without an encoder (or for the prior). A frozen encoder
+        runs under no_grad: call this once per image, not per denoising step."""
         if not self.conditional:
             return None
+        encode = self.encoder.native if self.cfg.feature_resolution == "native" else self.encoder
         if self.encoder.frozen:
             with torch.no_grad():
-                return self.encoder(images)
-        return self.encoder(images)
+                return encode(images)
+        return encode(images)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition | None = None) -> torch.Tensor:
         """x_t (B, N, 3) noisy points, t (B,) int64 timesteps, cond -> predicted noise eps (B, N, 3).

@@ -118,10 +118,12 @@ class FeatureCache:
         self._entries.clear()
         self.nbytes = 0
 
-    def encode(self, encoder: nn.Module, images: torch.Tensor, keys: Sequence[Hashable] | None = None) -> torch.Tensor:
+    def encode(self, encoder: nn.Module, images: torch.Tensor, keys: Sequence[Hashable] | None = None, *,
+               native: bool = False) -> torch.Tensor:
         """Features (B, C, H, W) of images (B, 3, H, W) from frozen ``encoder``, computing only the images not
         cached (once each, as one sub-batch, under no_grad) and storing them. ``keys``: one per image (from
-        :func:`image_keys`; computed here when None)."""
+        :func:`image_keys`; computed here when None). ``native``: the encoder's one map at its own resolution
+        (B, C, h, w), as ``encoder.native``, instead of the upsampled features."""
         if not getattr(encoder, "frozen", False):
             raise ValueError("FeatureCache: only a frozen encoder's features may be cached")
         if keys is None:
@@ -154,6 +156,10 @@ class FeatureCache:
                 self.put(key, value)
         parts = zip(*(found[k] for k in full))
         stacked = tuple(torch.stack([p.to(images.device) for p in part]) for part in parts)
+        if native:
+            if len(stacked) != 1:
+                raise ValueError(f"FeatureCache: {type(encoder).__name__} has {len(stacked)} maps, no native one")
+            return stacked[0]
         with torch.no_grad():
             return encoder.expand(stacked, tuple(images.shape[-2:]))
 
@@ -182,4 +188,5 @@ def encode_batch_images(model: nn.Module, batch: Mapping[str, Any], cache: Featu
     :data:`KEY_FIELD` when the batch has them)."""
     if cache is None:
         return model.encode_image(batch["image"])
-    return cache.encode(model.encoder, batch["image"], batch.get(KEY_FIELD))
+    native = getattr(getattr(model, "cfg", None), "feature_resolution", "image") == "native"
+    return cache.encode(model.encoder, batch["image"], batch.get(KEY_FIELD), native=native)
