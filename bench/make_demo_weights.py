@@ -3,6 +3,7 @@
     python bench/make_demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
     python bench/make_demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, the rest in another
     python bench/make_demo_weights.py --out runs/demo-weights --models prior-10pct   # only these; the others shipped
+    python bench/make_demo_weights.py --out runs/demo-weights --rescore   # the weights kept, scored anew by pdm demo
 
 Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
 
@@ -17,6 +18,10 @@ Steps (each a ``pdm`` command, as a user would type it; the run directory resume
 4. export: each final model as weights-only ``pdmcli/assets/demo/<name>.pt`` (no optimiser state; read with
    ``torch.load(weights_only=True)``), ``card.json`` with what the test checks (the scores per split) and
    ``MODEL_CARD.md`` (command, config hash, data seed, code version, learning curve).
+
+``--rescore`` trains and exports nothing: after a change of the demo's sampling recipe (configs/demo.yaml's
+``sample:``) it runs ``pdm demo`` with the shipped weights and writes the card's scores and MODEL_CARD.md again
+(``scored_with`` in card.json: the code version and the recipe), the training record kept.
 
 ``--models a,b`` trains and exports only those models (names: the splits, ``prior-<split>``); the others stay
 as shipped, their card entries kept, and the learning curve is kept unless ``100pct`` is among them. The
@@ -93,6 +98,8 @@ def main(argv=None) -> int:
     ap.add_argument("--models", default=None,
                     help="comma-separated models to train and export (default all: 10pct,100pct,prior-10pct,"
                          "prior-100pct); the others stay as shipped")
+    ap.add_argument("--rescore", action="store_true",
+                    help="keep the shipped weights; score them again with pdm demo's current sampling recipe")
     ap.add_argument("--curve-minutes", default="5,10,20,40", help="CPU-minutes of the learning curve's points")
     args = ap.parse_args(argv)
 
@@ -101,6 +108,9 @@ def main(argv=None) -> int:
 
     cfg = resolve_config(["demo"])
     out = args.out.resolve()
+    if args.rescore:
+        rescore(out)
+        return 0
     data, run = out / "data", out / "run"
     recon_steps = {"10pct": args.steps_10pct, "100pct": args.steps_100pct}
     steps = {**recon_steps, **{demo_weights.model_name(s, True): args.steps_prior for s in recon_steps}}
@@ -218,7 +228,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     entries of the other shipped models kept, and its curve when ``curve`` is None), then ``pdm demo`` with
     them (its scores go into the card), then MODEL_CARD.md."""
     from pdmcli.inference import demo_weights
-    from pdmcli.atomic import read_jsonl, write_json, write_text
+    from pdmcli.atomic import read_jsonl, write_json
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
 
@@ -262,6 +272,41 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
             "curve": curve if curve is not None else old.get("curve", []),
             "sampler": f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"}
     write_json(ASSETS / "card.json", card)
+    score_card(out, card)
+    print(f"exported to {ASSETS}; {card['cpu_minutes']} CPU-minutes of training")
+
+
+def sampling_recipe(cfg) -> dict:
+    """What the demo samples the card's scores with (configs/demo.yaml's sample section, the keys that change a
+    cloud)."""
+    sc = cfg.sample
+    return {"sampler": sc.sampler, "steps": sc.steps, "eta": sc.eta, "guidance": sc.guidance,
+            "silhouette": sc.silhouette, "fusion": sc.fusion, "seed": sc.seed}
+
+
+def rescore(out: Path) -> None:
+    """The shipped weights unchanged, their card's scores and MODEL_CARD.md made again with ``pdm demo`` as the
+    code and configs/demo.yaml sample now (after a change of the sampling recipe); the training record kept."""
+    from pdmcli.inference import demo_weights
+    from pdmcli.atomic import write_json
+
+    card = demo_weights.card()
+    if card is None:
+        raise SystemExit(f"--rescore: no card.json in {ASSETS}; export weights first")
+    write_json(ASSETS / "card.json", card)
+    score_card(out, card)
+    print(f"rescored {ASSETS / 'card.json'} with the sampling recipe {card['scored_with']['sample']}")
+
+
+def score_card(out: Path, card: dict) -> None:
+    """``pdm demo`` with the card's weights into ``out/demo-check`` (made anew); its scores go into card.json
+    and its tables into MODEL_CARD.md."""
+    from pdmcli.atomic import write_json, write_text
+    from pdmcli.config import resolve_config
+
+    cfg = resolve_config(["demo"])
+    card["sampler"] = f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"
+    card["scored_with"] = {"code_version": git_version(), "sample": sampling_recipe(cfg)}
     check = out / "demo-check"
     if check.exists():
         import shutil
@@ -284,7 +329,6 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     write_json(ASSETS / "card.json", card)
     write_text(ASSETS / "MODEL_CARD.md", model_card_md(card, (RunDir(check / "run").eval_summary_dir
                                                              / "summary.md").read_text()))
-    print(f"exported to {ASSETS}; {card['cpu_minutes']} CPU-minutes of training")
 
 
 def model_card_md(card: dict, summary_md: str) -> str:
@@ -308,7 +352,12 @@ def model_card_md(card: dict, summary_md: str) -> str:
     hashes = card.get("run_manifest", {})
     if hashes:
         lines.append("- config hashes (RUN/manifest.json): " + ", ".join(f"`{k}` {v}" for k, v in hashes.items()))
-    lines += ["", "## What `pdm demo` scores with them (test objects, CD x1000 / F1)", "", summary_md, "",
+    lines += ["", "## What `pdm demo` scores with them (test objects, CD x1000 / F1)", ""]
+    scored = card.get("scored_with")
+    if scored:
+        recipe = ", ".join(f"{k} {v}" for k, v in scored["sample"].items())
+        lines += [f"Sampled with configs/demo.yaml's recipe ({recipe}), code `{scored['code_version']}`.", ""]
+    lines += [summary_md, "",
               f"## Learning curve of the 100pct model (test objects, {card['sampler']} without DWS, class means)",
               "",
               "| step | CPU-min | CD↓ | F1↑ | identified↑ | own/other↓ | mean shape CD / F1 | retrieval CD / F1 | "

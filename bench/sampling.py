@@ -1,5 +1,6 @@
 """The samplers' speed/quality curve: per-sample wall time, network evaluations (NFE) and the CD/F1 each
-sampler reaches on the same test objects, for ddpm-1000 and ddim-{25,50,100}, each without and with DWS.
+sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100} and ddim-25 with silhouette guidance
+(``ddim-25-sil1``), each without and with DWS.
 
     .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
 
@@ -10,7 +11,9 @@ a scratch run that links the trained run's data, checkpoints and prior, so the w
 sampling stage's own measurement (one whole sampling call per object at batch 1, prior steps included). The
 DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the first ``--ddpm-limit``
 (1000 NFE each); the last two columns compare every configuration on that common subset. Ratios are against
-ddpm-1000 without DWS, measured in this run.
+ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK]``: ``-silS`` samples
+with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their silhouette
+(``--candidates``).
 """
 
 from __future__ import annotations
@@ -47,8 +50,23 @@ def _subset_means(per_object_csv: Path, uids: Sequence[str]) -> tuple[float, flo
     return (sum(float(r["cd"]) for r in got) / len(got), sum(float(r["f1"]) for r in got) / len(got))
 
 
+def parse_config(spec: str) -> tuple[str, str, list[str]]:
+    """``KIND-STEPS[-silS][-bestK]`` -> (kind, steps, the extra ``pdm sample`` arguments). Both are always
+    given (0 and 1 when absent): a run's config may hold other values, and a sample call keeps what it is given."""
+    kind, steps, *rest = spec.split("-")
+    silhouette, candidates = "0", "1"
+    for part in rest:
+        if part.startswith("sil"):
+            silhouette = part[3:]
+        elif part.startswith("best"):
+            candidates = part[4:]
+        else:
+            raise SystemExit(f"--configs: {spec!r}: {part!r} is neither silS nor bestK (e.g. ddim-25-sil1-best4)")
+    return kind, steps, ["--silhouette", silhouette, "--candidates", candidates]
+
+
 def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = ("ddpm-1000", "ddim-25",
-                  "ddim-50", "ddim-100"), limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
+                  "ddim-50", "ddim-100", "ddim-25-sil1"), limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
                   overrides: Sequence[str] = (), log: list | None = None) -> list[SamplerRow]:
     """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
 
@@ -65,7 +83,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     common_uids: list[str] | None = None
     pending = []
     for spec in configs:
-        kind, steps = spec.split("-")
+        kind, steps, extra = parse_config(spec)
         for dws in ((False, True) if has_prior else (False,)):
             name = f"{spec}{' + DWS' if dws else ''}"
             d = scratch / f"{spec}{'-dws' if dws else ''}"
@@ -78,7 +96,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
             cfg = ["--config", src.config_path, *set_args([f"device={device}", "sample.batch_size=1",
                                                                *overrides])]
             pdm(["sample", "--run", d, "--split", split, "--sampler", kind, "--steps", steps,
-                 "--dws" if dws else "--no-dws", "--limit", k, *cfg], log=log)
+                 "--dws" if dws else "--no-dws", "--limit", k, *extra, *cfg], log=log)
             pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
             sample_set = rd.newest_sample_set(split)  # each scratch run holds this one set
             m = read_json(rd.eval_files(split, sample_set).metrics)
@@ -112,7 +130,8 @@ def main() -> None:
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
     ap.add_argument("--split", default=None, help="the run's split to sample (default 10pct, or the one trained)")
-    ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100")
+    ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100,ddim-25-sil1",
+                    help="comma-separated KIND-STEPS[-silS][-bestK] (module docstring)")
     ap.add_argument("--limit", type=int, default=None, help="test objects of the DDIM configs (default all; quick 6)")
     ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")
     ap.add_argument("--threads", type=int, default=1,

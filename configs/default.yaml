@@ -133,6 +133,8 @@ sample:
   dws_every: 32
   dws_delta: 1.0
   guidance: 1.0
+  silhouette: 0.0
+  candidates: 1
   condition: image
 eval:
   threshold: 0.01

@@ -56,6 +56,12 @@ class SampleStage:
                    guidance: Annotated[Optional[float], typer.Option(
                        "--guidance", help="Image guidance scale (1 = none; > 1 follows the photo more, two "
                                           "network calls per step; needs train.image_drop > 0).")] = None,
+                   silhouette: Annotated[Optional[float], typer.Option(
+                       "--silhouette", help="Silhouette guidance strength in [0, 1] (0 = off): each step moves "
+                                            "the predicted cloud toward the photo's mask outline.")] = None,
+                   candidates: Annotated[Optional[int], typer.Option(
+                       "--candidates", help="Draws per object; the one whose projection fits the photo's mask "
+                                            "best is kept (K times the sampling time).")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
                    name: Annotated[Optional[str], typer.Option(
@@ -71,6 +77,7 @@ class SampleStage:
             parse_fraction(split, "--split")
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
+            check_count("--candidates", candidates, example="--candidates 4")
             overrides = list(set_ or [])
             if fusion is not None and dws is not None:
                 raise UserError("--fusion and --dws/--no-dws say the same thing; give one of them")
@@ -80,7 +87,8 @@ class SampleStage:
                 raise UserError(f"--condition {condition!r} is not one of image, swapped, none; e.g. "
                                 "--condition swapped")
             for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("fusion", fusion),
-                               ("condition", condition), ("guidance", guidance)):
+                               ("condition", condition), ("guidance", guidance), ("silhouette", silhouette),
+                               ("candidates", candidates)):
                 if value is not None:
                     overrides.append(f"sample.{key}={value}")
             name = _set_name(run, split, name, config, overrides)
@@ -137,7 +145,8 @@ class SampleStage:
                   "dws_schedule": sc.dws_schedule if fusion == "dws" else None,
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
-                  "condition": sc.condition, "guidance": sc.guidance}
+                  "condition": sc.condition, "guidance": sc.guidance, "silhouette": sc.silhouette,
+                  "candidates": pipe.candidates}
         total = min(sc.limit, len(dataset)) if sc.limit else len(dataset)
         with ctx.ui.progress(f"sample {split}", total=total) as bar:
             res = write_sample_set(pipe, dataset, out_dir, ctx.run.sample_index_path(split, name), header,

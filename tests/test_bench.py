@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import replicate  # noqa: E402
-from sampling import _subset_means  # noqa: E402
+from sampling import _subset_means, parse_config  # noqa: E402
 
 
 def test_aggregate_mean_and_half_range():
@@ -163,6 +163,11 @@ def test_model_card_names_a_continued_training_and_the_curve_s_identification():
            "7000)" in md
     assert "| 4000 | 20.0 | 80.00 | 0.300 | 40 % | 0.39 | 180.00 / 0.200 |" in md
     assert "| 1000 | 20.0 | 80.00 | 0.300 |  |  | 180.00 / 0.200 |" in md
+    assert "Sampled with" not in md
+    card["scored_with"] = {"code_version": "def", "sample": {"sampler": "ddim", "steps": 25, "silhouette": 1.0}}
+    md = make_demo_weights.model_card_md(card, "(summary)")
+    assert "Sampled with configs/demo.yaml's recipe (sampler ddim, steps 25, silhouette 1.0), code `def`." in md
+    assert md.index("Sampled with") < md.index("(summary)")
 
 
 def test_plan_jobs_all_seeds_orders_seed_by_seed_and_shards_split_them():
@@ -346,3 +351,10 @@ def test_every_ledger_entry_is_keyed_as_today_s_code_keys_its_job(tmp_path):
     assert len(jobs) == 18 and stored == keys
     assert all(json.loads((ledger / f"{j.name}.json").read_text())["prior"]["source"].endswith(f"prior-{j.split}")
                for j in jobs if j.split == "10pct")
+
+
+def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
+    assert parse_config("ddim-25") == ("ddim", "25", ["--silhouette", "0", "--candidates", "1"])
+    assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", ["--silhouette", "1", "--candidates", "4"])
+    with pytest.raises(SystemExit, match="neither"):
+        parse_config("ddim-25-x")

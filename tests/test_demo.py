@@ -66,11 +66,16 @@ def test_demo_runs_every_stage(demo_out):
     assert "chance (random train shape)" in summary
     # the reference rows and the instance table: identification beside its chance level
     for row in ("| image swapped |", "| prior only |", "| another test object (its true shape) |",
-                "| chance level |", "Does each reconstruction follow its photo?"):
+                "| nearest other test object (its true shape) |", "| chance level |",
+                "Does each reconstruction follow its photo?"):
         assert row in summary, row
     for split in ("10pct", "100pct"):
         swapped = json.loads(rd.eval_files(split, "ddim10-dws-swapped").metrics.read_text())
         assert swapped["condition"] == "swapped" and swapped["instance"]["per_category"]
+        # the nearest other object is no farther than the mean other object
+        inst = json.loads((run / split / "eval" / "metrics.json").read_text())["instance"]
+        for g in [*inst["per_category"].values(), inst["class_mean"]]:
+            assert 0 < g["nearest_cd"] <= g["between_cd"], g
     # No weights ship for the tiny preset: it trained, and the table's model row says so.
     assert plan["plan"]["weights"] == "trained" and "| PDM (trained here, 1 min) |" in summary
 

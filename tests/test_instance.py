@@ -61,11 +61,15 @@ def test_one_cloud_for_every_object_identifies_nothing():
     assert instance_scores(cross_cd(gts, gts)).identification == 1.0
 
 
-def test_between_instances_is_the_mean_off_diagonal_cd_of_the_ground_truths():
-    gts = clouds(3, 50, 3)
-    want = np.mean([score_clouds(gts[j], gts[i]).cd for i in range(3) for j in range(3) if i != j])
-    assert between_instances(gts, None) == pytest.approx(want, rel=1e-10)
-    assert math.isnan(between_instances(gts[:1], None))
+def test_between_instances_are_the_mean_and_the_nearest_off_diagonal_cd_of_the_ground_truths():
+    gts = clouds(4, 50, 3)
+    pair = {(i, j): score_clouds(gts[j], gts[i]).cd for i in range(4) for j in range(4) if i != j}
+    got = between_instances(gts, None)
+    assert got.mean == pytest.approx(np.mean(list(pair.values())), rel=1e-10)
+    want_nearest = np.mean([min(pair[i, j] for j in range(4) if j != i) for i in range(4)])
+    assert got.nearest == pytest.approx(want_nearest, rel=1e-10)
+    assert got.nearest < got.mean
+    assert all(math.isnan(v) for v in between_instances(gts[:1], None))
 
 
 def test_pick_objects_and_summary():
@@ -73,10 +77,13 @@ def test_pick_objects_and_summary():
     assert picked == {"b": ["x", "y"], "c": ["p", "q"]}
     s1 = instance_scores(np.array([[1.0, 2.0], [1.0, 2.0]]))   # 1 of 2 identified
     s2 = instance_scores(np.array([[1.0, 2.0], [3.0, 1.0]]))   # 2 of 2
-    rec = summarize_instances({"a": s1, "b": s2}, {"a": 10.0, "b": 20.0})
+    rec = summarize_instances({"a": s1, "b": s2}, {"a": 10.0, "b": 20.0}, {"a": 4.0, "b": 6.0})
     assert rec["class_mean"]["identification"] == pytest.approx(0.75)
     assert rec["class_mean"]["between_cd"] == pytest.approx(15.0)
+    assert rec["class_mean"]["nearest_cd"] == pytest.approx(5.0)
     assert rec["per_category"]["a"]["between_cd"] == 10.0 and rec["class_mean"]["n"] == 4
+    assert rec["per_category"]["b"]["nearest_cd"] == 6.0
+    assert summarize_instances({"a": s1})["class_mean"]["nearest_cd"] is None
 
 
 # ------------------------------------------------------------------------------------------ withheld inputs

@@ -50,7 +50,8 @@ def _direct_stage_clouds(run, extra) -> dict[str, np.ndarray]:
         else:
             res = sample(recon.model, scheduler, cond, recon.arch.num_points,
                          prior=prior.model if plan is not None else None, prior_cond=pcond, fusion=plan,
-                         generator=gens, center_noise=sc.center_noise, guidance=sc.guidance)
+                         generator=gens, center_noise=sc.center_noise, guidance=sc.guidance,
+                         silhouette=sc.silhouette)
         for b, uid in enumerate(batch["uid"]):
             out[uid] = res.points[b].float().cpu().numpy()
     return out
@@ -60,6 +61,7 @@ def _direct_stage_clouds(run, extra) -> dict[str, np.ndarray]:
     [],                                                          # DWS, the default
     ["sample.fusion=bdm", "sample.center_noise=true"],
     ["sample.fusion=none", "sample.guidance=2.0"],
+    ["sample.silhouette=0.5"],                                   # silhouette guidance, DWS
     ["sample.condition=none"],                                   # the split's prior alone
 ])
 def test_pdm_sample_writes_the_clouds_of_the_direct_sampling_loop(trained_run, extra):
@@ -96,15 +98,18 @@ def _direct_reconstruct(rec, framed, seeds):
     res = sample(recon.model, scheduler_for(recon.diffusion, rec.sample_cfg), cond, recon.arch.num_points,
                  prior=prior.model, prior_cond=None, fusion=fusion_plan(rec.sample_cfg),
                  generator=[generator_for("reconstruct", s) for s in seeds],
-                 center_noise=rec.sample_cfg.center_noise, guidance=rec.sample_cfg.guidance)
+                 center_noise=rec.sample_cfg.center_noise, guidance=rec.sample_cfg.guidance,
+                 silhouette=rec.sample_cfg.silhouette)
     return res.points.float().cpu()
 
 
-def test_reconstructor_gives_the_clouds_of_the_direct_sampling_loop(trained_run):
+@pytest.mark.parametrize("extra", [[], ["sample.silhouette=1.0"]])
+def test_reconstructor_gives_the_clouds_of_the_direct_sampling_loop(trained_run, extra):
     from pdmcli.inference.reconstructor import Reconstructor
 
     renders = sorted(glob.glob(str(trained_run.parent / "r2n2" / "**" / "rendering" / "00.png"), recursive=True))
-    rec = Reconstructor.from_run(trained_run, "100pct", overrides=["sample.sampler=ddim", "sample.steps=5"])
+    rec = Reconstructor.from_run(trained_run, "100pct", overrides=["sample.sampler=ddim", "sample.steps=5", *extra])
+    assert rec.sample_cfg.silhouette == (1.0 if extra else 0.0)
     assert rec.prior is not None
     framed = [rec.frame(p, segment=False) for p in renders[:3]]
     got = rec.reconstruct_many(framed, seeds=[3, 4, 5], batch_size=2)

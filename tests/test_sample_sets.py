@@ -76,6 +76,9 @@ def test_default_names_follow_the_sampler_settings():
     assert default_name(SampleConfig(fusion="bdm"), 1000, has_prior=True) == "ddpm1000-bdm"
     assert default_name(SampleConfig(fusion="bdm", dws_schedule="paper"), 1000, has_prior=True) == "ddpm1000-bdm"
     assert default_name(SampleConfig(fusion="none"), 1000, has_prior=True) == "ddpm1000"
+    assert default_name(SampleConfig(sampler="ddim", steps=25, eta=1.0, guidance=2.0, silhouette=0.5), 1000,
+                        has_prior=True) == "ddim25-eta1-g2-sil0.5-dws"
+    assert default_name(SampleConfig(silhouette=1.0, condition="none"), 1000, has_prior=True) == "prior-ddpm1000"
     assert default_name(SampleConfig(fusion="bdm"), 1000, has_prior=False) == "ddpm1000"
     assert check_name("ddim50-dws") == "ddim50-dws"
     for bad in ("../x", ".hidden", "a/b", "", "x" * 65, "-x"):

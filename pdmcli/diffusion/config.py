@@ -66,6 +66,12 @@ class SampleConfig:
     guidance: image guidance scale w (classifier-free style): each step uses eps_u + w (eps_c - eps_u), eps_u
     the same model with the image withheld; 1 = plain conditional sampling (one network call per step), > 1
     follows the photo more (two calls per step; needs a model trained with ``train.image_drop`` > 0).
+    silhouette: silhouette guidance strength in [0, 1]: each reconstruction step moves its x̂_0 by this share
+    of the step that fits the cloud's projection to the photo's mask (:mod:`pdmcli.geometry.silhouette`);
+    0 = off. Needs the mask and the camera (every test object and framed photo has both).
+    candidates: draw this many clouds per object and keep the one whose projection fits the photo's mask best
+    (the highest silhouette IoU, :func:`pdmcli.geometry.silhouette.silhouette_iou`; PC²'s mask filtering); 1 =
+    one draw. Costs that many times the sampling; the reference sets without a photo draw one.
     condition: what the reconstruction is conditioned on: ``image`` (each object's own photo), ``swapped``
     (each object gets the photo, mask and camera of the next test object of its category: the "image swapped"
     reference row) or ``none`` (no photo: the split's prior alone, else the model with the image withheld:
@@ -87,12 +93,21 @@ class SampleConfig:
     dws_every: int = 32
     dws_delta: float = 1.0
     guidance: float = 1.0
+    silhouette: float = 0.0
+    candidates: int = 1
     condition: Literal["image", "swapped", "none"] = "image"
 
     def __post_init__(self) -> None:
         if isinstance(self.guidance, bool) or not isinstance(self.guidance, (int, float)) or \
                 not 0 <= self.guidance <= 20:
             raise ValueError(f"sample.guidance must be a number in [0, 20] (1 = no guidance), got {self.guidance!r}")
+        if isinstance(self.silhouette, bool) or not isinstance(self.silhouette, (int, float)) or \
+                not 0 <= self.silhouette <= 1:
+            raise ValueError(f"sample.silhouette must be a number in [0, 1] (0 = off), got {self.silhouette!r}")
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or \
+                not 1 <= self.candidates <= 64:
+            raise ValueError(f"sample.candidates must be an integer in [1, 64] (1 = one draw), got "
+                             f"{self.candidates!r}")
         if self.condition not in ("image", "swapped", "none"):
             raise ValueError(f"sample.condition must be image, swapped or none, got {self.condition!r}")
         if self.sampler not in ("ddpm", "ddim"):

@@ -17,6 +17,7 @@ import torch
 
 from .fusion import FusionPlan
 from .graphs import GraphedCall
+from ..geometry.silhouette import silhouette_step
 from ..models.frozen import frozen_weights
 from .schedulers import GeneratorLike, randn
 
@@ -25,10 +26,12 @@ ProgressFn = Callable[[int, int], None]
 
 class SampleResult(NamedTuple):
     """points: (B, N, 3) samples in the units of the training clouds. nfe: network evaluations per sample
-    (reconstruction-model steps + prior steps)."""
+    (reconstruction-model steps + prior steps). candidate: (B,) int64, which of several draws per object was
+    kept (:class:`~pdmcli.inference.pipeline.SamplingPipeline` with ``candidates`` > 1), else None."""
 
     points: torch.Tensor
     nfe: int
+    candidate: torch.Tensor | None = None
 
 
 def _model_device(model: torch.nn.Module) -> torch.device:
@@ -57,7 +60,8 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, fusion: FusionPlan | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None, center_noise: bool = False,
-           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto") -> SampleResult:
+           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto",
+           silhouette: float = 0.0) -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -75,6 +79,10 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     the model's prediction with the image withheld (``Condition.keep_image`` False), two calls per step.
     graphs: how each network call runs (:class:`~pdmcli.diffusion.graphs.GraphedCall`): ``auto`` (a CUDA graph
     per network on CUDA, plain calls elsewhere), ``cuda``, ``eager`` or ``off``; the samples are the same.
+    silhouette: silhouette guidance strength s in [0, 1]; > 0 moves each reconstruction step's x̂_0 by s times
+    :func:`~pdmcli.geometry.silhouette.silhouette_step` (its projection onto the mask of ``cond``, and over
+    all of it) and steps with the ε that x̂_0 implies; the prior's steps are left alone. Needs ``cond.mask``
+    and ``cond.camera``.
     """
     if (prior is None) != (fusion is None):
         raise ValueError("sample: fusion needs both a prior model and a fusion plan (or neither)")
@@ -101,6 +109,10 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     if guided and (cond is None or getattr(cond, "images", None) is None):
         raise ValueError("sample: image guidance needs an image-conditioned model and its Condition")
     uncond = cond._replace(keep_image=torch.zeros(B, dtype=torch.bool, device=device)) if guided else None
+    if not 0.0 <= silhouette <= 1.0:
+        raise ValueError(f"sample: silhouette must be in [0, 1], got {silhouette}")
+    if silhouette > 0 and (cond is None or getattr(cond, "mask", None) is None or cond.camera is None):
+        raise ValueError("sample: silhouette guidance needs a Condition with the mask and the camera")
     per_step = 2 if guided else 1  # network calls per reconstruction step
     runners = {id(m): GraphedCall(m, device, mode=graphs) for m in (model, prior) if m is not None}
 
@@ -111,6 +123,10 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
         if guided and net is model:
             eps_u = scheduler.epsilon(run(xt, tt, uncond).float(), t, xt)
             eps = eps_u + guidance * (eps - eps_u)
+        if silhouette > 0 and net is model:
+            x0 = scheduler.predict_x0(eps, t, xt)
+            x0 = x0 + silhouette * silhouette_step(x0, cond.camera, cond.mask).step
+            eps = scheduler.epsilon_from_x0(x0, t, xt)
         return eps
 
     modes = [(m, m.training) for m in (model, prior) if m is not None]

@@ -221,6 +221,12 @@ class _Scheduler:
             x0 = x0.clamp(-self.clip_sample, self.clip_sample)
         return x0
 
+    def epsilon_from_x0(self, x0: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
+        """The ε for which :meth:`predict_x0` at (x_t, t) gives ``x0`` (unclipped):
+        ``ε = (x_t - sqrt(ᾱ_t) x0) / sqrt(1 - ᾱ_t)``. A guidance that corrects x̂_0 steps with this ε."""
+        abar_t = self._gather(self.alphas_cumprod, t, x_t)
+        return (x_t - abar_t.sqrt() * x0) / (1 - abar_t).sqrt()
+
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.to_config().items() if k != "type")
         return f"{type(self).__name__}({args})"

@@ -271,9 +271,10 @@ def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data
                        put_reference: Callable[[str, ObjectScore, Any], None]):
     """The ``instance`` sections (:mod:`pdmcli.eval.instance`) of the model's clouds and of the mean shape,
     over the first ``cfg.instance_max_objects`` scored objects of each category (both None when no category
-    has two). The between-instances CD cuts each ground truth to the model's point count, as the reference
-    rows are cut; it is kept in the split's reference cache ``refs`` (kind ``between``, one row per category
-    whose ``cd`` is the value), keyed by the objects and the point count."""
+    has two). The between-instances and nearest-instance CDs cut each ground truth to the model's point count,
+    as the reference rows are cut; they are kept in the split's reference cache ``refs`` (kinds ``between``
+    and ``nearest``, one row per category whose ``cd`` is the value), keyed by the objects and the point
+    count."""
     from .instance import between_instances, cross_cd, instance_scores, pick_objects, summarize_instances
 
     ok: dict[str, list[ObjectScore]] = {}
@@ -285,7 +286,7 @@ def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data
         return None, None
     n_pred = {r.uid: r.n_pred for rs in ok.values() for r in rs}
     kw = dict(center=cfg.center, cd_scale=cfg.cd_scale)
-    model, base, between = {}, {}, {}
+    model, base, between, nearest = {}, {}, {}, {}
     for cat, uids in picked.items():
         preds, gts = [], []
         for uid in uids:
@@ -296,16 +297,20 @@ def _instance_sections(rows: list[ObjectScore], clouds: Mapping[str, Path], data
         model[cat] = instance_scores(cross_cd(preds, gts, **kw))
         n = int(np.median([n_pred[u] for u in uids])) or None
         bsig = [stable_hash(uids), n]
-        cached = refs.get("between", cat, bsig)
-        if cached is None:
-            cached = ObjectScore(uid=cat, category=cat, cd=between_instances(gts, n, **kw))
+        cached, near = refs.get("between", cat, bsig), refs.get("nearest", cat, bsig)
+        if cached is None or near is None:
+            dist = between_instances(gts, n, **kw)
+            cached = ObjectScore(uid=cat, category=cat, cd=dist.mean)
+            near = ObjectScore(uid=cat, category=cat, cd=dist.nearest)
             put_reference("between", cached, bsig)
-        between[cat] = cached.cd
+            put_reference("nearest", near, bsig)
+        between[cat], nearest[cat] = cached.cd, near.cd
         if cat in medoids:
             same = points_like(medoids[cat], n)
             # one prediction for every object: one column, repeated
             base[cat] = instance_scores(np.repeat(cross_cd([same], gts, **kw), len(gts), axis=1))
-    return summarize_instances(model, between), (summarize_instances(base, between) if base else None)
+    return (summarize_instances(model, between, nearest),
+            summarize_instances(base, between, nearest) if base else None)
 
 
 def _baseline_medoids(data_dir: Path, data_index: Mapping, split: str, cfg: EvalConfig):

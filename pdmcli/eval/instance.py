@@ -15,7 +15,10 @@ ground truth off it. From it:
 
 The *between-instances* reference uses the ground truths themselves as predictions (G_j cut to the model's
 point count, as the mean-shape row is): mean_{i != j} CD(G_j, G_i) says how far apart the objects of a category
-are, i.e. what reconstructing the wrong object of the right category costs at best.
+are, i.e. what reconstructing the wrong object of the right category costs at best. The *nearest instance*,
+mean_i min_{j != i} CD(G_j, G_i), is the bar for identification: a reconstruction that scores above it against
+its own object is farther from it than the true shape of its nearest neighbour in the category, so a
+reconstruction of that neighbour as good as its own would take the identification.
 
 :func:`cross_cd` computes C with one k-d tree per cloud (scipy, float64); :func:`cross_cd_naive` is its twin
 for tests (one :func:`pdmcli.eval.metrics.score_clouds_naive` per pair).
@@ -93,16 +96,26 @@ def instance_scores(cross: np.ndarray) -> InstanceScores:
                           ratio=float(own.mean() / other_mean) if other_mean > 0 else math.nan)
 
 
+class BetweenInstances(NamedTuple):
+    """How far apart the objects of one category are (module docstring): mean: mean_{i != j} CD(G_j, G_i);
+    nearest: mean_i min_{j != i} CD(G_j, G_i); G_j cut to the model's point count."""
+
+    mean: float
+    nearest: float
+
+
 def between_instances(gts: Sequence[np.ndarray], n_points: int | None, *, center: bool = True,
-                      cd_scale: float = 1000.0) -> float:
-    """mean_{i != j} CD(G_j cut to ``n_points``, G_i): how far apart the objects of one category are."""
+                      cd_scale: float = 1000.0) -> BetweenInstances:
+    """The between-instances CDs of the ground truths ``gts`` (each (M_i, 3)), the predictions cut to
+    ``n_points`` (None: kept whole); NaN for fewer than two objects."""
     from .baseline import points_like
 
     if len(gts) < 2:
-        return math.nan
+        return BetweenInstances(math.nan, math.nan)
     cut = [points_like(g, n_points) for g in gts]
     c = cross_cd(cut, gts, center=center, cd_scale=cd_scale)
-    return float(c[~np.eye(len(gts), dtype=bool)].mean())
+    off = ~np.eye(len(gts), dtype=bool)
+    return BetweenInstances(float(c[off].mean()), float(np.where(off, c, np.inf).min(axis=1).mean()))
 
 
 def pick_objects(uids_by_category: Mapping[str, Sequence[str]], max_per_category: int) -> dict[str, list[str]]:
@@ -112,11 +125,13 @@ def pick_objects(uids_by_category: Mapping[str, Sequence[str]], max_per_category
 
 
 def summarize_instances(per_category: Mapping[str, InstanceScores],
-                        between: Mapping[str, float] | None = None) -> dict:
-    """The ``instance`` section of a metrics.json: per category the scores (and the between-instances CD),
-    and their unweighted means over categories (``class_mean``)."""
-    between = dict(between or {})
-    cats = {c: {**s.to_record(), "between_cd": _finite(between.get(c))} for c, s in per_category.items()}
+                        between: Mapping[str, float] | None = None,
+                        nearest: Mapping[str, float] | None = None) -> dict:
+    """The ``instance`` section of a metrics.json: per category the scores (and the between-instances and
+    nearest-instance CDs), and their unweighted means over categories (``class_mean``)."""
+    between, nearest = dict(between or {}), dict(nearest or {})
+    cats = {c: {**s.to_record(), "between_cd": _finite(between.get(c)), "nearest_cd": _finite(nearest.get(c))}
+            for c, s in per_category.items()}
     if not per_category:
         return {"per_category": {}, "class_mean": None}
 
@@ -124,12 +139,15 @@ def summarize_instances(per_category: Mapping[str, InstanceScores],
         vals = [getattr(s, key) for s in per_category.values() if math.isfinite(getattr(s, key))]
         return float(np.mean(vals)) if vals else None
 
-    b = [v for v in (between.get(c) for c in per_category) if v is not None and math.isfinite(v)]
+    def ref_mean(values: Mapping[str, float]) -> float | None:
+        v = [x for x in (values.get(c) for c in per_category) if x is not None and math.isfinite(x)]
+        return float(np.mean(v)) if v else None
+
     return {"per_category": cats,
             "class_mean": {"n": int(sum(s.n for s in per_category.values())),
                            "identification": mean("identification"), "chance": mean("chance"),
                            "own_cd": mean("own_cd"), "other_cd": mean("other_cd"), "ratio": mean("ratio"),
-                           "between_cd": float(np.mean(b)) if b else None}}
+                           "between_cd": ref_mean(between), "nearest_cd": ref_mean(nearest)}}
 
 
 def _finite(v: float | None) -> float | None:

@@ -178,12 +178,13 @@ def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
             cells.update(_cells(metrics, split))
         rows.append((name, cells))
     if baseline_from is not None and runs:
-        for key, name in (("baseline", BASELINE_NAME), ("between", BETWEEN_NAME), ("chance", CHANCE_NAME)):
+        for key, name in (("baseline", BASELINE_NAME), ("between_cd", BETWEEN_NAME), ("nearest_cd", NEAREST_NAME),
+                          ("chance", CHANCE_NAME)):
             cells = {}
             for split, metrics in runs[baseline_from][1].items():
-                if key == "between":   # a reference row: shown with the others (eval.baseline)
+                if key.endswith("_cd"):   # a reference row: shown with the others (eval.baseline)
                     if metrics.get("baseline"):
-                        cells.update(between_cells(metrics, split))
+                        cells.update(between_cells(metrics, split, key))
                 elif metrics.get(key):
                     cells.update(_cells(metrics[key], split))
             if cells:
@@ -194,16 +195,22 @@ def paper_table(runs: Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]], *,
 
 #: the row name of the between-instances reference (another test object's true shape, same category).
 BETWEEN_NAME = "another test object (its true shape)"
+#: the row name of the nearest-instance reference (the true shape of the nearest other test object of the
+#: category): a reconstruction must score below it to be told apart from that neighbour.
+NEAREST_NAME = "nearest other test object (its true shape)"
 #: the row name of the chance level of the instance table.
 CHANCE_LEVEL_NAME = "chance level"
 
 
-def between_cells(metrics: Mapping[str, Any], split: str) -> dict[tuple[str, str], tuple[float, float]]:
-    """The between-instances CD of a metrics.json's instance section as paper-table cells (no F1)."""
+def between_cells(metrics: Mapping[str, Any], split: str, key: str = "between_cd"
+                  ) -> dict[tuple[str, str], tuple[float, float]]:
+    """The between-instances CD (``key`` ``between_cd``, or ``nearest_cd``: the nearest instance's) of a
+    metrics.json's instance section as paper-table cells (no F1); none where the section lacks the key."""
     inst = metrics.get("instance") or {}
-    out = {(c, split): (_f(g.get("between_cd")), math.nan) for c, g in (inst.get("per_category") or {}).items()}
-    if inst.get("class_mean"):
-        out[("mean", split)] = (_f(inst["class_mean"].get("between_cd")), math.nan)
+    out = {(c, split): (_f(g.get(key)), math.nan) for c, g in (inst.get("per_category") or {}).items()
+           if g.get(key) is not None}
+    if inst.get("class_mean") and inst["class_mean"].get(key) is not None:
+        out[("mean", split)] = (_f(inst["class_mean"].get(key)), math.nan)
     return out
 
 
@@ -324,7 +331,7 @@ def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
     t.add_column("category", no_wrap=True)
     t.add_column("split", no_wrap=True)
     for name, _ in table.rows:
-        dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME, BETWEEN_NAME) else None
+        dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME, BETWEEN_NAME, NEAREST_NAME) else None
         t.add_column(f"{name}\nCD↓", justify="right", style=dim)
         t.add_column(f"{name}\nF1↑", justify="right", style=dim)
     for col in table.columns:
@@ -346,7 +353,7 @@ def category_table_md(metrics: Mapping[str, Any]) -> str:
     if base:
         head += ["baseline CD↓", "baseline F1↑"]
     if inst:
-        head += ["identified↑", "chance", "own/other CD↓", "between instances CD"]
+        head += ["identified↑", "chance", "own/other CD↓", "between instances CD", "nearest instance CD"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
 
     def line(label: str, g: Mapping | None, b: Mapping | None, i: Mapping | None) -> str:
@@ -359,7 +366,7 @@ def category_table_md(metrics: Mapping[str, Any]) -> str:
         if inst:
             i = i or {}
             vals += [fmt_pct(_f(i.get("identification"))), fmt_pct(_f(i.get("chance"))),
-                     fmt_ratio(_f(i.get("ratio"))), fmt_cd(_f(i.get("between_cd")))]
+                     fmt_ratio(_f(i.get("ratio"))), fmt_cd(_f(i.get("between_cd"))), fmt_cd(_f(i.get("nearest_cd")))]
         return "| " + " | ".join([_md_escape(label)] + vals) + " |"
 
     for cat, g in metrics.get("per_category", {}).items():

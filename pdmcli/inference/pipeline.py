@@ -14,7 +14,9 @@ Reconstructor`), the trainer's validation CD and ``bench/gpu.py`` sample through
 * the scheduler with its grid set (:func:`pdmcli.diffusion.sampling.scheduler_for`: the scheduler keeps no state
   between calls, so one serves every batch);
 * the fusion: a prior network and its plan (DWS / BDM, :mod:`pdmcli.diffusion.fusion`), or none;
-* guidance, centred noise and the CUDA-graph mode of :func:`pdmcli.diffusion.sampling.sample`;
+* guidance (image and silhouette), centred noise and the CUDA-graph mode of :func:`pdmcli.diffusion.sampling.sample`;
+* the number of candidates per object (``sample.candidates``): K draws, the one whose projection fits the photo's
+  mask best kept (:meth:`sample`);
 * the Condition builders: from a collated data batch (:meth:`conditions`) and from framed photos
   (:meth:`photo_conditions`).
 """
@@ -26,6 +28,8 @@ from typing import Any, Callable, Sequence
 import torch
 
 from ..diffusion.fusion import FusionPlan, fusion_plan
+from ..diffusion.seeding import derive_seed
+from ..geometry.silhouette import silhouette_iou
 from ..diffusion.sampling import SampleResult, sample, scheduler_for
 from ..models.conditioning import Condition, condition_from_batch
 
@@ -38,13 +42,15 @@ class SamplingPipeline:
     """model: the output network ``model(x_t (B,N,3), t (B,), cond) -> (B,N,3)``; scheduler: a DDPM/DDIM
     scheduler with its grid set; num_points: N. prior, fusion: the prior network and its plan, both or neither.
     mode: one of :data:`MODES`. use_category / prior_use_category: whether the model's / the prior's Condition
-    carries the category (the network embeds categories). guidance, center_noise, graphs: as
-    :func:`pdmcli.diffusion.sampling.sample`."""
+    carries the category (the network embeds categories). guidance, silhouette, center_noise, graphs: as
+    :func:`pdmcli.diffusion.sampling.sample`. candidates: draws per object in ``image`` mode (the best fit to the
+    mask kept; the modes without a photo draw one)."""
 
     def __init__(self, model: torch.nn.Module, scheduler: Any, num_points: int, *,
                  prior: torch.nn.Module | None = None, fusion: FusionPlan | None = None, mode: str = "image",
                  use_category: bool = False, prior_use_category: bool = False, guidance: float = 1.0,
-                 center_noise: bool = False, graphs: str = "auto") -> None:
+                 center_noise: bool = False, graphs: str = "auto", silhouette: float = 0.0,
+                 candidates: int = 1) -> None:
         if (prior is None) != (fusion is None):
             raise ValueError("SamplingPipeline: fusion needs both a prior network and a fusion plan (or neither)")
         if mode not in MODES:
@@ -53,14 +59,19 @@ class SamplingPipeline:
         self.prior, self.fusion, self.mode = prior, fusion, mode
         self.use_category, self.prior_use_category = use_category, prior_use_category
         self.guidance, self.center_noise, self.graphs = float(guidance), bool(center_noise), graphs
+        if int(candidates) < 1:
+            raise ValueError(f"SamplingPipeline: candidates must be >= 1, got {candidates}")
+        self.silhouette = float(silhouette)
+        # Without the photo there is no mask to choose by: one draw.
+        self.candidates = int(candidates) if mode == "image" else 1
 
     @classmethod
     def from_models(cls, recon: Any, prior: Any, sample_cfg: Any, *, condition: str = "image",
                     graphs: str = "auto") -> "SamplingPipeline":
         """The pipeline of ``pdm sample`` / ``pdm reconstruct`` for loaded models (:class:`~pdmcli.inference.
         loading.TrainedModel`; ``prior`` None: no fusion) and a :class:`~pdmcli.diffusion.config.SampleConfig`
-        (sampler, steps, fusion, guidance, center_noise). condition: ``image``, or ``none``: the prior alone
-        when there is one, else the reconstruction model with the image withheld (both without guidance;
+        (sampler, steps, fusion, guidance, silhouette, center_noise). condition: ``image``, or ``none``: the prior
+        alone when there is one, else the reconstruction model with the image withheld (both without guidance;
         ``swapped`` is ``image`` here: the photos are swapped in the data)."""
         scheduler = scheduler_for(recon.diffusion, sample_cfg)
         prior_cat = prior is not None and prior.arch.num_categories > 0
@@ -75,6 +86,7 @@ class SamplingPipeline:
         return cls(recon.model, scheduler, recon.arch.num_points, prior=prior.model if plan is not None else None,
                    fusion=plan, use_category=recon.arch.num_categories > 0,
                    prior_use_category=prior_cat and plan is not None, guidance=sample_cfg.guidance,
+                   silhouette=sample_cfg.silhouette, candidates=sample_cfg.candidates,
                    center_noise=sample_cfg.center_noise, graphs=graphs)
 
     @property
@@ -113,9 +125,41 @@ class SamplingPipeline:
                prior_cond: Condition | None = None, fuse: bool = True,
                progress: Callable[[int, int], None] | None = None) -> SampleResult:
         """B clouds, one per generator (each sample's noise, fusion coin flips included, from its own).
-        fuse False: this call without the prior (a photo whose category a category prior would need)."""
+        fuse False: this call without the prior (a photo whose category a category prior would need).
+
+        With ``candidates`` K > 1 (and a Condition with the mask and camera), each object is drawn K times, the
+        first draw from its generator, draw k from a generator seeded with ``(its initial seed, "candidate",
+        k)``, and the draw with the highest silhouette IoU against the mask is kept (the first on a tie);
+        ``nfe`` then counts the network calls of all K draws and ``candidate`` says which draw was kept."""
         prior = self.prior if fuse else None
-        return sample(self.model, self.scheduler, cond, self.num_points, prior=prior,
-                      prior_cond=prior_cond if prior is not None else None,
-                      fusion=self.fusion if prior is not None else None, generator=list(generators),
-                      center_noise=self.center_noise, progress=progress, guidance=self.guidance, graphs=self.graphs)
+        gens = list(generators)
+
+        def draw(g: list[torch.Generator]) -> SampleResult:
+            return sample(self.model, self.scheduler, cond, self.num_points, prior=prior,
+                          prior_cond=prior_cond if prior is not None else None,
+                          fusion=self.fusion if prior is not None else None, generator=g,
+                          center_noise=self.center_noise, progress=progress, guidance=self.guidance,
+                          graphs=self.graphs, silhouette=self.silhouette)
+
+        if self.candidates == 1 or cond is None or cond.mask is None or cond.camera is None:
+            return draw(gens)
+        best = draw(gens)
+        best_iou = silhouette_iou(best.points, cond.camera, cond.mask)
+        points, kept, nfe = best.points, torch.zeros(len(gens), dtype=torch.long), best.nfe
+        for k in range(1, self.candidates):
+            res = draw([candidate_generator(g, k) for g in gens])
+            iou = silhouette_iou(res.points, cond.camera, cond.mask)
+            better = iou > best_iou
+            points = torch.where(better.to(points.device)[:, None, None], res.points, points)
+            kept = torch.where(better.cpu(), torch.full_like(kept, k), kept)
+            best_iou = torch.maximum(best_iou, iou)
+            nfe += res.nfe
+        return SampleResult(points, nfe, kept)
+
+
+def candidate_generator(generator: torch.Generator, k: int) -> torch.Generator:
+    """The generator of draw ``k`` of an object whose first draw uses ``generator`` (a fresh one, on its device,
+    seeded from its initial seed and k: a pure function of the object's seed, not of the batch)."""
+    g = torch.Generator(device=generator.device)
+    g.manual_seed(derive_seed(int(generator.initial_seed()), "candidate", int(k)))
+    return g

@@ -7,7 +7,8 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
-* ``-g<w>`` for image guidance w != 1;
+* ``-g<w>`` for image guidance w != 1; ``-sil<s>`` for silhouette guidance s > 0; ``-best<k>`` for the best
+  of k candidates by their silhouette (``sample.candidates`` > 1);
 * ``-dws`` when the split's prior is fused in by DWS (``sample.fusion: dws`` and ``RUN/<split>/prior`` holds a
   checkpoint), ``-dws-paper`` for the paper's DWS schedule instead of the reference one; ``-bdm`` for BDM's
   blending (``sample.fusion: bdm``); nothing for direct sampling (``none``, or no prior trained);
@@ -40,6 +41,10 @@ def default_name(sample_cfg: Any, num_train_steps: int, has_prior: bool) -> str:
         return f"prior-{name}"
     if getattr(sample_cfg, "guidance", 1.0) != 1.0:
         name += f"-g{sample_cfg.guidance:g}"
+    if getattr(sample_cfg, "silhouette", 0.0) > 0:
+        name += f"-sil{sample_cfg.silhouette:g}"
+    if getattr(sample_cfg, "candidates", 1) > 1:
+        name += f"-best{sample_cfg.candidates}"
     fusion = applied_fusion(sample_cfg, has_prior)
     if fusion == "dws":
         name += "-dws" if sample_cfg.dws_schedule == "reference" else f"-dws-{sample_cfg.dws_schedule}"

@@ -68,7 +68,8 @@ def metrics_table_html(metrics: Mapping[str, Any]) -> str:
     inst = metrics.get("instance") or {}
     head = (["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else [])
             + (["chance CD↓", "chance F1↑"] if chance else [])
-            + (["identified↑ (chance)", "own/other CD↓", "between instances CD"] if inst else []))
+            + (["identified↑ (chance)", "own/other CD↓", "between instances CD", "nearest instance CD"]
+               if inst else []))
     out = ["<table>", "<tr>" + "".join(f"<th>{e(h)}</th>" for h in head) + "</tr>"]
 
     def row(label: str, g: Mapping | None, b: Mapping | None, c: Mapping | None, i: Mapping | None,
@@ -82,7 +83,7 @@ def metrics_table_html(metrics: Mapping[str, Any]) -> str:
         if inst:
             i = i or {}
             cells += [e(f"{fmt_pct(i.get('identification'))} ({fmt_pct(i.get('chance'))})"),
-                      e(fmt_ratio(i.get("ratio"))), _num(i.get("between_cd"), 2)]
+                      e(fmt_ratio(i.get("ratio"))), _num(i.get("between_cd"), 2), _num(i.get("nearest_cd"), 2)]
         attr = f' class="{cls}"' if cls else ""
         return f"<tr{attr}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>"
 
