@@ -2,7 +2,7 @@
 # pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on 2 CPU cores)
 # The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels, mask
 # and small-CNN features, and a global photo embedding; the category embedding is the prior's alone), a wide
-# HFINet, DDIM-25 (eta 1) with image guidance 2 and DWS. The shipped weights (pdmcli/assets/demo/) were trained
+# HFINet, DDIM-25 (eta 1) with image guidance 2, silhouette guidance and DWS. The shipped weights (pdmcli/assets/demo/) were trained
 # with this preset by bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test
 # objects).
 seed: 0
@@ -47,6 +47,8 @@ sample:
   steps: 25           # shipped 100pct model, 60 test objects, no DWS: DDIM-25 + guidance 2 CD 76.5 / ident 33 %,
   guidance: 2.0       # DDIM-25 w 1 82.6 / 27 %, DDIM-50 w 1 80.4 / 28 % (the same 50 network calls per object)
   eta: 1.0            # stochastic DDIM: CD 164 vs 225 for deterministic DDIM-25 on the demo model
+  silhouette: 1.0     # silhouette guidance (fit each step's x0 to the mask's outline): shipped weights, 3 seeds,
+                      # 100pct CD 62.6 -> 59.5, identified 43 -> 48 %; 10pct 110.1 -> 96.4, 26 -> 31 %
   batch_size: 16
 eval:
   baseline_max_shapes: 16
