@@ -15,7 +15,7 @@ first T test objects of each category and reports, beside CD / F1:
 
     python bench/instance.py --data runs/instance-data/run/data --train-per-category 200 --test-per-category 20 \\
         --steps 4000 --eval-at 2000,4000 [--set model.num_categories=0 --set train.image_drop=0.1] [--guidance 1,2]
-    python bench/instance.py --quick      # tiny preset, seconds (the test suite runs this)
+    python bench/instance.py --quick      # tiny preset, seconds (tests/test_bench.py runs it)
 
 Prints one line per evaluation and a final JSON record (``--json PATH`` writes it too).
 """
@@ -164,6 +164,9 @@ def make_scorer(cfg, test_items: list[dict], guidances: list[float], log=print):
         if cfg.train.image_drop > 0:
             rec["withheld_cd"] = round(score_set(sample_items(model, cfg, test_items, withhold=True),
                                                  test_items)["cd"], 2)
+        first = "" if guidances[0] == 1 else f"g{guidances[0]:g}_"
+        # The curve's headline CD / F1 (learn.train_and_score reads "cd" and "f1"): the first guidance scale's.
+        rec["cd"], rec["f1"] = rec[f"{first}cd"], rec[f"{first}f1"]
         rec["loss_gap"] = loss_gap(model, cfg, test_items)
         rec["score_s"] = round(time.perf_counter() - t0, 1)
         return rec

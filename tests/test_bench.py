@@ -358,3 +358,19 @@ def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
     assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", ["--silhouette", "1", "--candidates", "4"])
     with pytest.raises(SystemExit, match="neither"):
         parse_config("ddim-25-x")
+
+
+@pytest.mark.slow  # pdm synth + preprocess + 20 training steps, ~30 s
+def test_instance_ladder_scores_with_one_guidance_scale_only(tmp_path):
+    """bench/instance.py with a single guidance scale != 1 (the ladder's usual --guidance 2): the curve's headline
+    CD / F1 are that scale's, and the instance metrics and the swapped row are there."""
+    import json
+
+    import instance
+
+    out = tmp_path / "r.json"
+    assert instance.main(["--quick", "--make-data", str(tmp_path / "d"), "--guidance", "2", "--json", str(out)]) == 0
+    last = json.loads(out.read_text())["curve"][-1]
+    assert last["cd"] == pytest.approx(last["g2_cd"], abs=0.005) and last["cd"] > 0
+    assert last["f1"] == pytest.approx(last["g2_f1"], abs=5e-5)
+    assert 0.0 <= last["g2_ident"] <= 1.0 and last["g2_swapped_cd"] > 0 and len(last["g2_per_category"]) == 3
