@@ -3,6 +3,7 @@ sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100} and dd
 (``ddim-25-sil1``), each without and with DWS.
 
     .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
+    .venv/bin/python bench/sampling.py --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
 
 ``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/<split>/prior``); without ``--run`` the script
 trains a demo-preset model and prior for a few steps in its own temporary run first (stated in the output).
@@ -100,7 +101,8 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
             pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
             sample_set = rd.newest_sample_set(split)  # each scratch run holds this one set
             m = read_json(rd.eval_files(split, sample_set).metrics)
-            if kind == "ddpm" and common_uids is None:
+            # The common subset: ddpm-1000's objects, or the first configuration's when no ddpm one runs.
+            if common_uids is None and (kind == "ddpm" or not any(c.startswith("ddpm") for c in configs)):
                 index = read_sample_index(rd.sample_index_path(split, sample_set), fix="rerun the benchmark")
                 common_uids = [r.uid for r in index.rows]
             pending.append((name, rd.eval_files(split, sample_set), m))
@@ -110,6 +112,41 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
         rows.append(SamplerRow(name, eff["nfe_per_sample"], eff["seconds_per_sample_median"], m["n_scored"],
                                m["mean"]["cd"], m["mean"]["f1"], cdc, f1c))
     return rows
+
+
+def side_by_side(run: Path, split: str, configs: Sequence[str], *, batch: int = 16, repeats: int = 3,
+                 device: str = "cpu") -> list[tuple[str, float]]:
+    """[(config, median seconds per object)] of one batch of ``batch`` test objects sampled in this process
+    with each configuration in turn, ``repeats`` rounds (the configurations alternate, so a busy machine slows
+    them alike); the run's own sample settings otherwise, DWS when the split has a prior."""
+    import statistics
+    import time
+
+    from pdmcli.config import resolve_config
+    from pdmcli.data.dataset import PointCloudDataset, batch_to, collate
+    from pdmcli.diffusion.seeding import generator_for
+    from pdmcli.inference.loading import load_for_sampling, split_prior
+    from pdmcli.inference.pipeline import SamplingPipeline
+    from pdmcli.rundir import RunDir
+
+    rd = RunDir(run)
+    recon, prior = load_for_sampling(rd.recon(split).path, split_prior(rd, split), device=device)
+    data = PointCloudDataset(rd.data.path, "test")
+    b = batch_to(collate([data[i] for i in range(min(batch, len(data)))]), device)
+    pipes = {}
+    for spec in configs:
+        kind, steps, extra = parse_config(spec)
+        sets = [f"sample.sampler={kind}", f"sample.steps={steps}", f"sample.silhouette={extra[1]}",
+                f"sample.candidates={extra[3]}", f"device={device}"]
+        pipes[spec] = SamplingPipeline.from_models(recon, prior, resolve_config([str(rd.config_path)], sets).sample)
+    times: dict[str, list[float]] = {spec: [] for spec in configs}
+    for _ in range(repeats):
+        for spec, pipe in pipes.items():
+            cond, pcond = pipe.conditions(b)
+            t0 = time.perf_counter()
+            pipe.sample(cond, [generator_for(42, u) for u in b["uid"]], prior_cond=pcond)
+            times[spec].append((time.perf_counter() - t0) / len(b["uid"]))
+    return [(spec, statistics.median(ts)) for spec, ts in times.items()]
 
 
 def format_rows(rows: Sequence[SamplerRow], n_common: int) -> str:
@@ -136,6 +173,10 @@ def main() -> None:
     ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on the shared 2-core machine 2 threads oversubscribe)")
+    ap.add_argument("--side-by-side", action="store_true",
+                    help="with --run: time the configurations on one batch in this process, alternating "
+                         "(--repeats rounds), instead of the CLI curve")
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
     import torch
@@ -143,6 +184,19 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     resolve(args.device)
     print(describe(args.device))
+    if args.side_by_side:
+        if args.run is None:
+            ap.error("--side-by-side needs --run")
+        split = args.split or "10pct"
+        rows = side_by_side(args.run, split, args.configs.split(","), batch=args.limit or 16,
+                            repeats=args.repeats, device=args.device)
+        base = rows[0][1]
+        print(f"model: {args.run}/{split}; one batch of {args.limit or 16} test objects, {args.repeats} alternating "
+              "rounds, median s per object")
+        print("| configuration | s / object | vs " + rows[0][0] + " |\n|:--|--:|--:|")
+        for spec, sec in rows:
+            print(f"| {spec} | {sec:.3f} | {sec / base:.2f}x |")
+        return
     limit = args.limit if args.limit is not None else (6 if args.quick else 0)
     ddpm_limit = args.ddpm_limit if args.ddpm_limit is not None else (1 if args.quick else 3)
     with tempfile.TemporaryDirectory(prefix="pdm-bench-sampling-") as tmp:
@@ -162,7 +216,8 @@ def main() -> None:
             print(f"model: {run}/{split}/recon, prior {run}/{split}/prior")
         rows = speed_quality(run, split, Path(tmp) / "scratch", configs=args.configs.split(","), limit=limit,
                              ddpm_limit=ddpm_limit, device=args.device, log=log)
-    print(format_rows(rows, ddpm_limit))
+    configs = args.configs.split(",")
+    print(format_rows(rows, ddpm_limit if any(c.startswith("ddpm") for c in configs) else rows[0].n))
 
 
 if __name__ == "__main__":
