@@ -8,7 +8,8 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
 * ``linear``  HFINet-like per-point layers (1x1 Conv1d + BatchNorm + ReLU, as the model has them) vs the same
               weights applied with ``F.linear`` on channels-last tensors and BatchNorm over (B*N, C).
 * ``step``    the demo preset's whole training step (forward, backward, AdamW): float32 vs bfloat16 autocast on
-              the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU).
+              the CPU, and per-sample time at batch 8 vs 16 vs 32 (what a larger batch buys on this CPU);
+              ``--compile`` adds the step with the forward compiled (``train.compile``).
 * ``encoder`` the same step with the photo read by the small CNN (``model.encoder: cnn``, widths 32 and 16, and
               width 32 sampled at its own resolution, ``model.feature_resolution: native``) instead of the raw
               pixels (``encoder: none``): what the CNN costs per step, and the CNN alone: its convolutions vs
@@ -105,10 +106,11 @@ def run_linear(layers, x):
     return x.transpose(1, 2)
 
 
-def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] = ()):
+def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] = (), compiled: bool = False):
     """A closure running one training step of the demo preset (random images, masks, R2N2 cameras, clouds):
     the trainer's objective, backward, clipping and AdamW step; ``bf16``: under CPU bfloat16 autocast;
-    ``overrides``: ``--set`` values on top of the preset."""
+    ``overrides``: ``--set`` values on top of the preset; ``compiled``: the model's forward compiled as
+    ``train.compile`` does (:func:`pdmcli.train.trainer.compile_model`)."""
     import torch
 
     from pdmcli.config import resolve_config
@@ -121,6 +123,10 @@ def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] 
     cfg = resolve_config(["demo"], list(overrides))
     torch.manual_seed(seed)
     model = build_model(cfg.model)
+    if compiled:
+        from pdmcli.train.trainer import compile_model
+
+        compile_model(model)
     objective = DenoisingObjective(model, make_scheduler(cfg.diffusion), "image", cfg.model.num_categories > 0)
     opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
     g = torch.Generator().manual_seed(seed)
@@ -152,6 +158,8 @@ def main() -> None:
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--repeats", type=int, default=None, help="alternating repeats (default 5; quick 2)")
+    ap.add_argument("--compile", action="store_true",
+                    help="add the step with the forward compiled (train.compile; minutes of compilation first)")
     args = ap.parse_args()
     repeats = args.repeats or (2 if args.quick else 5)
     torch.set_num_threads(1)                      # small models run fastest on one thread here
@@ -183,15 +191,19 @@ def main() -> None:
     sizes = (2, 4) if args.quick else (8, 16, 32)
     fns = {f"fp32 B{b}": demo_step(b, False) for b in sizes}
     fns[f"bf16 B{sizes[0]}"] = demo_step(sizes[0], True)
+    if args.compile:
+        fns[f"compiled B{sizes[0]}"] = demo_step(sizes[0], False, compiled=True)
     t = side_by_side(fns, repeats, 1 if args.quick else 3)
     base = t[f"fp32 B{sizes[0]}"] / sizes[0]
     parts = [f"{k} {v:.0f} ms/step = {v / int(k.split('B')[1]):.1f} ms/sample ({base / (v / int(k.split('B')[1])):.2f}x "
              f"the B{sizes[0]} fp32 throughput)" for k, v in t.items()]
     print("demo-preset training step (fwd + bwd + AdamW): " + "; ".join(parts))
 
-    encoders = {"pixels (encoder none)": (), "cnn w32": ("model.encoder=cnn",),
-                "cnn w16": ("model.encoder=cnn", "model.cnn_width=16"),
-                "cnn w32 native": ("model.encoder=cnn", "model.feature_resolution=native")}
+    # Every row names its encoder and resolution: the demo preset itself reads the CNN at its native resolution.
+    encoders = {"pixels (encoder none)": ("model.encoder=none", "model.feature_resolution=image"),
+                "cnn w32": ("model.encoder=cnn", "model.feature_resolution=image"),
+                "cnn w16": ("model.encoder=cnn", "model.cnn_width=16", "model.feature_resolution=image"),
+                "cnn w32 native (the demo's)": ("model.encoder=cnn", "model.feature_resolution=native")}
     t = side_by_side({k: demo_step(sizes[0], False, overrides=v) for k, v in encoders.items()}, repeats,
                      1 if args.quick else 3)
     base = t["pixels (encoder none)"]

@@ -79,3 +79,13 @@ def pdm_exe() -> list[str]:
     """The installed console script (falls back to ``python -m pdmcli``)."""
     exe = Path(sys.executable).parent / "pdm"
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "pdmcli"]
+
+
+@pytest.fixture
+def needs_open3d() -> None:
+    """Skip a test that meshes when open3d cannot load here (not installed, or installed without the system
+    library it loads, Debian's libusb-1.0-0: .ci/run installs it), with the loader's reason."""
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError) as err:
+        pytest.skip(f"open3d cannot load here: {err}")

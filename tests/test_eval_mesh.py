@@ -12,7 +12,7 @@ import pytest
 
 from builders.eval_run import invoke_eval, make_run
 
-pytest.importorskip("open3d")
+pytest.importorskip("open3d", exc_type=ImportError)  # installed but unloadable (no libusb): skipped too
 
 SPLIT, SET = "10pct", "default"  # make_run writes one set in the layout before named sets: "default"
 FAST = ["--set", "eval.baseline=false"]

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("open3d")
+pytest.importorskip("open3d", exc_type=ImportError)  # installed but unloadable (no libusb): skipped too
 trimesh = pytest.importorskip("trimesh")
 
 from scipy.spatial import cKDTree  # noqa: E402

@@ -73,7 +73,7 @@ def _run(argv, capsys):
     return code, cap.out, [ln for ln in cap.err.splitlines() if ln.strip()]
 
 
-def test_render_with_alpha_gives_a_cloud_and_a_mesh(trained_run, photos, tmp_path, capsys):
+def test_render_with_alpha_gives_a_cloud_and_a_mesh(trained_run, photos, tmp_path, capsys, needs_open3d):
     """(1) Alpha render -> cloud + mesh; the mesh is the library's mesh (default method) of that very cloud, its
     surface lies on the cloud (CD of 2048 surface samples to the cloud: 6.19 measured, bound 6.9; to the cloud of
     another seed: 7.58; the 6-step model's cloud is a blob, so the alpha shape falls back to its closed hull),
@@ -106,7 +106,7 @@ def _cloud_of_seed(run, image, seed):
     return rec.reconstruct(image, seed=seed).points.numpy()
 
 
-def test_photo_without_alpha_is_segmented_and_meshed(trained_run, photos, tmp_path, capsys):
+def test_photo_without_alpha_is_segmented_and_meshed(trained_run, photos, tmp_path, capsys, needs_open3d):
     """(2) The composite JPEG: one line says it was segmented, the mask it used is saved (IoU with the true
     silhouette >= IOU_JPEG), the crop is the alpha render's (the whole-image fallback's is not), and the cloud
     is close to the alpha render's with the same seed: CD 0.65 measured, bound 1.5, against 5.24 for the
@@ -222,7 +222,7 @@ def test_refused_in_one_line_nothing_written(trained_run, tmp_path, capsys, kind
     assert not out.exists()
 
 
-def test_batch_writes_automasks_and_the_rerun_skips_them(trained_run, photos, tmp_path, capsys):
+def test_batch_writes_automasks_and_the_rerun_skips_them(trained_run, photos, tmp_path, capsys, needs_open3d):
     """(4) A folder with the render and the alpha-less photo, outputs beside the images: the photo's automask
     is written (one line naming it, with the batch-mode override hint) and is the single-image mode's; the
     rerun into the same folder reconstructs the same two images, not the saved mask or the previews."""
@@ -269,7 +269,8 @@ def _collinear(monkeypatch):
     monkeypatch.setattr(Reconstructor, "reconstruct_many", on_a_line)
 
 
-def test_unmeshable_cloud_keeps_the_cloud_and_exits_2(trained_run, photos, tmp_path, capsys, monkeypatch):
+def test_unmeshable_cloud_keeps_the_cloud_and_exits_2(trained_run, photos, tmp_path, capsys, monkeypatch,
+                                                      needs_open3d):
     """(5) A cloud the mesher refuses: single image: the .ply and preview are written, one warning line names
     the reason, exit 2, no mesh; batch mode: that image counts as failed, with the reason; the one with a
     meshable cloud (without --mesh nothing fails) still passes."""

@@ -388,3 +388,22 @@ def test_more_steps_continue_a_finished_training_and_fewer_are_refused(trained_r
     capsys.readouterr()
     assert run_cli(["status", "--run", str(trained_run)]) == 0
     assert "extended train.steps 6 -> 9" in " ".join(capsys.readouterr().out.split())
+
+
+def test_bf16_on_the_cpu_autocasts_and_learns_like_fp32(tmp_path):
+    """``train.precision: bf16`` on a CPU runs the step under bfloat16 autocast (its losses differ from fp32's
+    in the low bits, so it did not silently stay fp32) and learns as fp32 does; ``auto`` and ``fp16`` stay fp32
+    on the CPU."""
+    from pdmcli.train.trainer import resolve_precision
+
+    cpu = torch.device("cpu")
+    assert resolve_precision("bf16", cpu) == torch.bfloat16
+    assert resolve_precision("auto", cpu) is None and resolve_precision("fp16", cpu) is None
+    runs = {}
+    for p in ("fp32", "bf16"):
+        make_trainer(tmp_path / p, CloudSet(), total=80, checkpoint_every=1000, val_every=1000, precision=p).fit()
+        runs[p] = [r["loss"] for r in read_jsonl(tmp_path / p / "metrics.jsonl")]
+    assert runs["fp32"] != runs["bf16"]
+    first, last = (sum(runs["bf16"][:10]) / 10), (sum(runs["bf16"][-10:]) / 10)
+    assert last < 0.7 * first
+    assert last == pytest.approx(sum(runs["fp32"][-10:]) / 10, rel=0.15)

@@ -18,7 +18,8 @@ class TrainConfig:
     """Optimisation, schedule, precision, validation and checkpointing of ``pdm train``.
 
     batch_size: the *global* batch (split over ranks under torchrun and over ``grad_accum`` micro-batches).
-    precision: ``auto`` = bf16 autocast on CUDA when supported (else fp16 with loss scaling), fp32 on CPU.
+    precision: ``auto`` = bf16 autocast on CUDA when supported (else fp16 with loss scaling), fp32 on CPU;
+    ``bf16`` autocasts on the CPU too (fast where the CPU has AVX512-BF16 or AMX).
     val_fraction: share of the training items held out for the validation loss (0 = none).
     val_cd_every: every this many steps (and at the end), sample up to ``val_cd_objects`` held-out objects with
     DDIM-``val_cd_steps`` (eta 1) and log their mean CD/F1 (``val_cd``, ``val_f1``) next to the loss; 0 = off.

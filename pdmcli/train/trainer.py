@@ -93,7 +93,11 @@ class DenoisingObjective(nn.Module):
 
 
 def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for ``train.precision`` on ``device`` (None = fp32)."""
+    """Autocast dtype for ``train.precision`` on ``device`` (None = fp32). On a CPU only ``bf16`` autocasts
+    (bfloat16; native on CPUs with AVX512-BF16 or AMX, where the demo preset's step is 1.33x faster,
+    bench/cpu_step.py); ``auto`` and ``fp16`` stay fp32 there (no loss scaling on the CPU)."""
+    if device.type == "cpu":
+        return torch.bfloat16 if name == "bf16" else None
     if device.type != "cuda":
         return None
     if name == "auto":
