@@ -151,18 +151,28 @@ def test_default_cover_radius_is_twice_the_even_spacing():
 
 
 # ------------------------------------------------------------------------------------------ the sampling loop
-class _Shrinking(torch.nn.Module):
-    """eps = 0.5 x: x̂_0 shrinks the noisy cloud; a stand-in for a denoiser that misses the outline."""
+class _Linear(torch.nn.Module):
+    """eps = a x: a stand-in denoiser. a = 0.5 (``_Shrinking``) moves x̂_0 off the outline; a = 0 (``_Noise``)
+    makes each draw's cloud its scaled noise, so draws of one object differ and fit the mask unequally."""
 
-    def __init__(self):
+    def __init__(self, a: float):
         super().__init__()
         self.w = torch.nn.Parameter(torch.zeros(()))
+        self.a = a
 
     def encode_image(self, images):
         return None
 
     def forward(self, x, t, cond):
-        return 0.5 * x
+        return self.a * x
+
+
+def _Shrinking():
+    return _Linear(0.5)
+
+
+def _Noise():
+    return _Linear(0.0)
 
 
 def _loop_setup():
@@ -230,20 +240,6 @@ def test_silhouette_config_key_is_checked():
 
 
 # ------------------------------------------------------------------------------------------ candidates
-class _Noise(torch.nn.Module):
-    """eps = 0: each draw's cloud is its scaled noise, so draws of one object differ and fit the mask unequally."""
-
-    def __init__(self):
-        super().__init__()
-        self.w = torch.nn.Parameter(torch.zeros(()))
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        return torch.zeros_like(x)
-
-
 def _pipe(candidates, mode="image"):
     from pdmcli.inference.pipeline import SamplingPipeline
 
