@@ -50,6 +50,7 @@ sample:
   silhouette: 1.0     # silhouette guidance (fit each step's x0 to the mask's outline): shipped weights, 3 seeds,
                       # 100pct CD 62.6 -> 59.5, identified 43 -> 48 %; 10pct 110.1 -> 96.4, 26 -> 31 %
   batch_size: 16
+  threads: 2          # sampling a batch of 16: 0.37-0.43 s per object on 2 threads vs 0.61 on 1 (this 2-core CPU)
 eval:
   baseline_max_shapes: 16
   baseline_points: 512

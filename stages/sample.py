@@ -32,6 +32,7 @@ class SampleStage:
     config_sections = ("sample",)
     reads = ("data/", "<split>/recon/", "<split>/prior/")
     writes = ("<split>/samples/<NAME>/",)
+    hash_exclude = ("sample.threads",)   # how, not what
 
     @property
     def cli(self):
@@ -117,6 +118,10 @@ class SampleStage:
         split = ctx.params["split"]
         name = ctx.params["name"]
         device = resolve_device(cfg.device)
+        if sc.threads and device.type == "cpu":
+            import torch
+
+            torch.set_num_threads(sc.threads)     # the runner set the run's threads; sampling may want more
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
         alone = sc.condition == "none"     # the "prior only" reference: no photo at all
@@ -138,7 +143,7 @@ class SampleStage:
         dataset = PointCloudDataset(ctx.run.data.path, "test")
         out_dir = ctx.run.samples_dir(split, name)
         # Batch size and limit do not change an object's cloud; every other sample setting does.
-        settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit")}
+        settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit", "threads")}
         settings["checkpoint"] = str(recon.path.name)
         header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": pipe.steps,
                   "fusion": fusion, "dws": fusion == "dws",

@@ -220,3 +220,17 @@ def test_fusion_and_dws_flags_together_are_refused(tmp_path, capsys):
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert err == ["error: --fusion and --dws/--no-dws say the same thing; give one of them"]
     assert not RunDir(run).samples_root("100pct").exists()
+
+
+def test_sample_threads_is_checked_and_not_a_setting_of_the_set():
+    import inspect
+
+    from pdmcli.diffusion.config import SampleConfig
+    from pdmcli.stages.sample import STAGE
+
+    assert SampleConfig(threads=2).threads == 2
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="sample.threads"):
+            SampleConfig(threads=bad)
+    assert "sample.threads" in STAGE.hash_exclude
+    assert '"threads")}' in inspect.getsource(type(STAGE).run)       # left out of the index's settings

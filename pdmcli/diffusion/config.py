@@ -72,6 +72,9 @@ class SampleConfig:
     candidates: draw this many clouds per object and keep the one whose projection fits the photo's mask best
     (the highest silhouette IoU, :func:`pdmcli.geometry.silhouette.silhouette_iou`; PC²'s mask filtering); 1 =
     one draw. Costs that many times the sampling; the reference sets without a photo draw one.
+    threads: torch CPU threads while sampling (0 = the run's ``threads``). Sampling a batch of 16 runs 1.4-1.6x
+    faster on 2 threads than on 1 on a 2-core CPU, where training a small model is faster on one (the
+    top-level ``threads``); how, not what: not part of the sample set's settings.
     condition: what the reconstruction is conditioned on: ``image`` (each object's own photo), ``swapped``
     (each object gets the photo, mask and camera of the next test object of its category: the "image swapped"
     reference row) or ``none`` (no photo: the split's prior alone, else the model with the image withheld:
@@ -95,6 +98,7 @@ class SampleConfig:
     guidance: float = 1.0
     silhouette: float = 0.0
     candidates: int = 1
+    threads: int = 0
     condition: Literal["image", "swapped", "none"] = "image"
 
     def __post_init__(self) -> None:
@@ -108,6 +112,8 @@ class SampleConfig:
                 not 1 <= self.candidates <= 64:
             raise ValueError(f"sample.candidates must be an integer in [1, 64] (1 = one draw), got "
                              f"{self.candidates!r}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ValueError(f"sample.threads must be an integer >= 0 (0 = the run's threads), got {self.threads!r}")
         if self.condition not in ("image", "swapped", "none"):
             raise ValueError(f"sample.condition must be image, swapped or none, got {self.condition!r}")
         if self.sampler not in ("ddpm", "ddim"):
