@@ -331,17 +331,21 @@ def run_overrides(exp: Mapping[str, Any], device: str) -> tuple[list[str], list[
     return [f"device={device}", *exp.get("overrides", [])], list(exp.get("sample_overrides", []))
 
 
-def rekey(exp: Mapping[str, Any], out: Path, ledger: Path, *, device: str, dataset: str,
-          root: Path | None) -> list[str]:
+def rekey(exp: Mapping[str, Any], ledger: Path, *, device: str, dataset: str, root: Path | None) -> list[str]:
     """Record each job's current key in its existing ledger entry (``--rekey``): for a change of the code that
     changed the keys but not the numbers (a config key added at its former behaviour). Returns the names of
     the entries re-keyed."""
+    import tempfile
+
     from _ledger import code_version, rekey_entries
 
     jobs = plan_jobs(exp)
     common_set, sample_set = run_overrides(exp, device)
-    keys = job_keys(exp, jobs, freeze_preset(exp, out), root=root, dataset=dataset, common_set=common_set,
-                    sample_set=sample_set)
+    # The preset as today's code resolves it, not OUT/preset.yaml: a copy frozen before the change would give the
+    # old keys back (and re-key nothing).
+    with tempfile.TemporaryDirectory(prefix="pdm-rekey-") as tmp:
+        keys = job_keys(exp, jobs, freeze_preset(exp, Path(tmp)), root=root, dataset=dataset,
+                        common_set=common_set, sample_set=sample_set)
     return rekey_entries(ledger, keys, code_version(Path(__file__).resolve().parent.parent))
 
 
@@ -613,7 +617,7 @@ def main() -> None:
     if args.prior_steps is not None:
         exp["steps"]["prior"] = args.prior_steps
     if args.rekey:
-        done = rekey(exp, args.out, args.ledger.resolve(), device=args.device, dataset=args.dataset, root=args.root)
+        done = rekey(exp, args.ledger.resolve(), device=args.device, dataset=args.dataset, root=args.root)
         print(f"[replicate] re-keyed {len(done)} entries: {', '.join(done) or 'none'}", flush=True)
         return
     machine = describe(args.device)

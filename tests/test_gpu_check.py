@@ -82,7 +82,7 @@ def test_train_part_figures(cpu_run):
     assert 1 <= f["timed_steps"] <= gpu.tiny_sizes().train_iters and f["warmup_steps"] >= 1
     assert f["peak_memory_gib"] is None and f["resident_gib"] is None        # CUDA-only figures: null on CPU
     assert f["peak_above_resident_gib"] is None and f["tf32"] is None
-    assert f["autocast"] == "float32"                                         # bf16 autocast is CUDA-only here
+    assert f["autocast"] == "bfloat16"                 # the check's train.precision bf16 autocasts on a CPU too
     assert 0 < f["parameters_m"] < 5 and f["losses_finite"] is True
     assert f["hours_per_100k_steps"] == pytest.approx(f["seconds_per_step"] * 1e5 / 3600)
 
