@@ -281,19 +281,17 @@ def sampling_recipe(cfg) -> dict:
     cloud)."""
     sc = cfg.sample
     return {"sampler": sc.sampler, "steps": sc.steps, "eta": sc.eta, "guidance": sc.guidance,
-            "silhouette": sc.silhouette, "fusion": sc.fusion, "seed": sc.seed}
+            "silhouette": sc.silhouette, "candidates": sc.candidates, "fusion": sc.fusion, "seed": sc.seed}
 
 
 def rescore(out: Path) -> None:
     """The shipped weights unchanged, their card's scores and MODEL_CARD.md made again with ``pdm demo`` as the
     code and configs/demo.yaml sample now (after a change of the sampling recipe); the training record kept."""
     from pdmcli.inference import demo_weights
-    from pdmcli.atomic import write_json
 
     card = demo_weights.card()
     if card is None:
         raise SystemExit(f"--rescore: no card.json in {ASSETS}; export weights first")
-    write_json(ASSETS / "card.json", card)
     score_card(out, card)
     print(f"rescored {ASSETS / 'card.json'} with the sampling recipe {card['scored_with']['sample']}")
 

@@ -275,6 +275,22 @@ def test_candidates_keep_the_draw_that_fits_the_mask_best():
     torch.testing.assert_close(alone.points[0], got.points[1])
 
 
+def test_candidates_encode_the_photo_once():
+    from pdmcli.inference.pipeline import SamplingPipeline
+
+    class Counting(_Linear):
+        calls = 0
+
+        def encode_image(self, images):
+            Counting.calls += 1
+            return torch.zeros(images.shape[0], 1, 4, 4)
+
+    s, cond, _ = _loop_setup()
+    pipe = SamplingPipeline(Counting(0.0), s, 60, candidates=3)
+    res = pipe.sample(cond, [torch.Generator().manual_seed(k) for k in (1, 2)])
+    assert Counting.calls == 1 and res.candidate is not None and res.nfe == 3 * 4
+
+
 def test_candidates_are_one_draw_without_the_photo():
     pipe, _ = _pipe(4, mode="withheld")
     assert pipe.candidates == 1

@@ -30,7 +30,7 @@ import torch
 from ..diffusion.fusion import FusionPlan, fusion_plan
 from ..diffusion.seeding import derive_seed
 from ..geometry.silhouette import silhouette_iou
-from ..diffusion.sampling import SampleResult, sample, scheduler_for
+from ..diffusion.sampling import SampleResult, prepare_condition, sample, scheduler_for
 from ..models.conditioning import Condition, condition_from_batch
 
 #: How the output network is conditioned: ``image`` (the photo, the reconstruction model), ``prior`` (the
@@ -143,6 +143,10 @@ class SamplingPipeline:
 
         if self.candidates == 1 or cond is None or cond.mask is None or cond.camera is None:
             return draw(gens)
+        # The photo is encoded once for all K draws (sample() encodes only a Condition without features).
+        cond = prepare_condition(self.model, cond)
+        if prior is not None:
+            prior_cond = prepare_condition(prior, prior_cond)
         best = draw(gens)
         best_iou = silhouette_iou(best.points, cond.camera, cond.mask)
         points, kept, nfe = best.points, torch.zeros(len(gens), dtype=torch.long), best.nfe
