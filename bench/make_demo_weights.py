@@ -8,7 +8,11 @@
 Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
 
 1. ``pdm synth`` + ``pdm preprocess``: exactly the demo's data (configs/demo.yaml's categories, objects per
-   category, views and seed), so the demo's test objects are the ones the card scores;
+   category, views and seed), so the demo's test objects are the ones the card scores; ``--train-views V``
+   renders V views per object instead and preprocesses with ``data.views=train-all`` (every view of a training
+   object, view 00 of a test object): the same objects and the same test photos as the demo's one-view data
+   (``pdm synth`` draws an object's first views independently of how many it draws), V times the training
+   photos;
 2. ``pdm train`` for each split of the demo and ``pdm train --prior`` for each split (its own prior, on the
    split's shapes), with ``--steps-*`` of this script (checkpoints kept every ``--checkpoint-every`` steps, for
    the learning curve); a larger ``--steps-*`` than a finished training's continues it (``pdm train``'s
@@ -48,12 +52,14 @@ ROOT = Path(__file__).resolve().parent.parent
 ASSETS = ROOT / "pdmcli" / "assets" / "demo"
 
 
-def train_commands(run: Path, steps: dict[str, int], checkpoint_every: int) -> dict[str, list[str]]:
-    """{name: pdm argv} of the trainings (names: the splits and ``prior-<split>``, pdmcli.inference.demo_weights)."""
+def train_commands(run: Path, steps: dict[str, int], checkpoint_every: int,
+                   precision: str | None = None) -> dict[str, list[str]]:
+    """{name: pdm argv} of the trainings (names: the splits and ``prior-<split>``, pdmcli.inference.demo_weights);
+    ``precision``: ``train.precision`` of every one of them (None: the preset's)."""
     from pdmcli.inference.demo_weights import model_split
 
     common = ["--run", str(run), "--config", "demo", "--set", f"train.checkpoint_every={checkpoint_every}",
-              "--set", "train.keep_last=0"]
+              "--set", "train.keep_last=0", *(["--set", f"train.precision={precision}"] if precision else [])]
     out = {}
     for name, n in steps.items():
         split, prior = model_split(name)
@@ -101,6 +107,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rescore", action="store_true",
                     help="keep the shipped weights; score them again with pdm demo's current sampling recipe")
     ap.add_argument("--curve-minutes", default="5,10,20,40", help="CPU-minutes of the learning curve's points")
+    ap.add_argument("--precision", choices=("fp32", "bf16"), default=None,
+                    help="train.precision of the trainings (default: the preset's; bf16 autocasts on CPUs with "
+                         "AVX512-BF16 / AMX, 0.75x the step time here)")
+    ap.add_argument("--train-views", type=int, default=0,
+                    help="views rendered per object for training (default: the demo's); more than the demo's: "
+                         "every view of a training object, view 00 of a test object (data.views=train-all)")
     args = ap.parse_args(argv)
 
     from pdmcli.inference import demo_weights
@@ -120,28 +132,40 @@ def main(argv=None) -> int:
         if unknown:
             raise SystemExit(f"--models: unknown {', '.join(unknown)}; choose from {', '.join(steps)}")
         steps = {k: v for k, v in steps.items() if k in chosen}
-    commands = train_commands(run, steps, args.checkpoint_every)
+    commands = train_commands(run, steps, args.checkpoint_every, args.precision)
     if args.jobs == 2:
         side = out / "run-b"
         for name in [n for n in commands if n != max(commands, key=lambda n: steps[n])]:
             commands[name] = [str(side) if a == str(run) else a for a in commands[name]]
+    views = train_views(args.train_views, cfg.demo.views)
     if not args.export_only:
-        train_all(args, cfg, data, run, commands)
+        train_all(args, cfg, data, run, commands, views)
     runs = {name: Path(cmd[cmd.index("--run") + 1]) for name, cmd in commands.items()}
     curve = (learning_curve(out, runs["100pct"], [float(m) for m in args.curve_minutes.split(",")])
              if "100pct" in runs else None)
-    export(out, runs, commands, steps, curve)
+    export(out, runs, commands, steps, curve, views)
     return 0
 
 
-def train_all(args, cfg, data: Path, run: Path, commands: dict[str, list[str]]) -> None:
-    """Steps 1-2: the demo's data, then the trainings (resumable)."""
+def train_views(asked: int, demo_views: int) -> dict | None:
+    """The training data's views when they are not the demo's: ``{"views": V, "data.views": "train-all"}``
+    (the card records it per model); None for the demo's own data."""
+    if not asked or asked == demo_views:
+        return None
+    if not demo_views < asked <= 24:
+        raise SystemExit(f"--train-views {asked}: pick more than the demo's {demo_views} and at most 24 (R2N2)")
+    return {"views": asked, "data.views": "train-all"}
+
+
+def train_all(args, cfg, data: Path, run: Path, commands: dict[str, list[str]], views: dict | None) -> None:
+    """Steps 1-2: the demo's data (or its objects with ``views``), then the trainings (resumable)."""
     d = cfg.demo
     t0 = time.time()
     pdm(["synth", data, "--format", "r2n2", "--categories", ",".join(d.categories), "--per-category",
-         d.per_category, *(["--test-per-category", d.test_objects()] if d.test_objects() else []), "--views", d.views,
-         "--seed", cfg.seed])
-    pdm(["preprocess", "--run", run, "--config", "demo", "--dataset", "r2n2", "--root", data])
+         d.per_category, *(["--test-per-category", d.test_objects()] if d.test_objects() else []),
+         "--views", views["views"] if views else d.views, "--seed", cfg.seed])
+    pdm(["preprocess", "--run", run, "--config", "demo", "--dataset", "r2n2", "--root", data,
+         *(["--set", f"data.views={views['data.views']}"] if views else [])])
     run_trainings(commands, args.jobs, run)
     print(f"trainings done in {time.time() - t0:.0f} s")
     if args.train_only:
@@ -223,7 +247,7 @@ def git_version() -> str:
 
 
 def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], steps: dict[str, int],
-           curve: list[dict] | None) -> None:
+           curve: list[dict] | None, views: dict | None = None) -> None:
     """Weights-only checkpoints of the models in ``runs`` + card.json into the package's assets (the card's
     entries of the other shipped models kept, and its curve when ``curve`` is None), then ``pdm demo`` with
     them (its scores go into the card), then MODEL_CARD.md."""
@@ -249,6 +273,8 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         demo_weights.export(last, ASSETS / f"{name}.pt", origin)
         models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
                         "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
+        if views:
+            models[name]["train_data"] = dict(views)   # the demo's objects, more photos of each
         grown = RunDir(run).manifest()["stages"][RunDir(run).train_key(*demo_weights.model_split(name))]
         if grown.get("extended"):
             # what ran: a finished shorter training continued with a larger train.steps (the cosine stretched)
@@ -345,6 +371,10 @@ def model_card_md(card: dict, summary_md: str) -> str:
         later = (f" (added later by `python bench/make_demo_weights.py --models {name}`, code `{m['code_version']}`)"
                  if m.get("code_version") else "")
         note = f" ({m['note']})" if m.get("note") else ""
+        if m.get("train_data"):
+            note += (f"; trained on {m['train_data']['views']} views of each training object (the same synth "
+                     f"command with `--views {m['train_data']['views']}`, preprocessed with `--set "
+                     f"data.views={m['train_data']['data.views']}`)")
         lines.append(f"  - `{name}`: {m['step']} steps, {m['train_cpu_minutes']} CPU-min{later}: `{m['command']}`"
                      f"{note}")
     hashes = card.get("run_manifest", {})

@@ -81,13 +81,17 @@ class StageResult:
 def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] | None = (),
             overrides: Sequence[str] | None = (), force: bool = False, key: str | None = None,
             params: dict[str, Any] | None = None, ui: UI | None = None,
-            clean: Sequence[str] = (), inputs: Inputs | None = None) -> StageResult:
+            clean: Sequence[str] = (), inputs: Inputs | None = None,
+            call_overrides: Sequence[str] = ()) -> StageResult:
     """Run ``stage`` in run directory ``run`` (see the module docstring).
 
     key: the manifest key (default: the stage name; e.g. ``train:10pct:recon``). params: stage parameters that
     enter the hash (e.g. the split). clean: run-directory-relative paths removed before a ``--force`` restart.
     inputs: the files (and named values) the stage reads that other stages write: a change of only these
     reruns a finished stage (module docstring); None: the stage has none it tracks.
+    call_overrides: ``key=value`` overrides of this call only (applied after ``overrides``): they enter the
+    resolved config and the stage's hash but not RUN/config.yaml (``pdm sample --guidance 3`` draws one set
+    with guidance 3; the next call without it samples with the run's own value again).
     """
     ui = ui or UI()
     rd = RunDir(run)
@@ -96,7 +100,8 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     params = dict(params or {})
     named_inputs = _named_inputs(rd, inputs)
     saved = rd.saved_config() if rd.config_path.is_file() else None
-    cfg = resolve_config(list(config_files or ()), list(overrides or ()), base=saved)
+    cfg = resolve_config(list(config_files or ()), [*(overrides or ()), *call_overrides], base=saved)
+    kept = cfg if not call_overrides else resolve_config(list(config_files or ()), list(overrides or ()), base=saved)
     if cfg.threads:
         import torch
 
@@ -162,7 +167,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
             ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh")
         # A first attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping).
         before = _Bookkeeping.capture(rd, clean) if entry is None else None
-        rd.write_config(dump_config(cfg, header=f"Resolved config of run {rd.path.name}; written by pdm "
+        rd.write_config(dump_config(kept, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
         history = ({"extended": [*(entry or {}).get("extended", []), *extended]} if extended
                    else {"extended": []} if force else {})

@@ -13,6 +13,11 @@ skipped; index.json is rewritten atomically after every batch. The loop is
 ``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
 ``ddpm1000-bdm``, ``ddim50``, the rule is in :mod:`pdmcli.samplesets.names`), so sampling another configuration adds
 a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
+
+The options (``--sampler``, ``--steps``, ``--fusion``, ``--guidance``, ``--silhouette``, ``--candidates``,
+``--condition``, ``--limit``) hold for the call that gives them: the set records them in its index.json, the
+run's config.yaml does not, so the next ``pdm sample`` without them samples with the run's own settings again.
+``--set sample.KEY=VALUE`` edits the run's config, as for every stage.
 """
 
 from __future__ import annotations
@@ -79,7 +84,9 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             check_count("--candidates", candidates, example="--candidates 4")
-            overrides = list(set_ or [])
+            # --set edits the run's config; the options below say this call's sampling only (not kept in
+            # RUN/config.yaml, so a later call without them samples with the run's own settings again).
+            overrides, options = list(set_ or []), []
             if fusion is not None and dws is not None:
                 raise UserError("--fusion and --dws/--no-dws say the same thing; give one of them")
             if dws is not None:
@@ -91,10 +98,11 @@ class SampleStage:
                                ("condition", condition), ("guidance", guidance), ("silhouette", silhouette),
                                ("candidates", candidates)):
                 if value is not None:
-                    overrides.append(f"sample.{key}={value}")
-            name = _set_name(run, split, name, config, overrides)
+                    options.append(f"sample.{key}={value}")
+            name = _set_name(run, split, name, config, overrides + options)
             rd = RunDir(run)
-            res = execute(stage, run=run, config_files=config, overrides=overrides, force=force,
+            res = execute(stage, run=run, config_files=config, overrides=overrides, call_overrides=options,
+                          force=force,
                           key=f"sample:{split}:{name}", params={"split": split, "name": name}, ui=ui,
                           clean=[rd.rel(rd.samples_dir(split, name))])
             if not res.skipped and res.outputs:

@@ -170,6 +170,28 @@ def test_model_card_names_a_continued_training_and_the_curve_s_identification():
     assert md.index("Sampled with") < md.index("(summary)")
 
 
+def test_weights_builder_train_views_precision_and_the_card_line_of_a_model_trained_on_more_views():
+    import make_demo_weights
+
+    assert make_demo_weights.train_views(0, 1) is None and make_demo_weights.train_views(1, 1) is None
+    assert make_demo_weights.train_views(8, 1) == {"views": 8, "data.views": "train-all"}
+    for bad in (25, 0.5):
+        with pytest.raises(SystemExit):
+            make_demo_weights.train_views(bad, 1)
+    card = {"code_version": "abc", "config": "configs/demo.yaml", "cpu_minutes": 10, "sampler": "DDIM-25 (eta 1)",
+            "data": {"categories": ["chair"], "per_category": 10, "views": 1, "seed": 0}, "curve": [],
+            "models": {"10pct": {"step": 3500, "train_cpu_minutes": 40.0, "command": "pdm train --split 10pct",
+                                 "train_data": make_demo_weights.train_views(8, 1)}}}
+    from pathlib import Path
+
+    (argv,) = make_demo_weights.train_commands(Path("r"), {"100pct": 7000}, 500, "bf16").values()
+    assert argv[argv.index("train.precision=bf16") - 1] == "--set" and argv[-1] == "train.steps=7000"
+    assert not any("precision" in a for a in make_demo_weights.train_commands(Path("r"), {"10pct": 5}, 5)["10pct"])
+    md = make_demo_weights.model_card_md(card, "(summary)")
+    assert ("`10pct`: 3500 steps, 40.0 CPU-min: `pdm train --split 10pct`; trained on 8 views of each training "
+            "object (the same synth command with `--views 8`, preprocessed with `--set data.views=train-all`)") in md
+
+
 def test_plan_jobs_all_seeds_orders_seed_by_seed_and_shards_split_them():
     exp = {"splits": ["100pct", "10pct"], "seeds": [0, 1], "ablation_split": "100pct", "all_seeds": True,
            "ablations": {"w/o LGA": ["model.lga=false"]}}

@@ -343,6 +343,14 @@ def test_meshes_folder(tmp_path):
         raw = z["points"].astype(np.float64) * float(z["norm_scale"]) + z["norm_mean"]
         np.testing.assert_allclose(raw.mean(0), z["norm_mean"], atol=1e-5)
         np.testing.assert_allclose(raw.reshape(-1).std(), float(z["norm_scale"]), rtol=1e-5)
+    # train-all: every view of a training mesh, view 00 of a test mesh, that view rendered as with "all"
+    rep3 = preprocess("meshes", root, tmp_path / "f", cfg=DataConfig(views="train-all", mesh_views=2, num_points=512))
+    assert rep3.counts == {"chair": {"train": 6, "test": 1}, "table": {"train": 2, "test": 1}}
+    every, mixed = _npzs(tmp_path / "d"), _npzs(tmp_path / "f")
+    rows = json.loads((tmp_path / "f" / "index.json").read_text())["objects"]
+    assert set(mixed) < set(every) and all(r["uid"].endswith("_00") for r in rows if r["split"] == "test")
+    for uid, z in mixed.items():
+        np.testing.assert_array_equal(z["image"], every[uid]["image"])
     # one given category that is no folder name labels every mesh
     rep2 = preprocess("meshes", root / "chair", tmp_path / "e", cfg=DataConfig(categories=["seat"], num_points=64))
     assert list(rep2.counts) == ["seat"] and rep2.total == 4

@@ -53,6 +53,18 @@ def test_index_views_all_and_categories_by_name_or_synset(r2n2_root):
         r2n2.build_index(root, DataConfig(categories=["sofa"]))
 
 
+def test_index_views_train_all_keeps_one_photo_per_test_object(r2n2_root):
+    root, _ = r2n2_root
+    every = r2n2.build_index(root, DataConfig(views="all", categories=["chair"]))
+    first = r2n2.build_index(root, DataConfig(categories=["chair"]))
+    mixed = r2n2.build_index(root, DataConfig(views="train-all", categories=["chair"]))
+    # training entries as with "all", test entries as with "first", in the same order
+    assert [e for e in mixed.entries if e.split == "train"] == [e for e in every.entries if e.split == "train"]
+    assert [e for e in mixed.entries if e.split == "test"] == [e for e in first.entries if e.split == "test"]
+    assert len([e for e in mixed.entries if e.split == "train"]) == 4 * 2
+    assert mixed.objects == first.objects
+
+
 @pytest.mark.parametrize("fmt", ["reference", "synset_major"])
 def test_split_file_order_and_missing_ids(r2n2_root, fmt):
     root, clouds = r2n2_root

@@ -134,6 +134,29 @@ def test_a_named_set_resumes_on_its_own_and_equals_an_uninterrupted_one(two_sets
     assert {p.name: p.stat().st_mtime_ns for p in rd.samples_dir("100pct", "ddim10").iterdir()} == other
 
 
+def test_sample_options_hold_for_one_call_and_set_edits_the_run(two_sets):
+    import yaml
+
+    run, rd = two_sets.run, two_sets.rd
+
+    def saved_sample() -> dict:
+        return yaml.safe_load(rd.config_path.read_text())["sample"]
+
+    before = saved_sample()
+    assert before["fusion"] == "dws" and before["guidance"] == 1.0   # the fixture's --no-dws was not kept
+    _pdm("sample", "--run", run, "--split", "100pct", "--guidance", "1.5", "--limit", "1", *SAMPLER)
+    assert saved_sample() == before
+    made = json.loads(rd.sample_index_path("100pct", "ddim10-g1.5-dws").read_text())
+    assert made["settings"]["guidance"] == 1.5 and len(made["objects"]) == 1
+    # the next call without the option samples with the run's own settings: the set already made, skipped
+    _pdm("sample", "--run", run, "--split", "100pct", *SAMPLER)
+    assert rd.sample_sets("100pct") == ["ddim10-dws", "ddim10", "ddim10-g1.5-dws"]
+    assert rd.stage_entry("sample:100pct:ddim10-dws")["config"]["sample"]["guidance"] == 1.0
+    # --set changes the run's config, for this call and the next ones
+    _pdm("sample", "--run", run, "--split", "100pct", "--set", "sample.guidance=1.25", "--limit", "1", *SAMPLER)
+    assert saved_sample()["guidance"] == 1.25
+
+
 def test_visualize_draws_the_newest_set_or_the_named_one(two_sets):
     run, rd = two_sets.run, two_sets.rd
     newest = rd.newest_sample_set("100pct")  # the resume test may have rewritten the DWS set's index

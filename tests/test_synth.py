@@ -206,6 +206,20 @@ def test_r2n2_test_per_category_fixes_the_test_split(tmp_path):
             synthesize(tmp_path / "bad", fmt="r2n2", categories=["car"], per_category=7, test_per_category=n)
 
 
+def test_r2n2_first_views_do_not_depend_on_the_view_count(r2n2_root, tmp_path):
+    # A 1-view set holds the same objects and the same view-00 photo as the 4-view set: models trained on
+    # either score on identical test photos.
+    synthesize(tmp_path / "one", fmt="r2n2", categories=R2N2_CATS, per_category=3, seed=5, views=1)
+    one, four = _files(tmp_path / "one"), _files(r2n2_root)
+    renders = [k for k in one if "rendering" in k]
+    assert len(renders) == 9 * 3 and all(one[k] == four[k] for k in renders if k.endswith("00.png"))
+    for k in (k for k in renders if k.endswith("rendering_metadata.txt")):
+        assert four[k].decode().splitlines()[0] == one[k].decode().strip()
+        assert len(set(four[k].decode().splitlines())) == 4            # and the other views differ
+    shapes = [k for k in one if k.startswith(("ShapeNetCore", "splits"))]     # meshes, clouds, the split
+    assert len(shapes) >= 9 * 2 and all(one[k] == four[k] for k in shapes)
+
+
 @pytest.mark.slow  # worker processes (quick lane: pytest -m "not slow")
 def test_r2n2_is_deterministic_across_runs_and_workers(r2n2_root, tmp_path):
     again = tmp_path / "again"

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from ..errors import ConfigError, option
 
 DATASETS = ("r2n2", "pix3d", "meshes")
-VIEWS = ("first", "all")
+VIEWS = ("first", "all", "train-all")
 GT_SOURCES = ("pc15k", "mesh")
 ON_ERROR = ("skip", "fail")
 NORM_STATS = ("split", "train")
@@ -26,7 +26,9 @@ class DataConfig:
     num_points: ground-truth points per object.
     gt_replacement: r2n2 pc15k: draw the ``num_points`` from the cloud with replacement (the reference's once-only
         ``np.random.choice``, about 12 % repeats) instead of without.
-    views: r2n2 / meshes: "first" = view 00 only (the reference), "all" = every view (one sample each).
+    views: r2n2 / meshes: "first" = view 00 only (the reference), "all" = every view (one sample each),
+        "train-all" = every view of a training object, view 00 of a test object (train on all the renders,
+        score one photo per object, so the test set and its metrics stay those of "first").
     gt_source: r2n2 ground truth: "pc15k" (ShapeNetCore.v2.PC15k clouds, the reference) or "mesh" (sampled
         from ShapeNetCore meshes with trimesh).
     split_file: r2n2 split JSON (``{"train": {synset: {id: ...}}, "test": {...}}``); "" = ROOT/R2N2_split.json
@@ -39,7 +41,8 @@ class DataConfig:
     workers: processes for preprocessing (results do not depend on it).
     val_fraction: share of each category's training objects (the last ones in the fixed order) served as the
         "val" split by PointCloudDataset; 0 = no validation split.
-    mesh_views: meshes: camera views rendered per mesh when views="all" (one when views="first").
+    mesh_views: meshes: camera views rendered per mesh when views="all" (one when views="first"; with
+        "train-all", per training mesh).
     up_axis: meshes: the axis pointing up in the mesh files, with its sign (``+y`` default, the ShapeNet / glTF
         convention; ``+z`` for Blender / CAD / many scanned collections; ``y`` = ``+y``); every mesh is turned so
         that this axis points up (+y) before it is rendered and sampled (:mod:`pdmcli.data.meshes`).
@@ -71,6 +74,12 @@ class DataConfig:
         # hash.
         if isinstance(self.up_axis, str) and self.up_axis.strip().lower() in ("x", "y", "z"):
             self.up_axis = "+" + self.up_axis.strip().lower()
+
+    def views_of(self, split: str) -> str:
+        """``"first"`` or ``"all"``: which views of an object in ``split`` ("train" / "test") become entries."""
+        if self.views == "train-all":
+            return "all" if split == "train" else "first"
+        return self.views
 
     def validate(self) -> None:
         """Raise ConfigError (one line naming the key) for a value outside its allowed set."""

@@ -125,13 +125,13 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
                             "of a mesh is the name of its folder directly below the root")
         by_cat = {c: by_cat[c] for c in wanted}
     categories = wanted if wanted else sorted(by_cat)
-    n_views = 1 if cfg.views == "first" else cfg.mesh_views
     objects: list[ObjectRef] = []
     entries: list[EntryRef] = []
     for cat in categories:
         items = by_cat[cat]
         train, test = split_head_tail(items, cfg.train_fraction)
         for split, members in (("train", train), ("test", test)):
+            n_views = 1 if cfg.views_of(split) == "first" else cfg.mesh_views
             for rank, (rel, _) in enumerate(members):
                 key = safe_name(Path(rel).with_suffix("").as_posix() + "_" + Path(rel).suffix.lstrip("."))
                 objects.append(ObjectRef(key, cat, rel, {"path": rel}))

@@ -19,7 +19,7 @@ What the reference does, and this loader with it:
   ``category_model_id_pair``).
   Objects without ground truth are skipped (the reference drops ids missing from PC15k, which is why its test
   sets have 1323 / 809 / 707 chairs / airplanes / cars).
-* Image: view 00 (``views="all"``: every view), RGB channels resized to 224 bilinearly, alpha *dropped* (not
+* Image: view 00 (``views="all"``: every view; ``"train-all"``: every view of a training object), RGB channels resized to 224 bilinearly, alpha *dropped* (not
   composited); the mask is the alpha channel resized the same way, foreground wherever it is > 0 (any
   coverage: thin parts such as chair legs are often under half a pixel wide at 137 px).
 * Ground truth: the 15k-point v2 cloud mapped to the v1 axes, ``(x, y, z) -> (-z, y, -x)``; 4096 of its points
@@ -150,7 +150,7 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
                 key = f"{syn}_{oid}"
                 rdir = f"{source}/rendering"
                 try:
-                    views = [0] if cfg.views == "first" else list(range(len(_view_files(root / rdir, source))))
+                    views = [0] if cfg.views_of(split_name) == "first" else list(range(len(_view_files(root / rdir, source))))
                 except DataError as err:
                     skipped.append(Skip(source, name, str(err)))
                     continue

@@ -62,9 +62,13 @@ def v1_to_v2(points: np.ndarray) -> np.ndarray:
 def sample_views(rng: np.random.Generator, views: int) -> np.ndarray:
     """R2N2 metadata rows (views, 5): azimuth, elevation, in-plane rotation 0, distance ratio, fov 25."""
     rows = np.zeros((views, 5))
-    rows[:, 0] = rng.uniform(*AZIMUTH_RANGE, size=views)
-    rows[:, 1] = rng.uniform(*ELEVATION_RANGE, size=views)
-    rows[:, 3] = rng.uniform(*DISTANCE_RATIO_RANGE, size=views)
+    # One view after the other, so the first k views do not depend on how many are drawn: an object's view 00
+    # is the same photo in a 1-view and a 24-view set (a model trained on many views scores on the same test
+    # photos as one trained on one).
+    for k in range(views):
+        rows[k, 0] = rng.uniform(*AZIMUTH_RANGE)
+        rows[k, 1] = rng.uniform(*ELEVATION_RANGE)
+        rows[k, 3] = rng.uniform(*DISTANCE_RATIO_RANGE)
     rows[:, 4] = FIELD_OF_VIEW
     return rows
 
