@@ -287,7 +287,9 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     config_hash = dict(old.get("run_manifest") or {}) if kept else {}
     for run in dict.fromkeys(runs.values()):
         stages = RunDir(run).manifest().get("stages", {})
-        config_hash.update({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)})
+        # the data and the trainings (a run may also hold sample / eval entries of someone's experiments)
+        config_hash.update({k: v.get("hash") for k, v in stages.items()
+                            if isinstance(v, dict) and (k == "preprocess" or k.startswith("train:"))})
     d = cfg.demo
     n_test = d.test_objects()
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
