@@ -284,12 +284,14 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         if kept:
             models[name]["code_version"] = origin["code_version"]
     models = {n: models[n] for n in demo_weights.MODELS if n in models}
-    config_hash = dict(old.get("run_manifest") or {}) if kept else {}
+    def recipe_keys(hashes: dict) -> dict:
+        # the data and the trainings (a run may also hold sample / eval entries of someone's experiments)
+        return {k: v for k, v in hashes.items() if k == "preprocess" or k.startswith("train:")}
+
+    config_hash = recipe_keys(dict(old.get("run_manifest") or {})) if kept else {}
     for run in dict.fromkeys(runs.values()):
         stages = RunDir(run).manifest().get("stages", {})
-        # the data and the trainings (a run may also hold sample / eval entries of someone's experiments)
-        config_hash.update({k: v.get("hash") for k, v in stages.items()
-                            if isinstance(v, dict) and (k == "preprocess" or k.startswith("train:"))})
+        config_hash.update(recipe_keys({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)}))
     d = cfg.demo
     n_test = d.test_objects()
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
