@@ -4,7 +4,7 @@
 # and small-CNN features, and a global photo embedding; the category embedding is the prior's alone), a wide
 # HFINet, DDIM-25 (eta 1) with image guidance 2, silhouette guidance and DWS. The shipped weights (pdmcli/assets/demo/) were trained
 # with this preset by bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test
-# objects).
+# objects; the 10pct model on eight views of each training object, --train-views 8).
 seed: 0
 device: cpu
 threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
