@@ -284,14 +284,11 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         if kept:
             models[name]["code_version"] = origin["code_version"]
     models = {n: models[n] for n in demo_weights.MODELS if n in models}
-    def recipe_keys(hashes: dict) -> dict:
-        # the data and the trainings (a run may also hold sample / eval entries of someone's experiments)
-        return {k: v for k, v in hashes.items() if k == "preprocess" or k.startswith("train:")}
-
     config_hash = recipe_keys(dict(old.get("run_manifest") or {})) if kept else {}
     for run in dict.fromkeys(runs.values()):
         stages = RunDir(run).manifest().get("stages", {})
-        config_hash.update(recipe_keys({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)}))
+        config_hash.update(recipe_keys({k: v.get("hash") for k, v in stages.items() if isinstance(v, dict)},
+                                       views))
     d = cfg.demo
     n_test = d.test_objects()
     card = {"data": {"categories": list(d.categories), "per_category": d.per_category, "views": d.views,
@@ -304,6 +301,19 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     write_json(ASSETS / "card.json", card)
     score_card(out, card)
     print(f"exported to {ASSETS}; {card['cpu_minutes']} CPU-minutes of training")
+
+
+def recipe_keys(hashes: dict, views: dict | None = None) -> dict:
+    """The data's and the trainings' entries of a run's manifest hashes (a run may also hold sample / eval
+    entries of someone's experiments); with ``views`` (``--train-views``) the preprocess entry is named
+    ``preprocess:<V>views``, so it sits beside the one-view data's instead of replacing it."""
+    out = {}
+    for k, v in hashes.items():
+        if k == "preprocess" and views:
+            k = f"preprocess:{views['views']}views"
+        if k.startswith(("preprocess", "train:")):
+            out[k] = v
+    return out
 
 
 def sampling_recipe(cfg) -> dict:

@@ -182,6 +182,10 @@ def test_weights_builder_train_views_precision_and_the_card_line_of_a_model_trai
             "data": {"categories": ["chair"], "per_category": 10, "views": 1, "seed": 0}, "curve": [],
             "models": {"10pct": {"step": 3500, "train_cpu_minutes": 40.0, "command": "pdm train --split 10pct",
                                  "train_data": make_demo_weights.train_views(8, 1)}}}
+    hashes = {"preprocess": "a", "train:10pct:recon": "b", "sample:10pct:s42": "c", "eval:10pct:s42": "d"}
+    assert make_demo_weights.recipe_keys(hashes) == {"preprocess": "a", "train:10pct:recon": "b"}
+    assert make_demo_weights.recipe_keys(hashes, make_demo_weights.train_views(8, 1)) == {
+        "preprocess:8views": "a", "train:10pct:recon": "b"}
     from pathlib import Path
 
     (argv,) = make_demo_weights.train_commands(Path("r"), {"100pct": 7000}, 500, "bf16").values()
