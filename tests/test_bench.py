@@ -400,3 +400,42 @@ def test_instance_ladder_scores_with_one_guidance_scale_only(tmp_path):
     assert last["cd"] == pytest.approx(last["g2_cd"], abs=0.005) and last["cd"] > 0
     assert last["f1"] == pytest.approx(last["g2_f1"], abs=5e-5)
     assert 0.0 <= last["g2_ident"] <= 1.0 and last["g2_swapped_cd"] > 0 and len(last["g2_per_category"]) == 3
+
+
+def test_identification_headroom_degradations_and_the_nearest_training_row():
+    """bench/identification_headroom.py: level 0 is the cut truth itself (identified 100 %, like the model's
+    CD of a perfect cloud); jitter and proportions are what they say (hand-checked: the RMS radius of the jitter,
+    a pure axis scaling); identification falls as the jitter grows; the nearest-training row picks, for a
+    training set that holds each test object itself, that object (100 %, the cut truth's CD); the crossing CD
+    interpolates between the two rows around the target."""
+    import numpy as np
+
+    import identification_headroom as ih
+
+    rng = np.random.default_rng(0)
+    p = rng.standard_normal((2000, 3)) * np.array([1.0, 2.0, 3.0])
+    j = ih.degrade(p, "jitter", 0.1, np.random.default_rng(1))
+    radius = np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean())
+    assert np.std(j - p) == pytest.approx(0.1 * radius, rel=0.05)
+    s = ih.degrade(p, "proportions", 0.2, np.random.default_rng(1))
+    ratio = (s - s.mean(0)) / (p - p.mean(0))
+    assert np.allclose(ratio, ratio[0], rtol=1e-9)                 # one factor per axis, every point
+    assert np.allclose(ih.degrade(p, "toward-mean", 0.0, rng, mean_shape=p[:10]), p)
+    # a one-point mean shape, placed at the object's centre: half the points land there
+    half = ih.degrade(p, "toward-mean", 0.5, np.random.default_rng(2), mean_shape=np.ones((1, 3)))
+    assert np.isclose(half, p.mean(0)).all(axis=1).sum() == 1000
+    with pytest.raises(ValueError, match="unknown kind"):
+        ih.degrade(p, "nope", 0.1, rng)
+
+    gts, means = ih.quick_objects(n_per_category=5, n_points=600)
+    rows = ih.headroom(gts, "jitter", (0.0, 0.1, 0.4), n_points=200, mean_shapes=means)
+    assert rows[0]["identification"] == 1.0
+    assert rows[0]["cd"] < rows[1]["cd"] < rows[2]["cd"]
+    assert rows[2]["identification"] < rows[0]["identification"]
+    own = ih.nearest_training(gts, gts, n_points=200)
+    assert own["identification"] == 1.0 and own["cd"] == pytest.approx(rows[0]["cd"])
+
+    fake = [{"cd": 10.0, "identification": 1.0}, {"cd": 20.0, "identification": 0.9},
+            {"cd": 40.0, "identification": 0.7}, {"cd": 80.0, "identification": 0.75}]
+    assert ih.cd_at_identification(fake, 0.8) == pytest.approx(30.0)
+    assert ih.cd_at_identification(fake, 0.5) is None
