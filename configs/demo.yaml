@@ -3,8 +3,8 @@
 # The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels, mask
 # and small-CNN features, and a global photo embedding; the category embedding is the prior's alone), a wide
 # HFINet, DDIM-25 (eta 1) with image guidance 2, silhouette guidance and DWS. The shipped weights (pdmcli/assets/demo/) were trained
-# with this preset by bench/make_demo_weights.py on the demo's data (220 objects per category, 20 of them test
-# objects; the 10pct model on eight views of each training object, --train-views 8).
+# with this preset by bench/make_demo_weights.py on the demo's objects (220 per category, 20 of them test
+# objects), eight views of each training object (--train-views 8; the demo's own data renders one).
 seed: 0
 device: cpu
 threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
@@ -20,7 +20,7 @@ model:
   hfinet_fp_channels: [256, 256]    # wider where per-point detail is decoded: CD 86.4 vs 93.6 at 2000 steps, 1.2x cost
   hfinet_head_channels: [256, 128]
   hfinet_point_input: all           # tau sees the projected pixels too (the reference: xyz only)
-  hfinet_dropout: 0.0               # no dropout or drop path: a 0.45 M model that is short of steps, not of data
+  hfinet_dropout: 0.0               # no dropout or drop path: a 1.2 M model that is short of steps, not of data
   drop_path: 0.0
   d_state: 8
   encoder: cnn                      # a small trainable CNN reads the photo (instance ladder: identification
