@@ -97,12 +97,18 @@ def headroom(gts: Mapping[str, Sequence[np.ndarray]], kind: str, levels: Sequenc
                              None if mean_shapes is None else mean_shapes.get(cat))
                      for i, g in enumerate(objs)]
             per_cat[cat] = instance_scores(cross_cd(preds, list(objs)))
-        rows.append({"kind": kind, "level": float(level),
-                     "cd": float(np.mean([s.own_cd for s in per_cat.values()])),
-                     "identification": float(np.mean([s.identification for s in per_cat.values()])),
-                     "own_other": float(np.mean([s.ratio for s in per_cat.values()])),
-                     "per_category": {c: round(s.identification, 4) for c, s in per_cat.items()}})
+        rows.append(class_means(per_cat, kind=kind, level=float(level)))
     return rows
+
+
+def class_means(per_cat: Mapping[str, object], **fields) -> dict:
+    """One row: ``fields`` and the unweighted means over categories of the own CD, identification and own/other
+    of ``per_cat`` (category -> :class:`pdmcli.eval.instance.InstanceScores`), with identification per
+    category."""
+    return {**fields, "cd": float(np.mean([s.own_cd for s in per_cat.values()])),
+            "identification": float(np.mean([s.identification for s in per_cat.values()])),
+            "own_other": float(np.mean([s.ratio for s in per_cat.values()])),
+            "per_category": {c: round(s.identification, 4) for c, s in per_cat.items()}}
 
 
 def nearest_training(gts: Mapping[str, Sequence[np.ndarray]], train: Mapping[str, Sequence[np.ndarray]], *,
@@ -121,11 +127,8 @@ def nearest_training(gts: Mapping[str, Sequence[np.ndarray]], train: Mapping[str
         else:
             near = cross_cd(list(queries[cat]), list(train[cat])).argmin(axis=0)
         per_cat[cat] = instance_scores(cross_cd([cut[k] for k in near], list(objs)))
-    return {"kind": "nearest-training" if queries is None else "model-nearest-training", "level": None,
-            "cd": float(np.mean([s.own_cd for s in per_cat.values()])),
-            "identification": float(np.mean([s.identification for s in per_cat.values()])),
-            "own_other": float(np.mean([s.ratio for s in per_cat.values()])),
-            "per_category": {c: round(s.identification, 4) for c, s in per_cat.items()}}
+    return class_means(per_cat, kind="nearest-training" if queries is None else "model-nearest-training",
+                       level=None)
 
 
 def cd_at_identification(rows: Sequence[dict], target: float) -> float | None:
@@ -141,8 +144,9 @@ def cd_at_identification(rows: Sequence[dict], target: float) -> float | None:
 
 def load_run_objects(run: Path, split: str, set_name: str | None, max_objects: int):
     """(ground truths by category, the sample set's clouds by category or None, n_points, mean shapes by
-    category, training shapes by category: every object the split's model trained on) for the first ``max_objects`` test objects per category in the set's order (or the data
-    index's test objects when no set is given)."""
+    category, training shapes by category: every object the split's model trained on) for the first
+    ``max_objects`` test objects per category in the set's order (the data index's test objects when no set
+    is given)."""
     from pdmcli.config import resolve_config
     from pdmcli.eval.baseline import category_medoids, training_candidates
     from pdmcli.eval.evaluate import load_gt, load_json, objects_by_uid, read_cloud_safe
@@ -170,21 +174,15 @@ def load_run_objects(run: Path, split: str, set_name: str | None, max_objects: i
         for uid, e in by_uid.items():
             if e.get("split") == "test" and len(order.setdefault(e["category"], [])) < max_objects:
                 order[e["category"]].append(uid)
-    gts = {}
-    for cat, uids in order.items():
-        gts[cat] = []
-        for uid in uids:
-            g, problem = load_gt(rd.data.path, by_uid[uid])
-            if g is None:
-                raise SystemExit(problem)
-            gts[cat].append(g)
-    n_points = int(np.median([len(c) for cs in clouds.values() for c in cs])) if clouds else 512
+
     def load_points(entry):
         pts, problem = load_gt(rd.data.path, entry)
         if pts is None:
             raise SystemExit(problem)
         return pts
 
+    gts = {cat: [load_points(by_uid[uid]) for uid in uids] for cat, uids in order.items()}
+    n_points = int(np.median([len(c) for cs in clouds.values() for c in cs])) if clouds else 512
     train = training_candidates(index, load_points, fraction=parse_fraction(split), max_shapes=10 ** 6)
     e = cfg.eval
     # the eval's mean shape: the medoid of the first baseline_max_shapes training shapes
@@ -235,10 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error("--run is required (or --quick)")
         gts, clouds, n_points, means, train = load_run_objects(args.run, args.split, args.set_name, args.max_objects)
         if clouds:
-            per = {c: instance_scores(cross_cd(clouds[c], gts[c])) for c in sorted(gts)}
-            model = {"cd": float(np.mean([s.own_cd for s in per.values()])),
-                     "identification": float(np.mean([s.identification for s in per.values()])),
-                     "own_other": float(np.mean([s.ratio for s in per.values()]))}
+            model = class_means({c: instance_scores(cross_cd(clouds[c], gts[c])) for c in sorted(gts)},
+                                kind="model", level=None)
     print(f"{sum(len(v) for v in gts.values())} objects ({', '.join(f'{c} {len(v)}' for c, v in sorted(gts.items()))}),"
           f" {n_points} points per reconstruction")
     if model:
