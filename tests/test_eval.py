@@ -128,6 +128,13 @@ def test_training_candidates_respect_fraction_and_views():
     got = training_candidates({"objects": objs}, lambda e: np.zeros((4, 3)), fraction=0.5, max_shapes=10)
     # first 5 train entries by order (c0..c4), views of one source once: c0, c2, c4
     assert [u for u, _ in got["chair"]] == ["c0", "c2", "c4"]
+    # What pdm preprocess writes for data.views=train-all: eight views of each object, each with its own
+    # source_id (.../<object>/<view>) and the shared `object`: one candidate per object, not per view
+    # (the medoid of 16 "shapes" had been chosen among 2 objects).
+    objs = [{"uid": f"o{i}_{v:02d}", "category": "car", "split": "train", "order": i, "object": f"o{i}",
+             "source_id": f"ShapeNetRendering/02958343/o{i}/{v:02d}", "view": v} for i in range(5) for v in range(8)]
+    got = training_candidates({"objects": objs}, lambda e: np.zeros((4, 3)), fraction=1.0, max_shapes=3)
+    assert [u for u, _ in got["car"]] == ["o0_00", "o1_00", "o2_00"]
     # Exactly the split's training subset: 10pct of 24 objects is ceil(2.4) = 3 objects, as the model trains on.
     from pdmcli.data.dataset import select_rows
     objs = [{"uid": f"o{i}", "category": "car", "split": "train", "order": i} for i in range(24)]

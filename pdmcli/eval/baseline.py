@@ -9,7 +9,7 @@ than chance").
 
 Choice of the candidates: the first ``max_shapes`` training objects of the category in the dataset's fixed
 ``order``, taken from exactly the subset the split's model was trained on (the subsets are prefixes of that
-order). Objects that share a ``source_id`` (several views of one shape) are counted once.
+order). Several views of one shape (the same ``object`` in the data index) are counted once.
 To keep the O(K^2) pairwise search cheap, each candidate is subsampled to ``n_points`` points (a fixed, seeded
 subset) while choosing.
 
@@ -113,7 +113,9 @@ def training_candidates(index: Mapping, load_points, *, fraction: float = 1.0,
     trains on (:func:`pdmcli.data.dataset.select_rows`: the first ceil(fraction * n) objects of a category in
     ``order``, the data's validation objects left out), so the baseline never sees a shape the model was not
     trained on, nor misses one it was. load_points: ``entry -> (N,3) array`` (reads ``objects/<uid>.npz``);
-    called only for the chosen candidates. Views of one shape (same ``source_id``) count once.
+    called only for the chosen candidates. Views of one shape count once: entries sharing the index's
+    ``object`` (what ``pdm preprocess`` writes; each view of an R2N2 object has its own ``source_id``), or,
+    in an index without it, the same ``source_id``.
     """
     from ..data.dataset import select_rows
 
@@ -130,7 +132,7 @@ def training_candidates(index: Mapping, load_points, *, fraction: float = 1.0,
         for entry in entries:
             if len(lst) >= max_shapes:
                 break
-            key = (cat, str(entry.get("source_id", entry["uid"])))
+            key = (cat, str(entry.get("object") or entry.get("source_id", entry["uid"])))
             if key in seen:
                 continue
             seen.add(key)
