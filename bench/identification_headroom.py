@@ -102,12 +102,13 @@ def headroom(gts: Mapping[str, Sequence[np.ndarray]], kind: str, levels: Sequenc
 
 
 def class_means(per_cat: Mapping[str, object], **fields) -> dict:
-    """One row: ``fields`` and the unweighted means over categories of the own CD, identification and own/other
-    of ``per_cat`` (category -> :class:`pdmcli.eval.instance.InstanceScores`), with identification per
-    category."""
-    return {**fields, "cd": float(np.mean([s.own_cd for s in per_cat.values()])),
-            "identification": float(np.mean([s.identification for s in per_cat.values()])),
-            "own_other": float(np.mean([s.ratio for s in per_cat.values()])),
+    """One row: ``fields``, the eval's class means of ``per_cat`` (category ->
+    :class:`pdmcli.eval.instance.InstanceScores`; :func:`pdmcli.eval.instance.summarize_instances`) and the
+    identification per category."""
+    from pdmcli.eval.instance import summarize_instances
+
+    cm = summarize_instances(per_cat)["class_mean"]
+    return {**fields, "cd": cm["own_cd"], "identification": cm["identification"], "own_other": cm["ratio"],
             "per_category": {c: round(s.identification, 4) for c, s in per_cat.items()}}
 
 
@@ -150,6 +151,7 @@ def load_run_objects(run: Path, split: str, set_name: str | None, max_objects: i
     from pdmcli.config import resolve_config
     from pdmcli.eval.baseline import category_medoids, training_candidates
     from pdmcli.eval.evaluate import load_gt, load_json, objects_by_uid, read_cloud_safe
+    from pdmcli.eval.instance import pick_objects
     from pdmcli.rundir import RunDir, parse_fraction
     from pdmcli.samplesets.index import read_sample_index
 
@@ -157,23 +159,26 @@ def load_run_objects(run: Path, split: str, set_name: str | None, max_objects: i
     cfg = resolve_config([], base=rd.saved_config() if rd.config_path.is_file() else None)
     index = load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run}` first")
     by_uid = objects_by_uid(index)
-    order: dict[str, list[str]] = {}
     clouds: dict[str, list[np.ndarray]] | None = None
     if set_name:
         si = read_sample_index(rd.sample_index_path(split, set_name), fix="name an existing sample set")
-        clouds = {}
-        for e in si.rows:
-            cat = e.category or by_uid[e.uid]["category"]
-            if len(order.setdefault(cat, [])) < max_objects:
-                pts, problem = read_cloud_safe(si.cloud_path(e))
-                if pts is None:
-                    raise SystemExit(f"{si.cloud_path(e)}: {problem}")
-                order[cat].append(e.uid)
-                clouds.setdefault(cat, []).append(pts)
+        rows = {e.uid: e for e in si.rows}
+        found = [(e.category or by_uid[e.uid]["category"], e.uid) for e in si.rows]
     else:
-        for uid, e in by_uid.items():
-            if e.get("split") == "test" and len(order.setdefault(e["category"], [])) < max_objects:
-                order[e["category"]].append(uid)
+        found = [(e["category"], uid) for uid, e in by_uid.items() if e.get("split") == "test"]
+    listed: dict[str, list[str]] = {}
+    for cat, uid in found:
+        listed.setdefault(cat, []).append(uid)
+    # the eval's choice: the first max_objects per category, categories with fewer than two left out
+    order = pick_objects(listed, max_objects)
+    if set_name:
+        clouds = {}
+        for cat, uids in order.items():
+            for uid in uids:
+                pts, problem = read_cloud_safe(si.cloud_path(rows[uid]))
+                if pts is None:
+                    raise SystemExit(f"{si.cloud_path(rows[uid])}: {problem}")
+                clouds.setdefault(cat, []).append(pts)
 
     def load_points(entry):
         pts, problem = load_gt(rd.data.path, entry)
