@@ -4,7 +4,8 @@
 
 1. resolve the config (defaults <- RUN/config.yaml <- --config files <- --set overrides);
 2. hash the stage's config sections (plus its parameters) and compare with the manifest entry:
-   * done with the same hash            -> skip, and say so;
+   * done with the same hash            -> skip, and say so (unless every output path it names was deleted:
+                                           then it runs again, like a changed input);
    * done, same hash, other inputs      -> redo, naming the inputs that changed (see below);
    * another hash (done or not)         -> refuse, listing the changed keys, unless ``--force``;
    * running/failed/interrupted, same   -> resume (the stage's ``run`` picks up its own partial state);
@@ -136,17 +137,22 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                                       f"rerun with {option('force')} to start it afresh, or use another "
                                       f"{option('run')}")
             changed_inputs = _changed_inputs(entry, fingerprints)
+            # A finished stage whose output paths were all deleted by hand (a sample set removed to redraw it)
+            # has nothing to skip to: the next stage would only report its outputs missing.
+            gone = entry.get("status") == "done" and not extended and _outputs_gone(rd, clean)
             what = ", ".join(changed_inputs[:4]) + (" ..." if len(changed_inputs) > 4 else "")
             if extended:
                 resumed = True
                 ui.info(f"[cyan]extend[/cyan] {key}: "
                         + ", ".join(f"{g['key']} {g['from']} -> {g['to']}" for g in extended)
                         + f", continuing its earlier {entry.get('status', 'run')}")
-            elif entry.get("status") == "done" and not changed_inputs:
+            elif entry.get("status") == "done" and not changed_inputs and not gone:
                 ui.info(f"[green]skip[/green] {key}: already done with this config (hash {digest}); "
                         f"{option('force')} reruns it")
                 return StageResult(key, True, entry.get("outputs", {}))
-            if entry.get("status") == "done":
+            if entry.get("status") == "done" and gone and not changed_inputs:
+                ui.info(f"[cyan]redo[/cyan] {key}: its outputs were deleted ({', '.join(clean)}), running it again")
+            elif entry.get("status") == "done":
                 # Not a resume and not --force: the stage runs again over its own outputs (caches included).
                 ui.info(f"[cyan]redo[/cyan] {key}: inputs changed ({what}), "
                         f"{getattr(stage, 'redo_message', 'rerunning')}")
@@ -240,6 +246,11 @@ def _changed_inputs(entry: Mapping[str, Any], fingerprints: Mapping[str, str] | 
     if not isinstance(old, Mapping):
         return sorted(fingerprints)
     return sorted(k for k in set(old) | set(fingerprints) if old.get(k) != fingerprints.get(k))
+
+
+def _outputs_gone(rd: RunDir, clean: Sequence[str]) -> bool:
+    """True when the stage names output paths and none of them exists any more."""
+    return bool(clean) and not any((rd.path / rel).exists() for rel in clean)
 
 
 def _record_failure(rd: RunDir, key: str, **fields: Any) -> None:

@@ -180,3 +180,24 @@ def test_an_entry_of_an_older_pdm_is_refused_naming_the_keys_it_lacks(tmp_path):
         _go(stage, run, ui)
     assert not _go(stage, run, ui, force=True).skipped and len(stage.contexts) == 2
     assert _go(stage, run, ui).skipped and rd.stage_entry("counter")["config"]["sample"] == to_dict(SampleConfig())
+
+
+def test_a_done_stage_whose_outputs_were_deleted_runs_again_instead_of_skipping(tmp_path):
+    run, stage = tmp_path / "run", Counter()
+    run.mkdir()
+    (run / "in.txt").write_text("one")
+    ui = RecordingUI()
+    _go(stage, run, ui)
+    import shutil
+
+    shutil.rmtree(run / "out")                                   # the user removed the set to redraw it
+    ui.lines.clear()
+    res = _go(stage, run, ui)
+    assert not res.skipped and res.outputs["n"] == 1 and (run / "out" / "count").read_text() == "1"
+    assert ui.lines == ["[cyan]redo[/cyan] counter: its outputs were deleted (out), running it again"]
+    assert RunDir(run).stage_entry("counter")["status"] == "done"
+    ui.lines.clear()
+    assert _go(stage, run, ui).skipped                           # and with them back it skips again
+    # one of several outputs left is not "gone": the stage skips (it may write only some of them)
+    res = execute(stage, run=run, ui=ui, clean=["out", "other"], inputs=[run / "in.txt"])
+    assert res.skipped

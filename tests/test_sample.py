@@ -75,6 +75,20 @@ def test_sample_resumes_and_skips_finished_objects(trained_run):
     assert (d / keep["file"]).stat().st_mtime_ns == before
 
 
+def test_a_deleted_sample_set_is_drawn_again_without_force(trained_run):
+    import shutil
+
+    _sample(trained_run, force=True)
+    first = _clouds(trained_run)
+    shutil.rmtree(trained_run / "100pct" / "samples" / "t")     # done in the manifest, gone on disk
+    res = _sample(trained_run)
+    assert not res.skipped and res.outputs["new"] == len(first)
+    again = _clouds(trained_run)
+    assert again.keys() == first.keys()
+    for k in first:                                             # the same seed draws the same clouds
+        np.testing.assert_allclose(again[k], first[k], rtol=0, atol=1e-5)
+
+
 def test_no_dws_and_ddpm_nfe(trained_run):
     res = _sample(trained_run, "sample.fusion=none", force=True)
     assert res.outputs["nfe"] == 10 and res.outputs["dws"] is False
