@@ -6,6 +6,7 @@ parameter)."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -58,6 +59,15 @@ def _go(stage, run, ui, *, force=False, overrides=(), inputs=None):
     return execute(stage, run=run, overrides=list(overrides), force=force, ui=ui, clean=["out"], inputs=inputs)
 
 
+def _ran_once(tmp_path):
+    """A run whose ``counter`` stage finished once on ``in.txt`` = "one": (run, stage, ui)."""
+    run, stage, ui = tmp_path / "run", Counter(), RecordingUI()
+    run.mkdir()
+    (run / "in.txt").write_text("one")
+    _go(stage, run, ui)
+    return run, stage, ui
+
+
 def test_unchanged_inputs_skip_and_changed_inputs_rerun_with_an_honest_message(tmp_path):
     run, stage = tmp_path / "run", Counter()
     run.mkdir()
@@ -85,11 +95,7 @@ def test_unchanged_inputs_skip_and_changed_inputs_rerun_with_an_honest_message(t
 
 
 def test_a_config_change_is_refused_even_when_inputs_changed_and_force_still_cleans(tmp_path):
-    run, stage = tmp_path / "run", Counter()
-    run.mkdir()
-    (run / "in.txt").write_text("one")
-    ui = RecordingUI()
-    _go(stage, run, ui)
+    run, stage, ui = _ran_once(tmp_path)
     (run / "in.txt").write_text("two")
     with pytest.raises(RunDirError, match="changed: seed"):
         _go(stage, run, ui, overrides=["seed=5"])
@@ -183,13 +189,7 @@ def test_an_entry_of_an_older_pdm_is_refused_naming_the_keys_it_lacks(tmp_path):
 
 
 def test_a_done_stage_whose_outputs_were_deleted_runs_again_instead_of_skipping(tmp_path):
-    run, stage = tmp_path / "run", Counter()
-    run.mkdir()
-    (run / "in.txt").write_text("one")
-    ui = RecordingUI()
-    _go(stage, run, ui)
-    import shutil
-
+    run, stage, ui = _ran_once(tmp_path)
     shutil.rmtree(run / "out")                                   # the user removed the set to redraw it
     ui.lines.clear()
     res = _go(stage, run, ui)
