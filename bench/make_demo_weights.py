@@ -321,7 +321,8 @@ def sampling_recipe(cfg) -> dict:
     cloud)."""
     sc = cfg.sample
     return {"sampler": sc.sampler, "steps": sc.steps, "eta": sc.eta, "guidance": sc.guidance,
-            "silhouette": sc.silhouette, "candidates": sc.candidates, "fusion": sc.fusion, "seed": sc.seed}
+            "silhouette": sc.silhouette, "candidates": sc.candidates, "draws": sc.draws, "fusion": sc.fusion,
+            "seed": sc.seed}
 
 
 def rescore(out: Path) -> None:

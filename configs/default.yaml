@@ -135,6 +135,7 @@ sample:
   guidance: 1.0
   silhouette: 0.0
   candidates: 1
+  draws: 1
   threads: 0
   condition: image
 eval:

@@ -33,7 +33,7 @@ class DemoCommand:
 
     name = "demo"
     help = "Run the whole pipeline on built-in synthetic data and print the results table."
-    example = ("pdm demo --out runs/demo   (with the shipped weights: about 2 minutes on 2 CPU cores; --train: "
+    example = ("pdm demo --out runs/demo   (with the shipped weights: about 4 minutes on 2 CPU cores; --train: "
                "about 10 minutes; a rerun skips what is finished)\n\n"
                "pdm reconstruct photo.jpg --run runs/demo --category chair   (then: your own photo)")
     reads: tuple[str, ...] = ()

@@ -118,12 +118,18 @@ class ReconstructCommand:
                                                   "or poisson (see pdm mesh --help).")] = None,
                         mesh_format: Annotated[Optional[str], typer.Option(
                             "--mesh-format", help="With --mesh: ply (default), obj or glb.")] = None,
+                        draws: Annotated[Optional[int], typer.Option(
+                            "--draws", help="Independent draws joined into the cloud: D x the model's points "
+                                            "(D times the sampling time; sample.draws).")] = None,
                         set_: Annotated[Optional[list[str]], typer.Option(
                             "--set", "-s", metavar="KEY=VALUE", help="Config override, e.g. sample.eta=0.")] = None
                         ) -> None:
             ui = get_ui(ctx)
             from pdmcli.inference.batch import is_batch
             from pdmcli.stage import check_count
+
+            check_count("--draws", draws, example="--draws 4")
+            set_ = [*(set_ or []), *([f"sample.draws={draws}"] if draws is not None else [])]
 
             if is_batch(images):
                 results = stage.reconstruct_batch(images, run=run, split=split, checkpoint=checkpoint, mask=mask,

@@ -15,7 +15,7 @@ skipped; index.json is rewritten atomically after every batch. The loop is
 a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 
 The options (``--sampler``, ``--steps``, ``--fusion``, ``--guidance``, ``--silhouette``, ``--candidates``,
-``--condition``, ``--limit``) hold for the call that gives them: the set records them in its index.json, the
+``--draws``, ``--condition``, ``--limit``) hold for the call that gives them: the set records them in its index.json, the
 run's config.yaml does not, so the next ``pdm sample`` without them samples with the run's own settings again.
 ``--set sample.KEY=VALUE`` edits the run's config, as for every stage.
 """
@@ -68,6 +68,9 @@ class SampleStage:
                    candidates: Annotated[Optional[int], typer.Option(
                        "--candidates", help="Draws per object; the one whose projection fits the photo's mask "
                                             "best is kept (K times the sampling time).")] = None,
+                   draws: Annotated[Optional[int], typer.Option(
+                       "--draws", help="Independent draws joined into each cloud (D x the model's points, D "
+                                       "times the sampling time; every reference set too).")] = None,
                    limit: Annotated[Optional[int], typer.Option(
                        "--limit", help="Only the first K test objects (0 = all).")] = None,
                    name: Annotated[Optional[str], typer.Option(
@@ -84,6 +87,7 @@ class SampleStage:
             check_count("--steps", steps, example="--steps 50")
             check_count("--limit", limit, minimum=0, example="--limit 10 (0 = all)")
             check_count("--candidates", candidates, example="--candidates 4")
+            check_count("--draws", draws, example="--draws 2")
             # --set edits the run's config; the options below say this call's sampling only (not kept in
             # RUN/config.yaml, so a later call without them samples with the run's own settings again).
             overrides, options = list(set_ or []), []
@@ -96,7 +100,7 @@ class SampleStage:
                                 "--condition swapped")
             for key, value in (("sampler", sampler), ("steps", steps), ("limit", limit), ("fusion", fusion),
                                ("condition", condition), ("guidance", guidance), ("silhouette", silhouette),
-                               ("candidates", candidates)):
+                               ("candidates", candidates), ("draws", draws)):
                 if value is not None:
                     options.append(f"sample.{key}={value}")
             name = _set_name(run, split, name, config, overrides + options)
@@ -159,7 +163,7 @@ class SampleStage:
                   "checkpoint": str(recon.path.relative_to(ctx.run.path)),
                   "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
                   "condition": sc.condition, "guidance": sc.guidance, "silhouette": sc.silhouette,
-                  "candidates": pipe.candidates}
+                  "candidates": pipe.candidates, "draws": pipe.draws}
         total = min(sc.limit, len(dataset)) if sc.limit else len(dataset)
         with ctx.ui.progress(f"sample {split}", total=total) as bar:
             res = write_sample_set(pipe, dataset, out_dir, ctx.run.sample_index_path(split, name), header,

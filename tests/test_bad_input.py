@@ -471,6 +471,11 @@ REFUSED = [
     Case("sample-candidates-zero", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--candidates",
                                               "0"],
          r"--candidates 0 must be a positive number, e\.g\. --candidates 4"),
+    Case("sample-draws-zero", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--draws", "0"],
+         r"--draws 0 must be a positive number, e\.g\. --draws 2"),
+    Case("sample-draws-too-many", lambda w: ["sample", "--run", str(w.run), "--split", "100pct", "--draws", "65"],
+         r"config section 'sample': sample\.draws must be an integer in \[1, 64\] \(1 = one draw per cloud\), "
+         r"got 65"),
     Case("sample-silhouette-above-one", lambda w: ["sample", "--run", str(w.run), "--split", "100pct",
                                                    "--silhouette", "2"],
          r"config section 'sample': sample\.silhouette must be a number in \[0, 1\] \(0 = off\), got 2\.0"),

@@ -63,6 +63,23 @@ def test_cli_writes_exactly_the_library_result(trained_run, rgba_path, tmp_path,
     assert not np.array_equal(read_cloud(out), _rec(trained_run, rgba_path, seed=4).points.numpy())
 
 
+def test_cli_draws_join_clouds_whose_first_draw_is_the_one_draw_cloud(trained_run, rgba_path, tmp_path):
+    """``pdm reconstruct --draws 2``: twice the model's points, the first half the one-draw cloud at the seed,
+    the second another draw; ``--draws 0`` is one line, nothing written."""
+    from pdmcli.cli import run_cli
+
+    args = ["reconstruct", str(rgba_path), "--run", str(trained_run), "--split", "100pct", "--sampler", "ddim",
+            "--steps", "5", "--seed", "3"]
+    one, two = tmp_path / "one.ply", tmp_path / "two.ply"
+    assert run_cli([*args, "--out", str(one)]) == 0 and run_cli([*args, "--draws", "2", "--out", str(two)]) == 0
+    a, b = read_cloud(one), read_cloud(two)
+    assert a.shape == (256, 3) and b.shape == (512, 3)
+    np.testing.assert_array_equal(b[:256], a)
+    assert np.abs(b[256:] - a).max() > 1e-2
+    assert run_cli([*args, "--draws", "0", "--out", str(tmp_path / "zero.ply")]) == 2
+    assert not (tmp_path / "zero.ply").exists()
+
+
 def test_rgb_with_mask_and_bbox_agree_with_alpha(trained_run, rgba_path, tmp_path):
     rgba = np.asarray(Image.open(rgba_path))
     rgb_path, mask_path = tmp_path / "photo.jpg", tmp_path / "mask.png"

@@ -97,3 +97,20 @@ def test_no_dws_and_ddpm_nfe(trained_run):
     # ddpm on a 20-step grid (stride 50): windows of round(16 * 20 / 1000) = 0 -> 1 step at 936, 872, 128, 64
     # (grid 949..49: 899, 849, 99, 49), and 32 lies below the grid: 20 + 4 prior steps.
     assert res.outputs["nfe"] == 24 and res.outputs["objects"] == 1
+
+
+def test_draws_make_denser_clouds_whose_first_draw_is_the_one_draw_cloud(trained_run):
+    """sample.draws=2 through the stage: every cloud has twice the model's points, its first half the cloud
+    of the one-draw set at the same seed, the set's header records the draws, and the NFE doubles."""
+    res = _sample(trained_run, force=True)
+    one = _clouds(trained_run)
+    two = _sample(trained_run, "sample.draws=2", force=True)
+    joined = _clouds(trained_run)
+    assert two.outputs["nfe"] == 2 * res.outputs["nfe"]
+    idx = json.loads((trained_run / "100pct" / "samples" / "t" / "index.json").read_text())
+    assert idx["draws"] == 2 and idx["settings"]["draws"] == 2
+    assert joined.keys() == one.keys()
+    for k in one:
+        assert joined[k].shape == (2 * one[k].shape[0], 3)
+        np.testing.assert_allclose(joined[k][:len(one[k])], one[k], rtol=0, atol=1e-5)
+        assert np.abs(joined[k][len(one[k]):] - one[k]).max() > 1e-2

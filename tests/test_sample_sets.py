@@ -80,6 +80,12 @@ def test_default_names_follow_the_sampler_settings():
                         has_prior=True) == "ddim25-eta1-g2-sil0.5-dws"
     assert default_name(SampleConfig(silhouette=1.0, condition="none"), 1000, has_prior=True) == "prior-ddpm1000"
     assert default_name(SampleConfig(fusion="bdm"), 1000, has_prior=False) == "ddpm1000"
+    assert default_name(SampleConfig(sampler="ddim", steps=25, candidates=4, draws=2), 1000,
+                        has_prior=True) == "ddim25-best4-draws2-dws"
+    assert default_name(SampleConfig(sampler="ddim", steps=25, draws=2, condition="none"), 1000,
+                        has_prior=True) == "prior-ddim25-draws2"
+    assert default_name(SampleConfig(draws=3, condition="swapped"), 1000, has_prior=False) == \
+        "ddpm1000-draws3-swapped"
     assert check_name("ddim50-dws") == "ddim50-dws"
     for bad in ("../x", ".hidden", "a/b", "", "x" * 65, "-x"):
         with pytest.raises(UserError):

@@ -307,3 +307,63 @@ def test_candidates_config_key_and_set_name():
     for bad in (0, 65, 2.5, True):
         with pytest.raises(ValueError, match="sample.candidates"):
             SampleConfig(candidates=bad)
+
+
+# ------------------------------------------------------------------------------------------ draws per cloud
+def test_draws_join_independent_draws_into_one_cloud():
+    """D draws per cloud: (B, D x N, 3), block 0 the one-draw cloud, block d the plain draw from
+    derived_generator(generator, "draw", d), made by hand; every network call counted; an object's cloud does
+    not depend on its batch-mates."""
+    from pdmcli.diffusion.sampling import sample
+    from pdmcli.inference.pipeline import SamplingPipeline, derived_generator
+
+    s, cond, _ = _loop_setup()
+    gens = lambda: [torch.Generator().manual_seed(k) for k in (21, 22)]  # noqa: E731
+    pipe = SamplingPipeline(_Noise(), s, 60, draws=3)
+    got = pipe.sample(cond, gens())
+    assert got.points.shape == (2, 180, 3) and got.nfe == 3 * 4 and got.candidate is None
+    for d in range(3):
+        by_hand = sample(pipe.model, s, cond, 60, generator=[derived_generator(g, "draw", d) if d else g
+                                                             for g in gens()]).points
+        torch.testing.assert_close(got.points[:, 60 * d:60 * (d + 1)], by_hand)
+    one = SamplingPipeline(_Noise(), s, 60).sample(cond, gens())
+    torch.testing.assert_close(got.points[:, :60], one.points)
+    assert not torch.allclose(got.points[:, :60], got.points[:, 60:120])      # independent noise per draw
+    alone = pipe.sample(cond._replace(images=cond.images[1:], camera=cond.camera[1], mask=cond.mask[1:]),
+                        gens()[1:])
+    torch.testing.assert_close(alone.points[0], got.points[1])
+
+
+def test_each_draw_is_the_best_of_its_candidates():
+    """draws x candidates: draw d is what the candidates pipeline keeps from draw d's generator."""
+    from pdmcli.inference.pipeline import SamplingPipeline, derived_generator
+
+    s, cond, _ = _loop_setup()
+    gens = lambda: [torch.Generator().manual_seed(k) for k in (31, 32)]  # noqa: E731
+    got = SamplingPipeline(_Noise(), s, 60, candidates=3, draws=2).sample(cond, gens())
+    best = SamplingPipeline(_Noise(), s, 60, candidates=3)
+    for d in range(2):
+        want = best.sample(cond, [derived_generator(g, "draw", d) if d else g for g in gens()])
+        torch.testing.assert_close(got.points[:, 60 * d:60 * (d + 1)], want.points)
+        assert got.candidate[:, d].tolist() == want.candidate.tolist()
+    assert got.candidate.shape == (2, 2) and got.nfe == 2 * 3 * 4
+
+
+def test_draws_hold_in_every_mode_and_are_checked():
+    """The reference rows without a photo join as many draws (so every row's clouds are as dense), while
+    they still draw one candidate; draws < 1 and a bad config value are refused."""
+    from pdmcli.diffusion.config import SampleConfig
+    from pdmcli.inference.pipeline import SamplingPipeline
+
+    s, cond, _ = _loop_setup()
+    for mode in ("withheld", "prior"):
+        pipe = SamplingPipeline(_Noise(), s, 60, mode=mode, candidates=4, draws=2)
+        assert pipe.candidates == 1 and pipe.draws == 2
+        res = pipe.sample(cond if mode == "withheld" else None, [torch.Generator().manual_seed(k) for k in (1, 2)])
+        assert res.points.shape == (2, 120, 3) and res.nfe == 2 * 4
+    with pytest.raises(ValueError, match="draws"):
+        SamplingPipeline(_Noise(), s, 60, draws=0)
+    assert SampleConfig(draws=8).draws == 8
+    for bad in (0, 65, True, 2.0, "2"):
+        with pytest.raises(ValueError, match="sample.draws"):
+            SampleConfig(draws=bad)

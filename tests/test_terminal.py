@@ -156,4 +156,4 @@ def test_help_at_80_columns(command, capsys, monkeypatch):
 
 def test_demo_help_tells_the_shipped_weights_time(capsys, monkeypatch):
     text = " ".join(_cli(["demo", "--help"], capsys, monkeypatch, 250).split())
-    assert "with the shipped weights: about 2 minutes" in text and "--train: about 10 minutes" in text
+    assert "with the shipped weights: about 4 minutes" in text and "--train: about 10 minutes" in text

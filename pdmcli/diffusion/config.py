@@ -72,6 +72,11 @@ class SampleConfig:
     candidates: draw this many clouds per object and keep the one whose projection fits the photo's mask best
     (the highest silhouette IoU, :func:`pdmcli.geometry.silhouette.silhouette_iou`; PC²'s mask filtering); 1 =
     one draw. Costs that many times the sampling; the reference sets without a photo draw one.
+    draws: each object's cloud is the union of this many independent draws of the model's ``num_points``
+    points (draws x num_points points; draw 0 is the one-draw cloud, so its first num_points points are what
+    ``draws: 1`` gives): a denser cloud from a model trained on fewer points, e.g. the paper's 4096 from a
+    512-point model with 8. Every set draws them, the reference rows without a photo too (so the rows compare
+    like with like). Costs that many times the sampling.
     threads: torch CPU threads while sampling (0 = the run's ``threads``). Sampling a batch of 16 runs 1.4-1.6x
     faster on 2 threads than on 1 on a 2-core CPU, where training a small model is faster on one (the
     top-level ``threads``); how, not what: not part of the sample set's settings.
@@ -98,6 +103,7 @@ class SampleConfig:
     guidance: float = 1.0
     silhouette: float = 0.0
     candidates: int = 1
+    draws: int = 1
     threads: int = 0
     condition: Literal["image", "swapped", "none"] = "image"
 
@@ -112,6 +118,9 @@ class SampleConfig:
                 not 1 <= self.candidates <= 64:
             raise ValueError(f"sample.candidates must be an integer in [1, 64] (1 = one draw), got "
                              f"{self.candidates!r}")
+        if isinstance(self.draws, bool) or not isinstance(self.draws, int) or not 1 <= self.draws <= 64:
+            raise ValueError(f"sample.draws must be an integer in [1, 64] (1 = one draw per cloud), got "
+                             f"{self.draws!r}")
         if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
             raise ValueError(f"sample.threads must be an integer >= 0 (0 = the run's threads), got {self.threads!r}")
         if self.condition not in ("image", "swapped", "none"):

@@ -17,6 +17,8 @@ Reconstructor`), the trainer's validation CD and ``bench/gpu.py`` sample through
 * guidance (image and silhouette), centred noise and the CUDA-graph mode of :func:`pdmcli.diffusion.sampling.sample`;
 * the number of candidates per object (``sample.candidates``): K draws, the one whose projection fits the photo's
   mask best kept (:meth:`sample`);
+* the number of draws per cloud (``sample.draws``): D independent draws joined into one cloud of D x N points
+  (:meth:`sample`);
 * the Condition builders: from a collated data batch (:meth:`conditions`) and from framed photos
   (:meth:`photo_conditions`).
 """
@@ -44,13 +46,14 @@ class SamplingPipeline:
     mode: one of :data:`MODES`. use_category / prior_use_category: whether the model's / the prior's Condition
     carries the category (the network embeds categories). guidance, silhouette, center_noise, graphs: as
     :func:`pdmcli.diffusion.sampling.sample`. candidates: draws per object in ``image`` mode (the best fit to the
-    mask kept; the modes without a photo draw one)."""
+    mask kept; the modes without a photo draw one). draws: independent draws joined into each cloud, in every
+    mode (each of them the best of ``candidates``)."""
 
     def __init__(self, model: torch.nn.Module, scheduler: Any, num_points: int, *,
                  prior: torch.nn.Module | None = None, fusion: FusionPlan | None = None, mode: str = "image",
                  use_category: bool = False, prior_use_category: bool = False, guidance: float = 1.0,
                  center_noise: bool = False, graphs: str = "auto", silhouette: float = 0.0,
-                 candidates: int = 1) -> None:
+                 candidates: int = 1, draws: int = 1) -> None:
         if (prior is None) != (fusion is None):
             raise ValueError("SamplingPipeline: fusion needs both a prior network and a fusion plan (or neither)")
         if mode not in MODES:
@@ -61,9 +64,13 @@ class SamplingPipeline:
         self.guidance, self.center_noise, self.graphs = float(guidance), bool(center_noise), graphs
         if int(candidates) < 1:
             raise ValueError(f"SamplingPipeline: candidates must be >= 1, got {candidates}")
+        if int(draws) < 1:
+            raise ValueError(f"SamplingPipeline: draws must be >= 1, got {draws}")
         self.silhouette = float(silhouette)
         # Without the photo there is no mask to choose by: one draw.
         self.candidates = int(candidates) if mode == "image" else 1
+        # Every mode joins as many draws, so the reference rows' clouds are as dense as the model's.
+        self.draws = int(draws)
 
     @classmethod
     def from_models(cls, recon: Any, prior: Any, sample_cfg: Any, *, condition: str = "image",
@@ -74,20 +81,21 @@ class SamplingPipeline:
         alone when there is one, else the reconstruction model with the image withheld (both without guidance;
         ``swapped`` is ``image`` here: the photos are swapped in the data)."""
         scheduler = scheduler_for(recon.diffusion, sample_cfg)
+        draws = getattr(sample_cfg, "draws", 1)
         prior_cat = prior is not None and prior.arch.num_categories > 0
         if condition == "none" and prior is not None:
             return cls(prior.model, scheduler, prior.arch.num_points, mode="prior", use_category=prior_cat,
-                       center_noise=sample_cfg.center_noise, graphs=graphs)
+                       center_noise=sample_cfg.center_noise, graphs=graphs, draws=draws)
         if condition == "none":
             return cls(recon.model, scheduler, recon.arch.num_points, mode="withheld",
                        use_category=recon.arch.num_categories > 0, center_noise=sample_cfg.center_noise,
-                       graphs=graphs)
+                       graphs=graphs, draws=draws)
         plan = fusion_plan(sample_cfg) if prior is not None else None
         return cls(recon.model, scheduler, recon.arch.num_points, prior=prior.model if plan is not None else None,
                    fusion=plan, use_category=recon.arch.num_categories > 0,
                    prior_use_category=prior_cat and plan is not None, guidance=sample_cfg.guidance,
                    silhouette=sample_cfg.silhouette, candidates=sample_cfg.candidates,
-                   center_noise=sample_cfg.center_noise, graphs=graphs)
+                   center_noise=sample_cfg.center_noise, graphs=graphs, draws=draws)
 
     @property
     def fused(self) -> bool:
@@ -130,9 +138,31 @@ class SamplingPipeline:
         With ``candidates`` K > 1 (and a Condition with the mask and camera), each object is drawn K times, the
         first draw from its generator, draw k from a generator seeded with ``(its initial seed, "candidate",
         k)``, and the draw with the highest silhouette IoU against the mask is kept (the first on a tie);
-        ``nfe`` then counts the network calls of all K draws and ``candidate`` says which draw was kept."""
+        ``nfe`` then counts the network calls of all K draws and ``candidate`` says which draw was kept.
+
+        With ``draws`` D > 1, each cloud is D such draws joined: points (B, D x N, 3), draw 0 (its first N
+        points) from the object's generator, draw d from one seeded with ``(its initial seed, "draw", d)``;
+        ``nfe`` counts all of them and ``candidate`` is (B, D) (with K > 1). Independent draws of one photo
+        share what the photo decides and not their noise, and D x N points cover the surface more densely
+        than N."""
         prior = self.prior if fuse else None
         gens = list(generators)
+        if self.draws == 1:
+            return self._best_of(cond, gens, prior, prior_cond, progress)
+        # The photo is encoded once for all draws (sample() encodes only a Condition without features).
+        cond = prepare_condition(self.model, cond)
+        if prior is not None:
+            prior_cond = prepare_condition(prior, prior_cond)
+        parts = [self._best_of(cond, gens if d == 0 else [derived_generator(g, "draw", d) for g in gens], prior,
+                               prior_cond, progress) for d in range(self.draws)]
+        kept = (torch.stack([p.candidate for p in parts], dim=1)
+                if all(p.candidate is not None for p in parts) else None)
+        return SampleResult(torch.cat([p.points for p in parts], dim=1), sum(p.nfe for p in parts), kept)
+
+    def _best_of(self, cond: Condition | None, gens: list[torch.Generator], prior: torch.nn.Module | None,
+                 prior_cond: Condition | None, progress: Callable[[int, int], None] | None) -> SampleResult:
+        """One draw per object: the best of ``candidates`` by the silhouette when there are several and the
+        Condition has the mask and camera (:meth:`sample`), else the plain draw from ``gens``."""
 
         def draw(g: list[torch.Generator]) -> SampleResult:
             return sample(self.model, self.scheduler, cond, self.num_points, prior=prior,
@@ -161,9 +191,14 @@ class SamplingPipeline:
         return SampleResult(points, nfe, kept)
 
 
-def candidate_generator(generator: torch.Generator, k: int) -> torch.Generator:
-    """The generator of draw ``k`` of an object whose first draw uses ``generator`` (a fresh one, on its device,
-    seeded from its initial seed and k: a pure function of the object's seed, not of the batch)."""
+def derived_generator(generator: torch.Generator, tag: str, k: int) -> torch.Generator:
+    """A fresh generator on ``generator``'s device seeded from its initial seed, ``tag`` and ``k``: a pure
+    function of the object's seed, not of the batch."""
     g = torch.Generator(device=generator.device)
-    g.manual_seed(derive_seed(int(generator.initial_seed()), "candidate", int(k)))
+    g.manual_seed(derive_seed(int(generator.initial_seed()), tag, int(k)))
     return g
+
+
+def candidate_generator(generator: torch.Generator, k: int) -> torch.Generator:
+    """The generator of candidate ``k`` of an object whose first candidate uses ``generator``."""
+    return derived_generator(generator, "candidate", k)

@@ -8,12 +8,13 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
 * ``-g<w>`` for image guidance w != 1; ``-sil<s>`` for silhouette guidance s > 0; ``-best<k>`` for the best
-  of k candidates by their silhouette (``sample.candidates`` > 1);
+  of k candidates by their silhouette (``sample.candidates`` > 1); ``-draws<d>`` for clouds of d draws joined
+  (``sample.draws`` > 1; the reference sets too);
 * ``-dws`` when the split's prior is fused in by DWS (``sample.fusion: dws`` and ``RUN/<split>/prior`` holds a
   checkpoint), ``-dws-paper`` for the paper's DWS schedule instead of the reference one; ``-bdm`` for BDM's
   blending (``sample.fusion: bdm``); nothing for direct sampling (``none``, or no prior trained);
 * the reference sets: ``-swapped`` for ``sample.condition: swapped`` (each object from another object's photo),
-  ``prior-<sampler><steps>[-eta<eta>]`` for ``condition: none`` (no photo).
+  ``prior-<sampler><steps>[-eta<eta>][-draws<d>]`` for ``condition: none`` (no photo).
 
 Other settings (seed, timestep spacing, the fusion window/milestones, ``center_noise``) are not part of the
 name: changing one under the same name is refused by the runner like any changed config, and ``--name`` gives
@@ -37,14 +38,17 @@ def default_name(sample_cfg: Any, num_train_steps: int, has_prior: bool) -> str:
     name = f"{sample_cfg.sampler}{sample_cfg.resolved_steps(num_train_steps)}"
     if sample_cfg.sampler == "ddim" and sample_cfg.eta:
         name += f"-eta{sample_cfg.eta:g}"
+    draws = getattr(sample_cfg, "draws", 1)
     if condition == "none":          # no photo: the prior alone, never fused with anything
-        return f"prior-{name}"
+        return f"prior-{name}" + (f"-draws{draws}" if draws > 1 else "")
     if getattr(sample_cfg, "guidance", 1.0) != 1.0:
         name += f"-g{sample_cfg.guidance:g}"
     if getattr(sample_cfg, "silhouette", 0.0) > 0:
         name += f"-sil{sample_cfg.silhouette:g}"
     if getattr(sample_cfg, "candidates", 1) > 1:
         name += f"-best{sample_cfg.candidates}"
+    if draws > 1:
+        name += f"-draws{draws}"
     fusion = applied_fusion(sample_cfg, has_prior)
     if fusion == "dws":
         name += "-dws" if sample_cfg.dws_schedule == "reference" else f"-dws-{sample_cfg.dws_schedule}"
