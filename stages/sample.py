@@ -15,8 +15,9 @@ skipped; index.json is rewritten atomically after every batch. The loop is
 a set beside the others instead of needing ``--force``. Each set is its own manifest entry ``sample:<split>:<NAME>``.
 
 The options (``--sampler``, ``--steps``, ``--fusion``, ``--guidance``, ``--silhouette``, ``--candidates``,
-``--draws``, ``--condition``, ``--limit``) hold for the call that gives them: the set records them in its index.json, the
-run's config.yaml does not, so the next ``pdm sample`` without them samples with the run's own settings again.
+``--draws``, ``--condition``, ``--limit``) hold for the call that gives them: the set records them in its
+index.json, the run's config.yaml does not, so the next ``pdm sample`` without them samples with the run's own
+settings again.
 ``--set sample.KEY=VALUE`` edits the run's config, as for every stage.
 """
 
