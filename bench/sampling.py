@@ -12,9 +12,9 @@ a scratch run that links the trained run's data, checkpoints and prior, so the w
 sampling stage's own measurement (one whole sampling call per object at batch 1, prior steps included). The
 DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the first ``--ddpm-limit``
 (1000 NFE each); the last two columns compare every configuration on that common subset. Ratios are against
-ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK]``: ``-silS`` samples
-with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their silhouette
-(``--candidates``).
+ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK][-drawsD]``:
+``-silS`` samples with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their
+silhouette (``--candidates``), ``-drawsD`` joins D draws into each cloud (``--draws``).
 """
 
 from __future__ import annotations
@@ -52,18 +52,22 @@ def _subset_means(per_object_csv: Path, uids: Sequence[str]) -> tuple[float, flo
 
 
 def parse_config(spec: str) -> tuple[str, str, list[str]]:
-    """``KIND-STEPS[-silS][-bestK]`` -> (kind, steps, the extra ``pdm sample`` arguments). Both are always
-    given (0 and 1 when absent): a run's config may hold other values, and a sample call keeps what it is given."""
+    """``KIND-STEPS[-silS][-bestK][-drawsD]`` -> (kind, steps, the extra ``pdm sample`` arguments). All are
+    always given (0, 1 and 1 when absent): a run's config may hold other values, and a sample call keeps what it
+    is given."""
     kind, steps, *rest = spec.split("-")
-    silhouette, candidates = "0", "1"
+    silhouette, candidates, draws = "0", "1", "1"
     for part in rest:
         if part.startswith("sil"):
             silhouette = part[3:]
         elif part.startswith("best"):
             candidates = part[4:]
+        elif part.startswith("draws"):
+            draws = part[5:]
         else:
-            raise SystemExit(f"--configs: {spec!r}: {part!r} is neither silS nor bestK (e.g. ddim-25-sil1-best4)")
-    return kind, steps, ["--silhouette", silhouette, "--candidates", candidates]
+            raise SystemExit(f"--configs: {spec!r}: {part!r} is none of silS, bestK, drawsD (e.g. "
+                             "ddim-25-sil1-best4, ddim-25-draws2)")
+    return kind, steps, ["--silhouette", silhouette, "--candidates", candidates, "--draws", draws]
 
 
 def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = ("ddpm-1000", "ddim-25",
@@ -137,7 +141,7 @@ def side_by_side(run: Path, split: str, configs: Sequence[str], *, batch: int = 
     for spec in configs:
         kind, steps, extra = parse_config(spec)
         sets = [f"sample.sampler={kind}", f"sample.steps={steps}", f"sample.silhouette={extra[1]}",
-                f"sample.candidates={extra[3]}", f"device={device}"]
+                f"sample.candidates={extra[3]}", f"sample.draws={extra[5]}", f"device={device}"]
         pipes[spec] = SamplingPipeline.from_models(recon, prior, resolve_config([str(rd.config_path)], sets).sample)
     times: dict[str, list[float]] = {spec: [] for spec in configs}
     for _ in range(repeats):
@@ -168,7 +172,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
     ap.add_argument("--split", default=None, help="the run's split to sample (default 10pct, or the one trained)")
     ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100,ddim-25-sil1",
-                    help="comma-separated KIND-STEPS[-silS][-bestK] (module docstring)")
+                    help="comma-separated KIND-STEPS[-silS][-bestK][-drawsD] (module docstring)")
     ap.add_argument("--limit", type=int, default=None, help="test objects of the DDIM configs (default all; quick 6)")
     ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")
     ap.add_argument("--threads", type=int, default=1,

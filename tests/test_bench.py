@@ -380,9 +380,12 @@ def test_every_ledger_entry_is_keyed_as_today_s_code_keys_its_job(tmp_path):
 
 
 def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
-    assert parse_config("ddim-25") == ("ddim", "25", ["--silhouette", "0", "--candidates", "1"])
-    assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", ["--silhouette", "1", "--candidates", "4"])
-    with pytest.raises(SystemExit, match="neither"):
+    assert parse_config("ddim-25") == ("ddim", "25", ["--silhouette", "0", "--candidates", "1", "--draws", "1"])
+    assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", ["--silhouette", "1", "--candidates", "4",
+                                                                 "--draws", "1"])
+    assert parse_config("ddim-25-sil1-draws2") == ("ddim", "25", ["--silhouette", "1", "--candidates", "1",
+                                                                  "--draws", "2"])
+    with pytest.raises(SystemExit, match="none of silS, bestK, drawsD"):
         parse_config("ddim-25-x")
 
 
