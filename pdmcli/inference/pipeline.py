@@ -147,12 +147,15 @@ class SamplingPipeline:
         than N."""
         prior = self.prior if fuse else None
         gens = list(generators)
-        if self.draws == 1:
+        if self.draws == 1 and self.candidates == 1:
             return self._best_of(cond, gens, prior, prior_cond, progress)
-        # The photo is encoded once for all draws (sample() encodes only a Condition without features).
+        # The photo is encoded once for all draws and candidates (sample() encodes only a Condition without
+        # features).
         cond = prepare_condition(self.model, cond)
         if prior is not None:
             prior_cond = prepare_condition(prior, prior_cond)
+        if self.draws == 1:
+            return self._best_of(cond, gens, prior, prior_cond, progress)
         parts = [self._best_of(cond, gens if d == 0 else [derived_generator(g, "draw", d) for g in gens], prior,
                                prior_cond, progress) for d in range(self.draws)]
         kept = (torch.stack([p.candidate for p in parts], dim=1)
@@ -162,7 +165,8 @@ class SamplingPipeline:
     def _best_of(self, cond: Condition | None, gens: list[torch.Generator], prior: torch.nn.Module | None,
                  prior_cond: Condition | None, progress: Callable[[int, int], None] | None) -> SampleResult:
         """One draw per object: the best of ``candidates`` by the silhouette when there are several and the
-        Condition has the mask and camera (:meth:`sample`), else the plain draw from ``gens``."""
+        Condition has the mask and camera (:meth:`sample`), else the plain draw from ``gens``. With several,
+        ``cond`` and ``prior_cond`` come prepared (the photo encoded once, by :meth:`sample`)."""
 
         def draw(g: list[torch.Generator]) -> SampleResult:
             return sample(self.model, self.scheduler, cond, self.num_points, prior=prior,
@@ -173,10 +177,6 @@ class SamplingPipeline:
 
         if self.candidates == 1 or cond is None or cond.mask is None or cond.camera is None:
             return draw(gens)
-        # The photo is encoded once for all K draws (sample() encodes only a Condition without features).
-        cond = prepare_condition(self.model, cond)
-        if prior is not None:
-            prior_cond = prepare_condition(prior, prior_cond)
         best = draw(gens)
         best_iou = silhouette_iou(best.points, cond.camera, cond.mask)
         points, kept, nfe = best.points, torch.zeros(len(gens), dtype=torch.long), best.nfe
