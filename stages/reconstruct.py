@@ -48,12 +48,13 @@ class ReconstructCommand:
     name = "reconstruct"
     help = ("Reconstruct an image, a folder or a glob of images: a .ply point cloud and a preview PNG each "
             "(photos without transparency or --mask are segmented automatically; --mesh adds a mesh).")
-    example = ("pdm reconstruct photo.jpg --run runs/demo --category chair\n\n"
-               "pdm reconstruct photos/ --run runs/demo --out clouds/ --category chair   (a folder: "
-               "OUTDIR/<stem>.ply each; photos/chair/*.jpg takes its category from the folder)\n\n"
+    example = ("pdm reconstruct photo.jpg --run runs/demo   (the photo decides; --category chair adds the "
+               "split's prior, DWS)\n\n"
+               "pdm reconstruct photos/ --run runs/demo --out clouds/   (a folder: OUTDIR/<stem>.ply each; "
+               "photos/chair/*.jpg takes its category from the folder)\n\n"
                "pdm reconstruct photo.jpg --run runs/demo --category chair --mesh --mesh-format obj\n\n"
-               "runs/demo is what `pdm demo` writes (its run: runs/demo/run); --category is needed by a model "
-               "trained with categories, as the demo's is")
+               "runs/demo is what `pdm demo` writes (its run: runs/demo/run); a model trained with a category "
+               "embedding needs --category, the demo's does not")
     reads = ("RUN/<split>/recon/, RUN/<split>/prior/ (or --checkpoint)",)
     writes = ("OUT.ply, OUT.preview.png, OUT.automask.png (segmented photos), OUT.mesh.ply (--mesh) "
               "(batch: OUTDIR/<stem>.ply, ...)",)
@@ -91,16 +92,20 @@ class ReconstructCommand:
                             "--sampler", help="ddpm (1000 steps unless --steps) or ddim (default: the run's "
                                               "config).")] = None,
                         steps: Annotated[Optional[int], typer.Option("--steps", help="Sampler steps.")] = None,
-                        seed: Annotated[int, typer.Option("--seed", help="Noise seed (batch mode: every image's)."
-                                                          )] = 0,
+                        seed: Annotated[Optional[int], typer.Option(
+                            "--seed", help="Noise seed (batch mode: every image's; default 0, and for one of the "
+                                           "run's own renders sample.seed: its cloud is then pdm sample's).")
+                        ] = None,
                         batch_size: Annotated[Optional[int], typer.Option(
                             "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
                         )] = None,
                         dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Fuse the split's prior, "
                                                           "RUN/<split>/prior (DWS or sample.fusion).")] = True,
                         category: Annotated[Optional[str], typer.Option(
-                            "--category", help="The object's category, for a model trained with categories "
-                                               "(the demo's: chair, airplane, car); batch mode: the default of "
+                            "--category", help="The object's category: it picks the photo's normalisation and "
+                                               "lets a category prior be fused (DWS); needed by a model trained "
+                                               "with a category embedding (the demo's is not: the photo decides; "
+                                               "its prior knows chair, airplane, car); batch mode: the default of "
                                                "images without their own.")] = None,
                         segment: Annotated[bool, typer.Option(
                             "--segment/--no-segment",
@@ -161,7 +166,7 @@ class ReconstructCommand:
     def reconstruct(self, image: Path, *, run: Path | None = None, split: str | None = None,
                     checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                     out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
-                    steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
+                    steps: int | None = None, seed: int | None = None, dws: bool = True, category: str | None = None,
                     segment: bool = True, mesh: bool = False, mesh_method: str | None = None,
                     mesh_format: str | None = None, overrides: list[str] = (), ui=None) -> dict[str, Any]:
         """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths (``ply``,
@@ -189,17 +194,18 @@ class ReconstructCommand:
         # need is known only from it), the category, then the photo (a few seconds when it is segmented).
         rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui, category=category)
         framed = rec.frame(image, mask=mask, bbox=bbox, camera=camera, warn=ui.warn, segment=segment)
-        if framed.camera_note:
-            ui.info(framed.camera_note)
+        for note in (framed.camera_note, rec.known_note(framed, seed)):
+            if note:
+                ui.info(note)
         return reconstruct_to_files(rec, framed, ply, category=category, seed=seed, mesh_method=method,
                                     mesh_suffix=suffix, inputs=[mask] if mask is not None else [], ui=ui)
 
     def reconstruct_batch(self, images: list[str | Path], *, run: Path | None = None, split: str | None = None,
                           checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                           out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
-                          steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
-                          batch_size: int | None = None, segment: bool = True, mesh: bool = False,
-                          mesh_method: str | None = None, mesh_format: str | None = None,
+                          steps: int | None = None, seed: int | None = None, dws: bool = True,
+                          category: str | None = None, batch_size: int | None = None, segment: bool = True,
+                          mesh: bool = False, mesh_method: str | None = None, mesh_format: str | None = None,
                           overrides: list[str] = (), ui=None) -> list[Any]:
         """Batch mode (module docstring): returns one :class:`~pdmcli.inference.batch.JobResult` per image, in
         the order of :func:`~pdmcli.inference.batch.find_images`, after printing one line per failed image and

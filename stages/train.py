@@ -116,26 +116,13 @@ class TrainStage:
                 "checkpoint": rel(res.checkpoint), "weights": rel(res.weights), "items": len(trainer.train_idx)}
 
 
-def _normalization(dataset, max_files: int = 32) -> dict[str, Any] | None:
-    """The median (mean, scale) that maps the training clouds' normalised units back to the dataset's, read
-    from up to ``max_files`` preprocessed samples (R2N2: one split-wide value; Pix3D: per shape, so the median
-    is a typical one). Stored in checkpoints for ``pdm reconstruct``'s default camera."""
-    import numpy as np
+def _normalization(dataset) -> dict[str, Any] | None:
+    """What maps the training clouds' normalised units back to the dataset's, per category (the statistics the
+    data gave each category's test objects) and typical (their mean), for photos
+    (:func:`pdmcli.data.photo_normalization.photo_normalization`). Stored in checkpoints for ``pdm reconstruct``."""
+    from pdmcli.data.photo_normalization import photo_normalization
 
-    from pdmcli.data.records import RecordError, read_record
-    from pdmcli.rundir import DataDir
-
-    means, scales = [], []
-    for row in dataset.rows[:max_files]:
-        try:
-            z = read_record(DataDir(dataset.data_dir).entry_path(row), ("norm_mean", "norm_scale"))
-        except RecordError:
-            continue
-        means.append(np.asarray(z["norm_mean"], dtype=np.float64))
-        scales.append(float(z["norm_scale"]))
-    if not scales:
-        return None
-    return {"mean": [float(v) for v in np.median(np.stack(means), axis=0)], "scale": float(np.median(scales))}
+    return photo_normalization(dataset.data_dir)
 
 
 def _round(x: float | None) -> float | None:

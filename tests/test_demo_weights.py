@@ -97,6 +97,50 @@ def test_demo_with_shipped_weights_scores_what_the_card_says(shipped_demo):
 
 @pytest.mark.slow
 @needs_card
+def test_reconstruct_of_the_demo_renders_gives_the_demo_sample_sets_clouds(shipped_demo, tmp_path):
+    """The user's path gives what the table promises: ``pdm reconstruct RENDER --run OUT`` with no other option,
+    for the first three test renders of every category on both splits, is the cloud the sample loop draws for
+    that object from its preprocessed record, bit for bit (a batch of one each: the same crop, mask, camera,
+    normalisation, category prior and seed), and per category it scores within 1.15x of the demo's own sample
+    set (drawn 16 objects per call: float rounding differs, and a diffusion trajectory can amplify it). Before,
+    every photo took the first category's normalisation and no prior: chairs came out about 25 % too tall, CD
+    1.8x the set's."""
+    from pdmcli.data.dataset import PointCloudDataset, batch_to, collate
+    from pdmcli.diffusion.seeding import generator_for
+    from pdmcli.eval.metrics import score_clouds
+    from pdmcli.geometry.pointcloud import read_cloud
+    from pdmcli.inference.reconstructor import Reconstructor
+    from pdmcli.samplesets.index import read_sample_index
+    from pdmcli.stages.reconstruct import STAGE
+
+    run = shipped_demo / "run"
+    test = PointCloudDataset(run / "data", "test")
+    for split in ("10pct", "100pct"):
+        sets = [read_sample_index(p, fix="rerun pdm demo")
+                for p in sorted((run / split / "samples").glob("*/index.json"))]
+        own = next(s for s in sets if s.get("condition") == "image")
+        cloud = {r.uid: own.cloud_path(r) for r in own.rows}
+        rec = Reconstructor.from_run(shipped_demo, split)
+        for category in ("airplane", "car", "chair"):
+            cds = {"reconstruct": [], "set": []}
+            for i in [i for i, r in enumerate(test.rows) if r["category"] == category][:3]:
+                r = test.rows[i]
+                _, synset, obj, view = r["source_id"].split("/")
+                render = shipped_demo / "data" / "ShapeNetRendering" / synset / obj / "rendering" / f"{view}.png"
+                got = read_cloud(STAGE.reconstruct(render, run=shipped_demo, split=split,
+                                                   out=tmp_path / split / f"{r['uid']}.ply")["ply"])
+                batch = batch_to(collate([test[i]]), rec.device)
+                cond, pcond = rec.pipeline.conditions(batch)
+                want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, r["uid"])], prior_cond=pcond)
+                assert np.array_equal(got, want.points[0].float().numpy()), (split, r["uid"])
+                gt = test[i]["points"].numpy()
+                cds["reconstruct"].append(score_clouds(got, gt).cd)
+                cds["set"].append(score_clouds(read_cloud(cloud[r["uid"]]), gt).cd)
+            assert np.mean(cds["reconstruct"]) <= 1.15 * np.mean(cds["set"]), (split, category, cds)
+
+
+@pytest.mark.slow
+@needs_card
 @pytest.mark.parametrize("category", ["airplane", "car", "chair"])
 def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo, tmp_path, category):
     """The first test object's render of ``category``, reconstructed by the shipped weights with its own camera

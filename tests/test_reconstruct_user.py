@@ -307,8 +307,8 @@ def test_a_render_with_its_r2n2_row_is_shown_whole_with_the_training_camera(trai
     az, el, ratio = read_metadata_row(rdir, int(view), row["source_id"])
     framed = frame_image(rdir / f"{view}.png", camera={"azimuth": az, "elevation": el, "distance_ratio": ratio})
     assert tuple(framed.crop) == (0.0, 0.0, 137.0, 224)              # the whole render
-    trained = camera_from_r2n2(az, el, ratio, image_size=224)
-    assert torch.allclose(framed.camera.K, trained.K) and torch.allclose(framed.camera.R, trained.R)
+    trained = camera_from_r2n2(az, el, ratio, image_size=224, dtype=torch.float64)   # as the R2N2 loader
+    assert torch.equal(framed.camera.K, trained.K) and torch.equal(framed.camera.R, trained.R)
     z = np.load(trained_run_source / "data" / row["file"])       # normalised points: back to the object's frame
     points = z["points"].astype(np.float64) * z["norm_scale"] + z["norm_mean"]
 
@@ -341,3 +341,63 @@ def test_a_shapenet_render_given_without_a_camera_takes_its_own_row(trained_run_
     canonical = frame_image(elsewhere)
     assert canonical.camera_note is None and canonical.crop != found.crop
     assert not torch.equal(canonical.camera.T, found.camera.T)
+
+
+def test_a_render_of_the_run_is_sampled_as_pdm_sample_samples_it(trained_run_source, tmp_path, capsys):
+    """The photo path is the evaluation path: each test render of the run, given to ``pdm reconstruct`` with
+    neither a camera nor a category, is recognised as its record (one line says so) and gives, bit for bit,
+    the cloud the sample loop draws for that object from its preprocessed record (a batch of one each: the
+    same image, mask, camera, normalisation, prior and seed). The same render copied elsewhere is a photo like
+    any other: another seed, so another cloud."""
+    from pdmcli.data.dataset import PointCloudDataset, batch_to, collate
+    from pdmcli.diffusion.seeding import generator_for
+    from pdmcli.geometry.pointcloud import read_cloud
+    from pdmcli.inference.reconstructor import Reconstructor
+    from pdmcli.stages.reconstruct import STAGE
+
+    run = trained_run_source
+    test = PointCloudDataset(run / "data", "test")
+    rec = Reconstructor.from_run(run, "100pct")
+    assert rec.pipeline.fused                        # the split's prior is fused, as pdm sample does
+    for i, row in enumerate(test.rows):
+        _, synset, obj, view = row["source_id"].split("/")
+        render = run.parent / "r2n2" / "ShapeNetRendering" / synset / obj / "rendering" / f"{view}.png"
+        res = STAGE.reconstruct(render, run=run, out=tmp_path / f"{row['uid']}.ply")
+        assert f"this is the render of test object {row['uid']}" in capsys.readouterr().out
+        batch = batch_to(collate([test[i]]), rec.device)
+        cond, pcond = rec.pipeline.conditions(batch)
+        want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, row["uid"])], prior_cond=pcond)
+        assert np.array_equal(read_cloud(res["ply"]), want.points[0].float().numpy())
+    elsewhere = tmp_path / "copy" / "rendering" / f"{view}.png"
+    elsewhere.parent.mkdir(parents=True)
+    shutil.copy(render, elsewhere)
+    shutil.copy(render.parent / "rendering_metadata.txt", elsewhere.parent)
+    photo = rec.reconstruct(elsewhere)
+    assert photo.framed.known is None and not np.array_equal(photo.points.numpy(), want.points[0].numpy())
+
+
+def test_a_photo_is_normalised_as_the_data_normalises_its_category(tmp_path):
+    """R2N2 normalises each category by its own statistics: a photo of a category gets exactly the (mean,
+    scale) its test objects got (float64, from the datacard), an unknown one the mean of the categories' (not
+    the first category's, which made every other category's cloud 25 % too tall), and a checkpoint trained
+    there stores the same table."""
+    from pdmcli.data.config import DataConfig
+    from pdmcli.data.photo_normalization import check_normalization, photo_normalization, pick
+    from pdmcli.data.preprocess import preprocess
+    from pdmcli.data.synth import synthesize
+
+    synthesize(tmp_path / "r2n2", "r2n2", categories=("chair", "airplane"), per_category=5, seed=0, views=1)
+    preprocess("r2n2", tmp_path / "r2n2", tmp_path / "data", cfg=DataConfig(num_points=256))
+    card = json.loads((tmp_path / "data" / "datacard.json").read_text())["normalization"]["per_split"]
+    norm = photo_normalization(tmp_path / "data")
+    assert check_normalization(norm)
+    for cat in ("airplane", "chair"):
+        assert pick(norm, cat) == {"mean": card[cat]["test"]["mean"], "scale": card[cat]["test"]["scale"]}
+        assert pick(norm, cat, "train") == {"mean": card[cat]["train"]["mean"], "scale": card[cat]["train"]["scale"]}
+    assert pick(norm, "airplane")["scale"] != pick(norm, "chair")["scale"]
+    typical = pick(norm, None)
+    assert typical["scale"] == pytest.approx((card["airplane"]["test"]["scale"] + card["chair"]["test"]["scale"]) / 2)
+    assert typical["mean"] == pytest.approx([(a + c) / 2 for a, c in zip(card["airplane"]["test"]["mean"],
+                                                                          card["chair"]["test"]["mean"])])
+    assert pick(norm, "sofa") == typical                      # a category the data does not know: typical
+    assert not check_normalization({**norm, "categories": {"chair": {"mean": [0, 0], "scale": 1.0}}})

@@ -224,7 +224,7 @@ def plan_jobs(images: Sequence[Path], out_dir: Path | None) -> list[ImageJob]:
 
 
 def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, ImageJob], dict], *,
-                     seed: int = 0, batch_size: int | None = None, warn: Callable[[str], None] | None = None,
+                     seed: int | None = None, batch_size: int | None = None, warn: Callable[[str], None] | None = None,
                      segment: bool = True, on_framed: Callable[[int], None] | None = None,
                      on_sampled: Callable[[float], None] | None = None) -> Iterator[JobResult]:
     """Reconstruct ``jobs`` with ``rec`` (a loaded Reconstructor), ``batch_size`` per sampler call (default
@@ -252,7 +252,7 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
             try:
                 if problem is not None:
                     raise UserError(problem)
-                framed.append(frame_job(job, warn, segment=segment, fill=rec.fill))
+                framed.append(rec.identify(frame_job(job, warn, segment=segment, fill=rec.fill), job.image))
                 where.append(k)
             except UserError as err:
                 results[k] = JobResult(job, False, Worded(err), 0, time.perf_counter() - t0, {})

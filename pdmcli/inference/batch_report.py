@@ -36,7 +36,7 @@ def plan_batch(images: list[Any], out: Path | None, *, segment: bool, mesh_suffi
     return jobs
 
 
-def run_batch(rec: Any, jobs: list[Any], *, mesh_method: str | None, mesh_suffix: str | None, seed: int,
+def run_batch(rec: Any, jobs: list[Any], *, mesh_method: str | None, mesh_suffix: str | None, seed: int | None,
               batch_size: int | None, segment: bool, ui: Any) -> list[Any]:
     """Reconstruct the planned ``jobs`` (:func:`~pdmcli.inference.batch.plan_jobs`, categories assigned) with the
     Reconstructor ``rec`` and write each photo's files; a photo whose ``--mesh`` failed counts as failed (its

@@ -101,29 +101,39 @@ def _row_camera(azimuth: float, elevation: float, ratio: float, crop, image_hw: 
     like the image (framing shows such a render whole, so this is the row's camera at 224). Taking the row as
     the crop's own camera would be right only for the whole render: a reframed object would be projected at
     the render's scale, its cloud shrunk or grown."""
+    import torch
+
     from pdmcli.geometry.cameras import camera_from_r2n2
 
     H, W = image_hw
     side = max(H, W)
-    cam = camera_from_r2n2(azimuth, elevation, ratio, image_size=side)
-    return cam.crop_resize(crop.x0 - (side - W) / 2.0, crop.y0 - (side - H) / 2.0, crop.side, IMAGE_SIZE)
+    x0, y0 = crop.x0 - (side - W) / 2.0, crop.y0 - (side - H) / 2.0
+    if x0 == 0 and y0 == 0 and crop.side == side:
+        # The whole frame (a render shown whole): the row's camera built at 224 directly, in float64, as the
+        # R2N2 loader builds it, so a render and its preprocessed record have the same camera to the last bit.
+        return camera_from_r2n2(azimuth, elevation, ratio, image_size=IMAGE_SIZE, dtype=torch.float64)
+    cam = camera_from_r2n2(azimuth, elevation, ratio, image_size=side, dtype=torch.float64)
+    return cam.crop_resize(x0, y0, crop.side, IMAGE_SIZE)
 
 
 def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[int, int], *,
                 label: str | None = None):
-    """The :class:`~pdmcli.geometry.cameras.Camera` (batch 1) of the 224 crop ``crop`` (a SquareCrop of an image
-    of ``image_hw`` = (H, W) pixels), before folding the normalisation in. ``camera``: None (canonical view), a
+    """The :class:`~pdmcli.geometry.cameras.Camera` (batch 1, float64: the normalisation is folded in at that
+    precision, as preprocessing does) of the 224 crop ``crop`` (a SquareCrop of an image of ``image_hw`` = (H, W)
+    pixels), before folding the normalisation in. ``camera``: None (canonical view), a
     JSON file, its dict, or a Camera of the original image; label: how errors name it (default: the file).
     DataError (one line) for a bad file or values."""
     import numpy as np
+    import torch
 
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 
     if camera is None:
         v = CANONICAL_VIEW
-        return camera_from_r2n2(v["azimuth"], v["elevation"], v["distance_ratio"], image_size=IMAGE_SIZE)
+        return camera_from_r2n2(v["azimuth"], v["elevation"], v["distance_ratio"], image_size=IMAGE_SIZE,
+                                dtype=torch.float64)
     if isinstance(camera, Camera):
-        return camera.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
+        return camera.to(dtype=torch.float64).crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
     label = label or (f"{option('camera')} {camera}" if isinstance(camera, (str, Path)) else "camera")
     data = read_camera_file(camera) if isinstance(camera, (str, Path)) else camera
     try:
@@ -131,7 +141,7 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
             R, T, K = (np.asarray(data[k], dtype=np.float64) for k in ("R", "T", "K"))
             R, T, K = R.reshape(3, 3), T.reshape(3), K.reshape(3, 3)
             _check_matrices(R, T, K, label)
-            cam = Camera.from_numpy(R.astype(np.float32), T.astype(np.float32), K.astype(np.float32), image_hw)
+            cam = Camera.from_numpy(R, T, K, image_hw, dtype=torch.float64)
             return cam.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
         if isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data):
             az, el, ratio = (float(data[k]) for k in ("azimuth", "elevation", "distance_ratio"))

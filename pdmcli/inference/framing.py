@@ -44,11 +44,14 @@ class FramedImage(NamedTuple):
 
     rgba: (H, W, 4) uint8, the input image. mask: (H, W) uint8 {0, 1}, the object in it. crop: the
     :class:`~pdmcli.geometry.cameras.SquareCrop` of the image the model sees. crop_rgb: (224, 224, 3) uint8, the
-    crop the model sees (outside the mask filled, step 3), and crop_mask: (224, 224) bool, the crop of the mask. camera: the camera of the 224 crop
+    crop the model sees (outside the mask filled, step 3), and crop_mask: (224, 224) bool, the crop of the mask
+    (every pixel the object covers at all, as the training masks). camera: the float64 camera of the 224 crop
     (batch 1), before the model's normalisation is folded in (:mod:`pdmcli.inference.camera`). segmentation:
     the :class:`~pdmcli.imaging.segmentation.Segmentation` the mask came from when it was segmented automatically
     (step 2), else None. fill: what filled the pixels outside the mask (:data:`FILLS`). camera_note: a line for the
-    user when the camera was not given but found (a render's own R2N2 row), else None."""
+    user when the camera was not given but found (a render's own R2N2 row), else None. known: the
+    :class:`~pdmcli.inference.known_renders.KnownRender` when the image is one of the run's own renders (set by
+    :meth:`~pdmcli.inference.reconstructor.Reconstructor.identify`), else None."""
 
     rgba: Any
     mask: Any
@@ -59,6 +62,7 @@ class FramedImage(NamedTuple):
     segmentation: Any = None
     fill: str = "black"
     camera_note: str | None = None
+    known: Any = None
 
 
 def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
@@ -219,4 +223,7 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
     # Filled at the photo's resolution, before the resize mixes neighbouring pixels: the crop then holds no
     # trace of the background (step 3).
     shown = crop_square(fill_background(rgba[..., :3], m, fill), crop)
-    return FramedImage(rgba, m, crop, shown, crop_square(m * 255, crop) >= 128, cam, seg, fill, note)
+    # The crop's mask is every pixel the object covers at all, its alpha resized like the image: the rule of
+    # the R2N2 loader (the training masks), so a render's crop and its record's mask agree pixel for pixel.
+    coverage = np.where(m != 0, rgba[..., 3], np.uint8(0)).astype(np.uint8)
+    return FramedImage(rgba, m, crop, shown, crop_square(coverage, crop) > 0, cam, seg, fill, note)

@@ -4,12 +4,12 @@ for what sampling needs: the one loader of :class:`~pdmcli.inference.pipeline.Sa
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import torch
 
+from ..data.photo_normalization import check_normalization
 from ..checkpoint import list_checkpoints, load_checkpoint, load_latest, saved_arch
 from ..errors import CheckpointError, ConfigError, UserError, option
 from ..configtools import from_dict
@@ -72,14 +72,9 @@ def _checked_state(state: dict, path: Path) -> None:
     if not isinstance(cats, (list, tuple)) or not all(isinstance(c, str) for c in cats):
         raise bad("has a 'categories' field that is not a list of names")
     norm = state.get("normalization")
-    if norm is not None:
-        try:
-            ok = (len(norm["mean"]) == 3 and all(math.isfinite(float(v)) for v in norm["mean"])
-                  and math.isfinite(float(norm["scale"])) and float(norm["scale"]) > 0)
-        except (KeyError, TypeError, ValueError, IndexError):
-            ok = False
-        if not ok:
-            raise bad("has a 'normalization' field without a finite mean (3 numbers) and a positive scale")
+    if norm is not None and not check_normalization(norm):
+        raise bad("has a 'normalization' field without a finite mean (3 numbers) and a positive scale (for "
+                  "itself and each of its categories)")
     for key in ("diffusion", "config"):
         if state.get(key) is not None and not isinstance(state[key], dict):
             raise bad(f"has a malformed '{key}' field (not a mapping)")

@@ -138,7 +138,7 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
     return written
 
 
-def reconstruct_to_files(rec: Any, framed: Any, ply: Path, *, category: str | None, seed: int,
+def reconstruct_to_files(rec: Any, framed: Any, ply: Path, *, category: str | None, seed: int | None,
                          mesh_method: str | None, mesh_suffix: str | None, inputs: list[Path], ui: Any
                          ) -> dict[str, Any]:
     """One framed photo sampled by the Reconstructor ``rec`` (a progress bar over the sampler's steps) and its

@@ -116,7 +116,8 @@ class Reconstructor:
     a :class:`~pdmcli.diffusion.config.SampleConfig` (sampler, steps, DWS schedule). device: where the models
     are."""
 
-    def __init__(self, models: Any, sample_cfg: Any, device: Any, notes: Sequence[str] = ()) -> None:
+    def __init__(self, models: Any, sample_cfg: Any, device: Any, notes: Sequence[str] = (), *,
+                 normalization: dict | None = None, renders: Any = None) -> None:
         from .pipeline import SamplingPipeline
 
         self.recon = models.recon
@@ -127,6 +128,11 @@ class Reconstructor:
         self.pipeline = SamplingPipeline.from_models(self.recon, self.prior, sample_cfg)
         #: What was chosen for the caller (the run, the split, the sampler's steps): one line each, to print.
         self.notes = list(notes)
+        #: The normalisation of photos, per category and typical (:mod:`pdmcli.data.photo_normalization`): the
+        #: run's data's when loaded from a run, else the checkpoint's.
+        self.normalization = normalization if normalization is not None else self.recon.normalization
+        #: The run's own renders (:class:`~pdmcli.inference.known_renders.RunRenders`), None without a run.
+        self.renders = renders
 
     @classmethod
     def from_run(cls, run: str | Path, split: str | None = None, *, dws: bool = True,
@@ -147,7 +153,14 @@ class Reconstructor:
                                    warn=warn,
                                    missing_fix=f"run `pdm train --run {run} --split {split}` first or pass "
                                                f"{option('checkpoint')}")
-        return cls(models, cfg.sample, device, notes + ([note] if note else []))
+        from pdmcli.data.photo_normalization import photo_normalization
+
+        from .known_renders import RunRenders
+
+        # The run's data normalises a photo exactly as it normalised its test objects (checkpoints written
+        # before per-category normalisation hold only one category's).
+        return cls(models, cfg.sample, device, notes + ([note] if note else []),
+                   normalization=photo_normalization(rd.data.path), renders=RunRenders(rd.data.path))
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | Path, *, overrides: Sequence[str] = (), sampler: str | None = None,
@@ -216,30 +229,56 @@ class Reconstructor:
 
     def frame(self, image: str | Path | Any, **options: Any) -> Any:
         """:func:`~pdmcli.inference.framing.frame_image` with this model's :attr:`fill` (options: mask, bbox,
-        camera, warn, segment)."""
+        camera, warn, segment), :meth:`identify`-ed."""
         from .framing import frame_image
 
-        return frame_image(image, fill=self.fill, **options)
+        return self.identify(frame_image(image, fill=self.fill, **options), image)
+
+    def identify(self, framed: Any, image: Any) -> Any:
+        """``framed`` (the FramedImage of ``image``) with ``known`` set when ``image`` is one of the run's own
+        renders (:mod:`pdmcli.inference.known_renders`): it is then sampled as ``pdm sample`` samples that
+        object (its category, its split's normalisation, its sample-set seed)."""
+        known = self.renders.find(image) if self.renders is not None else None
+        return framed._replace(known=known) if known is not None else framed
+
+    def known_note(self, framed: Any, seed: int | None = None) -> str | None:
+        """The line that tells the user a photo is one of the run's renders and what that decides, or None."""
+        k = framed.known
+        if k is None:
+            return None
+        return Worded(f"this is the render of {k.split} object {k.uid} of {self.renders.data_dir}: sampled as pdm "
+                      f"sample does (category {k.category}, its normalisation, seed "
+                      f"{self.sample_cfg.seed if seed is None else seed} with the object's uid)")
+
+    def photo_normalization(self, category: str | None, known: Any = None) -> dict:
+        """``{"mean": [3], "scale"}`` folded into a photo's camera: a known render's split and category, else the
+        category's, else the typical one (:func:`pdmcli.data.photo_normalization.pick`)."""
+        from pdmcli.data.photo_normalization import pick
+
+        split = known.split if known is not None and known.category == category else None
+        return pick(self.normalization, category, split)
 
     def reconstruct(self, image: str | Path | Any, *, mask: str | Path | Any | None = None,
                     bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
-                    category: str | None = None, seed: int = 0,
+                    category: str | None = None, seed: int | None = None,
                     warn: Callable[[str], None] | None = None, segment: bool = True) -> Reconstruction:
         """One photo -> one cloud. image: a file or an (H, W, 3|4) uint8 array; mask, bbox, camera, segment: see
         :func:`~pdmcli.inference.framing.frame_image` (a photo without mask or real alpha is segmented
         automatically: ``res.framed.segmentation``); category: the object's category name (needed by a model
-        trained with categories); seed: the noise seed (same seed, same cloud)."""
+        trained with categories; it picks the photo's normalisation and lets a category prior be fused);
+        seed: the noise seed (same seed, same cloud; None: 0, or for one of the run's own renders
+        ``sample.seed``, which makes its cloud the one ``pdm sample`` drew for that object)."""
         self.check_category(category)            # before the photo is read or segmented
         framed = self.frame(image, mask=mask, bbox=bbox, camera=camera, warn=warn, segment=segment)
         return self.reconstruct_framed(framed, category=category, seed=seed)
 
-    def reconstruct_framed(self, framed: Any, *, category: str | None = None, seed: int = 0,
+    def reconstruct_framed(self, framed: Any, *, category: str | None = None, seed: int | None = None,
                            progress: Callable[[float], None] | None = None) -> Reconstruction:
         """:meth:`reconstruct` for an already framed photo (a FramedImage from ``frame_image``)."""
         return self.reconstruct_many([framed], categories=category, seeds=seed, batch_size=1, progress=progress)[0]
 
     def reconstruct_many(self, framed: Sequence[Any], *, categories: str | None | Sequence[str | None] = None,
-                         seeds: int | Sequence[int] = 0, batch_size: int | None = None,
+                         seeds: int | None | Sequence[int | None] = None, batch_size: int | None = None,
                          progress: Callable[[float], None] | None = None) -> list[Reconstruction]:
         """Many framed photos -> one Reconstruction each, in order, ``batch_size`` photos per sampler call
         (default ``sample.batch_size``).
@@ -247,9 +286,10 @@ class Reconstructor:
         progress(done): called after every sampler step with the photos done so far in this call, counting
         the current batch's share of its steps (a batch of 4 half-way through adds 2.0), so a bar can move
         while one sampler call covers several photos.
-        categories: one name for all, or one per photo. seeds: one seed for all, or one per photo. Each photo's
-        noise comes from its own generator seeded by its seed alone (the sampler takes one generator per
-        sample), so its cloud does not depend on its batch-mates: ``reconstruct_many(fs, seeds=s)[i]`` is
+        categories: one name for all, or one per photo (None: unknown, or a known render's own). seeds: one
+        seed for all, or one per photo (None: see :meth:`reconstruct`). Each photo's noise comes from its own
+        generator seeded by its seed alone (a known render's by the seed and its uid, as in its sample set),
+        so its cloud does not depend on its batch-mates: ``reconstruct_many(fs, seeds=s)[i]`` is
         ``reconstruct_framed(fs[i], seed=s[i])`` up to float rounding: a batched matmul may round the last bit
         differently from a batch of one (about 2e-7 of the cloud's scale after a 5-step CPU run; the noise
         itself is identical). A Reconstruction's ``seconds`` is its batch's sampling time
@@ -257,7 +297,10 @@ class Reconstructor:
         framed = list(framed)
         n = len(framed)
         cats = [categories] * n if categories is None or isinstance(categories, str) else list(categories)
-        seed_list = [int(seeds)] * n if isinstance(seeds, int) else [int(s) for s in seeds]
+        # A known render takes its own category unless one is given.
+        cats = [c if c is not None or f.known is None else f.known.category for c, f in zip(cats, framed)] \
+            if len(cats) == n else cats
+        seed_list = [seeds] * n if seeds is None or isinstance(seeds, int) else list(seeds)
         if len(cats) != n or len(seed_list) != n:
             raise ValueError(f"reconstruct_many: {n} photos but {len(cats)} categories and {len(seed_list)} seeds")
         bs = int(batch_size if batch_size is not None else self.sample_cfg.batch_size)
@@ -270,11 +313,12 @@ class Reconstructor:
             size = len(framed[lo:lo + bs])
             tick = None if progress is None else (
                 lambda i, total, lo=lo, size=size: progress(lo + size * i / max(total, 1)))
-            out.extend(self._sample_batch(framed[lo:lo + bs], indices[lo:lo + bs], seed_list[lo:lo + bs], tick))
+            out.extend(self._sample_batch(framed[lo:lo + bs], cats[lo:lo + bs], indices[lo:lo + bs],
+                                          seed_list[lo:lo + bs], tick))
         return out
 
-    def _sample_batch(self, framed: Sequence[Any], cat_indices: Sequence[int | None],
-                      seeds: Sequence[int], progress: Callable[[int, int], None] | None = None
+    def _sample_batch(self, framed: Sequence[Any], cats: Sequence[str | None], cat_indices: Sequence[int | None],
+                      seeds: Sequence[int | None], progress: Callable[[int, int], None] | None = None
                       ) -> list[Reconstruction]:
         """One sampler call for B framed photos: images (B, 3, 224, 224), masks (B, 1, 224, 224), cameras with
         the normalisation folded in (B), categories (B,), one generator per photo."""
@@ -283,22 +327,26 @@ class Reconstructor:
         from pdmcli.diffusion.seeding import generator_for
         from pdmcli.geometry.cameras import Camera
 
-        recon, pipe, device = self.recon, self.pipeline, self.device
+        pipe, device = self.pipeline, self.device
         # A prior with categories cannot be fused without them: the photo alone (no DWS) for this batch.
         fuse = pipe.fused and not (pipe.prior_use_category and any(c is None for c in cat_indices))
-        norm = recon.normalization or {"mean": [0.0, 0.0, 0.0], "scale": 1.0}
-        cams = []
-        for f in framed:
-            c = f.camera.fold_normalization(norm["mean"], norm["scale"])
-            cams.append(Camera(c.R, c.T, c.K, c.image_size).to(device))
+        cams, gens = [], []
+        for f, name, seed in zip(framed, cats, seeds):
+            norm = self.photo_normalization(name, f.known)
+            # Folded in float64 and then rounded, as preprocessing stores a record's camera.
+            c = f.camera.to(dtype=torch.float64).fold_normalization(norm["mean"], norm["scale"])
+            cams.append(c.to(device, torch.float32))
+            if f.known is not None:
+                gens.append(generator_for(self.sample_cfg.seed if seed is None else seed, f.known.uid))
+            else:
+                gens.append(generator_for("reconstruct", 0 if seed is None else seed))
         images = torch.stack([torch.from_numpy(f.crop_rgb.copy()).permute(2, 0, 1).float().div(255.0)
                               for f in framed]).to(device)
         mask_t = torch.stack([torch.from_numpy(f.crop_mask.astype("float32"))[None] for f in framed]).to(device)
         cat_t = torch.tensor([c if c is not None else 0 for c in cat_indices], dtype=torch.long, device=device)
         cond, pcond = pipe.photo_conditions(images, mask_t, Camera.stack(cams), cat_t)
         t0 = time.perf_counter()
-        res = pipe.sample(cond, [generator_for("reconstruct", s) for s in seeds], prior_cond=pcond, fuse=fuse,
-                          progress=progress)
+        res = pipe.sample(cond, gens, prior_cond=pcond, fuse=fuse, progress=progress)
         seconds = (time.perf_counter() - t0) / len(framed)
         points = res.points.float().cpu()
         return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, fuse)
