@@ -19,6 +19,7 @@ setup: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/pdm demo --out runs/demo
+	@echo "pdm is installed in $(VENV): run 'source $(VENV)/bin/activate' to use the README's pdm commands (or call $(BIN)/pdm)"
 
 # The whole suite, one pytest-xdist worker per core (TEST_WORKERS=0: one process); each test file runs in one
 # worker (--dist loadfile), so a file's module fixtures are built once.

@@ -10,7 +10,6 @@ traceback); usage errors exit 2 as usual; ``--quiet``/``--verbose``/``--debug`` 
 
 from __future__ import annotations
 
-import os
 import sys
 import traceback
 from pathlib import Path
@@ -152,19 +151,10 @@ def _split_global_flags(argv: list[str]) -> tuple[list[str], dict[str, bool]]:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    """Entry point of the ``pdm`` console script; returns the exit code (and exits with it)."""
-    configure_threads()
+    """Entry point of the ``pdm`` console script; returns the exit code (and exits with it). OpenMP's wait
+    policy is set when the package is imported (``pdmcli/__init__.py``), before torch loads."""
     code = run_cli(sys.argv[1:] if argv is None else argv)
     sys.exit(code)
-
-
-def configure_threads() -> None:
-    """Let OpenMP threads sleep instead of spin when they wait (unless the user chose otherwise).
-
-    With spinning waiters, two busy processes on a 2-core machine slowed a training step from 0.28 s to 6-8 s
-    (measured: bench figures in docs/benchmarks.md). Must run before torch is imported, hence here.
-    """
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def run_cli(argv: list[str]) -> int:

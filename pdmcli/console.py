@@ -148,22 +148,37 @@ def fit_table(obj: Any, console: Console | None = None, width: int | None = None
         else:
             groups.append([i])
     groups = _balanced(groups, widths, width - key_w)
-    parts = [_subtable(obj, list(range(keys)) + g, k, len(groups), widths) for k, g in enumerate(groups)]
-    if any(_least_width(console, p) > width for p in parts):
-        return _records(obj, console, keys)
-    return Group(*parts)
+    cols = [i for g in groups for i in g]
+    # rich may still lay a part out wider than its words need (it stops shrinking equally wide columns): more,
+    # narrower parts until each is laid out within the width, else one block per row.
+    for k in range(len(groups), len(cols) + 1):
+        groups = _even_groups(cols, k) if k > len(groups) else groups
+        parts = [_subtable(obj, list(range(keys)) + g, j, len(groups), widths) for j, g in enumerate(groups)]
+        if all(_laid_out_width(console, p, width) <= width for p in parts):
+            return Group(*parts)
+    return _records(obj, console, keys)
+
+
+def _even_groups(cols: list[int], k: int) -> list[list[int]]:
+    """``cols`` in order, cut into ``k`` groups of near-equal size."""
+    sizes = [len(cols) // k + (1 if j < len(cols) % k else 0) for j in range(k)]
+    return [cols[sum(sizes[:j]):sum(sizes[:j + 1])] for j in range(k)]
+
+
+def _laid_out_width(console: Console, table: Any, width: int) -> int:
+    """The width rich gives ``table`` on a ``width``-column console (the columns it computes, plus borders and
+    padding); its least width with every word whole where rich's layout cannot be asked."""
+    try:
+        options = console.options.update(width=width)
+        return sum(table._calculate_column_widths(console, options)) + table._extra_width
+    except (AttributeError, TypeError):
+        return _least_width(console, table)
 
 
 def _balanced(groups: list[list[int]], widths: list[int], room: int) -> list[list[int]]:
     """The columns of ``groups`` (greedy, in order) re-cut into as many groups of near-equal size, when each
     still fits in ``room`` (3 characters of border and padding per column); else ``groups`` as they are."""
-    cols = [i for g in groups for i in g]
-    n, k = len(cols), len(groups)
-    sizes = [n // k + (1 if j < n % k else 0) for j in range(k)]
-    out, at = [], 0
-    for size in sizes:
-        out.append(cols[at:at + size])
-        at += size
+    out = _even_groups([i for g in groups for i in g], len(groups))
     return out if all(sum(widths[i] + 3 for i in g) <= room for g in out) else groups
 
 

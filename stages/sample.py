@@ -23,6 +23,7 @@ settings again.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import typer
@@ -77,6 +78,10 @@ class SampleStage:
                    name: Annotated[Optional[str], typer.Option(
                        "--name", help="Sample set to write, RUN/<split>/samples/NAME/ (default: from the sampler "
                                       "settings, e.g. ddim50-dws).")] = None,
+                   models: Annotated[Optional[Path], typer.Option(
+                       "--models", help="Sample RUN's data with the models of another run (or pdm demo --out "
+                                        "folder): its <split>/recon and <split>/prior, and its sampler settings "
+                                        "unless given here (options or --set sample.KEY=...).")] = None,
                    config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             from pdmcli.rundir import parse_fraction
             from pdmcli.errors import UserError
@@ -104,11 +109,15 @@ class SampleStage:
                                ("candidates", candidates), ("draws", draws)):
                 if value is not None:
                     options.append(f"sample.{key}={value}")
-            name = _set_name(run, split, name, config, overrides + options)
+            source = None
+            if models is not None:
+                source, given = _models_run(models, run, ui), [o.split("=", 1)[0] for o in overrides + options]
+                options = [*_sample_settings(source, given), *options]
+            name = _set_name(run, split, name, config, overrides + options, source)
             rd = RunDir(run)
+            params = {"split": split, "name": name, **({"models": str(source)} if source is not None else {})}
             res = execute(stage, run=run, config_files=config, overrides=overrides, call_overrides=options,
-                          force=force,
-                          key=f"sample:{split}:{name}", params={"split": split, "name": name}, ui=ui,
+                          force=force, key=f"sample:{split}:{name}", params=params, ui=ui,
                           clean=[rd.rel(rd.samples_dir(split, name))])
             if not res.skipped and res.outputs:
                 o = res.outputs
@@ -121,10 +130,11 @@ class SampleStage:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset
         from pdmcli.errors import UserError
-        from pdmcli.inference.loading import load_for_sampling, split_prior
+        from pdmcli.inference.loading import category_ids, load_for_sampling, split_prior
         from pdmcli.inference.pipeline import SamplingPipeline
         from pdmcli.inference.sample_set import write_sample_set
         from pdmcli.device import resolve_device
+        from pdmcli.rundir import RunDir
 
         cfg = ctx.config
         sc = cfg.sample
@@ -138,12 +148,13 @@ class SampleStage:
         # One loader and one set of checks with pdm reconstruct: a prior that cannot be fused is refused (naming
         # the file and the fix), not silently dropped.
         alone = sc.condition == "none"     # the "prior only" reference: no photo at all
-        prior_dir = split_prior(ctx.run, split) if (sc.fusion != "none" or alone) else None
-        recon, prior = load_for_sampling(ctx.run.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
-                                         missing_fix=f"run `pdm train --run {ctx.run.path} --split {split}` first")
+        src = RunDir(ctx.params["models"]) if ctx.params.get("models") else ctx.run   # whose models
+        prior_dir = split_prior(src, split) if (sc.fusion != "none" or alone) else None
+        recon, prior = load_for_sampling(src.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
+                                         missing_fix=f"run `pdm train --run {src.path} --split {split}` first")
         if alone and prior is None and recon.image_drop <= 0:
             raise UserError(f"--condition none needs the split's prior (RUN/{split}/prior/) or a reconstruction "
-                            f"model trained with train.image_drop > 0; run `pdm train --run {ctx.run.path} --prior "
+                            f"model trained with train.image_drop > 0; run `pdm train --run {src.path} --prior "
                             f"--split {split}` first")
         if sc.guidance != 1.0 and recon.image_drop <= 0:
             ctx.ui.warn(f"{recon.path} was trained without train.image_drop: image guidance {sc.guidance:g} uses a "
@@ -154,29 +165,71 @@ class SampleStage:
         pipe = SamplingPipeline.from_models(recon, prior, sc, condition="none" if alone else "image")
         fusion = sc.fusion if pipe.fused else "none"
         dataset = PointCloudDataset(ctx.run.data.path, "test")
+        # The data's categories meet the models' by name (recon and prior share one list when both embed one).
+        embeds = [m for m in (recon, prior) if m is not None and m.arch.num_categories > 0]
+        ids = category_ids(dataset.categories, embeds[0], ctx.run.data.path) if embeds else None
         out_dir = ctx.run.samples_dir(split, name)
         # Batch size and limit do not change an object's cloud; every other sample setting does.
         settings = {k: v for k, v in to_dict(sc).items() if k not in ("batch_size", "limit", "threads")}
         settings["checkpoint"] = str(recon.path.name)
+        if src is not ctx.run:
+            settings["models"] = str(src.path)
         header = {"settings": settings, "name": name, "split": split, "sampler": sc.sampler, "steps": pipe.steps,
                   "fusion": fusion, "dws": fusion == "dws",
                   "dws_schedule": sc.dws_schedule if fusion == "dws" else None,
-                  "checkpoint": str(recon.path.relative_to(ctx.run.path)),
-                  "prior_checkpoint": str(prior.path.relative_to(ctx.run.path)) if prior is not None else None,
+                  "checkpoint": _where(recon.path, ctx.run.path),
+                  "prior_checkpoint": _where(prior.path, ctx.run.path) if prior is not None else None,
                   "condition": sc.condition, "guidance": sc.guidance, "silhouette": sc.silhouette,
                   "candidates": pipe.candidates, "draws": pipe.draws}
         total = min(sc.limit, len(dataset)) if sc.limit else len(dataset)
         with ctx.ui.progress(f"sample {split}", total=total) as bar:
             res = write_sample_set(pipe, dataset, out_dir, ctx.run.sample_index_path(split, name), header,
                                    seed=sc.seed, sampler=sc.sampler, batch_size=sc.batch_size, device=device,
-                                   limit=sc.limit, swapped=sc.condition == "swapped", warn=ctx.ui.warn, progress=bar)
+                                   limit=sc.limit, swapped=sc.condition == "swapped", warn=ctx.ui.warn, progress=bar,
+                                   category_ids=ids)
         return {"objects": res.objects, "new": res.new, "nfe": res.nfe, "fusion": fusion, "dws": fusion == "dws",
                 "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
-def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:
+def _models_run(models: Path, run: Path, ui) -> Path:
+    """The run directory ``--models`` names (a ``pdm demo --out`` folder: its run), said in one line; UserError
+    when it is no run directory or is ``--run`` itself."""
+    from pdmcli.errors import UserError
+    from pdmcli.rundir import RunDir, demo_run
+
+    source = demo_run(models) or Path(models)
+    if not RunDir(source).config_path.is_file():
+        raise UserError(f"--models {models}: not a run directory (no config.yaml); pass the run that trained the "
+                        "models, e.g. --models runs/demo")
+    if source.resolve() == Path(run).resolve():
+        raise UserError(f"--models {models} is --run itself; leave --models out to sample with the run's own models")
+    ui.line(f"models and their sampler settings from {source} (options and --set sample.KEY=... win)")
+    return source
+
+
+def _sample_settings(source: Path, given: list[str]) -> list[str]:
+    """The ``sample.KEY=VALUE`` overrides of the ``sample`` section of ``source``'s config, but for the keys in
+    ``given`` (what the user said: ``sample.KEY`` names)."""
+    import json
+
+    from pdmcli.rundir import RunDir
+
+    section = (RunDir(source).saved_config() or {}).get("sample") or {}
+    return [f"sample.{k}={json.dumps(v)}" for k, v in section.items() if f"sample.{k}" not in given]
+
+
+def _where(path: Path, run: Path) -> str:
+    """``path`` relative to the run when inside it, else as it is (models of another run)."""
+    try:
+        return str(Path(path).relative_to(run))
+    except ValueError:
+        return str(path)
+
+
+def _set_name(run, split: str, name: str | None, config, overrides: list[str], models: Path | None = None) -> str:
     """The sample set this command writes: ``--name`` checked, or the name derived from the resolved sample
-    config and whether ``RUN/<split>/prior`` holds a checkpoint (the same test ``run`` uses to turn DWS on)."""
+    config and whether ``<split>/prior`` of the models' run holds a checkpoint (the same test ``run`` uses to turn
+    DWS on)."""
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
     from pdmcli.rundir import RunDir
@@ -189,7 +242,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
-    has_prior = bool(list_checkpoints(rd.prior(split).checkpoints))
+    has_prior = bool(list_checkpoints(RunDir(models or run).prior(split).checkpoints))
     return default_name(cfg.sample, cfg.diffusion.num_train_steps, has_prior)
 
 

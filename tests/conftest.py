@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 # Before anything imports torch: OpenMP threads that spin while waiting make parallel test processes on two
-# cores tens of times slower (see pdmcli.cli.configure_threads).
+# cores tens of times slower (see pdmcli/__init__.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import pytest

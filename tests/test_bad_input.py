@@ -558,7 +558,7 @@ REFUSED = [
     Case("checkpoint-normalization-without-scale", lambda w: rec_ckpt("x")(w)[:2] + [
         "--checkpoint", str(w.user / "no-scale.pt"), "--out", str(w.out / "o.ply")],
          r"checkpoint \S+no-scale\.pt has a 'normalization' field without a finite mean \(3 numbers\) and a "
-         r"positive scale; .*"),
+         r"positive scale \(for itself and each of its categories\); .*"),
     Case("checkpoint-ema-without-shadow", lambda w: rec_ckpt("x")(w)[:2] + [
         "--checkpoint", str(w.user / "ema-without-shadow.pt"), "--out", str(w.out / "o.ply")],
          r"checkpoint \S+ema-without-shadow\.pt has an 'ema' field without its 'shadow' weights; .*"),

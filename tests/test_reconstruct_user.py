@@ -401,3 +401,39 @@ def test_a_photo_is_normalised_as_the_data_normalises_its_category(tmp_path):
                                                                           card["chair"]["test"]["mean"])])
     assert pick(norm, "sofa") == typical                      # a category the data does not know: typical
     assert not check_normalization({**norm, "categories": {"chair": {"mean": [0, 0], "scale": 1.0}}})
+
+
+def test_the_library_samples_on_the_configs_threads_and_words_its_notes(trained_run_source, tmp_path,
+                                                                        monkeypatch):
+    """The Python API behaves as the CLI: sampling runs on ``sample.threads`` (else the run's ``threads``), set
+    for the call and restored after it, and its notes name arguments as the library's (no raw option marks)."""
+    from pdmcli.inference.reconstructor import Reconstructor
+
+    run = _demo_folder(tmp_path, trained_run_source) / "run"         # two trained splits: a note with --split
+    before = torch.get_num_threads()
+    rec = Reconstructor.from_run(run, overrides=["sample.threads=1", "sample.steps=2"])
+    assert rec.steps == 2 and rec.threads == 1
+    assert rec.notes and all("\u27ea" not in n for n in rec.notes), rec.notes
+    assert any("split to choose" in n for n in rec.notes), rec.notes
+    seen = []
+    sample = rec.pipeline.sample
+    monkeypatch.setattr(rec.pipeline, "sample", lambda *a, **k: (seen.append(torch.get_num_threads()),
+                                                                  sample(*a, **k))[1])
+    rec.reconstruct(_render(trained_run_source), seed=1)
+    assert seen == [1] and torch.get_num_threads() == before
+    assert Reconstructor.from_run(run, overrides=["sample.threads=0", "threads=3"]).threads == 3
+
+
+def test_importing_the_package_lets_openmp_threads_sleep():
+    """``import pdmcli`` (before torch) sets OMP_WAIT_POLICY=PASSIVE as the CLI does, unless the user set it."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import os, pdmcli; print(os.environ.get('OMP_WAIT_POLICY'))"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "PASSIVE"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ACTIVE"

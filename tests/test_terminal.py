@@ -124,6 +124,35 @@ def test_eval_tables_at_80_columns():
         _check_fits(_render(table, 80), _render(table, 250))
 
 
+def test_the_instance_table_at_80_columns():
+    """The identification table of pdm eval, five methods wide (each header a long set name over "ident.
+    own/other"): rich would lay a part of it out wider than the console and cut its last column."""
+    from pdmcli.eval.tables import InstanceTable, instance_table_rich
+
+    cols = [(c, "10pct") for c in ("airplane", "car", "chair", "mean")]
+    names = ["ddim25-eta1-g2-sil1-dws", "image swapped", "prior only", "mean shape (train medoid)", "chance level"]
+    table = InstanceTable(cols, [(n, {col: (0.7 - 0.1 * k, 0.2 + 0.1 * k) for col in cols})
+                                 for k, n in enumerate(names)])
+    rich_table = instance_table_rich(table, title="run 10pct: does each reconstruction follow its photo? "
+                                                  "(identified, own/other CD)")
+    narrow = _render(rich_table, 80)
+    _check_fits(narrow, _render(rich_table, 250))
+    for k in range(len(names)):
+        assert narrow.count(f"{70 - 10 * k}% {0.2 + 0.1 * k:.2f}") == 4, k      # every cell, whole
+
+
+def test_eval_of_a_run_at_80_columns(trained_run, capsys, monkeypatch):
+    """``pdm eval`` of a run with its model's set and both reference sets: every table it prints reads at 80."""
+    for extra in ([], ["--condition", "swapped"], ["--condition", "none"]):
+        assert run_cli(["sample", "--run", str(trained_run), "--split", "100pct", "--steps", "2", *extra,
+                        "--quiet"]) == 0
+    assert run_cli(["eval", "--run", str(trained_run), "--split", "100pct", "--quiet"]) == 0
+    wide = _cli(["eval", "--run", str(trained_run), "--split", "100pct"], capsys, monkeypatch, 250)  # skipped: tables
+    narrow = _cli(["eval", "--run", str(trained_run), "--split", "100pct"], capsys, monkeypatch, 80)
+    assert "follow its photo" in narrow
+    _check_fits(narrow, wide)
+
+
 def test_the_batch_summary_at_80_columns(tmp_path):
     from pdmcli.inference.batch import ImageJob, JobResult
     from pdmcli.inference.batch_report import summary_table as _summary_table

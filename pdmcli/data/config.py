@@ -33,7 +33,8 @@ class DataConfig:
         from ShapeNetCore meshes with trimesh).
     split_file: r2n2 split JSON (``{"train": {synset: {id: ...}}, "test": {...}}``); "" = ROOT/R2N2_split.json
         when present, else the 80/20 rule per category in sorted id order.
-    train_fraction: share of each category that is training data when no split file is given (0.8).
+    train_fraction: share of each category that is training data when no split file is given (0.8; 0: all of
+        it is test data, to score models trained elsewhere: ``pdm sample --models``).
     norm_stats: r2n2 split-wide normalisation: "split" = each split normalised by its own mean / std (the
         reference), "train" = every split uses the training split's statistics.
     exclude_occluded / exclude_truncated: pix3d: drop entries flagged occluded / truncated (after the split).
@@ -92,8 +93,9 @@ class DataConfig:
             raise ConfigError(f"data.image_size: {self.image_size} is outside 8..4096")
         if self.num_points < 1:
             raise ConfigError(f"data.num_points: {self.num_points} must be >= 1")
-        if not 0.0 < self.train_fraction < 1.0:
-            raise ConfigError(f"data.train_fraction: {self.train_fraction} must be in (0, 1)")
+        if not 0.0 <= self.train_fraction < 1.0:
+            raise ConfigError(f"data.train_fraction: {self.train_fraction} must be in [0, 1) (0: every object is a "
+                              "test object, to score models trained elsewhere)")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"data.val_fraction: {self.val_fraction} must be in [0, 1)")
         if self.workers < 1:

@@ -19,8 +19,8 @@ def split_head_tail(items: Sequence[T], train_fraction: float) -> tuple[list[T],
     Used per category, in json order (Pix3D) or sorted id order (R2N2 without a split file). ``floor`` as in the
     reference (``int(len * 0.8)``), so the published test-set sizes are reproduced.
     """
-    if not 0.0 < train_fraction < 1.0:
-        raise ValueError(f"train_fraction must be in (0, 1), got {train_fraction}")
+    if not 0.0 <= train_fraction < 1.0:
+        raise ValueError(f"train_fraction must be in [0, 1), got {train_fraction}")
     n_train = int(len(items) * train_fraction)
     return list(items[:n_train]), list(items[n_train:])
 

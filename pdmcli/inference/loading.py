@@ -11,7 +11,7 @@ import torch
 
 from ..data.photo_normalization import check_normalization
 from ..checkpoint import list_checkpoints, load_checkpoint, load_latest, saved_arch
-from ..errors import CheckpointError, ConfigError, UserError, option
+from ..errors import CheckpointError, ConfigError, UserError, option, shown
 from ..configtools import from_dict
 from ..diffusion.config import DiffusionConfig
 from ..models.encoders import RANDOM_WEIGHTS
@@ -231,6 +231,20 @@ def check_prior(recon: TrainedModel, prior: TrainedModel) -> None:
             and list(prior.categories) != list(recon.categories)):
         raise CheckpointError(f"{prior.path} and {recon.path} were trained on different category lists "
                               f"({', '.join(prior.categories)} vs {', '.join(recon.categories)}); {fix}")
+
+
+def category_ids(names: list[str], model: TrainedModel, data: str | Path) -> list[int]:
+    """The id ``model`` embeds for each of the data's category ``names`` (index = the data's id): categories
+    meet by name, never by position (a run whose data lists chair alone, sampled with a model trained on
+    airplane, car, chair, must hand the prior chair's id, not airplane's). CheckpointError (one line) for a name
+    the model was not trained on. ``data``: the data folder, for the message."""
+    known = list(model.categories)
+    missing = [n for n in names if n not in known]
+    if missing:
+        raise CheckpointError(f"{data} holds {', '.join(shown(n) for n in missing)}, which {model.path} was not "
+                              f"trained on (it knows {', '.join(known) or 'no category names'}); preprocess only "
+                              f"those categories (data.categories) or use a model trained on them")
+    return [known.index(n) for n in names]
 
 
 def _checkpoint_dir(src: Path) -> Path:

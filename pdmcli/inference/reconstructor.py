@@ -22,9 +22,10 @@ writes the cloud and the preview.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 from ..errors import UserError, Worded, option, shown
 from ..rundir import RunDir, demo_run
@@ -102,8 +103,8 @@ def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, li
         trained = RunDir(run).trained_splits()
         split = trained[-1] if trained else "10pct"
         if len(trained) > 1:
-            notes.append(f"using split {split}, the largest trained fraction of {run} (also trained: "
-                         f"{', '.join(trained[:-1])}; {option('split')} to choose)")
+            notes.append(Worded(f"using split {split}, the largest trained fraction of {run} (also trained: "
+                                f"{', '.join(trained[:-1])}; {option('split')} to choose)"))
         elif trained:
             notes.append(f"using split {split}, the one trained in {run}")
     return run, split, notes
@@ -117,7 +118,7 @@ class Reconstructor:
     are."""
 
     def __init__(self, models: Any, sample_cfg: Any, device: Any, notes: Sequence[str] = (), *,
-                 normalization: dict | None = None, renders: Any = None) -> None:
+                 normalization: dict | None = None, renders: Any = None, threads: int = 0) -> None:
         from .pipeline import SamplingPipeline
 
         self.recon = models.recon
@@ -133,6 +134,8 @@ class Reconstructor:
         self.normalization = normalization if normalization is not None else self.recon.normalization
         #: The run's own renders (:class:`~pdmcli.inference.known_renders.RunRenders`), None without a run.
         self.renders = renders
+        #: torch CPU threads while sampling (0: leave torch's setting), as ``pdm sample`` sets them.
+        self.threads = int(threads)
 
     @classmethod
     def from_run(cls, run: str | Path, split: str | None = None, *, dws: bool = True,
@@ -160,7 +163,8 @@ class Reconstructor:
         # The run's data normalises a photo exactly as it normalised its test objects (checkpoints written
         # before per-category normalisation hold only one category's).
         return cls(models, cfg.sample, device, notes + ([note] if note else []),
-                   normalization=photo_normalization(rd.data.path), renders=RunRenders(rd.data.path))
+                   normalization=photo_normalization(rd.data.path), renders=RunRenders(rd.data.path),
+                   threads=_threads(cfg))
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | Path, *, overrides: Sequence[str] = (), sampler: str | None = None,
@@ -171,7 +175,7 @@ class Reconstructor:
 
         cfg, device, note = _config(overrides, None, sampler, steps)
         return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device,
-                   [note] if note else [])
+                   [note] if note else [], threads=_threads(cfg))
 
     @classmethod
     def load(cls, run: str | Path | None = None, split: str | None = None, checkpoint: str | Path | None = None, *,
@@ -346,11 +350,32 @@ class Reconstructor:
         cat_t = torch.tensor([c if c is not None else 0 for c in cat_indices], dtype=torch.long, device=device)
         cond, pcond = pipe.photo_conditions(images, mask_t, Camera.stack(cams), cat_t)
         t0 = time.perf_counter()
-        res = pipe.sample(cond, gens, prior_cond=pcond, fuse=fuse, progress=progress)
+        with cpu_threads(self.threads if device.type == "cpu" else 0):
+            res = pipe.sample(cond, gens, prior_cond=pcond, fuse=fuse, progress=progress)
         seconds = (time.perf_counter() - t0) / len(framed)
         points = res.points.float().cpu()
         return [Reconstruction(points[b], f, cams[b], res.nfe, seconds, fuse)
                 for b, f in enumerate(framed)]
+
+
+def _threads(cfg: Any) -> int:
+    """The CPU threads sampling runs on: ``sample.threads``, else the run's ``threads`` (as ``pdm sample``)."""
+    return int(cfg.sample.threads or cfg.threads or 0)
+
+
+@contextlib.contextmanager
+def cpu_threads(n: int) -> Iterator[None]:
+    """torch's CPU thread count set to ``n`` inside the block and restored after it (0: left as it is)."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n and n != old:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n and n != old:
+            torch.set_num_threads(old)
 
 
 def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[list[str], str | None]:

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
+
+import torch
 
 from ..data.dataset import batch_to, collate, swap_photos, with_photo_of
 from ..diffusion.seeding import derive_seed, generator_for
@@ -53,7 +55,7 @@ def finished_rows(index_path: Path, settings: Mapping[str, Any],
 def write_sample_set(pipe: Any, dataset: Any, out_dir: Path, index_path: Path, header: Mapping[str, Any], *,
                      seed: int | str, sampler: str, batch_size: int, device: Any, limit: int = 0,
                      swapped: bool = False, warn: Callable[[str], None] | None = None,
-                     progress: Any = None) -> SampleSetResult:
+                     progress: Any = None, category_ids: Sequence[int] | None = None) -> SampleSetResult:
     """Sample the first ``limit`` objects of ``dataset`` (0: all) into ``out_dir`` and ``index_path``.
 
     pipe: the :class:`~pdmcli.inference.pipeline.SamplingPipeline`. header: the index's header fields; its
@@ -61,7 +63,8 @@ def write_sample_set(pipe: Any, dataset: Any, out_dir: Path, index_path: Path, h
     peak memory (``peak_memory_bytes``, ``memory_kind``) are added. seed: the sample seed (each object's
     generator: ``(seed, uid)``). swapped: each object sampled from the photo of the next test object of its
     category (:func:`~pdmcli.data.dataset.swap_photos`). progress: a console progress row (``set_completed``,
-    ``advance``) or None."""
+    ``advance``) or None. category_ids: the id the models embed for each of the data's categories (by name,
+    :func:`~pdmcli.inference.loading.category_ids`; None: the same ids)"""
     header = dict(header)
     todo_idx = list(range(len(dataset)))
     if limit:
@@ -86,6 +89,8 @@ def write_sample_set(pipe: Any, dataset: Any, out_dir: Path, index_path: Path, h
         items = [dataset[i] if photo_of[i] == i else with_photo_of(dataset[i], dataset[photo_of[i]])
                  for i in chunk]
         batch = batch_to(collate(items), device)
+        if category_ids is not None:       # the models' ids of the data's categories; rows keep the data's names
+            batch = {**batch, "category": torch.as_tensor(category_ids, device=device)[batch["category"]]}
         cond, pcond = pipe.conditions(batch)
         names = batch["uid"]
         gens = [generator_for(seed, u) for u in names]
@@ -100,7 +105,7 @@ def write_sample_set(pipe: Any, dataset: Any, out_dir: Path, index_path: Path, h
         for b, uid in enumerate(names):
             fname = f"{uid}.ply"
             write_ply(out_dir / fname, res.points[b].float().cpu())
-            cat = int(batch["category"][b])
+            cat = int(items[b]["category"])
             done[uid] = SampleRow(uid=uid, file=fname, category=dataset.categories[cat],
                                   seed=derive_seed(seed, uid), sampler=sampler, steps=pipe.steps, nfe=res.nfe,
                                   seconds=round(per, 4))
