@@ -169,8 +169,9 @@ def _laid_out_width(console: Console, table: Any, width: int) -> int:
     """The width rich gives ``table`` on a ``width``-column console (the columns it computes, plus borders and
     padding); its least width with every word whole where rich's layout cannot be asked."""
     try:
-        options = console.options.update(width=width)
-        return sum(table._calculate_column_widths(console, options)) + table._extra_width
+        extra = table._extra_width          # borders and padding; rich lays the columns out in the rest
+        options = console.options.update(width=width - extra)
+        return sum(table._calculate_column_widths(console, options)) + extra
     except (AttributeError, TypeError):
         return _least_width(console, table)
 

@@ -119,10 +119,10 @@ class DemoCommand:
         t_start = time.time()
         timings: dict[str, float] = {}
 
-        def step(label: str, argv: list[str]) -> None:
+        def step(label: str, argv: list[str], *, quiet: bool = False) -> None:
             ui.info(f"\n[bold magenta]demo[/bold magenta] [{label}] pdm {' '.join(argv)}")
             t0 = time.time()
-            code = run_cli(argv + (["--quiet"] if ui.quiet else []))
+            code = run_cli(argv + (["--quiet"] if ui.quiet or quiet else []))
             timings[label] = round(time.time() - t0, 1)
             if code != 0:
                 raise UserError(f"demo step '{label}' failed (exit {code}); fix the message above and rerun "
@@ -163,10 +163,18 @@ class DemoCommand:
             step(f"sample {split} swapped", ["sample", *common, "--split", split, "--condition", "swapped"])
             if list_checkpoints(RunDir(run_dir).prior(split).checkpoints):
                 step(f"sample {split} prior only", ["sample", *common, "--split", split, "--condition", "none"])
-        step("eval", ["eval", "--run", str(run_dir), "--split", "all", "--label", label])
+        # The eval's per-set and per-split tables (--verbose, and in the report); the two tables of the run
+        # summary and one line per split below.
+        step("eval", ["eval", "--run", str(run_dir), "--split", "all", "--label", label], quiet=not ui.verbose)
         step("visualize", ["visualize", "--run", str(run_dir), "--split", "all"])
         total = round(time.time() - t_start, 1)
         write_json(previous, {"plan": plan, "timings_s": timings, "total_s": total})
+        if not ui.quiet:
+            from pdmcli.eval.summary import print_run_summary
+
+            print_run_summary(RunDir(run_dir), splits, label, ui)
+            for text in _summary_lines(RunDir(run_dir).run_summary_json):
+                ui.info(text)
         report = RunDir(run_dir).viz_report
         ui.info(f"\n[bold green]demo finished[/bold green] in {total:.0f} s "
                 f"({', '.join(f'{k} {v:.0f}s' for k, v in timings.items())})")
@@ -174,6 +182,23 @@ class DemoCommand:
         ui.info(f"table: {RunDir(run_dir).run_summary_md.resolve()}")
         ui.info(f"report: {report.resolve()}")
         return {"report": str(report), "seconds": total}
+
+
+def _summary_lines(path: Path) -> list[str]:
+    """One line per split of the run summary ``path`` (summary.json): the model's class-mean CD beside the mean
+    shape and the reference sets, and how often the photo identifies its object (beside chance)."""
+    data = json.loads(path.read_text(encoding="utf-8"))
+    out = []
+    for split, m in data["metrics"].items():
+        refs = {s.get("condition"): s["class_mean"]["cd"] for s in data["sets"].get(split, {}).values()}
+        parts = [f"mean shape {(m.get('baseline') or {}).get('class_mean', {}).get('cd', float('nan')):.2f}"]
+        parts += [f"{label} {refs[c]:.2f}" for c, label in (("none", "prior only"), ("swapped", "image swapped"))
+                  if c in refs]
+        inst = (m.get("instance") or {}).get("class_mean") or {}
+        ident = (f"; identified {inst['identification']:.0%} of the test objects (chance {inst['chance']:.0%})"
+                 if "identification" in inst else "")
+        out.append(f"{split}: CD {m['class_mean']['cd']:.2f} ({', '.join(parts)}){ident}")
+    return out
 
 
 def _check_out(out: Path) -> None:

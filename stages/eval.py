@@ -150,7 +150,7 @@ class EvalStage:
         write_json(out.metrics, metrics)
         write_text(out.table, split_table_md(metrics, run_name=f"{ctx.run.path.name} [{name}]"))
         ctx.ui.print(category_table_rich(metrics, title=f"{ctx.run.path.name} {split} [{name}]: CD↓ (x1000) / F1↑"))
-        ctx.ui.print(efficiency_table_rich(eff))
+        ctx.ui.print(efficiency_table_rich(eff, title=f"{ctx.run.path.name} {split} [{name}]: efficiency (Table 3)"))
         for f in metrics["failed"][:10]:
             ctx.ui.warn(f"{f['uid']}: {f['status']}")
         if len(metrics["failed"]) > 10:

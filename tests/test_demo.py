@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 
@@ -85,6 +86,23 @@ def test_demo_rerun_skips_finished_stages(demo_out, capsys):
     assert run_cli(["demo", "--preset", "tiny", "--out", str(demo_out)]) == 0
     out = capsys.readouterr().out
     assert out.count("skip") >= 6 and "fresh" not in out
+
+
+def test_demo_prints_its_two_tables_and_a_line_per_split(demo_out, capsys, monkeypatch):
+    """By default the demo shows the run summary's two tables (CD / F1 of every split, identification), each
+    once, and one line per split beside the mean shape; the eval's own tables (per set, side by side, the
+    efficiency table) only with --verbose."""
+    monkeypatch.setenv("COLUMNS", "250")
+    capsys.readouterr()
+    assert run_cli(["demo", "--preset", "tiny", "--out", str(demo_out)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("CD↓ (x1000) / F1↑, all splits") == 1 and out.count("follow its photo?") == 1
+    assert "efficiency (Table 3)" not in out and "sample sets side by side" not in out
+    lines = [ln for ln in out.splitlines() if re.match(r"(10|100)pct: CD \d", ln)]
+    assert len(lines) == 2 and all("(mean shape " in ln and "identified" in ln for ln in lines), lines
+    assert run_cli(["demo", "--preset", "tiny", "--out", str(demo_out), "--verbose"]) == 0
+    verbose = capsys.readouterr().out
+    assert "sample sets side by side" in verbose          # (the eval is skipped: its per-set tables are not)
 
 
 def test_demo_refuses_other_settings_in_the_same_folder(demo_out, capsys):

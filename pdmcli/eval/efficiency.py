@@ -285,10 +285,11 @@ def efficiency_table_md(rec: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def efficiency_table_rich(rec: Mapping[str, Any]):
+def efficiency_table_rich(rec: Mapping[str, Any], title: str = "efficiency (Table 3)"):
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title="efficiency (Table 3)", header_style="bold")
+    t = Table(title=escape(title), header_style="bold")
     t.add_column("")
     t.add_column("this run", justify="right")
     t.add_column("paper (PDM)", justify="right", style="dim")

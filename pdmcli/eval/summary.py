@@ -93,9 +93,9 @@ def write_if_changed(path: Path, data: bytes) -> None:
         write_bytes(path, data)
 
 
-def write_run_summary(rd, splits: list[str], name: str, ui) -> None:
-    """``RUN/eval/summary.{md,json}``: every split side by side, one row per sample set (named ``NAME [SET]``
-    when a split has several); ``metrics`` holds each split's main set, ``sets`` every set."""
+def _run_tables(rd, splits: list[str], name: str) -> tuple[Any, Any, dict, dict]:
+    """(the PaperTable of every split, one row per sample set; its InstanceTable or None; {split: main
+    metrics.json}; {split: {set: metrics.json}}) of the run summary."""
     by_split = {s: load_json(rd.eval_files(s).metrics, "metrics", f"rerun `pdm eval --run {rd.path}`")
                 for s in splits}
     sets_by_split = {s: m.get("sets") or {m.get("set", "default"): m} for s, m in by_split.items()}
@@ -105,14 +105,32 @@ def write_run_summary(rd, splits: list[str], name: str, ui) -> None:
             first.setdefault(n, m)
     rows = [(label, {s: sets[n] for s, sets in sets_by_split.items() if n in sets})
             for label, n in set_rows(name, first)]
-    table = paper_table(rows)
-    ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
-    text = f"# {name}: all splits\n\n" + paper_table_md(table)
     inst = instance_table([(label, by) for (label, by), (_, n) in zip(rows, set_rows(name, first))
                            if not first[n].get("mesh")])
+    return paper_table(rows), inst, by_split, sets_by_split
+
+
+def print_run_summary(rd, splits: list[str], name: str, ui) -> None:
+    """The run summary's two tables (CD / F1 of every split and set; does each reconstruction follow its photo),
+    printed from the evaluated splits' files, as :func:`write_run_summary` prints them."""
+    _print_tables(*_run_tables(rd, splits, name)[:2], name, ui)
+
+
+def _print_tables(table: Any, inst: Any, name: str, ui) -> None:
+    ui.print(paper_table_rich(table, title=f"{name}: CD↓ (x1000) / F1↑, all splits"))
     if inst is not None:
         ui.print(instance_table_rich(inst, title=f"{name}: does each reconstruction follow its photo? "
                                                  "(identified, own/other CD)"))
+
+
+def write_run_summary(rd, splits: list[str], name: str, ui) -> None:
+    """``RUN/eval/summary.{md,json}``: every split side by side, one row per sample set (named ``NAME [SET]``
+    when a split has several); ``metrics`` holds each split's main set, ``sets`` every set. Its two tables are
+    printed (:func:`print_run_summary`)."""
+    table, inst, by_split, sets_by_split = _run_tables(rd, splits, name)
+    _print_tables(table, inst, name, ui)
+    text = f"# {name}: all splits\n\n" + paper_table_md(table)
+    if inst is not None:
         text += "\n## Does each reconstruction follow its photo?\n\n" + instance_table_md(inst) + \
             f"\n{INSTANCE_NOTE}.\n"
     write_text(rd.run_summary_md, text)

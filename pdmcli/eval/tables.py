@@ -290,17 +290,25 @@ def _pair_table_md(table: "PaperTable | InstanceTable", heads: tuple[str, str], 
     return "\n".join(lines) + "\n"
 
 
+def _plain(text: str) -> str:
+    """A table title or header as rich markup that shows ``text`` as it is: a set name in brackets (``run 10pct
+    [ddim50-dws]``) is not a style tag."""
+    from rich.markup import escape
+
+    return escape(text)
+
+
 def instance_table_rich(table: InstanceTable, title: str = "Does each reconstruction follow its photo?"):
     """A rich Table of the same numbers, transposed for a terminal: a row per (category, split), one column
     per method holding ``identified own/other``."""
     from rich.table import Table
 
-    t = Table(title=title, header_style="bold")
+    t = Table(title=_plain(title), header_style="bold")
     t.add_column("category", no_wrap=True)
     t.add_column("split", no_wrap=True)
     for name, _ in table.rows:
         dim = "dim" if name in (BASELINE_NAME, CHANCE_LEVEL_NAME) else None
-        t.add_column(f"{name}\nident. own/other", justify="right", style=dim)
+        t.add_column(f"{_plain(name)}\nident. own/other", justify="right", style=dim)
     for col in table.columns:
         c, s = col
         vals = []
@@ -327,13 +335,13 @@ def paper_table_rich(table: PaperTable, title: str = "CD↓ (x1000) / F1↑"):
     F1 column per method (the paper's wide layout is kept for table.md, where width is free)."""
     from rich.table import Table
 
-    t = Table(title=title, show_lines=False, header_style="bold")
+    t = Table(title=_plain(title), show_lines=False, header_style="bold")
     t.add_column("category", no_wrap=True)
     t.add_column("split", no_wrap=True)
     for name, _ in table.rows:
         dim = "dim" if name in (BASELINE_NAME, CHANCE_NAME, BETWEEN_NAME, NEAREST_NAME) else None
-        t.add_column(f"{name}\nCD↓", justify="right", style=dim)
-        t.add_column(f"{name}\nF1↑", justify="right", style=dim)
+        t.add_column(f"{_plain(name)}\nCD↓", justify="right", style=dim)
+        t.add_column(f"{_plain(name)}\nF1↑", justify="right", style=dim)
     for col in table.columns:
         c, s = col
         vals = []
@@ -351,7 +359,7 @@ def category_table_md(metrics: Mapping[str, Any]) -> str:
     inst = metrics.get("instance") or {}
     head = ["category", "scored", "failed", "CD↓", "F1↑", "precision", "recall"]
     if base:
-        head += ["baseline CD↓", "baseline F1↑"]
+        head += ["mean shape CD↓", "mean shape F1↑"]
     if inst:
         head += ["identified↑", "chance", "own/other CD↓", "between instances CD", "nearest instance CD"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join([":--"] + ["--:"] * (len(head) - 1)) + "|"]
@@ -486,8 +494,8 @@ def category_table_rich(metrics: Mapping[str, Any], title: str = ""):
 
     base = metrics.get("baseline") or {}
     inst = metrics.get("instance") or {}
-    t = Table(title=title or f"split {metrics.get('split', '?')}", header_style="bold")
-    for col in ["category", "scored", "failed", "CD↓", "F1↑"] + (["baseline CD↓", "baseline F1↑"] if base else []) \
+    t = Table(title=_plain(title or f"split {metrics.get('split', '?')}"), header_style="bold")
+    for col in ["category", "scored", "failed", "CD↓", "F1↑"] + (["mean shape CD↓", "mean shape F1↑"] if base else []) \
             + (["identified↑ (chance)", "own/other↓"] if inst else []):
         t.add_column(col, justify="left" if col == "category" else "right")
 
