@@ -9,27 +9,17 @@ user can fix is refused before any work (one UserError line, exit 2, nothing wri
    and, with DWS on, ``RUN/<split>/prior``; ``RUN`` may be a ``pdm demo --out`` folder; without ``--split`` the
    largest trained fraction; or ``--checkpoint``), each choice said in one line (``--sampler ddpm`` without
    ``--steps``: DDPM's own 1000 steps);
-3. the category: a model trained with a category embedding needs ``--category NAME`` (refused before the photo
-   is segmented, saying how); a model without one needs none (the image decides);
-4. the photo (:func:`pdmcli.inference.framing.frame_image`: upright by EXIF; ``--mask FILE``, else real alpha
-   (``--bbox`` there: a rectangle), else GrabCut segmentation (:mod:`pdmcli.imaging.segmentation`, from ``--bbox`` when
-   given; ``--no-segment``: the ``--bbox`` rectangle or the whole image); only the masked object reaches the
-   model; the square crop; ``--camera FILE``, a ShapeNet render's own row, or the canonical camera);
-5. sampling (a progress bar over the sampler's steps), then the files
-   (:func:`pdmcli.inference.outputs.reconstruct_to_files`).
+3. the category: needed by a model trained with a category embedding (refused before the photo is segmented);
+4. the photo (:func:`pdmcli.inference.framing.frame_image`: ``--mask``, real alpha, else GrabCut; the square
+   crop; ``--camera FILE``, a ShapeNet render's own row, or the canonical camera); one of the run's own renders
+   is sampled as ``pdm sample`` samples that object (:mod:`pdmcli.inference.known_renders`);
+5. sampling (a progress bar), then the files (:func:`pdmcli.inference.outputs.reconstruct_to_files`).
 
-Outputs (:mod:`pdmcli.inference.outputs`, which describes each): ``OUT.ply`` (default: ``<image stem>.ply``
-beside the image), ``OUT.preview.png``, ``OUT.automask.png`` when the photo was segmented automatically, and
-with ``--mesh`` ``OUT.mesh.ply`` (``--mesh-format obj|glb``). A cloud that cannot be meshed keeps its ``.ply``
-and preview; one warning line names the reason and the exit code is 2 (batch mode: that image counts as failed).
-
-Batch mode (``pdm reconstruct DIR | 'GLOB' | IMG IMG ... --out OUTDIR``; :mod:`pdmcli.inference.batch` says
-which files go with each photo): the model is loaded once and ``--batch-size`` photos (default
-``sample.batch_size``) are sampled per sampler call; ``--mask``, ``--bbox`` and ``--camera`` are for one image
-and refused. Bad command-line input is refused before the model loads; a photo that fails prints one line
-naming it and the reason and the others go on; a summary table ends the run
-(:mod:`pdmcli.inference.batch_report`). Exit 0 when every photo was written, 2 when any failed (one ``error:``
-line counts them) or nothing matched.
+Outputs (:mod:`pdmcli.inference.outputs`): ``OUT.ply`` (default: beside the image), ``OUT.preview.png``,
+``OUT.automask.png`` (segmented photos), with ``--mesh`` ``OUT.mesh.ply``; a cloud that cannot be meshed keeps
+its ``.ply`` and preview, one warning line, exit code 2. Batch mode (``pdm reconstruct DIR | 'GLOB' | IMG ...
+--out OUTDIR``; :mod:`pdmcli.inference.batch`): one model load, ``--batch-size`` photos per sampler call, one
+line per failed photo, a summary table (:mod:`pdmcli.inference.batch_report`); exit 2 when any failed.
 """
 
 from __future__ import annotations

@@ -437,3 +437,14 @@ def test_importing_the_package_lets_openmp_threads_sleep():
     out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
                          capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "ACTIVE"
+
+
+def test_steps_given_as_an_override_hold_with_another_sampler(trained_run_source):
+    """``Reconstructor.from_checkpoint(..., overrides=["sample.steps=5"], sampler="ddpm")``: 5 steps, as
+    ``--steps 5 --sampler ddpm`` (the sampler's own default replaced the override's steps before)."""
+    from pdmcli.inference.reconstructor import Reconstructor
+
+    ckpt = trained_run_source / "100pct" / "recon"
+    assert Reconstructor.from_checkpoint(ckpt, overrides=["sample.steps=5"], sampler="ddpm").steps == 5
+    assert Reconstructor.from_checkpoint(ckpt, sampler="ddpm", steps=5).steps == 5
+    assert Reconstructor.from_checkpoint(ckpt, sampler="ddpm").steps == 1000          # DDPM's own, with a note

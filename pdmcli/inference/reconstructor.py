@@ -408,6 +408,8 @@ def _config(overrides: Sequence[str], saved: dict | None, sampler: str | None = 
     """(the resolved Config, its torch device, the note of :func:`sampler_settings`)."""
 
     cfg = resolve_config([], list(overrides), base=saved)
+    if steps is None and any(o.split("=", 1)[0].strip() == "sample.steps" for o in overrides):
+        steps = cfg.sample.steps          # an override's steps are the caller's word, as --steps
     extra, note = sampler_settings(cfg, sampler, steps)
     if extra:
         cfg = resolve_config([], [*overrides, *extra], base=saved)
