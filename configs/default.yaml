@@ -19,9 +19,11 @@ data:
   views: first
   gt_source: pc15k
   split_file: ''
+  pc15k_root: ''
   train_fraction: 0.8
   norm_stats: split
   exclude_occluded: false
+  exclude_slightly_occluded: false
   exclude_truncated: false
   on_error: skip
   workers: 1

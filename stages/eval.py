@@ -141,7 +141,7 @@ class EvalStage:
         metrics = metrics_record(res.rows, split=split, settings=metric_settings(cfg),
                                  baseline_rows=res.baseline_rows,
                                  medoids=res.medoids,
-                                 extra={"set": name, "efficiency": eff,
+                                 extra={"set": name, "efficiency": eff, **_data_split(ctx.run),
                                         "condition": (res.sample_index.get("settings") or {}).get("condition",
                                                                                                   "image")},
                                  chance_rows=res.chance_rows, instance=res.instance,
@@ -158,6 +158,19 @@ class EvalStage:
         mean = metrics["class_mean"]
         return {"metrics": str(out.metrics), "cd": mean["cd"], "f1": mean["f1"],
                 "n_failed": metrics["n_failed"]}
+
+
+def _data_split(run) -> dict:
+    """``{"data_split": ...}``: the train / test split the run's data was cut by (the split file, or the 80/20
+    rule that is not the published split), as ``pdm preprocess`` recorded it; {} for data that names none."""
+    import json
+
+    try:
+        index = json.loads(run.data.index_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    source = index.get("split_source") if isinstance(index, dict) else None
+    return {"data_split": str(source)} if source else {}
 
 
 def _mesh_method(mesh: bool, method: str | None, *, other_form: bool) -> str | None:

@@ -74,6 +74,8 @@ class PreprocessStage:
                 bars[phase].set_completed(done)
 
             report = preprocess(cfg.dataset, cfg.root, ctx.run.data.path, cfg=cfg, progress=progress)
+        for line in report.warnings:
+            ui.warn(line)
         per_cat = ", ".join(f"{c} {n['train']}/{n['test']}" for c, n in report.counts.items())
         ui.info(f"{cfg.dataset}: {report.total} samples (train/test: {per_cat}); {report.written} written, "
                 f"{report.reused} kept from an earlier run, {len(report.skipped)} skipped "

@@ -42,7 +42,12 @@ class SynthCommand:
                     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
                     test_per_category: Annotated[Optional[int], typer.Option(
                         "--test-per-category", help="R2N2: this many test objects per category (default: the "
-                                                    "80/20 rule's 20 %).")] = None) -> None:
+                                                    "80/20 rule's 20 %).")] = None,
+                    layout: Annotated[str, typer.Option(
+                        "--layout", help="R2N2: pdm (all under OUT, a sorted split) or reference (the real "
+                                         "downloads' layout and quirks: OUT/ShapeNetCore.R2N2/ with "
+                                         "R2N2_split.json and pc_dict_v2.json, OUT/ShapeNetCore.v2.PC15k/ "
+                                         "beside it).")] = "pdm") -> None:
             ui = get_ui(ctx)
             from pdmcli.stage import check_count
 
@@ -53,7 +58,7 @@ class SynthCommand:
                 check_count("--test-per-category", test_per_category, example="--test-per-category 20")
             self._synthesize({"out": str(out), "format": fmt, "categories": categories.split(","),
                               "per_category": per_category, "seed": seed, "views": views, "workers": workers,
-                              "test_per_category": test_per_category}, ui)
+                              "test_per_category": test_per_category, "layout": layout}, ui)
 
         return command
 
@@ -69,7 +74,8 @@ class SynthCommand:
             report = synthesize(params["out"], fmt=params["format"], categories=params["categories"],
                                 per_category=int(params["per_category"]), seed=int(params["seed"]),
                                 views=int(params.get("views", 24)), workers=int(params.get("workers", 1)),
-                                progress=progress, test_per_category=params.get("test_per_category"))
+                                progress=progress, test_per_category=params.get("test_per_category"),
+                                layout=params.get("layout", "pdm"))
         ui.info(f"{report.fmt}: {report.objects} {'objects' if report.fmt == 'r2n2' else 'photos'} in "
                 f"{report.out_dir} ({report.written} {unit} written, {report.skipped} already there, "
                 f"{report.seconds:.1f} s); index {report.index}")

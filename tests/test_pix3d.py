@@ -158,7 +158,6 @@ def test_per_shape_normalisation_by_hand(pix3d_root):
     ("text_image", "not an image"),
     ("wrong_size", "but pix3d.json says img_size"),
     ("missing_mask", "mask .*file not found"),
-    ("mask_size", "does not match the image"),
     ("empty_mask", "empty"),
     ("bbox_outside", "lies entirely outside"),
 ])
@@ -173,8 +172,6 @@ def test_bad_views(pix3d_root, damage, match):
         Image.new("RGB", (30, 30)).save(root / e["img"])
     elif damage == "missing_mask":
         (root / e["mask"]).unlink()
-    elif damage == "mask_size":
-        Image.new("L", (30, 30), 255).save(root / e["mask"])
     elif damage == "empty_mask":
         w, h = e["img_size"]
         Image.new("L", (w, h), 0).save(root / e["mask"])
@@ -186,6 +183,48 @@ def test_bad_views(pix3d_root, damage, match):
     en = next(x for x in idx.entries if x.source_id == e["img"])
     with pytest.raises(DataError, match=match):
         pix3d.load_view(en, root, DataConfig())
+
+
+def test_mask_of_another_photo_falls_back_to_the_model_silhouette(pix3d_root, tmp_path):
+    """Pix3D's img/table/1749.jpg and img/table/0045.png have masks of other photos (another size;
+    xingyuansun/pix3d#18): the reference keeps them (it reads no mask), so pdm keeps them with the model's
+    silhouette in the entry's pose, and lists them in the datacard."""
+    from pdmcli.data.preprocess import preprocess
+
+    root, entries = pix3d_root
+    e = entries[0]
+    good = pix3d.load_view(next(x for x in pix3d.build_index(root, DataConfig()).entries
+                                if x.source_id == e["img"]), root, DataConfig())
+    Image.new("L", (30, 30), 255).save(root / e["mask"])          # another photo's mask: another size
+    idx = pix3d.build_index(root, DataConfig())
+    en = next(x for x in idx.entries if x.source_id == e["img"])
+    assert en.info["mask_fallback"] and e["img"] in idx.notes["mask_fallback"]
+    v = pix3d.load_view(en, root, DataConfig())
+    # the rendered silhouette lies inside the mask the builder splatted (3x3-dilated) from the same model and
+    # pose, and fills most of it
+    inter = (v.mask & good.mask).sum()
+    assert inter / v.mask.sum() > 0.99 and inter / good.mask.sum() > 0.8, (inter, v.mask.sum(), good.mask.sum())
+    np.testing.assert_array_equal(v.image, good.image)
+    report = preprocess("pix3d", root, tmp_path / "data", cfg=DataConfig(num_points=256, image_size=64))
+    assert report.total == len(entries) and not report.skipped       # every entry kept, as the reference
+    card = json.loads((tmp_path / "data" / "datacard.json").read_text())
+    assert e["img"] in card["notes"]["mask_fallback"]
+    assert e["img"] in (tmp_path / "data" / "datacard.md").read_text()
+
+
+def test_exclude_slightly_occluded_after_split(pix3d_root):
+    root, entries = pix3d_root
+    for k, e in enumerate(entries):
+        e["slightly_occluded"] = k % 2 == 0
+    (root / "pix3d.json").write_text(json.dumps(entries))
+    base = pix3d.build_index(root, DataConfig())
+    idx = pix3d.build_index(root, DataConfig(exclude_slightly_occluded=True))
+    assert [x.uid for x in idx.entries] == [x.uid for x, e in zip(base.entries, entries)
+                                            if not e["slightly_occluded"]]
+    assert {x.uid: (x.split, x.rank) for x in idx.entries}.items() <= {x.uid: (x.split, x.rank)
+                                                                      for x in base.entries}.items()
+    assert all(s.reason.startswith("excluded: slightly occluded") for s in idx.skipped)
+    assert pix3d.build_index(root, DataConfig()).skipped == []     # off by default
 
 
 @pytest.mark.parametrize("content, match", [

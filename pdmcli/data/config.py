@@ -32,11 +32,14 @@ class DataConfig:
     gt_source: r2n2 ground truth: "pc15k" (ShapeNetCore.v2.PC15k clouds, the reference) or "mesh" (sampled
         from ShapeNetCore meshes with trimesh).
     split_file: r2n2 split JSON (``{"train": {synset: {id: ...}}, "test": {...}}``); "" = ROOT/R2N2_split.json
-        when present, else the 80/20 rule per category in sorted id order.
+        when present, else the 80/20 rule per category in sorted id order (not the published split: a warning).
+    pc15k_root: r2n2: the ShapeNetCore.v2.PC15k folder (relative to ``root`` or absolute); "" = ROOT/
+        ShapeNetCore.v2.PC15k, else the folder of that name beside ROOT (the reference's layout).
     train_fraction: share of each category that is training data when no split file is given (0.8).
     norm_stats: r2n2 split-wide normalisation: "split" = each split normalised by its own mean / std (the
         reference), "train" = every split uses the training split's statistics.
-    exclude_occluded / exclude_truncated: pix3d: drop entries flagged occluded / truncated (after the split).
+    exclude_occluded / exclude_slightly_occluded / exclude_truncated: pix3d: drop entries flagged occluded /
+        slightly_occluded / truncated (after the split; the reference drops none).
     on_error: "skip" a bad entry and record why, or "fail" on the first one.
     workers: processes for preprocessing (results do not depend on it).
     val_fraction: share of each category's training objects (the last ones in the fixed order) served as the
@@ -58,9 +61,11 @@ class DataConfig:
     views: str = "first"
     gt_source: str = "pc15k"
     split_file: str = ""
+    pc15k_root: str = ""
     train_fraction: float = 0.8
     norm_stats: str = "split"
     exclude_occluded: bool = False
+    exclude_slightly_occluded: bool = False
     exclude_truncated: bool = False
     on_error: str = "skip"
     workers: int = 1

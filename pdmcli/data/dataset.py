@@ -1,10 +1,13 @@
 """The preprocessed samples of ``RUN/data/`` as a torch Dataset, and the collate function that batches them.
 
-Subsets: ``fraction="10pct"`` keeps, per category, the training objects whose ``order`` (the fixed order of the
-index) is below ``ceil(0.10 n)`` (at least one), where n is the number of training objects of that category;
-all views of a kept object are kept. The test split is always whole. With ``index["val_fraction"] > 0`` the
-last ``ceil(val_fraction n)`` training objects of each category form the "val" split and are left out of
-"train" (the subsets are then taken from the remaining ones).
+Subsets: ``fraction="10pct"`` keeps, per category, the training entries whose position in the split's own
+list (``listed``, written by ``pdm preprocess`` for R2N2 and Pix3D) is below ``int(0.10 L)``, L the number of
+entries that list holds, those without ground truth included: the reference's rule, so the subsets are the
+published ones (:func:`pdmcli.data.splits.reference_subset_count`). An index without ``listed`` (a folder of
+meshes) keeps the objects whose ``order`` (the fixed order of the index) is below ``ceil(0.10 n)`` (at least
+one), n the training objects of that category. All views of a kept object are kept. The test split is always
+whole. With ``index["val_fraction"] > 0`` the last ``ceil(val_fraction n)`` training objects of each category
+form the "val" split and are left out of "train" (and of every subset).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from torch.utils.data import Dataset
 
 from ..errors import DataError, option
 from ..rundir import DataDir, parse_fraction
-from .splits import subset_count
+from .splits import reference_subset_count, subset_count
 from ..geometry.cameras import Camera
 
 SPLITS = ("train", "val", "test")
@@ -65,6 +68,11 @@ def select_rows(index: dict, split: str, fraction: float, categories: Sequence[s
     n_val = {c: (min(subset_count(n, val_fraction), n - 1) if val_fraction > 0 else 0) for c, n in n_per_cat.items()}
     if split == "val":
         return [r for r in train if r["order"] >= n_per_cat[r["category"]] - n_val[r["category"]]]
+    listed = index.get("listed")
+    if isinstance(listed, dict) and all("listed" in r for r in train):
+        cut = {c: reference_subset_count(int(listed.get(c, 0)), fraction) for c in n_per_cat}
+        return [r for r in train if r["listed"] < cut[r["category"]]
+                and r["order"] < n_per_cat[r["category"]] - n_val[r["category"]]]
     keep = {c: subset_count(n - n_val[c], fraction) for c, n in n_per_cat.items()}
     return [r for r in train if r["order"] < keep[r["category"]]]
 

@@ -6,8 +6,14 @@ model, category, bbox [x0, y0, x1, y1], img_size [w, h], rot_mat, trans_mat, foc
 sensor), truncated, occluded.
 
 * Split: per category, in json order, the first ``floor(0.8 n)`` entries train, the rest test (reference test
-  sizes: chair 768, sofa 390, table 374). ``exclude_occluded`` / ``exclude_truncated`` drop flagged entries
-  *after* the split, so an entry never changes sides.
+  sizes: chair 768, sofa 390, table 374); ``Npct`` = the first ``int(n_train x N/100)`` training entries in
+  json order, as the reference (the entries' ``rank`` is their position, ``LoaderIndex.listed`` the count).
+  ``exclude_occluded`` / ``exclude_slightly_occluded`` / ``exclude_truncated`` drop flagged entries *after* the
+  split, so an entry never changes sides (the reference filters nothing).
+* A mask of another size than its photo (two in Pix3D, ``img/table/1749.jpg`` and ``img/table/0045.png``:
+  their files hold other photos' masks, xingyuansun/pix3d#18) would drop an entry the reference keeps (it
+  reads no masks): the entry is kept and its mask is the model's silhouette rendered with the entry's own pose
+  and crop (:func:`model_silhouette`); the datacard lists these entries (notes, ``mask_fallback``).
 * Every path is resolved (symlinks too) and must stay inside ROOT; one that leaves it skips the entry with the
   reason "path leaves the dataset root".
 * Ground truth: ``num_points`` points sampled once per model (seeded by the model path, so every photo of a
@@ -40,6 +46,9 @@ from .meshes import load_mesh, sample_surface
 from .records import (EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats,
                       resolve_inside, seed_for)
 from .splits import safe_name, split_head_tail
+
+#: The reason a mask is replaced by the model's silhouette (the datacard lists the entries).
+MASK_FALLBACK = "mask of another size than the photo: the model's silhouette in its pose used as the mask"
 
 JSON_NAME = "pix3d.json"
 #: ShapeNet v2 -> v1 rotation the reference applies to normalised Pix3D clouds: (x, y, z) -> (-z, y, x).
@@ -111,8 +120,11 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
 
     objects: dict[str, ObjectRef] = {}
     entries: list[EntryRef] = []
+    listed: dict[str, int] = {}
+    fallback: list[str] = []
     for cat in categories:
         train, test = split_head_tail(by_cat[cat], cfg.train_fraction)
+        listed[cat] = len(train)
         for split, members in (("train", train), ("test", test)):
             for rank, (i, e) in enumerate(members):
                 source = e.get("img") if isinstance(e.get("img"), str) else f"{JSON_NAME}[{i}]"
@@ -124,9 +136,15 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
                 if cfg.exclude_occluded and e.get("occluded"):
                     skipped.append(Skip(source, cat, "excluded: occluded (data.exclude_occluded)"))
                     continue
+                if cfg.exclude_slightly_occluded and e.get("slightly_occluded"):
+                    skipped.append(Skip(source, cat, "excluded: slightly occluded (data.exclude_slightly_occluded)"))
+                    continue
                 if cfg.exclude_truncated and e.get("truncated"):
                     skipped.append(Skip(source, cat, "excluded: truncated (data.exclude_truncated)"))
                     continue
+                if _mask_size(root, fields["mask"]) not in (None, tuple(fields["img_size"])):
+                    fields["mask_fallback"] = True
+                    fallback.append(fields["img"])
                 key = safe_name(Path(fields["model"]).with_suffix("").as_posix())
                 objects.setdefault(key, ObjectRef(key, cat, fields["model"], {"model": fields["model"]}))
                 stem = Path(fields["img"]).with_suffix("").as_posix()
@@ -144,7 +162,32 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
     notes = {"split": f"first {cfg.train_fraction:.0%} of each category in json order",
              "axes": "normalised clouds rotated ShapeNet v2 -> v1, (x,y,z)->(-z,y,x), as the reference",
              "std_ddof": 0, "exclude_occluded": cfg.exclude_occluded, "exclude_truncated": cfg.exclude_truncated}
-    return LoaderIndex("pix3d", categories, list(objects.values()), entries, skipped, "shape", notes)
+    if cfg.exclude_slightly_occluded:
+        notes["exclude_slightly_occluded"] = True
+    if fallback:
+        notes["mask_fallback"] = f"{MASK_FALLBACK}: {', '.join(fallback)}"
+    return LoaderIndex("pix3d", categories, list(objects.values()), entries, skipped, "shape", notes, listed)
+
+
+def _mask_size(root: Path, rel: str) -> tuple[int, int] | None:
+    """(w, h) of a mask file from its header, None when it cannot be read (load_view then says why)."""
+    from PIL import Image
+
+    try:
+        with Image.open(resolve_inside(root, rel, "mask")) as im:
+            return tuple(im.size)
+    except Exception:  # missing / unreadable: reported by load_view with its own message
+        return None
+
+
+def model_silhouette(entry_fields: dict, root: Path, cam) -> np.ndarray:
+    """(S, S) uint8 {0, 1}: where the entry's model, placed by its own pose, covers the crop (any coverage of a
+    pixel). cam: the entry's crop camera (:func:`camera_from_pix3d`), in the model's own frame."""
+    from .synth.render import render_mesh
+
+    rel = entry_fields["model"]
+    mesh = load_mesh(resolve_inside(root, rel, "model"), rel)
+    return render_mesh(mesh, cam, supersample=1).mask.astype(np.uint8)
 
 
 def load_geometry(obj: ObjectRef, root: Path, cfg: DataConfig) -> Geometry:
@@ -162,7 +205,6 @@ def load_view(entry: EntryRef, root: Path, cfg: DataConfig) -> View:
     if image.shape[:2] != (h, w):
         raise DataError(f"image {f['img']}: is {image.shape[1]}x{image.shape[0]} but {JSON_NAME} says img_size "
                         f"{w}x{h}; restore the original image")
-    mask = load_mask(resolve_inside(root, f["mask"], "mask"), (h, w))
     x0, y0, x1, y1 = f["bbox"]
     if not (x1 > x0 and y1 > y0):
         raise DataError(f"bbox {f['bbox']}: empty (needs x1 > x0 and y1 > y0)")
@@ -170,10 +212,14 @@ def load_view(entry: EntryRef, root: Path, cfg: DataConfig) -> View:
         raise DataError(f"bbox {f['bbox']}: lies entirely outside the {w}x{h} image")
     crop = pix3d_square_crop(f["bbox"], cfg.image_size)
     img_c = crop_square(image, crop)
-    mask_c = (crop_square(mask * 255, crop) > 0).astype(np.uint8)  # any coverage
-    if not mask_c.any():
-        raise DataError(f"mask {f['mask']}: empty inside the bbox crop")
     import torch
 
     cam = camera_from_pix3d(f, crop, dtype=torch.float64)
+    if f.get("mask_fallback"):
+        mask_c = model_silhouette(f, root, cam)
+    else:
+        mask = load_mask(resolve_inside(root, f["mask"], "mask"), (h, w))
+        mask_c = (crop_square(mask * 255, crop) > 0).astype(np.uint8)  # any coverage
+    if not mask_c.any():
+        raise DataError(f"mask {f['mask']}: empty inside the bbox crop")
     return View(img_c, mask_c, cam.R[0].numpy(), cam.T[0].numpy(), cam.K[0].numpy())

@@ -64,6 +64,7 @@ class PreprocessReport:
     reused: int
     skipped: list[Skip] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def total(self) -> int:
@@ -211,6 +212,9 @@ def _fingerprint(cfg: DataConfig, root: Path) -> str:
     payload = {k: getattr(cfg, k) for k in keys}
     if cfg.gt_replacement:          # a key added later: absent at its old behaviour, so old folders are kept
         payload["gt_replacement"] = True
+    for key in ("pc15k_root", "exclude_slightly_occluded"):   # the same for these
+        if getattr(cfg, key):
+            payload[key] = getattr(cfg, key)
     payload["root"] = str(root.resolve())
     payload["format"] = FORMAT_VERSION
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
@@ -309,7 +313,7 @@ def preprocess(dataset: str, root: str | Path, out_dir: str | Path, *, cfg: Data
         raise DataError(f"dataset root {root}: not a folder; pass {option('root')} pointing at the {dataset} folder")
     loader = _loader(dataset)
     index: LoaderIndex = loader.build_index(root, cfg)
-    if len({e.uid for e in index.entries}) != len(index.entries):
+    if len({e.uid for e in index.entries}) != len(index.entries):   # a loader's bug, not the user's input
         raise ValueError(f"{dataset} loader produced duplicate uids")
     skipped = list(index.skipped)
     if cfg.on_error == "fail":
@@ -406,6 +410,7 @@ def _write_outputs(data_dir: Path, index: LoaderIndex, final: list[EntryRef], sk
     cat_idx = {c: i for i, c in enumerate(index.categories)}
     split_idx = {"train": 0, "test": 1}
     final = sorted(final, key=lambda e: (cat_idx[e.category], split_idx[e.split], e.rank, e.view))
+    listed = index.listed
     order: dict[tuple[str, str, int], int] = {}
     next_order: dict[tuple[str, str], int] = {}
     rows = []
@@ -420,7 +425,7 @@ def _write_outputs(data_dir: Path, index: LoaderIndex, final: list[EntryRef], sk
         counts[e.category][e.split] += 1
         rows.append({"uid": e.uid, "category": e.category, "split": e.split, "order": order[k],
                      "file": DataDir.record_file(e.uid), "source_id": e.source_id, "object": e.object_key,
-                     "view": e.view})
+                     "view": e.view, **({"listed": e.rank} if listed is not None else {})})
     dd = DataDir(data_dir)
     keep = {dd.record_path(e.uid) for e in final}
     for p in dd.objects_dir.glob("*.npz"):
@@ -432,15 +437,20 @@ def _write_outputs(data_dir: Path, index: LoaderIndex, final: list[EntryRef], sk
     card = {"dataset": index.dataset, "root": str(root.resolve()), "categories": index.categories,
             "samples": counts, "objects": n_objects, "total_samples": len(rows),
             "skipped": [s._asdict() for s in errors], "excluded": [s._asdict() for s in exclusions],
-            "normalization": stats_summary, "notes": index.notes, "config": dataclasses.asdict(cfg)}
+            "normalization": stats_summary, "notes": index.notes, "warnings": list(index.warnings),
+            "config": dataclasses.asdict(cfg)}
     write_json(dd.datacard_json, card)
     write_text(dd.datacard_md, _datacard_md(card))
     write_json(dd.index_path, {
         "dataset": index.dataset, "categories": index.categories, "image_size": cfg.image_size,
         "num_points": cfg.num_points, "views": cfg.views, "val_fraction": cfg.val_fraction,
         "normalization": {"scope": stats_summary["scope"], "std_ddof": stats_summary["std_ddof"]},
-        "fingerprint": _fingerprint(cfg, root), "objects": rows})
-    return PreprocessReport(data_dir, counts, n_objects, written, reused, skipped, stats_summary)
+        "fingerprint": _fingerprint(cfg, root),
+        **({"listed": dict(listed), "split_source": str(index.notes.get("split", ""))} if listed is not None
+           else {}),
+        "objects": rows})
+    return PreprocessReport(data_dir, counts, n_objects, written, reused, skipped, stats_summary,
+                            list(index.warnings))
 
 
 def _datacard_md(card: dict) -> str:
@@ -472,4 +482,5 @@ def _datacard_md(card: dict) -> str:
         lines += ["", f"## Excluded by option ({len(card['excluded'])})", ""]
         lines += [f"- `{s['source']}`: {s['reason']}" for s in card["excluded"][:200]]
     lines += ["", "## Notes", ""] + [f"- {k}: {v}" for k, v in card["notes"].items()]
+    lines += [f"- warning: {w}" for w in card.get("warnings", [])]
     return "\n".join(lines) + "\n"

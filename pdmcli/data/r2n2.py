@@ -57,6 +57,8 @@ PC15K = "ShapeNetCore.v2.PC15k"
 PC15K_SUBDIRS = ("train", "val", "test")
 #: Split files looked for under ROOT when data.split_file is empty, in this order.
 SPLIT_FILES = ("R2N2_split.json", "splits/r2n2_split.json")
+#: The reference's list of the PC15k subfolder of each (split, synset, id), looked for beside the split file.
+PC_DICT = "pc_dict_v2.json"
 
 #: The 13 R2N2 categories (synset -> name).
 SYNSET_TO_NAME = {
@@ -90,11 +92,10 @@ def _resolve_categories(requested: list[str], present: list[str], root: Path) ->
 
 
 def _load_split_file(path: Path) -> dict:
-    """The split as ``{"train": {synset: [ids]}, "test": {synset: [ids]}}`` (file order kept)."""
-    try:
-        split = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DataError(f"split file {path}: cannot be read as JSON ({err}); pass a valid R2N2 split") from None
+    """The split as ``{"train": {synset: ids}, "test": {synset: ids}}`` (file order kept; ``ids`` a dict or a
+    list). The reference's ``R2N2_split.json`` has this shape (with a "val" part, ignored as by the reference);
+    the synset-major ``{synset: {"train": [ids], "test": [ids]}}`` is read too."""
+    split = _read_json(path, "split file", "pass a valid R2N2 split")
     if isinstance(split, dict) and isinstance(split.get("train"), dict) and isinstance(split.get("test"), dict):
         return split
     if isinstance(split, dict) and split and all(isinstance(v, dict) and "train" in v and "test" in v
@@ -104,9 +105,51 @@ def _load_split_file(path: Path) -> dict:
                     "{synset: {\"train\": [ids], \"test\": [ids]}}")
 
 
+def _read_json(path: Path, what: str, fix: str):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DataError(f"{what} {path}: cannot be read as JSON ({err}); {fix}") from None
+
+
+def _load_pc_dict(path: Path) -> dict:
+    """``pc_dict_v2.json``: ``{split: {synset: {id: "train" | "val" | "test"}}}``, the PC15k subfolder of each
+    cloud the reference reads; an id missing from ``[split][synset]`` has no cloud for that split."""
+    pcd = _read_json(path, "cloud list", f"restore the {PC_DICT} of the reference repository")
+    if not (isinstance(pcd, dict) and all(isinstance(v, dict) for v in pcd.values())):
+        raise DataError(f"cloud list {path}: expected {{split: {{synset: {{id: subfolder}}}}}}; restore the "
+                        f"{PC_DICT} of the reference repository")
+    return pcd
+
+
 def _split_ids(section: dict, synset: str) -> list[str]:
     ids = section.get(synset, {})
     return [str(i) for i in (ids.keys() if isinstance(ids, dict) else ids)]
+
+
+def pc15k_dir(root: Path, cfg: DataConfig) -> Path | None:
+    """Where the PC15k clouds are: ``data.pc15k_root`` when set (relative to ROOT), else
+    ``ROOT/ShapeNetCore.v2.PC15k``, else the folder of that name beside ROOT (the reference's layout as
+    downloaded: ``ShapeNetCore.R2N2/`` and ``ShapeNetCore.v2.PC15k/`` side by side). None when none is there."""
+    if cfg.pc15k_root:
+        p = root / Path(cfg.pc15k_root).expanduser()
+        return p if p.is_dir() else None
+    return next((p for p in (root / PC15K, root.parent / PC15K) if p.is_dir()), None)
+
+
+def _split_source(root: Path, cfg: DataConfig) -> Path | None:
+    """The split file to read (None: none, the 80/20 rule); DataError for a ``data.split_file`` not there."""
+    if cfg.split_file:
+        path = Path(cfg.split_file)
+        if not path.is_file():
+            raise DataError(f"split file {path}: not found; pass an existing R2N2 split JSON or leave "
+                            "data.split_file empty for the 80/20 rule")
+        return path
+    return next((root / f for f in SPLIT_FILES if (root / f).is_file()), None)
+
+
+def _shown(path: Path, root: Path) -> str:
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
 
 
 def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
@@ -114,23 +157,25 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
     if not renders.is_dir():
         raise DataError(f"{RENDERINGS}/ not found under {root}; {option('dataset')} r2n2 expects "
                         f"ROOT/{RENDERINGS}/<synset>/<id>/rendering/")
-    if cfg.gt_source == "pc15k" and not (root / PC15K).is_dir():
-        raise DataError(f"{PC15K}/ not found under {root}; gt_source=pc15k expects ROOT/{PC15K}/<synset>/"
-                        "{train,val,test}/<id>.npy (or set data.gt_source=mesh)")
+    clouds = pc15k_dir(root, cfg)
+    if cfg.gt_source == "pc15k" and clouds is None:
+        where = (f"data.pc15k_root={cfg.pc15k_root} (relative to {root})" if cfg.pc15k_root else
+                 f"under {root} or beside it ({root.parent / PC15K})")
+        raise DataError(f"{PC15K}/ not found {where}; gt_source=pc15k expects {PC15K}/<synset>/"
+                        "{train,val,test}/<id>.npy there (set data.pc15k_root, or data.gt_source=mesh)")
     present = sorted(p.name for p in renders.iterdir() if p.is_dir())
     synsets = _resolve_categories(list(cfg.categories), present, root)
-    if cfg.split_file:
-        split_path = Path(cfg.split_file)
-    else:
-        split_path = next((root / f for f in SPLIT_FILES if (root / f).is_file()), root / SPLIT_FILES[0])
-    if cfg.split_file and not split_path.is_file():
-        raise DataError(f"split file {split_path}: not found; pass an existing R2N2 split JSON or leave "
-                        "data.split_file empty for the 80/20 rule")
-    split = _load_split_file(split_path) if split_path.is_file() else None
+    split_path = _split_source(root, cfg)
+    split = _load_split_file(split_path) if split_path is not None else None
+    pc_path = next((d / PC_DICT for d in dict.fromkeys([root] + ([split_path.parent] if split_path else []))
+                    if (d / PC_DICT).is_file()), None)
+    pc_dict = _load_pc_dict(pc_path) if pc_path is not None and cfg.gt_source == "pc15k" else None
 
-    objects: list[ObjectRef] = []
+    objects: dict[str, ObjectRef] = {}
     entries: list[EntryRef] = []
     skipped: list[Skip] = []
+    listed: dict[str, int] = {}
+    in_both: dict[str, list[str]] = {}
     for syn in synsets:
         name = category_name(syn)
         on_disk = sorted(p.name for p in (renders / syn).iterdir() if p.is_dir())
@@ -139,41 +184,87 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
         else:
             train, test = split_head_tail(on_disk, cfg.train_fraction)
             parts = {"train": train, "test": test}
+        listed[name] = len(parts["train"])
         have = set(on_disk)
+        seen: dict[str, str] = {}   # id -> the split it was first listed in
         for split_name, ids in parts.items():
-            rank = 0
-            for oid in ids:
+            clouds_of = (pc_dict.get(split_name) or {}).get(syn) or {} if pc_dict is not None else None
+            listed_here: set[str] = set()
+            # rank = the position in the split file's list, skipped ids counted: the reference's Npct slices
+            # that list before it drops the ids without a cloud (pdmcli.data.splits.reference_subset_count).
+            for rank, oid in enumerate(ids):
                 source = f"{RENDERINGS}/{syn}/{oid}"
+                if oid in listed_here:
+                    skipped.append(Skip(source, name, f"listed twice in the {split_name} split; the first kept"))
+                    continue
+                listed_here.add(oid)
                 if oid not in have:
                     skipped.append(Skip(source, name, "listed in the split file but has no rendering folder"))
                     continue
+                cloud = None
+                if clouds_of is not None:
+                    sub = clouds_of.get(oid)
+                    if sub not in PC15K_SUBDIRS:
+                        why = (f"not in {PC_DICT}[{split_name}] (no PC15k cloud; the reference skips it too)"
+                               if sub is None else f"{PC_DICT} names the subfolder {str(sub)[:40]!r}, not one of "
+                               f"{', '.join(PC15K_SUBDIRS)}")
+                        skipped.append(Skip(source, name, why))
+                        continue
+                    cloud = f"{syn}/{sub}/{oid}.npy"
                 key = f"{syn}_{oid}"
+                uid_stem = key
+                if oid in seen:   # listed in train and in test (the published split has a few): kept in both
+                    in_both.setdefault(name, []).append(oid)
+                    uid_stem = f"{key}_{split_name}"
+                    if objects[key].info.get("cloud") != cloud:
+                        key = uid_stem   # its own ground truth when the two splits name different clouds
                 rdir = f"{source}/rendering"
                 try:
                     views = [0] if cfg.views_of(split_name) == "first" else list(range(len(_view_files(root / rdir, source))))
                 except DataError as err:
                     skipped.append(Skip(source, name, str(err)))
                     continue
-                objects.append(ObjectRef(key, name, source, {"synset": syn, "id": oid}))
+                seen.setdefault(oid, split_name)
+                objects.setdefault(key, ObjectRef(key, name, source, {"synset": syn, "id": oid, "cloud": cloud}))
                 for v in views:
-                    entries.append(EntryRef(f"{key}_{v:02d}", name, split_name, rank, key, f"{source}/{v:02d}",
+                    entries.append(EntryRef(f"{uid_stem}_{v:02d}", name, split_name, rank, key, f"{source}/{v:02d}",
                                             v, {"rendering": rdir}))
-                rank += 1
-    notes = {"split": split_path.relative_to(root).as_posix() if split is not None and split_path.is_relative_to(root)
-             else str(split_path) if split is not None else
-             f"first {cfg.train_fraction:.0%} of the sorted ids per category",
+    published = split_path is not None
+    notes = {"split": _shown(split_path, root) if published else
+             f"first {cfg.train_fraction:.0%} of the sorted ids per category (not the published split)",
+             "subsets": "Npct: the first int(n x N/100) ids of the split's train list in its order, then those "
+                        "with ground truth (the reference's rule)",
              "gt_source": cfg.gt_source, "axes": "ShapeNet v1 (v2 clouds mapped by (x,y,z)->(-z,y,-x))",
              "std_ddof": 1, "norm_stats": cfg.norm_stats}
-    return LoaderIndex("r2n2", [category_name(s) for s in synsets], objects, entries, skipped, "split", notes)
+    if cfg.gt_source == "pc15k":
+        notes["pc15k"] = _shown(clouds, root) if clouds.is_relative_to(root) else str(clouds)
+        notes["clouds"] = (f"the subfolder {_shown(pc_path, root)} names" if pc_dict is not None else
+                           f"the first of {'/'.join(PC15K_SUBDIRS)} holding the id ({PC_DICT} not found)")
+    if in_both:
+        notes["in_train_and_test"] = {c: sorted(ids) for c, ids in in_both.items()}
+    warnings = [] if published else [
+        f"no split file under {root} ({' or '.join(SPLIT_FILES)}): not the published split, the 80/20 rule on "
+        f"sorted ids is used instead; scores will not compare with the paper's. Put {SPLIT_FILES[0]} and "
+        f"{PC_DICT} of the reference code (github.com/NWUzhouwei/PDM or github.com/mlpc-ucsd/BDM, "
+        f"experiments/data/ShapeNet/) in {root}"]
+    return LoaderIndex("r2n2", [category_name(s) for s in synsets], list(objects.values()), entries, skipped,
+                       "split", notes, listed, warnings)
 
 
 # ----------------------------------------------------------------------------------- ground truth
-def _pc15k_path(root: Path, synset: str, oid: str) -> Path:
-    for sub in PC15K_SUBDIRS:
-        p = root / PC15K / synset / sub / f"{oid}.npy"
+def _pc15k_path(root: Path, cfg: DataConfig, obj: ObjectRef) -> tuple[Path, str]:
+    """(path, name for messages) of the object's cloud: the file ``pc_dict_v2.json`` named (``info["cloud"]``),
+    else the first of the train / val / test subfolders that holds it."""
+    base = pc15k_dir(root, cfg)
+    syn, oid = obj.info["synset"], obj.info["id"]
+    if base is None:
+        raise DataError(f"{PC15K}/: not found for {syn}/{oid}; set data.pc15k_root")
+    named = obj.info.get("cloud")
+    for p in ([base / named] if named else [base / syn / sub / f"{oid}.npy" for sub in PC15K_SUBDIRS]):
         if p.is_file():
-            return p
-    raise DataError(f"{PC15K}/{synset}/*/{oid}.npy: no ground-truth cloud for this object")
+            return p, f"{PC15K}/{p.relative_to(base).as_posix()}"
+    where = named or f"{syn}/*/{oid}.npy"
+    raise DataError(f"{PC15K}/{where}: no ground-truth cloud for this object")
 
 
 def _mesh_path(root: Path, synset: str, oid: str) -> tuple[Path, bool]:
@@ -192,8 +283,7 @@ def load_geometry(obj: ObjectRef, root: Path, cfg: DataConfig) -> Geometry:
     syn, oid = obj.info["synset"], obj.info["id"]
     seed = seed_for(cfg.seed, "points", obj.key)
     if cfg.gt_source == "pc15k":
-        path = _pc15k_path(root, syn, oid)
-        rel = path.relative_to(root).as_posix()
+        path, rel = _pc15k_path(root, cfg, obj)
         try:
             cloud = np.load(path, allow_pickle=False)
         except Exception as err:  # corrupt / truncated / pickled npy

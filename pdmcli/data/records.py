@@ -72,7 +72,14 @@ class Skip(NamedTuple):
 
 
 class LoaderIndex(NamedTuple):
-    """What a loader found. categories: in index order. scope: "split" | "shape" normalisation."""
+    """What a loader found. categories: in index order. scope: "split" | "shape" normalisation.
+
+    listed: per category, how many training entries the split lists (skipped ones too), with the entries'
+    ``rank`` their positions in that list: the ``Npct`` subsets are then the reference's, the first
+    ``int(listed x N/100)`` positions (:func:`pdmcli.data.splits.reference_subset_count`), whatever was skipped
+    among them; None: the subsets count the surviving objects (:func:`~pdmcli.data.splits.subset_count`).
+    warnings: lines the user should see (e.g. an R2N2 folder without the published split file).
+    """
 
     dataset: str
     categories: list[str]
@@ -81,6 +88,8 @@ class LoaderIndex(NamedTuple):
     skipped: list[Skip]
     scope: str
     notes: dict[str, Any]
+    listed: dict[str, int] | None = None
+    warnings: Sequence[str] = ()
 
 
 class Geometry(NamedTuple):

@@ -1,4 +1,4 @@
-"""Train/test splits, the fixed order of the ``Npct`` subsets (their names: :func:`pdmcli.rundir.parse_fraction`),
+"""Train/test splits, the sizes and the fixed order of the ``Npct`` subsets (their names: :func:`pdmcli.rundir.parse_fraction`),
 and the names derived from dataset paths."""
 
 from __future__ import annotations
@@ -32,6 +32,16 @@ def subset_count(n: int, fraction: float) -> int:
         return 0
     k = math.ceil(round(n * fraction, 9))
     return max(1, min(n, k))
+
+
+def reference_subset_count(listed: int, fraction: float) -> int:
+    """How many positions of a category's listed training entries the subset ``fraction`` takes: the
+    reference's ``int(len(ids) * ratio)`` (floor, the same float product, in the split's own order, counted
+    *before* the entries without ground truth are dropped), but at least 1 where the list is not empty (the
+    reference would build an empty dataset)."""
+    if listed <= 0:
+        return 0
+    return max(1, min(listed, int(listed * fraction)))
 
 
 def safe_name(text: str) -> str:

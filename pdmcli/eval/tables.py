@@ -384,7 +384,9 @@ def split_table_md(metrics: Mapping[str, Any], *, run_name: str = "this run") ->
     parts = [f"# Evaluation: {_md_escape(run_name)}, split {_md_escape(split)}\n",
              f"CD x{st.get('cd_scale', 1000):g} (squared distances, mean per direction, summed); F1 with squared "
              f"NN distance < {st.get('threshold', 0.01):g}; clouds mean-centred: {st.get('center', True)}. "
-             f"{metrics.get('n_scored', 0)} of {metrics.get('n_objects', 0)} objects scored.\n",
+             f"{metrics.get('n_scored', 0)} of {metrics.get('n_objects', 0)} objects scored."
+             + (f" Train / test split: {_md_escape(str(metrics['data_split']))}." if metrics.get("data_split")
+                else "") + "\n",
              paper_table_md(paper_table([(run_name, {split: metrics})])), "## Per category\n",
              category_table_md(metrics)]
     if metrics.get("instance"):

@@ -27,7 +27,9 @@ FORMATS = ("r2n2", "pix3d")
 MANIFEST = "synth.json"
 MARKERS = ".synth"
 #: Random streams of one job (so that e.g. the number of views does not change the object).
-STREAM_SHAPE, STREAM_VIEWS, STREAM_POINTS, STREAM_PHOTOS, STREAM_SHARES = 0, 1, 2, 3, 4
+STREAM_SHAPE, STREAM_VIEWS, STREAM_POINTS, STREAM_PHOTOS, STREAM_SHARES, STREAM_SPLIT = 0, 1, 2, 3, 4, 5
+#: R2N2 layouts: pdm's own (ROOT holds everything, a sorted split) or the real downloads' with their quirks.
+LAYOUTS = ("pdm", "reference")
 #: Photos per Pix3D model are drawn from these counts with these weights (Pix3D reuses models across photos).
 PHOTOS_PER_MODEL, PHOTOS_PER_MODEL_P = (1, 2, 3), (0.5, 0.3, 0.2)
 #: Every this-many-th Pix3D photo is a truncated one (object crossing the image border).
@@ -68,10 +70,16 @@ def _r2n2_job(job: dict[str, Any]) -> dict[str, Any]:
 
     seed, cat, idx = job["seed"], job["category"], job["index"]
     mesh = make_object(cat, job_rng(seed, cat, idx, STREAM_SHAPE))
-    return r2n2_writer.write_object(Path(job["out_dir"]), category=cat, synset=job["synset"], oid=job["key"],
-                                    split=job["split"], mesh=mesh, views=job["views"],
+    out = Path(job["out_dir"])
+    layout = {}
+    if job.get("layout") == "reference":   # the downloads' layout (r2n2_writer.reference_plan)
+        out = out / r2n2_writer.R2N2_DIR
+        layout = {"pc15k": Path(job["out_dir"]) / r2n2_writer.PC15K_DIR, "cloud": job["cloud"] is not None,
+                  "mesh_v2": job["mesh_v2"]}
+    return r2n2_writer.write_object(out, category=cat, synset=job["synset"], oid=job["key"],
+                                    split=job.get("cloud") or job["split"], mesh=mesh, views=job["views"],
                                     view_rng=job_rng(seed, cat, idx, STREAM_VIEWS),
-                                    point_rng=job_rng(seed, cat, idx, STREAM_POINTS))
+                                    point_rng=job_rng(seed, cat, idx, STREAM_POINTS), **layout)
 
 
 def _pix3d_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -128,8 +136,16 @@ def _check_args(fmt: str, categories: Sequence[str], per_category: int, seed: in
     return cats
 
 
+def reference_plan(cat: str, per_category: int, seed: int, test_per_category: int | None = None):
+    """The :func:`~.r2n2_writer.reference_plan` of one category (a pure function of its arguments)."""
+    from . import r2n2_writer
+
+    ids = [r2n2_writer.object_id(seed, cat, i) for i in range(per_category)]
+    return r2n2_writer.reference_plan(ids, job_rng(seed, cat, 0, STREAM_SPLIT), test_per_category)
+
+
 def _plan(out_dir: Path, fmt: str, cats: tuple[str, ...], per_category: int, seed: int,
-          views: int, test_per_category: int | None = None) -> list[dict[str, Any]]:
+          views: int, test_per_category: int | None = None, layout: str = "pdm") -> list[dict[str, Any]]:
     from . import pix3d_writer, r2n2_writer
     from .shapes import CATEGORY_SYNSETS
 
@@ -139,9 +155,14 @@ def _plan(out_dir: Path, fmt: str, cats: tuple[str, ...], per_category: int, see
         if fmt == "r2n2":
             ids = [r2n2_writer.object_id(seed, cat, i) for i in range(per_category)]
             train = set(r2n2_writer.split_ids(ids, test_per_category)["train"])
+            plan = reference_plan(cat, per_category, seed, test_per_category) if layout == "reference" else None
             for i, oid in enumerate(ids):
-                jobs.append({"fmt": fmt, "category": cat, "synset": synset, "index": i, "key": oid, "seed": seed,
-                             "views": views, "split": "train" if oid in train else "test"})
+                job = {"fmt": fmt, "category": cat, "synset": synset, "index": i, "key": oid, "seed": seed,
+                       "views": views, "split": "train" if oid in train else "test"}
+                if plan is not None:
+                    job.update(layout=layout, split="test" if oid in plan.test else "train",
+                               cloud=plan.cloud[oid], mesh_v2=oid in plan.mesh_v2)
+                jobs.append(job)
         else:
             rng = job_rng(seed, cat, 0, STREAM_SHARES)
             number, model = 1, 0
@@ -166,7 +187,7 @@ def _check_manifest(out_dir: Path, params: dict[str, Any]) -> None:
         old = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as err:
         raise DataError(f"{path}: unreadable synth manifest ({err}); delete the directory and rerun") from err
-    keys = list(params) + [k for k in ("test_per_category",) if k not in params]   # optional: absent = default
+    keys = list(params) + [k for k in ("test_per_category", "layout") if k not in params]   # optional: absent = default
     old_params = {k: old.get(k) for k in keys}
     new_params = {k: params.get(k) for k in keys}
     if old_params != new_params:
@@ -180,7 +201,7 @@ def _check_manifest(out_dir: Path, params: dict[str, Any]) -> None:
 def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequence[str] = ("chair",),
                per_category: int = 10, seed: int = 0, views: int = 24, workers: int = 1,
                progress: Callable[[int, int], None] | None = None,
-               test_per_category: int | None = None) -> SynthReport:
+               test_per_category: int | None = None, layout: str = "pdm") -> SynthReport:
     """Generate a synthetic dataset in the R2N2 or the Pix3D layout. See :mod:`pdmcli.data.synth`."""
     t0 = time.perf_counter()
     cats = _check_args(fmt, categories, per_category, seed, views, workers)
@@ -191,17 +212,22 @@ def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequen
         if not 1 <= test_per_category < per_category:
             raise UserError(f"{option('test_per_category')} {test_per_category}: must be at least 1 and below "
                             f"{option('per_category')} {per_category}")
+    if layout not in LAYOUTS or (layout != "pdm" and fmt != "r2n2"):
+        raise UserError(f"{option('layout')} {layout!r}: one of {', '.join(LAYOUTS)}, and 'reference' for "
+                        "--format r2n2 only")
     out = Path(out_dir)
     params = {"format": fmt, "categories": list(cats), "per_category": per_category, "seed": seed,
               "views": views if fmt == "r2n2" else None}
     if test_per_category is not None:    # absent for the default 80/20 split (older manifests have none)
         params["test_per_category"] = int(test_per_category)
+    if layout != "pdm":                  # absent for pdm's own layout (older manifests have none)
+        params["layout"] = layout
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a directory; choose another output directory")
     _check_manifest(out, params)
     atomic.write_json(out / MANIFEST, {**params, "generator": "pdm synth", "complete": False})
 
-    jobs = _plan(out, fmt, cats, per_category, seed, views, test_per_category)
+    jobs = _plan(out, fmt, cats, per_category, seed, views, test_per_category, layout)
     todo = [j for j in jobs if not Path(j["marker"]).exists()]
     total, done = len(jobs), len(jobs) - len(todo)
     if progress is not None:
@@ -222,7 +248,16 @@ def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequen
                     progress(done, total)
 
     records = [json.loads(Path(j["marker"]).read_text(encoding="utf-8")) for j in jobs]
-    index = _write_index(out, fmt, cats, records, test_per_category)
+    if layout == "reference":
+        from . import r2n2_writer
+        from .shapes import CATEGORY_SYNSETS
+
+        plans = {CATEGORY_SYNSETS[c]: reference_plan(c, per_category, seed, test_per_category) for c in cats}
+        r2n2_writer.write_reference_index(out / r2n2_writer.R2N2_DIR, plans,
+                                          {CATEGORY_SYNSETS[c]: c for c in cats}, views)
+        index = out / r2n2_writer.R2N2_DIR / "R2N2_split.json"
+    else:
+        index = _write_index(out, fmt, cats, records, test_per_category)
     objects = sum(len(r["entries"]) for r in records) if fmt == "pix3d" else len(records)
     atomic.write_json(out / MANIFEST, {**params, "generator": "pdm synth", "complete": True, "objects": objects})
     return SynthReport(out, fmt, cats, objects, len(todo), len(jobs) - len(todo), time.perf_counter() - t0, index)

@@ -15,6 +15,15 @@ Split rule (the reference's ``category_model_id_pair``): per synset, the object 
 ``int(0.8 n)`` train and the rest test. The reference lists the model folders and applies the same rule, so
 the split file and a directory listing agree. PC15k's ``val`` folder is not used (the reference never reads it).
 
+``layout="reference"`` writes the layout of the real downloads instead, with their quirks (:func:`reference_plan`)::
+
+    ShapeNetCore.R2N2/ShapeNetRendering/...              the renders, as above
+    ShapeNetCore.R2N2/R2N2_split.json                    {"train": {synset: {id: [views]}}, "val": ..., "test": ...}
+    ShapeNetCore.R2N2/pc_dict_v2.json                    {split: {synset: {id: "train" | "val" | "test"}}}
+    ShapeNetCore.R2N2/ShapeNetCore.v1/<synset>/<id>/model.obj                      every other object, and
+    ShapeNetCore.R2N2/ShapeNetCore.v2/<synset>/<id>/models/model_normalized.obj    the others (v2 axes)
+    ShapeNetCore.v2.PC15k/<synset>/<train|val|test>/<id>.npy                       beside ShapeNetCore.R2N2/
+
 Cameras: each view's azimuth is uniform in [0, 360), elevation in [25, 30] deg and distance ratio in
 [0.65, 0.95] (the ranges of the R2N2 renders). The image is rendered with
 :func:`pdmcli.geometry.cameras.camera_from_r2n2` applied to the numbers *as written* in the metadata file, so a
@@ -26,12 +35,15 @@ from __future__ import annotations
 import hashlib
 import io
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
 from ... import atomic
 
+PC15K_DIR = "ShapeNetCore.v2.PC15k"
+#: The folder the reference's layout puts the renders, the split and pc_dict_v2.json in (PC15k beside it).
+R2N2_DIR = "ShapeNetCore.R2N2"
 #: Size of the R2N2 renders.
 R2N2_IMAGE_SIZE = 137
 #: Views per object in R2N2.
@@ -122,24 +134,30 @@ def render_views(mesh, rows: np.ndarray, image_size: int = R2N2_IMAGE_SIZE, supe
     return out
 
 
-def paths(root: Path, synset: str, oid: str, split: str) -> dict[str, Path]:
-    """Where the files of one object go."""
+def paths(root: Path, synset: str, oid: str, split: str, *, pc15k: Path | None = None,
+          mesh_v2: bool = False) -> dict[str, Path]:
+    """Where the files of one object go. split: the PC15k subfolder of its cloud. pc15k: the PC15k folder
+    (default ROOT/ShapeNetCore.v2.PC15k). mesh_v2: the mesh in the ShapeNetCore v2 layout (and axes)."""
     rendering = root / "ShapeNetRendering" / synset / oid / "rendering"
     return {
         "rendering": rendering,
         "renderings_txt": rendering / "renderings.txt",
         "metadata_txt": rendering / "rendering_metadata.txt",
-        "obj": root / "ShapeNetCore.v1" / synset / oid / "model.obj",
-        "pc15k": root / "ShapeNetCore.v2.PC15k" / synset / split / f"{oid}.npy",
+        "obj": (root / "ShapeNetCore.v2" / synset / oid / "models" / "model_normalized.obj" if mesh_v2 else
+                root / "ShapeNetCore.v1" / synset / oid / "model.obj"),
+        "pc15k": (pc15k or root / PC15K_DIR) / synset / split / f"{oid}.npy",
     }
 
 
 def write_object(root: Path, *, category: str, synset: str, oid: str, split: str, mesh,
-                 view_rng: np.random.Generator, point_rng: np.random.Generator, views: int) -> dict[str, Any]:
-    """Write all files of one object (each atomically). Returns the object's record (for the marker)."""
+                 view_rng: np.random.Generator, point_rng: np.random.Generator, views: int,
+                 pc15k: Path | None = None, cloud: bool = True, mesh_v2: bool = False) -> dict[str, Any]:
+    """Write all files of one object (each atomically). Returns the object's record (for the marker).
+    split: the PC15k subfolder of the cloud; cloud=False writes none (a split entry without ground truth);
+    pc15k / mesh_v2: see :func:`paths`."""
     from ...geometry.pointcloud import sample_mesh
 
-    p = paths(root, synset, oid, split)
+    p = paths(root, synset, oid, split, pc15k=pc15k, mesh_v2=mesh_v2)
     metadata = format_metadata(sample_views(view_rng, views))
     rows = parse_metadata(metadata)  # render from the numbers as written, not as drawn
     names = [f"{k:02d}.png" for k in range(views)]
@@ -147,9 +165,17 @@ def write_object(root: Path, *, category: str, synset: str, oid: str, split: str
         atomic.write_bytes(p["rendering"] / name, png_bytes(render.rgba))
     atomic.write_text(p["renderings_txt"], "".join(n + "\n" for n in names))
     atomic.write_text(p["metadata_txt"], metadata)
+    points = v1_to_v2(sample_mesh(mesh, PC15K_POINTS, point_rng, dtype=np.float64))   # from the v1 mesh
+    if mesh_v2:
+        import trimesh
+
+        # the v2 axes (the loader maps them back with the same map); the map is a mirror, so the faces are
+        # turned to keep their outward orientation
+        mesh = trimesh.Trimesh(v1_to_v2(np.asarray(mesh.vertices)), np.asarray(mesh.faces)[:, ::-1],
+                               process=False)
     atomic.write_text(p["obj"], obj_text(mesh))
-    cloud = v1_to_v2(sample_mesh(mesh, PC15K_POINTS, point_rng, dtype=np.float64)).astype(np.float32)
-    atomic.write_bytes(p["pc15k"], npy_bytes(cloud))
+    if cloud:
+        atomic.write_bytes(p["pc15k"], npy_bytes(points.astype(np.float32)))
     return {"category": category, "synset": synset, "id": oid, "split": split, "views": views,
             "faces": int(len(mesh.faces)), "parts": int(mesh.metadata.get("parts", 0))}
 
@@ -168,3 +194,54 @@ def write_index(root: Path, ids_by_synset: dict[str, Sequence[str]], names: dict
     atomic.write_json(root / "splits" / "r2n2_split.json",
                       {s: split_ids(ids, n_test) for s, ids in sorted(ids_by_synset.items())})
     atomic.write_json(root / "ShapeNet.json", {s: {"id": s, "name": names[s]} for s in sorted(ids_by_synset)})
+
+
+# ------------------------------------------------------------------------------------------ the downloads' layout
+class ReferencePlan(NamedTuple):
+    """One category's split as the real downloads have it (:func:`reference_plan`).
+
+    train / test: ids in the split file's order (not sorted); one id is in both. cloud: id -> the PC15k
+    subfolder of its cloud, or None (listed, rendered, but without a cloud). mesh_v2: ids whose mesh is in the
+    ShapeNetCore v2 layout."""
+
+    train: list[str]
+    test: list[str]
+    cloud: dict[str, str | None]
+    mesh_v2: frozenset[str]
+
+
+#: Every this-many-th object (by index) of the reference layout has no cloud, as some R2N2 ids lack one in PC15k.
+NO_CLOUD_EVERY = 7
+
+
+def reference_plan(ids: Sequence[str], rng: np.random.Generator, n_test: int | None = None) -> ReferencePlan:
+    """The quirks of the real R2N2 split and PC15k, on the ids of one category (in index order): the ids in a
+    seeded order (the published split is not sorted), the first ``int(0.8 n)`` (or all but ``n_test``) train
+    and the rest test; the first test id with a cloud listed in the middle of the train list too (the published split has
+    one such id in seven categories); every ``NO_CLOUD_EVERY``-th id without a cloud (index 3, 10, ...); each
+    cloud in a train / val / test subfolder drawn independently of the split (as ``pc_dict_v2.json`` has them);
+    every other id's mesh in the v2 layout."""
+    ids = list(ids)
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    n_train = int(len(order) * TRAIN_FRACTION) if n_test is None else max(1, len(order) - int(n_test))
+    train, test = order[:n_train], order[n_train:]
+    subs = rng.choice(["train", "val", "test"], size=len(ids), p=[0.7, 0.1, 0.2])
+    cloud = {oid: (None if i % NO_CLOUD_EVERY == 3 else str(subs[i])) for i, oid in enumerate(ids)}
+    both = next((oid for oid in test if cloud[oid] is not None), None)
+    if both is not None and len(train) >= 2:
+        train.insert(len(train) // 2, both)
+    return ReferencePlan(train, test, cloud, frozenset(ids[1::2]))
+
+
+def write_reference_index(r2n2_root: Path, plans: dict[str, ReferencePlan], names: dict[str, str],
+                          views: int) -> None:
+    """``R2N2_split.json`` and ``pc_dict_v2.json`` (the reference's shapes, in the plans' order) and the
+    taxonomy ``ShapeNet.json`` under the R2N2 folder."""
+    listed = list(range(views))
+    atomic.write_json(r2n2_root / "R2N2_split.json", {
+        part: {syn: {oid: listed for oid in getattr(plan, part)} for syn, plan in plans.items()} if part != "val"
+        else {syn: {} for syn in plans} for part in ("train", "val", "test")})
+    atomic.write_json(r2n2_root / "pc_dict_v2.json", {
+        part: {syn: {oid: plan.cloud[oid] for oid in getattr(plan, part) if plan.cloud[oid] is not None}
+               for syn, plan in plans.items()} for part in ("train", "test")})
+    atomic.write_json(r2n2_root / "ShapeNet.json", {s: {"id": s, "name": names[s]} for s in sorted(plans)})
