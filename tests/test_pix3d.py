@@ -238,3 +238,31 @@ def test_bad_meshes(pix3d_root, content, match):
     obj = next(o for o in idx.objects if o.category == "chair")
     with pytest.raises(DataError, match=match):
         pix3d.load_geometry(obj, root, DataConfig())
+
+
+def test_counts_and_subsets_equal_the_references(tmp_path):
+    """The reference (experiments/dataset/pix3d.py of NWUzhouwei/PDM) keeps every entry: per category in json
+    order, ``cat[:int(0.8 n)]`` train, its first ``int(len * ratio)`` the subset, the rest test. A photo with
+    another photo's mask is kept (pdm's fallback)."""
+    from pdmcli.data.dataset import load_index
+    from pdmcli.data.preprocess import preprocess
+
+    root = tmp_path / "pix3d"
+    entries = write_pix3d(root, {"chair": 21, "sofa": 25})
+    Image.new("L", (30, 30), 255).save(root / entries[0]["mask"])
+    report = preprocess("pix3d", root, tmp_path / "data", cfg=DataConfig(num_points=128, image_size=32))
+    assert not report.skipped
+    index = load_index(tmp_path / "data")
+    for cat in ("chair", "sofa"):
+        cat_json = [e["img"] for e in entries if e["category"] == cat]
+        train, test = cat_json[: int(len(cat_json) * 0.8)], cat_json[int(len(cat_json) * 0.8):]
+        for ratio in (0.1, 0.5, 1.0):
+            got = [r["source_id"] for r in select_rows_of(index, "train", ratio, cat)]
+            assert got == train[: int(len(train) * ratio)], (cat, ratio)
+        assert [r["source_id"] for r in select_rows_of(index, "test", 1.0, cat)] == test
+
+
+def select_rows_of(index, split, ratio, cat):
+    from pdmcli.data.dataset import select_rows
+
+    return select_rows(index, split, ratio, [cat])

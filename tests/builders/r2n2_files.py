@@ -74,3 +74,29 @@ def write_r2n2(root: Path, counts: dict[str, int], *, views: int = 2, seed: int 
             pdir.mkdir(parents=True, exist_ok=True)
             np.save(pdir / f"{oid}.npy", v1_to_v2(cloud).astype(np.float32))
     return clouds
+
+
+def write_listed(r2n2_root: Path, pc15k_root: Path, clouds: dict[str, dict[str, str | None]], *, views: int = 1,
+                 seed: int = 0, cloud_points: int = 600) -> dict[str, dict[str, np.ndarray]]:
+    """Renders of the given ids under ``r2n2_root`` and their PC15k clouds under ``pc15k_root``
+    (``{synset: {id: subfolder or None}}``: None writes no cloud). Returns {synset: {id: cloud_v1}}."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for syn, ids in clouds.items():
+        out[syn] = {}
+        for oid, sub in ids.items():
+            cloud = _box_cloud(rng, cloud_points, rng.uniform([0.3, 0.2, 0.5], [0.5, 0.4, 0.8]),
+                               rng.uniform(-0.1, 0.1, 3))
+            out[syn][oid] = cloud
+            rdir = r2n2_root / "ShapeNetRendering" / syn / oid / "rendering"
+            rdir.mkdir(parents=True)
+            rows = [(float(rng.uniform(0, 360)), 27.0, 0.0, 0.8, 25.0) for _ in range(views)]
+            (rdir / "rendering_metadata.txt").write_text("".join(" ".join(f"{v:.6f}" for v in r) + "\n"
+                                                                 for r in rows))
+            for v, row in enumerate(rows):
+                rgb = rng.integers(0, 256, (137, 137, 3), dtype=np.uint8)
+                Image.fromarray(np.dstack([rgb, splat_silhouette(cloud, row)]), "RGBA").save(rdir / f"{v:02d}.png")
+            if sub is not None:
+                (pc15k_root / syn / sub).mkdir(parents=True, exist_ok=True)
+                np.save(pc15k_root / syn / sub / f"{oid}.npy", v1_to_v2(cloud).astype(np.float32))
+    return out
