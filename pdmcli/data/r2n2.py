@@ -6,7 +6,9 @@ Layout under ROOT::
     ShapeNetRendering/<synset>/<id>/rendering/renderings.txt      the file names, one per view (optional)
     ShapeNetRendering/<synset>/<id>/rendering/rendering_metadata.txt
         one line per view: azimuth elevation in-plane distance-ratio fov
-    ShapeNetCore.v2.PC15k/<synset>/{train,val,test}/<id>.npy      gt_source="pc15k": (15000, 3) v2-axis clouds
+    ShapeNetCore.v2.PC15k/<synset>/{train,val,test}/<id>.npy      gt_source="pc15k": (15000, 3) v2-axis clouds;
+        inside ROOT, or beside it (the reference's layout as downloaded), or at data.pc15k_root
+    pc_dict_v2.json                                               optional: the PC15k subfolder of each cloud
     ShapeNetCore.v1/<synset>/<id>/model.obj                       gt_source="mesh" (v1 axes), or
     ShapeNetCore.v2/<synset>/<id>/models/model_normalized.obj     gt_source="mesh" (v2 axes)
     R2N2_split.json or splits/r2n2_split.json                     optional split (or data.split_file)
@@ -16,9 +18,14 @@ What the reference does, and this loader with it:
 * Split: the R2N2 split JSON ``{"train": {synset: {id: ...}}, "test": {...}}`` in file order (a "val" key is
   ignored, as in the reference; the synset-major ``{synset: {"train": [ids], "test": [ids]}}`` is read too);
   without one, the 80/20 rule per category in sorted id order (floor, as the reference's
-  ``category_model_id_pair``).
-  Objects without ground truth are skipped (the reference drops ids missing from PC15k, which is why its test
-  sets have 1323 / 809 / 707 chairs / airplanes / cars).
+  ``category_model_id_pair``) and a warning: it is not the published split. An id listed in train and in test
+  is kept in both (each split its own sample, the test copy's uid ``<synset>_<id>_test_NN``), as the reference
+  loads it in both datasets. An entry's ``rank`` is its position in the split's list, skipped ids counted,
+  ``LoaderIndex.listed`` the list's length: ``Npct`` is then the reference's slice of that list
+  (:func:`pdmcli.data.splits.reference_subset_count`).
+  Objects without ground truth are skipped (the reference drops ids missing from ``pc_dict_v2.json``, which is
+  why its test sets have 1323 / 809 / 707 chairs / airplanes / cars); with that file, each cloud is read from the
+  subfolder it names, without it from the first of train / val / test that holds the id.
 * Image: view 00 (``views="all"``: every view; ``"train-all"``: every view of a training object), RGB channels resized to 224 bilinearly, alpha *dropped* (not
   composited); the mask is the alpha channel resized the same way, foreground wherever it is > 0 (any
   coverage: thin parts such as chair legs are often under half a pixel wide at 137 px).

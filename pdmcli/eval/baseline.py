@@ -110,8 +110,9 @@ def training_candidates(index: Mapping, load_points, *, fraction: float = 1.0,
     """The candidate training shapes of each category from a ``RUN/data/index.json`` mapping.
 
     fraction: the training subset of the run (0.1 for ``10pct``): exactly the objects the model of that split
-    trains on (:func:`pdmcli.data.dataset.select_rows`: the first ceil(fraction * n) objects of a category in
-    ``order``, the data's validation objects left out), so the baseline never sees a shape the model was not
+    trains on (:func:`pdmcli.data.dataset.select_rows`: the reference's subset of a category, or the first
+    ceil(fraction * n) objects in ``order``, the data's validation objects left out), so the baseline never
+    sees a shape the model was not
     trained on, nor misses one it was. load_points: ``entry -> (N,3) array`` (reads ``objects/<uid>.npz``);
     called only for the chosen candidates. Views of one shape count once: entries sharing the index's
     ``object`` (what ``pdm preprocess`` writes; each view of an R2N2 object has its own ``source_id``), or,
