@@ -135,6 +135,13 @@ def test_without_a_split_file_one_warning_and_the_split_named(tmp_path):
 
     md = split_table_md({"split": "10pct", "settings": {}, "data_split": index["split_source"]})
     assert "Train / test split: first 80% of the sorted ids per category (not the published split)" in md
+    from pdmcli.rundir import DataDir
+    from stages.eval import _data_split
+
+    class Run:   # what pdm eval reads the split from: the run's data folder
+        data = DataDir(tmp_path / "data")
+
+    assert _data_split(Run()) == {"data_split": index["split_source"]}
 
 
 def test_synthetic_downloaded_layout_through_the_cli(tmp_path):
@@ -143,6 +150,8 @@ def test_synthetic_downloaded_layout_through_the_cli(tmp_path):
     from pdmcli.cli import run_cli
 
     out = tmp_path / "replica"
+    assert run_cli(["synth", str(out), "--format", "pix3d", "--layout", "reference", "--quiet"]) == 2
+    assert run_cli(["synth", str(out), "--layout", "downloads", "--quiet"]) == 2 and not out.exists()
     assert run_cli(["synth", str(out), "--format", "r2n2", "--categories", "chair,car", "--per-category", "12",
                     "--views", "1", "--layout", "reference", "--quiet"]) == 0
     root = out / "ShapeNetCore.R2N2"

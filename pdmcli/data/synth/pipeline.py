@@ -212,9 +212,13 @@ def synthesize(out_dir: str | os.PathLike, fmt: str = "r2n2", categories: Sequen
         if not 1 <= test_per_category < per_category:
             raise UserError(f"{option('test_per_category')} {test_per_category}: must be at least 1 and below "
                             f"{option('per_category')} {per_category}")
-    if layout not in LAYOUTS or (layout != "pdm" and fmt != "r2n2"):
-        raise UserError(f"{option('layout')} {layout!r}: one of {', '.join(LAYOUTS)}, and 'reference' for "
-                        "--format r2n2 only")
+    if layout not in LAYOUTS:
+        from ...errors import clip
+
+        raise UserError(f"{option('layout')} {clip(layout)!r}: unknown layout; use one of {', '.join(LAYOUTS)}")
+    if layout != "pdm" and fmt != "r2n2":
+        raise UserError(f"{option('layout')} {layout}: the R2N2 downloads' layout; use it with {option('format')} "
+                        "r2n2 (Pix3D has one layout)")
     out = Path(out_dir)
     params = {"format": fmt, "categories": list(cats), "per_category": per_category, "seed": seed,
               "views": views if fmt == "r2n2" else None}
