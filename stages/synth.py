@@ -26,6 +26,7 @@ class SynthCommand:
     example = "pdm synth data/synth-r2n2 --format r2n2 --categories chair,airplane,car --per-category 50 --seed 0"
     reads: tuple[str, ...] = ()
     writes = ("OUT/ShapeNetRendering/, OUT/ShapeNetCore.v1/, OUT/ShapeNetCore.v2.PC15k/, OUT/splits/ (r2n2)",
+              "OUT/ShapeNetCore.R2N2/, OUT/ShapeNetCore.v2.PC15k/ (r2n2 --layout reference)",
               "OUT/pix3d.json, OUT/img/, OUT/mask/, OUT/model/ (pix3d)")
 
     @property

@@ -125,6 +125,8 @@ def test_without_a_split_file_one_warning_and_the_split_named(tmp_path):
     (root / "R2N2_split.json").unlink()
     report = preprocess("r2n2", root, tmp_path / "data", cfg=DataConfig(num_points=256, image_size=32))
     assert len(report.warnings) == 1
+    # the 80/20 parts are not pc_dict_v2.json's: a cloud is found under whichever part lists the id
+    assert sorted(s.source.rsplit("/", 1)[1] for s in report.skipped) == sorted(NO_CLOUD)
     line = report.warnings[0]
     assert "not the published split" in line and "R2N2_split.json" in line and "NWUzhouwei/PDM" in line
     index = load_index(tmp_path / "data")

@@ -195,7 +195,12 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
         have = set(on_disk)
         seen: dict[str, str] = {}   # id -> the split it was first listed in
         for split_name, ids in parts.items():
-            clouds_of = (pc_dict.get(split_name) or {}).get(syn) or {} if pc_dict is not None else None
+            if pc_dict is None:
+                clouds_of = None
+            elif split is not None:
+                clouds_of = (pc_dict.get(split_name) or {}).get(syn) or {}
+            else:   # the 80/20 rule's parts are not pc_dict_v2.json's: an id's cloud is wherever it lists one
+                clouds_of = {k: v for part in pc_dict.values() for k, v in ((part or {}).get(syn) or {}).items()}
             listed_here: set[str] = set()
             # rank = the position in the split file's list, skipped ids counted: the reference's Npct slices
             # that list before it drops the ids without a cloud (pdmcli.data.splits.reference_subset_count).
@@ -212,7 +217,8 @@ def build_index(root: Path, cfg: DataConfig) -> LoaderIndex:
                 if clouds_of is not None:
                     sub = clouds_of.get(oid)
                     if sub not in PC15K_SUBDIRS:
-                        why = (f"not in {PC_DICT}[{split_name}] (no PC15k cloud; the reference skips it too)"
+                        listing = f"{PC_DICT}[{split_name}]" if split is not None else PC_DICT
+                        why = (f"not in {listing} (no PC15k cloud; the reference skips it too)"
                                if sub is None else f"{PC_DICT} names the subfolder {str(sub)[:40]!r}, not one of "
                                f"{', '.join(PC15K_SUBDIRS)}")
                         skipped.append(Skip(source, name, why))
