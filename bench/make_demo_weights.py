@@ -342,6 +342,7 @@ def score_card(out: Path, card: dict) -> None:
     and its tables into MODEL_CARD.md."""
     from pdmcli.atomic import write_json, write_text
     from pdmcli.config import resolve_config
+    from pdmcli.data.photo_normalization import photo_normalization
 
     cfg = resolve_config(["demo"])
     card["sampler"] = f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"
@@ -353,6 +354,9 @@ def score_card(out: Path, card: dict) -> None:
         shutil.rmtree(check)
     pdm(["demo", "--out", check])
     summary = read_json(RunDir(check / "run").eval_summary_dir / "summary.json")
+    # How a photo is normalised without the demo's run (Reconstructor.from_pretrained("demo")): as the demo's
+    # data normalises its test objects, per category.
+    card["normalization"] = photo_normalization(RunDir(check / "run").data.path)
 
     def instance(m: dict) -> dict | None:
         return (m.get("instance") or {}).get("class_mean")

@@ -166,3 +166,26 @@ def test_reconstruct_a_demo_render_gives_an_object_of_its_category(shipped_demo,
     own = score_clouds(pred, gts[r["uid"]][1]).cd
     others = [score_clouds(pred, g).cd for u, (c, g) in gts.items() if c != category]
     assert own < min(others), (category, own, min(others))
+
+
+@pytest.mark.slow
+@needs_card
+def test_the_readme_python_blocks_run_after_the_demo(shipped_demo, tmp_path):
+    """Every ```python block of README.md runs as written in a clone where `make demo` ran (runs/demo is the
+    demo folder), in a fresh interpreter, and the API example writes its cloud."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
+    assert blocks
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "demo").symlink_to(shipped_demo, target_is_directory=True)
+    for code in blocks:
+        out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                             env={**__import__("os").environ, "OMP_NUM_THREADS": "1"}, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+    assert "torch.Size([512, 3]) 54" in out.stdout
+    assert (tmp_path / "chair.ply").is_file()

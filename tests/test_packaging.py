@@ -144,3 +144,10 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_demo_from_any_folder(tm
     assert rows[0].startswith("| method |") and any(r.startswith("| PDM") for r in rows[1:]), rows
     assert "<html" in report.read_text().lower()
     assert (report.parent / "viewer" / "three.min.js").is_file()  # the viewer's scripts, from the installed package
+
+
+def test_the_cli_has_a_second_name_beside_the_package_managers():
+    """``pdm`` clashes with the PDM package manager: ``pdm-recon`` is the same entry point."""
+    scripts = {ep.name: ep.value for ep in distribution(DIST).entry_points if ep.group == "console_scripts"}
+    assert scripts.get("pdm") == scripts.get("pdm-recon") == "pdmcli.cli:main"
+

@@ -66,6 +66,30 @@ def available(plan: dict[str, Any]) -> bool:
                                                        "test_per_category"))
 
 
+def pretrained(split: str, device: Any = "cpu", *, prior: bool = True) -> tuple[Any, Any]:
+    """``(recon, prior)`` :class:`~pdmcli.inference.loading.TrainedModel` of the shipped ``split`` (``10pct`` or
+    ``100pct``; prior None without ``prior``), loaded weights-only; CheckpointError (one line) for another split
+    or an installation without them."""
+    from ..errors import CheckpointError, shown
+    from .loading import check_prior, load_trained
+
+    splits = [m for m in MODELS if not model_split(m)[1]]
+    if split not in splits:
+        raise CheckpointError(f"the demo weights hold the splits {', '.join(splits)}, not {shown(split)}; e.g. "
+                              "split='10pct'")
+    if not _asset(f"{split}.pt").is_file():
+        raise CheckpointError("this installation ships no demo weights (pdmcli/assets/demo/); train a model "
+                              "(pdm demo --train) and load its run")
+    with resources.as_file(_asset(f"{split}.pt")) as path:
+        recon = load_trained(path, device)
+    if not prior:
+        return recon, None
+    with resources.as_file(_asset(f"{model_name(split, True)}.pt")) as path:
+        p = load_trained(path, device)
+    check_prior(recon, p)
+    return recon, p
+
+
 def destination(run_dir: Path, name: str, step: int) -> Path:
     """Where ``pdm train`` keeps model ``name``'s checkpoint of ``step`` in ``run_dir``."""
     from ..checkpoint import checkpoint_path

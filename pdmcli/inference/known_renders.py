@@ -58,7 +58,10 @@ class RunRenders:
         for row in index["objects"]:
             if isinstance(row, dict) and all(isinstance(row.get(k), str) for k in ("uid", "category", "split",
                                                                                     "source_id")):
-                self._by_source[row["source_id"]] = KnownRender(row["uid"], row["category"], row["split"])
+                # An object the split file lists in train and test has a record in each: the test one is the
+                # one pdm sample draws.
+                if row["split"] == "test" or row["source_id"] not in self._by_source:
+                    self._by_source[row["source_id"]] = KnownRender(row["uid"], row["category"], row["split"])
 
     def find(self, image: Any) -> KnownRender | None:
         """The record ``image`` (a path; anything else: None) is the render of, or None. A render is matched by

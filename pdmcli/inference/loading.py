@@ -119,8 +119,21 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
         raise CheckpointError(f"checkpoint {path} holds settings this version of pdm cannot build ({err}); "
                               "use a checkpoint written by this version's pdm train") from None
     weights = state["ema"]["shadow"] if state.get("ema") else state["model"]
-    # A frozen ViT's weights are in the checkpoint: build its skeleton instead of reading the original
-    # encoder file again, so a trained model needs nothing but its checkpoint.
+    model = built_model(arch, weights, device, f"checkpoint {path}")
+    config = state.get("config") or {}
+    train_cfg, data = config.get("train"), config.get("data")
+    image_drop = float(train_cfg.get("image_drop") or 0.0) if isinstance(train_cfg, dict) else 0.0
+    dataset = data.get("dataset") if isinstance(data, dict) and isinstance(data.get("dataset"), str) else None
+    return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
+                        int(state["step"]), Path(path), state.get("normalization"), state.get("split"),
+                        image_drop, dataset)
+
+
+def built_model(arch: Any, weights: dict, device: torch.device | str, label: str) -> torch.nn.Module:
+    """The network of ``arch`` holding ``weights`` (a state dict), in eval mode on ``device``. A frozen ViT's
+    weights are among them: its skeleton is built instead of reading the original encoder file again, so a
+    trained model needs nothing but its weights. CheckpointError (one line, ``label`` naming the source) when
+    they do not fit the architecture."""
     if arch.encoder == "vit" and arch.conditioning == "image":
         model = build_model(dataclasses.replace(arch, encoder_weights=RANDOM_WEIGHTS))
         pos = weights.get("encoder.backbone.pos_embed")
@@ -131,16 +144,9 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     try:
         model.load_state_dict(weights)
     except RuntimeError as err:
-        raise CheckpointError(f"checkpoint {path} does not fit its own architecture "
+        raise CheckpointError(f"{label} does not fit its own architecture "
                               f"({str(err).splitlines()[0][:120]}); retrain or use another checkpoint") from None
-    model.to(device).eval()
-    config = state.get("config") or {}
-    train_cfg, data = config.get("train"), config.get("data")
-    image_drop = float(train_cfg.get("image_drop") or 0.0) if isinstance(train_cfg, dict) else 0.0
-    dataset = data.get("dataset") if isinstance(data, dict) and isinstance(data.get("dataset"), str) else None
-    return TrainedModel(model, arch, diffusion, str(state.get("kind", "recon")), list(state.get("categories", [])),
-                        int(state["step"]), Path(path), state.get("normalization"), state.get("split"),
-                        image_drop, dataset)
+    return model.to(device).eval()
 
 
 def trained_parameter_counts(source: str | Path, warn: Callable[[str], None]) -> Any:

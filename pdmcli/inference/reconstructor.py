@@ -167,12 +167,63 @@ class Reconstructor:
                    threads=_threads(cfg))
 
     @classmethod
+    def from_pretrained(cls, source: str | Path = "demo", split: str | None = None, *, dws: bool = True,
+                        overrides: Sequence[str] = (), sampler: str | None = None, steps: int | None = None,
+                        warn: Callable[[str], None] | None = None) -> "Reconstructor":
+        """The models of a model folder (:mod:`pdmcli.inference.model_folder`: ``pdm export``,
+        :meth:`save_pretrained`), or ``"demo"``: the weights ``pdm demo`` ships (``split`` ``100pct``, the
+        default, or ``10pct``), with the demo preset's sampler and the demo data's normalisation. Sampler
+        settings: the folder's + ``overrides`` + ``sampler`` / ``steps``; ``dws``: fuse the prior when there is
+        one and ``sample.fusion`` is not ``none``. Nothing is unpickled."""
+        from pdmcli.inference import demo_weights
+        from pdmcli.inference.loading import SamplingModels
+
+        from .model_folder import load_model_folder
+
+        if str(source) == "demo" and not Path(source).exists():
+            from pdmcli.config import find_config_file
+            from pdmcli.configtools import load_yaml
+
+            sample = (load_yaml(str(find_config_file("demo"))) or {}).get("sample") or {}
+            cfg, device, note = _config(overrides, {"sample": sample}, sampler, steps)
+            recon, prior = demo_weights.pretrained(split or "100pct", device, prior=dws)
+            norm = (demo_weights.card() or {}).get("normalization") or recon.normalization
+            notes = [f"the shipped demo weights, split {split or '100pct'} (pdmcli/assets/demo/MODEL_CARD.md)"]
+        else:
+            if split is not None:
+                raise UserError(f"a model folder holds one split; {option('split')} is for \"demo\" (or a run)")
+            device = _config(overrides, None)[1]          # where to load the weights
+            folder = load_model_folder(source, device)
+            cfg, device, note = _config(overrides, {"sample": folder.sample}, sampler, steps)
+            recon, prior = folder.models.recon, folder.models.prior
+            norm, notes = folder.normalization, []
+        fuse = dws and cfg.sample.fusion != "none"
+        return cls(SamplingModels(recon, prior if fuse else None), cfg.sample, device,
+                   notes + ([note] if note else []), normalization=norm, threads=_threads(cfg))
+
+    def save_pretrained(self, out: str | Path, *, preprocess_hash: str | None = None) -> Path:
+        """Write these models as a model folder ``out`` (:func:`~pdmcli.inference.model_folder.save_model_folder`:
+        safetensors + config.json with the sampler settings and the photo normalisation) that
+        :meth:`from_pretrained` loads back to the same clouds. Returns ``out``."""
+        from pdmcli.configtools import to_dict
+
+        from .model_folder import save_model_folder
+
+        return save_model_folder(out, self.recon, self.prior, sample=to_dict(self.sample_cfg),
+                                 normalization=self.normalization, preprocess_hash=preprocess_hash)
+
+    @classmethod
     def from_checkpoint(cls, checkpoint: str | Path, *, overrides: Sequence[str] = (), sampler: str | None = None,
                         steps: int | None = None, warn: Callable[[str], None] | None = None) -> "Reconstructor":
-        """The model of one checkpoint file or training folder (no prior: DWS needs a run's prior); sampler
-        settings from the defaults + ``overrides`` + ``sampler`` / ``steps``."""
+        """The model of one checkpoint file or training folder (no prior: DWS needs a run's prior), or of a model
+        folder (:meth:`from_pretrained`); sampler settings from the defaults + ``overrides`` + ``sampler`` /
+        ``steps``."""
         from pdmcli.inference.loading import load_for_sampling
 
+        from .model_folder import is_model_folder
+
+        if is_model_folder(checkpoint):
+            return cls.from_pretrained(checkpoint, overrides=overrides, sampler=sampler, steps=steps, warn=warn)
         cfg, device, note = _config(overrides, None, sampler, steps)
         return cls(load_for_sampling(checkpoint, device=device, warn=warn), cfg.sample, device,
                    [note] if note else [], threads=_threads(cfg))
