@@ -111,8 +111,11 @@ class SampleStage:
                     options.append(f"sample.{key}={value}")
             source = None
             if models is not None:
-                source, given = _models_run(models, run, ui), [o.split("=", 1)[0] for o in overrides + options]
-                options = [*_sample_settings(source, given), *options]
+                from pdmcli.inference.other_models import models_source, sampler_overrides
+
+                source, given = models_source(models, run), [o.split("=", 1)[0] for o in overrides + options]
+                ui.line(f"models and their sampler settings from {source} (options and --set sample.KEY=... win)")
+                options = [*sampler_overrides(source, given), *options]
             name = _set_name(run, split, name, config, overrides + options, source)
             rd = RunDir(run)
             params = {"split": split, "name": name, **({"models": str(source)} if source is not None else {})}
@@ -130,7 +133,8 @@ class SampleStage:
         from pdmcli.configtools import to_dict
         from pdmcli.data.dataset import PointCloudDataset
         from pdmcli.errors import UserError
-        from pdmcli.inference.loading import category_ids, load_for_sampling, split_prior
+        from pdmcli.inference.loading import category_ids
+        from pdmcli.inference.other_models import source_models
         from pdmcli.inference.pipeline import SamplingPipeline
         from pdmcli.inference.sample_set import write_sample_set
         from pdmcli.device import resolve_device
@@ -149,9 +153,8 @@ class SampleStage:
         # the file and the fix), not silently dropped.
         alone = sc.condition == "none"     # the "prior only" reference: no photo at all
         src = RunDir(ctx.params["models"]) if ctx.params.get("models") else ctx.run   # whose models
-        prior_dir = split_prior(src, split) if (sc.fusion != "none" or alone) else None
-        recon, prior = load_for_sampling(src.recon(split).path, prior_dir, device=device, warn=ctx.ui.warn,
-                                         missing_fix=f"run `pdm train --run {src.path} --split {split}` first")
+        recon, prior = source_models(src, split, prior=sc.fusion != "none" or alone, device=device,
+                                     warn=ctx.ui.warn)
         if alone and prior is None and recon.image_drop <= 0:
             raise UserError(f"--condition none needs the split's prior (RUN/{split}/prior/) or a reconstruction "
                             f"model trained with train.image_drop > 0; run `pdm train --run {src.path} --prior "
@@ -191,33 +194,6 @@ class SampleStage:
                 "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
 
 
-def _models_run(models: Path, run: Path, ui) -> Path:
-    """The run directory ``--models`` names (a ``pdm demo --out`` folder: its run), said in one line; UserError
-    when it is no run directory or is ``--run`` itself."""
-    from pdmcli.errors import UserError
-    from pdmcli.rundir import RunDir, demo_run
-
-    source = demo_run(models) or Path(models)
-    if not RunDir(source).config_path.is_file():
-        raise UserError(f"--models {models}: not a run directory (no config.yaml); pass the run that trained the "
-                        "models, e.g. --models runs/demo")
-    if source.resolve() == Path(run).resolve():
-        raise UserError(f"--models {models} is --run itself; leave --models out to sample with the run's own models")
-    ui.line(f"models and their sampler settings from {source} (options and --set sample.KEY=... win)")
-    return source
-
-
-def _sample_settings(source: Path, given: list[str]) -> list[str]:
-    """The ``sample.KEY=VALUE`` overrides of the ``sample`` section of ``source``'s config, but for the keys in
-    ``given`` (what the user said: ``sample.KEY`` names)."""
-    import json
-
-    from pdmcli.rundir import RunDir
-
-    section = (RunDir(source).saved_config() or {}).get("sample") or {}
-    return [f"sample.{k}={json.dumps(v)}" for k, v in section.items() if f"sample.{k}" not in given]
-
-
 def _where(path: Path, run: Path) -> str:
     """``path`` relative to the run when inside it, else as it is (models of another run)."""
     try:
@@ -230,8 +206,8 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str], m
     """The sample set this command writes: ``--name`` checked, or the name derived from the resolved sample
     config and whether ``<split>/prior`` of the models' run holds a checkpoint (the same test ``run`` uses to turn
     DWS on)."""
-    from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
+    from pdmcli.inference.other_models import source_has_prior
     from pdmcli.rundir import RunDir
     from pdmcli.samplesets.names import check_name, default_name
 
@@ -242,7 +218,7 @@ def _set_name(run, split: str, name: str | None, config, overrides: list[str], m
         return name
     saved = rd.saved_config() if rd.config_path.is_file() else None
     cfg = resolve_config(list(config or ()), overrides, base=saved)
-    has_prior = bool(list_checkpoints(RunDir(models or run).prior(split).checkpoints))
+    has_prior = source_has_prior(RunDir(models or run), split)
     return default_name(cfg.sample, cfg.diffusion.num_train_steps, has_prior)
 
 

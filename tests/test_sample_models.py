@@ -81,6 +81,14 @@ def test_a_flat_mesh_folder_scored_with_the_demo_models(flat_meshes, models_run,
     # Plain pdm eval scores the set (the run's own config was never rewritten).
     assert run_cli(["eval", "--run", str(mine), "--split", "10pct", "--quiet"]) == 0
     assert (mine / "10pct" / "eval" / "prior" / "metrics.json").is_file()
+    # The same models exported as a model folder sample the same clouds.
+    assert run_cli(["export", "--run", str(models_run), "--split", "10pct", "--out", str(tmp_path / "m"),
+                    "--quiet"]) == 0
+    assert run_cli(["sample", "--run", str(mine), "--split", "10pct", "--models", str(tmp_path / "m"),
+                    "--condition", "none", "--name", "prior-folder", "--quiet"]) == 0
+    again = read_sample_index(mine / "10pct" / "samples" / "prior-folder" / "index.json", fix="resample")
+    for a, b in zip(index.rows, again.rows):
+        assert np.array_equal(read_cloud(index.cloud_path(a)), read_cloud(again.cloud_path(b)))
 
 
 @needs_card
