@@ -189,3 +189,22 @@ def test_the_readme_python_blocks_run_after_the_demo(shipped_demo, tmp_path):
         assert out.returncode == 0, out.stderr[-2000:]
     assert "torch.Size([512, 3]) 54" in out.stdout
     assert (tmp_path / "chair.ply").is_file()
+
+
+@pytest.mark.slow
+@needs_card
+def test_the_photo_path_bench_puts_the_reconstruction_beside_the_sample_set(shipped_demo):
+    """bench/photo_path.py on the shipped demo (every 20th test object: one per category): the recognised render
+    scores what the sample set scores (the same cloud but for the set's batch rounding), every arm is a CD."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "photo_path", Path(__file__).resolve().parents[1] / "bench" / "photo_path.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = bench.main(["--demo", str(shipped_demo), "--split", "100pct", "--every", "20"])
+    assert len(out) == 4 and all(np.isfinite(list(v.values())).all() for v in out.values())
+    ref, got = out["the demo's sample set"], out["pdm reconstruct RENDER (recognised)"]
+    assert got["class_mean"] == pytest.approx(ref["class_mean"], rel=0.15)
+
