@@ -116,18 +116,48 @@ def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
 
 
 def check_not_input(outputs: Iterable[tuple[str | os.PathLike, str]],
-                    inputs: Iterable[tuple[str | os.PathLike, str]]) -> None:
-    """Refuse, before any work, an output that is one of the inputs (writing it would destroy what is read):
-    a one-line UserError naming both options. outputs, inputs: ``(path, option)`` pairs, e.g.
-    ``(Path("a.ply"), "--out")``, ``(Path("a.ply"), "CLOUD")``; None paths are skipped."""
+                    inputs: Iterable[tuple[str | os.PathLike, str]] = ()) -> None:
+    """Refuse, before any work, an output that would destroy what pdm reads or keeps: one of the inputs, a
+    path inside an input folder (``--gt DIR``), or a file a run directory's stages write (its manifest, its
+    metrics, a sample set's clouds: :meth:`pdmcli.rundir.RunDir.owns`); a one-line UserError naming the
+    option. outputs, inputs: ``(path, option)`` pairs, e.g. ``(Path("a.ply"), "--out")``, ``(Path("a.ply"),
+    "CLOUD")``; None paths are skipped. The one output-path guard of every command (with
+    :func:`check_writable`: :func:`check_output`)."""
+    from .rundir import run_of
+
     ins = [(Path(p), o) for p, o in inputs if p is not None]
     for path, option in outputs:
         if path is None:
             continue
+        path = Path(path)
         for src, what in ins:
             if same_file(path, src):
                 raise UserError(f"{option} {path} is the input {what} {src}; writing it would overwrite the "
                                 "input: choose another output path")
+            if src.is_dir() and _inside(path, src):
+                raise UserError(f"{option} {path} is inside the input folder {what} {src}; writing there would "
+                                "change what is read: choose an output path outside it")
+        run = run_of(path.parent)
+        if run is not None and run.owns(path):
+            raise UserError(f"{option} {path} is a file of run directory {run.path}, which its stages write; "
+                            "choose an output path outside it")
+
+
+def check_output(path: str | os.PathLike, option: str, inputs: Iterable[tuple[str | os.PathLike, str]] = ()
+                 ) -> None:
+    """Refuse an output path before any work: not an input nor inside an input folder, not a file of a run
+    (:func:`check_not_input`), and writable (:func:`check_writable`)."""
+    check_not_input([(path, option)], inputs)
+    check_writable(path, option)
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` lies (at any depth) inside ``folder``, links resolved."""
+    try:
+        Path(path).resolve().relative_to(Path(folder).resolve())
+    except (ValueError, OSError):
+        return False
+    return True
 
 
 def _as_user_error(err: OSError, path: Path) -> Exception:
@@ -137,7 +167,7 @@ def _as_user_error(err: OSError, path: Path) -> Exception:
     if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
         return UserError(f"cannot write {path}: {err.strerror}; make the run directory writable or choose "
                          f"another {option('run')}")
-    if err.errno in (errno.ENOENT, errno.ENOTDIR, errno.EISDIR):
+    if err.errno in (errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EEXIST):
         return UserError(f"cannot write {path}: {err.strerror}; choose a path in an existing, writable folder")
     return err
 
@@ -162,11 +192,14 @@ def append_jsonl(path: str | os.PathLike, record: dict) -> None:
     """Append one JSON line. Appends of one short line are atomic enough on POSIX; a torn last line left by
     a crash is skipped by :func:`read_jsonl`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     line = json.dumps(record, allow_nan=True) + "\n"
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(line)
-        fh.flush()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a", encoding="utf-8") as fh:
+            fh.write(line)
+            fh.flush()
+    except OSError as err:
+        raise _as_user_error(err, path) from err
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:

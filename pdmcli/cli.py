@@ -167,6 +167,16 @@ def configure_threads() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def _os_error_line(err: OSError) -> str:
+    """The one line of an OS error: the path(s) it names, what the system said, and the fix."""
+    where = " -> ".join(str(p) for p in (err.filename, err.filename2) if p is not None)
+    what = err.strerror or type(err).__name__
+    if where:
+        return (f"{where}: {what}; check that its folder exists, is a folder and is writable (or choose another "
+                "path), then rerun")
+    return f"{what} ({type(err).__name__}); check the paths given and rerun"
+
+
 def run_cli(argv: list[str]) -> int:
     args, flags = _split_global_flags(list(argv))
     ui = UI(quiet=flags["quiet"], verbose=flags["verbose"])
@@ -192,6 +202,14 @@ def run_cli(argv: list[str]) -> int:
         ui.err_console.print("[red]error:[/red] ", end="")
         ui.err_console.print(err.cli_message, markup=False, highlight=False, soft_wrap=True)
         return err.exit_code
+    except OSError as err:
+        # An OS error no library code turned into a UserError (a folder that cannot be made, permissions, a
+        # file where a folder should be): one line naming the path, never a traceback.
+        if flags["debug"]:
+            traceback.print_exc()
+        ui.err_console.print("[red]error:[/red] ", end="")
+        ui.err_console.print(_os_error_line(err), markup=False, highlight=False, soft_wrap=True)
+        return 2
     except typer.Exit as err:
         return err.exit_code
     except click.exceptions.NoArgsIsHelpError as err:

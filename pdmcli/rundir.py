@@ -8,6 +8,7 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/manifest.json                      manifest_path: one entry per stage key (below; a training's key:
                                            train_key(split, prior))
     RUN/.lock                              lock_path: the fcntl lock
+    RUN/.replaced/<key>/                   replaced_dir(key): a --force restart's old outputs while it starts
     RUN/data/                              data (a DataDir): pdm preprocess
         index.json                           DataDir.index_path: the objects, their split and order
         objects/<uid>.npz                    DataDir.objects_dir, record_path(uid) (record_file(uid) relative,
@@ -79,8 +80,9 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .atomic import write_json, write_text
-from .errors import RunDirError, UserError, option
+from .errors import RunDirError, UserError, clip, option
 from .configtools import load_yaml
+from .runstate import MANIFEST, check_state
 
 
 #: A split's name (``--split``, a run's split folder): a training fraction written ``<percent>pct``.
@@ -258,6 +260,40 @@ class RunDir:
     def lock_path(self) -> Path:
         return self.path / ".lock"
 
+    @staticmethod
+    def split_file_names() -> frozenset[str]:
+        """The names of the files a split's ``samples/`` and ``eval/`` folders hold beside the sets' folders (the
+        split's summary, the reference scores, the old layout's index): no sample set may be called one of
+        them, or its ``eval/<NAME>/`` folder would shadow the file."""
+        files = EvalFiles(Path("."))
+        return frozenset(p.name for p in (files.metrics, files.per_object, files.table, files.scores,
+                                          files.reference_scores, Path(_INDEX)))
+
+    def owns(self, path: str | os.PathLike) -> bool:
+        """Whether ``path`` (inside this run directory, or not) is a file the run's stages write: config.yaml,
+        manifest.json, the lock, anything under data/, eval/, viz/, a split's recon/, prior/ or eval/, and a
+        sample set's index.json and the clouds it lists. A one-shot command's output must not be one
+        (:func:`pdmcli.atomic.check_not_input`); other files inside the run (a page beside a sample) may."""
+        try:
+            rel = Path(os.path.abspath(path)).relative_to(os.path.abspath(self.path)).parts
+        except ValueError:
+            return False
+        if not rel:
+            return True
+        if rel[0] in {self.config_path.name, self.manifest_path.name, self.lock_path.name, ".replaced",
+                      self.data.path.name, self.eval_summary_dir.name, self.viz_dir.name}:
+            return True
+        if len(rel) >= 2 and rel[1] in ("recon", "prior", _EVAL):
+            return True
+        if len(rel) == 4 and rel[1] == _SAMPLES:  # a set's index and the clouds it lists
+            return rel[-1] == _INDEX or rel[-1] in _listed_files(self.sample_index_path(rel[0], rel[2]))
+        return len(rel) == 3 and rel[1] == _SAMPLES and rel[2] == _INDEX
+
+    def replaced_dir(self, key: str) -> Path:
+        """``RUN/.replaced/<key>/``: a ``--force`` restart's old outputs, moved aside until the new attempt has
+        written its own (pdmcli/runner.py); absent otherwise."""
+        return self.path / ".replaced" / key
+
     @property
     def title(self) -> str:
         """How a report names the run: ``pdm demo`` for the run of a ``pdm demo --out`` folder, else ``pdm run
@@ -309,7 +345,7 @@ class RunDir:
             except UserError:
                 continue
             entry = stages.get(self.train_key(d.name))
-            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or entry.get("status") == "done"):
+            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or finished_once(entry)):
                 found.append((fraction, d.name))
         return [name for _, name in sorted(found)]
 
@@ -453,6 +489,11 @@ class RunDir:
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise RunDirError(f"{self.manifest_path} is not valid JSON; restore it or start another "
                               f"{option('run')}") from None
+        except OSError as err:
+            raise RunDirError(f"{self.manifest_path}: cannot be read ({err.strerror}); restore it or start "
+                              f"another {option('run')}") from None
+        check_state(data, MANIFEST, self.manifest_path, f"restore it (pdm writes it, it is not edited by hand) or "
+                                                         f"start another {option('run')}")
         data.setdefault("stages", {})
         return data
 
@@ -472,51 +513,129 @@ class RunDir:
     def lock(self, what: str = "") -> Iterator[str | None]:
         """Hold the run directory's exclusive lock. Yields a note when a stale lock was taken over.
 
-        A second process gets a RunDirError naming the holder's pid and command.
+        A second process gets a RunDirError naming the holder's pid and command. ``RUN/.lock`` is opened without
+        following a link and must be a regular file (a link or a folder planted there is refused in one line,
+        never written through). What this call created (the lock file; the run directory itself when it did not
+        exist) is removed again when the command is refused, so a refusal leaves nothing behind.
         """
+        made_dir = not self.path.exists()
         self.ensure()
+        fd, made_lock = _open_lock(self.lock_path, self.path)
+        ok = False
         try:
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
-                raise RunDirError(f"run directory {self.path} is not writable ({err.strerror}); make it "
-                                  f"writable or choose another {option('run')}") from None
-            raise
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = _read_holder(fd)
-                raise RunDirError(f"run directory {self.path} is in use by pid {holder.get('pid', '?')} "
-                                  f"({holder.get('what') or 'another pdm command'}); wait for it to finish "
-                                  f"or use another {option('run')}") from None
             previous = _read_holder(fd)
             note = None
-            if previous.get("pid") and not _pid_alive(int(previous["pid"]), previous.get("host")):
-                note = f"took over a stale lock left by pid {previous['pid']} ({previous.get('what', '')})"
+            if previous.get("pid") and not _pid_alive(previous["pid"], previous.get("host")):
+                note = f"took over a stale lock left by pid {previous['pid']} ({clip(previous.get('what', ''))})"
             info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what or " ".join(sys.argv[1:3]),
                     "since": now_iso()}
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(info).encode(), 0)
             try:
                 yield note
+                ok = True
             finally:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, 0)
+                if not ok and made_lock:
+                    # Refused: take back what this call made (still holding the lock: a process that opened
+                    # the file meanwhile finds it unlinked and opens the path again, _open_lock).
+                    with contextlib.suppress(OSError):
+                        os.unlink(self.lock_path)
+                    if made_dir:
+                        with contextlib.suppress(OSError):
+                            self.path.rmdir()  # only when empty: the refused stage wrote nothing there
                 fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
             os.close(fd)
 
 
+def _open_lock(path: Path, run: Path, attempts: int = 20) -> tuple[int, bool]:
+    """(descriptor, created) of the lock file ``path``, opened without following a link, checked to be a
+    regular file and flock-ed (exclusive); RunDirError (one line) otherwise, or when another process holds it.
+    A lock file unlinked by a refused holder before this flock succeeded is opened again (the descriptor must
+    name the file at ``path``)."""
+    import stat
+
+    flags = os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
+    for _ in range(attempts):
+        created = False
+        try:
+            try:
+                fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o644)
+                created = True
+            except FileExistsError:
+                fd = os.open(path, flags)
+        except FileNotFoundError:
+            continue  # unlinked between the two opens
+        except OSError as err:
+            if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+                raise RunDirError(f"run directory {run} is not writable ({err.strerror}); make it writable or "
+                                  f"choose another {option('run')}") from None
+            if err.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EMLINK):
+                raise RunDirError(f"{path} is not a regular file (a link, a folder or a device was found there); "
+                                  f"remove it and rerun (pdm makes it itself)") from None
+            raise RunDirError(f"{path}: cannot be opened ({err.strerror}); remove it and rerun") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise RunDirError(f"{path} is not a regular file (a link, a folder or a device was found there); "
+                              f"remove it and rerun (pdm makes it itself)")
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~getattr(os, "O_NONBLOCK", 0))
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_holder(fd)
+            os.close(fd)
+            raise RunDirError(f"run directory {run} is in use by pid {clip(holder.get('pid', '?'))} "
+                              f"({clip(holder.get('what') or 'another pdm command')}); wait for it to finish or "
+                              f"use another {option('run')}") from None
+        try:
+            same = os.stat(path, follow_symlinks=False).st_ino == st.st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd, created
+        os.close(fd)  # closing drops the flock of a file no longer at ``path``
+    raise RunDirError(f"{path}: could not be opened steadily (another process keeps replacing it); rerun")
+
+
+def _listed_files(index_path: Path) -> set[str]:
+    """The cloud files a sample set's index lists (``file``, else ``<uid>.ply``); empty when unreadable."""
+    try:
+        rows = json.loads(index_path.read_text(encoding="utf-8")).get("objects", [])
+        return {str(r.get("file") or f"{r.get('uid')}.ply") for r in rows if isinstance(r, dict)}
+    except (OSError, ValueError, AttributeError):
+        return set()
+
+
+def run_of(path: str | os.PathLike) -> RunDir | None:
+    """The run directory ``path`` lies in (the nearest folder above it holding a ``manifest.json``), or None."""
+    p = Path(os.path.abspath(path))
+    for folder in (p, *p.parents):
+        if RunDir(folder).manifest_path.is_file():
+            return RunDir(folder)
+    return None
+
+
+def finished_once(entry: dict) -> bool:
+    """Whether a training's manifest entry finished, now or before a continuation to more steps that has not
+    finished yet (its checkpoints hold a finished model: the one at the step it ended, and later ones)."""
+    return entry.get("status") == "done" or any(g.get("after") == "done" for g in entry.get("extended") or [])
+
+
 def _read_holder(fd: int) -> dict:
     try:
         raw = os.pread(fd, 4096, 0)
-        return json.loads(raw.decode() or "{}")
+        holder = json.loads(raw.decode() or "{}")
     except (OSError, ValueError):
         return {}
+    return holder if isinstance(holder, dict) else {}
 
 
-def _pid_alive(pid: int, host: str | None) -> bool:
+def _pid_alive(pid: Any, host: Any) -> bool:
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False  # not a pid pdm wrote: nothing holds it
     if host and host != socket.gethostname():
         return True  # can't tell; the flock succeeded, so it is not holding it anyway
     try:

@@ -28,6 +28,7 @@ Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import os
@@ -131,6 +132,8 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
                                 if entry.get("params", {}).get(k) != params.get(k)]
                 extended = _growth(recorded, seen, changed, getattr(stage, "extendable", ()))
+                for growth in extended:  # a finished stage continued: its outputs held a finished result
+                    growth["after"] = entry.get("status")
                 if not extended:
                     what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
                     raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
@@ -165,14 +168,13 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
             # makes this the only writer, so they are orphans.
             for rel in clean:
                 remove_orphans(rd.path / rel)
-        if force and entry:
-            for rel in clean:
-                target = (rd.path / rel).resolve()
-                if rd.path.resolve() in target.parents and target.exists():
-                    shutil.rmtree(target) if target.is_dir() else target.unlink()
-            ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh")
-        # A first attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping).
-        before = _Bookkeeping.capture(rd, clean) if entry is None else None
+        # An attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping); a
+        # --force restart's old outputs are moved aside, not deleted, until the stage has written its own.
+        before = _Bookkeeping.capture(rd, clean)
+        aside = _MovedAside.move(rd, key, clean) if force and entry else None
+        if aside is not None:
+            ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh (the old outputs are kept "
+                    "until it has run)")
         rd.write_config(dump_config(kept, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
         history = ({"extended": [*(entry or {}).get("extended", []), *extended]} if extended
@@ -184,13 +186,22 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         t0 = time.time()
         try:
             outputs = stage.run(ctx) or {}
-        except KeyboardInterrupt:
-            _record_failure(rd, key, status="interrupted", ended=now_iso())
-            raise
         except BaseException as err:
-            if not (isinstance(err, UserError) and before is not None and before.restore_if_untouched(rd, clean)):
-                _record_failure(rd, key, status="failed", ended=now_iso(), error=f"{type(err).__name__}: {err}"[:500])
+            # A refusal before the stage wrote anything is undone: bookkeeping restored, and the outputs a
+            # --force moved aside put back, byte for byte. Once it wrote output, the new attempt is the one to
+            # resume and the old outputs go.
+            undone = (isinstance(err, UserError) or aside is not None) and before.restore_if_untouched(rd, clean, aside)
+            if not undone:
+                if aside is not None:
+                    aside.drop()
+                if isinstance(err, KeyboardInterrupt):
+                    _record_failure(rd, key, status="interrupted", ended=now_iso())
+                else:
+                    _record_failure(rd, key, status="failed", ended=now_iso(),
+                                    error=f"{type(err).__name__}: {err}"[:500])
             raise
+        if aside is not None:
+            aside.drop()
         rd.update_stage(key, status="done", ended=now_iso(), seconds=round(time.time() - t0, 3),
                         outputs=_jsonable(outputs))
         return StageResult(key, False, outputs)
@@ -278,12 +289,17 @@ class _Bookkeeping:
         read = lambda p: p.read_bytes() if p.is_file() else None  # noqa: E731
         return _Bookkeeping(read(rd.config_path), read(rd.manifest_path), _output_files(rd, clean))
 
-    def restore_if_untouched(self, rd: RunDir, clean: Sequence[str]) -> bool:
-        """Put config.yaml and manifest.json back when no output changed; True when done."""
+    def restore_if_untouched(self, rd: RunDir, clean: Sequence[str], aside: "_MovedAside | None" = None) -> bool:
+        """Put config.yaml and manifest.json back when no output changed (a --force restart: when it wrote no
+        output, and its moved-aside outputs back too); True when done."""
 
         try:
-            if _output_files(rd, clean) != self.outputs:
+            if aside is not None and _output_files(rd, clean, folders=False):
                 return False
+            if aside is None and _output_files(rd, clean) != self.outputs:
+                return False
+            if aside is not None:
+                aside.restore()
             for path, data in ((rd.config_path, self.config), (rd.manifest_path, self.manifest)):
                 if data is None:
                     path.unlink(missing_ok=True)
@@ -294,8 +310,47 @@ class _Bookkeeping:
         return True
 
 
-def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]]:
-    """(size, mtime_ns) of every file under the stage's output paths (usually absent on a first attempt)."""
+@dataclass
+class _MovedAside:
+    """A ``--force`` restart's old outputs, renamed into ``RUN/.replaced/<key>/`` (same file system: nothing is
+    copied) while the new attempt starts: put back when it stops before writing any output, deleted once it has.
+    """
+
+    root: Path
+    moved: list[tuple[Path, Path]]
+
+    @staticmethod
+    def move(rd: RunDir, key: str, clean: Sequence[str]) -> "_MovedAside":
+        root = rd.replaced_dir(key)
+        if root.exists():  # left by a restart that was killed after writing (its outputs were not restored)
+            shutil.rmtree(root, ignore_errors=True)
+        moved: list[tuple[Path, Path]] = []
+        for rel in sorted(clean, key=lambda r: len(Path(r).parts)):   # a folder before the paths inside it
+            target = rd.path / rel
+            if any(t == target or t in target.parents for t, _ in moved) or not (target.exists() or target.is_symlink()) or rd.path.resolve() not in target.resolve().parents:
+                continue
+            dest = root / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(target, dest)
+            moved.append((target, dest))
+        return _MovedAside(root, moved)
+
+    def restore(self) -> None:
+        for target, dest in reversed(self.moved):
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)  # folders the new attempt made, without a file (restore_if_untouched)
+            os.rename(dest, target)
+        self.drop()
+
+    def drop(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.root.parent.rmdir()  # RUN/.replaced/ when no other restart's outputs are there
+
+
+def _output_files(rd: RunDir, clean: Sequence[str], folders: bool = True) -> dict[str, tuple[int, int]]:
+    """(size, mtime_ns) of every file under the stage's output paths (usually absent on a first attempt);
+    folders: an empty output folder counts too."""
     out: dict[str, tuple[int, int]] = {}
     for rel in clean:
         root = rd.path / rel
@@ -303,7 +358,7 @@ def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]
         for p in paths:
             st = p.stat()
             out[str(p.relative_to(rd.path))] = (st.st_size, st.st_mtime_ns)
-        if root.is_dir():
+        if root.is_dir() and folders:
             out.setdefault(f"{rel}/", (0, 0))  # an empty output folder counts as written
     return out
 

@@ -78,11 +78,11 @@ class EvalStage:
                                               "ball-pivoting or alpha (pdm mesh --help).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
-            from pdmcli.atomic import check_writable
+            from pdmcli.atomic import check_output
             from pdmcli.errors import UserError
 
-            if json_out is not None:
-                check_writable(json_out, "--json")
+            if json_out is not None:   # never an input, a file in an input folder or a run's own file
+                check_output(json_out, "--json", [(pred, "--pred"), (gt, "--gt"), *((r, "RUN") for r in runs or ())])
             method = _mesh_method(mesh, mesh_method, other_form=compare or pred is not None or gt is not None)
             if compare:
                 if not runs or len(runs) < 1 or pred or gt:

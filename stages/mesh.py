@@ -80,7 +80,7 @@ class MeshCommand:
         """The work of ``pdm mesh`` (see the module docstring); returns {"out": path, "result": MeshResult}."""
         import numpy as np
 
-        from pdmcli.atomic import check_not_input, check_writable
+        from pdmcli.atomic import check_output
         from pdmcli.geometry.meshing import MESH_SUFFIXES, METHODS, TRIM_SPACINGS, mesh_from_cloud, write_mesh
         from pdmcli.geometry.pointcloud import read_cloud
 
@@ -109,8 +109,7 @@ class MeshCommand:
         if dest.suffix.lower() not in MESH_SUFFIXES:
             raise UserError(f"--out {dest}: unsupported extension {dest.suffix!r}; use one of "
                             f"{', '.join(MESH_SUFFIXES)}")
-        check_not_input([(dest, "--out")], [(cloud, "CLOUD")])
-        check_writable(dest, "--out")
+        check_output(dest, "--out", [(cloud, "CLOUD")])
         pts = read_cloud(cloud)
         if points and len(pts) > points:
             import torch

@@ -96,8 +96,9 @@ class ReconstructCommand:
                         batch_size: Annotated[Optional[int], typer.Option(
                             "--batch-size", help="Batch mode: images per sampler call (default sample.batch_size)."
                         )] = None,
-                        dws: Annotated[bool, typer.Option("--dws/--no-dws", help="Fuse the split's prior, "
-                                                          "RUN/<split>/prior (DWS or sample.fusion).")] = True,
+                        dws: Annotated[Optional[bool], typer.Option(
+                            "--dws/--no-dws", help="Fuse the split's prior, RUN/<split>/prior (DWS or "
+                                                   "sample.fusion; default: when there is one).")] = None,
                         category: Annotated[Optional[str], typer.Option(
                             "--category", help="The object's category, for a model trained with categories "
                                                "(the demo's: chair, airplane, car); batch mode: the default of "
@@ -161,7 +162,7 @@ class ReconstructCommand:
     def reconstruct(self, image: Path, *, run: Path | None = None, split: str | None = None,
                     checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                     out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
-                    steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
+                    steps: int | None = None, seed: int = 0, dws: bool | None = None, category: str | None = None,
                     segment: bool = True, mesh: bool = False, mesh_method: str | None = None,
                     mesh_format: str | None = None, overrides: list[str] = (), ui=None) -> dict[str, Any]:
         """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths (``ply``,
@@ -197,7 +198,7 @@ class ReconstructCommand:
     def reconstruct_batch(self, images: list[str | Path], *, run: Path | None = None, split: str | None = None,
                           checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
                           out: Path | None = None, camera: Path | None = None, sampler: str | None = None,
-                          steps: int | None = None, seed: int = 0, dws: bool = True, category: str | None = None,
+                          steps: int | None = None, seed: int = 0, dws: bool | None = None, category: str | None = None,
                           batch_size: int | None = None, segment: bool = True, mesh: bool = False,
                           mesh_method: str | None = None, mesh_format: str | None = None,
                           overrides: list[str] = (), ui=None) -> list[Any]:
@@ -236,14 +237,17 @@ def _check_source(run: Path | None, checkpoint: Path | None) -> None:
                         "(the folder pdm demo writes)")
 
 
-def _load(run: Path | None, split: str | None, checkpoint: Path | None, dws: bool, overrides: list[str],
+def _load(run: Path | None, split: str | None, checkpoint: Path | None, dws: bool | None, overrides: list[str],
           sampler: str | None, steps: int | None, ui, *, category: str | None, check: bool = True) -> Any:
     """:meth:`Reconstructor.load`, one line per choice it made (the run of a demo folder, the split, the steps);
     with ``check`` a missing or unknown ``category`` refused (:meth:`Reconstructor.category_note`), else its note."""
     from pdmcli.inference.reconstructor import Reconstructor
 
-    rec = Reconstructor.load(run, split, checkpoint, dws=dws, overrides=overrides, sampler=sampler, steps=steps,
-                             warn=ui.warn)
+    rec = Reconstructor.load(run, split, checkpoint, dws=dws is not False, overrides=overrides, sampler=sampler,
+                             steps=steps, warn=ui.warn)
+    if dws and rec.prior is None:   # an explicit --dws that cannot be honoured is refused (the default falls back)
+        raise UserError("--dws needs the split's prior, and none is there (pdm train --prior); train it first, or "
+                        "reconstruct without it (--no-dws)")
     for note in rec.notes + ([rec.category_note(category)] if check else []):
         if note:
             ui.line(note)

@@ -104,6 +104,8 @@ class SampleStage:
                                ("candidates", candidates), ("draws", draws)):
                 if value is not None:
                     options.append(f"sample.{key}={value}")
+            if fusion not in (None, "none"):
+                _refuse_fusion_without_prior(run, split, "--dws" if dws else f"--fusion {fusion}")
             name = _set_name(run, split, name, config, overrides + options)
             rd = RunDir(run)
             res = execute(stage, run=run, config_files=config, overrides=overrides, call_overrides=options,
@@ -172,6 +174,18 @@ class SampleStage:
                                    limit=sc.limit, swapped=sc.condition == "swapped", warn=ctx.ui.warn, progress=bar)
         return {"objects": res.objects, "new": res.new, "nfe": res.nfe, "fusion": fusion, "dws": fusion == "dws",
                 "name": name, "dir": str(out_dir.relative_to(ctx.run.path))}
+
+
+def _refuse_fusion_without_prior(run, split: str, given: str) -> None:
+    """An explicit fusion (``--dws``, ``--fusion bdm``) that cannot be honoured is refused, not replaced by
+    direct sampling (which the config's default may fall back to, with a line)."""
+    from pdmcli.checkpoint import list_checkpoints
+    from pdmcli.errors import UserError
+    from pdmcli.rundir import RunDir
+
+    if not list_checkpoints(RunDir(run).prior(split).checkpoints):
+        raise UserError(f"{given} needs the split's prior, and {RunDir(run).prior(split).path} holds none; run "
+                        f"`pdm train --run {run} --prior --split {split}` first, or sample without it (--no-dws)")
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str]) -> str:

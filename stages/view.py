@@ -39,7 +39,7 @@ class ViewCommand:
                         "--no-open", help="Write the page but do not open a browser.")] = False) -> None:
             import webbrowser
 
-            from pdmcli.atomic import check_not_input, check_writable
+            from pdmcli.atomic import check_output
             from pdmcli.errors import UserError
             from pdmcli.viz.viewer import file_viewer, write_viewer_page
 
@@ -48,9 +48,8 @@ class ViewCommand:
             if out.suffix.lower() not in (".html", ".htm") and not out.is_dir():   # a folder: check_writable
                 raise UserError(f"--out {out}: pdm view writes an HTML page; pass a name ending in .html, e.g. "
                                 f"--out {out.with_suffix('.html')}")
-            check_not_input([(out, "--out")], [(file, "FILE")])
+            check_output(out, "--out", [(file, "FILE")])
             viewer, what = file_viewer(file)  # every input check before the first write
-            check_writable(out, "--out")
             page = write_viewer_page(out, f"pdm view {file.name}", viewer, note=f"{file}: {what}")
             ui.info(f"wrote {page} ({what})")
             if not no_open:

@@ -663,6 +663,199 @@ def _demo_folder(w) -> Path:
     return d
 
 
+# --------------------------------------------------------------------------------------------- issue 39
+# Nothing lost, nothing followed: a refused --force, outputs onto inputs or a run's own files, the lock, corrupt
+# run state, numbers that are not finite or out of range, explicit options that cannot be honoured.
+def _run_copy(w, name: str, *, drop: tuple[str, ...] = ()) -> Path:
+    """A private copy of the trained run (``w.base/issue39/<name>/run``) without the paths ``drop``."""
+    run = w.base / "issue39" / name / "run"
+    if not run.exists():
+        shutil.copytree(w.run, run, ignore=shutil.ignore_patterns(".lock"))
+        for rel in drop:
+            target = run / rel
+            shutil.rmtree(target) if target.is_dir() else target.unlink()
+    return run
+
+
+def _sampled_copy(w, name: str) -> Path:
+    """A run copy holding one sample set (``ddim2``, one object), then its data index removed."""
+    run = w.base / "issue39" / name / "run"
+    if not run.exists():
+        _run_copy(w, name)
+        assert run_cli(["sample", "--run", str(run), "--split", "100pct", "--steps", "2", "--limit", "1",
+                        "--no-dws", "--quiet"]) == 0
+        (run / "data" / "index.json").unlink()
+    return run
+
+
+def _edited_json(w, name: str, rel: str, edit: Callable[[dict], object]) -> Path:
+    """A run copy whose JSON file ``rel`` got ``edit`` (the edit's return value replaces it when not None)."""
+    run = _run_copy(w, name)
+    data = json.loads((run / rel).read_text())
+    new = edit(data)
+    (run / rel).write_text(json.dumps(data if new is None else new))
+    return run
+
+
+def _planted_lock(w, name: str, plant: Callable[[Path], None]) -> Path:
+    run = w.fresh / name
+    if not run.exists():
+        run.mkdir()
+        w.victim = w.base / "issue39-victim.txt"
+        w.victim.write_text("precious\n")
+        plant(run / ".lock")
+    return run
+
+
+def _gt_folders(w) -> tuple[Path, Path]:
+    pred, gt = w.base / "issue39-pred", w.base / "issue39-gt"
+    if not gt.exists():
+        for d in (pred, gt):
+            d.mkdir()
+            np.save(d / "x.npy", np.random.default_rng(0).random((32, 3)).astype(np.float32))
+    return pred, gt
+
+
+def _render_with_row(w, name: str, row: str) -> Path:
+    """A copy of a render as ``<name>/rendering/00.png`` with ``row`` as its rendering_metadata.txt row 0."""
+    d = w.base / "issue39-meta" / name / "rendering"
+    if not d.exists():
+        d.mkdir(parents=True)
+        shutil.copy(w.img / "render.png", d / "00.png")
+        (d / "rendering_metadata.txt").write_text(row + "\n")
+    return d / "00.png"
+
+
+def _user_file(w, name: str, text: str) -> Path:
+    (w.user / name).write_text(text)
+    return w.user / name
+
+
+def _victim_intact(w) -> None:
+    assert w.victim.read_text() == "precious\n", "the lock wrote through a planted link"
+
+
+_CAM = {"R": np.eye(3).tolist(), "T": [0, 0, 2], "K": [[200, 0, 32], [0, 200, 32], [0, 0, 1]]}
+_MANIFEST_FIX = r"restore it \(pdm writes it, it is not edited by hand\) or start another --run"
+_INDEX_FIX = r"rerun `pdm preprocess --force` \(pdm writes it, it is not edited by hand\)"
+
+REFUSED += [
+    # (1) --force refused before it could run: the old outputs are all still there, byte for byte
+    Case("force-train-without-data-index",
+         lambda w: ["train", "--run", str(_run_copy(w, "force-train", drop=("data/index.json",))), "--split",
+                    "100pct", "--force"],
+         r"\S+/data/index\.json: not found; run `pdm preprocess` for this run first .*",
+         unchanged=lambda w: [_run_copy(w, "force-train")]),
+    Case("force-sample-without-data-index",
+         lambda w: ["sample", "--run", str(_sampled_copy(w, "force-sample")), "--split", "100pct", "--steps", "2",
+                    "--limit", "1", "--no-dws", "--force"],
+         r"\S+/data/index\.json: not found; run `pdm preprocess` for this run first .*",
+         unchanged=lambda w: [_sampled_copy(w, "force-sample")]),
+    # (2) one output guard: never an input folder's file, a run's own file; set names that shadow none
+    Case("eval-json-onto-a-gt-cloud", lambda w: ["eval", "--pred", str(_gt_folders(w)[0]), "--gt",
+                                                 str(_gt_folders(w)[1]), "--json", str(_gt_folders(w)[1] / "x.npy")],
+         r"--json \S+x\.npy is inside the input folder --gt \S+issue39-gt; writing there would change what is "
+         r"read: choose an output path outside it", unchanged=lambda w: list(_gt_folders(w))),
+    Case("eval-json-onto-a-runs-manifest", lambda w: ["eval", "--pred", str(_gt_folders(w)[0]), "--gt",
+                                                      str(_gt_folders(w)[1]), "--json", str(w.run / "manifest.json")],
+         r"--json \S+manifest\.json is a file of run directory \S+, which its stages write; choose an output path "
+         r"outside it", unchanged=lambda w: [w.run, *_gt_folders(w)]),
+    Case("eval-compare-json-into-a-compared-run", lambda w: ["eval", "--compare", str(w.run), "--json",
+                                                             str(w.run / "100pct" / "eval" / "metrics.json")],
+         r"--json \S+metrics\.json is inside the input folder RUN \S+; writing there would change what is read: "
+         r"choose an output path outside it"),
+    Case("sample-name-shadows-the-split-summary", lambda w: ["sample", "--run", str(w.run), "--split", "100pct",
+                                                             "--name", "metrics.json"],
+         r"--name 'metrics\.json' is the name of one of the split's own files \(its eval summary, scores or "
+         r"index\); choose another name, e\.g\. --name ddim50-dws"),
+    # (3) the lock: never followed, a regular file only, nothing left behind by a refusal
+    Case("lock-is-a-link", lambda w: ["preprocess", "--run", str(_planted_lock(
+        w, "lock-link", lambda p: p.symlink_to(w.victim))), "--root", str(w.r2n2), *PRE_SETS],
+         r"\S+/\.lock is not a regular file \(a link, a folder or a device was found there\); remove it and rerun "
+         r"\(pdm makes it itself\)", unchanged=lambda w: [w.fresh / "lock-link", w.victim], check=_victim_intact),
+    Case("lock-is-a-folder", lambda w: ["preprocess", "--run", str(_planted_lock(
+        w, "lock-folder", lambda p: p.mkdir())), "--root", str(w.r2n2), *PRE_SETS],
+         r"\S+/\.lock is not a regular file .*", unchanged=lambda w: [w.fresh / "lock-folder"]),
+    Case("refusal-on-a-new-run-leaves-no-lock", lambda w: ["train", "--run", str(w.fresh / "new-run"), "--split",
+                                                           "100pct"],
+         r"\S+new-run/data/index\.json: not found; .*", unchanged=lambda w: [w.fresh / "new-run"],
+         check=lambda w: not (w.fresh / "new-run").exists() or pytest.fail("the refused command left its run")),
+    # (4) run state of the wrong JSON types: one line naming the file, in pdm status and the stages
+    Case("manifest-stages-a-list-status", lambda w: ["status", "--run", str(_edited_json(
+        w, "man-list", "manifest.json", lambda d: {"stages": []}))],
+         r"\S+manifest\.json: stages is \[\], expected an object; " + _MANIFEST_FIX,
+         unchanged=lambda w: [_run_copy(w, "man-list")]),
+    Case("manifest-entry-a-string-train", lambda w: ["train", "--run", str(_edited_json(
+        w, "man-str", "manifest.json", lambda d: d["stages"].__setitem__("train:100pct:recon", "done"))),
+        "--split", "100pct"],
+         r"\S+manifest\.json: stages\.train:100pct:recon is 'done', expected an object; " + _MANIFEST_FIX,
+         unchanged=lambda w: [_run_copy(w, "man-str")]),
+    Case("manifest-extended-a-string-status", lambda w: ["status", "--run", str(_edited_json(
+        w, "man-ext", "manifest.json", lambda d: d["stages"]["train:100pct:recon"].__setitem__("extended", "x")))],
+         r"\S+manifest\.json: stages\.train:100pct:recon\.extended is 'x', expected a list; " + _MANIFEST_FIX,
+         unchanged=lambda w: [_run_copy(w, "man-ext")]),
+    Case("manifest-of-another-stage-sample", lambda w: ["sample", "--run", str(_edited_json(
+        w, "man-other", "manifest.json", lambda d: d["stages"]["train:prior:100pct"].__setitem__("outputs", [1]))),
+        "--split", "100pct"],
+         r"\S+manifest\.json: stages\.train:prior:100pct\.outputs is \[1\], expected an object or null; "
+         + _MANIFEST_FIX, unchanged=lambda w: [_run_copy(w, "man-other")]),
+    Case("data-index-order-a-string-sample", lambda w: ["sample", "--run", str(_edited_json(
+        w, "idx-order", "data/index.json", lambda d: d["objects"][0].__setitem__("order", "a"))), "--split", "100pct",
+        "--steps", "2"],
+         r"\S+data/index\.json: objects\[0\]\.order is 'a', expected a whole number; " + _INDEX_FIX,
+         unchanged=lambda w: [_run_copy(w, "idx-order")]),
+    Case("data-index-row-a-string-train", lambda w: ["train", "--run", str(_edited_json(
+        w, "idx-row", "data/index.json", lambda d: d["objects"].__setitem__(0, "x"))), "--split", "100pct",
+        "--set", "train.steps=7"],
+         r"\S+data/index\.json: objects\[0\] is 'x', expected an object; " + _INDEX_FIX,
+         unchanged=lambda w: [_run_copy(w, "idx-row")]),
+    # (5) numbers from the user: finite and in range where they enter
+    Case("bbox-nan", rec("rgb.png", "--bbox", "nan,0,10,10"),
+         r"--bbox 'nan,0,10,10': the numbers must be finite pixels \(no nan or inf\), e\.g\. --bbox 10,20,200,220"),
+    Case("bbox-beyond-float", rec("rgb.png", "--bbox", "0,0,1e400,10"),
+         r"--bbox '0,0,1e400,10': the numbers must be finite pixels .*"),
+    Case("camera-focal-beyond-float32", lambda w: rec("render.png", "--camera", str(_user_file(
+        w, "cam-huge-k.json", json.dumps({**_CAM, "K": [[1e300, 0, 32], [0, 1e300, 32], [0, 0, 1]]}))))(w),
+         r"--camera \S+cam-huge-k\.json: T and K must hold values within \+-1e\+07 \(got up to 1e\+300\); fix the "
+         r"file", subprocess=True),
+    Case("camera-row-far-away", lambda w: rec("render.png", "--camera", str(_user_file(
+        w, "cam-far.json", '{"azimuth": 30, "elevation": 25, "distance_ratio": 1e300}')))(w),
+         r"--camera \S+cam-far\.json: azimuth 30 must be within -360\.\.360 degrees and distance_ratio 1e\+300 at "
+         r"most 100; fix the file", subprocess=True),
+    Case("camera-true-for-a-number", lambda w: rec("render.png", "--camera", str(_user_file(
+        w, "cam-bool.json", json.dumps({**_CAM, "R": [[True, 0, 0], [0, 1, 0], [0, 0, 1]]}))))(w),
+         r"--camera \S+cam-bool\.json: R, T and K must hold numbers, not true/false; fix the file"),
+    Case("render-metadata-row-nan", lambda w: ["reconstruct", str(_render_with_row(w, "nan", "nan 25 0 0.8 25")),
+                                               "--run", str(w.run), "--split", "100pct", "--steps", "2", "--out",
+                                               str(w.out / "meta.ply")],
+         r"\S+rendering_metadata\.txt: row 0 is not 'azimuth elevation in-plane distance-ratio fov' numbers: "
+         r"'nan 25 0 0\.8 25'; fix the row, or pass --camera", subprocess=True),
+    Case("render-metadata-row-far-away", lambda w: ["reconstruct", str(_render_with_row(w, "far", "30 25 0 1e300 25")),
+                                                    "--run", str(w.run), "--split", "100pct", "--steps", "2",
+                                                    "--out", str(w.out / "meta.ply")],
+         r"\S+rendering_metadata\.txt row 0: azimuth 30 must be within -360\.\.360 degrees and distance_ratio "
+         r"1e\+300 at most 100; fix the file", subprocess=True),
+    Case("mesh-beyond-float32", lambda w: ["view", str(_user_file(w, "huge.obj", "v 1e300 0 0\nv 0 1e300 0\n"
+                                                                              "v 0 0 1e300\nf 1 2 3\n")),
+                                           "--out", str(w.out / "huge.html"), "--no-open"],
+         r"mesh \S+huge\.obj: coordinates up to 1e\+300 overflow float32 \(at most 3\.4e\+38\); rescale the mesh "
+         r"\(e\.g\. to metres\) and save it again", subprocess=True, unchanged=lambda w: [w.out]),
+    # (7) an explicit option that cannot be honoured is refused
+    Case("sample-dws-without-a-prior", lambda w: ["sample", "--run", str(_run_copy(w, "no-prior", drop=(
+        "100pct/prior",))), "--split", "100pct", "--steps", "2", "--dws"],
+         r"--dws needs the split's prior, and \S+100pct/prior holds none; run `pdm train --run \S+ --prior --split "
+         r"100pct` first, or sample without it \(--no-dws\)", unchanged=lambda w: [_run_copy(w, "no-prior")]),
+    Case("sample-fusion-bdm-without-a-prior", lambda w: ["sample", "--run", str(_run_copy(w, "no-prior")), "--split",
+                                                         "100pct", "--steps", "2", "--fusion", "bdm"],
+         r"--fusion bdm needs the split's prior, .*", unchanged=lambda w: [_run_copy(w, "no-prior")]),
+    Case("reconstruct-dws-without-a-prior", lambda w: ["reconstruct", str(w.img / "render.png"), "--run",
+                                                       str(_run_copy(w, "no-prior")), "--split", "100pct", "--steps",
+                                                       "2", "--dws", "--out", str(w.out / "dws.ply")],
+         r"--dws needs the split's prior, and none is there \(pdm train --prior\); train it first, or reconstruct "
+         r"without it \(--no-dws\)", unchanged=lambda w: [_run_copy(w, "no-prior"), w.out]),
+]
+
+
 def run_row(case: Case, w, capsys) -> tuple[int, str]:
     argv = _resolve(case.argv(w), w)
     if case.subprocess:

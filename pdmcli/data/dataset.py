@@ -18,6 +18,7 @@ from torch.utils.data import Dataset
 
 from ..errors import DataError, option
 from ..rundir import DataDir, parse_fraction
+from ..runstate import check_data_index
 from .splits import subset_count
 from ..geometry.cameras import Camera
 
@@ -39,7 +40,7 @@ def load_index(data_dir: str | Path) -> dict:
         raise DataError(f"{path}: unreadable ({err}); rerun `pdm preprocess --force`") from None
     if not isinstance(index, dict) or "objects" not in index or "categories" not in index:
         raise DataError(f"{path}: not a pdm data index; rerun `pdm preprocess --force`")
-    return index
+    return check_data_index(index, path, "rerun `pdm preprocess --force` (pdm writes it, it is not edited by hand)")
 
 
 def select_rows(index: dict, split: str, fraction: float, categories: Sequence[str] | None) -> list[dict]:

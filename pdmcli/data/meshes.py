@@ -27,7 +27,7 @@ from ..geometry.cameras import camera_from_r2n2
 from .config import DataConfig
 from .records import EntryRef, Geometry, LoaderIndex, ObjectRef, Skip, View, check_points, point_stats, seed_for
 from .splits import safe_name, split_head_tail
-from ..geometry.pointcloud import sample_mesh
+from ..geometry.pointcloud import FLOAT32_MAX, sample_mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")
 #: R2N2-style camera ranges (degrees, degrees, distance ratio).
@@ -53,6 +53,10 @@ def load_mesh(path: Path, source: str):
         raise DataError(f"mesh {source}: has no faces")
     if not np.isfinite(np.asarray(mesh.vertices)).all():
         raise DataError(f"mesh {source}: vertices contain NaN or inf")
+    largest = float(np.abs(np.asarray(mesh.vertices, dtype=np.float64)).max())
+    if largest > FLOAT32_MAX:   # its areas and a float32 copy would overflow
+        raise DataError(f"mesh {source}: coordinates up to {largest:.3g} overflow float32 (at most "
+                        f"{FLOAT32_MAX:.3g}); rescale the mesh (e.g. to metres) and save it again")
     if float(np.asarray(mesh.area_faces).sum()) <= 0.0:
         raise DataError(f"mesh {source}: all faces have zero area")
     return mesh

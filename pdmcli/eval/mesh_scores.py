@@ -31,6 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..runstate import check_data_index
 from ..atomic import write_json, write_text
 from ..configtools import stable_hash
 from ..data.records import seed_for
@@ -116,7 +117,8 @@ def evaluate_meshes(run_dir: Path, split: str, cfg: EvalConfig, *, name: str, me
     if not sample_index.rows:
         raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample --run {run_dir} "
                         f"--split {split}`")
-    data_index = load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first")
+    data_index = check_data_index(load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
+                                  rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
     data_by_uid = objects_by_uid(data_index)
     cache = ScoreCache.open(rd.mesh_eval_files(split, name, method).scores, cache_key(cfg, method))
     out = MeshEval(method, [])

@@ -24,6 +24,9 @@ IMAGE_SIZE = 224
 
 #: The camera used when none is given (an R2N2 metadata row).
 CANONICAL_VIEW = {"azimuth": 0.0, "elevation": 30.0, "distance_ratio": 0.8}
+#: The largest distance ratio and T / K entry a camera may hold: beyond any real camera (R2N2 rows hold
+#: 0.65-0.95, focal lengths are thousands of pixels), and past float32's range a NaN camera.
+MAX_DISTANCE_RATIO, MAX_CAMERA_VALUE = 100.0, 1e7
 #: Keys a camera file may hold besides the camera's (batch mode's ``<stem>.json``: the photo's category).
 NON_CAMERA_KEYS = frozenset({"category"})
 
@@ -44,6 +47,9 @@ def _check_row(azimuth: float, elevation: float, ratio: float, label: str) -> No
     """DataError unless an R2N2 row is usable: finite angles, elevation within +-90 degrees, and a positive
     finite distance ratio (the camera in front of the object)."""
 
+    if any(isinstance(v, bool) for v in (azimuth, elevation, ratio)):
+        raise DataError(f"{label}: azimuth, elevation and distance_ratio must be numbers, not true/false; fix the "
+                        "file")
     if not all(math.isfinite(v) for v in (azimuth, elevation, ratio)):
         raise DataError(f"{label}: azimuth, elevation and distance_ratio must be finite numbers (got "
                         f"{azimuth:g}, {elevation:g}, {ratio:g}); fix the file")
@@ -52,6 +58,9 @@ def _check_row(azimuth: float, elevation: float, ratio: float, label: str) -> No
                         "object; R2N2 rows hold 0.65-0.95); fix the file")
     if abs(elevation) > 90:
         raise DataError(f"{label}: elevation {elevation:g} must be within -90..90 degrees; fix the file")
+    if abs(azimuth) > 360 or ratio > MAX_DISTANCE_RATIO:
+        raise DataError(f"{label}: azimuth {azimuth:g} must be within -360..360 degrees and distance_ratio "
+                        f"{ratio:g} at most {MAX_DISTANCE_RATIO:g}; fix the file")
 
 
 def _check_matrices(R, T, K, label: str) -> None:
@@ -61,6 +70,9 @@ def _check_matrices(R, T, K, label: str) -> None:
 
     if not (np.isfinite(R).all() and np.isfinite(T).all() and np.isfinite(K).all()):
         raise DataError(f"{label}: R, T and K must hold finite numbers (no NaN or inf); fix the file")
+    if max(np.abs(T).max(), np.abs(K).max()) > MAX_CAMERA_VALUE:
+        raise DataError(f"{label}: T and K must hold values within +-{MAX_CAMERA_VALUE:g} (got up to "
+                        f"{max(np.abs(T).max(), np.abs(K).max()):.3g}); fix the file")
     if not (np.allclose(R @ R.T, np.eye(3), atol=1e-3) and np.linalg.det(R) > 0):
         raise DataError(f"{label}: R is not a rotation matrix (orthonormal, determinant +1); fix the file")
     if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
@@ -68,6 +80,11 @@ def _check_matrices(R, T, K, label: str) -> None:
     if not T[2] > 0:
         raise DataError(f"{label}: T puts the object at depth {T[2]:g}, not in front of the camera (T_z must be "
                         "positive: the distance along the camera's axis); fix the file")
+
+
+def _holds_bool(value: Any) -> bool:
+    """Whether a JSON value (a number or nested lists) holds a true/false, which numpy would take for 1/0."""
+    return isinstance(value, bool) or (isinstance(value, list) and any(_holds_bool(v) for v in value))
 
 
 def render_row(image: str | Path) -> dict | None:
@@ -79,12 +96,15 @@ def render_row(image: str | Path) -> dict | None:
     from pdmcli.data.r2n2 import read_metadata_row
 
     path = Path(image)
-    if not path.stem.isdigit() or not (path.parent / "rendering_metadata.txt").is_file():
+    meta = path.parent / "rendering_metadata.txt"
+    if not path.stem.isdigit() or not meta.is_file():
         return None
+    # A row that is there but unusable is refused (one line), not replaced by the canonical view.
     try:
-        az, el, ratio = read_metadata_row(path.parent, int(path.stem), str(path.parent))
-    except DataError:
-        return None
+        az, el, ratio = read_metadata_row(path.parent, int(path.stem), str(path.parent.parent))
+    except DataError as err:
+        raise DataError(f"{err.message}; fix the row, or pass {option('camera')}") from None
+    _check_row(az, el, ratio, f"{meta} row {int(path.stem)}")
     return {"azimuth": az, "elevation": el, "distance_ratio": ratio}
 
 
@@ -127,6 +147,8 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
     label = label or (f"{option('camera')} {camera}" if isinstance(camera, (str, Path)) else "camera")
     data = read_camera_file(camera) if isinstance(camera, (str, Path)) else camera
     try:
+        if isinstance(data, dict) and any(_holds_bool(data.get(k)) for k in ("R", "T", "K")):
+            raise DataError(f"{label}: R, T and K must hold numbers, not true/false; fix the file")
         if isinstance(data, dict) and {"R", "T", "K"} <= set(data):
             R, T, K = (np.asarray(data[k], dtype=np.float64) for k in ("R", "T", "K"))
             R, T, K = R.reshape(3, 3), T.reshape(3), K.reshape(3, 3)
@@ -134,7 +156,8 @@ def crop_camera(camera: str | Path | dict | Any | None, crop, image_hw: tuple[in
             cam = Camera.from_numpy(R.astype(np.float32), T.astype(np.float32), K.astype(np.float32), image_hw)
             return cam.crop_resize(crop.x0, crop.y0, crop.side, IMAGE_SIZE)
         if isinstance(data, dict) and {"azimuth", "elevation", "distance_ratio"} <= set(data):
-            az, el, ratio = (float(data[k]) for k in ("azimuth", "elevation", "distance_ratio"))
+            az, el, ratio = (data[k] if isinstance(data[k], bool) else float(data[k])
+                             for k in ("azimuth", "elevation", "distance_ratio"))
             _check_row(az, el, ratio, label)
             return _row_camera(az, el, ratio, crop, image_hw)
     except (TypeError, ValueError, OverflowError) as err:

@@ -27,6 +27,8 @@ Bad input is a one-line :class:`~pdmcli.errors.UserError` (the messages name ``p
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -72,6 +74,10 @@ def parse_bbox(text: str, width: int, height: int) -> tuple[int, int, int, int]:
     if len(vals) != 4:
         raise UserError(f"{option('bbox')} {text!r}: expected four numbers x0,y0,x1,y1 in pixels, e.g. "
                         f"{option('bbox')} 10,20,200,220")
+    if not all(math.isfinite(v) for v in vals):
+        raise UserError(f"{option('bbox')} {text!r}: the numbers must be finite pixels (no nan or inf), e.g. "
+                        f"{option('bbox')} 10,20,200,220")
+    vals = [min(max(v, -1e9), 1e9) for v in vals]   # far outside any image: clipped to it below
     x0, y0 = max(0, int(round(vals[0]))), max(0, int(round(vals[1])))
     x1, y1 = min(width, int(round(vals[2]))), min(height, int(round(vals[3])))
     if x1 <= x0 or y1 <= y0:

@@ -70,4 +70,9 @@ def check_name(name: str) -> str:
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise UserError(f"{option('name')} {name!r} is not a sample-set name; use letters, digits, '.', '_' or '-' "
                         f"(at most 64, starting with a letter or digit), e.g. {option('name')} ddim50-dws")
+    from ..rundir import RunDir
+
+    if name.lower() in RunDir.split_file_names():
+        raise UserError(f"{option('name')} {name!r} is the name of one of the split's own files (its eval summary, "
+                        f"scores or index); choose another name, e.g. {option('name')} ddim50-dws")
     return name
