@@ -117,14 +117,11 @@ def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
 
 def check_not_input(outputs: Iterable[tuple[str | os.PathLike, str]],
                     inputs: Iterable[tuple[str | os.PathLike, str]] = ()) -> None:
-    """Refuse, before any work, an output that would destroy what pdm reads or keeps: one of the inputs, a
-    path inside an input folder (``--gt DIR``), or a file a run directory's stages write (its manifest, its
-    metrics, a sample set's clouds: :meth:`pdmcli.rundir.RunDir.owns`); a one-line UserError naming the
-    option. outputs, inputs: ``(path, option)`` pairs, e.g. ``(Path("a.ply"), "--out")``, ``(Path("a.ply"),
-    "CLOUD")``; None paths are skipped. The one output-path guard of every command (with
-    :func:`check_writable`: :func:`check_output`)."""
-    from .rundir import run_of
-
+    """Refuse, before any work, an output that would destroy what is read: one of the inputs, or a path inside
+    an input folder (``--gt DIR``); a one-line UserError naming both options. outputs, inputs: ``(path,
+    option)`` pairs, e.g. ``(Path("a.ply"), "--out")``, ``(Path("a.ply"), "CLOUD")``; None paths are skipped.
+    With a run's own files and :func:`check_writable`: :func:`pdmcli.rundir.check_output`, the one output
+    guard of every command."""
     ins = [(Path(p), o) for p, o in inputs if p is not None]
     for path, option in outputs:
         if path is None:
@@ -137,18 +134,6 @@ def check_not_input(outputs: Iterable[tuple[str | os.PathLike, str]],
             if src.is_dir() and _inside(path, src):
                 raise UserError(f"{option} {path} is inside the input folder {what} {src}; writing there would "
                                 "change what is read: choose an output path outside it")
-        run = run_of(path.parent)
-        if run is not None and run.owns(path):
-            raise UserError(f"{option} {path} is a file of run directory {run.path}, which its stages write; "
-                            "choose an output path outside it")
-
-
-def check_output(path: str | os.PathLike, option: str, inputs: Iterable[tuple[str | os.PathLike, str]] = ()
-                 ) -> None:
-    """Refuse an output path before any work: not an input nor inside an input folder, not a file of a run
-    (:func:`check_not_input`), and writable (:func:`check_writable`)."""
-    check_not_input([(path, option)], inputs)
-    check_writable(path, option)
 
 
 def _inside(path: Path, folder: Path) -> bool:

@@ -48,6 +48,9 @@ run built by the CLI holds exactly the files these accessors name)::
         <split>/                             viz_split_dir(split)
         viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 
+Every file above but a page a user put beside a sample is the run's own (``owns(path)``): a one-shot command's
+output may not be one (:func:`check_output`).
+
 ``<split>`` is a training fraction (``10pct``, any ``Npct``); ``<NAME>`` a sample-set name
 (:mod:`pdmcli.samplesets.names`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
 runner's ``clean`` paths and manifest entries take).
@@ -79,7 +82,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from .atomic import write_json, write_text
+from .atomic import check_not_input, check_writable, write_json, write_text
 from .errors import RunDirError, UserError, clip, option
 from .configtools import load_yaml
 from .runstate import MANIFEST, check_state
@@ -260,20 +263,11 @@ class RunDir:
     def lock_path(self) -> Path:
         return self.path / ".lock"
 
-    @staticmethod
-    def split_file_names() -> frozenset[str]:
-        """The names of the files a split's ``samples/`` and ``eval/`` folders hold beside the sets' folders (the
-        split's summary, the reference scores, the old layout's index): no sample set may be called one of
-        them, or its ``eval/<NAME>/`` folder would shadow the file."""
-        files = EvalFiles(Path("."))
-        return frozenset(p.name for p in (files.metrics, files.per_object, files.table, files.scores,
-                                          files.reference_scores, Path(_INDEX)))
-
     def owns(self, path: str | os.PathLike) -> bool:
         """Whether ``path`` (inside this run directory, or not) is a file the run's stages write: config.yaml,
         manifest.json, the lock, anything under data/, eval/, viz/, a split's recon/, prior/ or eval/, and a
         sample set's index.json and the clouds it lists. A one-shot command's output must not be one
-        (:func:`pdmcli.atomic.check_not_input`); other files inside the run (a page beside a sample) may."""
+        (:func:`check_output`); other files inside the run (a page beside a sample) may."""
         try:
             rel = Path(os.path.abspath(path)).relative_to(os.path.abspath(self.path)).parts
         except ValueError:
@@ -598,6 +592,26 @@ def _open_lock(path: Path, run: Path, attempts: int = 20) -> tuple[int, bool]:
             return fd, created
         os.close(fd)  # closing drops the flock of a file no longer at ``path``
     raise RunDirError(f"{path}: could not be opened steadily (another process keeps replacing it); rerun")
+
+
+def check_not_run_file(outputs: Any) -> None:
+    """Refuse, before any work, an output that is a file a run directory's stages write (:meth:`RunDir.owns`:
+    its manifest, its metrics, a sample set's clouds): one line naming the option. outputs: ``(path, option)``
+    pairs; None paths are skipped."""
+    for path, what in outputs:
+        run = run_of(Path(path).parent) if path is not None else None
+        if run is not None and run.owns(path):
+            raise UserError(f"{what} {path} is a file of run directory {run.path}, which its stages write; choose "
+                            "an output path outside it")
+
+
+def check_output(path: str | os.PathLike, what: str, inputs: Any = ()) -> None:
+    """The one output guard of a command, before any work: not an input nor inside an input folder
+    (:func:`pdmcli.atomic.check_not_input`), not a file of a run (:func:`check_not_run_file`), and writable
+    (:func:`pdmcli.atomic.check_writable`). what: the option (``--out``); inputs: ``(path, option)`` pairs."""
+    check_not_input([(path, what)], inputs)
+    check_not_run_file([(path, what)])
+    check_writable(path, what)
 
 
 def _listed_files(index_path: Path) -> set[str]:

@@ -13,8 +13,10 @@
      not: the stage continues from its own partial state to the larger value; the entry's ``extended`` lists
      each such growth (key, from, to), so what ran is on record;
 3. hold the run directory's lock while the stage runs; record running/done/failed in the manifest.
-   A first attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
-   config.yaml and manifest.json are put back, so the corrected command needs no --force.
+   An attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
+   config.yaml and manifest.json are put back, so the corrected command needs no --force. ``--force`` deletes
+   nothing up front: the old outputs are moved aside (``RunDir.replaced_dir``) and put back when the restarted
+   stage stops before writing any output (any error), deleted once it has written its own.
 
 Inputs: a stage that is a pure function of files other stages write (``pdm eval`` of the samples, ``pdm
 visualize`` of everything) passes them as ``inputs``: run-directory paths, fingerprinted by content, or named
@@ -88,7 +90,8 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     """Run ``stage`` in run directory ``run`` (see the module docstring).
 
     key: the manifest key (default: the stage name; e.g. ``train:10pct:recon``). params: stage parameters that
-    enter the hash (e.g. the split). clean: run-directory-relative paths removed before a ``--force`` restart.
+    enter the hash (e.g. the split). clean: run-directory-relative paths of the stage's outputs (moved aside by a
+    ``--force`` restart, see the module docstring).
     inputs: the files (and named values) the stage reads that other stages write: a change of only these
     reruns a finished stage (module docstring); None: the stage has none it tracks.
     call_overrides: ``key=value`` overrides of this call only (applied after ``overrides``): they enter the

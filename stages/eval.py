@@ -78,7 +78,7 @@ class EvalStage:
                                               "ball-pivoting or alpha (pdm mesh --help).")] = None,
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
-            from pdmcli.atomic import check_output
+            from pdmcli.rundir import check_output
             from pdmcli.errors import UserError
 
             if json_out is not None:   # never an input, a file in an input folder or a run's own file

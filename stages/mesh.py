@@ -80,7 +80,7 @@ class MeshCommand:
         """The work of ``pdm mesh`` (see the module docstring); returns {"out": path, "result": MeshResult}."""
         import numpy as np
 
-        from pdmcli.atomic import check_output
+        from pdmcli.rundir import check_output
         from pdmcli.geometry.meshing import MESH_SUFFIXES, METHODS, TRIM_SPACINGS, mesh_from_cloud, write_mesh
         from pdmcli.geometry.pointcloud import read_cloud
 

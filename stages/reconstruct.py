@@ -169,6 +169,7 @@ class ReconstructCommand:
         ``preview``, ``automask`` and ``mesh``: None when not written), ``mesh_error`` (why ``--mesh`` gave no
         mesh, else None), ``replaced`` (outputs of an earlier run now overwritten) and stats."""
         from pdmcli.atomic import check_not_input, check_writable
+        from pdmcli.rundir import check_not_run_file
         from pdmcli.console import UI
         from pdmcli.inference.outputs import (CLOUD_SUFFIX, cloud_path, mesh_options, output_paths,
                                               reconstruct_to_files)
@@ -183,6 +184,7 @@ class ReconstructCommand:
         # known only once the photo is read, and nothing is written or loaded before these checks.
         outputs = output_paths(ply, automask=segment and mask is None, mesh_suffix=suffix)
         check_not_input(outputs, [(image, "IMAGE"), (mask, "--mask"), (camera, "--camera")])
+        check_not_run_file(outputs)
         for path, option in outputs:
             check_writable(path, option)
 

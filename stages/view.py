@@ -39,7 +39,7 @@ class ViewCommand:
                         "--no-open", help="Write the page but do not open a browser.")] = False) -> None:
             import webbrowser
 
-            from pdmcli.atomic import check_output
+            from pdmcli.rundir import check_output
             from pdmcli.errors import UserError
             from pdmcli.viz.viewer import file_viewer, write_viewer_page
 

@@ -14,6 +14,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ..atomic import check_not_input, check_writable
+from ..rundir import check_not_run_file
 from ..errors import UserError, cli_wording, marked, option
 from .batch import find_images, plan_jobs, reconstruct_jobs
 from .outputs import CLOUD_SUFFIX, output_paths, write_outputs
@@ -29,8 +30,10 @@ def plan_batch(images: list[Any], out: Path | None, *, segment: bool, mesh_suffi
                         "folder; pass a folder path")
     jobs = plan_jobs(found, out)
     inputs = [(p, "image") for j in jobs for p in (j.image, j.mask, j.camera) if p is not None]
-    check_not_input([p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
-                                                           mesh_suffix=mesh_suffix)], inputs)
+    outputs = [p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
+                                                    mesh_suffix=mesh_suffix)]
+    check_not_input(outputs, inputs)
+    check_not_run_file(outputs)
     if out is not None:
         check_writable(out / "probe.ply", option("out"))
     return jobs

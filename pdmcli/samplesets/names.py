@@ -29,6 +29,11 @@ from typing import Any
 from ..errors import UserError, option
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+#: The files a split's ``samples/`` and ``eval/`` folders hold beside the sets' folders (the split's summary,
+#: the reference scores, a set's score cache, the old layout's index; :class:`pdmcli.rundir.EvalFiles`): no set
+#: may be called one of them, or its ``eval/<NAME>/`` folder would shadow the file.
+RESERVED = frozenset({"metrics.json", "per_object.csv", "table.md", "scores.jsonl", "reference-scores.jsonl",
+                      "index.json"})
 
 
 def default_name(sample_cfg: Any, num_train_steps: int, has_prior: bool) -> str:
@@ -70,9 +75,7 @@ def check_name(name: str) -> str:
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise UserError(f"{option('name')} {name!r} is not a sample-set name; use letters, digits, '.', '_' or '-' "
                         f"(at most 64, starting with a letter or digit), e.g. {option('name')} ddim50-dws")
-    from ..rundir import RunDir
-
-    if name.lower() in RunDir.split_file_names():
+    if name.lower() in RESERVED:
         raise UserError(f"{option('name')} {name!r} is the name of one of the split's own files (its eval summary, "
                         f"scores or index); choose another name, e.g. {option('name')} ddim50-dws")
     return name
