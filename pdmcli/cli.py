@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import sys
 import traceback
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Annotated, Optional
@@ -177,7 +178,20 @@ def _os_error_line(err: OSError) -> str:
     return f"{what} ({type(err).__name__}); check the paths given and rerun"
 
 
+#: numpy's floating-point overflow warnings ("overflow encountered in cast / multiply / dot"): a number beyond
+#: what the computation can hold reached it, and its result (a camera, a cloud, a picture) would be inf / NaN.
+#: Inside a command they stop it with one line instead (every input is checked where it enters; this is the net
+#: under those checks).
+_NUMERIC_OVERFLOW = r"overflow encountered in "
+
+
 def run_cli(argv: list[str]) -> int:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=_NUMERIC_OVERFLOW, category=RuntimeWarning)
+        return _run_cli(argv)
+
+
+def _run_cli(argv: list[str]) -> int:
     args, flags = _split_global_flags(list(argv))
     ui = UI(quiet=flags["quiet"], verbose=flags["verbose"])
     try:
@@ -202,6 +216,14 @@ def run_cli(argv: list[str]) -> int:
         ui.err_console.print("[red]error:[/red] ", end="")
         ui.err_console.print(err.cli_message, markup=False, highlight=False, soft_wrap=True)
         return err.exit_code
+    except RuntimeWarning as err:
+        if flags["debug"]:
+            traceback.print_exc()
+        ui.err_console.print("[red]error:[/red] ", end="")
+        ui.err_console.print(f"a number too large for the computation reached it ({err}); an input holds a value "
+                             "far out of range (a camera, a box, a mesh or a cloud): check the numbers given",
+                             markup=False, highlight=False, soft_wrap=True)
+        return 2
     except OSError as err:
         # An OS error no library code turned into a UserError (a folder that cannot be made, permissions, a
         # file where a folder should be): one line naming the path, never a traceback.

@@ -190,10 +190,11 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         try:
             outputs = stage.run(ctx) or {}
         except BaseException as err:
-            # A refusal before the stage wrote anything is undone: bookkeeping restored, and the outputs a
+            # A refusal (or an OS error on output) before the stage wrote anything is undone: bookkeeping restored, and the outputs a
             # --force moved aside put back, byte for byte. Once it wrote output, the new attempt is the one to
             # resume and the old outputs go.
-            undone = (isinstance(err, UserError) or aside is not None) and before.restore_if_untouched(rd, clean, aside)
+            undone = (isinstance(err, (UserError, OSError)) or aside is not None) \
+                and before.restore_if_untouched(rd, clean, aside)
             if not undone:
                 if aside is not None:
                     aside.drop()

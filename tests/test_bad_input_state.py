@@ -187,3 +187,36 @@ def test_the_reserved_set_names_are_the_split_folders_own_files():
     files = EvalFiles(Path("."))
     assert RESERVED == {p.name for p in (files.metrics, files.per_object, files.table, files.scores,
                                          files.reference_scores)} | {"index.json"}
+
+
+def test_a_numeric_overflow_no_check_caught_is_one_line_not_a_warning(monkeypatch, tmp_path, capsys):
+    """The net under the entry checks: numpy's overflow warning inside a command stops it with one line (exit 2)
+    instead of a warning on the console and an inf / NaN result written."""
+    import numpy as np
+
+    import pdmcli.data.synth as synth
+
+    def overflowing(*args, **kwargs):
+        np.array([1e300]).astype(np.float32)
+        raise AssertionError("the overflow went on")
+
+    monkeypatch.setattr(synth, "synthesize", overflowing)
+    capsys.readouterr()
+    assert run_cli(["synth", str(tmp_path / "out"), "--per-category", "1"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: a number too large for the computation reached it "
+                                               "(overflow encountered in cast)"), err
+
+
+@pytest.mark.parametrize("text,said", [('{"data": {"categ', "is unreadable (JSONDecodeError)"),
+                                       ('{"data": [1]}', "data is [1], expected an object")])
+def test_torn_package_data_is_one_line(monkeypatch, tmp_path, text, said):
+    """The shipped demo card torn by a broken install: one DataError naming it and the fix, not a traceback."""
+    from pdmcli.errors import DataError
+    from pdmcli.inference import demo_weights
+
+    (tmp_path / "card.json").write_text(text)
+    monkeypatch.setattr(demo_weights, "_asset", lambda name: tmp_path / name)
+    with pytest.raises(DataError) as caught:
+        demo_weights.available({"categories": ["chair"]})
+    assert said in str(caught.value) and "reinstall pdm" in str(caught.value)

@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from ..atomic import atomic_open
+from ..errors import DataError
 from ..rundir import RunDir
+from ..runstate import Obj, check_state
 from ..models.config import ModelConfig
 
 CARD = "card.json"
@@ -51,7 +53,13 @@ def card() -> dict[str, Any] | None:
     f = _asset(CARD)
     if not f.is_file():
         return None
-    return json.loads(f.read_text(encoding="utf-8"))
+    try:   # package data torn by a broken install: one line, not a traceback
+        data = json.loads(f.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise DataError(f"the shipped demo weights' {f} is unreadable ({type(err).__name__}); reinstall pdm "
+                        "(`pip install --force-reinstall pdm`), or train the demo's models (`pdm demo --train`)"
+                        ) from None
+    return check_state(data, Obj(optional={"data": dict}), f, "reinstall pdm (`pip install --force-reinstall pdm`)")
 
 
 def available(plan: dict[str, Any]) -> bool:
