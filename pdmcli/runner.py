@@ -30,9 +30,11 @@ Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other 
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import copy
 import hashlib
+import json
 import os
 import shutil
 import time
@@ -124,6 +126,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     with rd.lock(f"pdm {stage.name} ({key})") as note:
         if note:
             ui.warn(note)
+        _MovedAside.recover(rd, key, clean, ui)
         entry = rd.stage_entry(key)
         resumed = False
         extended: list[dict] = []
@@ -174,7 +177,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         # An attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping); a
         # --force restart's old outputs are moved aside, not deleted, until the stage has written its own.
         before = _Bookkeeping.capture(rd, clean)
-        aside = _MovedAside.move(rd, key, clean) if force and entry else None
+        aside = _MovedAside.move(rd, key, clean, before) if force and entry else None
         if aside is not None:
             ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh (the old outputs are kept "
                     "until it has run)")
@@ -190,14 +193,15 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         try:
             outputs = stage.run(ctx) or {}
         except BaseException as err:
-            # A refusal (or an OS error on output) before the stage wrote anything is undone: bookkeeping restored, and the outputs a
-            # --force moved aside put back, byte for byte. Once it wrote output, the new attempt is the one to
-            # resume and the old outputs go.
+            # A refusal (or an OS error on output) before the stage wrote anything is undone: bookkeeping
+            # restored, and the outputs a --force moved aside put back, byte for byte. Once it wrote output, the
+            # new attempt is the one to resume and the old outputs go.
             undone = (isinstance(err, (UserError, OSError)) or aside is not None) \
                 and before.restore_if_untouched(rd, clean, aside)
             if not undone:
-                if aside is not None:
-                    aside.drop()
+                if aside is not None and _output_files(rd, clean, folders=False):
+                    aside.drop()   # the new attempt wrote output: it is the one to resume
+
                 if isinstance(err, KeyboardInterrupt):
                     _record_failure(rd, key, status="interrupted", ended=now_iso())
                 else:
@@ -317,27 +321,58 @@ class _Bookkeeping:
 @dataclass
 class _MovedAside:
     """A ``--force`` restart's old outputs, renamed into ``RUN/.replaced/<key>/`` (same file system: nothing is
-    copied) while the new attempt starts: put back when it stops before writing any output, deleted once it has.
-    """
+    copied) with the config.yaml / manifest.json bytes from before (``.bookkeeping.json``), while the new attempt
+    starts: all put back when it stops before writing any output, deleted once it has written one. A restart
+    killed before either leaves the folder; the next command of that key puts it back (:meth:`recover`)."""
 
     root: Path
     moved: list[tuple[Path, Path]]
 
+    _BOOKKEEPING = ".bookkeeping.json"
+
     @staticmethod
-    def move(rd: RunDir, key: str, clean: Sequence[str]) -> "_MovedAside":
+    def move(rd: RunDir, key: str, clean: Sequence[str], before: "_Bookkeeping") -> "_MovedAside":
         root = rd.replaced_dir(key)
-        if root.exists():  # left by a restart that was killed after writing (its outputs were not restored)
-            shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True, exist_ok=True)
+        text = lambda b: None if b is None else base64.b64encode(b).decode("ascii")  # noqa: E731
+        write_bytes(root / _MovedAside._BOOKKEEPING,
+                    json.dumps({"config": text(before.config), "manifest": text(before.manifest)}).encode())
         moved: list[tuple[Path, Path]] = []
         for rel in sorted(clean, key=lambda r: len(Path(r).parts)):   # a folder before the paths inside it
             target = rd.path / rel
-            if any(t == target or t in target.parents for t, _ in moved) or not (target.exists() or target.is_symlink()) or rd.path.resolve() not in target.resolve().parents:
+            inside = any(t == target or t in target.parents for t, _ in moved)
+            if inside or not target.exists() or rd.path.resolve() not in target.resolve().parents:
                 continue
             dest = root / rel
             dest.parent.mkdir(parents=True, exist_ok=True)
             os.rename(target, dest)
             moved.append((target, dest))
         return _MovedAside(root, moved)
+
+    @staticmethod
+    def recover(rd: RunDir, key: str, clean: Sequence[str], ui: UI) -> None:
+        """Put back what a ``--force`` restart killed before writing any output left in ``.replaced/<key>/``
+        (outputs, config.yaml, manifest.json); drop it when the restart had written outputs of its own."""
+        root = rd.replaced_dir(key)
+        if not root.is_dir():
+            return
+        if _output_files(rd, clean, folders=False):
+            _MovedAside(root, []).drop()
+            return
+        moved = [(rd.path / rel, root / rel) for rel in clean if (root / rel).exists()]
+        try:
+            saved = json.loads((root / _MovedAside._BOOKKEEPING).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            saved = None
+        _MovedAside(root, moved).restore()
+        if isinstance(saved, dict):
+            for path, data in ((rd.config_path, saved.get("config")), (rd.manifest_path, saved.get("manifest"))):
+                if data is None:
+                    path.unlink(missing_ok=True)
+                else:
+                    write_bytes(path, base64.b64decode(data))
+        ui.warn(f"put back the outputs of {key} that an interrupted {option('force')} restart had moved aside "
+                f"({rd.rel(root)})")
 
     def restore(self) -> None:
         for target, dest in reversed(self.moved):

@@ -220,3 +220,24 @@ def test_torn_package_data_is_one_line(monkeypatch, tmp_path, text, said):
     with pytest.raises(DataError) as caught:
         demo_weights.available({"categories": ["chair"]})
     assert said in str(caught.value) and "reinstall pdm" in str(caught.value)
+
+
+def test_a_force_restart_killed_before_any_output_is_put_back_by_the_next_command(trained_run, capsys):
+    """A restart killed (no Python left to restore anything) after moving the old outputs aside and marking its
+    entry running: the next command of that stage puts outputs, config and manifest back, says so in one
+    warning, and then finds the finished stage it had been (skip)."""
+    from pdmcli.rundir import RunDir
+    from pdmcli.runner import _Bookkeeping, _MovedAside
+
+    rd = RunDir(trained_run)
+    before = tree_hashes(trained_run)
+    clean = [rd.rel(rd.recon("100pct").path)]
+    _MovedAside.move(rd, "train:100pct:recon", clean, _Bookkeeping.capture(rd, clean))
+    rd.update_stage("train:100pct:recon", status="running", hash="another")
+    assert not rd.recon("100pct").path.exists()
+    capsys.readouterr()
+    assert run_cli(["train", "--run", str(trained_run), "--split", "100pct"]) == 0
+    captured = capsys.readouterr()
+    assert "put back the outputs of train:100pct:recon that an interrupted --force restart had moved aside" in \
+        " ".join(captured.err.split()) and "skip train:100pct:recon" in " ".join(captured.out.split())
+    assert tree_hashes(trained_run) == before
