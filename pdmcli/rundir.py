@@ -571,7 +571,7 @@ def _open_lock(path: Path, run: Path, attempts: int = 20) -> tuple[int, bool]:
                                   f"remove it and rerun (pdm makes it itself)") from None
             raise RunDirError(f"{path}: cannot be opened ({err.strerror}); remove it and rerun") from None
         st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:   # a hard link: writing it would write another file
             os.close(fd)
             raise RunDirError(f"{path} is not a regular file (a link, a folder or a device was found there); "
                               f"remove it and rerun (pdm makes it itself)")

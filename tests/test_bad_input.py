@@ -773,6 +773,10 @@ REFUSED += [
         w, "lock-link", lambda p: p.symlink_to(w.victim))), "--root", str(w.r2n2), *PRE_SETS],
          r"\S+/\.lock is not a regular file \(a link, a folder or a device was found there\); remove it and rerun "
          r"\(pdm makes it itself\)", unchanged=lambda w: [w.fresh / "lock-link", w.victim], check=_victim_intact),
+    Case("lock-is-a-hard-link", lambda w: ["preprocess", "--run", str(_planted_lock(
+        w, "lock-hard-link", lambda p: os.link(w.victim, p))), "--root", str(w.r2n2), *PRE_SETS],
+         r"\S+/\.lock is not a regular file .*", unchanged=lambda w: [w.fresh / "lock-hard-link", w.victim],
+         check=_victim_intact),
     Case("lock-is-a-folder", lambda w: ["preprocess", "--run", str(_planted_lock(
         w, "lock-folder", lambda p: p.mkdir())), "--root", str(w.r2n2), *PRE_SETS],
          r"\S+/\.lock is not a regular file .*", unchanged=lambda w: [w.fresh / "lock-folder"]),
