@@ -82,7 +82,8 @@ class EvalStage:
             from pdmcli.errors import UserError
 
             if json_out is not None:   # never an input, a file in an input folder or a run's own file
-                check_output(json_out, "--json", [(pred, "--pred"), (gt, "--gt"), *((r, "RUN") for r in runs or ())])
+                check_output(json_out, "--json",
+                             [(pred, "--pred"), (gt, "--gt"), *((r, "RUN") for r in runs or ())])
             method = _mesh_method(mesh, mesh_method, other_form=compare or pred is not None or gt is not None)
             if compare:
                 if not runs or len(runs) < 1 or pred or gt:

@@ -181,8 +181,9 @@ def evaluate_samples(run_dir: Path, split: str, cfg: EvalConfig, *, name: str | 
     data_dir = rd.data.path
     sample_index = read_sample_index(rd.sample_index_path(split, name),
                                      fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
-    data_index = check_data_index(load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
-                                  rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
+    data_index = check_data_index(
+        load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
+        rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
     data_by_uid = objects_by_uid(data_index)
     entries = sample_index.rows
     if not entries:

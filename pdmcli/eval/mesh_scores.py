@@ -117,8 +117,9 @@ def evaluate_meshes(run_dir: Path, split: str, cfg: EvalConfig, *, name: str, me
     if not sample_index.rows:
         raise DataError(f"sample index {sample_index.path} lists no samples; rerun `pdm sample --run {run_dir} "
                         f"--split {split}`")
-    data_index = check_data_index(load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
-                                  rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
+    data_index = check_data_index(
+        load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
+        rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
     data_by_uid = objects_by_uid(data_index)
     cache = ScoreCache.open(rd.mesh_eval_files(split, name, method).scores, cache_key(cfg, method))
     out = MeshEval(method, [])

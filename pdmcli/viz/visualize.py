@@ -104,8 +104,9 @@ def visualize_split(run_dir: Path, split: str, cfg: VizConfig, *, name: str | No
                         f"{split}` first")
     sample_index = read_sample_index(rd.sample_index_path(split, name),
                                      fix=f"run `pdm sample --run {run_dir} --split {split} --name {name}` first")
-    data_index = check_data_index(load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
-                                  rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
+    data_index = check_data_index(
+        load_json(rd.data.index_path, "data index", f"run `pdm preprocess --run {run_dir}` first"),
+        rd.data.index_path, f"rerun `pdm preprocess --run {run_dir} --force`")
     data_by_uid = {str(e["uid"]): e for e in data_index.get("objects", []) if isinstance(e, Mapping) and "uid" in e}
     entries = sample_index.rows
     if not entries:
