@@ -8,6 +8,11 @@ R2N2-style render (the camera of the original image, a square render; cropped li
 is unknown, so with the canonical camera the reconstruction is expressed in that camera's object frame: its
 pose relative to the camera is what the model inferred, the absolute orientation is the canonical camera's.
 The model's normalisation is folded in later, by the reconstructor (it lives in the checkpoint).
+
+Every number is checked where it enters, a file's or a render's row alike (one DataError line): finite, numbers
+and not true/false, R a rotation, T and K within +-``MAX_CAMERA_VALUE``, the object in front of the camera, the
+elevation within +-90 and the azimuth within +-360 degrees, the distance ratio in (0, ``MAX_DISTANCE_RATIO``]. A
+render's metadata row that is there but unusable is refused, not replaced by the canonical view.
 """
 
 from __future__ import annotations
