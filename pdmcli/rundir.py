@@ -343,6 +343,19 @@ class RunDir:
                 found.append((fraction, d.name))
         return [name for _, name in sorted(found)]
 
+    def unfinished_splits(self) -> list[str]:
+        """The splits whose reconstruction training started and never finished (a ``train:<split>:recon``
+        manifest entry running, failed or interrupted, never done before), smallest fraction first: what to name
+        when no split has a finished model."""
+        stages = self.manifest()["stages"] if self.manifest_path.is_file() else {}
+        found = []
+        for key, entry in stages.items():
+            parts = key.split(":")
+            if len(parts) == 3 and parts[0] == "train" and parts[2] == "recon" and not finished_once(entry):
+                with contextlib.suppress(UserError):
+                    found.append((parse_fraction(parts[1]), parts[1]))
+        return [name for _, name in sorted(found)]
+
     @staticmethod
     def train_key(split: str, prior: bool = False) -> str:
         """The manifest key of ``pdm train --split <split>`` (``--prior``: of the split's prior)."""

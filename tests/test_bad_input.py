@@ -844,7 +844,15 @@ REFUSED += [
                                            "--out", str(w.out / "huge.html"), "--no-open"],
          r"mesh \S+huge\.obj: coordinates up to 1e\+300 overflow float32 \(at most 3\.4e\+38\); rescale the mesh "
          r"\(e\.g\. to metres\) and save it again", subprocess=True, unchanged=lambda w: [w.out]),
-    # (7) an explicit option that cannot be honoured is refused
+    # (7) an explicit option that cannot be honoured is refused; the split that was asked for is named
+    Case("reconstruct-run-whose-training-never-finished", lambda w: ["reconstruct", str(w.img / "render.png"),
+                                                                     "--run", str(_edited_json(
+        w, "unfinished", "manifest.json", lambda d: d["stages"]["train:100pct:recon"].__setitem__("status",
+                                                                                               "interrupted"))),
+        "--steps", "2", "--out", str(w.out / "unfinished.ply")],
+         r"no finished model in \S+: the training of split 100pct has not finished; rerun `pdm train --run \S+ "
+         r"--split 100pct` to resume it \(or pass --split 100pct to use its last checkpoint anyway\)",
+         unchanged=lambda w: [_run_copy(w, "unfinished"), w.out]),
     Case("sample-dws-without-a-prior", lambda w: ["sample", "--run", str(_run_copy(w, "no-prior", drop=(
         "100pct/prior",))), "--split", "100pct", "--steps", "2", "--dws"],
          r"--dws needs the split's prior, and \S+100pct/prior holds none; run `pdm train --run \S+ --prior --split "

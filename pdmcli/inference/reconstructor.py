@@ -100,6 +100,11 @@ def locate_run(run: str | Path, split: str | None = None) -> tuple[Path, str, li
         run = inner
     if split is None:
         trained = RunDir(run).trained_splits()
+        started = RunDir(run).unfinished_splits() if not trained else []
+        if started:   # name the training that was started, not a split never asked for
+            raise UserError(f"no finished model in {run}: the training of split {started[-1]} has not finished; "
+                            f"rerun `pdm train --run {run} --split {started[-1]}` to resume it (or pass "
+                            f"{option('split')} {started[-1]} to use its last checkpoint anyway)")
         split = trained[-1] if trained else "10pct"
         if len(trained) > 1:
             notes.append(f"using split {split}, the largest trained fraction of {run} (also trained: "
