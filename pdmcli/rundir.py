@@ -8,6 +8,7 @@ run built by the CLI holds exactly the files these accessors name)::
     RUN/manifest.json                      manifest_path: one entry per stage key (below; a training's key:
                                            train_key(split, prior))
     RUN/.lock                              lock_path: the fcntl lock
+    RUN/.replaced/<key>/                   replaced_dir(key): a --force restart's old outputs while it starts
     RUN/data/                              data (a DataDir): pdm preprocess
         index.json                           DataDir.index_path: the objects, their split and order
         objects/<uid>.npz                    DataDir.objects_dir, record_path(uid) (record_file(uid) relative,
@@ -47,6 +48,9 @@ run built by the CLI holds exactly the files these accessors name)::
         <split>/                             viz_split_dir(split)
         viewer/                              the report's WebGL viewer scripts (pdmcli/viz/viewer.py)
 
+Every file above but a page a user put beside a sample is the run's own (``owns(path)``): a one-shot command's
+output may not be one (:func:`check_output`).
+
 ``<split>`` is a training fraction (``10pct``, any ``Npct``); ``<NAME>`` a sample-set name
 (:mod:`pdmcli.samplesets.names`). ``RunDir.rel(path)`` gives an accessor's path relative to ``RUN`` (the form the
 runner's ``clean`` paths and manifest entries take).
@@ -78,9 +82,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from .atomic import write_json, write_text
-from .errors import RunDirError, UserError, option
+from .atomic import check_not_input, check_writable, write_json, write_text
+from .errors import RunDirError, UserError, clip, option
 from .configtools import load_yaml
+from .runstate import MANIFEST, check_state
 
 
 #: A split's name (``--split``, a run's split folder): a training fraction written ``<percent>pct``.
@@ -258,6 +263,31 @@ class RunDir:
     def lock_path(self) -> Path:
         return self.path / ".lock"
 
+    def owns(self, path: str | os.PathLike) -> bool:
+        """Whether ``path`` (inside this run directory, or not) is a file the run's stages write: config.yaml,
+        manifest.json, the lock, anything under data/, eval/, viz/, a split's recon/, prior/ or eval/, and a
+        sample set's index.json and the clouds it lists. A one-shot command's output must not be one
+        (:func:`check_output`); other files inside the run (a page beside a sample) may."""
+        try:
+            rel = Path(os.path.abspath(path)).relative_to(os.path.abspath(self.path)).parts
+        except ValueError:
+            return False
+        if not rel:
+            return True
+        if rel[0] in {self.config_path.name, self.manifest_path.name, self.lock_path.name, ".replaced",
+                      self.data.path.name, self.eval_summary_dir.name, self.viz_dir.name}:
+            return True
+        if len(rel) >= 2 and rel[1] in ("recon", "prior", _EVAL):
+            return True
+        if len(rel) == 4 and rel[1] == _SAMPLES:  # a set's index and the clouds it lists
+            return rel[-1] == _INDEX or rel[-1] in _listed_files(self.sample_index_path(rel[0], rel[2]))
+        return len(rel) == 3 and rel[1] == _SAMPLES and rel[2] == _INDEX
+
+    def replaced_dir(self, key: str) -> Path:
+        """``RUN/.replaced/<key>/``: a ``--force`` restart's old outputs, moved aside until the new attempt has
+        written its own (pdmcli/runner.py); absent otherwise."""
+        return self.path / ".replaced" / key
+
     @property
     def title(self) -> str:
         """How a report names the run: ``pdm demo`` for the run of a ``pdm demo --out`` folder, else ``pdm run
@@ -309,8 +339,21 @@ class RunDir:
             except UserError:
                 continue
             entry = stages.get(self.train_key(d.name))
-            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or entry.get("status") == "done"):
+            if list_checkpoints(self.recon(d.name).checkpoints) and (entry is None or finished_once(entry)):
                 found.append((fraction, d.name))
+        return [name for _, name in sorted(found)]
+
+    def unfinished_splits(self) -> list[str]:
+        """The splits whose reconstruction training started and never finished (a ``train:<split>:recon``
+        manifest entry running, failed or interrupted, never done before), smallest fraction first: what to name
+        when no split has a finished model."""
+        stages = self.manifest()["stages"] if self.manifest_path.is_file() else {}
+        found = []
+        for key, entry in stages.items():
+            parts = key.split(":")
+            if len(parts) == 3 and parts[0] == "train" and parts[2] == "recon" and not finished_once(entry):
+                with contextlib.suppress(UserError):
+                    found.append((parse_fraction(parts[1]), parts[1]))
         return [name for _, name in sorted(found)]
 
     @staticmethod
@@ -453,6 +496,11 @@ class RunDir:
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise RunDirError(f"{self.manifest_path} is not valid JSON; restore it or start another "
                               f"{option('run')}") from None
+        except OSError as err:
+            raise RunDirError(f"{self.manifest_path}: cannot be read ({err.strerror}); restore it or start "
+                              f"another {option('run')}") from None
+        check_state(data, MANIFEST, self.manifest_path, f"restore it (pdm writes it, it is not edited by hand) or "
+                                                         f"start another {option('run')}")
         data.setdefault("stages", {})
         return data
 
@@ -472,51 +520,149 @@ class RunDir:
     def lock(self, what: str = "") -> Iterator[str | None]:
         """Hold the run directory's exclusive lock. Yields a note when a stale lock was taken over.
 
-        A second process gets a RunDirError naming the holder's pid and command.
+        A second process gets a RunDirError naming the holder's pid and command. ``RUN/.lock`` is opened without
+        following a link and must be a regular file (a link or a folder planted there is refused in one line,
+        never written through). What this call created (the lock file; the run directory itself when it did not
+        exist) is removed again when the command is refused, so a refusal leaves nothing behind.
         """
+        made_dir = not self.path.exists()
         self.ensure()
+        fd, made_lock = _open_lock(self.lock_path, self.path)
+        ok = False
         try:
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
-                raise RunDirError(f"run directory {self.path} is not writable ({err.strerror}); make it "
-                                  f"writable or choose another {option('run')}") from None
-            raise
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = _read_holder(fd)
-                raise RunDirError(f"run directory {self.path} is in use by pid {holder.get('pid', '?')} "
-                                  f"({holder.get('what') or 'another pdm command'}); wait for it to finish "
-                                  f"or use another {option('run')}") from None
             previous = _read_holder(fd)
             note = None
-            if previous.get("pid") and not _pid_alive(int(previous["pid"]), previous.get("host")):
-                note = f"took over a stale lock left by pid {previous['pid']} ({previous.get('what', '')})"
+            if previous.get("pid") and not _pid_alive(previous["pid"], previous.get("host")):
+                note = f"took over a stale lock left by pid {previous['pid']} ({clip(previous.get('what', ''))})"
             info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what or " ".join(sys.argv[1:3]),
                     "since": now_iso()}
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(info).encode(), 0)
             try:
                 yield note
+                ok = True
             finally:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, 0)
+                if not ok and made_lock:
+                    # Refused: take back what this call made (still holding the lock: a process that opened
+                    # the file meanwhile finds it unlinked and opens the path again, _open_lock).
+                    with contextlib.suppress(OSError):
+                        os.unlink(self.lock_path)
+                    if made_dir:
+                        with contextlib.suppress(OSError):
+                            self.path.rmdir()  # only when empty: the refused stage wrote nothing there
                 fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
             os.close(fd)
 
 
+def _open_lock(path: Path, run: Path, attempts: int = 20) -> tuple[int, bool]:
+    """(descriptor, created) of the lock file ``path``, opened without following a link, checked to be a
+    regular file and flock-ed (exclusive); RunDirError (one line) otherwise, or when another process holds it.
+    A lock file unlinked by a refused holder before this flock succeeded is opened again (the descriptor must
+    name the file at ``path``)."""
+    import stat
+
+    flags = os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
+    for _ in range(attempts):
+        created = False
+        try:
+            try:
+                fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o644)
+                created = True
+            except FileExistsError:
+                fd = os.open(path, flags)
+        except FileNotFoundError:
+            continue  # unlinked between the two opens
+        except OSError as err:
+            if err.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+                raise RunDirError(f"run directory {run} is not writable ({err.strerror}); make it writable or "
+                                  f"choose another {option('run')}") from None
+            if err.errno in (errno.ELOOP, errno.EISDIR, errno.ENXIO, errno.EMLINK):
+                raise RunDirError(f"{path} is not a regular file (a link, a folder or a device was found there); "
+                                  f"remove it and rerun (pdm makes it itself)") from None
+            raise RunDirError(f"{path}: cannot be opened ({err.strerror}); remove it and rerun") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:   # a hard link: writing it would write another file
+            os.close(fd)
+            raise RunDirError(f"{path} is not a regular file (a link, a folder or a device was found there); "
+                              f"remove it and rerun (pdm makes it itself)")
+        fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~getattr(os, "O_NONBLOCK", 0))
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_holder(fd)
+            os.close(fd)
+            raise RunDirError(f"run directory {run} is in use by pid {clip(holder.get('pid', '?'))} "
+                              f"({clip(holder.get('what') or 'another pdm command')}); wait for it to finish or "
+                              f"use another {option('run')}") from None
+        try:
+            same = os.stat(path, follow_symlinks=False).st_ino == st.st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd, created
+        os.close(fd)  # closing drops the flock of a file no longer at ``path``
+    raise RunDirError(f"{path}: could not be opened steadily (another process keeps replacing it); rerun")
+
+
+def check_not_run_file(outputs: Any) -> None:
+    """Refuse, before any work, an output that is a file a run directory's stages write (:meth:`RunDir.owns`:
+    its manifest, its metrics, a sample set's clouds): one line naming the option. outputs: ``(path, option)``
+    pairs; None paths are skipped."""
+    for path, what in outputs:
+        run = run_of(Path(path).parent) if path is not None else None
+        if run is not None and run.owns(path):
+            raise UserError(f"{what} {path} is a file of run directory {run.path}, which its stages write; choose "
+                            "an output path outside it")
+
+
+def check_output(path: str | os.PathLike, what: str, inputs: Any = ()) -> None:
+    """The one output guard of a command, before any work: not an input nor inside an input folder
+    (:func:`pdmcli.atomic.check_not_input`), not a file of a run (:func:`check_not_run_file`), and writable
+    (:func:`pdmcli.atomic.check_writable`). what: the option (``--out``); inputs: ``(path, option)`` pairs."""
+    check_not_input([(path, what)], inputs)
+    check_not_run_file([(path, what)])
+    check_writable(path, what)
+
+
+def _listed_files(index_path: Path) -> set[str]:
+    """The cloud files a sample set's index lists (``file``, else ``<uid>.ply``); empty when unreadable."""
+    try:
+        rows = json.loads(index_path.read_text(encoding="utf-8")).get("objects", [])
+        return {str(r.get("file") or f"{r.get('uid')}.ply") for r in rows if isinstance(r, dict)}
+    except (OSError, ValueError, AttributeError):
+        return set()
+
+
+def run_of(path: str | os.PathLike) -> RunDir | None:
+    """The run directory ``path`` lies in (the nearest folder above it holding a ``manifest.json``), or None."""
+    p = Path(os.path.abspath(path))
+    for folder in (p, *p.parents):
+        if RunDir(folder).manifest_path.is_file():
+            return RunDir(folder)
+    return None
+
+
+def finished_once(entry: dict) -> bool:
+    """Whether a training's manifest entry finished, now or before a continuation to more steps that has not
+    finished yet (its checkpoints hold a finished model: the one at the step it ended, and later ones)."""
+    return entry.get("status") == "done" or any(g.get("after") == "done" for g in entry.get("extended") or [])
+
+
 def _read_holder(fd: int) -> dict:
     try:
         raw = os.pread(fd, 4096, 0)
-        return json.loads(raw.decode() or "{}")
+        holder = json.loads(raw.decode() or "{}")
     except (OSError, ValueError):
         return {}
+    return holder if isinstance(holder, dict) else {}
 
 
-def _pid_alive(pid: int, host: str | None) -> bool:
+def _pid_alive(pid: Any, host: Any) -> bool:
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
+        return False  # not a pid pdm wrote: nothing holds it
     if host and host != socket.gethostname():
         return True  # can't tell; the flock succeeded, so it is not holding it anyway
     try:

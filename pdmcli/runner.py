@@ -13,8 +13,10 @@
      not: the stage continues from its own partial state to the larger value; the entry's ``extended`` lists
      each such growth (key, from, to), so what ran is on record;
 3. hold the run directory's lock while the stage runs; record running/done/failed in the manifest.
-   A first attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
-   config.yaml and manifest.json are put back, so the corrected command needs no --force.
+   An attempt that stops on a UserError before writing any output (e.g. a wrong --root) is undone:
+   config.yaml and manifest.json are put back, so the corrected command needs no --force. ``--force`` deletes
+   nothing up front: the old outputs are moved aside (``RunDir.replaced_dir``) and put back when the restarted
+   stage stops before writing any output (any error), deleted once it has written its own.
 
 Inputs: a stage that is a pure function of files other stages write (``pdm eval`` of the samples, ``pdm
 visualize`` of everything) passes them as ``inputs``: run-directory paths, fingerprinted by content, or named
@@ -28,8 +30,11 @@ Under ``torchrun`` only rank 0 takes the lock and writes config/manifest; other 
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import copy
 import hashlib
+import json
 import os
 import shutil
 import time
@@ -87,7 +92,8 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     """Run ``stage`` in run directory ``run`` (see the module docstring).
 
     key: the manifest key (default: the stage name; e.g. ``train:10pct:recon``). params: stage parameters that
-    enter the hash (e.g. the split). clean: run-directory-relative paths removed before a ``--force`` restart.
+    enter the hash (e.g. the split). clean: run-directory-relative paths of the stage's outputs (moved aside by a
+    ``--force`` restart, see the module docstring).
     inputs: the files (and named values) the stage reads that other stages write: a change of only these
     reruns a finished stage (module docstring); None: the stage has none it tracks.
     call_overrides: ``key=value`` overrides of this call only (applied after ``overrides``): they enter the
@@ -120,6 +126,7 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
     with rd.lock(f"pdm {stage.name} ({key})") as note:
         if note:
             ui.warn(note)
+        _MovedAside.recover(rd, key, clean, ui)
         entry = rd.stage_entry(key)
         resumed = False
         extended: list[dict] = []
@@ -131,6 +138,8 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
                     changed += [f"param {k}" for k in sorted(set(entry.get("params", {})) | set(params))
                                 if entry.get("params", {}).get(k) != params.get(k)]
                 extended = _growth(recorded, seen, changed, getattr(stage, "extendable", ()))
+                for growth in extended:  # a finished stage continued: its outputs held a finished result
+                    growth["after"] = entry.get("status")
                 if not extended:
                     what = ", ".join(changed[:6]) + (" ..." if len(changed) > 6 else "") if changed else "config"
                     raise RunDirError(f"stage '{key}' in {rd.path} was run with another config (changed: {what}); "
@@ -165,14 +174,13 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
             # makes this the only writer, so they are orphans.
             for rel in clean:
                 remove_orphans(rd.path / rel)
-        if force and entry:
-            for rel in clean:
-                target = (rd.path / rel).resolve()
-                if rd.path.resolve() in target.parents and target.exists():
-                    shutil.rmtree(target) if target.is_dir() else target.unlink()
-            ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh")
-        # A first attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping).
-        before = _Bookkeeping.capture(rd, clean) if entry is None else None
+        # An attempt that stops on bad input before writing anything leaves no trace (see _Bookkeeping); a
+        # --force restart's old outputs are moved aside, not deleted, until the stage has written its own.
+        before = _Bookkeeping.capture(rd, clean)
+        aside = _MovedAside.move(rd, key, clean, before) if force and entry else None
+        if aside is not None:
+            ui.info(f"[yellow]fresh[/yellow] {key}: {option('force')}, starting afresh (the old outputs are kept "
+                    "until it has run)")
         rd.write_config(dump_config(kept, header=f"Resolved config of run {rd.path.name}; written by pdm "
                                                 f"{stage.name}.\nEdit with --set/--config, not by hand."))
         history = ({"extended": [*(entry or {}).get("extended", []), *extended]} if extended
@@ -184,13 +192,24 @@ def execute(stage: Any, *, run: str | os.PathLike, config_files: Sequence[str] |
         t0 = time.time()
         try:
             outputs = stage.run(ctx) or {}
-        except KeyboardInterrupt:
-            _record_failure(rd, key, status="interrupted", ended=now_iso())
-            raise
         except BaseException as err:
-            if not (isinstance(err, UserError) and before is not None and before.restore_if_untouched(rd, clean)):
-                _record_failure(rd, key, status="failed", ended=now_iso(), error=f"{type(err).__name__}: {err}"[:500])
+            # A refusal (or an OS error on output) before the stage wrote anything is undone: bookkeeping
+            # restored, and the outputs a --force moved aside put back, byte for byte. Once it wrote output, the
+            # new attempt is the one to resume and the old outputs go.
+            undone = (isinstance(err, (UserError, OSError)) or aside is not None) \
+                and before.restore_if_untouched(rd, clean, aside)
+            if not undone:
+                if aside is not None and _output_files(rd, clean, folders=False):
+                    aside.drop()   # the new attempt wrote output: it is the one to resume
+
+                if isinstance(err, KeyboardInterrupt):
+                    _record_failure(rd, key, status="interrupted", ended=now_iso())
+                else:
+                    _record_failure(rd, key, status="failed", ended=now_iso(),
+                                    error=f"{type(err).__name__}: {err}"[:500])
             raise
+        if aside is not None:
+            aside.drop()
         rd.update_stage(key, status="done", ended=now_iso(), seconds=round(time.time() - t0, 3),
                         outputs=_jsonable(outputs))
         return StageResult(key, False, outputs)
@@ -278,12 +297,17 @@ class _Bookkeeping:
         read = lambda p: p.read_bytes() if p.is_file() else None  # noqa: E731
         return _Bookkeeping(read(rd.config_path), read(rd.manifest_path), _output_files(rd, clean))
 
-    def restore_if_untouched(self, rd: RunDir, clean: Sequence[str]) -> bool:
-        """Put config.yaml and manifest.json back when no output changed; True when done."""
+    def restore_if_untouched(self, rd: RunDir, clean: Sequence[str], aside: "_MovedAside | None" = None) -> bool:
+        """Put config.yaml and manifest.json back when no output changed (a --force restart: when it wrote no
+        output, and its moved-aside outputs back too); True when done."""
 
         try:
-            if _output_files(rd, clean) != self.outputs:
+            if aside is not None and _output_files(rd, clean, folders=False):
                 return False
+            if aside is None and _output_files(rd, clean) != self.outputs:
+                return False
+            if aside is not None:
+                aside.restore()
             for path, data in ((rd.config_path, self.config), (rd.manifest_path, self.manifest)):
                 if data is None:
                     path.unlink(missing_ok=True)
@@ -294,8 +318,78 @@ class _Bookkeeping:
         return True
 
 
-def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]]:
-    """(size, mtime_ns) of every file under the stage's output paths (usually absent on a first attempt)."""
+@dataclass
+class _MovedAside:
+    """A ``--force`` restart's old outputs, renamed into ``RUN/.replaced/<key>/`` (same file system: nothing is
+    copied) with the config.yaml / manifest.json bytes from before (``.bookkeeping.json``), while the new attempt
+    starts: all put back when it stops before writing any output, deleted once it has written one. A restart
+    killed before either leaves the folder; the next command of that key puts it back (:meth:`recover`)."""
+
+    root: Path
+    moved: list[tuple[Path, Path]]
+
+    _BOOKKEEPING = ".bookkeeping.json"
+
+    @staticmethod
+    def move(rd: RunDir, key: str, clean: Sequence[str], before: "_Bookkeeping") -> "_MovedAside":
+        root = rd.replaced_dir(key)
+        root.mkdir(parents=True, exist_ok=True)
+        text = lambda b: None if b is None else base64.b64encode(b).decode("ascii")  # noqa: E731
+        write_bytes(root / _MovedAside._BOOKKEEPING,
+                    json.dumps({"config": text(before.config), "manifest": text(before.manifest)}).encode())
+        moved: list[tuple[Path, Path]] = []
+        for rel in sorted(clean, key=lambda r: len(Path(r).parts)):   # a folder before the paths inside it
+            target = rd.path / rel
+            inside = any(t == target or t in target.parents for t, _ in moved)
+            if inside or not target.exists() or rd.path.resolve() not in target.resolve().parents:
+                continue
+            dest = root / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(target, dest)
+            moved.append((target, dest))
+        return _MovedAside(root, moved)
+
+    @staticmethod
+    def recover(rd: RunDir, key: str, clean: Sequence[str], ui: UI) -> None:
+        """Put back what a ``--force`` restart killed before writing any output left in ``.replaced/<key>/``
+        (outputs, config.yaml, manifest.json); drop it when the restart had written outputs of its own."""
+        root = rd.replaced_dir(key)
+        if not root.is_dir():
+            return
+        if _output_files(rd, clean, folders=False):
+            _MovedAside(root, []).drop()
+            return
+        moved = [(rd.path / rel, root / rel) for rel in clean if (root / rel).exists()]
+        try:
+            saved = json.loads((root / _MovedAside._BOOKKEEPING).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            saved = None
+        _MovedAside(root, moved).restore()
+        if isinstance(saved, dict):
+            for path, data in ((rd.config_path, saved.get("config")), (rd.manifest_path, saved.get("manifest"))):
+                if data is None:
+                    path.unlink(missing_ok=True)
+                else:
+                    write_bytes(path, base64.b64decode(data))
+        ui.warn(f"put back the outputs of {key} that an interrupted {option('force')} restart had moved aside "
+                f"({rd.rel(root)})")
+
+    def restore(self) -> None:
+        for target, dest in reversed(self.moved):
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)  # folders the new attempt made, without a file (restore_if_untouched)
+            os.rename(dest, target)
+        self.drop()
+
+    def drop(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            self.root.parent.rmdir()  # RUN/.replaced/ when no other restart's outputs are there
+
+
+def _output_files(rd: RunDir, clean: Sequence[str], folders: bool = True) -> dict[str, tuple[int, int]]:
+    """(size, mtime_ns) of every file under the stage's output paths (usually absent on a first attempt);
+    folders: an empty output folder counts too."""
     out: dict[str, tuple[int, int]] = {}
     for rel in clean:
         root = rd.path / rel
@@ -303,7 +397,7 @@ def _output_files(rd: RunDir, clean: Sequence[str]) -> dict[str, tuple[int, int]
         for p in paths:
             st = p.stat()
             out[str(p.relative_to(rd.path))] = (st.st_size, st.st_mtime_ns)
-        if root.is_dir():
+        if root.is_dir() and folders:
             out.setdefault(f"{rel}/", (0, 0))  # an empty output folder counts as written
     return out
 

@@ -116,6 +116,8 @@ class SampleStage:
                 source, given = models_source(models, run), [o.split("=", 1)[0] for o in overrides + options]
                 ui.line(f"models and their sampler settings from {source} (options and --set sample.KEY=... win)")
                 options = [*sampler_overrides(source, given), *options]
+            if fusion not in (None, "none"):
+                _refuse_fusion_without_prior(source or run, split, "--dws" if dws else f"--fusion {fusion}")
             name = _set_name(run, split, name, config, overrides + options, source)
             rd = RunDir(run)
             params = {"split": split, "name": name, **({"models": str(source)} if source is not None else {})}
@@ -200,6 +202,19 @@ def _where(path: Path, run: Path) -> str:
         return str(Path(path).relative_to(run))
     except ValueError:
         return str(path)
+
+
+def _refuse_fusion_without_prior(models, split: str, given: str) -> None:
+    """An explicit fusion (``--dws``, ``--fusion bdm``) that cannot be honoured is refused, not replaced by
+    direct sampling (which the config's default may fall back to, with a line). ``models``: the run (or model
+    folder) whose models sample."""
+    from pdmcli.errors import UserError
+    from pdmcli.inference.other_models import source_has_prior
+    from pdmcli.rundir import RunDir
+
+    if not source_has_prior(RunDir(models), split):
+        raise UserError(f"{given} needs the split's prior, and {RunDir(models).prior(split).path} holds none; run "
+                        f"`pdm train --run {models} --prior --split {split}` first, or sample without it (--no-dws)")
 
 
 def _set_name(run, split: str, name: str | None, config, overrides: list[str], models: Path | None = None) -> str:
