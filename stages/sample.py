@@ -46,9 +46,9 @@ class SampleStage:
 
         def sample(ctx: typer.Context, run: RunOption, split: SplitOption = "10pct",
                    sampler: Annotated[Optional[str], typer.Option(
-                       "--sampler", help="ddpm (the reference, 1000 steps) or ddim.")] = None,
+                       "--sampler", help="ddpm (the reference, 1000 steps), ddim, dpm or dpm-sde.")] = None,
                    steps: Annotated[Optional[int], typer.Option(
-                       "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim).")] = None,
+                       "--steps", help="Sampler steps (default: 1000 for ddpm, 50 for ddim, 25 for dpm).")] = None,
                    fusion: Annotated[Optional[str], typer.Option(
                        "--fusion", help="How the split's prior (RUN/<split>/prior) is fused in: dws, bdm or none "
                                         "(sample.fusion).")] = None,

@@ -13,6 +13,9 @@ from typing import Literal
 #: window starts; DWS's reference schedule and BDM use them.
 REFERENCE_MILESTONES = [936, 872, 128, 64, 32]
 
+#: The values of ``sample.sampler`` (pdmcli/diffusion/schedulers.py builds each).
+SAMPLERS = ("ddpm", "ddim", "dpm", "dpm-sde")
+
 
 @dataclass
 class DiffusionConfig:
@@ -52,7 +55,10 @@ class DiffusionConfig:
 class SampleConfig:
     """How ``pdm sample`` / ``pdm reconstruct`` draw point clouds.
 
-    steps: number of sampler steps; 0 means the full grid (num_train_steps) for ddpm and 50 for ddim.
+    sampler: ``ddpm`` (ancestral, the reference), ``ddim`` (with ``eta``), ``dpm`` (DPM-Solver++(2M), a
+    deterministic multistep solver) or ``dpm-sde`` (its stochastic variant; ``eta`` applies to ddim alone).
+    steps: number of sampler steps; 0 means the full grid (num_train_steps) for ddpm, 50 for ddim and 25 for
+    dpm / dpm-sde.
     timestep_spacing: how a reduced grid is laid over the training steps (see schedulers.make_timesteps).
     fusion: how the split's prior (when trained) is folded in: ``dws`` (the paper's DWS), ``bdm`` (BDM's random
     50/50 blending at the same milestones, what the reference's fusion script runs) or ``none`` (direct
@@ -86,7 +92,7 @@ class SampleConfig:
     the "prior only" reference row).
     """
 
-    sampler: Literal["ddpm", "ddim"] = "ddpm"
+    sampler: Literal["ddpm", "ddim", "dpm", "dpm-sde"] = "ddpm"
     steps: int = 0
     eta: float = 0.0
     timestep_spacing: Literal["trailing", "leading", "linspace"] = "trailing"
@@ -125,8 +131,8 @@ class SampleConfig:
             raise ValueError(f"sample.threads must be an integer >= 0 (0 = the run's threads), got {self.threads!r}")
         if self.condition not in ("image", "swapped", "none"):
             raise ValueError(f"sample.condition must be image, swapped or none, got {self.condition!r}")
-        if self.sampler not in ("ddpm", "ddim"):
-            raise ValueError(f"sample.sampler must be ddpm or ddim, got {self.sampler!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"sample.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.steps < 0:
             raise ValueError(f"sample.steps must be >= 0 (0 = the sampler's default), got {self.steps}")
         if self.eta < 0:
@@ -154,4 +160,6 @@ class SampleConfig:
         """The number of sampler steps ``steps`` stands for (0 -> the sampler's default)."""
         if self.steps:
             return min(self.steps, num_train_steps)
-        return num_train_steps if self.sampler == "ddpm" else min(50, num_train_steps)
+        if self.sampler == "ddpm":
+            return num_train_steps
+        return min(50 if self.sampler == "ddim" else 25, num_train_steps)

@@ -66,7 +66,9 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
     what ``scheduler.prediction_type`` says (the prior too: DWS needs both trained alike).
-    scheduler: a DDPM/DDIM scheduler; its current grid (``set_timesteps``) is used.
+    scheduler: a DDPM / DDIM / DPM-Solver scheduler; its current grid (``set_timesteps``) is used, and each
+    trajectory steps with its own :meth:`~pdmcli.diffusion.schedulers._Scheduler.chain` (``scheduler`` itself
+    keeps no state, so one serves every call).
     cond: the model's ``Condition`` (batch B) or None (an unconditional model; then give ``batch_size`` or a
     list of generators). prior, prior_cond: the generative prior and its condition (None for a truly
     unconditional prior); used only with ``fusion``, a plan of :mod:`pdmcli.diffusion.fusion` (a
@@ -137,22 +139,27 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     with frozen_weights():
         try:
             i = 0
+            # One scheduler per trajectory (a multistep solver keeps its previous x̂_0): the call's own, the
+            # prior's own in each window, and a new one after each fusion, whose cloud has no history.
+            chain = scheduler.chain()
             while i < n:
                 if i in starts:
                     # Both branches start from the same x_t, so their points correspond by index at the fusion.
                     x_r, x_g = x, x.clone()
+                    chain_g = scheduler.chain()
                     for j in range(i, i + starts[i]):
                         t = int(timesteps[j])
-                        x_r = scheduler.step(eps_of(model, x_r, t, cond), t, x_r, generator)
-                        x_g = scheduler.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
+                        x_r = chain.step(eps_of(model, x_r, t, cond), t, x_r, generator)
+                        x_g = chain_g.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
                         nfe += per_step + 1
                         if progress is not None:
                             progress(j + 1, n)
                     x = fusion.fuse(x_g, x_r, generator)
+                    chain = scheduler.chain()
                     i += starts[i]
                 else:
                     t = int(timesteps[i])
-                    x = scheduler.step(eps_of(model, x, t, cond), t, x, generator)
+                    x = chain.step(eps_of(model, x, t, cond), t, x, generator)
                     nfe += per_step
                     i += 1
                     if progress is not None:

@@ -1,4 +1,5 @@
-"""Noise schedulers for diffusion: DDPM (ancestral) and DDIM (deterministic at η = 0).
+"""Noise schedulers for diffusion: DDPM (ancestral), DDIM (deterministic at η = 0) and DPM-Solver++(2M) (its
+ODE and SDE variants, multistep).
 
 Diffusers-style plain classes (not ``nn.Module``): they hold the β schedule as float64 CPU tensors and are
 cheap to build. Conventions:
@@ -15,10 +16,15 @@ cheap to build. Conventions:
   the ε that :meth:`step` takes (the sampling loop calls it).
 * Noise is drawn by :func:`randn`, which accepts one ``torch.Generator`` or a list with one generator per batch
   row, so that a sample's trajectory does not depend on which other samples share its batch.
+* A multistep solver (:class:`DPMSolverScheduler`) keeps the previous step's x̂_0 between calls of
+  :meth:`step`: one trajectory, one instance. :meth:`chain` gives the instance a new trajectory steps with (a
+  copy without history for a stateful scheduler, the scheduler itself for the stateless DDPM / DDIM); the
+  sampling loop takes one per chain (DWS and BDM run two) and a new one where a fusion changes the cloud.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, Sequence
 
@@ -132,6 +138,10 @@ class _Scheduler:
         keys = ("num_train_steps", "beta_start", "beta_end", "schedule", "timestep_spacing", "clip_sample",
                 "prediction_type")
         return {"type": type(self).__name__, **{k: getattr(self, k) for k in keys + self._extra_keys}}
+
+    def chain(self) -> "_Scheduler":
+        """The scheduler a new trajectory steps with: this one (DDPM and DDIM keep no state between steps)."""
+        return self
 
     # ------------------------------------------------------------------ forward process
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -310,18 +320,96 @@ class DDIMScheduler(_Scheduler):
         return x_s
 
 
-SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler}
+class DPMSolverScheduler(_Scheduler):
+    """DPM-Solver++(2M) (Lu et al. 2022), data prediction, multistep; ``stochastic`` for its SDE variant
+    (diffusers' ``sde-dpmsolver++``, midpoint), which draws fresh noise each step.
+
+    With α = sqrt(ᾱ), σ = sqrt(1 - ᾱ), λ = log(α / σ), a grid step t -> s (s the previous timestep) has
+    h = λ_s - λ_t and, D0 = x̂_0(x_t) and D1 = (D0 - x̂_0 of the step before) · h / (λ_t - λ_before):
+
+    * ODE: ``x_s = σ_s/σ_t x_t + α_s (1 - e^{-h}) (D0 + D1 / 2)``;
+    * SDE: ``x_s = σ_s/σ_t e^{-h} x_t + α_s (1 - e^{-2h}) (D0 + D1 / 2) + σ_s sqrt(1 - e^{-2h}) z``.
+
+    The first step of a trajectory (no x̂_0 before it) and the last one (to ᾱ = 1, where h is infinite) are
+    first order (D1 = 0), as diffusers' ``DPMSolverMultistepScheduler`` with ``final_sigmas_type="zero"``
+    does; the first-order ODE step is DDIM with η = 0, the first-order SDE step DDIM with η = 1. The previous
+    x̂_0 and its timestep are the instance's state: take one :meth:`chain` per trajectory.
+    """
+
+    _extra_keys = ("stochastic",)
+
+    def __init__(self, num_train_steps: int = 1000, beta_start: float = 1e-5, beta_end: float = 8e-3,
+                 schedule: str = "linear", timestep_spacing: str = "trailing", clip_sample: float = 0.0,
+                 stochastic: bool = False, prediction_type: str = "epsilon"):
+        self.stochastic = bool(stochastic)
+        super().__init__(num_train_steps, beta_start, beta_end, schedule, timestep_spacing, clip_sample,
+                         prediction_type)                         # (set_timesteps resets the history)
+
+    def reset(self) -> None:
+        """Forget the trajectory: the next :meth:`step` is first order."""
+        self._last_x0: torch.Tensor | None = None
+        self._last_t: torch.Tensor | None = None
+
+    def set_timesteps(self, num_steps: int) -> None:
+        super().set_timesteps(num_steps)
+        self.reset()
+
+    def chain(self) -> "DPMSolverScheduler":
+        """A copy of this scheduler (its grid) without history, for one new trajectory."""
+        fresh = copy.copy(self)
+        fresh.reset()
+        return fresh
+
+    def _coefficients(self, t: torch.Tensor, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        """α, σ at t and at the previous timestep s, e^{-h} and h, float64, shaped (B, 1, ..., 1) or scalar."""
+        like64 = torch.empty((like.shape[0],) + (1,) * (like.ndim - 1), dtype=torch.float64)
+        abar_t, abar_s = self._alpha_pair(t, like64)
+        a_t, s_t, a_s, s_s = abar_t.sqrt(), (1 - abar_t).sqrt(), abar_s.sqrt(), (1 - abar_s).sqrt()
+        ratio = (a_t * s_s) / (s_t * a_s)                        # e^{-h}, 0 at the clean end (σ_s = 0)
+        return {"a_s": a_s, "s_s": s_s, "s_t": s_t, "exp_neg_h": ratio, "h": -torch.log(ratio)}
+
+    def _lambda(self, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        like64 = torch.empty((like.shape[0],) + (1,) * (like.ndim - 1), dtype=torch.float64)
+        abar = self._gather(self.alphas_cumprod, t, like64)
+        return 0.5 * torch.log(abar / (1 - abar))
+
+    def step(self, eps: torch.Tensor, t: int | torch.Tensor, x_t: torch.Tensor,
+             generator: GeneratorLike = None) -> torch.Tensor:
+        """One solver step: x_t (B, ...) at grid timestep t -> x_s; eps (B, ...) the predicted noise. Stores
+        this step's x̂_0 for the next one."""
+        t = torch.as_tensor(t, dtype=torch.long).cpu()
+        c = self._coefficients(t, x_t)
+        x0 = self.predict_x0(eps, t, x_t)
+        final = bool((self.previous_timestep(t) < 0).any())
+        d = x0
+        if self._last_x0 is not None and not final:
+            lam_t, lam_before = self._lambda(t, x_t), self._lambda(self._last_t, x_t)
+            r = (c["h"] / (lam_t - lam_before)).to(device=x_t.device, dtype=x_t.dtype)
+            d = x0 + 0.5 * r * (x0 - self._last_x0)
+        self._last_x0, self._last_t = x0, t
+        e = c["exp_neg_h"]
+        if not self.stochastic:
+            return (c["s_s"] / c["s_t"]).to(x_t) * x_t + (c["a_s"] * (1 - e)).to(x_t) * d
+        x_s = (c["s_s"] / c["s_t"] * e).to(x_t) * x_t + (c["a_s"] * (1 - e ** 2)).to(x_t) * d
+        noise_scale = (c["s_s"] * (1 - e ** 2).clamp(min=0).sqrt())
+        if bool((noise_scale == 0).all()):
+            return x_s
+        return x_s + noise_scale.to(x_t) * randn(x_t.shape, generator, device=x_t.device, dtype=x_t.dtype)
+
+
+SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler, "dpm": DPMSolverScheduler,
+              "dpm-sde": DPMSolverScheduler}
 
 
 def make_scheduler(diffusion: Any, kind: str = "ddpm", *, eta: float = 0.0, timestep_spacing: str = "trailing",
                    steps: int | None = None) -> _Scheduler:
-    """The one way the project builds a scheduler from its configuration: a ``kind`` (``"ddpm"`` or ``"ddim"``)
-    sampler over the forward process ``diffusion``.
+    """The one way the project builds a scheduler from its configuration: a ``kind`` (``"ddpm"``, ``"ddim"``,
+    ``"dpm"`` or ``"dpm-sde"``: DPM-Solver++(2M), ODE or SDE) sampler over the forward process ``diffusion``.
 
     diffusion: the ``diffusion:`` section (:class:`~pdmcli.diffusion.config.DiffusionConfig`: num_train_steps,
     beta_start, beta_end, schedule, clip_sample, prediction, and for DDPM variance), or a scheduler whose forward
     process to reuse (the trainer's validation sampler is the DDIM twin of its training scheduler).
-    eta: DDIM's noise scale (a DDPM has none and ignores it). timestep_spacing and steps: the sampling grid
+    eta: DDIM's noise scale (DDPM and DPM-Solver ignore it: dpm-sde's noise is its own). timestep_spacing and steps: the sampling grid
     (``steps`` None: the full grid T-1, ..., 0, as the constructor sets it).
     """
     if kind not in SCHEDULERS:
@@ -333,7 +421,12 @@ def make_scheduler(diffusion: Any, kind: str = "ddpm", *, eta: float = 0.0, time
     common = dict(num_train_steps=diffusion.num_train_steps, beta_start=diffusion.beta_start,
                   beta_end=diffusion.beta_end, schedule=diffusion.schedule, timestep_spacing=timestep_spacing,
                   clip_sample=diffusion.clip_sample, prediction_type=prediction)
-    sched = DDIMScheduler(**common, eta=eta) if kind == "ddim" else DDPMScheduler(**common, variance=variance)
+    if kind == "ddim":
+        sched: _Scheduler = DDIMScheduler(**common, eta=eta)
+    elif kind in ("dpm", "dpm-sde"):
+        sched = DPMSolverScheduler(**common, stochastic=kind == "dpm-sde")
+    else:
+        sched = DDPMScheduler(**common, variance=variance)
     if steps is not None:
         sched.set_timesteps(steps)
     return sched
