@@ -39,7 +39,7 @@ test-reversed: $(STAMP)
 # One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
 	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
-	for script in ops opcount data model flops train cpu_step sampling bench_eval_viz learn identification_headroom; do \
+	for script in ops opcount cpu_call data model flops train cpu_step sampling bench_eval_viz learn identification_headroom; do \
 	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
 	done
 

@@ -1,6 +1,6 @@
 """The samplers' speed/quality curve: per-sample wall time, network evaluations (NFE) and the CD/F1 each
-sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100} and ddim-25 with silhouette guidance
-(``ddim-25-sil1``), each without and with DWS.
+sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100}, ddim-25 with silhouette guidance
+(``ddim-25-sil1``) and DPM-Solver++(2M) at 12 steps (``dpm-12``, ``dpm-sde-12``), each without and with DWS.
 
     .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
     .venv/bin/python bench/sampling.py --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
@@ -12,7 +12,8 @@ a scratch run that links the trained run's data, checkpoints and prior, so the w
 sampling stage's own measurement (one whole sampling call per object at batch 1, prior steps included). The
 DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the first ``--ddpm-limit``
 (1000 NFE each); the last two columns compare every configuration on that common subset. Ratios are against
-ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK][-drawsD]``:
+ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK][-drawsD]``
+(KIND: ddpm, ddim, dpm or dpm-sde):
 ``-silS`` samples with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their
 silhouette (``--candidates``), ``-drawsD`` joins D draws into each cloud (``--draws``).
 """
@@ -28,6 +29,10 @@ from typing import NamedTuple, Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+
+
+#: The configurations of the curve (``--configs``).
+DEFAULT_CONFIGS = ("ddpm-1000", "ddim-25", "ddim-50", "ddim-100", "ddim-25-sil1", "dpm-12", "dpm-sde-12")
 
 
 class SamplerRow(NamedTuple):
@@ -56,6 +61,8 @@ def parse_config(spec: str) -> tuple[str, str, list[str]]:
     always given (0, 1 and 1 when absent): a run's config may hold other values, and a sample call keeps what it
     is given."""
     kind, steps, *rest = spec.split("-")
+    if kind == "dpm" and steps == "sde" and rest:           # the one sampler whose name has a dash
+        kind, steps, *rest = "dpm-sde", *rest
     silhouette, candidates, draws = "0", "1", "1"
     for part in rest:
         if part.startswith("sil"):
@@ -70,8 +77,7 @@ def parse_config(spec: str) -> tuple[str, str, list[str]]:
     return kind, steps, ["--silhouette", silhouette, "--candidates", candidates, "--draws", draws]
 
 
-def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = ("ddpm-1000", "ddim-25",
-                  "ddim-50", "ddim-100", "ddim-25-sil1"), limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
+def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = DEFAULT_CONFIGS, limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
                   overrides: Sequence[str] = (), log: list | None = None) -> list[SamplerRow]:
     """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
 
@@ -171,7 +177,7 @@ def main() -> None:
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
     ap.add_argument("--split", default=None, help="the run's split to sample (default 10pct, or the one trained)")
-    ap.add_argument("--configs", default="ddpm-1000,ddim-25,ddim-50,ddim-100,ddim-25-sil1",
+    ap.add_argument("--configs", default=",".join(DEFAULT_CONFIGS),
                     help="comma-separated KIND-STEPS[-silS][-bestK][-drawsD] (module docstring)")
     ap.add_argument("--limit", type=int, default=None, help="test objects of the DDIM configs (default all; quick 6)")
     ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")

@@ -385,6 +385,9 @@ def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
                                                                  "--draws", "1"])
     assert parse_config("ddim-25-sil1-draws2") == ("ddim", "25", ["--silhouette", "1", "--candidates", "1",
                                                                   "--draws", "2"])
+    assert parse_config("dpm-sde-12-sil1") == ("dpm-sde", "12", ["--silhouette", "1", "--candidates", "1",
+                                                                 "--draws", "1"])
+    assert parse_config("dpm-12")[:2] == ("dpm", "12")
     with pytest.raises(SystemExit, match="none of silS, bestK, drawsD"):
         parse_config("ddim-25-x")
 
