@@ -7,7 +7,7 @@ and 2 torch threads. The call is the sampler's (eval mode, no_grad, weights froz
 :func:`pdmcli.models.frozen.frozen_weights`, the image features encoded once, as
 :func:`pdmcli.diffusion.sampling.sample` does), with random weights (seed 0: times do not depend on them). Each
 bf16 row also prints how far its output is from fp32's (relative RMS of the predicted noise). ``--profile``: where
-the fp32 call's time goes (``torch.profiler``, self CPU time by op, the 2-thread call). On a machine shared with
+the fp32 call's time goes (``torch.profiler``, self CPU time by op, one thread). On a machine shared with
 other processes only the ratios of one run mean something: the absolute times move with the load.
 
 The last lines price a full reconstruction from the per-call medians: the ViT once plus NFE calls (DDIM-50 + DWS:
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{enc + nfe * two:.1f} s, {best_name} {enc + nfe * best:.1f} s (target 10 s: "
               f"{(enc + nfe * best) / 10:.2f}x the target)")
     if args.profile:
-        print(profile(model, inputs, 2))
+        print(profile(model, inputs, 1))
     return 0
 
 

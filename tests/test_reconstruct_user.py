@@ -200,6 +200,9 @@ def test_ddpm_without_steps_runs_its_own_1000(trained_run_source):
     assert any(cli_wording(n).startswith("--sampler ddpm without --steps: 1000 steps") for n in ddpm.notes)
     assert Reconstructor.from_run(trained_run_source, "100pct", sampler="ddpm", steps=7).steps == 7
     assert Reconstructor.from_run(trained_run_source, "100pct", sampler="ddim").steps == 10   # its own config
+    sde = Reconstructor.from_run(trained_run_source, "100pct", sampler="dpm-sde")
+    assert sde.sample_cfg.sampler == "dpm-sde" and sde.steps == 25
+    assert any(n.startswith("sampler dpm-sde without steps: 25 steps, DPM-SDE's default") for n in sde.notes)
 
 
 # ----------------------------------------------------------------------------------------- doubtful masks
