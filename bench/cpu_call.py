@@ -69,14 +69,17 @@ def output_error(model, inputs) -> float:
     return float((got - ref).pow(2).mean().sqrt() / ref.pow(2).mean().sqrt())
 
 
-def encoder_seconds(model, image: torch.Tensor, threads: int) -> float:
-    """One image encoding (the ViT, once per reconstruction), fp32, ``threads`` threads."""
+def encoder_seconds(model, image: torch.Tensor, bf16: bool, threads: int, repeats: int = 3) -> float:
+    """Median seconds of one image encoding (the ViT, once per reconstruction) in a variant's settings."""
     torch.set_num_threads(threads)
-    with torch.no_grad():
+    times = []
+    with _call_context(bf16):
         model.encode_image(image)
-        t0 = time.perf_counter()
-        model.encode_image(image)
-        return time.perf_counter() - t0
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model.encode_image(image)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def profile(model, inputs, threads: int, rows: int = 15) -> str:
@@ -122,14 +125,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {med:.3f} | {min(ts):.3f} | {base / med:.2f}x |")
     print(f"bf16 autocast: relative RMS difference of the predicted noise from fp32: {err:.4f}")
     image = inputs[2].images
-    enc = encoder_seconds(model, image, 2) if image is not None else 0.0
+    fp32 = "fp32, 1 thread"
     best_name = min(times, key=lambda k: statistics.median(times[k]))
-    best = statistics.median(times[best_name])
-    two = statistics.median(times["fp32, 2 threads"])
-    for nfe, what in ((55, "DDIM-50 + DWS"), (args.nfe, "fast sampler + DWS")):
-        print(f"reconstruction, {what} ({nfe} calls) + encoder once ({enc:.2f} s): fp32 2 threads "
-              f"{enc + nfe * two:.1f} s, {best_name} {enc + nfe * best:.1f} s (target 10 s: "
-              f"{(enc + nfe * best) / 10:.2f}x the target)")
+    for name in dict.fromkeys((fp32, best_name)):
+        per_call = statistics.median(times[name])
+        enc = encoder_seconds(model, image, *variants[name]) if image is not None else 0.0
+        for nfe, what in ((55, "DDIM-50 + DWS"), (args.nfe, "fast sampler + DWS")):
+            total = enc + nfe * per_call
+            print(f"reconstruction, {name}: {what} ({nfe} calls) + the encoder once ({enc:.2f} s) = {total:.1f} s "
+                  f"({total / 10:.2f}x the 10 s target)")
     if args.profile:
         print(profile(model, inputs, 1))
     return 0

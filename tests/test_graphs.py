@@ -11,7 +11,7 @@ import torch
 
 from pdmcli.diffusion.graphs import GraphedCall, resolve_mode
 from pdmcli.diffusion.sampling import sample
-from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler
+from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler, DPMSolverScheduler
 from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 from pdmcli.models.conditioning import Condition
 from pdmcli.models.config import ModelConfig
@@ -108,11 +108,12 @@ def _tiny():
     return build_model(cfg).eval(), _cond(B=2)
 
 
-@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm", "dpm-sde"])
 def test_samples_are_the_same_with_and_without_the_recordings(sampler):
     model, cond = _tiny()
     cond = cond._replace(images=torch.rand(2, 3, 8, 8, generator=torch.Generator().manual_seed(3)))
-    sched = DDIMScheduler() if sampler == "ddim" else DDPMScheduler(num_train_steps=30)
+    sched = {"ddim": DDIMScheduler(), "ddpm": DDPMScheduler(num_train_steps=30),
+             "dpm-sde": DPMSolverScheduler(stochastic=True)}[sampler]
     sched.set_timesteps(6)
     runs = {}
     for mode in ("off", "eager"):
