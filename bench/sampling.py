@@ -77,7 +77,8 @@ def parse_config(spec: str) -> tuple[str, str, list[str]]:
     return kind, steps, ["--silhouette", silhouette, "--candidates", candidates, "--draws", draws]
 
 
-def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = DEFAULT_CONFIGS, limit: int = 0, ddpm_limit: int = 3, device: str = "cpu",
+def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = DEFAULT_CONFIGS, limit: int = 0,
+                  ddpm_limit: int = 3, device: str = "cpu",
                   overrides: Sequence[str] = (), log: list | None = None) -> list[SamplerRow]:
     """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
 

@@ -88,8 +88,8 @@ class ReconstructCommand:
                                                 "image).")] = None,
                         camera: Annotated[Optional[Path], typer.Option("--camera", help="Camera JSON.")] = None,
                         sampler: Annotated[Optional[str], typer.Option(
-                            "--sampler", help="ddpm (1000 steps unless --steps), ddim, dpm or dpm-sde (default: the run's "
-                                              "config).")] = None,
+                            "--sampler", help="ddpm (1000 steps unless --steps), ddim, dpm or dpm-sde (default: "
+                                              "the run's config).")] = None,
                         steps: Annotated[Optional[int], typer.Option("--steps", help="Sampler steps.")] = None,
                         seed: Annotated[int, typer.Option("--seed", help="Noise seed (batch mode: every image's)."
                                                           )] = 0,

@@ -409,7 +409,8 @@ def make_scheduler(diffusion: Any, kind: str = "ddpm", *, eta: float = 0.0, time
     diffusion: the ``diffusion:`` section (:class:`~pdmcli.diffusion.config.DiffusionConfig`: num_train_steps,
     beta_start, beta_end, schedule, clip_sample, prediction, and for DDPM variance), or a scheduler whose forward
     process to reuse (the trainer's validation sampler is the DDIM twin of its training scheduler).
-    eta: DDIM's noise scale (DDPM and DPM-Solver ignore it: dpm-sde's noise is its own). timestep_spacing and steps: the sampling grid
+    eta: DDIM's noise scale (DDPM and DPM-Solver ignore it: dpm-sde's noise is its own). timestep_spacing and
+    steps: the sampling grid
     (``steps`` None: the full grid T-1, ..., 0, as the constructor sets it).
     """
     if kind not in SCHEDULERS:

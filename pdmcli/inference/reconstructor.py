@@ -318,9 +318,9 @@ def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[
         if steps is None and sampler != cfg.sample.sampler:
             out.append("sample.steps=0")
             n = 0
-            from pdmcli.diffusion.config import SAMPLERS, SampleConfig
+            if sampler in ("ddpm", "ddim", "dpm", "dpm-sde"):
+                from pdmcli.diffusion.config import SampleConfig
 
-            if sampler in SAMPLERS:
                 n = SampleConfig(sampler=sampler).resolved_steps(cfg.diffusion.num_train_steps)
             note = Worded(f"{option('sampler')} {sampler} without {option('steps')}: {n} steps, {sampler.upper()}'s "
                           f"default (the config's {cfg.sample.resolved_steps(cfg.diffusion.num_train_steps)} were for "
