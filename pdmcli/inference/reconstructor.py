@@ -447,7 +447,7 @@ def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[
         if steps is None and sampler != cfg.sample.sampler:
             out.append("sample.steps=0")
             n = 0
-            if sampler in ("ddpm", "ddim"):
+            if sampler in ("ddpm", "ddim", "dpm", "dpm-sde"):
                 from pdmcli.diffusion.config import SampleConfig
 
                 n = SampleConfig(sampler=sampler).resolved_steps(cfg.diffusion.num_train_steps)
