@@ -16,7 +16,8 @@ run built by the CLI holds exactly the files these accessors name)::
         datacard.json, datacard.md           DataDir.datacard_json / datacard_md
         .preprocess_state.json, .work/       DataDir.state_path / work_dir: preprocessing's resume state
     RUN/<split>/recon/                     recon(split) (a ModelDir): pdm train --split <split> (trained_splits():
-                                           the splits with a finished one)
+                                           the splits with a finished one; unfinished_splits(): started, never
+                                           finished)
     RUN/<split>/prior/                     prior(split) (a ModelDir): pdm train --prior --split <split>, the
                                            split's own unconditional prior (model(split, prior): either)
         checkpoints/step-XXXXXXXX.pt         ModelDir.checkpoints (pdmcli/checkpoint.py names the files)

@@ -119,7 +119,7 @@ def test_builtin_one_shot_commands_are_commands_and_the_rest_stages():
         pytest.skip("pdm is not installed (no entry points)")
     assert not [b for b in broken if b.distribution == "pdm-recon"]
     assert kinds == {"synth": "command", "reconstruct": "command", "demo": "command", "mesh": "command",
-                     "view": "command", "preprocess": "stage",
+                     "view": "command", "export": "command", "preprocess": "stage",
                      "train": "stage", "sample": "stage", "eval": "stage", "visualize": "stage"}
     for d in found:
         if d.kind == "command" and d.distribution == "pdm-recon":

@@ -109,7 +109,7 @@ def test_reconstruct_of_the_demo_renders_gives_the_demo_sample_sets_clouds(shipp
     from pdmcli.diffusion.seeding import generator_for
     from pdmcli.eval.metrics import score_clouds
     from pdmcli.geometry.pointcloud import read_cloud
-    from pdmcli.inference.reconstructor import Reconstructor
+    from pdmcli.inference.reconstructor import Reconstructor, cpu_threads
     from pdmcli.samplesets.index import read_sample_index
     from pdmcli.stages.reconstruct import STAGE
 
@@ -131,7 +131,9 @@ def test_reconstruct_of_the_demo_renders_gives_the_demo_sample_sets_clouds(shipp
                                                    out=tmp_path / split / f"{r['uid']}.ply")["ply"])
                 batch = batch_to(collate([test[i]]), rec.device)
                 cond, pcond = rec.pipeline.conditions(batch)
-                want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, r["uid"])], prior_cond=pcond)
+                with cpu_threads(rec.threads):        # as pdm reconstruct samples (threads change the rounding)
+                    want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, r["uid"])],
+                                               prior_cond=pcond)
                 assert np.array_equal(got, want.points[0].float().numpy()), (split, r["uid"])
                 gt = test[i]["points"].numpy()
                 cds["reconstruct"].append(score_clouds(got, gt).cd)

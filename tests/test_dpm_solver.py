@@ -16,7 +16,7 @@ from pdmcli.diffusion.schedulers import DDIMScheduler, DPMSolverScheduler, make_
 from pdmcli.samplesets.names import default_name
 
 from builders.fusion_loop import Const, hand_rolled
-from test_schedulers import GaussianOracle
+from builders.gaussian_oracle import GaussianOracle
 
 
 def _wavy(x: torch.Tensor, t: int) -> torch.Tensor:

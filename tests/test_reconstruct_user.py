@@ -355,7 +355,7 @@ def test_a_render_of_the_run_is_sampled_as_pdm_sample_samples_it(trained_run_sou
     from pdmcli.data.dataset import PointCloudDataset, batch_to, collate
     from pdmcli.diffusion.seeding import generator_for
     from pdmcli.geometry.pointcloud import read_cloud
-    from pdmcli.inference.reconstructor import Reconstructor
+    from pdmcli.inference.reconstructor import Reconstructor, cpu_threads
     from pdmcli.stages.reconstruct import STAGE
 
     run = trained_run_source
@@ -369,7 +369,8 @@ def test_a_render_of_the_run_is_sampled_as_pdm_sample_samples_it(trained_run_sou
         assert f"this is the render of test object {row['uid']}" in capsys.readouterr().out
         batch = batch_to(collate([test[i]]), rec.device)
         cond, pcond = rec.pipeline.conditions(batch)
-        want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, row["uid"])], prior_cond=pcond)
+        with cpu_threads(rec.threads):               # as pdm reconstruct samples (threads change the rounding)
+            want = rec.pipeline.sample(cond, [generator_for(rec.sample_cfg.seed, row["uid"])], prior_cond=pcond)
         assert np.array_equal(read_cloud(res["ply"]), want.points[0].float().numpy())
     elsewhere = tmp_path / "copy" / "rendering" / f"{view}.png"
     elsewhere.parent.mkdir(parents=True)

@@ -10,6 +10,7 @@ import torch
 from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
 from pdmcli.diffusion.sampling import sample
 from pdmcli.diffusion.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, make_timesteps, randn
+from builders.gaussian_oracle import GaussianOracle
 
 
 def test_alphas_cumprod_closed_form():
@@ -173,22 +174,6 @@ def test_ddim_eta0_deterministic_and_exact_for_a_point_mass():
         assert r1.nfe == n
         torch.testing.assert_close(r1.points, r2.points, rtol=0, atol=0)
         torch.testing.assert_close(r1.points, c.float().expand(2, 8, 3), rtol=0, atol=1e-4)
-
-
-class GaussianOracle(torch.nn.Module):
-    """The exact ε-predictor for 1-D Gaussian data N(mu, s²) in each coordinate:
-    E[ε | x_t] = sqrt(1-ᾱ)(x_t - sqrt(ᾱ) mu) / (ᾱ s² + 1 - ᾱ)."""
-
-    def __init__(self, sched, mu, s):
-        super().__init__()
-        self.abar, self.mu, self.s2 = sched.alphas_cumprod, mu, s * s
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        a = self.abar[t].to(x.dtype).view(-1, 1, 1)
-        return (1 - a).sqrt() * (x - a.sqrt() * self.mu) / (a * self.s2 + 1 - a)
 
 
 def _expected_variance(sched, kind, eta, s2, var_T):
