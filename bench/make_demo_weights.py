@@ -19,8 +19,9 @@ Steps (each a ``pdm`` command, as a user would type it; the run directory resume
    ``train.steps`` grows), and the card names each such continuation;
 3. the learning curve: for the kept 100pct checkpoints nearest to ``--curve-minutes`` CPU-minutes of training,
    ``pdm sample`` + ``pdm eval`` of the demo's test objects (the same sampler as the demo);
-4. export: each final model as weights-only ``pdmcli/assets/demo/<name>.pt`` (no optimiser state; read with
-   ``torch.load(weights_only=True)``), ``card.json`` with what the test checks (the scores per split) and
+4. export: each final model into its split's model folder ``pdmcli/assets/demo/<split>/`` (safetensors +
+   config.json, :func:`pdmcli.inference.demo_weights.export_folder`), ``card.json`` with what the test checks (the
+   scores per split) and
    ``MODEL_CARD.md`` (command, config hash, data seed, code version, learning curve).
 
 ``--rescore`` trains and exports nothing: after a change of the demo's sampling recipe (configs/demo.yaml's
@@ -255,6 +256,8 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
     from pdmcli.atomic import read_jsonl, write_json
     from pdmcli.checkpoint import list_checkpoints
     from pdmcli.config import resolve_config
+    from pdmcli.configtools import to_dict
+    from pdmcli.data.photo_normalization import photo_normalization
 
     cfg = resolve_config(["demo"])
     old = demo_weights.card() or {}
@@ -270,7 +273,8 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
         origin = {"command": command, "trained_by": "bench/make_demo_weights.py",
                   "code_version": git_version()}
-        demo_weights.export(last, ASSETS / f"{name}.pt", origin)
+        demo_weights.export_folder(last, name, origin, assets=ASSETS, sample=to_dict(cfg.sample),
+                                   normalization=photo_normalization(RunDir(run).data.path))
         models[name] = {"step": int(last.stem.split("-")[1]), "command": origin["command"],
                         "train_cpu_minutes": round((max(seconds.values()) if seconds else 0) / 60, 1)}
         if views:
@@ -342,7 +346,6 @@ def score_card(out: Path, card: dict) -> None:
     and its tables into MODEL_CARD.md."""
     from pdmcli.atomic import write_json, write_text
     from pdmcli.config import resolve_config
-    from pdmcli.data.photo_normalization import photo_normalization
 
     cfg = resolve_config(["demo"])
     card["sampler"] = f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"
@@ -354,9 +357,6 @@ def score_card(out: Path, card: dict) -> None:
         shutil.rmtree(check)
     pdm(["demo", "--out", check])
     summary = read_json(RunDir(check / "run").eval_summary_dir / "summary.json")
-    # How a photo is normalised without the demo's run (Reconstructor.from_pretrained("demo")): as the demo's
-    # data normalises its test objects, per category.
-    card["normalization"] = photo_normalization(RunDir(check / "run").data.path)
 
     def instance(m: dict) -> dict | None:
         return (m.get("instance") or {}).get("class_mean")

@@ -125,7 +125,10 @@ def test_from_pretrained_demo_loads_the_shipped_weights(trained_run_source, tmp_
     rec = Reconstructor.from_pretrained("demo", overrides=["sample.steps=2"])
     assert rec.recon.step == demo_weights.card()["models"]["100pct"]["step"] and rec.prior is not None
     assert rec.steps == 2 and rec.sample_cfg.guidance == 2.0           # the demo preset's sampler, overridden
-    assert rec.photo_normalization("chair") == demo_weights.card()["normalization"]["categories"]["chair"]
+    shipped = json.loads((Path(demo_weights.__file__).parent.parent / "assets" / "demo" / "100pct" / "config.json")
+                         .read_text())
+    assert rec.photo_normalization("chair") == shipped["normalization"]["categories"]["chair"]
+    assert set(shipped["normalization"]["categories"]) == {"airplane", "car", "chair"}
     res = rec.reconstruct(_photo(trained_run_source, tmp_path), category="chair", seed=0)
     assert tuple(res.points.shape) == (512, 3) and torch.isfinite(res.points).all() and res.dws
     assert Reconstructor.from_pretrained("demo", "10pct").recon.split == "10pct"

@@ -4,23 +4,25 @@ commands on exactly the demo's synthetic data) and stored as package data under 
     card.json        what they are: the data plan they were trained on, the command, config hash, code
                      version, and the scores ``pdm demo`` reproduces with them (the test suite checks them)
     MODEL_CARD.md    the same for people, with the learning curve
-    <name>.pt        one weights-only checkpoint per model (``10pct``, ``100pct``: the reconstruction models;
-                     ``prior-10pct``, ``prior-100pct``: the priors, each trained on its split's shapes): the
-                     ``pdm train`` checkpoint without optimiser, schedule, RNG state or full run config (the
-                     architecture and diffusion settings it needs stay), loadable with
-                     ``torch.load(weights_only=True)`` like any pdm checkpoint
+    <split>/         one model folder per split (``10pct``, ``100pct``; :mod:`pdmcli.inference.model_folder`):
+                     ``model.safetensors`` (the reconstruction model), ``prior.safetensors`` (the split's prior,
+                     trained on its shapes) and ``config.json`` (architecture, schedule, categories, the demo
+                     data's photo normalisation, the demo's sampler, where each model came from)
 
-:func:`install` puts them where ``pdm train`` would have left its checkpoints (``RUN/<split>/recon/checkpoints/``,
-``RUN/<split>/prior/checkpoints/``), so ``pdm sample`` and ``pdm reconstruct`` use them unchanged.
+``Reconstructor.from_pretrained("demo", split=...)`` loads a folder as it is (:func:`pretrained`); :func:`install`
+writes its models as ``pdm train`` checkpoints where training would have left them
+(``RUN/<split>/recon/checkpoints/``, ``RUN/<split>/prior/checkpoints/``), so ``pdm sample`` and ``pdm reconstruct``
+use them unchanged.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from ..atomic import atomic_open
 from ..errors import DataError
@@ -48,6 +50,19 @@ def _asset(name: str):
     return resources.files("pdmcli.assets").joinpath("demo", name)
 
 
+#: The shipped model folders, one per split.
+SPLITS = ("10pct", "100pct")
+
+
+@contextlib.contextmanager
+def _folder(split: str) -> Iterator[Path]:
+    """The shipped model folder of ``split`` as a path (the package's own files)."""
+    from .model_folder import CONFIG
+
+    with resources.as_file(_asset(f"{split}/{CONFIG}")) as config:
+        yield Path(config).parent
+
+
 def card() -> dict[str, Any] | None:
     """The shipped card.json, or None when this installation carries no demo weights."""
     f = _asset(CARD)
@@ -66,36 +81,32 @@ def available(plan: dict[str, Any]) -> bool:
     """True when weights are shipped and were trained on exactly the data ``plan`` describes (categories,
     objects per category, views, seed, test objects per category): other data would put training objects among
     the test objects."""
+    from .model_folder import CONFIG, FILES
+
     c = card()
-    if c is None or not all(_asset(f"{m}.pt").is_file() for m in MODELS):
+    if c is None or not all(_asset(f"{split}/{f}").is_file() for split in SPLITS
+                            for f in (CONFIG, *FILES.values())):
         return False
     trained = c.get("data", {})
     return all(trained.get(k) == plan.get(k) for k in ("categories", "per_category", "views", "seed",
                                                        "test_per_category"))
 
 
-def pretrained(split: str, device: Any = "cpu", *, prior: bool = True) -> tuple[Any, Any]:
-    """``(recon, prior)`` :class:`~pdmcli.inference.loading.TrainedModel` of the shipped ``split`` (``10pct`` or
-    ``100pct``; prior None without ``prior``), loaded weights-only; CheckpointError (one line) for another split
-    or an installation without them."""
+def pretrained(split: str, device: Any = "cpu") -> Any:
+    """The shipped model folder of ``split`` (``10pct`` or ``100pct``) loaded
+    (:class:`~pdmcli.inference.model_folder.ModelFolder`: the models, the demo's sampler, the photo normalisation);
+    CheckpointError (one line) for another split or an installation without them."""
     from ..errors import CheckpointError, shown
-    from .loading import check_prior, load_trained
+    from .model_folder import CONFIG, load_model_folder
 
-    splits = [m for m in MODELS if not model_split(m)[1]]
-    if split not in splits:
-        raise CheckpointError(f"the demo weights hold the splits {', '.join(splits)}, not {shown(split)}; e.g. "
+    if split not in SPLITS:
+        raise CheckpointError(f"the demo weights hold the splits {', '.join(SPLITS)}, not {shown(split)}; e.g. "
                               "split='10pct'")
-    if not _asset(f"{split}.pt").is_file():
+    if not _asset(f"{split}/{CONFIG}").is_file():
         raise CheckpointError("this installation ships no demo weights (pdmcli/assets/demo/); train a model "
                               "(pdm demo --train) and load its run")
-    with resources.as_file(_asset(f"{split}.pt")) as path:
-        recon = load_trained(path, device)
-    if not prior:
-        return recon, None
-    with resources.as_file(_asset(f"{model_name(split, True)}.pt")) as path:
-        p = load_trained(path, device)
-    check_prior(recon, p)
-    return recon, p
+    with _folder(split) as folder:
+        return load_model_folder(folder, device)
 
 
 def destination(run_dir: Path, name: str, step: int) -> Path:
@@ -107,25 +118,65 @@ def destination(run_dir: Path, name: str, step: int) -> Path:
 
 
 def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:
-    """Copy the shipped checkpoints ``names`` (default all of :data:`MODELS`) into ``run_dir`` (atomically;
-    an identical file already there is kept). Returns {model name: installed path}."""
+    """The shipped models ``names`` (default all of :data:`MODELS`) written into ``run_dir`` as ``pdm train``
+    checkpoints (weights-only: model, architecture, diffusion, categories, normalisation, what loading reads
+    of the training config; atomically, and an identical file already there is kept). Returns {model name:
+    installed path}."""
+    import io
+
+    import torch
+    from safetensors.torch import load_file
+
+    from .model_folder import CONFIG, FILES
 
     unknown = set(names) - set(MODELS)
     if unknown:
         raise ValueError(f"install: no shipped model {sorted(unknown)}; choose from {', '.join(MODELS)}")
-    c = card() or {}
     out = {}
     for name in names:
-        step = int(c.get("models", {}).get(name, {}).get("step", 0))
-        dest = destination(Path(run_dir), name, step)
-        src = _asset(f"{name}.pt")
-        data = src.read_bytes()
+        split, is_prior = model_split(name)
+        kind = "prior" if is_prior else "recon"
+        with _folder(split) as folder:
+            config = json.loads((folder / CONFIG).read_text(encoding="utf-8"))
+            desc = config["models"][kind]
+            weights = load_file(str(folder / FILES[kind]))
+        payload = {"format": "pdm-checkpoint-1", "step": int(desc["step"]), "kind": desc["kind"],
+                   "split": desc["split"], "diffusion": desc["diffusion"], "categories": desc["categories"],
+                   "normalization": config.get("normalization"), "arch": desc["arch"], "model": weights,
+                   "ema": None, "origin": desc.get("origin") or {},
+                   "config": {"train": {"image_drop": desc["image_drop"]}, "data": {"dataset": desc["dataset"]}}}
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        data = buf.getvalue()
+        dest = destination(Path(run_dir), name, int(desc["step"]))
         if not (dest.is_file() and dest.read_bytes() == data):
             dest.parent.mkdir(parents=True, exist_ok=True)
             with atomic_open(dest, "wb") as fh:
                 fh.write(data)
         out[name] = dest
     return out
+
+
+def export_folder(checkpoint: Path, name: str, origin: dict[str, Any], *, assets: Path, sample: dict[str, Any],
+                  normalization: dict[str, Any] | None) -> Path:
+    """Model ``name`` of a ``pdm train`` checkpoint (its EMA weights when it kept one) into its split's model
+    folder under ``assets`` (``bench/make_demo_weights.py``): its weights file replaced, the folder's other
+    model kept, config.json rewritten with ``origin``, the demo's ``sample`` settings and the photo
+    ``normalization``. Returns the folder."""
+    from .loading import load_trained
+    from .model_folder import CONFIG, write_config, write_weights
+
+    split, is_prior = model_split(name)
+    folder = Path(assets) / split
+    folder.mkdir(parents=True, exist_ok=True)
+    models = {}
+    if (folder / CONFIG).is_file():
+        models = dict(json.loads((folder / CONFIG).read_text(encoding="utf-8")).get("models") or {})
+    m = load_trained(checkpoint)
+    models["prior" if is_prior else "recon"] = write_weights(folder, "prior" if is_prior else "recon", m, origin)
+    write_config(folder, {k: models[k] for k in ("recon", "prior") if k in models},
+                 background=m.background, sample=sample, normalization=normalization)
+    return folder
 
 
 #: Model switches tried and removed since the shipped weights' training began: {switch: its settings}. A

@@ -67,27 +67,40 @@ def _describe(m: TrainedModel, file: str, sha: str) -> dict[str, Any]:
             "split": m.split, "image_drop": float(m.image_drop), "dataset": m.dataset}
 
 
+def write_weights(out: Path, kind: str, m: TrainedModel, origin: Mapping | None = None) -> dict[str, Any]:
+    """``out/<kind's file>`` (safetensors, atomic) of ``m``'s weights; returns its ``models`` entry (with
+    ``origin``, where the model came from, when given)."""
+    from safetensors.torch import save
+
+    path = out / FILES[kind]
+    state = {k: v.detach().cpu().contiguous() for k, v in m.model.state_dict().items()}
+    write_bytes(path, save(state, metadata={"format": FORMAT, "kind": kind}))
+    return {**_describe(m, FILES[kind], _sha256(path)), **({"origin": dict(origin)} if origin else {})}
+
+
+def write_config(out: Path, models: Mapping[str, Any], *, background: str, sample: Mapping,
+                 normalization: Mapping | None, preprocess_hash: str | None = None) -> None:
+    """``out/config.json`` (atomic) for the ``models`` entries of :func:`write_weights`."""
+    config = {"format": FORMAT, "pdm_version": __version__, "models": dict(models),
+              "normalization": dict(normalization) if normalization is not None else None,
+              "background": background, "sample": dict(sample), "preprocess_hash": preprocess_hash}
+    write_text(out / CONFIG, json.dumps(config, indent=2, allow_nan=False) + "\n")
+
+
 def save_model_folder(out: str | Path, recon: TrainedModel, prior: TrainedModel | None, *, sample: Mapping,
                       normalization: Mapping | None, preprocess_hash: str | None = None) -> Path:
     """Write the folder ``out`` (created; files replaced atomically): the weights as safetensors, then
     ``config.json`` last, so a folder whose config is there is whole. Returns ``out``."""
-    from safetensors.torch import save
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     models = {}
     for kind, m in (("recon", recon), ("prior", prior)):
-        path = out / FILES[kind]
         if m is None:
-            path.unlink(missing_ok=True)        # a prior of an earlier export is not this one's
+            (out / FILES[kind]).unlink(missing_ok=True)        # a prior of an earlier export is not this one's
             continue
-        state = {k: v.detach().cpu().contiguous() for k, v in m.model.state_dict().items()}
-        write_bytes(path, save(state, metadata={"format": FORMAT, "kind": kind}))
-        models[kind] = _describe(m, FILES[kind], _sha256(path))
-    config = {"format": FORMAT, "pdm_version": __version__, "models": models,
-              "normalization": dict(normalization) if normalization is not None else None,
-              "background": recon.background, "sample": dict(sample), "preprocess_hash": preprocess_hash}
-    write_text(out / CONFIG, json.dumps(config, indent=2, allow_nan=False) + "\n")
+        models[kind] = write_weights(out, kind, m)
+    write_config(out, models, background=recon.background, sample=sample, normalization=normalization,
+                 preprocess_hash=preprocess_hash)
     return out
 
 

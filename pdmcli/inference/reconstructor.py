@@ -185,26 +185,19 @@ class Reconstructor:
 
         from .model_folder import load_model_folder
 
+        device = _config(overrides, None)[1]          # where to load the weights
         if str(source) == "demo" and not Path(source).exists():
-            from pdmcli.config import find_config_file
-            from pdmcli.configtools import load_yaml
-
-            sample = (load_yaml(str(find_config_file("demo"))) or {}).get("sample") or {}
-            cfg, device, note = _config(overrides, {"sample": sample}, sampler, steps)
-            recon, prior = demo_weights.pretrained(split or "100pct", device, prior=dws)
-            norm = (demo_weights.card() or {}).get("normalization") or recon.normalization
+            folder = demo_weights.pretrained(split or "100pct", device)
             notes = [f"the shipped demo weights, split {split or '100pct'} (pdmcli/assets/demo/MODEL_CARD.md)"]
         else:
             if split is not None:
                 raise UserError(f"a model folder holds one split; {option('split')} is for \"demo\" (or a run)")
-            device = _config(overrides, None)[1]          # where to load the weights
-            folder = load_model_folder(source, device)
-            cfg, device, note = _config(overrides, {"sample": folder.sample}, sampler, steps)
-            recon, prior = folder.models.recon, folder.models.prior
-            norm, notes = folder.normalization, []
+            folder, notes = load_model_folder(source, device), []
+        cfg, device, note = _config(overrides, {"sample": folder.sample}, sampler, steps)
         fuse = dws and cfg.sample.fusion != "none"
+        recon, prior = folder.models
         return cls(SamplingModels(recon, prior if fuse else None), cfg.sample, device,
-                   notes + ([note] if note else []), normalization=norm, threads=_threads(cfg))
+                   notes + ([note] if note else []), normalization=folder.normalization, threads=_threads(cfg))
 
     def save_pretrained(self, out: str | Path, *, preprocess_hash: str | None = None) -> Path:
         """Write these models as a model folder ``out`` (:func:`~pdmcli.inference.model_folder.save_model_folder`:

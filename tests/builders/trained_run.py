@@ -64,7 +64,7 @@ def tree_state(root: Path) -> dict[str, tuple[int, int]]:
 
 @functools.lru_cache(maxsize=None)
 def build_labelled_checkpoint() -> Path:
-    """Once per test process: a weights-only ``100pct.pt`` (the shipped files' format) of a tiny model that
+    """Once per test process: a weights-only ``100pct.pt`` (demo_weights.export's checkpoint) of a tiny model that
     embeds the category in the reconstruction (airplane, car, chair; 2 training steps on 2 objects each), for
     the rows about a model that needs ``--category``. The shipped demo weights no longer embed one (the photo
     decides), so these rows cannot use them. Removed at exit."""
