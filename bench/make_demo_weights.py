@@ -324,8 +324,8 @@ def sampling_recipe(cfg) -> dict:
     """What the demo samples the card's scores with (configs/demo.yaml's sample section, the keys that change a
     cloud)."""
     sc = cfg.sample
-    return {"sampler": sc.sampler, "steps": sc.steps, "eta": sc.eta, "guidance": sc.guidance,
-            "silhouette": sc.silhouette, "candidates": sc.candidates, "draws": sc.draws, "fusion": sc.fusion,
+    return {"sampler": sc.sampler, "steps": sc.steps, "timestep_spacing": sc.timestep_spacing, "eta": sc.eta,
+            "guidance": sc.guidance, "guidance_every": sc.guidance_every, "silhouette": sc.silhouette, "candidates": sc.candidates, "draws": sc.draws, "fusion": sc.fusion,
             "seed": sc.seed}
 
 
@@ -348,7 +348,9 @@ def score_card(out: Path, card: dict) -> None:
     from pdmcli.config import resolve_config
 
     cfg = resolve_config(["demo"])
-    card["sampler"] = f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})"
+    # card["sampler"] names what the training curve was scored with (the trainer's validation sampler); the
+    # recipe of the scores is scored_with.
+    card.setdefault("sampler", f"{cfg.sample.sampler.upper()}-{cfg.sample.steps} (eta {cfg.sample.eta:g})")
     card["scored_with"] = {"code_version": git_version(), "sample": sampling_recipe(cfg)}
     check = out / "demo-check"
     if check.exists():

@@ -43,12 +43,16 @@ train:
   checkpoint_every: 100
   log_every: 10
 sample:
-  sampler: ddim
-  steps: 25           # shipped 100pct model, 60 test objects, no DWS: DDIM-25 + guidance 2 CD 76.5 / ident 33 %,
-  guidance: 2.0       # DDIM-25 w 1 82.6 / 27 %, DDIM-50 w 1 80.4 / 28 % (the same 50 network calls per object)
-  eta: 1.0            # stochastic DDIM: CD 164 vs 225 for deterministic DDIM-25 on the demo model
-  silhouette: 1.0     # silhouette guidance (fit each step's x0 to the mask's outline): shipped weights, 3 seeds,
-                      # 100pct CD 62.6 -> 59.5, identified 43 -> 48 %; 10pct 110.1 -> 96.4, 26 -> 31 %
+  # The fast sampler (docs/benchmarks.md, "Fast sampling"): DPM-Solver++(2M) SDE on a grid denser at the
+  # low-noise end, image guidance whose image-withheld call runs every other step: 25 network calls per object
+  # with DWS, scoring like DDIM-25 with guidance on every step (54 calls).
+  sampler: dpm-sde
+  steps: 14
+  timestep_spacing: quadratic
+  guidance: 2.0       # image guidance: the cloud follows its photo (docs/results.md, "The shipped weights")
+  guidance_every: 2
+  eta: 1.0            # used by --sampler ddim only (stochastic DDIM), kept for that switch
+  silhouette: 1.0     # silhouette guidance: each step's x0 fitted to the mask's outline (docs/results.md)
   batch_size: 16
   threads: 2          # sampling a batch of 16: 0.37-0.43 s per object on 2 threads vs 0.61 on 1 (this 2-core CPU)
 eval:

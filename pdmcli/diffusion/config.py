@@ -15,6 +15,8 @@ REFERENCE_MILESTONES = [936, 872, 128, 64, 32]
 
 #: The values of ``sample.sampler`` (pdmcli/diffusion/schedulers.py builds each).
 SAMPLERS = ("ddpm", "ddim", "dpm", "dpm-sde")
+#: The values of ``sample.timestep_spacing`` (pdmcli/diffusion/schedulers.py's make_timesteps lays each).
+SPACINGS = ("trailing", "leading", "linspace", "quadratic")
 
 
 @dataclass
@@ -72,6 +74,10 @@ class SampleConfig:
     guidance: image guidance scale w (classifier-free style): each step uses eps_u + w (eps_c - eps_u), eps_u
     the same model with the image withheld; 1 = plain conditional sampling (one network call per step), > 1
     follows the photo more (two calls per step; needs a model trained with ``train.image_drop`` > 0).
+    guidance_every: with guidance, the image-withheld call runs on every k-th reconstruction step only (1 = on
+    each); the steps between reuse the last difference eps_c - eps_u, so a step costs one call instead of two.
+    The difference changes slowly along a trajectory, so k = 2 keeps what guidance gives at 1.5 calls per step
+    (measured in docs/benchmarks.md, section "Fast sampling").
     silhouette: silhouette guidance strength in [0, 1]: each reconstruction step moves its x̂_0 by this share
     of the step that fits the cloud's projection to the photo's mask (:mod:`pdmcli.geometry.silhouette`);
     0 = off. Needs the mask and the camera (every test object and framed photo has both).
@@ -95,7 +101,7 @@ class SampleConfig:
     sampler: Literal["ddpm", "ddim", "dpm", "dpm-sde"] = "ddpm"
     steps: int = 0
     eta: float = 0.0
-    timestep_spacing: Literal["trailing", "leading", "linspace"] = "trailing"
+    timestep_spacing: Literal["trailing", "leading", "linspace", "quadratic"] = "trailing"
     batch_size: int = 8
     seed: int = 42
     limit: int = 0
@@ -107,6 +113,7 @@ class SampleConfig:
     dws_every: int = 32
     dws_delta: float = 1.0
     guidance: float = 1.0
+    guidance_every: int = 1
     silhouette: float = 0.0
     candidates: int = 1
     draws: int = 1
@@ -117,6 +124,10 @@ class SampleConfig:
         if isinstance(self.guidance, bool) or not isinstance(self.guidance, (int, float)) or \
                 not 0 <= self.guidance <= 20:
             raise ValueError(f"sample.guidance must be a number in [0, 20] (1 = no guidance), got {self.guidance!r}")
+        if isinstance(self.guidance_every, bool) or not isinstance(self.guidance_every, int) or \
+                not 1 <= self.guidance_every <= 16:
+            raise ValueError(f"sample.guidance_every must be an integer in [1, 16] (1 = both calls each step), got "
+                             f"{self.guidance_every!r}")
         if isinstance(self.silhouette, bool) or not isinstance(self.silhouette, (int, float)) or \
                 not 0 <= self.silhouette <= 1:
             raise ValueError(f"sample.silhouette must be a number in [0, 1] (0 = off), got {self.silhouette!r}")
@@ -137,8 +148,8 @@ class SampleConfig:
             raise ValueError(f"sample.steps must be >= 0 (0 = the sampler's default), got {self.steps}")
         if self.eta < 0:
             raise ValueError(f"sample.eta must be >= 0, got {self.eta}")
-        if self.timestep_spacing not in ("trailing", "leading", "linspace"):
-            raise ValueError(f"sample.timestep_spacing must be trailing, leading or linspace, "
+        if self.timestep_spacing not in SPACINGS:
+            raise ValueError(f"sample.timestep_spacing must be one of {', '.join(SPACINGS)}, "
                              f"got {self.timestep_spacing!r}")
         if self.batch_size < 1:
             raise ValueError(f"sample.batch_size must be >= 1, got {self.batch_size}")

@@ -60,8 +60,8 @@ def prepare_condition(model: torch.nn.Module, cond: Any) -> Any:
 def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, prior: torch.nn.Module | None = None,
            prior_cond: Any = None, fusion: FusionPlan | None = None, generator: GeneratorLike = None,
            batch_size: int | None = None, x_T: torch.Tensor | None = None, center_noise: bool = False,
-           progress: ProgressFn | None = None, guidance: float = 1.0, graphs: str = "auto",
-           silhouette: float = 0.0) -> SampleResult:
+           progress: ProgressFn | None = None, guidance: float = 1.0, guidance_every: int = 1,
+           graphs: str = "auto", silhouette: float = 0.0) -> SampleResult:
     """Draw ``B`` point clouds of ``num_points`` points.
 
     model: denoiser ``model(x_t (B,N,3), t (B,) int64, cond) -> (B,N,3)`` with ``encode_image``, predicting
@@ -79,6 +79,9 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     progress: called as ``progress(done_steps, total_steps)`` after each grid step.
     guidance: image guidance scale w; != 1 makes each reconstruction step eps_u + w (eps_c - eps_u), with eps_u
     the model's prediction with the image withheld (``Condition.keep_image`` False), two calls per step.
+    guidance_every: k >= 1; with guidance, the image-withheld call runs on the 1st, (k+1)-th, ... reconstruction
+    step of the call only, and the steps between use eps_c + (w - 1) · d, d the last (eps_c - eps_u): one call
+    on those steps. k = 1 is plain guidance.
     graphs: how each network call runs (:class:`~pdmcli.diffusion.graphs.GraphedCall`): ``auto`` (a CUDA graph
     per network on CUDA, plain calls elsewhere), ``cuda``, ``eager`` or ``off``; the samples are the same.
     silhouette: silhouette guidance strength s in [0, 1]; > 0 moves each reconstruction step's x̂_0 by s times
@@ -115,16 +118,28 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
         raise ValueError(f"sample: silhouette must be in [0, 1], got {silhouette}")
     if silhouette > 0 and (cond is None or getattr(cond, "mask", None) is None or cond.camera is None):
         raise ValueError("sample: silhouette guidance needs a Condition with the mask and the camera")
-    per_step = 2 if guided else 1  # network calls per reconstruction step
+    if isinstance(guidance_every, bool) or not isinstance(guidance_every, int) or guidance_every < 1:
+        raise ValueError(f"sample: guidance_every must be an integer >= 1, got {guidance_every!r}")
     runners = {id(m): GraphedCall(m, device, mode=graphs) for m in (model, prior) if m is not None}
+    # Network calls made (the NFE), the reconstruction steps taken and the last guidance difference.
+    state: dict[str, Any] = {"calls": 0, "steps": 0, "delta": None}
 
     def eps_of(net: torch.nn.Module, xt: torch.Tensor, t: int, c: Any) -> torch.Tensor:
         tt = torch.full((B,), t, dtype=torch.long, device=device)
         run = runners[id(net)]
         eps = scheduler.epsilon(run(xt, tt, c).float(), t, xt)
+        state["calls"] += 1
         if guided and net is model:
-            eps_u = scheduler.epsilon(run(xt, tt, uncond).float(), t, xt)
-            eps = eps_u + guidance * (eps - eps_u)
+            if state["steps"] % guidance_every == 0:
+                eps_u = scheduler.epsilon(run(xt, tt, uncond).float(), t, xt)
+                state["calls"] += 1
+                if guidance_every > 1:
+                    state["delta"] = eps - eps_u
+                eps = eps_u + guidance * (eps - eps_u)
+            else:
+                # The difference moves slowly along the trajectory: the last one stands in for this step's.
+                eps = eps + (guidance - 1) * state["delta"]
+            state["steps"] += 1
         if silhouette > 0 and net is model:
             x0 = scheduler.predict_x0(eps, t, xt)
             x0 = x0 + silhouette * silhouette_step(x0, cond.camera, cond.mask).step
@@ -134,7 +149,6 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
     modes = [(m, m.training) for m in (model, prior) if m is not None]
     for m, _ in modes:
         m.eval()
-    nfe = 0
     # The weights stay fixed for the whole loop: layers derive what they need from them once.
     with frozen_weights():
         try:
@@ -151,7 +165,6 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
                         t = int(timesteps[j])
                         x_r = chain.step(eps_of(model, x_r, t, cond), t, x_r, generator)
                         x_g = chain_g.step(eps_of(prior, x_g, t, prior_cond), t, x_g, generator)
-                        nfe += per_step + 1
                         if progress is not None:
                             progress(j + 1, n)
                     x = fusion.fuse(x_g, x_r, generator)
@@ -160,14 +173,13 @@ def sample(model: torch.nn.Module, scheduler, cond: Any, num_points: int, *, pri
                 else:
                     t = int(timesteps[i])
                     x = chain.step(eps_of(model, x, t, cond), t, x, generator)
-                    nfe += per_step
                     i += 1
                     if progress is not None:
                         progress(i, n)
         finally:
             for m, was_training in modes:
                 m.train(was_training)
-    return SampleResult(x, nfe)
+    return SampleResult(x, state["calls"])
 
 
 def _batch_size(cond: Any, generator: GeneratorLike, batch_size: int | None, x_T: torch.Tensor | None) -> int:

@@ -30,11 +30,12 @@ from typing import Any, Sequence
 
 import torch
 
+from .config import SPACINGS
+
 GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
 
 SCHEDULES = ("linear", "scaled_linear", "cosine")
 PREDICTIONS = ("epsilon", "sample", "v")
-SPACINGS = ("trailing", "leading", "linspace")
 VARIANCES = ("fixed_small", "fixed_large")
 
 
@@ -84,7 +85,10 @@ def make_timesteps(num_train_steps: int, num_steps: int, spacing: str) -> torch.
     ``trailing`` (default): ``round(T - k·T/n) - 1`` for k = 0..n-1, so the grid always starts at T-1 (the
     step the Gaussian prior x_T belongs to) and ends near ``T/n - 1``. ``leading``: ``k·(T // n)`` reversed
     (diffusers' DDIM default; starts below T-1 for small n). ``linspace``: ``round(linspace(T-1, 0, n))``.
-    With ``n == T`` all three give ``T-1, ..., 0``.
+    ``quadratic``: trailing in √t, ``round(T·((n-k)/n)²) - 1`` (DPM-Solver's ``time_quadratic`` grid laid like
+    ``trailing``): from T-1 down to about ``T/n² - 1``, its steps shorter where t is small, the low-noise end
+    where a cloud's fine shape forms; where rounding would repeat a timestep at that end, each is raised to one
+    above the next. With ``n == T`` all four give ``T-1, ..., 0``.
     """
     T, n = int(num_train_steps), int(num_steps)
     if not 1 <= n <= T:
@@ -95,6 +99,13 @@ def make_timesteps(num_train_steps: int, num_steps: int, spacing: str) -> torch.
         ts = (torch.arange(n, dtype=torch.long) * (T // n)).flip(0)
     elif spacing == "linspace":
         ts = torch.round(torch.linspace(T - 1, 0, n, dtype=torch.float64)).long()
+    elif spacing == "quadratic":
+        k = torch.arange(n, dtype=torch.float64)
+        raw = (torch.round(T * ((n - k) / n) ** 2).long() - 1).tolist()
+        ts_list = [max(raw[-1], 0)]
+        for t in reversed(raw[:-1]):                 # from the clean end up: strictly descending, distinct
+            ts_list.append(max(t, ts_list[-1] + 1))
+        ts = torch.tensor(ts_list[::-1], dtype=torch.long)
     else:
         raise ValueError(f"unknown timestep spacing {spacing!r}; expected one of {SPACINGS}")
     return ts

@@ -44,7 +44,8 @@ class SamplingPipeline:
     """model: the output network ``model(x_t (B,N,3), t (B,), cond) -> (B,N,3)``; scheduler: a DDPM/DDIM
     scheduler with its grid set; num_points: N. prior, fusion: the prior network and its plan, both or neither.
     mode: one of :data:`MODES`. use_category / prior_use_category: whether the model's / the prior's Condition
-    carries the category (the network embeds categories). guidance, silhouette, center_noise, graphs: as
+    carries the category (the network embeds categories). guidance, guidance_every, silhouette, center_noise,
+    graphs: as
     :func:`pdmcli.diffusion.sampling.sample`. candidates: draws per object in ``image`` mode (the best fit to the
     mask kept; the modes without a photo draw one). draws: independent draws joined into each cloud, in every
     mode (each of them the best of ``candidates``)."""
@@ -52,7 +53,7 @@ class SamplingPipeline:
     def __init__(self, model: torch.nn.Module, scheduler: Any, num_points: int, *,
                  prior: torch.nn.Module | None = None, fusion: FusionPlan | None = None, mode: str = "image",
                  use_category: bool = False, prior_use_category: bool = False, guidance: float = 1.0,
-                 center_noise: bool = False, graphs: str = "auto", silhouette: float = 0.0,
+                 guidance_every: int = 1, center_noise: bool = False, graphs: str = "auto", silhouette: float = 0.0,
                  candidates: int = 1, draws: int = 1) -> None:
         if (prior is None) != (fusion is None):
             raise ValueError("SamplingPipeline: fusion needs both a prior network and a fusion plan (or neither)")
@@ -62,6 +63,7 @@ class SamplingPipeline:
         self.prior, self.fusion, self.mode = prior, fusion, mode
         self.use_category, self.prior_use_category = use_category, prior_use_category
         self.guidance, self.center_noise, self.graphs = float(guidance), bool(center_noise), graphs
+        self.guidance_every = int(guidance_every)
         if int(candidates) < 1:
             raise ValueError(f"SamplingPipeline: candidates must be >= 1, got {candidates}")
         if int(draws) < 1:
@@ -94,6 +96,7 @@ class SamplingPipeline:
         return cls(recon.model, scheduler, recon.arch.num_points, prior=prior.model if plan is not None else None,
                    fusion=plan, use_category=recon.arch.num_categories > 0,
                    prior_use_category=prior_cat and plan is not None, guidance=sample_cfg.guidance,
+                   guidance_every=getattr(sample_cfg, "guidance_every", 1),
                    silhouette=sample_cfg.silhouette, candidates=sample_cfg.candidates,
                    center_noise=sample_cfg.center_noise, graphs=graphs, draws=draws)
 
@@ -173,6 +176,7 @@ class SamplingPipeline:
                           prior_cond=prior_cond if prior is not None else None,
                           fusion=self.fusion if prior is not None else None, generator=g,
                           center_noise=self.center_noise, progress=progress, guidance=self.guidance,
+                          guidance_every=self.guidance_every,
                           graphs=self.graphs, silhouette=self.silhouette)
 
         if self.candidates == 1 or cond is None or cond.mask is None or cond.camera is None:

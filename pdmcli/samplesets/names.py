@@ -7,7 +7,8 @@ The default name is derived from the settings that pick the sampler (:func:`defa
 
 * ``<sampler><steps>``: the sampler and its resolved number of steps (``ddpm1000``, ``ddim50``);
 * ``-eta<eta>`` for DDIM with a non-zero eta (``ddim100-eta1``);
-* ``-g<w>`` for image guidance w != 1; ``-sil<s>`` for silhouette guidance s > 0; ``-best<k>`` for the best
+* ``-g<w>`` for image guidance w != 1, then ``-every<k>`` when its image-withheld call runs on every k-th step
+  only (``sample.guidance_every`` > 1); ``-sil<s>`` for silhouette guidance s > 0; ``-best<k>`` for the best
   of k candidates by their silhouette (``sample.candidates`` > 1); ``-draws<d>`` for clouds of d draws joined
   (``sample.draws`` > 1; the reference sets too);
 * ``-dws`` when the split's prior is fused in by DWS (``sample.fusion: dws`` and ``RUN/<split>/prior`` holds a
@@ -48,6 +49,8 @@ def default_name(sample_cfg: Any, num_train_steps: int, has_prior: bool) -> str:
         return f"prior-{name}" + (f"-draws{draws}" if draws > 1 else "")
     if getattr(sample_cfg, "guidance", 1.0) != 1.0:
         name += f"-g{sample_cfg.guidance:g}"
+        if getattr(sample_cfg, "guidance_every", 1) > 1:
+            name += f"-every{sample_cfg.guidance_every}"
     if getattr(sample_cfg, "silhouette", 0.0) > 0:
         name += f"-sil{sample_cfg.silhouette:g}"
     if getattr(sample_cfg, "candidates", 1) > 1:
