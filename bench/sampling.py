@@ -1,6 +1,8 @@
 """The samplers' speed/quality curve: per-sample wall time, network evaluations (NFE) and the CD/F1 each
 sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100}, ddim-25 with silhouette guidance
-(``ddim-25-sil1``) and DPM-Solver++(2M) at 12 steps (``dpm-12``, ``dpm-sde-12``), each without and with DWS.
+(``ddim-25-sil1``), DPM-Solver++(2M) at 12 steps (``dpm-12``, ``dpm-sde-12``) and the demo's fast sampler
+(``dpm-sde-14-quad-every2``: SDE, the quadratic grid, the image-withheld call every other step), each without and
+with DWS.
 
     .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
     .venv/bin/python bench/sampling.py --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
@@ -12,9 +14,10 @@ a scratch run that links the trained run's data, checkpoints and prior, so the w
 sampling stage's own measurement (one whole sampling call per object at batch 1, prior steps included). The
 DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the first ``--ddpm-limit``
 (1000 NFE each); the last two columns compare every configuration on that common subset. Ratios are against
-ddpm-1000 without DWS, measured in this run. A configuration is ``KIND-STEPS[-silS][-bestK][-drawsD]``
-(KIND: ddpm, ddim, dpm or dpm-sde):
-``-silS`` samples with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their
+ddpm-1000 without DWS, measured in this run. A configuration is
+``KIND-STEPS[-quad][-everyK][-silS][-bestK][-drawsD]`` (KIND: ddpm, ddim, dpm or dpm-sde): ``-quad`` lays the
+steps on the quadratic grid (``sample.timestep_spacing``), ``-everyK`` runs guidance's image-withheld call every
+K-th step (``sample.guidance_every``; guidance itself is the run's), ``-silS`` samples with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their
 silhouette (``--candidates``), ``-drawsD`` joins D draws into each cloud (``--draws``).
 """
 
@@ -32,7 +35,8 @@ sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 #: The configurations of the curve (``--configs``).
-DEFAULT_CONFIGS = ("ddpm-1000", "ddim-25", "ddim-50", "ddim-100", "ddim-25-sil1", "dpm-12", "dpm-sde-12")
+DEFAULT_CONFIGS = ("ddpm-1000", "ddim-25", "ddim-50", "ddim-100", "ddim-25-sil1", "dpm-12", "dpm-sde-12",
+                   "dpm-sde-14-quad-every2")
 
 
 class SamplerRow(NamedTuple):
@@ -56,25 +60,35 @@ def _subset_means(per_object_csv: Path, uids: Sequence[str]) -> tuple[float, flo
     return (sum(float(r["cd"]) for r in got) / len(got), sum(float(r["f1"]) for r in got) / len(got))
 
 
-def parse_config(spec: str) -> tuple[str, str, list[str]]:
-    """``KIND-STEPS[-silS][-bestK][-drawsD]`` -> (kind, steps, the extra ``pdm sample`` arguments). All are
-    always given (0, 1 and 1 when absent): a run's config may hold other values, and a sample call keeps what it
-    is given."""
+def parse_config(spec: str) -> tuple[str, str, dict[str, str]]:
+    """``KIND-STEPS[-quad][-everyK][-silS][-bestK][-drawsD]`` -> (kind, steps, the ``sample.*`` settings it
+    picks). All settings are always given (trailing, 1, 0, 1 and 1 when absent): a run's config may hold other
+    values, and a sample call keeps what it is given."""
     kind, steps, *rest = spec.split("-")
     if kind == "dpm" and steps == "sde" and rest:           # the one sampler whose name has a dash
         kind, steps, *rest = "dpm-sde", *rest
-    silhouette, candidates, draws = "0", "1", "1"
+    settings = {"timestep_spacing": "trailing", "guidance_every": "1", "silhouette": "0", "candidates": "1",
+                "draws": "1"}
     for part in rest:
-        if part.startswith("sil"):
-            silhouette = part[3:]
+        if part == "quad":
+            settings["timestep_spacing"] = "quadratic"
+        elif part.startswith("every"):
+            settings["guidance_every"] = part[5:]
+        elif part.startswith("sil"):
+            settings["silhouette"] = part[3:]
         elif part.startswith("best"):
-            candidates = part[4:]
+            settings["candidates"] = part[4:]
         elif part.startswith("draws"):
-            draws = part[5:]
+            settings["draws"] = part[5:]
         else:
-            raise SystemExit(f"--configs: {spec!r}: {part!r} is none of silS, bestK, drawsD (e.g. "
-                             "ddim-25-sil1-best4, ddim-25-draws2)")
-    return kind, steps, ["--silhouette", silhouette, "--candidates", candidates, "--draws", draws]
+            raise SystemExit(f"--configs: {spec!r}: {part!r} is none of quad, everyK, silS, bestK, drawsD (e.g. "
+                             "ddim-25-sil1-best4, dpm-sde-14-quad-every2-sil1)")
+    return kind, steps, settings
+
+
+def sample_sets(settings: dict[str, str]) -> list[str]:
+    """The ``sample.KEY=VALUE`` overrides of :func:`parse_config`'s settings."""
+    return [f"sample.{k}={v}" for k, v in settings.items()]
 
 
 def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str] = DEFAULT_CONFIGS, limit: int = 0,
@@ -95,7 +109,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     common_uids: list[str] | None = None
     pending = []
     for spec in configs:
-        kind, steps, extra = parse_config(spec)
+        kind, steps, settings = parse_config(spec)
         for dws in ((False, True) if has_prior else (False,)):
             name = f"{spec}{' + DWS' if dws else ''}"
             d = scratch / f"{spec}{'-dws' if dws else ''}"
@@ -108,7 +122,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
             cfg = ["--config", src.config_path, *set_args([f"device={device}", "sample.batch_size=1",
                                                                *overrides])]
             pdm(["sample", "--run", d, "--split", split, "--sampler", kind, "--steps", steps,
-                 "--dws" if dws else "--no-dws", "--limit", k, *extra, *cfg], log=log)
+                 "--dws" if dws else "--no-dws", "--limit", k, *set_args(sample_sets(settings)), *cfg], log=log)
             pdm(["eval", "--run", d, "--split", split, *cfg], log=log)
             sample_set = rd.newest_sample_set(split)  # each scratch run holds this one set
             m = read_json(rd.eval_files(split, sample_set).metrics)
@@ -146,9 +160,8 @@ def side_by_side(run: Path, split: str, configs: Sequence[str], *, batch: int = 
     b = batch_to(collate([data[i] for i in range(min(batch, len(data)))]), device)
     pipes = {}
     for spec in configs:
-        kind, steps, extra = parse_config(spec)
-        sets = [f"sample.sampler={kind}", f"sample.steps={steps}", f"sample.silhouette={extra[1]}",
-                f"sample.candidates={extra[3]}", f"sample.draws={extra[5]}", f"device={device}"]
+        kind, steps, settings = parse_config(spec)
+        sets = [f"sample.sampler={kind}", f"sample.steps={steps}", *sample_sets(settings), f"device={device}"]
         pipes[spec] = SamplingPipeline.from_models(recon, prior, resolve_config([str(rd.config_path)], sets).sample)
     times: dict[str, list[float]] = {spec: [] for spec in configs}
     for _ in range(repeats):
@@ -179,7 +192,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
     ap.add_argument("--split", default=None, help="the run's split to sample (default 10pct, or the one trained)")
     ap.add_argument("--configs", default=",".join(DEFAULT_CONFIGS),
-                    help="comma-separated KIND-STEPS[-silS][-bestK][-drawsD] (module docstring)")
+                    help="comma-separated KIND-STEPS[-quad][-everyK][-silS][-bestK][-drawsD] (module docstring)")
     ap.add_argument("--limit", type=int, default=None, help="test objects of the DDIM configs (default all; quick 6)")
     ap.add_argument("--ddpm-limit", type=int, default=None, help="test objects of ddpm-1000 (default 3; quick 1)")
     ap.add_argument("--threads", type=int, default=1,

@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 import replicate  # noqa: E402
-from sampling import _subset_means, parse_config  # noqa: E402
+from sampling import _subset_means, parse_config, sample_sets  # noqa: E402
 
 
 def test_aggregate_mean_and_half_range():
@@ -380,15 +380,17 @@ def test_every_ledger_entry_is_keyed_as_today_s_code_keys_its_job(tmp_path):
 
 
 def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
-    assert parse_config("ddim-25") == ("ddim", "25", ["--silhouette", "0", "--candidates", "1", "--draws", "1"])
-    assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", ["--silhouette", "1", "--candidates", "4",
-                                                                 "--draws", "1"])
-    assert parse_config("ddim-25-sil1-draws2") == ("ddim", "25", ["--silhouette", "1", "--candidates", "1",
-                                                                  "--draws", "2"])
-    assert parse_config("dpm-sde-12-sil1") == ("dpm-sde", "12", ["--silhouette", "1", "--candidates", "1",
-                                                                 "--draws", "1"])
+    plain = {"timestep_spacing": "trailing", "guidance_every": "1", "silhouette": "0", "candidates": "1",
+             "draws": "1"}
+    assert parse_config("ddim-25") == ("ddim", "25", plain)
+    assert parse_config("ddim-25-sil1-best4") == ("ddim", "25", {**plain, "silhouette": "1", "candidates": "4"})
+    assert parse_config("ddim-25-sil1-draws2") == ("ddim", "25", {**plain, "silhouette": "1", "draws": "2"})
+    assert parse_config("dpm-sde-12-sil1") == ("dpm-sde", "12", {**plain, "silhouette": "1"})
+    assert parse_config("dpm-sde-14-quad-every2-sil1") == (
+        "dpm-sde", "14", {**plain, "timestep_spacing": "quadratic", "guidance_every": "2", "silhouette": "1"})
+    assert sample_sets(parse_config("dpm-12-quad")[2])[0] == "sample.timestep_spacing=quadratic"
     assert parse_config("dpm-12")[:2] == ("dpm", "12")
-    with pytest.raises(SystemExit, match="none of silS, bestK, drawsD"):
+    with pytest.raises(SystemExit, match="none of quad, everyK, silS, bestK, drawsD"):
         parse_config("ddim-25-x")
 
 
