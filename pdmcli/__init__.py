@@ -30,9 +30,9 @@ __all__ = ["__version__", *_API]
 
 if "torch" not in _sys.modules:
     # OpenMP reads its wait policy once, when torch loads: let waiting threads sleep instead of spin (unless the
-    # user chose otherwise). With spinning waiters two busy processes on a 2-core machine slowed a training step
-    # twenty-fold (docs/benchmarks.md); set here, before any pdm module imports torch, it holds for the CLI and
-    # for a Python user alike.
+    # user chose otherwise). Spinning waiters take the cores other busy processes need, which on a small shared
+    # machine slows every one of them (docs/benchmarks.md, "CPU threads for small models"); set here, before any
+    # pdm module imports torch, it holds for the CLI and for a Python user alike.
     _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 

@@ -80,9 +80,9 @@ class Config:
 
     seed: int = 42
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
-    # torch CPU threads for a stage (0: torch's default, one per core). Small models run faster on one: the
-    # demo preset trains at 5.4 it/s with 1 thread vs 3.9 with 2 on a 2-core machine (bench figures in
-    # docs/benchmarks.md); not part of any stage's config hash.
+    # torch CPU threads for a stage (0: torch's default, one per core). Small models run faster on one: their
+    # ops are below torch's parallel grain, so a second thread mostly adds wake-up latency (docs/benchmarks.md,
+    # "CPU threads for small models"); not part of any stage's config hash.
     threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

@@ -81,6 +81,53 @@ def test_design_sections_cited_exist():
     assert not unknown, f"cited sections missing from docs/design.md (section: first file citing it): {unknown}"
 
 
+# ------------------------------------------------------------------------------- the pages a newcomer reads
+#: A bench script run by its file path (``python bench/x.py``, ``.venv/bin/python bench/experiments/x.py``):
+#: bench/ is a package whose scripts run as modules (``python -m bench.x``), so a path form is a stale command.
+_BENCH_BY_PATH = re.compile(r"\bpython3?(?:\s+-\S+)*\s+bench/[\w/]*\.py\b")
+#: Lab jargon for a working session, once the headings of the results log.
+_JARGON = re.compile(r"\bsittings?\b", re.I)
+#: The length docs/results.md keeps to: the current figures, not their history (docs/log/ keeps that).
+RESULTS_MAX_LINES = 400
+
+
+def _user_pages() -> list[Path]:
+    """README.md and docs/*.md: what a newcomer reads (docs/log/, the dated archive, is kept as it was written)."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def _offending_lines(text: str, pattern: re.Pattern) -> list[int]:
+    return [n for n, line in enumerate(text.splitlines(), 1) if pattern.search(line)]
+
+
+def test_the_page_checks_catch_a_path_command_and_the_jargon():
+    text = ("run `python bench/ops.py --quick`\n.venv/bin/python -u bench/experiments/photos.py\n"
+            "`python -m bench.ops` and bench/ops.py are fine\nthe ninth sitting\na session, babysitting")
+    assert _offending_lines(text, _BENCH_BY_PATH) == [1, 2]
+    assert _offending_lines(text, _JARGON) == [4]
+
+
+def test_the_pages_run_bench_scripts_as_modules_and_name_sessions_plainly():
+    bad = {}
+    for page in _user_pages():
+        text = page.read_text(encoding="utf-8")
+        for what, pattern in (("bench script run by path (use python -m bench...)", _BENCH_BY_PATH),
+                              ("'sitting' (say session, or the date)", _JARGON)):
+            lines = _offending_lines(text, pattern)
+            if lines:
+                bad[f"{page.relative_to(ROOT).as_posix()}: {what}"] = lines
+    assert not bad, f"lines to reword: {bad}"
+
+
+def test_results_page_opens_with_a_table_and_stays_short():
+    """docs/results.md holds the current figures: its first section is a table, and it stays within
+    RESULTS_MAX_LINES (the dated history lives in docs/log/)."""
+    text = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+    assert len(text.splitlines()) <= RESULTS_MAX_LINES, "docs/results.md grew: move dated entries to docs/log/"
+    first_section = text.split("\n## ", 2)[1]
+    assert re.search(r"^\|.*\|$", first_section, re.M), "docs/results.md's first section has no table"
+
+
 # ------------------------------------------------------------------------------------------ who may import whom
 _LAYER_ROW = re.compile(r"^\| (\d+) \| (.+) \|$")
 _EXCEPTION = re.compile(r"^- `(pdmcli/[\w/]+\.py)` -> `(pdmcli/[\w/]+\.py)`:")

@@ -15,7 +15,7 @@ subset) while choosing.
 
 Both are scored with as many points as the model's sample of the same object (:func:`points_like`, a fixed
 seeded subset): a 4096-point medoid against a 512-point sample would win on density alone (a random 512-point
-subset of a ground-truth cloud is itself at CD ~24 from the full cloud).
+subset of a ground-truth cloud is itself far from the full cloud: docs/results.md, its conventions).
 
 Chance (:func:`chance_score`): the expected score of predicting one training shape drawn uniformly from all
 categories' candidates, i.e. the mean of the scores of every candidate — what a model that learned nothing

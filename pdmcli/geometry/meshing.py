@@ -7,20 +7,21 @@
   then flipped as a whole so that most point away from the centroid) and returns a closed surface; the parts it
   invents far from the data (the cap that closes an open cloud) are trimmed: every vertex farther than
   ``trim`` x the mean nearest-neighbour spacing from the cloud goes, with its triangles (and, optionally, the
-  vertices of lowest Poisson density, ``density_quantile``). A closed cloud comes back watertight: on random
-  samples of closed surfaces (512-4096 points) no Poisson vertex lay farther than 3.7 spacings from the cloud, so
-  the default ``trim = 6`` removes nothing there, while the cap of a hemisphere lies up to 18 spacings away.
+  vertices of lowest Poisson density, ``density_quantile``). A closed cloud comes back watertight: on closed
+  surfaces Poisson's vertices stay within a few spacings of the cloud, while the cap it invents to close an open
+  one lies far beyond, and the default ``trim = 6`` lies between the two (docs/meshing.md, "Methods and
+  defaults").
 - ``"ball-pivoting"``: a ball of radii ``radii`` (default 1.5, 3 and 6 spacings) rolled over the oriented points;
   it only connects input points (no smoothing, no invented surface) and leaves holes where the sampling is
   sparser than the largest ball.
 - ``"alpha"`` (:data:`DEFAULT_METHOD`): the alpha shape (the boundary of the Delaunay tetrahedra whose
   circumsphere is smaller than ``alpha``), no normals needed; concavities narrower than alpha are filled.
   Default alpha: 2 spacings, the setting that keeps thin parts on reconstructed clouds (chair legs, slats: on the
-  demo's chairs the mesh surface scores CD 77 against the ground truth, the cloud itself 81, Poisson 287,
-  docs/meshing.md), unless that shape uses fewer than half of the points (a smooth, evenly sampled surface:
-  on a sphere it is empty), then the watertight search; ``alpha="watertight"``: the smallest of 3, 6, 12, ...
-  spacings (up to the cloud's extent) whose shape is watertight (closed, evenly sampled surfaces; on a hazy
-  reconstruction it is a wedge).
+  demo's chairs its surface scores against the ground truth as well as the cloud itself, where Poisson melts the
+  legs; docs/meshing.md, "The defaults on reconstructed clouds"), unless that shape uses fewer than half of the
+  points (a smooth, evenly sampled surface: on a sphere it is empty), then the watertight search;
+  ``alpha="watertight"``: the smallest of 3, 6, 12, ... spacings (up to the cloud's extent) whose shape is
+  watertight (closed, evenly sampled surfaces; on a hazy reconstruction it is a wedge).
 
 All defaults scale with the cloud's mean nearest-neighbour spacing, so the result does not depend on the units
 (a cloud scaled by s gives the mesh scaled by s). The Poisson octree depth follows from the same spacing: the
@@ -311,7 +312,7 @@ def mesh_from_cloud(points: Any, method: str = DEFAULT_METHOD, *, depth: int | N
             else:
                 params.update(depth=int(depth if depth is not None else poisson_depth(pts, h)), trim=float(trim),
                               density_quantile=float(density_quantile))
-                # One thread: the result must not depend on the machine, and the cost is ~1 s at these sizes.
+                # One thread: the result must not depend on the machine, and at these sizes threads gain little.
                 mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
                     pcd, depth=params["depth"], n_threads=1)
                 drop = np.zeros(len(mesh.vertices), dtype=bool)

@@ -46,7 +46,8 @@ from ..errors import UserError, option
 
 #: Width of the border band (share of the shorter side) the border model takes as background.
 BORDER = 0.03
-#: Largest side, in pixels, GrabCut works at (step 1): about 2-4 s on one shared CPU core at 384 x 384.
+#: Largest side, in pixels, GrabCut works at (step 1): its cost grows with the pixel count, and a larger photo is
+#: segmented downscaled so that one photo takes seconds, not minutes, on one CPU core.
 MAX_SIDE = 384
 #: Below this share of the frame the foreground counts as empty (step 5).
 MIN_FRACTION = 0.002

@@ -118,8 +118,8 @@ class ModelConfig:
     feature_sampling: Literal["bilinear", "zbuffer"] = "bilinear"
     # where a point reads the encoder's map: "image" upsamples it to the photo's size first (PC^2 and the
     # reference); "native" samples it at its own resolution (28 x 28 for the CNN, 14 x 14 for ViT-S/16): the
-    # same bilinear value at the image's pixel centres, without an upsampled (B, C, H, W) map (the demo
-    # preset's CNN step 0.53x on the CPU, bench/cpu_step.py; for the ViT a 256x smaller map)
+    # same bilinear value at the image's pixel centres, without an upsampled (B, C, H, W) map to fill and read
+    # back (cheaper to train: docs/benchmarks.md, "the demo training step"; for the ViT a 256x smaller map)
     feature_resolution: Literal["image", "native"] = "image"
     # the projected RGB channels: "imagenet" mean / std, or "pc2": (x - 0.5) / 0.5 (PC^2's and the reference's)
     rgb_norm: Literal["imagenet", "pc2"] = "imagenet"

@@ -98,8 +98,8 @@ class HFINet(nn.Module):
         weight = self.propagation[0].weight[:, :, 0]                                       # (c, M d + C)
         width = fused.shape[-1]
         if weight.shape[0] >= width:
-            # Interpolating c >= M d channels costs more than it saves (demo preset, c 256 vs M d 192: 414
-            # vs 389 ms per training step, measured side by side): the plain order.
+            # Interpolating c >= M d channels moves more data than it saves (the wide demo preset's case:
+            # docs/benchmarks.md, "the demo training step"): the plain order.
             x = torch.cat([three_nn_interpolate(points, centers, fused), per_point], dim=-1).transpose(1, 2)
             return self.propagation[0](x)
         tokens = fused @ weight[:, :width].T                                               # (B, S, c)

@@ -73,9 +73,9 @@ class MiniPointNet(nn.Module):
         per_patch = pooled @ weight[:, :c2].T                                # (BS, c3)
         if conv.bias is not None:
             per_patch = per_patch + conv.bias
-        # On the CPU einsum, not conv1d with the sliced weight: PDM-B's patch encoder (B 2, 256 patches of 32,
-        # c2 256) forward + backward 2549 -> 1796 ms with it (1.42x) vs 0.96x with conv1d, measured side by
-        # side. On the accelerator path conv1d: one kernel instead of einsum's dozen permutes, views and bmm.
+        # On the CPU einsum, not conv1d with the sliced weight: with conv1d the split saves nothing there
+        # (docs/benchmarks.md, "the demo training step"). On the accelerator path conv1d: one kernel instead of
+        # einsum's dozen permutes, views and bmm.
         if avoid_syncs(x.device):
             return F.conv1d(x, conv.weight[:, c2:]) + per_patch[:, :, None]
         return torch.einsum("oc,bck->bok", weight[:, c2:], x) + per_patch[:, :, None]

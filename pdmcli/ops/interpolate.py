@@ -48,7 +48,8 @@ def three_nn_interpolate(targets: torch.Tensor, sources: torch.Tensor, source_fe
     w = w / w.sum(dim=-1, keepdim=True)  # (B, N, k)
     if B * N * S <= _DENSE_LIMIT:
         # Few sources (HFINet: S = 128): a dense (B, N, S) weight matrix with k non-zeros per row and one
-        # batched matrix product beat k gathers of (B, N, C) rows by ~4x on CPU, forward and backward.
+        # batched matrix product beat k gathers of (B, N, C) rows on the CPU, forward and backward: one
+        # contiguous product instead of k scattered reads and their scattered backward.
         W = torch.zeros(B, N, S, dtype=w.dtype, device=w.device).scatter_add(2, nn.idx, w)
         return torch.bmm(W, source_features.to(W.dtype))
     out = None

@@ -34,7 +34,7 @@ from .sync import avoid_syncs
 __all__ = ["KNN", "knn", "knn_naive", "pairwise_sqdist"]
 
 #: Default number of distance entries per block (B * chunk * N). Small on purpose: 2^18 float32 entries (1 MiB)
-#: stay in cache through distance, top-k and tie check, which is ~3x faster on CPU than one big block.
+#: stay in cache through distance, top-k and tie check, where one big block would go out to memory at each.
 _DEFAULT_BLOCK = 1 << 18
 #: The same on the sync-free (CUDA) path: 2^24 entries (64 MiB of float32 distances, 128 MiB of int64 keys),
 #: enough for PDM-B's grouping (16 x 4096 points, 128 queries) and HFINet (16 x 4096 queries, 128 centres) in
