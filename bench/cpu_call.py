@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="the demo preset's network, 3 repeats (make bench)")
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per variant (default 5; quick 3)")
     ap.add_argument("--profile", action="store_true", help="where the fp32 call's time goes (torch.profiler)")
-    ap.add_argument("--nfe", type=int, default=27, help="network calls of the fast sampler + DWS (default 27)")
+    ap.add_argument("--nfe", type=int, default=25,
+                    help="network calls of the fast sampler + DWS (default 25: the demo preset's)")
     args = ap.parse_args(argv)
     preset = "demo" if args.quick else PDM_B
     repeats = args.repeats or (3 if args.quick else 5)

@@ -89,9 +89,10 @@ class SampleConfig:
     ``draws: 1`` gives): a denser cloud from a model trained on fewer points, e.g. the paper's 4096 from a
     512-point model with 8. Every set draws them, the reference rows without a photo too (so the rows compare
     like with like). Costs that many times the sampling.
-    threads: torch CPU threads while sampling (0 = the run's ``threads``). Sampling a batch of 16 runs 1.4-1.6x
-    faster on 2 threads than on 1 on a 2-core CPU, where training a small model is faster on one (the
-    top-level ``threads``); how, not what: not part of the sample set's settings.
+    threads: torch CPU threads while sampling (0 = the run's ``threads``). Sampling a batch runs faster on both
+    cores of a 2-core CPU, where training a small model is faster on one (the top-level ``threads``;
+    docs/benchmarks.md, "two threads for sampling, one for training"); how, not what: not part of the sample
+    set's settings.
     condition: what the reconstruction is conditioned on: ``image`` (each object's own photo), ``swapped``
     (each object gets the photo, mask and camera of the next test object of its category: the "image swapped"
     reference row) or ``none`` (no photo: the split's prior alone, else the model with the image withheld:
