@@ -135,6 +135,7 @@ sample:
   dws_every: 32
   dws_delta: 1.0
   guidance: 1.0
+  guidance_every: 1
   silhouette: 0.0
   candidates: 1
   draws: 1
