@@ -18,6 +18,8 @@ from pdmcli.diffusion.schedulers import DDIMScheduler, make_scheduler, make_time
 from pdmcli.models.conditioning import Condition
 from pdmcli.samplesets.names import default_name
 
+from builders.guided import Guided as GuidedStub
+
 
 # ------------------------------------------------------------------------------------------ the quadratic grid
 def test_quadratic_grid_hand_computed():
@@ -51,24 +53,9 @@ def test_quadratic_spacing_is_a_sample_setting():
 
 
 # ------------------------------------------------------------------------------------------ guidance every k steps
-class Guided(torch.nn.Module):
+def Guided() -> GuidedStub:
     """eps depends on x, t and whether the image is kept; counts its calls."""
-
-    def __init__(self):
-        super().__init__()
-        self.w = torch.nn.Parameter(torch.zeros(()))
-        self.calls = 0
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        self.calls += 1
-        kept = None if cond is None else cond.keep_image
-        keep = torch.ones(x.shape[0], dtype=torch.bool) if kept is None else kept
-        tt = t.float()[:, None, None] / 1000.0
-        c, u = torch.tanh(x + tt) + 0.2, 0.5 * torch.sin(x) - 0.4 * tt
-        return torch.where(keep[:, None, None], c, u)
+    return GuidedStub(lambda x, t: torch.tanh(x + t / 1000.0) + 0.2, lambda x, t: 0.5 * torch.sin(x) - 0.4 * t / 1000.0)
 
 
 def _by_hand(sched, xT, w, k):

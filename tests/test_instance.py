@@ -21,6 +21,8 @@ from pdmcli.models.pdm import build_model
 from pdmcli.models.conditioning import condition_from_batch
 from pdmcli.train.batches import draw_condition_drops, draw_training_noise
 
+from builders.guided import Guided as GuidedStub
+
 
 def clouds(n, pts, seed):
     rng = np.random.default_rng(seed)
@@ -157,22 +159,9 @@ def test_condition_drops_are_seeded_independent_of_the_noise_and_near_their_rate
     assert torch.equal(cond.keep_image, drops.keep_image)
 
 
-class Guided(torch.nn.Module):
+def Guided():
     """eps = 0.3 x + 0.2 with the image, 0.1 x - 0.4 without; counts calls."""
-
-    def __init__(self):
-        super().__init__()
-        self.w = torch.nn.Parameter(torch.zeros(()))
-        self.calls = 0
-
-    def encode_image(self, images):
-        return None
-
-    def forward(self, x, t, cond):
-        self.calls += 1
-        keep = torch.ones(x.shape[0], dtype=torch.bool) if cond.keep_image is None else cond.keep_image
-        c, u = 0.3 * x + 0.2, 0.1 * x - 0.4
-        return torch.where(keep[:, None, None], c, u)
+    return GuidedStub(lambda x, t: 0.3 * x + 0.2, lambda x, t: 0.1 * x - 0.4)
 
 
 class Combined(torch.nn.Module):
