@@ -36,12 +36,14 @@ test-quick: $(STAMP)
 test-reversed: $(STAMP)
 	$(BIN)/python -m pytest -p no:randomly --reverse-order $(PYTEST_ARGS)
 
-# Every bench script in quick mode (< 10 min on 2 shared CPU cores; full sizes: see docs/benchmarks.md).
+# The micro-benchmarks (bench/*.py) and two quick experiment drivers (bench/experiments/), each in quick mode
+# (< 10 min on 2 shared CPU cores; full sizes: see docs/benchmarks.md).
 # One torch thread unless OMP_NUM_THREADS is set: on a shared 2-core machine 2 threads oversubscribe.
 bench: $(STAMP)
 	export OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1}; set -e; \
-	for script in ops opcount cpu_call data model flops train cpu_step sampling bench_eval_viz learn identification_headroom; do \
-	  echo "== bench/$$script.py --quick"; $(BIN)/python bench/$$script.py --quick; \
+	for script in ops opcount cpu_call data model flops train cpu_step sampling bench_eval_viz \
+	              experiments.learn experiments.identification_headroom; do \
+	  echo "== python -m bench.$$script --quick"; $(BIN)/python -m bench.$$script --quick; \
 	done
 
 # The one prepared GPU check, on the GPU machine (no venv, no registry: its python with a CUDA torch): CUDA tests,
@@ -49,10 +51,10 @@ bench: $(STAMP)
 # eval; <= 8 min; refuses without CUDA (exit 2). Report: runs/gpu-check/gpu-check.{json,md}.
 # First, where the registry is reachable: `make gpu-wheels` (the few wheels it lacks, into gpu-wheels/).
 gpu-check:
-	bash bench/gpu_machine.sh
+	bash bench/release/gpu_machine.sh
 
 gpu-wheels:
-	bash bench/gpu_wheels.sh
+	bash bench/release/gpu_wheels.sh
 
 clean-venv:
 	rm -rf $(VENV)

@@ -10,12 +10,12 @@ into a table. The code version is recorded but not part of the key: a later sess
 produce the same numbers (the tests hold it to that), and the report lists the versions an entry set spans.
 
 A config key added to pdm changes every job's key (the frozen preset holds every key). When the new key's
-default keeps the numbers as they were (the bit-identical tests say so), ``bench/replicate.py --rekey``
+default keeps the numbers as they were (the bit-identical tests say so), ``bench/experiments/replicate.py --rekey``
 records the current keys in the existing entries (each keeps the keys it had under ``rekeyed``); otherwise the
 entries are stale and the jobs rerun.
 
 Each entry is written atomically by the process that ran the job, and no two jobs share a file, so several
-processes (``bench/replicate.py --shard i/n``) can fill one ledger at the same time.
+processes (``bench/experiments/replicate.py --shard i/n``) can fill one ledger at the same time.
 """
 
 from __future__ import annotations

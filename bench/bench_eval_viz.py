@@ -1,6 +1,6 @@
 """Speed of the eval metrics and the splatter, against their naive twins, measured in this process.
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_eval_viz.py [--points 4096] [--repeat 3] [--quick]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.bench_eval_viz [--points 4096] [--repeat 3] [--quick]
 
 Prints the machine, then per-object scoring time of a 4096-vs-4096 pair (k-d tree and torch backends vs the
 brute-force numpy twin) and the time to splat one 4096-point cloud into a 192 px image (vectorised vs the
@@ -11,14 +11,9 @@ per-point loop), with ratios. Scoring and splatting are CPU code (``--device`` a
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def best_of(fn, repeat: int) -> float:
@@ -31,7 +26,7 @@ def best_of(fn, repeat: int) -> float:
 
 
 def main() -> None:
-    from _machine import add_common_args, describe
+    from bench._machine import add_common_args, describe
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--points", type=int, default=4096)

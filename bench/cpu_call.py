@@ -1,6 +1,6 @@
 """The paper's network on a CPU: one PDM-B denoiser call at batch 1, 4096 points, side by side in one process.
 
-    python bench/cpu_call.py [--quick] [--repeats N] [--profile]
+    python -m bench.cpu_call [--quick] [--repeats N] [--profile]
 
 Variants, timed interleaved (one call of each in turn, median of ``--repeats``): fp32 and bf16 autocast, each on 1
 and 2 torch threads. The call is the sampler's (eval mode, no_grad, weights frozen:
@@ -22,12 +22,9 @@ import contextlib
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 #: The default preset's network: PDM-B with the reference's ViT-S/16 (random weights), 4096 points.
 PDM_B = {"encoder_weights": "random"}
@@ -96,8 +93,8 @@ def profile(model, inputs, threads: int, rows: int = 15) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from _machine import describe
-    from opcount import build_call
+    from bench._machine import describe
+    from bench.opcount import build_call
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the demo preset's network, 3 repeats (make bench)")

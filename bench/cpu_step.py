@@ -15,7 +15,7 @@ times them in alternating repeats (medians), so the ratios hold on a loaded mach
               pixels (``encoder: none``): what the CNN costs per step, and the CNN alone: its convolutions vs
               the whole encoder (its maps upsampled to the image).
 
-    python bench/cpu_step.py [--repeats 5] [--quick]
+    python -m bench.cpu_step [--repeats 5] [--quick]
 
 ``--quick`` (``make bench``): small shapes, 2 repeats.
 """
@@ -24,12 +24,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def _median_ms(fn, repeats: int, inner: int) -> float:
@@ -108,16 +103,20 @@ def run_linear(layers, x):
 
 def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] = (), compiled: bool = False):
     """A closure running one training step of the demo preset (random images, masks, R2N2 cameras, clouds):
-    the trainer's objective, backward, clipping and AdamW step; ``bf16``: under CPU bfloat16 autocast;
-    ``overrides``: ``--set`` values on top of the preset; ``compiled``: the model's forward compiled as
-    ``train.compile`` does (:func:`pdmcli.train.trainer.compile_model`)."""
+    the trainer's step (:class:`pdmcli.train.step.TrainStep`: its objective, backward, clipping, AdamW, schedule);
+    ``bf16``: ``train.precision: bf16`` (CPU bfloat16 autocast), else ``fp32``; ``overrides``: ``--set`` values
+    on top of the preset; ``compiled``: the model's forward compiled as ``train.compile`` does
+    (:func:`pdmcli.train.trainer.compile_model`)."""
+    import dataclasses
+
     import torch
 
     from pdmcli.config import resolve_config
     from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
     from pdmcli.models.pdm import build_model
-    from pdmcli.train.optim import build_optimizer, clip_grad_norm
+    from pdmcli.train.batches import NoisedBatch
+    from pdmcli.train.step import TrainStep
     from pdmcli.train.trainer import DenoisingObjective
 
     cfg = resolve_config(["demo"], list(overrides))
@@ -128,7 +127,8 @@ def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] 
 
         compile_model(model)
     objective = DenoisingObjective(model, make_scheduler(cfg.diffusion), "image", cfg.model.num_categories > 0)
-    opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
+    train_cfg = dataclasses.replace(cfg.train, precision="bf16" if bf16 else "fp32", grad_accum=1)
+    train_step = TrainStep(model, objective, train_cfg, max(1, train_cfg.resolved_steps(100)))
     g = torch.Generator().manual_seed(seed)
     n = cfg.model.num_points
     data = {"image": torch.rand(batch, 3, 224, 224, generator=g),
@@ -138,15 +138,11 @@ def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] 
     x0 = torch.randn(batch, n, 3, generator=g) * 0.5
     t = torch.randint(0, 1000, (batch,), generator=g)
     noise = torch.randn(batch, n, 3, generator=g)
+    noised = NoisedBatch(x0, t, noise)
 
     def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss = objective(x0, t, noise, data)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        clip_grad_norm(model.parameters(), cfg.train.grad_clip)
-        opt.step()
-        return float(loss.detach())
+        loss, _ = train_step.step(noised, data)
+        return float(loss)
 
     return step
 
@@ -154,7 +150,7 @@ def demo_step(batch: int, bf16: bool, seed: int = 0, overrides: tuple[str, ...] 
 def main() -> None:
     import torch
 
-    from _machine import add_common_args, describe
+    from bench._machine import add_common_args, describe
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--repeats", type=int, default=None, help="alternating repeats (default 5; quick 2)")

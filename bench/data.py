@@ -1,6 +1,6 @@
 """Data pipeline speed: synthetic-dataset generation (and, later, preprocessing).
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/data.py [--quick] [--device cpu]
+    OMP_NUM_THREADS=1 .venv/bin/python -m bench.data [--quick] [--device cpu]
 
 Each measurement is one function returning a dict of figures; ``main`` prints them with the machine
 description. Ratios are against a baseline measured in the same process (workers=1, or the naive twin).
@@ -12,13 +12,9 @@ The data pipeline runs on the CPU only; ``--device`` is accepted for a uniform i
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 
 def bench_render(repeats: int = 5) -> dict[str, float]:
@@ -95,7 +91,7 @@ def bench_preprocess(fmt: str, per_category: int, workers_list=(1, 2), views: st
 
 
 def main() -> None:
-    from _machine import add_common_args, describe
+    from bench._machine import add_common_args, describe
 
     args = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0])).parse_args()
     if args.device != "cpu":

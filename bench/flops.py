@@ -1,7 +1,7 @@
 """Physical reference: the machine's sustained fp32 matmul rate, the denoiser's FLOPs per training step, and
 the fraction of that rate a training step achieves.
 
-    .venv/bin/python bench/flops.py [--device cpu|cuda] [--quick] [--batch B] [--points N]
+    .venv/bin/python -m bench.flops [--device cpu|cuda] [--quick] [--batch B] [--points N]
 
 1. Sustained matmul FLOP/s: large square fp32 matmuls (n = 2048 on the CPU, 4096 in full mode; 8192 on CUDA,
    TF32 off), 2 n^3 FLOPs each, best of a few timed runs after a warm-up. This is the baseline of the ratios.
@@ -15,19 +15,14 @@ the fraction of that rate a training step achieves.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def matmul_rate(n: int, device, repeat: int = 3) -> float:
     """Best-of-``repeat`` fp32 FLOP/s of an (n,n) @ (n,n) matmul."""
     import torch
 
-    from _machine import sync
+    from bench._machine import sync
 
     a = torch.randn(n, n, device=device)
     b = torch.randn(n, n, device=device)
@@ -48,7 +43,7 @@ def step_flops(model, batch: int, points: int, device) -> tuple[int, int, float]
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from _machine import sync
+    from bench._machine import sync
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
     from pdmcli.models.conditioning import Condition
 
@@ -81,7 +76,7 @@ def step_flops(model, batch: int, points: int, device) -> tuple[int, int, float]
 
 
 def main() -> None:
-    from _machine import add_common_args, describe, resolve
+    from bench._machine import add_common_args, describe, resolve
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--batch", type=int, default=None, help="default 16 on CUDA, 1 on the CPU")

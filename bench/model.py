@@ -1,6 +1,6 @@
 """Speed of the PDM network's parts, with ratios against baselines measured in this process.
 
-    .venv/bin/python bench/model.py [--device cpu|cuda] [--quick] [--repeat 3] [--batch B]
+    .venv/bin/python -m bench.model [--device cpu|cuda] [--quick] [--repeat 3] [--batch B]
 
 1. Selective scan, L=128, d_inner=768, d_state=16, B=16, forward+backward: the chunked parallel scan vs the
    sequential reference (target >= 5x), vs mambapy's pscan when importable (``PYTHONPATH`` to an unpacked
@@ -18,12 +18,7 @@ Every figure is the best of ``--repeat`` runs (fewer for the big models); timing
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def best_of(fn, repeat: int, sync=lambda: None) -> float:
@@ -39,7 +34,7 @@ def best_of(fn, repeat: int, sync=lambda: None) -> float:
 
 
 def main() -> None:
-    from _machine import add_common_args, describe, resolve, sync as _sync
+    from bench._machine import add_common_args, describe, resolve, sync as _sync
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--repeat", type=int, default=3)

@@ -1,6 +1,6 @@
 """Ops per network call: every PyTorch op the dispatcher sees in one denoiser call at batch 1, counted on the CPU.
 
-    python bench/opcount.py [--quick] [--baseline REV] [--repeats N]
+    python -m bench.opcount [--quick] [--baseline REV] [--repeats N]
 
 On a GPU a PDM-B call at batch 1 is bound by the host issuing its kernels, so the number of ops per call (each
 a dispatch, most a kernel launch) is what sampling time follows there. :class:`OpCounter` (a
@@ -35,8 +35,6 @@ from typing import Any
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -160,7 +158,7 @@ def import_baseline(rev: str, into: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from _machine import describe
+    from bench._machine import describe
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="time the demo preset only (what `make bench` runs)")

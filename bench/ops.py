@@ -1,6 +1,6 @@
 """Speed of the point-cloud ops at realistic sizes, against their naive twins and scipy / open3d.
 
-Run: ``.venv/bin/python bench/ops.py [--device cpu|cuda] [--quick]``. Sizes: B=16 clouds of N=4096 points,
+Run: ``.venv/bin/python -m bench.ops [--device cpu|cuda] [--quick]``. Sizes: B=16 clouds of N=4096 points,
 S=128 FPS centres, k=32 neighbours (docs/design.md §3); evaluation of 1000 pairs of 4096-point clouds (timed on a
 subset and extrapolated, stated in the output); projection of B=16 x 4096 points at 224 px. Naive twins are
 timed on smaller sizes (stated) since they are Python loops.
@@ -9,16 +9,11 @@ timed on smaller sizes (stated) since they are Python loops.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
 
-from _machine import add_common_args, describe, resolve, sync  # noqa: E402
+from bench._machine import add_common_args, describe, resolve, sync
 
 from pdmcli.geometry.cameras import Camera, camera_from_r2n2  # noqa: E402
 from pdmcli.geometry.projection import project_features, project_features_naive  # noqa: E402

@@ -2,8 +2,8 @@
 sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100}, ddim-25 with silhouette guidance
 (``ddim-25-sil1``) and DPM-Solver++(2M) at 12 steps (``dpm-12``, ``dpm-sde-12``), each without and with DWS.
 
-    .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
-    .venv/bin/python bench/sampling.py --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
+    .venv/bin/python -m bench.sampling --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
+    .venv/bin/python -m bench.sampling --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
 
 ``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/<split>/prior``); without ``--run`` the script
 trains a demo-preset model and prior for a few steps in its own temporary run first (stated in the output).
@@ -22,13 +22,9 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import tempfile
 from pathlib import Path
 from typing import NamedTuple, Sequence
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 #: The configurations of the curve (``--configs``).
@@ -83,7 +79,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
 
     Scratch runs go under ``scratch/<config>[-dws]``; ``overrides`` are extra ``--set`` values."""
-    from _pipeline import link, pdm, read_json, set_args
+    from bench._pipeline import link, pdm, read_json, set_args
 
     from pdmcli.rundir import RunDir
     from pdmcli.samplesets.index import read_sample_index
@@ -173,7 +169,7 @@ def format_rows(rows: Sequence[SamplerRow], n_common: int) -> str:
 
 
 def main() -> None:
-    from _machine import add_common_args, describe, resolve
+    from bench._machine import add_common_args, describe, resolve
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
@@ -213,7 +209,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="pdm-bench-sampling-") as tmp:
         log: list = []
         if args.run is None:
-            from _pipeline import build_small_run
+            from bench._pipeline import build_small_run
 
             steps = 40 if args.quick else 300
             run = build_small_run(Path(tmp) / "train", preset="demo", per_category=8 if args.quick else 30,

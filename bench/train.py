@@ -1,11 +1,12 @@
 """Training throughput (optimiser steps per second) of the tiny and the default (PDM-B) model.
 
-B = 16, N = 4096, image-conditioned (tiny: CNN encoder; default: the reference ViT-S/16, untrained), AdamW +
-grad clip, fp32 on CPU / bf16 autocast on CUDA.
+B = 16, N = 4096, image-conditioned (tiny: CNN encoder; default: the reference ViT-S/16, untrained), the
+trainer's step (:class:`pdmcli.train.step.TrainStep` with the default ``train:`` section: AdamW, clipping, the LR
+schedule; fp32 on CPU / bf16 autocast on CUDA).
 Random clouds, images and R2N2 cameras (throughput does not depend on the data). The default model runs only
 ``--default-steps`` steps on CPU. Prints it/s and the ratio tiny / default measured in this process.
 
-    python bench/train.py [--steps 5] [--default-steps 2] [--device cpu|cuda] [--quick]
+    python -m bench.train [--steps 5] [--default-steps 2] [--device cpu|cuda] [--quick]
 
 ``--quick`` (``make bench``): 3 timed tiny steps, 1 timed default step without a warm-up step on the CPU.
 """
@@ -13,12 +14,7 @@ Random clouds, images and R2N2 cameras (throughput does not depend on the data).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def presets():
@@ -41,14 +37,16 @@ def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> floa
     from pdmcli.diffusion.schedulers import make_scheduler
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
     from pdmcli.models.pdm import build_model
-    from pdmcli.train.optim import build_optimizer, clip_grad_norm
-    from pdmcli.train.trainer import DenoisingObjective, resolve_precision
+    from pdmcli.train.batches import NoisedBatch
+    from pdmcli.train.config import TrainConfig
+    from pdmcli.train.step import TrainStep
+    from pdmcli.train.trainer import DenoisingObjective
 
     torch.manual_seed(0)
     model = build_model(cfg).to(device)
     obj = DenoisingObjective(model, make_scheduler(DiffusionConfig()), "image", False)
-    opt = build_optimizer(model, 1e-3, (0.95, 0.999), 0.05)
-    amp = resolve_precision("auto", device)
+    # The trainer's step with the default train: section (AdamW groups, clipping, schedule, precision auto).
+    train_step = TrainStep(model, obj, TrainConfig(), 100_000, device)
     cam = camera_from_r2n2(30.0, 25.0, 0.8)
     cam = Camera(cam.R.expand(batch, 3, 3), cam.T.expand(batch, 3), cam.K.expand(batch, 3, 3), cam.image_size)
     b = {"image": torch.rand(batch, 3, 224, 224), "mask": torch.ones(batch, 1, 224, 224), "camera": cam}
@@ -58,12 +56,7 @@ def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> floa
     def step():
         t = torch.randint(0, 1000, (batch,), device=device)
         noise = torch.randn_like(x0)
-        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
-            loss = obj(x0, t, noise, b)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        clip_grad_norm(model.parameters(), 5.0)
-        opt.step()
+        train_step.step(NoisedBatch(x0, t, noise), b)
 
     if warmup:
         step()                               # warm-up (allocations, lazy init)
@@ -80,7 +73,7 @@ def bench(cfg, steps: int, device, batch: int = 16, warmup: bool = True) -> floa
 def main() -> None:
     import torch
 
-    from _machine import add_common_args, describe, resolve
+    from bench._machine import add_common_args, describe, resolve
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--steps", type=int, default=None, help="timed steps of the tiny preset (default 5; quick 3)")
@@ -94,8 +87,8 @@ def main() -> None:
     rates = {}
     for name, cfg in presets().items():
         n = args.steps if (name == "tiny" or device.type == "cuda") else args.default_steps
-        # Quick mode on the CPU: the default preset's single timed step is also its first (no warm-up step:
-        # one PDM-B step at B=16 takes minutes on 2 cores), so its it/s is a slight underestimate.
+        # Quick mode on the CPU: the default preset's single timed step is also its first (no warm-up step: a
+        # PDM-B step at B=16 is slow on a small CPU), so its it/s is a slight underestimate.
         warm = not (args.quick and name == "default" and device.type == "cpu")
         rates[name] = bench(cfg, n, device, warmup=warm)
         from pdmcli.models.pdm import build_model

@@ -4,7 +4,7 @@ synth -> preprocess -> train (10pct, 100pct) -> train --prior (each split's own)
 reference sets: each object from another object's photo, and the prior alone) -> eval -> visualize.
 
 By default the four trainings are replaced by the weights shipped with the package (:mod:`pdmcli.inference.demo_weights`:
-trained by ``bench/make_demo_weights.py`` with these same commands on exactly this data, for longer than a demo
+trained by ``bench/release/make_demo_weights.py`` with these same commands on exactly this data, for longer than a demo
 can wait), so the demo shows in about a minute what the model does when trained; ``--train`` trains from
 scratch within ``--minutes`` instead. The results table's model row says which of the two ran.
 

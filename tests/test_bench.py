@@ -1,17 +1,14 @@
-"""The miniature replication's table logic (bench/replicate.py) and the sampling bench's subset means:
+"""The miniature replication's table logic (bench/experiments/replicate.py) and the sampling bench's subset means:
 hand-computed values, no training."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-
-import replicate  # noqa: E402
-from sampling import _subset_means, parse_config  # noqa: E402
+from bench.experiments import replicate
+from bench.sampling import _subset_means, parse_config
 
 
 def test_aggregate_mean_and_half_range():
@@ -104,7 +101,7 @@ def test_flops_bench_runs_every_shipped_preset(preset):
 
     import torch
 
-    import flops
+    from bench import flops
     from pdmcli.config import resolve_config
     from pdmcli.models.pdm import build_model
 
@@ -119,11 +116,11 @@ def test_flops_bench_runs_every_shipped_preset(preset):
 
 @pytest.mark.slow  # quick lane: pytest -m "not slow"
 def test_learning_ladder_quick(tmp_path):
-    """bench/learn.py --quick: the one-shape rung on the tiny preset writes its record; the floor is the
+    """bench/experiments/learn.py --quick: the one-shape rung on the tiny preset writes its record; the floor is the
     score of the ground truth's own subset, and the reported ratio is the last CD over it."""
     import json
 
-    import learn
+    from bench.experiments import learn
 
     out = tmp_path / "rung.json"
     assert learn.main(["--quick", "--rung", "one", "--cond", "none", "--data", str(tmp_path / "data"),
@@ -139,7 +136,7 @@ def test_learning_ladder_quick(tmp_path):
 def test_cpu_seconds_by_step_sums_steps_over_rates():
     """The learning curve's time axis: (steps since the last record) / it_s, summed; records without it_s
     (a validation-only row) add nothing."""
-    import make_demo_weights
+    from bench.release import make_demo_weights
 
     recs = [{"step": 10, "it_s": 5.0}, {"step": 20, "it_s": 2.0}, {"step": 20, "val_cd": 80.0},
             {"step": 30, "it_s": 10.0}]
@@ -149,7 +146,7 @@ def test_cpu_seconds_by_step_sums_steps_over_rates():
 def test_model_card_names_a_continued_training_and_the_curve_s_identification():
     """The card of a model trained to 4000 steps and continued to 7000 says so beside its command, and the
     learning curve shows identification and own/other (blank for a row scored before they existed)."""
-    import make_demo_weights
+    from bench.release import make_demo_weights
 
     row = {"cpu_minutes": 20.0, "cd": 80.0, "f1": 0.3, "mean_shape": {"cd": 180.0, "f1": 0.2},
            "retrieval": {"cd": 97.0, "f1": 0.25}, "chance": {"cd": 700.0, "f1": 0.1}}
@@ -171,7 +168,7 @@ def test_model_card_names_a_continued_training_and_the_curve_s_identification():
 
 
 def test_weights_builder_train_views_precision_and_the_card_line_of_a_model_trained_on_more_views():
-    import make_demo_weights
+    from bench.release import make_demo_weights
 
     assert make_demo_weights.train_views(0, 1) is None and make_demo_weights.train_views(1, 1) is None
     assert make_demo_weights.train_views(8, 1) == {"views": 8, "data.views": "train-all"}
@@ -256,12 +253,13 @@ def test_ledger_completes_an_experiment_over_several_runs(tmp_path):
 def test_ledger_key_ignores_speed_only_keys_but_not_changed_numbers():
     """The ledger's canonical config: speed-only train keys and the settings of an encoder the model does not
     use leave the key as it was; a model, sample or data value that changes the numbers changes it."""
-    from _ledger import canonical_config
+    from bench._ledger import canonical_config
 
     from pdmcli.config import resolve_config
     from pdmcli.configtools import to_dict
 
-    now = to_dict(resolve_config(["demo-labelled"]))          # the replication's preset
+    frozen = Path(__file__).resolve().parents[1] / "configs" / "experiments" / "demo-labelled.yaml"
+    now = to_dict(resolve_config([frozen]))                   # the replication's preset
     assert now["model"]["encoder"] not in ("vit", "timm")
     same = {**now, "model": {**now["model"], "encoder_name": "vit_small_patch16_224_msn", "encoder_patch_size": 8},
             "train": {**now["train"], "num_workers": 3, "compile": True, "feature_cache_mb": 1}}
@@ -276,12 +274,12 @@ def test_ledger_key_ignores_speed_only_keys_but_not_changed_numbers():
 
 
 def test_rekey_records_the_current_key_and_keeps_the_old_one(tmp_path):
-    """bench/replicate.py --rekey: an entry under another key gets the current one (the key it had is kept
+    """bench/experiments/replicate.py --rekey: an entry under another key gets the current one (the key it had is kept
     under ``rekeyed``) and is then read as finished; an entry already current and a job without an entry are
     left alone."""
     import json
 
-    from _ledger import read_entry, rekey_entries, write_entry
+    from bench._ledger import read_entry, rekey_entries, write_entry
 
     write_entry(tmp_path, "a", {"key": "old-a", "metrics": {"cd": 1.0}})
     write_entry(tmp_path, "b", {"key": "new-b", "metrics": {"cd": 2.0}})
@@ -301,7 +299,7 @@ def test_cpu_step_bench_alternatives_compute_the_same():
     output, gradients and running statistics (BatchNorm1d's statistics over B and N are those over B*N rows)."""
     import torch
 
-    import cpu_step
+    from bench import cpu_step
 
     inputs = cpu_step.scan_inputs(2, 8, 12, 4, seed=1)
     (y0, g0), (y1, g1) = cpu_step.scan_grads(inputs, False), cpu_step.scan_grads(inputs, True)
@@ -323,11 +321,11 @@ def test_cpu_step_bench_alternatives_compute_the_same():
 
 
 def test_fidelity_bench_recovers_the_reference_s_camera_translation():
-    """bench/fidelity.py rebuilds the reference's T' = R m / s + T from pdm's exact fold (R s, R m + T): equal
-    to the exact one at m = 0, off by R m (1 / s - 1) otherwise."""
+    """bench/experiments/fidelity.py rebuilds the reference's T' = R m / s + T from pdm's exact fold (R s, R m + T):
+    equal to the exact one at m = 0, off by R m (1 / s - 1) otherwise."""
     import torch
 
-    import fidelity
+    from bench.experiments import fidelity
 
     from pdmcli.geometry.cameras import Camera, camera_from_r2n2
 
@@ -343,7 +341,7 @@ def test_fidelity_bench_recovers_the_reference_s_camera_translation():
 
 
 def test_fusion_bench_report_pairs_each_fusion_with_direct_by_seed():
-    import fusion
+    from bench.experiments import fusion
 
     def m(cd, f1):
         return {"cd": cd, "f1": f1}
@@ -394,11 +392,11 @@ def test_sampling_bench_configs_name_the_sampler_and_its_guidance():
 
 @pytest.mark.slow  # pdm synth + preprocess + 20 training steps, ~30 s
 def test_instance_ladder_scores_with_one_guidance_scale_only(tmp_path):
-    """bench/instance.py with a single guidance scale != 1 (the ladder's usual --guidance 2): the curve's headline
-    CD / F1 are that scale's, and the instance metrics and the swapped row are there."""
+    """bench/experiments/instance.py with a single guidance scale != 1 (the ladder's usual --guidance 2): the curve's
+    headline CD / F1 are that scale's, and the instance metrics and the swapped row are there."""
     import json
 
-    import instance
+    from bench.experiments import instance
 
     out = tmp_path / "r.json"
     assert instance.main(["--quick", "--make-data", str(tmp_path / "d"), "--guidance", "2", "--json", str(out)]) == 0
@@ -409,14 +407,14 @@ def test_instance_ladder_scores_with_one_guidance_scale_only(tmp_path):
 
 
 def test_identification_headroom_degradations_and_the_nearest_training_row():
-    """bench/identification_headroom.py: level 0 is the cut truth itself (identified 100 %, like the model's
+    """bench/experiments/identification_headroom.py: level 0 is the cut truth itself (identified 100 %, like the model's
     CD of a perfect cloud); jitter and proportions are what they say (hand-checked: the RMS radius of the jitter,
     a pure axis scaling); identification falls as the jitter grows; the nearest-training row picks, for a
     training set that holds each test object itself, that object (100 %, the cut truth's CD); the crossing CD
     interpolates between the two rows around the target."""
     import numpy as np
 
-    import identification_headroom as ih
+    from bench.experiments import identification_headroom as ih
 
     rng = np.random.default_rng(0)
     p = rng.standard_normal((2000, 3)) * np.array([1.0, 2.0, 3.0])

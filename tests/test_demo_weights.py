@@ -196,17 +196,75 @@ def test_the_readme_python_blocks_run_after_the_demo(shipped_demo, tmp_path):
 @pytest.mark.slow
 @needs_card
 def test_the_photo_path_bench_puts_the_reconstruction_beside_the_sample_set(shipped_demo):
-    """bench/photo_path.py on the shipped demo (every 20th test object: one per category): the recognised render
-    scores what the sample set scores (the same cloud but for the set's batch rounding), every arm is a CD."""
-    import importlib.util
-    from pathlib import Path
+    """bench/experiments/photo_path.py on the shipped demo (every 20th test object: one per category): the
+    recognised render scores what the sample set scores (the same cloud but for the set's batch rounding), every
+    arm is a CD."""
+    from bench.experiments import photo_path
 
-    spec = importlib.util.spec_from_file_location(
-        "photo_path", Path(__file__).resolve().parents[1] / "bench" / "photo_path.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    out = bench.main(["--demo", str(shipped_demo), "--split", "100pct", "--every", "20"])
+    out = photo_path.main(["--demo", str(shipped_demo), "--split", "100pct", "--every", "20"])
     assert len(out) == 4 and all(np.isfinite(list(v.values())).all() for v in out.values())
     ref, got = out["the demo's sample set"], out["pdm reconstruct RENDER (recognised)"]
     assert got["class_mean"] == pytest.approx(ref["class_mean"], rel=0.15)
 
+
+
+@pytest.mark.slow
+@needs_card
+def test_the_photos_bench_gives_the_same_cloud_on_any_background_behind_a_perfect_mask(shipped_demo):
+    """bench/experiments/photos.py --quick on the shipped demo: with a perfect mask only the object reaches the
+    model, so the chair on black and on a brick wall saved losslessly (the object's pixels equal) give the same
+    cloud, hence the same CD; the JPEG and the automatic mask are real CDs too."""
+    from bench.experiments import photos
+
+    out = photos.main(["--demo", str(shipped_demo), "--split", "100pct", "--quick"])
+    [row] = out["rows"]
+    assert set(photos.ARMS) <= set(row) and all(np.isfinite(row[a]) and row[a] > 0 for a in photos.ARMS), row
+    assert row["brick png+mask"] == pytest.approx(row["black+mask"], rel=1e-6), row
+
+
+@pytest.mark.slow
+@needs_card
+def test_the_meshing_bench_scores_the_cloud_as_pdm_eval_did(shipped_demo):
+    """bench/experiments/meshing.py --quick on the shipped demo: the cloud's own row is each object's score in
+    the demo's per_object.csv (the same metric, the same ground truth), and every setting meshed or failed
+    each of the objects."""
+    import csv
+
+    pytest.importorskip("open3d")
+    from bench.experiments import meshing
+
+    from pdmcli.rundir import RunDir
+
+    out = meshing.main(["--demo", str(shipped_demo), "--split", "100pct", "--categories", "all", "--quick"])
+    assert len(out["objects"]) == 2 and set(out["settings"]) == {label for label, _, _ in meshing.SETTINGS}
+    per_object = RunDir(shipped_demo / "run").eval_files("100pct", out["set"]).per_object
+    rows = {r["uid"]: r for r in csv.DictReader(per_object.open())}
+    for uid, (cd, f1) in out["objects"].items():
+        assert cd == pytest.approx(float(rows[uid]["cd"]), rel=1e-3) and f1 == pytest.approx(float(rows[uid]["f1"]),
+                                                                                             abs=1e-3), uid
+    for label, row in out["settings"].items():
+        assert row["failed"] == 2 or (row["cd"] > 0 and row["vertices"] > 0 and 0 <= row["watertight"] <= 1), label
+
+
+@pytest.mark.slow
+@needs_card
+def test_the_fusion_bench_samples_each_fusion_rule_on_the_demo_s_data(shipped_demo, tmp_path):
+    """bench/experiments/fusion.py --quick --demo on the shipped demo: one set per fusion rule, each of 2 objects;
+    direct sampling evaluates the network once per grid step, BDM and DWS also run the prior in their windows,
+    and each rule's clouds are its own."""
+    from bench.experiments import fusion
+
+    from pdmcli.rundir import RunDir
+
+    scores = fusion.main(["--demo", str(shipped_demo), "--out", str(tmp_path), "--splits", "100pct", "--seeds", "0",
+                          "--quick"])
+    assert set(scores["100pct"]) == set(fusion.FUSIONS)
+    rd = RunDir(tmp_path / "run")
+    index = {f: json.loads(rd.sample_index_path("100pct", f"{f}-s0").read_text()) for f in fusion.FUSIONS}
+    nfe = {f: {o["nfe"] for o in index[f]["objects"]} for f in fusion.FUSIONS}
+    assert all(len(index[f]["objects"]) == 2 and index[f]["fusion"] == f for f in fusion.FUSIONS)
+    [direct] = nfe["none"]
+    assert min(nfe["bdm"]) > direct and min(nfe["dws"]) > direct, nfe
+    cds = {f: scores["100pct"][f][0]["cd"] for f in fusion.FUSIONS}
+    assert all(np.isfinite(v) and v > 0 for v in cds.values()) and len(set(cds.values())) == 3, cds
+    assert "| Our Sampling (DWS) |" in fusion.report(scores)

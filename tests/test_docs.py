@@ -17,10 +17,10 @@ _SKIP_DIRS = {".git", ".venv", "venv", "build", "dist", "__pycache__", ".pytest_
 
 
 def _modules() -> list[str]:
-    """Every module the architecture page must list: pdmcli/**/*.py except __init__.py, stages/*.py and
-    bench/*.py, as paths relative to the repository root."""
-    found = [p for p in (ROOT / "pdmcli").rglob("*.py") if p.name != "__init__.py"]
-    found += list((ROOT / "stages").glob("*.py")) + list((ROOT / "bench").glob("*.py"))
+    """Every module the architecture page must list: pdmcli/**/*.py and bench/**/*.py (its subfolders
+    experiments/ and release/ too) except __init__.py, and stages/*.py, as paths relative to the repository root."""
+    found = [p for folder in ("pdmcli", "bench") for p in (ROOT / folder).rglob("*.py") if p.name != "__init__.py"]
+    found += list((ROOT / "stages").glob("*.py"))
     return sorted(p.relative_to(ROOT).as_posix() for p in found if "__pycache__" not in p.parts)
 
 
@@ -42,8 +42,8 @@ def test_architecture_names_only_existing_files():
 
 
 def test_path_pattern():
-    text = "see `pdmcli/ops/fps.py`, pdmcli/models/vit.py's ViT, bench/gpu.py; not fps.py or x.pyc"
-    assert _named_paths(text) == {"pdmcli/ops/fps.py", "pdmcli/models/vit.py", "bench/gpu.py"}
+    text = "see `pdmcli/ops/fps.py`, pdmcli/models/vit.py's ViT, bench/release/gpu.py; not fps.py or x.pyc"
+    assert _named_paths(text) == {"pdmcli/ops/fps.py", "pdmcli/models/vit.py", "bench/release/gpu.py"}
 
 
 def _text_files():

@@ -1,4 +1,4 @@
-"""bench/gpu.py (``make gpu-check``) at its tiny CPU sizes: the JSON's structure and invariants, the table,
+"""bench/release/gpu.py (``make gpu-check``) at its tiny CPU sizes: the JSON's structure and invariants, the table,
 the caps and the budget, a failing part recorded without losing the others."""
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "bench"))
+from bench.release import gpu
 
-import gpu  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 STATUSES = {"ok", "skipped", "capped", "failed"}
 
@@ -90,7 +89,7 @@ def test_train_part_figures(cpu_run):
 @pytest.mark.slow  # the whole GPU-check script at CPU sizes
 def test_sampling_part_figures(cpu_run):
     from pdmcli.diffusion.config import SampleConfig
-    from pdmcli.diffusion.dws import DWS
+    from pdmcli.diffusion.fusion import fusion_plan
     from pdmcli.diffusion.schedulers import DDPMScheduler
 
     p = _parts(cpu_run[1])["sampling"]
@@ -99,7 +98,7 @@ def test_sampling_part_figures(cpu_run):
     assert p["status"] == "ok" and f["ddpm_complete"] and f["ddim_complete"]
     sched = DDPMScheduler()
     sched.set_timesteps(sizes.ddpm_steps)
-    prior_steps = DWS.from_config(SampleConfig()).prior_steps(sched.timesteps, 1000)
+    prior_steps = fusion_plan(SampleConfig()).prior_steps(sched.timesteps, 1000)
     assert prior_steps > 0
     assert f["ddpm_nfe"] == f["ddpm_nfe_evaluated"] == sizes.ddpm_steps + prior_steps
     assert f["ddim_nfe"] == sizes.ddim_steps and f["ddim_calls"] == sizes.ddim_repeats
@@ -258,7 +257,7 @@ def test_require_cuda_refuses_with_one_line(capsys):
 
 
 def test_the_device_script_refuses_without_cuda_and_installs_nothing(tmp_path):
-    """``bash bench/gpu_machine.sh`` (make gpu-check) on a machine without CUDA: exit 2, one line on stderr,
+    """``bash bench/release/gpu_machine.sh`` (make gpu-check) on a machine without CUDA: exit 2, one line on stderr,
     nothing on stdout, nothing written (it stops before pip)."""
     import subprocess
 
@@ -267,7 +266,7 @@ def test_the_device_script_refuses_without_cuda_and_installs_nothing(tmp_path):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     before = sorted(p.name for p in REPO.iterdir())
-    proc = subprocess.run(["bash", str(REPO / "bench" / "gpu_machine.sh")], capture_output=True, text=True,
+    proc = subprocess.run(["bash", str(REPO / "bench" / "release" / "gpu_machine.sh")], capture_output=True, text=True,
                           env={"PATH": "/usr/bin:/bin", "PYTHON": sys.executable}, timeout=120)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("gpu check: no CUDA device visible to torch")

@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-
-import opcount  # noqa: E402
+from bench import opcount
 
 
 def test_the_counter_counts_each_dispatched_op_by_name():

@@ -134,7 +134,8 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_demo_from_any_folder(tm
 
     missing = subprocess.run([pdm, "preprocess", "--run", "r", "--config", "no-such", "--dataset", "r2n2",
                               "--root", "x"], cwd=elsewhere, env=clean_env(), capture_output=True, text=True)
-    assert missing.returncode == 2 and "presets: default, demo, demo-labelled, paper, reference, tiny" in missing.stderr, missing.stderr
+    presets = "presets: default, demo, paper, reference, tiny"        # configs/experiments/ is not listed
+    assert missing.returncode == 2 and presets in missing.stderr, missing.stderr
 
     demo = run([pdm, "demo", "--preset", "tiny", "--out", "out"], elsewhere)
     run_dir = elsewhere.resolve() / "out" / "run"

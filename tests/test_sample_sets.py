@@ -212,8 +212,8 @@ def test_bdm_dws_and_direct_sets_side_by_side(tmp_path):
     one; pdm eval scores all three in the split's summary; the BDM set fused the split's prior (its index, the
     efficiency table's sampler and prior parameters, NFE = grid steps + the windows' prior steps) and its
     clouds are neither the DWS nor the direct ones."""
-    from pdmcli.diffusion.bdm import BDM
     from pdmcli.diffusion.config import SampleConfig
+    from pdmcli.diffusion.fusion import fusion_plan
     from pdmcli.diffusion.schedulers import DDIMScheduler
 
     run = _copy_trained(tmp_path / "run")
@@ -226,8 +226,8 @@ def test_bdm_dws_and_direct_sets_side_by_side(tmp_path):
     assert bdm["fusion"] == "bdm" and bdm["dws"] is False and bdm["prior_checkpoint"].startswith("100pct/prior/")
     grid = DDIMScheduler()
     grid.set_timesteps(10)
-    assert {o["nfe"] for o in bdm["objects"]} == {10 + BDM.from_config(SampleConfig()).prior_steps(grid.timesteps,
-                                                                                                  1000)}
+    bdm_plan = fusion_plan(SampleConfig(fusion="bdm"))
+    assert {o["nfe"] for o in bdm["objects"]} == {10 + bdm_plan.prior_steps(grid.timesteps, 1000)}
     clouds = {n: _clouds(rd.samples_dir("100pct", n)) for n in rd.sample_sets("100pct")}
     for other in ("ddim10-dws", "ddim10"):
         assert any(np.abs(clouds["ddim10-bdm"][k] - clouds[other][k]).max() > 1e-3 for k in clouds[other]), other

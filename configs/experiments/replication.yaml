@@ -1,17 +1,16 @@
-# python bench/replicate.py --experiment configs/experiments/replication.yaml --out runs/replication \
+# python -m bench.experiments.replicate --experiment configs/experiments/replication.yaml --out runs/replication \
 #   --ledger docs/replication/ledger --max-minutes 150 [--shard 0/2]
 # The miniature replication at a budget where the full model beats both baselines (mean shape, retrieval),
 # with three seeds for every variant, so the paper's orderings can be read against the seed spread.
-# About 9 CPU-hours in all (8.8 measured over the 18 jobs; one 100pct job 17-40 CPU-minutes on this 2-core
-# machine depending on its load, one 10pct job 15-20):
-# more than one sitting, so every finished job is kept in the ledger (docs/replication/ledger/, one JSON
-# per job, in the repository) and a later run does only what is missing. The ledger's tables are in
+# Hours of CPU in all (docs/replication/results.md has the cost of each job), more than one run of the
+# script, so every finished job is kept in the ledger (docs/replication/ledger/, one JSON per job, in the
+# repository) and a later run does only what is missing. The ledger's tables are in
 # docs/replication/results.md; docs/results.md reads them.
 
-# The demo preset of 2026-12-16 on its data (frozen as configs/demo-labelled.yaml: today's demo preset and
-# data are the instance work's): that demo's learning curve said where the model passes the mean shape
-# (about 26 CPU-minutes at 100pct).
-preset: demo-labelled
+# The demo preset of 2026-12-16 on its data (frozen beside this file as demo-labelled.yaml: today's demo
+# preset and data are the instance work's): that demo's learning curve said where the model passes the mean
+# shape (docs/results.md, 'The replication at three seeds').
+preset: demo-labelled.yaml
 overrides: []
 synth:
   categories: [chair, airplane, car]
@@ -20,12 +19,12 @@ synth:
   seed: 0
 
 # DWS's prior: the demo prior shipped until 2026-12-20 (3000 steps on this very data with this preset) instead
-# of training the same prior again in every sitting; today's shipped priors were trained on other data, so
-# bench/replicate.py refuses `shipped` for this experiment now: a new sitting needs `prior: train`, which trains
-# one with steps.prior (and keys its jobs afresh).
+# of training the same prior again in every run; today's shipped priors were trained on other data, so
+# bench/experiments/replicate.py refuses `shipped` for this experiment now: a new run needs `prior: train`,
+# which trains one with steps.prior (and keys its jobs afresh).
 prior: shipped
 steps:
-  recon: {100pct: 6000, 10pct: 3000}   # the shipped demo weights' 100pct model: CD 66.8 at ~7000 steps
+  recon: {100pct: 6000, 10pct: 3000}   # near the step count where that demo's 100pct model had converged
   prior: 0
 
 splits: [100pct, 10pct]

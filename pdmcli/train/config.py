@@ -30,9 +30,9 @@ class TrainConfig:
     pdmcli/train/optim.py) or ``name`` (the reference's rule: names containing "bias" or "LayerNorm.weight",
     which in both codes' module names leaves only the biases undecayed).
     On CUDA, ``precision`` other than ``fp32`` also enables TF32 for the float32 matmuls left outside autocast.
-    num_workers: data-loader worker processes; ``auto`` = none on CPU (measured: a tiny CPU run with 2 workers
-    took 3x as long, the workers competing with the step for the cores), min(8, CPUs / 2) on CUDA, kept alive
-    (``persistent_workers``) there.
+    num_workers: data-loader worker processes; ``auto`` = none on CPU (workers compete with the step for the
+    cores, which a small CPU run needs all of), min(8, CPUs / 2) on CUDA, kept alive (``persistent_workers``)
+    there.
     compile: ``torch.compile`` the model's forward (off by default: the first steps pay the compilation).
     feature_cache_mb: memory (MB, on the training device) for a frozen image encoder's per-image features,
     computed once per image and reused (:mod:`pdmcli.train.feature_cache`; ~0.3 MB per image for ViT-S/16 at

@@ -14,8 +14,8 @@ an uncached run differs from itself in the same way from one batch composition t
 Keys identify the image by content: a BLAKE2b digest of its bytes, shape and dtype (:func:`image_keys`),
 plus the device type and the autocast dtype the features were computed under. They do not depend on which
 dataset or view an image came from, so validation batches are safe too. The trainer hashes the batch while it
-is still on the CPU -- in the DataLoader's workers (:func:`keyed_collate`; about 1 ms per 224-pixel image) --
-so no device sync is added. Batches without keys (e.g. validation's) are hashed when encoded.
+is still on the CPU -- in the DataLoader's workers (:func:`keyed_collate`; cheap beside a step) -- so no device
+sync is added. Batches without keys (e.g. validation's) are hashed when encoded.
 
 Only frozen encoders are cached (:func:`build_feature_cache` returns None for a trainable one, for no encoder
 and for the prior): a trainable encoder's features change at every step. The cached tensors stay on the

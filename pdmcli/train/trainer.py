@@ -51,8 +51,7 @@ from .batches import ConditionDrops, draw_condition_drops, draw_training_noise
 from .config import TrainConfig
 from .feature_cache import FeatureCache, build_feature_cache, encode_batch_images, keyed_collate
 from .distributed import DistInfo, all_reduce_sum, wrap
-from .ema import EMA
-from .optim import WarmupCosine, build_optimizer, clip_grad_norm
+from .step import TrainStep, resolve_precision  # noqa: F401 (resolve_precision: re-exported)
 from .batch_order import ResumableBatchSampler
 from ..eval.metrics import score_clouds
 from ..inference.pipeline import SamplingPipeline
@@ -92,19 +91,6 @@ class DenoisingObjective(nn.Module):
         return (out.float() - self.scheduler.training_target(x0, noise, t)).pow(2).mean()
 
 
-def resolve_precision(name: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for ``train.precision`` on ``device`` (None = fp32). On a CPU only ``bf16`` autocasts
-    (bfloat16; native on CPUs with AVX512-BF16 or AMX, where the demo preset's step is 1.33x faster,
-    bench/cpu_step.py); ``auto`` and ``fp16`` stay fp32 there (no loss scaling on the CPU)."""
-    if device.type == "cpu":
-        return torch.bfloat16 if name == "bf16" else None
-    if device.type != "cuda":
-        return None
-    if name == "auto":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
-
-
 def compile_model(model: nn.Module) -> None:
     """``torch.compile`` the model's forward in place (``train.compile``): the module, its parameter names and
     its checkpoints stay the same, and every call of the module (training, validation, the samplers) goes
@@ -119,23 +105,13 @@ def compile_model(model: nn.Module) -> None:
 
 def resolve_num_workers(value: int | str, device: torch.device) -> int:
     """Data-loader workers for ``train.num_workers``: an integer as given; ``auto`` = 0 on CPU (workers
-    compete with the training step for the cores: 3x slower on the tiny CPU runs), min(8, CPUs / 2) on CUDA."""
+    compete with the training step for the cores, which a small CPU model needs all of), min(8, CPUs / 2) on
+    CUDA."""
     if value != "auto":
         return int(value)
     if device.type != "cuda":
         return 0
     return max(1, min(8, (os.cpu_count() or 2) // 2))
-
-
-def configure_device_math(precision: str, device: torch.device) -> None:
-    """On CUDA let the float32 matmuls and convolutions left outside autocast use TF32 unless ``precision``
-    is ``fp32`` (which asks for true float32). Process-wide flags; nothing on other devices. The camera
-    projection does not depend on them (it avoids the matmul on CUDA)."""
-    if device.type != "cuda":
-        return
-    tf32 = precision != "fp32"
-    torch.backends.cuda.matmul.allow_tf32 = tf32
-    torch.backends.cudnn.allow_tf32 = tf32
 
 
 def split_validation(n: int, fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -182,14 +158,14 @@ class Trainer:
         self.checkpoint_state = dict(checkpoint_state or {})
         self.objective = wrap(DenoisingObjective(self.model, scheduler, conditioning, use_category,
                                                  self.feature_cache), self.dist)
-        self.optimizer = build_optimizer(self.model, cfg.lr, cfg.betas, cfg.weight_decay, cfg.no_decay)
-        self.lr_schedule = WarmupCosine(self.optimizer, cfg.warmup_steps, self.total_steps, cfg.min_lr_ratio)
-        self.ema = EMA(self.model, cfg.ema_decay) if cfg.ema_decay > 0 else None
-        self.amp_dtype = resolve_precision(cfg.precision, self.device)
-        configure_device_math(cfg.precision, self.device)
+        # The optimiser step (AdamW, schedule, EMA, precision, loss scaler): the one every bench script runs too.
+        self.train_step = TrainStep(self.model, self.objective, cfg, self.total_steps, self.device,
+                                    distributed=self.dist.enabled)
+        ts = self.train_step
+        self.optimizer, self.lr_schedule, self.ema = ts.optimizer, ts.lr_schedule, ts.ema
+        self.amp_dtype, self.scaler = ts.amp_dtype, ts.scaler
         if cfg.compile:
             compile_model(self.model)
-        self.scaler = torch.amp.GradScaler("cuda") if self.amp_dtype == torch.float16 else None
         if val_dataset is not None and len(val_dataset) > 0:
             self.val_dataset = val_dataset
             self.train_idx, self.val_idx = list(range(len(dataset))), list(range(len(val_dataset)))
@@ -313,7 +289,6 @@ class Trainer:
             step_loss = 0.0
             for mb, batch in zip(sampler, loader):
                 if mb.accum == 0:
-                    self.optimizer.zero_grad(set_to_none=True)
                     step_loss = 0.0
                 batch = batch_to(batch, self.device)
                 nb = draw_training_noise(batch["points"], mb.positions, mb.step, self.seed,
@@ -321,29 +296,12 @@ class Trainer:
                 drops = draw_condition_drops(mb.positions, mb.step, self.seed, cfg.image_drop, cfg.category_drop,
                                              self.device) if self.conditioning == "image" else None
                 last_micro = mb.accum == cfg.grad_accum - 1
-                sync = contextlib.nullcontext() if last_micro or not self.dist.enabled else self.objective.no_sync()
-                with sync:
-                    with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                                        enabled=self.amp_dtype is not None):
-                        loss = self.objective(nb.x0, nb.t, nb.noise, batch, drops)
-                    scaled = loss / cfg.grad_accum
-                    (self.scaler.scale(scaled) if self.scaler is not None else scaled).backward()
-                step_loss = step_loss + loss.detach().double() / cfg.grad_accum
+                loss = self.train_step.accumulate(nb, batch, drops, first=mb.accum == 0, last=last_micro)
+                step_loss = step_loss + loss.double() / cfg.grad_accum
                 if not last_micro:
                     continue
 
-                if self.scaler is not None:
-                    self.scaler.unscale_(self.optimizer)
-                grad_norm = clip_grad_norm(self.model.parameters(), cfg.grad_clip, as_tensor=True)
-                lr = self.optimizer.param_groups[0]["lr"]
-                if self.scaler is not None:
-                    self.scaler.step(self.optimizer)
-                    self.scaler.update()
-                else:
-                    self.optimizer.step()
-                self.lr_schedule.step()
-                if self.ema is not None:
-                    self.ema.update(self.model)
+                grad_norm, lr = self.train_step.update()
                 step = mb.step + 1
                 steps_since_log += 1
 
@@ -461,8 +419,7 @@ class Trainer:
                 batch = batch_to(self.collate([self.val_dataset[i] for i in chunk]), self.device)
                 nb = draw_training_noise(batch["points"], chunk, 0, self.seed, T, self.num_points, stream="val",
                                          timesteps=stratified[lo:lo + bs])
-                with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                                    enabled=self.amp_dtype is not None):
+                with self.train_step.autocast():
                     loss = module(nb.x0, nb.t, nb.noise, batch)
                 total += float(loss) * len(chunk)
                 count += len(chunk)

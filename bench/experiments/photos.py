@@ -1,7 +1,7 @@
 """Photos through ``pdm reconstruct`` on the demo: does the background reach the model, and what does the
 automatic mask say?
 
-    .venv/bin/python bench/photos.py [--demo runs/demo] [--split 100pct] [--steps N] [--limit K]
+    .venv/bin/python -m bench.experiments.photos [--demo runs/demo] [--split 100pct] [--steps N] [--limit K] [--quick]
 
 Needs the demo's output folder (``make demo`` = ``pdm demo --out runs/demo``). For each test chair of the demo
 (the first ``--limit``) the script takes its R2N2 render (137 px RGBA), scales it 3x and places it in a 480 px
@@ -14,7 +14,8 @@ more on brick without ``--mask`` (the automatic GrabCut mask); each cloud is sco
 truth (``RUN/data``, the eval's convention: CD x1000 after centring). Printed: CD per chair and arm, the means,
 the warning lines the automatic masks printed, and which of a few made-up scenes the automatic segmentation
 flags as doubtful (a close-up, two objects, one from edge to edge, a centred one). The figures are in the
-README's reconstruct section.
+README's reconstruct section. ``--quick``: one chair, 5 sampler steps (tests/test_demo_weights.py runs it on the
+shipped demo).
 """
 
 from __future__ import annotations
@@ -23,15 +24,14 @@ import argparse
 import contextlib
 import io
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 SCALE = 3
 CANVAS = 480
+#: The four ways each chair is given to ``pdm reconstruct`` (photo and mask), in the table's order.
+ARMS = ("black+mask", "brick png+mask", "brick+mask", "brick+auto")
 
 
 def brick_wall(rng, width: int, height: int):
@@ -69,18 +69,23 @@ def place(rgba, background):
     return np.round(out).astype(np.uint8), mask
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
+    """Print the tables; return ``{"rows": [{uid, ARM: CD} per chair], "warnings": [lines the automatic masks
+    printed]}``."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--demo", type=Path, default=Path("runs/demo"), help="pdm demo's --out folder")
     ap.add_argument("--split", default="100pct")
     ap.add_argument("--steps", type=int, default=None, help="sampler steps (default: the run's config)")
     ap.add_argument("--limit", type=int, default=6, help="test chairs to use")
-    args = ap.parse_args()
+    ap.add_argument("--quick", action="store_true", help="one chair, 5 sampler steps (unless given)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.limit, args.steps = 1, args.steps or 5
 
     import numpy as np
     from PIL import Image
 
-    from _machine import describe
+    from bench._machine import describe
     from pdmcli.cli import run_cli
     from pdmcli.data.records import read_record
     from pdmcli.eval.metrics import score_clouds
@@ -137,7 +142,7 @@ def main() -> None:
                 warnings += [f"{o['uid']} {arm}: {ln}" for ln in err.getvalue().splitlines() if "warning" in ln]
                 row[arm] = score_clouds(read_cloud(out), gt).cd
             rows.append(row)
-    arms = ("black+mask", "brick png+mask", "brick+mask", "brick+auto")
+    arms = ARMS
     print(f"\nCD x1000 against the ground truth, split {args.split}, {len(rows)} test chairs of {run}")
     print(f"{'chair':<46} " + " ".join(f"{a:>14}" for a in arms))
     for r in rows:
@@ -147,6 +152,7 @@ def main() -> None:
     for w in warnings:
         print("  " + w)
     doubts()
+    return {"rows": rows, "warnings": warnings}
 
 
 def doubts() -> None:

@@ -25,22 +25,19 @@ sample set when ``--set`` names one. Reading: if an error of the family costs th
 identifies 80 %, the model's error is not of that kind; the family whose curve passes through the model's
 point is the kind of error the model makes.
 
-    python bench/identification_headroom.py --run runs/demo/run --split 100pct --set ddim25-eta1-g2-dws
-    python bench/identification_headroom.py --quick     # synthetic boxes, seconds (tests/test_bench.py)
+    python -m bench.experiments.identification_headroom --run runs/demo/run --split 100pct --set ddim25-eta1-g2-dws
+    python -m bench.experiments.identification_headroom --quick     # synthetic boxes, seconds (tests/test_bench.py)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 #: the degradation families and their default strengths (0 = the cut ground truth itself)
 LEVELS = {
@@ -224,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="synthetic boxes instead of a run")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    from _machine import describe
+    from bench._machine import describe
     from pdmcli.eval.instance import cross_cd, instance_scores
 
     print(describe())

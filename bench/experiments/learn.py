@@ -11,8 +11,8 @@ trainer's objective, optimiser and LR schedule, and scores samples (CD x1000 / F
 against the full 4096-point ground truth) at the steps of ``--eval-at``. The *floor* is the score of a random
 ``num_points`` subset of the ground truth itself: no model with that many points can do better on average.
 
-    python bench/learn.py --rung one --cond none --steps 600 --eval-at 200,400,600 [--set model.x=y ...]
-    python bench/learn.py --quick        # tiny preset, seconds (the test suite runs this)
+    python -m bench.experiments.learn --rung one --cond none --steps 600 --eval-at 200,400,600 [--set model.x=y ...]
+    python -m bench.experiments.learn --quick        # tiny preset, seconds (the test suite runs this)
 
 Prints one line per evaluation and a final JSON record (``--json PATH`` writes it too).
 """
@@ -21,15 +21,19 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
+from bench._machine import describe
+from bench._pipeline import pdm
 
-from _machine import describe  # noqa: E402
-from _pipeline import pdm  # noqa: E402
+
+def emit_record(record: dict, path: Path | None) -> None:
+    """Print the run's JSON record on one line, and write it (indented) to ``path`` when given."""
+    print(json.dumps(record))
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
 
 
 def make_data(out: Path, preset: str, per_category: int, seed: int = 0) -> Path:
@@ -112,6 +116,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     ``eval_items`` at each step of ``eval_at``: with :func:`evaluate`, or ``scorer(model, step) -> dict`` of
     figures (``cd`` and ``f1`` among them) when given. Returns the curve."""
     import copy
+    import dataclasses
 
     import torch
 
@@ -120,8 +125,7 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     from pdmcli.models.config import for_role
     from pdmcli.models.pdm import build_model, count_parameters
     from pdmcli.train.batches import draw_condition_drops, draw_training_noise
-    from pdmcli.train.ema import EMA
-    from pdmcli.train.optim import WarmupCosine, build_optimizer, clip_grad_norm
+    from pdmcli.train.step import TrainStep
     from pdmcli.train.trainer import DenoisingObjective
 
     torch.manual_seed(cfg.seed)
@@ -129,12 +133,11 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
     d = cfg.diffusion
     sched = make_scheduler(d)
     objective = DenoisingObjective(model, sched, cfg.model.conditioning, model.cfg.num_categories > 0)
-    opt = build_optimizer(model, cfg.train.lr, cfg.train.betas, cfg.train.weight_decay)
-    lr_schedule = WarmupCosine(opt, cfg.train.warmup_steps, steps, cfg.train.min_lr_ratio)
     g = torch.Generator().manual_seed(cfg.seed)
     bs = cfg.train.batch_size
-    tc = cfg.train
-    ema = EMA(model, tc.ema_decay) if tc.ema_decay > 0 else None
+    tc = dataclasses.replace(cfg.train, grad_accum=1)        # one micro-batch of the whole batch per step
+    train_step = TrainStep(model, objective, tc, steps)      # the trainer's step: AdamW groups, schedule, EMA
+    ema = train_step.ema
     curve, t0, losses, clouds = [], time.perf_counter(), [], []
     train_seconds = 0.0
     for step in range(1, steps + 1):
@@ -146,15 +149,8 @@ def train_and_score(cfg, train_items, eval_items, *, steps: int, eval_at, sample
         drops = (draw_condition_drops(list(range(bs)), step, cfg.seed, tc.image_drop, tc.category_drop)
                  if cfg.model.conditioning == "image" else None)
         objective.train()
-        loss = objective(nb.x0, nb.t, nb.noise, batch, drops)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        clip_grad_norm(model.parameters(), cfg.train.grad_clip)
-        opt.step()
-        lr_schedule.step()
-        if ema is not None:
-            ema.update(model)
-        losses.append(float(loss.detach()))
+        loss, _ = train_step.step(nb, batch, drops)
+        losses.append(float(loss))
         train_seconds += time.perf_counter() - ts
         if step in eval_at:
             scored = model
@@ -259,10 +255,7 @@ def main(argv=None) -> int:
     record = {"rung": args.rung, "cond": args.cond if args.rung == "one" else "image", "preset": args.preset,
               "overrides": args.overrides, "floor_cd": round(floor[0], 2), "floor_f1": round(floor[1], 4),
               "ratio_to_floor": round(last["cd"] / floor[0], 3), **res}
-    print(json.dumps(record))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+    emit_record(record, args.json)
     return 0
 
 

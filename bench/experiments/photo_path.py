@@ -1,7 +1,7 @@
 """The user's path against the evaluation's, on the demo: does ``pdm reconstruct`` of a test render give what
 ``pdm sample`` gives for that object, and what does not knowing its category cost?
 
-    .venv/bin/python bench/photo_path.py [--demo runs/demo] [--split 100pct] [--every 2]
+    .venv/bin/python -m bench.experiments.photo_path [--demo runs/demo] [--split 100pct] [--every 2]
 
 Needs the demo's output folder (``make demo``). For every ``--every``-th test object of the split it scores
 (CD x1000, the eval's convention, against the object's ground truth): the demo's own sample set for it; the

@@ -1,6 +1,6 @@
 """Two of the reference's data conventions measured on a preprocessed data folder (docs/fidelity.md):
 
-    .venv/bin/python bench/fidelity.py --data RUN/data          # e.g. the demo's: runs/demo/run/data
+    .venv/bin/python -m bench.experiments.fidelity --data RUN/data          # e.g. the demo's: runs/demo/run/data
 
 1. The R2N2 camera: pixels between the projections of each test object's normalised ground truth through the
    reference's camera and through pdm's exact one.
@@ -18,12 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 def reference_translation(R: "torch.Tensor", T: "torch.Tensor", mean: "torch.Tensor", scale: float):
@@ -90,7 +86,7 @@ def subset_statistics(data_dir: Path, subset: str) -> dict[str, dict[str, float]
 
 
 def main() -> None:
-    from _machine import describe
+    from bench._machine import describe
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True, help="a preprocessed data folder (RUN/data)")

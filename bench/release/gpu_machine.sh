@@ -7,11 +7,11 @@
 #      dependencies, setuptools >= 68, wheel) from gpu-wheels/ (prepared elsewhere by `make gpu-wheels`,
 #      carried with the working tree), never torch or numpy, without any index;
 #   3. installs this checkout without dependencies (pip install --no-deps --no-build-isolation -e .);
-#   4. runs bench/gpu.py --require-cuda (every part capped, 480 s in all; the whole script stopped at 540 s),
-#      which writes runs/gpu-check/gpu-check.{json,md} and prints the table. Exit status: bench/gpu.py's
-#      (0 when no part failed), 2 when it cannot start.
+#   4. runs python -m bench.release.gpu --require-cuda (every part capped, 480 s in all; the whole script
+#      stopped at 540 s), which writes runs/gpu-check/gpu-check.{json,md} and prints the table. Exit status:
+#      bench/release/gpu.py's (0 when no part failed), 2 when it cannot start.
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 PY=${PYTHON:-python3}
 WHEELS=${GPU_WHEELS:-gpu-wheels}
 
@@ -42,7 +42,7 @@ fi
 "$PY" -m pip install --quiet --no-deps --no-build-isolation -e . \
     || { echo "gpu check: pip install --no-deps -e . failed" >&2; exit 2; }
 
-timeout 540 "$PY" bench/gpu.py --require-cuda --device cuda --budget 480 --out runs/gpu-check "$@"
+timeout 540 "$PY" -m bench.release.gpu --require-cuda --device cuda --budget 480 --out runs/gpu-check "$@"
 rc=$?
 [ "$rc" -eq 124 ] && echo "gpu check: stopped after 540 s (the parts' caps should have ended it sooner)" >&2
 exit "$rc"

@@ -1,6 +1,8 @@
 """Meshing settings on the demo's reconstructed clouds: which keep the thin parts (chair legs, slats)?
 
-    .venv/bin/python bench/meshing.py [--demo runs/demo] [--split 100pct] [--categories chair] [--quick]
+    .venv/bin/python -m bench.experiments.meshing [--demo runs/demo] [--split 100pct] [--categories chair] [--quick]
+
+``--quick``: the first 2 objects only (tests/test_demo_weights.py runs it on the shipped demo).
 
 Needs the demo's output folder (``make demo``). Each test object's cloud of the demo's sample set (the shipped
 weights' reconstruction, 512 points, ``RUN/<split>/samples/<set>/``) is meshed with every setting below; each
@@ -15,12 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 #: (label, method, options) of every setting tried; h = the cloud's mean nearest-neighbour spacing.
 SETTINGS = [
@@ -61,17 +60,19 @@ def mesh_with(points, method: str, opts: dict):
     return mesh_from_cloud(points, method, **kw)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
+    """Print the table; return ``{"set": the sample set, "objects": {uid: (cloud CD, cloud F1)}, "settings":
+    {label: {cd, f1, vertices, watertight, seconds, failed}}}`` (means over the objects each setting meshed)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--demo", type=Path, default=Path("runs/demo"), help="pdm demo's --out folder")
     ap.add_argument("--split", default="100pct")
     ap.add_argument("--categories", default="chair", help="comma-separated, or 'all'")
     ap.add_argument("--quick", action="store_true", help="the first 2 objects only")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     import numpy as np
 
-    from _machine import describe
+    from bench._machine import describe
     from pdmcli.data.records import read_record
     from pdmcli.errors import DataError
     from pdmcli.eval.metrics import score_clouds
@@ -93,12 +94,14 @@ def main() -> None:
         rows = rows[:2]
     scores: dict[str, list] = {label: [] for label, _, _ in SETTINGS}
     cloud_scores = []
+    by_object = {}
     for k, row in enumerate(rows):
         uid = row.uid
         pred = read_cloud(index.cloud_path(row)).astype(np.float64)
         gt = read_record(rd.data.entry_path(data[uid]), ("points",))["points"]
         c = score_clouds(pred, gt)
         cloud_scores.append((c.cd, c.f1))
+        by_object[uid] = (c.cd, c.f1)
         for label, method, opts in SETTINGS:
             t0 = time.perf_counter()
             try:
@@ -116,15 +119,20 @@ def main() -> None:
     print(head)
     cd, f1 = np.mean([c for c, _ in cloud_scores]), np.mean([f for _, f in cloud_scores])
     print(f"{'the cloud itself (512 points)':<32} {cd:>7.1f} {f1:>6.3f} {'':>6} {'':>6} {'':>5} {'':>6}")
+    table = {}
     for label, _, _ in SETTINGS:
         got = [r for r in scores[label] if r[5] is None]
         failed = len(scores[label]) - len(got)
         if not got:
             print(f"{label:<32} {'-':>7} {'-':>6} {'-':>6} {'-':>6} {'-':>5} {failed:>6}")
+            table[label] = {"failed": failed}
             continue
         arr = np.array([r[:5] for r in got], dtype=float)
         print(f"{label:<32} {arr[:, 0].mean():>7.1f} {arr[:, 1].mean():>6.3f} {arr[:, 2].mean():>6.0f} "
               f"{arr[:, 3].mean():>6.2f} {arr[:, 4].mean():>5.2f} {failed:>6}")
+        table[label] = dict(zip(("cd", "f1", "vertices", "watertight", "seconds"), arr.mean(0).tolist()),
+                            failed=failed)
+    return {"set": name, "objects": by_object, "settings": table}
 
 
 if __name__ == "__main__":

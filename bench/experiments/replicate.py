@@ -1,7 +1,8 @@
 """A miniature replication of the paper's Tables 1, 4 (left) and 5 (right), plus the sampler speed/quality
 curve, driven through the real CLI.
 
-    .venv/bin/python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
+    .venv/bin/python -m bench.experiments.replicate --experiment configs/experiments/mini-paper.yaml \\
+        --out runs/mini-paper
         [--quick] [--device cpu|cuda] [--dataset r2n2 --root DIR] [--categories a,b] [--preset NAME] [--recon-steps S]
         [--prior-steps S] [--results docs/results.md] [--ledger DIR] [--max-minutes M] [--shard i/n]
 
@@ -41,8 +42,6 @@ import time
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple, Sequence
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 FULL = "FULL"
 
@@ -254,6 +253,10 @@ def load_experiment(path: Path, quick: bool) -> dict:
         exp["prior"] = q.get("prior", exp.get("prior", "train"))
         exp["speed_quality"] = {**exp["speed_quality"], "limit": q.get("limit", 4),
                                 "ddpm_limit": q.get("ddpm_limit", 1)}
+    # A preset file beside the experiment (a frozen experiment preset, not a user preset) by its file name.
+    beside = Path(path).resolve().parent / str(exp["preset"])
+    if beside.suffix == ".yaml" and beside.is_file():
+        exp["preset"] = str(beside)
     return exp
 
 
@@ -263,7 +266,7 @@ def _priors(exp: Mapping[str, Any], base: Path, root: Path | None, cfg_args, log
     (``pdm train --prior --split S``), or, with ``prior: shipped``, the shipped demo prior of that split when
     the demos were trained on exactly this experiment's synthetic data. Returns {split: what the ledger
     records of its prior}."""
-    from _pipeline import pdm
+    from bench._pipeline import pdm
 
     from pdmcli.inference import demo_weights
 
@@ -299,7 +302,7 @@ def job_keys(exp: Mapping[str, Any], jobs: Sequence[Job], frozen: Path, *, root:
     """{job name: ledger key}: a hash of what decides the job's numbers (see ``bench/_ledger.py``): the frozen
     preset (canonical form), data, prior, sampler overrides, speed/quality settings, the job and its steps."""
     import yaml
-    from _ledger import canonical_config, job_key
+    from bench._ledger import canonical_config, job_key
 
     common = {"preset": canonical_config(yaml.safe_load(Path(frozen).read_text(encoding="utf-8"))),
               "synth": exp["synth"], "root": str(root) if root is not None else None, "dataset": dataset,
@@ -321,7 +324,8 @@ def freeze_preset(exp: Mapping[str, Any], out: Path) -> Path:
     frozen = Path(out).resolve() / "preset.yaml"
     if not frozen.is_file():
         src = find_config_file(exp["preset"])
-        write_text(frozen, dump_config(resolve_config([src]), header=f"frozen copy of {src} (bench/replicate.py)"))
+        write_text(frozen, dump_config(resolve_config([src]),
+                                       header=f"frozen copy of {src} (bench/experiments/replicate.py)"))
     return frozen
 
 
@@ -337,7 +341,7 @@ def rekey(exp: Mapping[str, Any], ledger: Path, *, device: str, dataset: str, ro
     the entries re-keyed."""
     import tempfile
 
-    from _ledger import code_version, rekey_entries
+    from bench._ledger import code_version, rekey_entries
 
     jobs = plan_jobs(exp)
     common_set, sample_set = run_overrides(exp, device)
@@ -346,7 +350,7 @@ def rekey(exp: Mapping[str, Any], ledger: Path, *, device: str, dataset: str, ro
     with tempfile.TemporaryDirectory(prefix="pdm-rekey-") as tmp:
         keys = job_keys(exp, jobs, freeze_preset(exp, Path(tmp)), root=root, dataset=dataset,
                         common_set=common_set, sample_set=sample_set)
-    return rekey_entries(ledger, keys, code_version(Path(__file__).resolve().parent.parent))
+    return rekey_entries(ledger, keys, code_version(Path(__file__).resolve().parents[2]))
 
 
 def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Path | None, log: list,
@@ -355,8 +359,8 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
     """Run (or, with a ``ledger``, complete) the experiment; returns the results mapping that
     :func:`report` reads. Jobs already in the ledger under their current key are not rerun; with
     ``max_minutes`` no new job starts after that many minutes; ``shard_spec`` "i/n" runs only every n-th job."""
-    from _ledger import code_version, json_safe, read_entry, stale_entries, write_entry
-    from _pipeline import link, pdm, read_json, set_args
+    from bench._ledger import code_version, json_safe, read_entry, stale_entries, write_entry
+    from bench._pipeline import link, pdm, read_json, set_args
 
     from pdmcli.config import resolve_config
     from pdmcli.rundir import RunDir
@@ -371,7 +375,7 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
         return ["--config", preset, *set_args([*common_set, *extra])]
 
     t_start = time.time()
-    version = code_version(Path(__file__).resolve().parent.parent)
+    version = code_version(Path(__file__).resolve().parents[2])
     jobs = plan_jobs(exp)
     keys = job_keys(exp, jobs, frozen, root=root, dataset=dataset, common_set=common_set, sample_set=sample_set)
     ab_split, seeds = exp.get("ablation_split", exp["splits"][0]), [int(s) for s in exp["seeds"]]
@@ -443,13 +447,13 @@ def run_experiment(exp: dict, out: Path, *, device: str, dataset: str, root: Pat
                 base / "data", job.split, ev, model, num_points=model.cfg.num_points)
             entry["retrieval_points"] = model.cfg.num_points
             if job.split == ab_split:
-                from sampling import speed_quality
+                from bench.sampling import speed_quality
 
                 sq = exp["speed_quality"]
                 rows = speed_quality(d, ab_split, out / "speed", configs=sq["configs"], limit=sq["limit"],
                                      ddpm_limit=sq["ddpm_limit"], device=device, log=log)
                 entry["speed_quality"] = [r._asdict() for r in rows]
-        from _machine import describe
+        from bench._machine import describe
 
         entry.update(seconds=round(time.time() - t0, 1), code_version=version, machine=describe(device),
                      finished=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()))
@@ -505,7 +509,7 @@ def _maybe(scores: Sequence[Mapping[str, float]]) -> Score | None:
 def report(results: Mapping, exp: Mapping, header: str) -> str:
     """The markdown tables (Tables 1, 4 left, 5 right, speed/quality) from ``results``; cells of jobs not
     run yet show "–" and are listed under the tables."""
-    from sampling import SamplerRow, format_rows
+    from bench.sampling import SamplerRow, format_rows
 
     cats, splits = list(results["categories"]), list(exp["splits"])
     ab_split = exp.get("ablation_split", splits[0])
@@ -570,7 +574,7 @@ def report(results: Mapping, exp: Mapping, header: str) -> str:
 
 
 def main() -> None:
-    from _machine import add_common_args, describe, resolve
+    from bench._machine import add_common_args, describe, resolve
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--experiment", type=Path, default=Path("configs/experiments/mini-paper.yaml"))

@@ -1,6 +1,6 @@
 """The instance ladder: does the reconstruction follow its photo, or only its category?
 
-Trains the real network (as ``bench/learn.py`` does: the trainer's objective, optimiser, schedule, conditioning
+Trains the real network (as ``bench/experiments/learn.py`` does: the trainer's objective and step, conditioning
 drops and EMA) on the first K training objects of each category of a preprocessed run's data, then samples the
 first T test objects of each category and reports, beside CD / F1:
 
@@ -13,9 +13,9 @@ first T test objects of each category and reports, beside CD / F1:
 * a loss gap: the denoising loss on the test objects at fixed t with the own vs the swapped photo (cheap, no
   sampling): a model that reads the photo has a lower loss with its own.
 
-    python bench/instance.py --data runs/instance-data/run/data --train-per-category 200 --test-per-category 20 \\
-        --steps 4000 --eval-at 2000,4000 [--set model.num_categories=0 --set train.image_drop=0.1] [--guidance 1,2]
-    python bench/instance.py --quick      # tiny preset, seconds (tests/test_bench.py runs it)
+    python -m bench.experiments.instance --data runs/instance-data/run/data --train-per-category 200 \\
+        --test-per-category 20 --steps 4000 --eval-at 2000,4000 [--set model.num_categories=0 --set train.image_drop=0.1] [--guidance 1,2]
+    python -m bench.experiments.instance --quick      # tiny preset, seconds (tests/test_bench.py runs it)
 
 Prints one line per evaluation and a final JSON record (``--json PATH`` writes it too).
 """
@@ -23,16 +23,11 @@ Prints one line per evaluation and a final JSON record (``--json PATH`` writes i
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
-
-from _machine import describe  # noqa: E402
-from learn import make_data, sampler_variant, train_and_score  # noqa: E402
+from bench._machine import describe
+from bench.experiments.learn import emit_record, make_data, sampler_variant, train_and_score
 
 #: the timesteps of the loss-gap diagnostic (training timesteps, 0-based)
 GAP_TIMESTEPS = (10, 50, 150, 400, 800)
@@ -220,10 +215,7 @@ def main(argv=None) -> int:
     res.pop("clouds", None)
     record = {"preset": args.preset, "overrides": args.overrides, "train_per_category": args.train_per_category,
               "test_per_category": args.test_per_category, "sampler": args.sampler, **res}
-    print(json.dumps(record))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+    emit_record(record, args.json)
     return 0
 
 

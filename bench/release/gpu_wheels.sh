@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Prepare the wheels bench/gpu_machine.sh installs on a GPU machine that has no registry (`make gpu-wheels`).
+# Prepare the wheels bench/release/gpu_machine.sh installs on a GPU machine that has no registry (`make gpu-wheels`).
 #
 # The GPU machines come with Python 3.12 and a CUDA torch (2.11 or 2.13) plus timm, torchvision, typer, rich,
 # pyyaml, opencv, scipy (so numpy and pillow too), but not trimesh (pdm synth's shapes), maybe not safetensors
@@ -9,10 +9,10 @@
 # git; it travels with the working tree to the GPU machine). Versions are those of this checkout's .venv where
 # it has them (the versions the test suite passes with). Never torch, numpy or anything CUDA.
 #
-#   bash bench/gpu_wheels.sh            # here, once (needs the registry)
-#   bash bench/gpu_machine.sh           # there (no registry): installs what is missing from gpu-wheels/, runs the check
+#   bash bench/release/gpu_wheels.sh            # here, once (needs the registry)
+#   bash bench/release/gpu_machine.sh           # there (no registry): installs what is missing from gpu-wheels/, runs the check
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 OUT=${GPU_WHEELS:-gpu-wheels}
 PY=${PYTHON:-.venv/bin/python}
 [ -x "$PY" ] || PY=python3
@@ -36,4 +36,4 @@ mkdir -p "$OUT"
     --python-version 3.12 --implementation cp \
     --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux_2_28_x86_64 \
     "${packages[@]}"
-echo "gpu wheels: ${#packages[@]} packages in $OUT/ ($(du -sh "$OUT" | cut -f1)); on the GPU machine run: bash bench/gpu_machine.sh"
+echo "gpu wheels: ${#packages[@]} packages in $OUT/ ($(du -sh "$OUT" | cut -f1)); on the GPU machine run: bash bench/release/gpu_machine.sh"

@@ -1,9 +1,9 @@
 """Train the weights that ``pdm demo`` ships, with the project's own commands, and write their model card.
 
-    python bench/make_demo_weights.py --out runs/demo-weights            # train (resumes), curve, export
-    python bench/make_demo_weights.py --out runs/demo-weights --jobs 2   # 100pct in one process, the rest in another
-    python bench/make_demo_weights.py --out runs/demo-weights --models prior-10pct   # only these; the others shipped
-    python bench/make_demo_weights.py --out runs/demo-weights --rescore   # the weights kept, scored anew by pdm demo
+    python -m bench.release.make_demo_weights --out runs/demo-weights             # train (resumes), curve, export
+    python -m bench.release.make_demo_weights --out runs/demo-weights --jobs 2    # 100pct alone, the rest in another
+    python -m bench.release.make_demo_weights --out runs/demo-weights --models prior-10pct   # only these
+    python -m bench.release.make_demo_weights --out runs/demo-weights --rescore   # the weights kept, scored anew
 
 Steps (each a ``pdm`` command, as a user would type it; the run directory resumes after a crash):
 
@@ -42,14 +42,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
-
-from _pipeline import link, pdm, read_json  # noqa: E402
+from bench._pipeline import link, pdm, read_json
 
 from pdmcli.rundir import RunDir  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 ASSETS = ROOT / "pdmcli" / "assets" / "demo"
 
 
@@ -193,7 +190,7 @@ def learning_curve(out: Path, run: Path, minutes: list[float]) -> list[dict]:
     from pdmcli.inference import demo_weights
     from pdmcli.atomic import read_jsonl
     from pdmcli.checkpoint import list_checkpoints
-    from replicate import retrieval_baseline
+    from bench.experiments.replicate import retrieval_baseline
 
     recon = RunDir(run).recon("100pct")
     seconds = cpu_seconds_by_step(read_jsonl(recon.metrics))
@@ -271,7 +268,7 @@ def export(out: Path, runs: dict[str, Path], commands: dict[str, list[str]], ste
                              "the --steps-* it was trained with")
         seconds = cpu_seconds_by_step(read_jsonl(folder.metrics))
         command = "pdm " + " ".join(commands[name]).replace(str(out), os.path.relpath(out, ROOT))
-        origin = {"command": command, "trained_by": "bench/make_demo_weights.py",
+        origin = {"command": command, "trained_by": "bench/release/make_demo_weights.py",
                   "code_version": git_version()}
         demo_weights.export_folder(last, name, origin, assets=ASSETS, sample=to_dict(cfg.sample),
                                    normalization=photo_normalization(RunDir(run).data.path))
@@ -376,8 +373,8 @@ def score_card(out: Path, card: dict) -> None:
 
 def model_card_md(card: dict, summary_md: str) -> str:
     lines = ["# The demo weights", "",
-             "Trained by `python bench/make_demo_weights.py --jobs 2` with the project's own commands on exactly the data "
-             "`pdm demo` makes; `pdm demo` uses them unless `--train` is given.", "",
+             "Trained by `python -m bench.release.make_demo_weights --jobs 2` with the project's own commands on "
+             "exactly the data `pdm demo` makes; `pdm demo` uses them unless `--train` is given.", "",
              f"- code version: `{card['code_version']}`; config: `{card['config']}` (the demo preset)",
              f"- data: `pdm synth --format r2n2 --categories {','.join(card['data']['categories'])} --per-category "
              f"{card['data']['per_category']}"
@@ -387,8 +384,8 @@ def model_card_md(card: dict, summary_md: str) -> str:
              "then `pdm preprocess --config demo`",
              f"- training: {card['cpu_minutes']} CPU-minutes in all (one torch thread per process, this 2-core CPU)"]
     for name, m in card["models"].items():
-        later = (f" (added later by `python bench/make_demo_weights.py --models {name}`, code `{m['code_version']}`)"
-                 if m.get("code_version") else "")
+        later = (f" (added later by `python -m bench.release.make_demo_weights --models {name}`, "
+                 f"code `{m['code_version']}`)" if m.get("code_version") else "")
         note = f" ({m['note']})" if m.get("note") else ""
         if m.get("train_data"):
             note += (f"; trained on {m['train_data']['views']} views of each training object (the same synth "

@@ -1,8 +1,8 @@
-"""The one prepared GPU check (``bash bench/gpu_machine.sh`` = ``make gpu-check``): CUDA tests, the timm ViT,
+"""The one prepared GPU check (``bash bench/release/gpu_machine.sh`` = ``make gpu-check``): CUDA tests, the timm ViT,
 fused vs pure scan, PDM-B training step, DDPM-1000 + DWS / DDIM-50 sampling, and the real pipeline (``pdm
 train`` killed and resumed, ``pdm sample``, ``pdm eval``), written as a JSON and a markdown table.
 
-    python bench/gpu.py [--device auto|cuda|cpu] [--require-cuda] [--out runs/gpu-check] [--budget 480]
+    python -m bench.release.gpu [--device auto|cuda|cpu] [--require-cuda] [--out runs/gpu-check] [--budget 480]
 
 Parts (each with its own time cap; every cap is also cut to what is left of ``--budget``, so the whole run
 stays within 8 minutes on one GPU):
@@ -13,9 +13,9 @@ stays within 8 minutes on one GPU):
 3. ``scan``: mamba_ssm's fused selective scan against the pure-PyTorch scan at PDM-B's shape (outputs, every
    gradient, forward+backward time); the pure scan is timed even without mamba_ssm, and the reason the fused
    kernel is not used (not installed, or the import error) is printed once at the start;
-4. ``train``: one PDM-B training step at batch 16 x 4096 points under bf16 autocast, built exactly as the
-   trainer steps (its TF32 setting, noise draw, ``DenoisingObjective``, AdamW, clipping to a device tensor, no
-   read-back of the loss inside a step);
+4. ``train``: one PDM-B training step at batch 16 x 4096 points under bf16 autocast, the trainer's own step
+   (its noise draw, then :class:`pdmcli.train.step.TrainStep`: TF32 setting, ``DenoisingObjective``, AdamW,
+   clipping to a device tensor; no read-back of the loss inside a step);
 5. ``sampling``: seconds per sample at batch 1 and peak memory, total and above the resident weights, of
    DDPM-1000 + DWS (recon model + prior) and DDIM-50 (the recon model alone on the GPU), through
    :func:`pdmcli.diffusion.sampling.sample` (CUDA graphs on), against the paper's 20.73 s / 0.39 GB (RTX 3090);
@@ -49,10 +49,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 #: The paper's Table 3 row of PDM (DDPM-1000 + DWS, batch 1, RTX 3090).
 PAPER = {"seconds_per_sample": 20.73, "peak_memory_gb": 0.39, "device": "RTX 3090"}
@@ -163,7 +161,7 @@ def time_calls(fn: Callable[[], Any], device, *, warmup: int, iters: int, cap_s:
     (queued CUDA kernels count). At least one warm-up call always runs: the first call of anything on a
     GPU pays for allocations and kernel selection. ``before_timed`` runs between the warm-up and the timed
     calls (e.g. to reset the peak-memory counter)."""
-    from _machine import sync
+    from bench._machine import sync
 
     start = clock()
     warm, timed = [], []
@@ -414,11 +412,13 @@ def random_batch(batch: int, num_points: int, image_size: int, device) -> dict:
 
 def make_train_step(cfg, device, batch: dict, *, precision: str = "bf16"):
     """(model, step, dtype) where ``step()`` is one optimiser step as :class:`pdmcli.train.trainer.Trainer.fit`
-    runs it: the trainer's device math (TF32 on CUDA unless fp32: :func:`configure_device_math`), its noise
-    draw (uploaded without a blocking copy), its ``DenoisingObjective`` under autocast, backward, clipping to a
-    device tensor, AdamW, the LR schedule and the EMA when the train config keeps one. Nothing is read back
-    inside a step: ``step()`` returns the loss as a device tensor (the trainer reads it at log steps only).
-    (The trainer's loop is one method, so the step is assembled from its parts here, as bench/train.py does.)"""
+    runs it: its noise draw (uploaded without a blocking copy), then the trainer's own step
+    (:class:`pdmcli.train.step.TrainStep` with the default ``train:`` section at ``precision``: TF32 on CUDA
+    unless fp32, the ``DenoisingObjective`` under autocast, backward, clipping to a device tensor, AdamW, the LR
+    schedule, the EMA when the config keeps one). Nothing is read back inside a step: ``step()`` returns the
+    loss as a device tensor (the trainer reads it at log steps only)."""
+    import dataclasses
+
     import torch
 
     from pdmcli.diffusion.config import DiffusionConfig
@@ -426,36 +426,24 @@ def make_train_step(cfg, device, batch: dict, *, precision: str = "bf16"):
     from pdmcli.models.pdm import build_model
     from pdmcli.train.batches import draw_training_noise
     from pdmcli.train.config import TrainConfig
-    from pdmcli.train.ema import EMA
-    from pdmcli.train.optim import WarmupCosine, build_optimizer, clip_grad_norm
-    from pdmcli.train.trainer import DenoisingObjective, configure_device_math, resolve_precision
+    from pdmcli.train.step import TrainStep
+    from pdmcli.train.trainer import DenoisingObjective
 
-    tc, dc = TrainConfig(), DiffusionConfig()
-    configure_device_math(precision, device)
+    tc, dc = dataclasses.replace(TrainConfig(), precision=precision), DiffusionConfig()
     torch.manual_seed(0)
     model = build_model(cfg).to(device)
     sched = make_scheduler(dc)
     objective = DenoisingObjective(model, sched, "image", False).train()
-    opt = build_optimizer(model, tc.lr, tc.betas, tc.weight_decay)
-    lr_schedule = WarmupCosine(opt, tc.warmup_steps, 100_000, tc.min_lr_ratio)
-    ema = EMA(model, tc.ema_decay) if tc.ema_decay > 0 else None
-    amp = resolve_precision(precision, device)
+    train_step = TrainStep(model, objective, tc, 100_000, device)
+    amp = train_step.amp_dtype
     positions = list(range(batch["points"].shape[0]))
     counter = [0]
 
     def step():
         nb = draw_training_noise(batch["points"], positions, counter[0], 0, sched.num_train_steps, cfg.num_points)
         counter[0] += 1
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
-            loss = objective(nb.x0, nb.t, nb.noise, batch)
-        loss.backward()
-        clip_grad_norm(model.parameters(), tc.grad_clip, as_tensor=True)
-        opt.step()
-        lr_schedule.step()
-        if ema is not None:
-            ema.update(model)
-        return loss.detach()
+        loss, _ = train_step.step(nb, batch)
+        return loss
 
     return model, step, (str(amp).replace("torch.", "") if amp is not None else "float32")
 
@@ -515,13 +503,14 @@ def nfe_done(steps_done: int, windows: Sequence) -> int:
 def build_samplers(sizes: Sizes, device):
     """(recon model, prior, condition at batch 1, DWS plan, scheduler factory) for :class:`SamplingPipeline`
     (built per call in :func:`time_sample`, as ``pdm sample`` builds its one):
-    the prior is the same network with ``conditioning: none``; the DWS plan the sample config's default."""
+    the prior is the same network with ``conditioning: none``; the DWS plan the sample config's default
+    (``sample.fusion: dws``), built by :func:`pdmcli.diffusion.fusion.fusion_plan` as ``pdm sample`` builds it."""
     import dataclasses
 
     import torch
 
     from pdmcli.diffusion.config import DiffusionConfig, SampleConfig
-    from pdmcli.diffusion.dws import DWS
+    from pdmcli.diffusion.fusion import fusion_plan
     from pdmcli.diffusion.sampling import scheduler_for
     from pdmcli.models.conditioning import condition_from_batch
     from pdmcli.models.pdm import build_model
@@ -537,7 +526,7 @@ def build_samplers(sizes: Sizes, device):
     def scheduler(kind: str, steps: int):
         return scheduler_for(dc, SampleConfig(sampler=kind, steps=steps))
 
-    return recon, prior, cond, DWS.from_config(SampleConfig()), scheduler
+    return recon, prior, cond, fusion_plan(SampleConfig()), scheduler
 
 
 def time_sample(recon, prior, cond, dws, sched, device, cap_s: float) -> dict:
@@ -547,7 +536,7 @@ def time_sample(recon, prior, cond, dws, sched, device, cap_s: float) -> dict:
     ran without its CUDA graph, if one did."""
     import warnings
 
-    from _machine import sync
+    from bench._machine import sync
 
     from pdmcli.inference.pipeline import SamplingPipeline
 
@@ -743,7 +732,7 @@ def run_check(device, sizes: Sizes, *, budget_s: float, caps: dict, cuda_tests: 
     work: the pipeline part's folder (a temporary one when None)."""
     import torch
 
-    from _machine import describe
+    from bench._machine import describe
 
     deadline = Deadline(budget_s)
     t0 = time.perf_counter()
@@ -919,7 +908,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown:
         ap.error(f"--only: unknown part(s) {', '.join(unknown)}; choose from {', '.join(PARTS)}")
     name = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
-    from _machine import resolve
+    from bench._machine import resolve
 
     device = resolve(name)
     tiny = args.tiny or device.type != "cuda"
