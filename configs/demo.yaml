@@ -1,13 +1,14 @@
 # pdm demo --out runs/demo   (make demo runs exactly this: the shipped demo weights)
-# pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on 2 CPU cores)
+# pdm demo --train --out runs/demo-train   (trains from scratch within demo.minutes on a small CPU)
 # The demo preset: a 4-block, 64-wide PDM on 512 points, conditioned on the photo only (projected pixels, mask
 # and small-CNN features, and a global photo embedding; the category embedding is the prior's alone), a wide
-# HFINet, DDIM-25 (eta 1) with image guidance 2, silhouette guidance and DWS. The shipped weights (pdmcli/assets/demo/) were trained
-# with this preset by bench/make_demo_weights.py on the demo's objects (220 per category, 20 of them test
-# objects), eight views of each training object (--train-views 8; the demo's own data renders one).
+# HFINet, DDIM-25 (eta 1) with image guidance 2, silhouette guidance and DWS. The shipped weights
+# (pdmcli/assets/demo/) were trained with this preset by bench/release/make_demo_weights.py on the demo's objects
+# (220 per category, 20 of them test objects), eight views of each training object (--train-views 8; the demo's
+# own data renders one).
 seed: 0
 device: cpu
-threads: 1              # small models: 5.4 it/s with 1 thread vs 3.9 with 2 (2-core machine, narrow HFINet)
+threads: 1              # a small model trains faster on one thread than on two (docs/benchmarks.md)
 model:
   preset: custom
   dim: 64
@@ -17,22 +18,22 @@ model:
   num_points: 512
   lga_k: 4
   patch_channels: [32, 64, 128]
-  hfinet_fp_channels: [256, 256]    # wider where per-point detail is decoded: CD 86.4 vs 93.6 at 2000 steps, 1.2x cost
+  hfinet_fp_channels: [256, 256]    # wider where per-point detail is decoded: a better CD for a little more step
   hfinet_head_channels: [256, 128]
   hfinet_point_input: all           # tau sees the projected pixels too (the reference: xyz only)
   hfinet_dropout: 0.0               # no dropout or drop path: a 1.2 M model that is short of steps, not of data
   drop_path: 0.0
   d_state: 8
-  encoder: cnn                      # a small trainable CNN reads the photo (instance ladder: identification
-                                    # 43 % vs 23 % for the raw pixels, 3000 steps, 200 objects per category)
-  feature_resolution: native        # its 28 x 28 maps sampled where they are, not upsampled: 0.53x the step
+  encoder: cnn                      # a small trainable CNN reads the photo: identifies the object better than
+                                    # the raw pixels (docs/results.md, 'What the ladder found')
+  feature_resolution: native        # its 28 x 28 maps sampled where they are, not upsampled: a cheaper step
   use_mask: true
   num_categories: 3     # the prior's category embedding (pdm sample --no-dws / the prior-only row)
   recon_categories: false   # the reconstruction sees no label: with it, it returned one shape per category
-  image_embedding: true     # a global embedding of the photo beside the projected pixels (instance ladder:
-                            # identification 30 % vs 22 % without it, 3000 steps, 200 objects per category)
+  image_embedding: true     # a global embedding of the photo beside the projected pixels: the object is
+                            # identified more often with it (docs/results.md, 'What the ladder found')
 train:
-  image_drop: 0.1         # 10 % of steps without the photo: the unconditional branch of sample.guidance
+  image_drop: 0.1         # some steps without the photo: the unconditional branch of sample.guidance
   lr: 0.002
   warmup_steps: 50
   batch_size: 8
@@ -44,13 +45,13 @@ train:
   log_every: 10
 sample:
   sampler: ddim
-  steps: 25           # shipped 100pct model, 60 test objects, no DWS: DDIM-25 + guidance 2 CD 76.5 / ident 33 %,
-  guidance: 2.0       # DDIM-25 w 1 82.6 / 27 %, DDIM-50 w 1 80.4 / 28 % (the same 50 network calls per object)
-  eta: 1.0            # stochastic DDIM: CD 164 vs 225 for deterministic DDIM-25 on the demo model
-  silhouette: 1.0     # silhouette guidance (fit each step's x0 to the mask's outline): shipped weights, 3 seeds,
-                      # 100pct CD 62.6 -> 59.5, identified 43 -> 48 %; 10pct 110.1 -> 96.4, 26 -> 31 %
+  steps: 25           # DDIM-25 with image guidance 2 beats DDIM-50 without it at the same 50 network calls per
+  guidance: 2.0       # object (docs/results.md, 'The shipped weights')
+  eta: 1.0            # stochastic DDIM: far better clouds than deterministic DDIM on the demo model
+  silhouette: 1.0     # silhouette guidance (fit each step's x0 to the mask's outline): better CD and identification
+                      # at both splits (docs/results.md, 'The shipped weights')
   batch_size: 16
-  threads: 2          # sampling a batch of 16: 0.37-0.43 s per object on 2 threads vs 0.61 on 1 (this 2-core CPU)
+  threads: 2          # sampling a batch of 16 is faster on two threads, training on one (docs/benchmarks.md)
 eval:
   baseline_max_shapes: 16
   baseline_points: 512
@@ -61,6 +62,6 @@ demo:
   per_category: 220       # 200 training objects per category (10pct: 20), 20 test objects
   test_per_category: 20
   views: 1
-  recon_steps: [80, 430]     # 10pct, 100pct (pdm demo --train): the CNN's step is 1.9x the pixels' alone (about
-  prior_steps: 150           # 1.9 it/s with one thread on a quiet machine), so 0.53x the steps in the same time
+  recon_steps: [80, 430]     # 10pct, 100pct (pdm demo --train): sized so that the whole demo fits demo.minutes
+  prior_steps: 150           # with the CNN's dearer step (docs/benchmarks.md)
   minutes: 10.0

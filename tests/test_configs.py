@@ -3,6 +3,7 @@ exactly the dataclass defaults (so the file and the code can't drift apart)."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -70,3 +71,33 @@ def test_demo_test_objects_is_the_synth_option_or_the_80_20_rule():
     assert d.test_objects() == 20 and d.test_objects(30) == 20
     assert d.test_objects(20) is None and d.test_objects(8) is None        # does not fit: the 80/20 rule
     assert DemoConfig(per_category=30).test_objects() is None               # 0: the 80/20 rule
+
+
+#: A comment that quotes a measurement: a percentage, a CD / F1 / identification figure, a rate, a duration or
+#: a speed-up factor. Figures belong in docs/ (results.md, benchmarks.md), which comments cite by section.
+MEASURED = re.compile(r"\d\s*%|\b(?:CD|F1|ident\w*|identified)\s*(?:x1000\s*)?\d|it/s|\d\s*s/|\d\s*ms\b"
+                      r"|\d(?:\.\d+)?\s*(?:s|sec|seconds|min|minutes|hours|CPU-\w+)\b|\b\d+(?:\.\d+)?x\b")
+
+
+def measured_comment_lines(text: str) -> list[str]:
+    """The comment parts (after ``#``) of the YAML lines of ``text`` that quote a measurement."""
+    comments = [line.split("#", 1)[1] for line in text.splitlines() if "#" in line]
+    return [c.strip() for c in comments if MEASURED.search(c)]
+
+
+def test_measured_comment_rule_on_hand_made_lines():
+    text = ("steps: 25   # DDIM-25 + guidance 2 CD 76.5 / ident 33 %\n"
+            "threads: 1  # 5.4 it/s with 1 thread\n"
+            "x: 2        # 0.37 s per object, 1.9x the step\n"
+            "guidance: 2 # beats DDIM-50 at the same 50 network calls (docs/results.md, 'The shipped weights')\n"
+            "eta: 1.0    # a 4-block, 64-wide PDM on 512 points, 28 x 28 maps, 10pct, 2026-12-16\n")
+    assert len(measured_comment_lines(text)) == 3
+
+
+def test_config_comments_cite_docs_instead_of_quoting_measurements():
+    """At most 3 comment lines in all of configs/**/*.yaml quote a measurement (the rest say why, citing a
+    docs section): an experiment log in a preset goes stale the day the figures move."""
+    found = {str(p.relative_to(CONFIGS_DIR)): measured_comment_lines(p.read_text())
+             for p in sorted(CONFIGS_DIR.rglob("*.yaml"))}
+    quoted = [f"{name}: {c}" for name, lines in found.items() for c in lines]
+    assert len(quoted) <= 3, "\n".join(quoted)

@@ -1,9 +1,9 @@
-# python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
+# python -m bench.experiments.replicate --experiment configs/experiments/mini-paper.yaml --out runs/mini-paper
 # A miniature replication of the paper's Tables 1, 4 (left) and 5 (right) plus a sampler speed/quality curve,
-# on synthetic R2N2-format data on a CPU. Not a pdm config preset: bench/replicate.py reads it and drives the
-# real CLI (pdm synth / preprocess / train / sample / eval) with one run directory per variant.
+# on synthetic R2N2-format data on a CPU. Not a pdm config preset: bench/experiments/replicate.py reads it and
+# drives the real CLI (pdm synth / preprocess / train / sample / eval) with one run directory per variant.
 # Real data, GPU, full presets (the same file, unchanged):
-#   python bench/replicate.py --experiment configs/experiments/mini-paper.yaml --out runs/paper \
+#   python -m bench.experiments.replicate --experiment configs/experiments/mini-paper.yaml --out runs/paper \
 #     --dataset r2n2 --root ~/data/ShapeNet --device cuda --preset default --recon-steps 0 --prior-steps 0
 #   Pix3D: ... --dataset pix3d --root ~/data/pix3d --categories chair,sofa,table (Pix3D has no airplane/car).
 # (--recon-steps 0: the preset's own schedule, train.steps_per_percent per percent of data).
@@ -21,8 +21,8 @@ synth:
   views: 1
   seed: 0
 
-# Optimiser steps per run (the whole experiment took 20 min at 400 on the shared 2-core CPU); 0 = the
-# preset's own schedule.
+# Optimiser steps per run (small enough for the whole experiment to run on a small CPU); 0 = the preset's own
+# schedule.
 steps:
   recon: 400
   prior: 400
