@@ -4,8 +4,8 @@ sampler reaches on the same test objects, for ddpm-1000, ddim-{25,50,100}, ddim-
 (``dpm-sde-14-quad-every2``: SDE, the quadratic grid, the image-withheld call every other step), each without and
 with DWS.
 
-    .venv/bin/python bench/sampling.py --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
-    .venv/bin/python bench/sampling.py --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
+    .venv/bin/python -m bench.sampling --run RUN [--split 10pct] [--device cpu|cuda] [--quick]
+    .venv/bin/python -m bench.sampling --run RUN --split 100pct --side-by-side --configs ddim-25,ddim-25-sil1
 
 ``RUN`` is a trained run (``RUN/data``, ``RUN/<split>/recon``, ``RUN/<split>/prior``); without ``--run`` the script
 trains a demo-preset model and prior for a few steps in its own temporary run first (stated in the output).
@@ -17,21 +17,18 @@ DDIM configurations score the first ``--limit`` test objects, ddpm-1000 only the
 ddpm-1000 without DWS, measured in this run. A configuration is
 ``KIND-STEPS[-quad][-everyK][-silS][-bestK][-drawsD]`` (KIND: ddpm, ddim, dpm or dpm-sde): ``-quad`` lays the
 steps on the quadratic grid (``sample.timestep_spacing``), ``-everyK`` runs guidance's image-withheld call every
-K-th step (``sample.guidance_every``; guidance itself is the run's), ``-silS`` samples with silhouette guidance S (``--silhouette``), ``-bestK`` keeps the best of K draws by their
-silhouette (``--candidates``), ``-drawsD`` joins D draws into each cloud (``--draws``).
+K-th step (``sample.guidance_every``; guidance itself is the run's), ``-silS`` samples with silhouette guidance
+S (``--silhouette``), ``-bestK`` keeps the best of K draws by their silhouette (``--candidates``), ``-drawsD``
+joins D draws into each cloud (``--draws``).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import sys
 import tempfile
 from pathlib import Path
 from typing import NamedTuple, Sequence
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parent.parent))
 
 
 #: The configurations of the curve (``--configs``).
@@ -97,7 +94,7 @@ def speed_quality(run: Path, split: str, scratch: Path, *, configs: Sequence[str
     """Sample and score every configuration (each plain and with DWS) of ``run``'s ``split`` model.
 
     Scratch runs go under ``scratch/<config>[-dws]``; ``overrides`` are extra ``--set`` values."""
-    from _pipeline import link, pdm, read_json, set_args
+    from bench._pipeline import link, pdm, read_json, set_args
 
     from pdmcli.rundir import RunDir
     from pdmcli.samplesets.index import read_sample_index
@@ -186,7 +183,7 @@ def format_rows(rows: Sequence[SamplerRow], n_common: int) -> str:
 
 
 def main() -> None:
-    from _machine import add_common_args, describe, resolve
+    from bench._machine import add_common_args, describe, resolve
 
     ap = add_common_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
     ap.add_argument("--run", type=Path, default=None, help="trained run (default: train a small one first)")
@@ -226,7 +223,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="pdm-bench-sampling-") as tmp:
         log: list = []
         if args.run is None:
-            from _pipeline import build_small_run
+            from bench._pipeline import build_small_run
 
             steps = 40 if args.quick else 300
             run = build_small_run(Path(tmp) / "train", preset="demo", per_category=8 if args.quick else 30,
