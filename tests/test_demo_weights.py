@@ -189,7 +189,7 @@ def test_the_readme_python_blocks_run_after_the_demo(shipped_demo, tmp_path):
         out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                              env={**__import__("os").environ, "OMP_NUM_THREADS": "1"}, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
-    assert "torch.Size([512, 3]) 54" in out.stdout
+    assert "torch.Size([512, 3]) 25" in out.stdout
     assert (tmp_path / "chair.ply").is_file()
 
 

@@ -64,7 +64,9 @@ def test_a_flat_mesh_folder_scored_with_the_demo_models(flat_meshes, models_run,
                     "--condition", "none", "--name", "prior"]) == 0
     assert f"models and their sampler settings from {models_run}" in capsys.readouterr().out
     index = read_sample_index(mine / "10pct" / "samples" / "prior" / "index.json", fix="resample")
-    assert index.get("steps") == 25 and index.get("sampler") == "ddim"    # the demo preset's sampler, not mine's
+    demo, own = resolve_config(["demo"]).sample, resolve_config([]).sample
+    # the demo preset's sampler, not mine's
+    assert (index.get("sampler"), index.get("steps")) == (demo.sampler, demo.steps) != (own.sampler, own.steps)
     assert [r.category for r in index.rows] == ["chair"] * 3
     # The prior drew chairs: the data's "chair" (its id 0) reached the prior as the models' chair (id 2).
     recon, prior = load_for_sampling(models_run / "10pct" / "recon", models_run / "10pct" / "prior")
