@@ -1,25 +1,26 @@
 """``pdm reconstruct IMAGE``: one photo in, a point cloud (``.ply``) and a preview PNG out; or many photos.
 
-A one-shot :class:`~pdmcli.stage.Command` (no run directory of its own). In order, so that every mistake the
-user can fix is refused before any work (one UserError line, exit 2, nothing written):
+A one-shot :class:`~pdmcli.stage.Command` (no run directory of its own) that parses the options, builds the
+:class:`~pdmcli.inference.reconstructor.Reconstructor` and calls the method a Python user calls; every mistake
+the user can fix is refused before any work (one UserError line, exit 2, nothing written):
 
-1. the options, the output paths (``--out`` must end in ``.ply``: a point cloud; each output checked writable
-   and refused when it is one of the inputs: the photo, ``--mask``, ``--camera``);
-2. the model: :meth:`pdmcli.inference.reconstructor.Reconstructor.load` (``--run RUN``: ``RUN/<split>/recon``
+1. the options and the output paths (:func:`pdmcli.inference.outputs.plan_outputs`: ``--out`` must end in
+   ``.ply``; each output writable and not one of the inputs: the photo, ``--mask``, ``--camera``);
+2. the model: :meth:`~pdmcli.inference.reconstructor.Reconstructor.load` (``--run RUN``: ``RUN/<split>/recon``
    and, with DWS on, ``RUN/<split>/prior``; ``RUN`` may be a ``pdm demo --out`` folder; without ``--split`` the
-   largest trained fraction; or ``--checkpoint``), each choice said in one line (``--sampler ddpm`` without
-   ``--steps``: DDPM's own 1000 steps);
-3. the category: needed by a model trained with a category embedding (refused before the photo is segmented);
-4. the photo (:func:`pdmcli.inference.framing.frame_image`: ``--mask``, real alpha, else GrabCut; the square
-   crop; ``--camera FILE``, a ShapeNet render's own row, or the canonical camera); one of the run's own renders
-   is sampled as ``pdm sample`` samples that object (:mod:`pdmcli.inference.known_renders`);
-5. sampling (a progress bar), then the files (:func:`pdmcli.inference.outputs.reconstruct_to_files`).
+   largest trained fraction; or ``--checkpoint``), each choice said in one line (``rec.notes``);
+3. :meth:`~pdmcli.inference.reconstructor.Reconstructor.reconstruct`: the category (refused before the photo is
+   segmented when a model with a category embedding gets none), the photo framed (``--mask``, real alpha, else
+   GrabCut; ``--camera``, a render's own row, or the canonical camera; one of the run's own renders is sampled
+   as ``pdm sample`` samples that object), then sampled (a progress bar);
+4. the files (:func:`pdmcli.inference.outputs.write_reconstruction`, which samples nothing).
 
-Outputs (:mod:`pdmcli.inference.outputs`): ``OUT.ply`` (default: beside the image), ``OUT.preview.png``,
-``OUT.automask.png`` (segmented photos), with ``--mesh`` ``OUT.mesh.ply``; a cloud that cannot be meshed keeps
-its ``.ply`` and preview, one warning line, exit code 2. Batch mode (``pdm reconstruct DIR | 'GLOB' | IMG ...
---out OUTDIR``; :mod:`pdmcli.inference.batch`): one model load, ``--batch-size`` photos per sampler call, one
-line per failed photo, a summary table (:mod:`pdmcli.inference.batch_report`); exit 2 when any failed.
+Outputs: ``OUT.ply`` (default: beside the image), ``OUT.preview.png``, ``OUT.automask.png`` (segmented photos),
+with ``--mesh`` ``OUT.mesh.ply``; a cloud that cannot be meshed keeps its ``.ply`` and preview, one warning
+line, exit code 2. Batch mode (``pdm reconstruct DIR | 'GLOB' | IMG ... --out OUTDIR``): the jobs planned
+(:mod:`pdmcli.inference.batch_plan`), one model load, ``--batch-size`` photos per
+:meth:`~pdmcli.inference.reconstructor.Reconstructor.reconstruct_many` call, one line per failed photo and a
+summary table (:mod:`pdmcli.inference.batch_run`); exit 2 when any failed.
 """
 
 from __future__ import annotations
@@ -121,18 +122,17 @@ class ReconstructCommand:
                             "--set", "-s", metavar="KEY=VALUE", help="Config override, e.g. sample.eta=0.")] = None
                         ) -> None:
             ui = get_ui(ctx)
-            from pdmcli.inference.batch import is_batch
+            from pdmcli.inference.batch_plan import is_batch
             from pdmcli.stage import check_count
 
             check_count("--draws", draws, example="--draws 4")
             set_ = [*(set_ or []), *([f"sample.draws={draws}"] if draws is not None else [])]
-
             if is_batch(images):
                 results = stage.reconstruct_batch(images, run=run, split=split, checkpoint=checkpoint, mask=mask,
                                                   bbox=bbox, out=out, camera=camera, sampler=sampler, steps=steps,
                                                   seed=seed, dws=dws, category=category, batch_size=batch_size,
                                                   segment=segment, mesh=mesh, mesh_method=mesh_method,
-                                                  mesh_format=mesh_format, overrides=set_ or [], ui=ui)
+                                                  mesh_format=mesh_format, overrides=set_, ui=ui)
                 failed = [r for r in results if not r.ok]
                 if failed:
                     raise UserError(f"{len(failed)} of {len(results)} images failed (each named above); the other "
@@ -143,13 +143,11 @@ class ReconstructCommand:
             res = stage.reconstruct(image, run=run, split=split, checkpoint=checkpoint, mask=mask, bbox=bbox,
                                     out=out, camera=camera, sampler=sampler, steps=steps, seed=seed, dws=dws,
                                     category=category, segment=segment, mesh=mesh, mesh_method=mesh_method,
-                                    mesh_format=mesh_format, overrides=set_ or [], ui=ui)
+                                    mesh_format=mesh_format, overrides=set_, ui=ui)
             meshed = f", mesh {res['mesh']}" if res.get("mesh") else ""
             ui.line(f"reconstructed {image} -> {res['ply']} (preview {res['preview']}{meshed}, nfe {res['nfe']}, "
                     f"{res['seconds']:.1f} s)")
-            if res.get("mesh_error"):
-                # The cloud and preview are written; the warning line (printed by reconstruct) names why there
-                # is no mesh, and the exit code says that not everything asked for was made.
+            if res.get("mesh_error"):   # the cloud and preview are written, the warning line names why not the mesh
                 raise typer.Exit(2)
 
         return reconstruct
@@ -164,35 +162,30 @@ class ReconstructCommand:
         """The work of ``pdm reconstruct`` (see the module docstring); returns the written paths (``ply``,
         ``preview``, ``automask`` and ``mesh``: None when not written), ``mesh_error`` (why ``--mesh`` gave no
         mesh, else None), ``replaced`` (outputs of an earlier run now overwritten) and stats."""
-        from pdmcli.atomic import check_not_input, check_writable
-        from pdmcli.rundir import check_not_run_file
+        import contextlib
+
         from pdmcli.console import UI
-        from pdmcli.inference.outputs import (CLOUD_SUFFIX, cloud_path, mesh_options, output_paths,
-                                              reconstruct_to_files)
+        from pdmcli.inference.outputs import mesh_options, plan_outputs, write_reconstruction
         from pdmcli.stage import check_count
 
         ui = ui or UI()
         _check_source(run, checkpoint)
         check_count("--steps", steps, example="--steps 50")
         method, suffix = mesh_options(mesh, mesh_method, mesh_format)
-        ply = cloud_path(Path(out) if out is not None else Path(image).with_suffix(CLOUD_SUFFIX), out is not None)
-        # The automatic mask's path is checked whenever segmentation may happen (no --mask): whether it will is
-        # known only once the photo is read, and nothing is written or loaded before these checks.
-        outputs = output_paths(ply, automask=segment and mask is None, mesh_suffix=suffix)
-        check_not_input(outputs, [(image, "IMAGE"), (mask, "--mask"), (camera, "--camera")])
-        check_not_run_file(outputs)
-        for path, option in outputs:
-            check_writable(path, option)
+        ply = plan_outputs(image, out, mask=mask, camera=camera, segment=segment, mesh_suffix=suffix)
+        rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui)
+        with contextlib.ExitStack() as stack:
+            bar = []     # opened at the first sampler step: the framing (a segmentation) comes before it
 
-        # Everything that can fail on user input happens before anything is written: the model (its category
-        # need is known only from it), the category, then the photo (a few seconds when it is segmented).
-        rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui, category=category)
-        framed = rec.frame(image, mask=mask, bbox=bbox, camera=camera, warn=ui.warn, segment=segment)
-        for note in (framed.camera_note, rec.known_note(framed, seed)):
-            if note:
-                ui.info(note)
-        return reconstruct_to_files(rec, framed, ply, category=category, seed=seed, mesh_method=method,
-                                    mesh_suffix=suffix, inputs=[mask] if mask is not None else [], ui=ui)
+            def progress(done: float) -> None:
+                if not bar:
+                    bar.append(stack.enter_context(ui.progress("sampling", total=rec.steps, unit="steps")))
+                bar[0].set_completed(done * rec.steps)
+
+            res = rec.reconstruct(image, mask=mask, bbox=bbox, camera=camera, category=category, seed=seed,
+                                  warn=ui.warn, segment=segment, note=ui.line, progress=progress)
+        return write_reconstruction(res, ply, mesh_method=method, mesh_suffix=suffix,
+                                    inputs=[mask] if mask is not None else [], ui=ui)
 
     def reconstruct_batch(self, images: list[str | Path], *, run: Path | None = None, split: str | None = None,
                           checkpoint: Path | None = None, mask: Path | None = None, bbox: str | None = None,
@@ -201,12 +194,12 @@ class ReconstructCommand:
                           category: str | None = None, batch_size: int | None = None, segment: bool = True,
                           mesh: bool = False, mesh_method: str | None = None, mesh_format: str | None = None,
                           overrides: list[str] = (), ui=None) -> list[Any]:
-        """Batch mode (module docstring): returns one :class:`~pdmcli.inference.batch.JobResult` per image, in
-        the order of :func:`~pdmcli.inference.batch.find_images`, after printing one line per failed image and
-        the summary table. UserError (nothing written, the model not loaded) for bad command-line input."""
+        """Batch mode (module docstring): one :class:`~pdmcli.inference.batch_run.JobResult` per image, in the
+        order of :func:`~pdmcli.inference.batch_plan.find_images`, after one line per failed image and the
+        summary table. UserError (nothing written, the model not loaded) for bad command-line input."""
         from pdmcli.console import UI
-        from pdmcli.inference.batch import assign_categories
-        from pdmcli.inference.batch_report import plan_batch, run_batch
+        from pdmcli.inference.batch_plan import assign_categories, plan_batch
+        from pdmcli.inference.batch_run import run_batch
         from pdmcli.inference.outputs import mesh_options
         from pdmcli.stage import check_count
 
@@ -221,11 +214,11 @@ class ReconstructCommand:
         check_count("--batch-size", batch_size, example="--batch-size 8")
         method, suffix = mesh_options(mesh, mesh_method, mesh_format)
         jobs = plan_batch(images, out, segment=segment, mesh_suffix=suffix)
+        rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui)
         # A bad --category fails before any work; without one each photo's own decides.
-        rec = _load(run, split, checkpoint, dws, list(overrides), sampler, steps, ui, category=category,
-                    check=category is not None)
+        if category is not None and (note := rec.category_note(category)):
+            ui.line(note)
         jobs = assign_categories(jobs, rec.categories if rec.needs_category else [], category)
-
         return run_batch(rec, jobs, mesh_method=method, mesh_suffix=suffix, seed=seed, batch_size=batch_size,
                          segment=segment, ui=ui)
 
@@ -237,9 +230,8 @@ def _check_source(run: Path | None, checkpoint: Path | None) -> None:
 
 
 def _load(run: Path | None, split: str | None, checkpoint: Path | None, dws: bool | None, overrides: list[str],
-          sampler: str | None, steps: int | None, ui, *, category: str | None, check: bool = True) -> Any:
-    """:meth:`Reconstructor.load`, one line per choice it made (the run of a demo folder, the split, the steps);
-    with ``check`` a missing or unknown ``category`` refused (:meth:`Reconstructor.category_note`), else its note."""
+          sampler: str | None, steps: int | None, ui) -> Any:
+    """:meth:`Reconstructor.load`, one line per choice it made (the run of a demo folder, the split, the steps)."""
     from pdmcli.inference.reconstructor import Reconstructor
 
     rec = Reconstructor.load(run, split, checkpoint, dws=dws is not False, overrides=overrides, sampler=sampler,
@@ -247,9 +239,8 @@ def _load(run: Path | None, split: str | None, checkpoint: Path | None, dws: boo
     if dws and rec.prior is None:   # an explicit --dws that cannot be honoured is refused (the default falls back)
         raise UserError("--dws needs the split's prior, and none is there (pdm train --prior); train it first, or "
                         "reconstruct without it (--no-dws)")
-    for note in rec.notes + ([rec.category_note(category)] if check else []):
-        if note:
-            ui.line(note)
+    for note in rec.notes:
+        ui.line(note)
     return rec
 
 

@@ -7,7 +7,7 @@ clouds) and ``index.json`` (its fields: :mod:`pdmcli.samplesets.index`, which wr
 noise comes from its own generator seeded with (sample.seed, uid), so results do not depend on the batch size
 or on which objects were already done. Resumable: objects listed in index.json with their file present are
 skipped; index.json is rewritten atomically after every batch. The loop is
-:func:`pdmcli.inference.sample_set.write_sample_set`; the models meet the scheduler in
+:func:`pdmcli.inference.dataset_sampling.write_sample_set`; the models meet the scheduler in
 :class:`pdmcli.inference.pipeline.SamplingPipeline`.
 
 ``--name NAME`` picks the set; the default is derived from the sampler settings (``ddpm1000-dws``,
@@ -138,7 +138,7 @@ class SampleStage:
         from pdmcli.inference.loading import category_ids
         from pdmcli.inference.other_models import source_models
         from pdmcli.inference.pipeline import SamplingPipeline
-        from pdmcli.inference.sample_set import write_sample_set
+        from pdmcli.inference.dataset_sampling import write_sample_set
         from pdmcli.device import resolve_device
         from pdmcli.rundir import RunDir
 

@@ -194,7 +194,7 @@ class _StubPipeline:
 def test_write_sample_set_resumes_batches_and_writes_each_objects_own_cloud(trained_run_source, tmp_path):
     from pdmcli.data.dataset import PointCloudDataset
     from pdmcli.diffusion.seeding import derive_seed, generator_for
-    from pdmcli.inference.sample_set import write_sample_set
+    from pdmcli.inference.dataset_sampling import write_sample_set
     from pdmcli.samplesets.index import read_sample_index
 
     ds = PointCloudDataset(trained_run_source / "data", "test")

@@ -161,7 +161,7 @@ def test_refused_before_the_model_loads(tmp_path, photos, case, capsys):
 def test_find_images_and_output_names(tmp_path):
     """Pure file logic: sorted images of a folder without masks and previews; a recursive glob mirrors the
     sub-folders below the common folder; two images that would write one file are refused."""
-    from pdmcli.inference.batch import find_images, is_batch, plan_jobs
+    from pdmcli.inference.batch_plan import find_images, is_batch, plan_jobs
 
     d = tmp_path / "in"
     (d / "a").mkdir(parents=True)

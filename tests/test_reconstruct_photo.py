@@ -226,7 +226,7 @@ def test_batch_writes_automasks_and_the_rerun_skips_them(trained_run, photos, tm
     """(4) A folder with the render and the alpha-less photo, outputs beside the images: the photo's automask
     is written (one line naming it, with the batch-mode override hint) and is the single-image mode's; the
     rerun into the same folder reconstructs the same two images, not the saved mask or the previews."""
-    from pdmcli.inference.batch import find_images
+    from pdmcli.inference.batch_plan import find_images
 
     render, photo, _ = photos
     d = tmp_path / "in"

@@ -264,7 +264,8 @@ def test_replaced_outputs_and_a_stale_automask_are_named(trained_run_source, tmp
 
 
 def test_the_batch_bars_advance_within_one_sampler_call(trained_run_source, tmp_path):
-    from pdmcli.inference.batch import find_images, plan_jobs, reconstruct_jobs
+    from pdmcli.inference.batch_plan import find_images, plan_jobs
+    from pdmcli.inference.batch_run import reconstruct_jobs
     from pdmcli.inference.reconstructor import Reconstructor
 
     d = tmp_path / "in"

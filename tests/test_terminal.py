@@ -154,8 +154,9 @@ def test_eval_of_a_run_at_80_columns(trained_run, capsys, monkeypatch):
 
 
 def test_the_batch_summary_at_80_columns(tmp_path):
-    from pdmcli.inference.batch import ImageJob, JobResult
-    from pdmcli.inference.batch_report import summary_table as _summary_table
+    from pdmcli.inference.batch_plan import ImageJob
+    from pdmcli.inference.batch_run import JobResult
+    from pdmcli.inference.batch_run import summary_table as _summary_table
 
     out = tmp_path / "a-rather-long-output-folder-name" / "clouds"
     results = [JobResult(ImageJob(tmp_path / f"{n}.jpg", None, None, out / f"{n}.ply", f"{n}.jpg", "chair",

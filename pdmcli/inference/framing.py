@@ -220,7 +220,7 @@ def frame_image(image: str | Path | Any, *, mask: str | Path | Any | None = None
                 f"{int(Path(image).stem)}: azimuth {camera['azimuth']:g}, elevation {camera['elevation']:g}, "
                 f"distance ratio {camera['distance_ratio']:g}); {option('camera')} to give another")
     # A render with its R2N2 row is shown whole, as in training: the model learned the R2N2 intrinsics, and a
-    # reframed crop (step 4) changes them (the first demo airplane: CD 116 whole, 495 reframed).
+    # reframed crop (step 4) changes them.
     label = None
     if isinstance(camera, (str, Path)):        # read once: its kind decides the crop, its values the camera
         label, camera = f"{option('camera')} {camera}", read_camera_file(camera)

@@ -80,17 +80,14 @@ def _checked_state(state: dict, path: Path) -> None:
             raise bad(f"has a malformed '{key}' field (not a mapping)")
 
 
-def _latest(src: Path, warn: Callable[[str], None] | None) -> tuple[dict, Path]:
-    """The newest loadable checkpoint of the training folder ``src``. When none loads, the newest file's own
-    reason is the error (a refused pickle is reported as such, not as a missing checkpoint); a fallback to an
-    older file is passed to ``warn``."""
+def _newest(src: Path, warn: Callable[[str], None] | None) -> tuple[dict, Path] | None:
+    """The newest loadable checkpoint of the training folder ``src`` (its files listed once), None when it holds
+    none. When none loads, the newest file's own reason is the error (a refused pickle is reported as such, not
+    as a missing checkpoint); a fallback to an older file is passed to ``warn``."""
 
     problems: list[str] = []
     found = load_latest(_checkpoint_dir(src), warn=problems.append, map_location="cpu")
-    if found is None:
-        if not list_checkpoints(_checkpoint_dir(src)):
-            raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass {option('checkpoint')} "
-                                  "FILE")
+    if found is None and problems:      # every file failed (each one said so); none at all says nothing
         first = problems[0].rsplit("; no older checkpoint left", 1)[0].rsplit("; falling back to ", 1)[0]
         others = f" (and {len(problems) - 1} older checkpoint{'s' if len(problems) > 2 else ''} failed too)" \
             if len(problems) > 1 else ""
@@ -107,10 +104,17 @@ def load_trained(source: str | Path, device: torch.device | str = "cpu",
     loadable checkpoint). CheckpointError (one line) when there is none or it is not a pdm model checkpoint."""
 
     src = Path(source)
-    if src.is_dir():
-        state, path = _latest(src, warn)
-    else:
-        state, path = load_checkpoint(src, map_location="cpu"), src
+    if not src.is_dir():
+        return _trained(load_checkpoint(src, map_location="cpu"), src, device)
+    found = _newest(src, warn)
+    if found is None:
+        raise CheckpointError(f"no checkpoint in {src}; train it first (pdm train) or pass {option('checkpoint')} "
+                              "FILE")
+    return _trained(*found, device)
+
+
+def _trained(state: dict, path: Path, device: torch.device | str) -> TrainedModel:
+    """The :class:`TrainedModel` of a loaded checkpoint ``state`` (read from ``path``), checked, on ``device``."""
     _checked_state(state, Path(path))
     try:
         arch = saved_arch(state["arch"])
@@ -190,15 +194,18 @@ def load_for_sampling(recon_source: str | Path, prior_source: str | Path | None 
     """
 
     src = Path(recon_source)
-    if missing_fix is not None and not (src.is_file() or list_checkpoints(_checkpoint_dir(src))):
+    if missing_fix is None or src.is_file():
+        recon = load_trained(src, device, warn=warn)
+    elif (found := _newest(src, warn)) is None:
         raise CheckpointError(f"no trained model in {src}; {missing_fix}")
-    recon = load_trained(src, device, warn=warn)
+    else:
+        recon = _trained(*found, device)
     if recon.arch.conditioning != "image":
         raise CheckpointError(f"{recon.path} is the unconditional prior (pdm train --prior), not a reconstruction "
                               "model; pass a checkpoint of pdm train without --prior")
     prior = None
-    if prior_source is not None and list_checkpoints(_checkpoint_dir(Path(prior_source))):
-        prior = load_trained(prior_source, device, warn=warn)
+    if prior_source is not None and (found := _newest(Path(prior_source), warn)) is not None:
+        prior = _trained(*found, device)
         check_prior(recon, prior)
     return SamplingModels(recon, prior)
 
@@ -211,7 +218,8 @@ def split_prior(run: Any, split: str) -> Path:
     every split's shapes, so fusing it into a 10pct model would not test what the split allows."""
 
     own = run.prior(split).path
-    if not list_checkpoints(_checkpoint_dir(own)) and list_checkpoints(_checkpoint_dir(run.shared_prior.path)):
+    # The shared folder first: it exists only in an older run, so the split's own is listed once, when loaded.
+    if list_checkpoints(_checkpoint_dir(run.shared_prior.path)) and not list_checkpoints(_checkpoint_dir(own)):
         raise CheckpointError(f"{run.shared_prior.path} is one prior shared by every split (an older pdm); the "
                               f"split's own prior is used now: run `pdm train --run {run.path} --prior --split "
                               f"{split}` (or sample without fusion, {option('no_dws')})")

@@ -9,16 +9,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..atomic import same_file, write_bytes
+from ..atomic import check_not_input, check_writable, same_file, write_bytes
 from ..console import UI
 from ..errors import DataError, UserError, Worded, clip, option, shown
-from ..geometry.pointcloud import write_ply
-from .batch import AUTOMASK_SUFFIX
 from ..geometry.meshing import DEFAULT_METHOD, MESH_SUFFIXES, METHODS, check_mesher
+from ..geometry.pointcloud import write_ply
+from ..rundir import check_not_run_file
 from ..viz.preview import write_preview
 
 #: The one output format of a point cloud (``--out``); meshes: ``--mesh --mesh-format``.
 CLOUD_SUFFIX = ".ply"
+#: Ending of the automatic mask saved beside a cloud whose photo was segmented (batch mode never reads it back).
+AUTOMASK_SUFFIX = ".automask.png"
 
 
 def cloud_path(ply: Path, given: bool) -> Path:
@@ -138,15 +140,26 @@ def write_outputs(res: Any, ply: Path, *, mesh_method: str | None = None, mesh_s
     return written
 
 
-def reconstruct_to_files(rec: Any, framed: Any, ply: Path, *, category: str | None, seed: int | None,
-                         mesh_method: str | None, mesh_suffix: str | None, inputs: list[Path], ui: Any
-                         ) -> dict[str, Any]:
-    """One framed photo sampled by the Reconstructor ``rec`` (a progress bar over the sampler's steps) and its
-    files written (:func:`write_outputs`), the replaced files and a failed mesh said in one line each. Returns
-    :func:`write_outputs`' paths with ``nfe``, ``seconds`` and ``dws``."""
-    with ui.progress("sampling", total=rec.steps, unit="steps") as bar:
-        res = rec.reconstruct_framed(framed, category=category, seed=seed,
-                                     progress=lambda done: bar.set_completed(done * rec.steps))
+def plan_outputs(image: Path, out: Path | None, *, mask: Path | None, camera: Path | None, segment: bool,
+                 mesh_suffix: str | None) -> Path:
+    """The cloud path of one photo (``--out``, else ``<image stem>.ply`` beside it), every file it may write
+    checked before any work (:func:`output_paths`): writable, not one of the inputs (the photo, ``--mask``,
+    ``--camera``), not a run's file. The automatic mask's path is checked whenever segmentation may happen (no
+    ``mask``): whether it will is known only once the photo is read. UserError (one line) for a refusal."""
+    ply = cloud_path(Path(out) if out is not None else Path(image).with_suffix(CLOUD_SUFFIX), out is not None)
+    outputs = output_paths(ply, automask=segment and mask is None, mesh_suffix=mesh_suffix)
+    check_not_input(outputs, [(image, "IMAGE"), (mask, option("mask")), (camera, option("camera"))])
+    check_not_run_file(outputs)
+    for path, named in outputs:
+        check_writable(path, named)
+    return ply
+
+
+def write_reconstruction(res: Any, ply: Path, *, mesh_method: str | None, mesh_suffix: str | None,
+                         inputs: list[Path], ui: Any) -> dict[str, Any]:
+    """The files of one photo's Reconstruction ``res`` (:func:`write_outputs`; nothing is sampled here), the
+    replaced files and a failed mesh said in one line each. Returns :func:`write_outputs`' paths with ``nfe``,
+    ``seconds`` and ``dws``."""
     written = write_outputs(res, ply, mesh_method=mesh_method, mesh_suffix=mesh_suffix, ui=ui, inputs=inputs)
     if written["replaced"]:
         ui.line(f"replaced the earlier {', '.join(str(p) for p in written['replaced'])}")

@@ -23,6 +23,7 @@ writes the cloud and the preview.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
@@ -30,6 +31,8 @@ from typing import Any, Callable, Iterator, NamedTuple, Sequence
 from ..errors import UserError, Worded, option, shown
 from ..rundir import RunDir, demo_run
 from ..config import resolve_config
+from ..configtools import deep_merge, from_dict, parse_override, to_dict
+from ..diffusion.config import SampleConfig
 from ..device import resolve_device
 
 
@@ -185,17 +188,20 @@ class Reconstructor:
 
         from .model_folder import load_model_folder
 
-        device = _config(overrides, None)[1]          # where to load the weights
+        # Read on the CPU: the folder's sampler settings are part of the config that names the device.
         if str(source) == "demo" and not Path(source).exists():
-            folder = demo_weights.pretrained(split or "100pct", device)
+            folder = demo_weights.pretrained(split or "100pct")
             notes = [f"the shipped demo weights, split {split or '100pct'} (pdmcli/assets/demo/MODEL_CARD.md)"]
         else:
             if split is not None:
                 raise UserError(f"a model folder holds one split; {option('split')} is for \"demo\" (or a run)")
-            folder, notes = load_model_folder(source, device), []
+            folder, notes = load_model_folder(source), []
         cfg, device, note = _config(overrides, {"sample": folder.sample}, sampler, steps)
         fuse = dws and cfg.sample.fusion != "none"
         recon, prior = folder.models
+        for m in (recon, prior):
+            if m is not None:
+                m.model.to(device)
         return cls(SamplingModels(recon, prior if fuse else None), cfg.sample, device,
                    notes + ([note] if note else []), normalization=folder.normalization, threads=_threads(cfg))
 
@@ -203,8 +209,6 @@ class Reconstructor:
         """Write these models as a model folder ``out`` (:func:`~pdmcli.inference.model_folder.save_model_folder`:
         safetensors + config.json with the sampler settings and the photo normalisation) that
         :meth:`from_pretrained` loads back to the same clouds. Returns ``out``."""
-        from pdmcli.configtools import to_dict
-
         from .model_folder import save_model_folder
 
         return save_model_folder(out, self.recon, self.prior, sample=to_dict(self.sample_cfg),
@@ -314,16 +318,26 @@ class Reconstructor:
     def reconstruct(self, image: str | Path | Any, *, mask: str | Path | Any | None = None,
                     bbox: str | Sequence[float] | None = None, camera: str | Path | dict | Any | None = None,
                     category: str | None = None, seed: int | None = None,
-                    warn: Callable[[str], None] | None = None, segment: bool = True) -> Reconstruction:
-        """One photo -> one cloud. image: a file or an (H, W, 3|4) uint8 array; mask, bbox, camera, segment: see
-        :func:`~pdmcli.inference.framing.frame_image` (a photo without mask or real alpha is segmented
-        automatically: ``res.framed.segmentation``); category: the object's category name (needed by a model
-        trained with categories; it picks the photo's normalisation and lets a category prior be fused);
-        seed: the noise seed (same seed, same cloud; None: 0, or for one of the run's own renders
-        ``sample.seed``, which makes its cloud the one ``pdm sample`` drew for that object)."""
-        self.check_category(category)            # before the photo is read or segmented
+                    warn: Callable[[str], None] | None = None, segment: bool = True,
+                    note: Callable[[str], None] | None = None,
+                    progress: Callable[[float], None] | None = None) -> Reconstruction:
+        """One photo -> one cloud (what ``pdm reconstruct IMAGE`` runs). image: a file or an (H, W, 3|4) uint8
+        array; mask, bbox, camera, segment: see :func:`~pdmcli.inference.framing.frame_image` (a photo without
+        mask or real alpha is segmented automatically: ``res.framed.segmentation``); category: the object's
+        category name (needed by a model trained with categories, refused before the photo is read when missing
+        or unknown; it picks the photo's normalisation and lets a category prior be fused); seed: the noise seed
+        (same seed, same cloud; None: 0, or for one of the run's own renders ``sample.seed``, which makes its
+        cloud the one ``pdm sample`` drew for that object). warn(line): framing warnings. note(line): what was
+        decided for this photo, before it is sampled (how its category is used, a render's own camera row, one
+        of the run's own renders). progress(done): the share of the sampling done, after every sampler step."""
+        say = note or (lambda line: None)
+        if decided := self.category_note(category):         # a bad category: refused before the photo is read
+            say(decided)
         framed = self.frame(image, mask=mask, bbox=bbox, camera=camera, warn=warn, segment=segment)
-        return self.reconstruct_framed(framed, category=category, seed=seed)
+        for line in (framed.camera_note, self.known_note(framed, seed)):
+            if line:
+                say(line)
+        return self.reconstruct_many([framed], categories=category, seeds=seed, batch_size=1, progress=progress)[0]
 
     def reconstruct_framed(self, framed: Any, *, category: str | None = None, seed: int | None = None,
                            progress: Callable[[float], None] | None = None) -> Reconstruction:
@@ -344,9 +358,8 @@ class Reconstructor:
         generator seeded by its seed alone (a known render's by the seed and its uid, as in its sample set),
         so its cloud does not depend on its batch-mates: ``reconstruct_many(fs, seeds=s)[i]`` is
         ``reconstruct_framed(fs[i], seed=s[i])`` up to float rounding: a batched matmul may round the last bit
-        differently from a batch of one (about 2e-7 of the cloud's scale after a 5-step CPU run; the noise
-        itself is identical). A Reconstruction's ``seconds`` is its batch's sampling time
-        divided by the batch's size."""
+        differently from a batch of one (the noise itself is identical). A Reconstruction's ``seconds`` is its
+        batch's sampling time divided by the batch's size."""
         framed = list(framed)
         n = len(framed)
         cats = [categories] * n if categories is None or isinstance(categories, str) else list(categories)
@@ -454,12 +467,15 @@ def sampler_settings(cfg: Any, sampler: str | None, steps: int | None) -> tuple[
 
 def _config(overrides: Sequence[str], saved: dict | None, sampler: str | None = None,
             steps: int | None = None) -> tuple[Any, Any, str | None]:
-    """(the resolved Config, its torch device, the note of :func:`sampler_settings`)."""
-
+    """(the Config, its torch device, the note of :func:`sampler_settings`): defaults <- ``saved`` <- ``overrides``
+    resolved once, then ``sampler`` / ``steps`` set in its ``sample`` section (validated as that section)."""
     cfg = resolve_config([], list(overrides), base=saved)
     if steps is None and any(o.split("=", 1)[0].strip() == "sample.steps" for o in overrides):
         steps = cfg.sample.steps          # an override's steps are the caller's word, as --steps
     extra, note = sampler_settings(cfg, sampler, steps)
     if extra:
-        cfg = resolve_config([], [*overrides, *extra], base=saved)
+        section = to_dict(cfg.sample)
+        for text in extra:
+            section = deep_merge(section, parse_override(text)["sample"])
+        cfg = dataclasses.replace(cfg, sample=from_dict(SampleConfig, section, "sample"))
     return cfg, resolve_device(cfg.device), note

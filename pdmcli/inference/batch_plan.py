@@ -1,4 +1,5 @@
-"""Many photos at once (``pdm reconstruct DIR | GLOB | IMAGE...``): which files, what goes with each, the loop.
+"""Batch mode of ``pdm reconstruct`` planned (``pdm reconstruct DIR | GLOB | IMAGE...``): which files, what goes
+with each, where each writes; nothing here reads a photo or a model.
 
 1. :func:`find_images`: the inputs (files, folders, quoted globs) -> the image files, sorted, without the
    files that belong to another image (``<stem>_mask.png``, ``<stem>.mask.png``) or that ``pdm reconstruct``
@@ -6,11 +7,10 @@
    does not pick up its own outputs as photos.
 2. :func:`plan_jobs`: one :class:`ImageJob` per image: its mask and camera (:func:`decide_mask`,
    :func:`decide_camera`: the per-image files beside it) and its output path (``OUTDIR/<stem>.ply``, mirroring
-   the sub-folders below the images' common folder; beside the image without ``OUTDIR``).
-3. :func:`reconstruct_jobs`: ``batch_size`` jobs at a time: frame each (a bad one becomes a failed
-   :class:`JobResult`, the others go on), sample the framed ones in one sampler call
-   (:meth:`~pdmcli.inference.reconstructor.Reconstructor.reconstruct_many`), hand each cloud to ``write`` (the
-   caller's "write outputs" step); yields one result per job, in order.
+   the sub-folders below the images' common folder; beside the image without ``OUTDIR``); :func:`plan_batch`:
+   both, and every output checked before any work.
+3. :func:`assign_categories`: each job's category. The loop that frames, samples and writes the jobs is
+   :mod:`pdmcli.inference.batch_run`.
 
 Per-image categories (a model with a category embedding; :func:`assign_categories`): the ``"category"`` field of
 ``<stem>.json`` beside the image (the camera file, which may hold only that field), else the name of the
@@ -24,9 +24,7 @@ image's alpha channel (when real: some pixel below 255), else the object segment
 or with ``segment=False`` the whole image (a warning). A saved ``<stem>.automask.png`` is never read back as a
 mask: rename an edited one to ``<stem>_mask.png`` to use it. Per-image cameras: ``<stem>.json`` (the ``--camera``
 format), else a ShapeNet render's own row (``rendering_metadata.txt`` beside it), else the canonical camera.
-Every image gets the same seed, so a photo's cloud is the one ``pdm reconstruct PHOTO --seed S`` gives (up to
-float rounding). Nothing here prints: the caller reports
-failures and progress.
+Nothing here prints: the caller reports failures.
 """
 
 from __future__ import annotations
@@ -34,18 +32,18 @@ from __future__ import annotations
 import glob
 import json
 import os
-import time
 from pathlib import Path
-from typing import Any, Callable, Iterator, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
+from ..atomic import check_not_input, check_writable
 from ..errors import UserError, Worded, marked, option, shown
+from ..rundir import check_not_run_file
+from .outputs import AUTOMASK_SUFFIX, CLOUD_SUFFIX, output_paths
 
 #: File name endings (lower case) read as images.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 #: Endings of a per-image mask beside ``<stem>.<ext>``, in the order they are looked for.
 MASK_SUFFIXES = ("_mask.png", ".mask.png")
-#: Ending of the automatic mask ``pdm reconstruct`` saves beside a cloud it segmented the photo for.
-AUTOMASK_SUFFIX = ".automask.png"
 #: Endings of files that are not inputs: masks and the previews and automatic masks ``pdm reconstruct`` writes.
 _NOT_INPUTS = (*MASK_SUFFIXES, ".preview.png", AUTOMASK_SUFFIX)
 _GLOB_CHARS = frozenset("*?[")
@@ -65,20 +63,6 @@ class ImageJob(NamedTuple):
     name: str
     category: str | None = None
     category_from: str | None = None
-
-
-class JobResult(NamedTuple):
-    """The outcome of one job. ok: reconstructed and written. reason: the one-line error when not ok (a
-    :class:`~pdmcli.errors.Worded`: the CLI words it as its options).
-    points: the cloud's point count (0 on failure). seconds: framing + its share of the batch's sampling +
-    writing. outputs: what ``write`` returned (e.g. ``{"ply": Path, "preview": Path}``)."""
-
-    job: ImageJob
-    ok: bool
-    reason: str | None
-    points: int
-    seconds: float
-    outputs: dict
 
 
 def is_batch(inputs: Sequence[str | Path]) -> bool:
@@ -223,68 +207,20 @@ def plan_jobs(images: Sequence[Path], out_dir: Path | None) -> list[ImageJob]:
     return jobs
 
 
-def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, ImageJob], dict], *,
-                     seed: int | None = None, batch_size: int | None = None, warn: Callable[[str], None] | None = None,
-                     segment: bool = True, on_framed: Callable[[int], None] | None = None,
-                     on_sampled: Callable[[float], None] | None = None) -> Iterator[JobResult]:
-    """Reconstruct ``jobs`` with ``rec`` (a loaded Reconstructor), ``batch_size`` per sampler call (default
-    ``rec.sample_cfg.batch_size``), yielding one JobResult per job in order, a batch at a time.
-
-    write(reconstruction, job) -> dict writes a job's outputs. A UserError while framing or writing one image,
-    or a category problem (:func:`category_problem`), fails that image only (its message is the result's
-    reason); anything else propagates. Each job's category is its own (:func:`assign_categories`); seed: every
-    image's noise seed. warn(message) receives framing warnings, prefixed with the image's name. segment:
-    segment photos without mask file or real alpha automatically (:func:`frame_job`). on_framed(n): called
-    after each image is framed (or failed), with the images framed so far; on_sampled(done): the images
-    sampled so far, fractions included (progress bars)."""
-
-    bs = int(batch_size if batch_size is not None else rec.sample_cfg.batch_size)
-    if bs < 1:
-        raise ValueError(f"reconstruct_jobs: batch_size must be >= 1, got {bs}")
-    known = rec.categories if rec.needs_category else []
-    for lo in range(0, len(jobs), bs):
-        chunk = list(jobs[lo:lo + bs])
-        results: list[JobResult | None] = [None] * len(chunk)
-        framed, where, spent = [], [], {}
-        for k, job in enumerate(chunk):
-            t0 = time.perf_counter()
-            problem = category_problem(job, known)
-            try:
-                if problem is not None:
-                    raise UserError(problem)
-                framed.append(rec.identify(frame_job(job, warn, segment=segment, fill=rec.fill), job.image))
-                where.append(k)
-            except UserError as err:
-                results[k] = JobResult(job, False, Worded(err), 0, time.perf_counter() - t0, {})
-            spent[k] = time.perf_counter() - t0
-            if on_framed is not None:
-                on_framed(lo + k + 1)
-        tick = None if on_sampled is None else (lambda done, lo=lo, skipped=len(chunk) - len(framed):
-                                               on_sampled(lo + skipped + done))
-        cats = [chunk[k].category if known else None for k in where]
-        recs = rec.reconstruct_many(framed, categories=cats, seeds=seed, batch_size=len(framed),
-                                    progress=tick) if framed else []
-        if on_sampled is not None:
-            on_sampled(lo + len(chunk))
-        for k, res in zip(where, recs):
-            job = chunk[k]
-            t0 = time.perf_counter()
-            try:
-                outputs = write(res, job)
-            except UserError as err:
-                results[k] = JobResult(job, False, Worded(err), 0, spent[k] + res.seconds + time.perf_counter() - t0, {})
-            else:
-                results[k] = JobResult(job, True, None, int(res.points.shape[0]),
-                                       spent[k] + res.seconds + time.perf_counter() - t0, outputs)
-        yield from results
-
-
-def frame_job(job: ImageJob, warn: Callable[[str], None] | None = None, *, segment: bool = True,
-              fill: str = "black") -> Any:
-    """The FramedImage of one job: its image with the mask and camera the plan chose (no mask file and no real
-    alpha: segmented automatically unless ``segment`` is False; see ``FramedImage.segmentation``), the
-    background filled as ``fill`` says (the model's, :attr:`Reconstructor.fill`)."""
-    from .framing import frame_image
-
-    named = (lambda msg: warn(f"{job.name}: {msg}")) if warn is not None else None
-    return frame_image(job.image, mask=job.mask, camera=job.camera, warn=named, segment=segment, fill=fill)
+def plan_batch(images: list[Any], out: Path | None, *, segment: bool, mesh_suffix: str | None) -> list[Any]:
+    """The :class:`ImageJob` of every photo ``images`` name (files, folders, globs), each
+    output checked: ``out`` must be a folder, no output may be one of the inputs (a photo, its mask or camera
+    file), ``out`` must be writable. UserError (one line) before any work."""
+    found = find_images(images)
+    if out is not None and (out.is_file() or out.suffix.lower() == CLOUD_SUFFIX):
+        raise UserError(f"{option('out')} {out}: with a folder or a glob of images {option('out')} is an output "
+                        "folder; pass a folder path")
+    jobs = plan_jobs(found, out)
+    inputs = [(p, "image") for j in jobs for p in (j.image, j.mask, j.camera) if p is not None]
+    outputs = [p for j in jobs for p in output_paths(j.out, automask=segment and j.mask is None,
+                                                    mesh_suffix=mesh_suffix)]
+    check_not_input(outputs, inputs)
+    check_not_run_file(outputs)
+    if out is not None:
+        check_writable(out / "probe.ply", option("out"))
+    return jobs
