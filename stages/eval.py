@@ -8,9 +8,8 @@ Three forms:
   table.md}``: the main set's record (the named one, else the newest) with every evaluated set side by side
   (``sets`` in metrics.json, one table row per set). For several splits, also ``RUN/eval/summary.{md,json}``.
   Resumable: scores are cached per object in ``RUN/<split>/eval/<NAME>/scores.jsonl``; a rerun after resampling
-  rescores what changed. A set in which no object could be scored is refused (exit 2), leaving no file.
-  A run written before named sets (samples directly in ``RUN/<split>/samples/``) is refused in one line that
-  names the folder to move them into (``samples/default/``).
+  rescores what changed. A set in which no object could be scored is refused (exit 2), leaving no file. A run
+  written before named sets (samples in ``RUN/<split>/samples/``) is refused, naming ``samples/default/``.
   ``--mesh [--mesh-method poisson|ball-pivoting|alpha]`` also meshes every cloud of each scored set, samples the
   mesh's surface with as many points as the ground truth (seeded per object) and scores those points with the
   clouds' metric settings (:mod:`pdmcli.eval.mesh_scores`), into ``RUN/<split>/eval/<NAME>+mesh-<METHOD>/`` (the
@@ -29,6 +28,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from pdmcli.errors import UserError
 from pdmcli.stage import ConfigOption, ForceOption, SetOption, get_ui
 
 
@@ -79,7 +79,6 @@ class EvalStage:
                     config: ConfigOption = None, set_: SetOption = None, force: ForceOption = False) -> None:
             ui = get_ui(ctx)
             from pdmcli.rundir import check_output
-            from pdmcli.errors import UserError
 
             if json_out is not None:   # never an input, a file in an input folder or a run's own file
                 check_output(json_out, "--json",
@@ -139,12 +138,10 @@ class EvalStage:
         params, prior_params = _parameter_counts(ctx, split, res.sample_index.uses_prior,
                                                  res.sample_index.get("prior_checkpoint"))
         eff = efficiency_report(res.sample_index, params, prior_params).to_record()
+        condition = (res.sample_index.get("settings") or {}).get("condition", "image")
         metrics = metrics_record(res.rows, split=split, settings=metric_settings(cfg),
-                                 baseline_rows=res.baseline_rows,
-                                 medoids=res.medoids,
-                                 extra={"set": name, "efficiency": eff, **_data_split(ctx.run),
-                                        "condition": (res.sample_index.get("settings") or {}).get("condition",
-                                                                                                  "image")},
+                                 baseline_rows=res.baseline_rows, medoids=res.medoids,
+                                 extra={"set": name, "efficiency": eff, **_data_split(ctx.run), "condition": condition},
                                  chance_rows=res.chance_rows, instance=res.instance,
                                  baseline_instance=res.baseline_instance)
         write_text(out.per_object, per_object_csv(res.rows, res.baseline_rows))
@@ -177,7 +174,6 @@ def _data_split(run) -> dict:
 def _mesh_method(mesh: bool, method: str | None, *, other_form: bool) -> str | None:
     """The meshing method of ``--mesh`` / ``--mesh-method`` (None: no mesh scores); UserError for an unknown
     method or the folder / compare forms, which score no sample sets."""
-    from pdmcli.errors import UserError
     from pdmcli.geometry.meshing import METHODS
 
     if not mesh and method is None:
@@ -205,11 +201,9 @@ def _run_splits(stage, run: Path, split: str, config, set_, force: bool, ui, lab
                 name: str | None = None, mesh: str | None = None) -> None:
     """Score the sample sets of each split (``name``, or every set), with ``mesh`` (a meshing method) their
     meshes too, write each split's summary, and for several splits the all-splits summary."""
-    from pdmcli.errors import UserError
-    from pdmcli.rundir import parse_fraction
     from pdmcli.eval.evaluate import iter_splits
     from pdmcli.eval.summary import eval_key, write_run_summary, write_split_summary
-    from pdmcli.rundir import RunDir, refuse_demo_folder
+    from pdmcli.rundir import RunDir, parse_fraction, refuse_demo_folder
     from pdmcli.runner import execute
 
     run = Path(run)

@@ -41,6 +41,20 @@ def test_architecture_names_only_existing_files():
     assert not gone, f"docs/architecture.md names .py files that do not exist; remove or fix them: {gone}"
 
 
+#: The most lines a stage file may have (docs/architecture.md, "Writing a stage").
+STAGE_LINES = 250
+
+
+def test_stage_files_stay_within_their_line_budget():
+    """A stage parses its options, builds the library's objects and calls them; the work lives in pdmcli/. A stage
+    file past the budget is doing work of its own."""
+    long = {p.name: n for p in sorted((ROOT / "stages").glob("*.py"))
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > STAGE_LINES}
+    assert not long, f"stage files over {STAGE_LINES} lines (move the work into pdmcli/): {long}"
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    assert f"within {STAGE_LINES} lines" in text, "docs/architecture.md no longer states the stage-file budget"
+
+
 def test_path_pattern():
     text = "see `pdmcli/ops/fps.py`, pdmcli/models/vit.py's ViT, bench/gpu.py; not fps.py or x.pyc"
     assert _named_paths(text) == {"pdmcli/ops/fps.py", "pdmcli/models/vit.py", "bench/gpu.py"}
