@@ -45,9 +45,9 @@ def reconstruct_jobs(rec: Any, jobs: Sequence[ImageJob], write: Callable[[Any, I
     ``rec.sample_cfg.batch_size``), yielding one JobResult per job in order, a batch at a time.
 
     write(reconstruction, job) -> dict writes a job's outputs. A UserError while framing or writing one image,
-    or a category problem (:func:`category_problem`), fails that image only (its message is the result's
-    reason); anything else propagates. Each job's category is its own (:func:`assign_categories`); seed: every
-    image's noise seed. warn(message) receives framing warnings, prefixed with the image's name. segment:
+    or a category problem (:func:`~pdmcli.inference.batch_plan.category_problem`), fails that image only (its
+    message is the result's reason); anything else propagates. Each job's category is its own
+    (:func:`~pdmcli.inference.batch_plan.assign_categories`); seed: every image's noise seed. warn(message) receives framing warnings, prefixed with the image's name. segment:
     segment photos without mask file or real alpha automatically (:func:`frame_job`). on_framed(n): called
     after each image is framed (or failed), with the images framed so far; on_sampled(done): the images
     sampled so far, fractions included (progress bars)."""
