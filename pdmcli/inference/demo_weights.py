@@ -1,4 +1,4 @@
-"""The weights ``pdm demo`` ships: trained once by ``bench/make_demo_weights.py`` (the project's own ``pdm``
+"""The weights ``pdm demo`` ships: trained once by ``bench/release/make_demo_weights.py`` (the project's own ``pdm``
 commands on exactly the demo's synthetic data) and stored as package data under ``pdmcli/assets/demo/``:
 
     card.json        what they are: the data plan they were trained on, the command, config hash, code
@@ -160,7 +160,7 @@ def install(run_dir: Path, names: tuple[str, ...] = MODELS) -> dict[str, Path]:
 def export_folder(checkpoint: Path, name: str, origin: dict[str, Any], *, assets: Path, sample: dict[str, Any],
                   normalization: dict[str, Any] | None) -> Path:
     """Model ``name`` of a ``pdm train`` checkpoint (its EMA weights when it kept one) into its split's model
-    folder under ``assets`` (``bench/make_demo_weights.py``): its weights file replaced, the folder's other
+    folder under ``assets`` (``bench/release/make_demo_weights.py``): its weights file replaced, the folder's other
     model kept, config.json rewritten with ``origin``, the demo's ``sample`` settings and the photo
     ``normalization``. Returns the folder."""
     from .loading import load_trained
@@ -197,8 +197,8 @@ def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RET
 
 
 def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
-    """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/make_demo_weights.py``): the model (its
-    EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training config's
+    """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/release/make_demo_weights.py``): the
+    model (its EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training config's
     ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch
 

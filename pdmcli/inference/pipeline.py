@@ -7,7 +7,7 @@ Condition meet (diffusers-style: built once, then one call per batch).
     res.points   # (B, N, 3) in the training clouds' units; res.nfe: network evaluations per sample
 
 ``pdm sample`` (``stages/sample.py``), ``pdm reconstruct`` (:class:`~pdmcli.inference.reconstructor.
-Reconstructor`), the trainer's validation CD and ``bench/gpu.py`` sample through it. It holds:
+Reconstructor`), the trainer's validation CD and ``bench/release/gpu.py`` sample through it. It holds:
 
 * the network whose trajectory is the output and its point count: the reconstruction model, or the split's
   prior for ``condition: none`` (the "prior alone" reference);
