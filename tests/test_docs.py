@@ -274,3 +274,20 @@ def test_no_import_circle_between_modules():
         ["a.py", "b.py", "c.py"]]
     circles = _circles(_package_imports(ROOT))
     assert not circles, f"modules that import each other (directly or around a circle): {circles}"
+
+#: A bench module as the docs run it: ``python -m bench.experiments.photo_path``.
+_BENCH_MODULE = re.compile(r"\bpython3? -m (bench(?:\.\w+)+)")
+
+
+def test_the_pages_name_only_existing_files():
+    """README.md and docs/*.md name .py files and bench modules that exist (docs/log/, the archive, is exempt:
+    it keeps the paths of its day)."""
+    gone = {}
+    for page in _user_pages():
+        text = page.read_text(encoding="utf-8")
+        named = _named_paths(text) | {m.replace(".", "/") + ".py" for m in _BENCH_MODULE.findall(text)}
+        missing = sorted(p for p in named
+                         if not (ROOT / p).is_file() and not (page.parent / p).is_file() and "NAME" not in p)
+        if missing:
+            gone[page.relative_to(ROOT).as_posix()] = missing
+    assert not gone, f"pages naming files that do not exist: {gone}"

@@ -198,8 +198,8 @@ def current_arch(arch: dict[str, Any], retired: dict[str, tuple[str, ...]] = RET
 
 def export(checkpoint: Path, dest: Path, origin: dict[str, Any]) -> Path:
     """Write the weights-only copy of a ``pdm train`` checkpoint (``bench/release/make_demo_weights.py``): the
-    model (its EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training config's
-    ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
+    model (its EMA weights when it kept one), architecture, diffusion, categories and normalisation, the training
+    config's ``train.image_drop`` and ``data.dataset``, plus ``origin``."""
     import torch
 
     from ..checkpoint import load_checkpoint
