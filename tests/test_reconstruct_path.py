@@ -82,3 +82,24 @@ def test_loading_resolves_the_config_once_and_lists_each_checkpoint_folder_once(
     assert rec.prior is not None
     for folder in (rd.recon("100pct").checkpoints, rd.prior("100pct").checkpoints):
         assert listed[Path(folder).resolve()] == 1, (folder, listed)
+
+
+def test_a_render_of_the_run_is_not_told_it_lacks_its_category(trained_run_source, tmp_path, monkeypatch):
+    """Without ``category`` the model's note says what a missing one means (here: a prior needing one is not
+    fused); a render of the run brings its own category, so that note is not said for it, and the render's
+    line is. The same image copied elsewhere is a plain photo: the note is said."""
+    import shutil
+
+    from pdmcli.inference.reconstructor import Reconstructor
+
+    missing = "no category: the prior (which needs one) is not fused"
+    monkeypatch.setattr(Reconstructor, "category_note", lambda self, category: missing if category is None else None)
+    rec = Reconstructor.from_run(trained_run_source, "100pct", sampler="ddim", steps=3)
+    render = _render(trained_run_source)
+    said: list[str] = []
+    rec.reconstruct(render, note=said.append)
+    assert missing not in said and any(line.startswith("this is the render of") for line in said), said
+    copy = shutil.copy(render, tmp_path / "photo.png")
+    said.clear()
+    rec.reconstruct(copy, note=said.append)
+    assert missing in said, said

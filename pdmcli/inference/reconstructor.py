@@ -331,10 +331,12 @@ class Reconstructor:
         decided for this photo, before it is sampled (how its category is used, a render's own camera row, one
         of the run's own renders). progress(done): the share of the sampling done, after every sampler step."""
         say = note or (lambda line: None)
-        if decided := self.category_note(category):         # a bad category: refused before the photo is read
-            say(decided)
+        decided = self.category_note(category)              # a bad category: refused before the photo is read
         framed = self.frame(image, mask=mask, bbox=bbox, camera=camera, warn=warn, segment=segment)
-        for line in (framed.camera_note, self.known_note(framed, seed)):
+        # One of the run's own renders brings its category: then what a missing one would mean does not apply.
+        if category is None and framed.known is not None:
+            decided = None
+        for line in (decided, framed.camera_note, self.known_note(framed, seed)):
             if line:
                 say(line)
         return self.reconstruct_many([framed], categories=category, seeds=seed, batch_size=1, progress=progress)[0]
